@@ -1,0 +1,52 @@
+"""ductjax: Monte Carlo robustness studies of trajectory-tracking control for a skid-steered
+duct-cleaning robot, in JAX.
+
+Public API::
+
+    config = ductjax.load_study("studies/paper_mc.toml")   # or a dict
+    path = ductjax.run_study(config, out="results/x/x.h5")
+    res = ductjax.open_results(path)                        # numpy arrays + the config
+"""
+
+import jax
+
+# Float64 is the default on CPU (spec §5); float32 studies cast their arrays explicitly.
+jax.config.update("jax_enable_x64", True)
+
+__version__ = "0.1.0"
+
+from ductjax.config import StudyConfig, StudyError, load_study  # noqa: E402
+from ductjax.controllers import CONTROLLERS, ControlInfo, Controller  # noqa: E402
+from ductjax.metrics import METRIC_NAMES, Metrics  # noqa: E402
+from ductjax.params import ControllerParams, Gains, PlantParams, TimeGrid  # noqa: E402
+from ductjax.plant import PlantState  # noqa: E402
+from ductjax.reference import PATHS, RefSample  # noqa: E402
+from ductjax.rollout import SIGNAL_NAMES, Signals, rollout  # noqa: E402
+from ductjax.store import Results, ResultsError, open_results  # noqa: E402
+from ductjax.study import run_study, simulate  # noqa: E402
+
+__all__ = [
+    "CONTROLLERS",
+    "ControlInfo",
+    "Controller",
+    "ControllerParams",
+    "Gains",
+    "METRIC_NAMES",
+    "Metrics",
+    "PATHS",
+    "PlantParams",
+    "PlantState",
+    "RefSample",
+    "Results",
+    "ResultsError",
+    "SIGNAL_NAMES",
+    "Signals",
+    "StudyConfig",
+    "StudyError",
+    "TimeGrid",
+    "load_study",
+    "open_results",
+    "rollout",
+    "run_study",
+    "simulate",
+]

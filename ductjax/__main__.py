@@ -1,0 +1,5 @@
+import sys
+
+from ductjax.cli import main
+
+sys.exit(main())

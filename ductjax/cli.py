@@ -1,0 +1,185 @@
+"""The ``ductjax`` command line. Each subcommand parses its arguments, loads and validates the
+study (a bad study exits with status 2 before anything is written) and calls the library."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+from ductjax.config import StudyError
+
+__all__ = ["main", "format_metrics_table", "format_summary"]
+
+def _fmt(v: float) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def format_metrics_table(columns: dict[str, dict[str, float]]) -> str:
+    """Metrics side by side: one row per metric, one column per controller."""
+    from ductjax.metrics import METRIC_NAMES, METRIC_UNITS
+
+    names = list(columns)
+    w0 = max(len(m) + len(METRIC_UNITS[m]) + 3 for m in METRIC_NAMES)
+    w = max(14, *(len(n) + 2 for n in names))
+    lines = ["metric".ljust(w0) + "".join(n.rjust(w) for n in names)]
+    for m in METRIC_NAMES:
+        label = f"{m} [{METRIC_UNITS[m]}]" if METRIC_UNITS[m] else m
+        lines.append(label.ljust(w0) + "".join(_fmt(float(columns[n][m]) if m != "status" else int(columns[n][m])).rjust(w) for n in names))
+    if len(names) == 2 and "pos_rms" in columns[names[0]]:
+        a, b = (float(columns[n]["pos_rms"]) for n in names)
+        lines.append(f"pos_rms ratio {names[1]}/{names[0]}: {b / a:.3f}")
+    return "\n".join(lines)
+
+
+def format_summary(results) -> str:
+    """The study summary: per controller mean [95% CI], p50, p95; then the paired comparison."""
+    from ductjax.study import SUMMARY_METRICS
+
+    out = []
+    for c, ms in results.summary.items():
+        n_ok = next(iter(ms.values()))["n_ok"] if ms else 0
+        out.append(f"{c}  (n_ok = {n_ok} of {results.attrs['n_samples']})")
+        out.append(f"  {'metric':12s} {'mean':>11s} {'95% CI':>25s} {'p50':>11s} {'p95':>11s}")
+        for m in SUMMARY_METRICS:
+            s = ms[m]
+            ci = f"[{s['ci95_lo']:.4g}, {s['ci95_hi']:.4g}]"
+            out.append(
+                f"  {m:12s} {s['mean']:11.4g} {ci:>25s} {s['p50']:11.4g} {s['p95']:11.4g}"
+            )
+    if results.paired:
+        out.append("paired: backstepping − backstepping_ipd per sample (common random numbers)")
+        out.append(f"  {'metric':12s} {'mean diff':>11s} {'95% CI':>25s} {'ipd wins':>9s}")
+        for m in SUMMARY_METRICS:
+            s = results.paired[m]
+            ci = f"[{s['ci95_lo']:.4g}, {s['ci95_hi']:.4g}]"
+            out.append(f"  {m:12s} {s['mean']:11.4g} {ci:>25s} {100 * s['win_rate']:8.1f}%")
+    n = results.attrs["n_samples"]
+    for c, ms in results.metrics.items():
+        status = ms["status"]
+        bad = int((status != 0).sum())
+        out.append(
+            f"{c}: {bad} of {n} samples not ok "
+            f"({int((status == 1).sum())} non-finite, {int((status == 2).sum())} diverged)"
+        )
+    return "\n".join(out)
+
+
+# ----------------------------------------------------------------------------------------
+
+
+def _simulate(args) -> int:
+    from ductjax.config import load_study
+    from ductjax.plots import nominal_figures
+    from ductjax.study import simulate
+
+    config = load_study(args.study)
+    out, nominal = simulate(config, args.out)
+    figs = nominal_figures({c: sig for c, (_, sig) in nominal.items()}, out.parent)
+    print(f"study {config.name}: nominal run, {config.time.horizon:g} s, "
+          f"dt = {config.time.control_dt:g} s, {config.time.substeps} RK4 substeps")
+    print(format_metrics_table({c: m for c, (m, _) in nominal.items()}))
+    print(f"wrote {out}")
+    for f in figs:
+        print(f"wrote {f}")
+    return 0
+
+
+def _simulate_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("study", help="study file (TOML)")
+    p.add_argument("--out", type=Path, help="results file (default results/<name>/<name>.h5)")
+
+
+def _run(args) -> int:
+    from ductjax.config import load_study
+    from ductjax.store import open_results
+    from ductjax.study import run_study
+
+    config = load_study(args.study)
+    out = run_study(config, args.out, overwrite=args.overwrite)
+    results = open_results(out)
+    print(f"study {config.name}: {config.study.n_samples} samples × "
+          f"{len(config.study.controllers)} controllers, "
+          f"wall time {results.attrs['wall_time_s']:.1f} s")
+    print(format_summary(results))
+    print(f"wrote {out}")
+    if not args.no_report and _plugin("report") is not None:
+        from ductjax.report import write_report
+
+        page = write_report(results, out.parent)
+        print(f"wrote {page}")
+    return 0
+
+
+def _run_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("study", help="study file (TOML)")
+    p.add_argument("--out", type=Path, help="results file (default results/<name>/<name>.h5)")
+    p.add_argument("--overwrite", action="store_true", help="replace a finished results file")
+    p.add_argument("--no-report", action="store_true", help="skip the report at the end")
+
+
+#: name -> (help, add_arguments(parser), run(args) -> exit status)
+COMMANDS: dict[str, tuple[str, Callable, Callable]] = {
+    "simulate": (
+        "nominal run of each controller; writes /nominal and Figs. 6-7",
+        _simulate_args,
+        _simulate,
+    ),
+    "run": ("Monte Carlo study of every controller on common random numbers", _run_args, _run),
+}
+
+#: Commands that live in their own module, which defines ``HELP``, ``add_arguments(parser)``
+#: and ``main(args) -> int`` and keeps its heavy imports inside ``main``.
+PLUGINS: dict[str, str] = {
+    "sensitivity": "ductjax.sensitivity",
+    "tune": "ductjax.tuning",
+    "report": "ductjax.report",
+    "bench": "ductjax.bench",
+    "gsa": "ductjax.gsa",
+}
+
+
+def _plugin(name: str):
+    import importlib
+    import importlib.util
+
+    if importlib.util.find_spec(PLUGINS[name]) is None:
+        return None
+    return importlib.import_module(PLUGINS[name])
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ductjax",
+        description="Monte Carlo robustness studies of skid-steer trajectory tracking.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (help_, add_args, fn) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_, description=help_)
+        add_args(p)
+        p.set_defaults(_fn=fn)
+    for name in PLUGINS:
+        mod = _plugin(name)
+        if mod is None:
+            continue
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
+        mod.add_arguments(p)
+        p.set_defaults(_fn=mod.main)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args._fn(args)
+    except StudyError as exc:
+        print(f"ductjax: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ductjax: interrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

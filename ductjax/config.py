@@ -1,0 +1,527 @@
+"""Study files (spec §8): parsed with tomllib into typed, frozen config objects, validated here
+and nowhere else.
+
+Every key is optional; an empty file is a valid study. A wrong key, type or value raises
+:class:`StudyError` whose one-line message names the key; the CLI turns it into exit status 2
+before anything runs or is written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, Mapping
+
+from ductjax.controllers import CONTROLLERS
+from ductjax.metrics import METRIC_NAMES
+from ductjax.params import Gains, PlantParams
+from ductjax.reference import PATHS
+
+__all__ = [
+    "StudyError",
+    "StudySection",
+    "TimeSection",
+    "SensitivitySection",
+    "TuningSection",
+    "Uncertain",
+    "StudyConfig",
+    "load_study",
+    "to_toml",
+    "PLATFORM_KEYS",
+    "BRUSH_KEYS",
+    "DEFAULT_UNCERTAINTY",
+]
+
+
+class StudyError(ValueError):
+    """A study file that cannot run; the message is one line and names the key."""
+
+
+PLATFORM_KEYS = (
+    "length",
+    "track",
+    "wheel_radius",
+    "mass",
+    "inertia",
+    "tool_mass",
+    "arm_length",
+    "mu_x",
+    "mu_y",
+    "gravity",
+    "friction_eps",
+)
+BRUSH_KEYS = ("arm_frequency", "arm_phase", "cm_offset", "pressing_force", "disturbance_fraction")
+UNCERTAIN_KEYS = PLATFORM_KEYS + BRUSH_KEYS  # canonical order: fixes each parameter's key
+
+_POSITIVE, _NONNEG, _ANY = "> 0", ">= 0", "finite"
+_PLANT_BOUNDS = {
+    "length": _POSITIVE,
+    "track": _POSITIVE,
+    "wheel_radius": _POSITIVE,
+    "mass": _POSITIVE,
+    "inertia": _POSITIVE,
+    "tool_mass": _NONNEG,
+    "arm_length": _NONNEG,
+    "mu_x": _NONNEG,
+    "mu_y": _NONNEG,
+    "gravity": _POSITIVE,
+    "friction_eps": _POSITIVE,
+    "arm_frequency": _NONNEG,
+    "arm_phase": _ANY,
+    "cm_offset": _ANY,
+    "pressing_force": _NONNEG,
+    "disturbance_fraction": _NONNEG,
+}
+_GAIN_BOUNDS = {
+    "k1": _ANY,
+    "k2": _ANY,
+    "k3": _ANY,
+    "k4": _ANY,
+    "kp": _ANY,
+    "Ti": _POSITIVE,
+    "Td": _NONNEG,
+    "eta": _NONNEG,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class StudySection:
+    """``[study]``: what to run and what to keep."""
+
+    name: str = "study"
+    seed: int = 0
+    n_samples: int = 1000
+    controllers: tuple[str, ...] = ("backstepping", "backstepping_ipd")
+    chunk_size: int = 256
+    trace_samples: int = 16  # clamped to n_samples
+    trace_every: int = 10
+    store_errors: bool = True
+    dtype: str = "float64"
+    out: str = ""  # "" means results/<name>/<name>.h5
+
+
+@dataclasses.dataclass(frozen=True)
+class TimeSection:
+    """``[time]``: horizon T [s], control period dt [s], RK4 substeps per period."""
+
+    horizon: float = 60.0
+    control_dt: float = 0.01
+    substeps: int = 10
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.horizon / self.control_dt))
+
+
+@dataclasses.dataclass(frozen=True)
+class SensitivitySection:
+    """``[sensitivity]``: J = mean over the study's samples of ``metric``."""
+
+    metric: str = "pos_rms"
+    fd_step: float = 1e-4  # relative step of the central-difference check
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningSection:
+    """``[tuning]``: robust gain tuning, mean + cvar_weight CVaR_0.9 + effort_weight effort."""
+
+    controller: str = "backstepping_ipd"
+    metric: str = "pos_rms"
+    steps: int = 40
+    learning_rate: float = 0.05
+    n_train: int = 64
+    n_heldout: int = 256
+    cvar_weight: float = 0.5
+    effort_weight: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Uncertain:
+    """One ``[uncertainty]`` entry: ``dist`` is "uniform" (a=lo, b=hi) or "normal" (a=mean,
+    b=std)."""
+
+    name: str
+    dist: str
+    a: float
+    b: float
+
+    def describe(self) -> str:
+        return f"{self.dist}({self.a!r}, {self.b!r})"
+
+
+DEFAULT_UNCERTAINTY: tuple[Uncertain, ...] = (  # spec §6, in the canonical order
+    Uncertain("arm_length", "uniform", 0.15, 0.25),
+    Uncertain("mu_x", "uniform", 0.05, 0.15),
+    Uncertain("mu_y", "uniform", 0.3, 0.7),
+    Uncertain("arm_frequency", "uniform", 0.1, 0.5),
+    Uncertain("arm_phase", "uniform", 0.0, 2.0 * math.pi),
+    Uncertain("cm_offset", "uniform", -0.02, 0.02),
+    Uncertain("pressing_force", "uniform", 10.0, 30.0),
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    """A fully resolved, validated study. Build it with :func:`load_study`."""
+
+    study: StudySection = StudySection()
+    time: TimeSection = TimeSection()
+    reference_kind: str = "paper_sine"
+    reference: Any = dataclasses.field(default_factory=lambda: PATHS["paper_sine"]())
+    plant: PlantParams = PlantParams()
+    gains: Gains = Gains()
+    uncertainty: tuple[Uncertain, ...] = DEFAULT_UNCERTAINTY
+    sensitivity: SensitivitySection = SensitivitySection()
+    tuning: TuningSection = TuningSection()
+
+    @property
+    def name(self) -> str:
+        return self.study.name
+
+    @property
+    def n_trace(self) -> int:
+        """Number of Monte Carlo samples whose full traces are kept."""
+        return min(self.study.trace_samples, self.study.n_samples)
+
+    def default_out(self) -> Path:
+        if self.study.out:
+            return Path(self.study.out)
+        return Path("results") / self.name / f"{self.name}.h5"
+
+    def to_toml(self) -> str:
+        return to_toml(self)
+
+    def fingerprint(self) -> str:
+        """A hash of everything that changes results; chunk_size and out do not."""
+        data = _as_dict(self)
+        data["study"].pop("chunk_size")
+        data["study"].pop("out")
+        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# ----------------------------------------------------------------------------------------
+# Parsing
+
+
+def _type_name(v: Any) -> str:
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}.get(
+        type(v), f"a {type(v).__name__}"
+    )
+
+
+def _check_type(where: str, value: Any, want: Any) -> Any:
+    """``value`` as type ``want`` (float, int, bool, str or tuple[str, ...])."""
+    if want is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise StudyError(f"{where}: expected a number, got {_type_name(value)} {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise StudyError(f"{where}: must be finite, got {value!r}")
+        return value
+    if want is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise StudyError(f"{where}: expected an integer, got {_type_name(value)} {value!r}")
+        return value
+    if want is bool:
+        if not isinstance(value, bool):
+            raise StudyError(f"{where}: expected true or false, got {_type_name(value)} {value!r}")
+        return value
+    if want is str:
+        if not isinstance(value, str):
+            raise StudyError(f"{where}: expected a string, got {_type_name(value)} {value!r}")
+        return value
+    if want == tuple[str, ...]:
+        if not isinstance(value, list) or not all(isinstance(x, str) for x in value):
+            raise StudyError(f"{where}: expected a list of strings, got {value!r}")
+        return tuple(value)
+    raise TypeError(want)  # pragma: no cover
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    """Field name -> Python type, from the defaults (all fields here have one)."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        out[f.name] = tuple[str, ...] if isinstance(default, tuple) else type(default)
+    return out
+
+
+def _parse_section(section: str, table: Any, cls: type, keys: tuple[str, ...] | None = None):
+    """Validated keyword arguments for ``cls`` from one TOML table."""
+    if not isinstance(table, dict):
+        raise StudyError(f"[{section}]: expected a table, got {_type_name(table)}")
+    types = _field_types(cls)
+    allowed = keys if keys is not None else tuple(types)
+    out = {}
+    for key, value in table.items():
+        if key not in allowed:
+            raise StudyError(
+                f"[{section}] {key}: unknown key (allowed: {', '.join(allowed)})"
+            )
+        out[key] = _check_type(f"[{section}] {key}", value, types[key])
+    return out
+
+
+def _check_bound(where: str, value: float, bound: str) -> None:
+    if bound == _POSITIVE and not value > 0:
+        raise StudyError(f"{where}: must be > 0, got {value!r}")
+    if bound == _NONNEG and not value >= 0:
+        raise StudyError(f"{where}: must be >= 0, got {value!r}")
+
+
+def _parse_uncertainty(table: Any) -> tuple[Uncertain, ...]:
+    if not isinstance(table, dict):
+        raise StudyError(f"[uncertainty]: expected a table, got {_type_name(table)}")
+    out = []
+    for key, spec in table.items():
+        where = f"[uncertainty] {key}"
+        if key not in UNCERTAIN_KEYS:
+            raise StudyError(f"{where}: unknown parameter (allowed: {', '.join(UNCERTAIN_KEYS)})")
+        if not isinstance(spec, dict) or len(spec) != 1:
+            raise StudyError(
+                f"{where}: expected {{ uniform = [lo, hi] }} or {{ normal = [mean, std] }}"
+            )
+        (dist, pair), = spec.items()
+        if dist not in ("uniform", "normal"):
+            raise StudyError(f"{where}: unknown distribution {dist!r} (use uniform or normal)")
+        if not isinstance(pair, list) or len(pair) != 2:
+            raise StudyError(f"{where}: {dist} expects a list of two numbers, got {pair!r}")
+        a, b = (_check_type(f"{where}.{dist}", x, float) for x in pair)
+        bound = _PLANT_BOUNDS[key]
+        if dist == "uniform":
+            if a > b:
+                raise StudyError(f"{where}: uniform lo > hi ({a!r} > {b!r})")
+            _check_bound(f"{where}: uniform lo", a, bound)
+        else:
+            if b < 0:
+                raise StudyError(f"{where}: normal std must be >= 0, got {b!r}")
+            _check_bound(f"{where}: normal mean", a, bound)
+        out.append(Uncertain(key, dist, a, b))
+    return tuple(sorted(out, key=lambda u: UNCERTAIN_KEYS.index(u.name)))
+
+
+_SECTIONS = ("study", "time", "reference", "platform", "brush", "gains", "uncertainty",
+             "sensitivity", "tuning")
+
+
+def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
+    """Parse and validate a study.
+
+    Args:
+        source: a path to a TOML study file, or the same content as a dict.
+
+    Returns:
+        The resolved :class:`StudyConfig`.
+
+    Raises:
+        StudyError: with a one-line message naming the offending key.
+    """
+    default_name = "study"
+    if isinstance(source, Mapping):
+        raw = dict(source)
+    else:
+        path = Path(source)
+        default_name = path.stem
+        try:
+            raw = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise StudyError(f"{path}: no such study file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise StudyError(f"{path}: not valid TOML ({exc})") from None
+    for section in raw:
+        if section not in _SECTIONS:
+            raise StudyError(f"[{section}]: unknown section (allowed: {', '.join(_SECTIONS)})")
+
+    study_kw = _parse_section("study", raw.get("study", {}), StudySection)
+    study_kw.setdefault("name", default_name)
+    study = StudySection(**study_kw)
+    _validate_study(study)
+
+    time = TimeSection(**_parse_section("time", raw.get("time", {}), TimeSection))
+    _validate_time(time)
+
+    ref_table = raw.get("reference", {})
+    if not isinstance(ref_table, dict):
+        raise StudyError(f"[reference]: expected a table, got {_type_name(ref_table)}")
+    ref_table = dict(ref_table)
+    kind = ref_table.pop("kind", "paper_sine")
+    if not isinstance(kind, str) or kind not in PATHS:
+        raise StudyError(f"[reference] kind: unknown path {kind!r} (allowed: {', '.join(PATHS)})")
+    path_cls = PATHS[kind]
+    ref_kw = _parse_section("reference", ref_table, path_cls)
+    reference = path_cls(**ref_kw)
+    validate = getattr(reference, "validate", None)
+    if validate is not None:
+        try:
+            validate()
+        except ValueError as exc:
+            raise StudyError(f"[reference] {exc}") from None
+
+    plant_kw = _parse_section("platform", raw.get("platform", {}), PlantParams, PLATFORM_KEYS)
+    plant_kw.update(_parse_section("brush", raw.get("brush", {}), PlantParams, BRUSH_KEYS))
+    for key, value in plant_kw.items():
+        section = "platform" if key in PLATFORM_KEYS else "brush"
+        _check_bound(f"[{section}] {key}", value, _PLANT_BOUNDS[key])
+    plant = PlantParams(**plant_kw)
+    if abs(plant.cm_offset) >= 0.5 * plant.track:
+        raise StudyError(
+            f"[brush] cm_offset: |{plant.cm_offset!r}| must be below half the track "
+            f"({0.5 * plant.track!r} m)"
+        )
+
+    gains_kw = _parse_section("gains", raw.get("gains", {}), Gains)
+    for key, value in gains_kw.items():
+        _check_bound(f"[gains] {key}", value, _GAIN_BOUNDS[key])
+    gains = Gains(**gains_kw)
+
+    uncertainty = (
+        _parse_uncertainty(raw["uncertainty"]) if "uncertainty" in raw else DEFAULT_UNCERTAINTY
+    )
+
+    sens = SensitivitySection(
+        **_parse_section("sensitivity", raw.get("sensitivity", {}), SensitivitySection)
+    )
+    _check_metric("[sensitivity] metric", sens.metric)
+    _check_bound("[sensitivity] fd_step", sens.fd_step, _POSITIVE)
+
+    tuning = TuningSection(**_parse_section("tuning", raw.get("tuning", {}), TuningSection))
+    _validate_tuning(tuning)
+
+    return StudyConfig(
+        study=study,
+        time=time,
+        reference_kind=kind,
+        reference=reference,
+        plant=plant,
+        gains=gains,
+        uncertainty=uncertainty,
+        sensitivity=sens,
+        tuning=tuning,
+    )
+
+
+def _check_metric(where: str, metric: str) -> None:
+    allowed = tuple(m for m in METRIC_NAMES if m != "status")
+    if metric not in allowed:
+        raise StudyError(f"{where}: unknown metric {metric!r} (allowed: {', '.join(allowed)})")
+
+
+def _validate_study(s: StudySection) -> None:
+    if not s.name or any(c in s.name for c in "/\\") or s.name.startswith("."):
+        raise StudyError(f"[study] name: must be a plain file name, got {s.name!r}")
+    if not 0 <= s.seed < 2**32:
+        raise StudyError(f"[study] seed: must be in [0, 2^32), got {s.seed!r}")
+    if s.n_samples < 1:
+        raise StudyError(f"[study] n_samples: must be >= 1, got {s.n_samples!r}")
+    if not s.controllers:
+        raise StudyError("[study] controllers: must name at least one controller")
+    for c in s.controllers:
+        if c not in CONTROLLERS:
+            raise StudyError(
+                f"[study] controllers: unknown controller {c!r} (allowed: {', '.join(CONTROLLERS)})"
+            )
+    if len(set(s.controllers)) != len(s.controllers):
+        raise StudyError(f"[study] controllers: duplicate names in {list(s.controllers)!r}")
+    if s.chunk_size < 1:
+        raise StudyError(f"[study] chunk_size: must be >= 1, got {s.chunk_size!r}")
+    if s.trace_samples < 0:
+        raise StudyError(f"[study] trace_samples: must be >= 0, got {s.trace_samples!r}")
+    if s.trace_every < 1:
+        raise StudyError(f"[study] trace_every: must be >= 1, got {s.trace_every!r}")
+    if s.dtype not in ("float64", "float32"):
+        raise StudyError(f"[study] dtype: must be \"float64\" or \"float32\", got {s.dtype!r}")
+
+
+def _validate_time(t: TimeSection) -> None:
+    _check_bound("[time] horizon", t.horizon, _POSITIVE)
+    _check_bound("[time] control_dt", t.control_dt, _POSITIVE)
+    if t.substeps < 1:
+        raise StudyError(f"[time] substeps: must be >= 1, got {t.substeps!r}")
+    ratio = t.horizon / t.control_dt
+    if t.n_steps < 1 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
+        raise StudyError(
+            f"[time] horizon: must be a whole number of control periods "
+            f"({t.horizon!r} / {t.control_dt!r} = {ratio!r})"
+        )
+
+
+def _validate_tuning(t: TuningSection) -> None:
+    if t.controller not in CONTROLLERS:
+        raise StudyError(
+            f"[tuning] controller: unknown controller {t.controller!r} "
+            f"(allowed: {', '.join(CONTROLLERS)})"
+        )
+    _check_metric("[tuning] metric", t.metric)
+    for key in ("steps", "n_train", "n_heldout"):
+        if getattr(t, key) < 1:
+            raise StudyError(f"[tuning] {key}: must be >= 1, got {getattr(t, key)!r}")
+    _check_bound("[tuning] learning_rate", t.learning_rate, _POSITIVE)
+    _check_bound("[tuning] cvar_weight", t.cvar_weight, _NONNEG)
+    _check_bound("[tuning] effort_weight", t.effort_weight, _NONNEG)
+
+
+# ----------------------------------------------------------------------------------------
+# Writing the resolved study back as TOML (the results file's ``config`` attribute)
+
+
+def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
+    plant = dataclasses.asdict(cfg.plant)
+    return {
+        "study": dataclasses.asdict(cfg.study) | {"controllers": list(cfg.study.controllers)},
+        "time": dataclasses.asdict(cfg.time),
+        "reference": {"kind": cfg.reference_kind} | _plain(dataclasses.asdict(cfg.reference)),
+        "platform": {k: plant[k] for k in PLATFORM_KEYS},
+        "brush": {k: plant[k] for k in BRUSH_KEYS},
+        "gains": dataclasses.asdict(cfg.gains),
+        "uncertainty": {u.name: {u.dist: [u.a, u.b]} for u in cfg.uncertainty},
+        "sensitivity": dataclasses.asdict(cfg.sensitivity),
+        "tuning": dataclasses.asdict(cfg.tuning),
+    }
+
+
+def _plain(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        r = repr(v)
+        return r if any(c in r for c in ".eE") else r + ".0"
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a valid TOML basic string
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(type(v))  # pragma: no cover
+
+
+def to_toml(cfg: StudyConfig) -> str:
+    """The fully resolved study as TOML text; ``load_study`` of it gives ``cfg`` back."""
+    lines: list[str] = []
+    for section, table in _as_dict(cfg).items():
+        lines.append(f"[{section}]")
+        lines.extend(f"{k} = {_toml_value(v)}" for k, v in table.items())
+        lines.append("")
+    return "\n".join(lines)
+
+
+def study_from_toml_text(text: str) -> StudyConfig:
+    """Rebuild a config from the ``config`` attribute of a results file."""
+    try:
+        return load_study(tomllib.loads(text))
+    except tomllib.TOMLDecodeError as exc:
+        raise StudyError(f"stored config is not valid TOML ({exc})") from None

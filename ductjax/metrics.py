@@ -1,0 +1,130 @@
+"""Per-trajectory metrics (spec §7), accumulated in the scan carry so that no trajectory is kept.
+
+Each metric is taken over the control samples k = 0..N-1 with e_pos = sqrt(e_x^2 + e_y^2):
+
+    pos_rms     sqrt(mean e_pos^2)                       [m]
+    pos_max     max e_pos                                [m]
+    pos_ss      mean e_pos over t_k >= 2T/3              [m]
+    pos_final   e_pos at k = N-1                         [m]
+    heading_rms sqrt(mean e_phi^2)                       [rad]
+    vel_rms     sqrt(mean (v_c1 - v)^2)                  [m/s]
+    omega_rms   sqrt(mean (v_c2 - omega)^2)              [rad/s]
+    effort      sum (tau_R^2 + tau_L^2) dt               [N^2 m^2 s]
+    tau_peak    max_k max(|tau_R|, |tau_L|)              [N m]
+    status      0 ok, 1 a non-finite value, 2 diverged (e_pos > 1 m)
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+
+__all__ = [
+    "METRIC_NAMES",
+    "METRIC_UNITS",
+    "STATUS_OK",
+    "STATUS_NONFINITE",
+    "STATUS_DIVERGED",
+    "DIVERGENCE_LIMIT",
+    "Accumulator",
+    "Metrics",
+    "accumulator_init",
+    "accumulate",
+    "finalize",
+    "ss_start",
+]
+
+STATUS_OK, STATUS_NONFINITE, STATUS_DIVERGED = 0, 1, 2
+DIVERGENCE_LIMIT = 1.0  # e_pos above this [m] marks a trajectory as diverged
+
+
+class Metrics(NamedTuple):
+    """Spec §7 metrics of one trajectory; scalars ([batch] once vmapped)."""
+
+    pos_rms: Any
+    pos_max: Any
+    pos_ss: Any
+    pos_final: Any
+    heading_rms: Any
+    vel_rms: Any
+    omega_rms: Any
+    effort: Any
+    tau_peak: Any
+    status: Any
+
+
+METRIC_NAMES: tuple[str, ...] = Metrics._fields
+METRIC_UNITS: dict[str, str] = {
+    "pos_rms": "m",
+    "pos_max": "m",
+    "pos_ss": "m",
+    "pos_final": "m",
+    "heading_rms": "rad",
+    "vel_rms": "m/s",
+    "omega_rms": "rad/s",
+    "effort": "N^2 m^2 s",
+    "tau_peak": "N m",
+    "status": "",
+}
+
+
+class Accumulator(NamedTuple):
+    """Running sums over the control samples."""
+
+    sum_pos2: Any
+    max_pos: Any
+    sum_pos_ss: Any
+    final_pos: Any
+    sum_phi2: Any
+    sum_ev2: Any
+    sum_ew2: Any
+    sum_tau2: Any
+    tau_peak: Any
+    status: Any  # int8
+
+
+def ss_start(n_steps: int) -> int:
+    """First k of the steady-state window t_k >= 2T/3, i.e. 3k >= 2N (exact in integers)."""
+    return -(-2 * n_steps // 3)
+
+
+def accumulator_init(dtype: Any) -> Accumulator:
+    z = jnp.zeros((), dtype)
+    return Accumulator(z, z, z, z, z, z, z, z, z, jnp.int8(STATUS_OK))
+
+
+def accumulate(
+    acc: Accumulator, k: Any, e_pos: Any, ephi: Any, ev: Any, ew: Any, tau: Any, n_steps: int
+) -> Accumulator:
+    """Add control sample k. ``tau`` has shape [2]; ``n_steps`` (N) is static."""
+    in_ss = 3 * k >= 2 * n_steps
+    return acc._replace(
+        sum_pos2=acc.sum_pos2 + e_pos * e_pos,
+        max_pos=jnp.maximum(acc.max_pos, e_pos),
+        sum_pos_ss=acc.sum_pos_ss + jnp.where(in_ss, e_pos, 0.0),
+        final_pos=e_pos,
+        sum_phi2=acc.sum_phi2 + ephi * ephi,
+        sum_ev2=acc.sum_ev2 + ev * ev,
+        sum_ew2=acc.sum_ew2 + ew * ew,
+        sum_tau2=acc.sum_tau2 + tau[0] * tau[0] + tau[1] * tau[1],
+        tau_peak=jnp.maximum(acc.tau_peak, jnp.max(jnp.abs(tau))),
+    )
+
+
+def finalize(acc: Accumulator, n_steps: int, dt: Any) -> Metrics:
+    """Metrics from the sums over N = ``n_steps`` samples of period ``dt`` [s]."""
+    n = float(n_steps)
+    n_ss = float(n_steps - ss_start(n_steps))
+    return Metrics(
+        pos_rms=jnp.sqrt(acc.sum_pos2 / n),
+        pos_max=acc.max_pos,
+        pos_ss=acc.sum_pos_ss / n_ss,
+        pos_final=acc.final_pos,
+        heading_rms=jnp.sqrt(acc.sum_phi2 / n),
+        vel_rms=jnp.sqrt(acc.sum_ev2 / n),
+        omega_rms=jnp.sqrt(acc.sum_ew2 / n),
+        effort=acc.sum_tau2 * dt,
+        tau_peak=acc.tau_peak,
+        status=acc.status,
+    )

@@ -1,0 +1,191 @@
+"""The batched engine: sampling with per-sample keys, ``vmap`` over samples, ``jit`` once.
+
+Keys (spec §8-9, common random numbers): with ``root = key(seed)``, sample i uses
+``fold_in(root, i)``, split into a plant key and a disturbance key. Uncertain parameter j (its
+index in the canonical key list) is drawn from ``fold_in(plant_key, j)``. A sample's draws
+therefore depend only on (seed, i), never on chunking, batching or which controller runs it;
+both controllers of a sample see the same plant and the same disturbance sequence. The nominal
+run uses the reserved index :data:`NOMINAL_INDEX`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ductjax.config import UNCERTAIN_KEYS, StudyConfig
+from ductjax.controllers import CONTROLLERS
+from ductjax.metrics import METRIC_NAMES
+from ductjax.params import ControllerParams, PlantParams, TimeGrid, cast
+from ductjax.rollout import SIGNAL_NAMES, e_pos_only, rollout
+
+__all__ = [
+    "NOMINAL_INDEX",
+    "time_grid",
+    "dtype_of",
+    "sample_keys",
+    "draw_samples",
+    "plant_batch",
+    "controller_params",
+    "batch_rollout",
+    "run_nominal",
+    "run_samples",
+    "run_traces",
+]
+
+NOMINAL_INDEX = 2**32 - 1  # fold_in index reserved for the nominal run's disturbance
+
+
+def dtype_of(config: StudyConfig) -> Any:
+    return jnp.float32 if config.study.dtype == "float32" else jnp.float64
+
+
+def time_grid(config: StudyConfig, trace_every: int | None = None) -> TimeGrid:
+    return TimeGrid(
+        n_steps=config.time.n_steps,
+        dt=config.time.control_dt,
+        substeps=config.time.substeps,
+        trace_every=config.study.trace_every if trace_every is None else trace_every,
+    )
+
+
+def sample_keys(seed: int, indices: Any) -> tuple[Any, Any]:
+    """(plant keys, disturbance keys) for sample ``indices`` [n] (uint32)."""
+    root = jax.random.key(seed)
+    keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(root, i)))(
+        jnp.asarray(indices, jnp.uint32)
+    )
+    return keys[:, 0], keys[:, 1]
+
+
+@functools.partial(jax.jit, static_argnames=("uncertainty",))
+def _draw(plant_keys: Any, uncertainty: tuple) -> dict[str, Any]:
+    out = {}
+    for u in uncertainty:
+        j = UNCERTAIN_KEYS.index(u.name)
+        ks = jax.vmap(lambda k: jax.random.fold_in(k, j))(plant_keys)
+        if u.dist == "uniform":
+            x = jax.vmap(lambda k: jax.random.uniform(k, (), jnp.float64))(ks)
+            out[u.name] = u.a + (u.b - u.a) * x
+        else:
+            x = jax.vmap(lambda k: jax.random.normal(k, (), jnp.float64))(ks)
+            out[u.name] = u.a + u.b * x
+    return out
+
+
+def draw_samples(config: StudyConfig, indices: Any) -> dict[str, np.ndarray]:
+    """The drawn plant values of samples ``indices``: parameter name -> float64 [n]."""
+    plant_keys, _ = sample_keys(config.study.seed, indices)
+    return {k: np.asarray(v) for k, v in _draw(plant_keys, config.uncertainty).items()}
+
+
+def plant_batch(config: StudyConfig, draws: dict[str, Any], n: int) -> PlantParams:
+    """The true plants of n samples: every leaf a [n] array in the study dtype."""
+    dtype = dtype_of(config)
+    base = dataclasses.asdict(config.plant)
+    leaves = {
+        k: jnp.asarray(draws[k], dtype) if k in draws else jnp.full((n,), v, dtype)
+        for k, v in base.items()
+    }
+    return PlantParams(**leaves)
+
+
+def controller_params(config: StudyConfig, gains: Any = None) -> ControllerParams:
+    """The controller's gains, nominal model and period, in the study dtype."""
+    dtype = dtype_of(config)
+    return ControllerParams(
+        gains=cast(config.gains if gains is None else gains, dtype),
+        model=cast(config.plant, dtype),
+        dt=jnp.asarray(config.time.control_dt, dtype),
+    )
+
+
+def batch_rollout(
+    plants: PlantParams,
+    cparams: ControllerParams,
+    path: Any,
+    dist_keys: Any,
+    *,
+    controller: str,
+    grid: TimeGrid,
+    observe: Callable = e_pos_only,
+    unroll: int | bool = 1,
+) -> tuple[Any, Any]:
+    """``vmap`` of :func:`~ductjax.rollout.rollout` over samples (leading axis of ``plants``
+    and ``dist_keys``); the controller is shared."""
+    ctrl = CONTROLLERS[controller]
+
+    def one(p, key):
+        return rollout(p, ctrl, cparams, path, key, grid, observe, unroll)
+
+    return jax.vmap(one)(plants, dist_keys)
+
+
+_batch_jit = jax.jit(batch_rollout, static_argnames=("controller", "grid", "observe", "unroll"))
+
+
+def _signals(s: Any) -> Any:
+    return s
+
+
+def run_nominal(config: StudyConfig, controller: str) -> tuple[dict, dict]:
+    """The nominal run (spec §9 ``/nominal``): nominal plant, disturbance on, drawn from the
+    seed. Returns (metrics: name -> scalar, signals: name -> [K])."""
+    dtype = dtype_of(config)
+    _, dist_keys = sample_keys(config.study.seed, np.array([NOMINAL_INDEX]))
+    plants = plant_batch(config, {}, 1)
+    m, sig = _batch_jit(
+        plants,
+        controller_params(config),
+        cast(config.reference, dtype),
+        dist_keys,
+        controller=controller,
+        grid=time_grid(config),
+        observe=_signals,
+    )
+    metrics = {k: np.asarray(v)[0] for k, v in zip(METRIC_NAMES, m)}
+    signals = {k: np.asarray(v)[0] for k, v in zip(SIGNAL_NAMES, sig)}
+    return metrics, signals
+
+
+def _padded(indices: np.ndarray, size: int) -> np.ndarray:
+    """``indices`` padded to ``size`` by repeating the last one (padding is never stored), so
+    every chunk has one shape and compiles once."""
+    pad = size - len(indices)
+    return np.concatenate([indices, np.full(pad, indices[-1], indices.dtype)]) if pad else indices
+
+
+def _run(config: StudyConfig, controller: str, indices: np.ndarray, pad_to: int, observe):
+    n = len(indices)
+    idx = _padded(np.asarray(indices, np.uint32), max(pad_to, n))
+    draws = draw_samples(config, idx)
+    _, dist_keys = sample_keys(config.study.seed, idx)
+    out = _batch_jit(
+        plant_batch(config, draws, len(idx)),
+        controller_params(config),
+        cast(config.reference, dtype_of(config)),
+        dist_keys,
+        controller=controller,
+        grid=time_grid(config),
+        observe=observe,
+    )
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[:n], out)
+
+
+def run_samples(
+    config: StudyConfig, controller: str, indices: np.ndarray, pad_to: int = 0
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Metrics (name -> [n]) and float32 e_pos [n, K] of Monte Carlo samples ``indices``."""
+    m, e_pos = _run(config, controller, indices, pad_to, e_pos_only)
+    return dict(zip(METRIC_NAMES, m)), e_pos
+
+
+def run_traces(config: StudyConfig, controller: str, indices: np.ndarray) -> dict[str, np.ndarray]:
+    """All signals (name -> [n, K]) of Monte Carlo samples ``indices`` (``/traces``)."""
+    _, sig = _run(config, controller, indices, 0, _signals)
+    return dict(zip(SIGNAL_NAMES, sig))

@@ -1,0 +1,134 @@
+"""Parameters: frozen pytrees that describe the robot, the controller gains and the time grid.
+
+Physical values are array leaves, so ``vmap`` (over Monte Carlo samples) and ``grad``
+(gain sensitivity) reach them. Values that fix a shape (number of control steps, RK4
+substeps, trace decimation) live in :class:`TimeGrid`, which is static.
+
+Symbols follow the paper (see ``docs/model.md``); defaults are the spec's table §6.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["PlantParams", "Gains", "TimeGrid", "ControllerParams", "PLANT_UNITS", "cast"]
+
+
+def _pytree(cls: type) -> type:
+    """Freeze a dataclass and register every field as a pytree leaf."""
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    return jax.tree_util.register_dataclass(
+        cls, data_fields=[f.name for f in dataclasses.fields(cls)], meta_fields=[]
+    )
+
+
+@_pytree
+class PlantParams:
+    """The true robot, its brush arm and the brush disturbance (spec §2, §6).
+
+    The field names are the study-file keys of ``[platform]`` and ``[brush]``.
+    """
+
+    # [platform]
+    length: Any = 0.30  # L [m], front axle at +L/2, rear at -L/2
+    track: Any = 0.23  # W [m]
+    wheel_radius: Any = 0.05  # r [m]
+    mass: Any = 7.823  # m [kg], total
+    inertia: Any = 0.19  # I [kg m^2]
+    tool_mass: Any = 1.777  # m_b [kg]
+    arm_length: Any = 0.20  # l_arm [m]
+    mu_x: Any = 0.10  # longitudinal rolling-resistance coefficient [-]
+    mu_y: Any = 0.50  # lateral scrubbing coefficient [-]
+    gravity: Any = 9.81  # g [m/s^2]
+    friction_eps: Any = 0.01  # eps of the smoothed sign tanh(x/eps) [m/s]
+    # [brush]
+    arm_frequency: Any = 0.25  # f_arm [Hz]
+    arm_phase: Any = 0.0  # psi_arm [rad]
+    cm_offset: Any = 0.0  # delta_0 [m], static lateral CM offset (+ = left)
+    pressing_force: Any = 20.0  # F_p [N]
+    disturbance_fraction: Any = 0.2  # delta [-], d ~ U(-delta, delta) * F_p
+
+
+PLANT_UNITS: dict[str, str] = {
+    "length": "m",
+    "track": "m",
+    "wheel_radius": "m",
+    "mass": "kg",
+    "inertia": "kg m^2",
+    "tool_mass": "kg",
+    "arm_length": "m",
+    "mu_x": "1",
+    "mu_y": "1",
+    "gravity": "m/s^2",
+    "friction_eps": "m/s",
+    "arm_frequency": "Hz",
+    "arm_phase": "rad",
+    "cm_offset": "m",
+    "pressing_force": "N",
+    "disturbance_fraction": "1",
+}
+
+
+@_pytree
+class Gains:
+    """Every controller gain (spec §4, §6). Backstepping ignores the I-PD four.
+
+    Keeping all eight in one pytree gives both controllers the same gradient layout, and the
+    I-PD entries of a backstepping gradient are exactly zero.
+    """
+
+    k1: Any = 9.0  # [1/s]
+    k2: Any = 40.0  # [1/m^2]
+    k3: Any = 0.0  # [1/m]
+    k4: Any = 20.0  # [1/s]
+    kp: Any = 12.0  # I-PD proportional gain [1/s^2]
+    Ti: Any = 2.3  # integral time [s]
+    Td: Any = 3.0  # derivative time [s]
+    eta: Any = 0.1  # derivative filter ratio [-]
+
+
+GAIN_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Gains))
+
+
+@_pytree
+class ControllerParams:
+    """What a controller knows: its gains, its nominal plant model and its period.
+
+    ``model`` is the *nominal* robot: the controller uses its mass, inertia, geometry and
+    friction, with W_R = W_L = W/2, and knows nothing of the CM shift or the brush (spec §4).
+    """
+
+    gains: Gains
+    model: PlantParams
+    dt: Any  # control period [s]
+
+
+@dataclasses.dataclass(frozen=True)
+class TimeGrid:
+    """The static time grid (spec §5): N control steps of ``dt``, ``substeps`` RK4 steps each.
+
+    ``trace_every`` keeps every trace_every-th control sample in the recorded signals.
+    """
+
+    n_steps: int = 6000
+    dt: float = 0.01
+    substeps: int = 10
+    trace_every: int = 1
+
+    @property
+    def n_kept(self) -> int:
+        """Number of kept samples K = ceil(N / trace_every)."""
+        return -(-self.n_steps // self.trace_every)
+
+    @property
+    def horizon(self) -> float:
+        return self.n_steps * self.dt
+
+
+def cast(tree: Any, dtype: Any) -> Any:
+    """Every leaf of ``tree`` as a ``dtype`` array (float32 or float64 study mode)."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=dtype), tree)

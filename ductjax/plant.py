@@ -1,0 +1,164 @@
+"""The true skid-steer robot: shifting CM, smoothed friction, brush disturbance (spec §2).
+
+Notation (paper's equation numbers; SI units throughout):
+
+    state s = (X, Y, phi, v, omega)    world pose [m, m, rad], forward speed of the CM [m/s],
+                                       yaw rate [rad/s]; no lateral slip (eq. 8)
+    tau = (tau_R, tau_L)               per-side wheel torques [N m]; the paper's tau_1 is right
+    d = (d_R, d_L)                     brush disturbance forces at the wheels [N]
+    theta(t) = (pi/2)(1 - cos(2 pi f_arm t + psi_arm))                  arm angle, eq. 10
+    dCM(t) = delta_0 + (m_b / m) l_arm cos theta(t)                      lateral CM shift, eq. 10
+    W_L = W/2 - dCM, W_R = W/2 + dCM                                     lever arms, eq. 11
+    s(x) = tanh(x / eps)                                                 smoothed sgn
+
+    v_R = v + omega W_R,   v_L = v - omega W_L                           side slip speeds
+    R_R = mu_x (m g / 2) s(v_R),   R_L = mu_x (m g / 2) s(v_L),   R_x = R_R + R_L      eq. 2
+    M_lat = mu_y m g (L/2) s(omega L/2)                                  lateral scrub, eq. 3-4
+    M_r = M_lat + W_R R_R - W_L R_L                                      eq. 11
+
+    X' = v cos phi,  Y' = v sin phi,  phi' = omega
+    m v'     = (tau_R + tau_L)/r - R_x + d_R + d_L                       eq. 5 projected, 6-9
+    I omega' = (W_R tau_R - W_L tau_L)/r - M_r + W_R d_R - W_L d_L
+
+Integration is classical RK4 with the torques and the disturbance held (zero-order hold) and
+dCM evaluated at every stage time (spec §5).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ductjax.params import PlantParams
+
+__all__ = [
+    "PlantState",
+    "Resistance",
+    "arm_angle",
+    "cm_shift",
+    "smooth_sign",
+    "resistance",
+    "dynamics",
+    "rk4_step",
+    "integrate",
+]
+
+
+class PlantState(NamedTuple):
+    """The plant state; every field a scalar (a [batch] array once vmapped)."""
+
+    X: Any  # [m]
+    Y: Any  # [m]
+    phi: Any  # [rad]
+    v: Any  # [m/s]
+    omega: Any  # [rad/s]
+
+
+class Resistance(NamedTuple):
+    """Resistive force and moment at the CM (eqs. 2, 4, 11)."""
+
+    R_R: Any  # right-side rolling resistance [N]
+    R_L: Any  # left-side rolling resistance [N]
+    R_x: Any  # total longitudinal resistance [N]
+    M_r: Any  # resistive yaw moment [N m]
+
+
+def smooth_sign(x: Any, eps: Any) -> Any:
+    """s(x) = tanh(x / eps), the differentiable stand-in for sgn(x) (spec §2)."""
+    return jnp.tanh(x / eps)
+
+
+def arm_angle(p: PlantParams, t: Any) -> Any:
+    """Brush-arm angle theta(t) in [0, pi] [rad] (eq. 10, spec §2)."""
+    return 0.5 * jnp.pi * (1.0 - jnp.cos(2.0 * jnp.pi * p.arm_frequency * t + p.arm_phase))
+
+
+def cm_shift(p: PlantParams, t: Any) -> Any:
+    """Lateral CM shift dCM(t) [m], positive towards the left wheels (eq. 10)."""
+    return p.cm_offset + (p.tool_mass / p.mass) * p.arm_length * jnp.cos(arm_angle(p, t))
+
+
+def resistance(p: PlantParams, v: Any, omega: Any, W_R: Any, W_L: Any) -> Resistance:
+    """Rolling resistance and resistive yaw moment at speeds (v, omega) (eqs. 2-4, 11).
+
+    Each side carries the normal load m g / 2. The controller calls this with
+    W_R = W_L = W/2 and its nominal parameters.
+    """
+    side_load = 0.5 * p.mu_x * p.mass * p.gravity
+    R_R = side_load * smooth_sign(v + omega * W_R, p.friction_eps)
+    R_L = side_load * smooth_sign(v - omega * W_L, p.friction_eps)
+    half_L = 0.5 * p.length
+    M_lat = p.mu_y * p.mass * p.gravity * half_L * smooth_sign(omega * half_L, p.friction_eps)
+    return Resistance(R_R=R_R, R_L=R_L, R_x=R_R + R_L, M_r=M_lat + W_R * R_R - W_L * R_L)
+
+
+def dynamics(p: PlantParams, s: PlantState, tau: Any, d: Any, dcm: Any) -> PlantState:
+    """Time derivative of the state (spec §2).
+
+    Args:
+        p: the true plant.
+        s: the state.
+        tau: (tau_R, tau_L) [N m], shape [2].
+        d: (d_R, d_L) [N], shape [2].
+        dcm: the CM shift at this instant [m].
+    """
+    tau_R, tau_L = tau[0], tau[1]
+    d_R, d_L = d[0], d[1]
+    half_W = 0.5 * p.track
+    W_R = half_W + dcm
+    W_L = half_W - dcm
+    res = resistance(p, s.v, s.omega, W_R, W_L)
+    inv_r = 1.0 / p.wheel_radius
+    force = (tau_R + tau_L) * inv_r - res.R_x + d_R + d_L
+    moment = (W_R * tau_R - W_L * tau_L) * inv_r - res.M_r + W_R * d_R - W_L * d_L
+    return PlantState(
+        X=s.v * jnp.cos(s.phi),
+        Y=s.v * jnp.sin(s.phi),
+        phi=s.omega,
+        v=force / p.mass,
+        omega=moment / p.inertia,
+    )
+
+
+def _axpy(a: Any, x: PlantState, y: PlantState) -> PlantState:
+    return PlantState(*(yi + a * xi for xi, yi in zip(x, y)))
+
+
+def rk4_step(p: PlantParams, s: PlantState, tau: Any, d: Any, t: Any, h: Any) -> PlantState:
+    """One classical RK4 step of length h from time t, tau and d held (spec §5)."""
+    dcm0 = cm_shift(p, t)
+    dcm_half = cm_shift(p, t + 0.5 * h)
+    dcm1 = cm_shift(p, t + h)
+    k1 = dynamics(p, s, tau, d, dcm0)
+    k2 = dynamics(p, _axpy(0.5 * h, k1, s), tau, d, dcm_half)
+    k3 = dynamics(p, _axpy(0.5 * h, k2, s), tau, d, dcm_half)
+    k4 = dynamics(p, _axpy(h, k3, s), tau, d, dcm1)
+    return PlantState(
+        *(
+            si + (h / 6.0) * (a + 2.0 * b + 2.0 * c + e)
+            for si, a, b, c, e in zip(s, k1, k2, k3, k4)
+        )
+    )
+
+
+def integrate(
+    p: PlantParams,
+    s: PlantState,
+    tau: Any,
+    d: Any,
+    t0: Any,
+    dt: Any,
+    substeps: int,
+    unroll: int | bool = 1,
+) -> PlantState:
+    """Advance the state over one control period [t0, t0 + dt) with ``substeps`` RK4 steps."""
+    h = dt / substeps
+
+    def body(state, j):
+        return rk4_step(p, state, tau, d, t0 + j * h, h), None
+
+    idx = jnp.arange(substeps, dtype=jnp.result_type(dt))
+    s, _ = jax.lax.scan(body, s, idx, unroll=unroll)
+    return s

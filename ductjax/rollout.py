@@ -1,0 +1,184 @@
+"""One closed-loop trajectory as a ``lax.scan`` over control periods (spec §4-5, §7).
+
+A control step is a short list of pure stages:
+
+    reference(t_k) -> measure -> controller.step -> metrics -> integrate over [t_k, t_k + dt)
+
+The scan is nested: an outer scan over the K kept samples and an inner scan over the
+``trace_every`` control steps between them, so only decimated signals ever leave the loop.
+Batching (``vmap``) and compilation (``jit``) happen outside, in :mod:`ductjax.montecarlo`.
+
+A trajectory that diverges (e_pos > 1 m) or goes non-finite gets its status (spec §7) and its
+state is frozen from then on, so its metrics stay finite and the batch carries on.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ductjax import metrics as M
+from ductjax.controllers.base import Controller
+from ductjax.disturbance import brush_force
+from ductjax.params import ControllerParams, PlantParams, TimeGrid
+from ductjax.plant import PlantState, cm_shift, integrate
+from ductjax.tracking import tracking_error
+
+__all__ = ["Signals", "SIGNAL_NAMES", "SIGNAL_UNITS", "initial_state", "rollout", "e_pos_only"]
+
+
+class Signals(NamedTuple):
+    """The recorded signals at one kept control sample k (spec §9 ``/nominal``)."""
+
+    t: Any  # t_k [s]
+    X: Any  # [m]
+    Y: Any  # [m]
+    phi: Any  # [rad]
+    v: Any  # [m/s]
+    omega: Any  # [rad/s]
+    Xr: Any  # [m]
+    Yr: Any  # [m]
+    phir: Any  # [rad]
+    ex: Any  # [m]
+    ey: Any  # [m]
+    ephi: Any  # [rad]
+    ev: Any  # v_c1 - v [m/s]
+    eomega: Any  # v_c2 - omega [rad/s]
+    tau_R: Any  # torque applied from t_k on [N m]
+    tau_L: Any  # [N m]
+    dcm: Any  # CM shift [m]
+
+
+SIGNAL_NAMES: tuple[str, ...] = Signals._fields
+SIGNAL_UNITS: dict[str, str] = {
+    "t": "s",
+    "X": "m",
+    "Y": "m",
+    "phi": "rad",
+    "v": "m/s",
+    "omega": "rad/s",
+    "Xr": "m",
+    "Yr": "m",
+    "phir": "rad",
+    "ex": "m",
+    "ey": "m",
+    "ephi": "rad",
+    "ev": "m/s",
+    "eomega": "rad/s",
+    "tau_R": "N m",
+    "tau_L": "N m",
+    "dcm": "m",
+}
+
+
+def e_pos_only(s: Signals) -> Any:
+    """An ``observe`` function that keeps only e_pos [m] as float32 (spec §9 ``/errors``)."""
+    return jnp.sqrt(s.ex * s.ex + s.ey * s.ey).astype(jnp.float32)
+
+
+def initial_state(path: Any, dtype: Any = None) -> PlantState:
+    """On the reference at t = 0: (X_r, Y_r, phi_r, v_ref, omega_r) (spec §5)."""
+    ref = path.sample(jnp.zeros((), dtype))
+    return PlantState(X=ref.X, Y=ref.Y, phi=ref.phi, v=ref.v, omega=ref.omega)
+
+
+class _Carry(NamedTuple):
+    state: PlantState
+    cstate: Any
+    acc: M.Accumulator
+
+
+def rollout(
+    plant: PlantParams,
+    controller: Controller,
+    cparams: ControllerParams,
+    path: Any,
+    key: Any,
+    grid: TimeGrid,
+    observe: Callable[[Signals], Any] = lambda s: s,
+    unroll: int | bool = 1,
+) -> tuple[M.Metrics, Any]:
+    """Simulate one trajectory.
+
+    Args:
+        plant: the true robot.
+        controller: an (init, step) pair.
+        cparams: the controller's gains, nominal model and period.
+        path: a reference path (``ductjax.reference``).
+        key: the trajectory's disturbance key.
+        grid: static time grid (N, dt, substeps, trace_every).
+        observe: maps the :class:`Signals` of a kept sample to what is recorded.
+        unroll: ``unroll`` of the RK4 substep scan.
+
+    Returns:
+        The :class:`~ductjax.metrics.Metrics` and ``observe(signals)`` stacked over the
+        K = ceil(N / trace_every) kept samples (leading axis K).
+    """
+    n, every = grid.n_steps, grid.trace_every
+    n_blocks = grid.n_kept
+    padded = n_blocks * every != n
+    dtype = jnp.result_type(plant.mass)
+    dt = jnp.asarray(grid.dt, dtype)
+
+    def step(carry: _Carry, k: Any) -> tuple[_Carry, Signals]:
+        t = k.astype(dtype) * dt
+        ref = path.sample(t)
+        obs = carry.state
+        e = tracking_error(obs, ref)
+        tau, cstate, info = controller.step(carry.cstate, obs, ref, cparams)
+        e_pos = jnp.sqrt(e.ex * e.ex + e.ey * e.ey)
+        ev, ew = info.vc1 - obs.v, info.vc2 - obs.omega
+        acc = M.accumulate(carry.acc, k, e_pos, e.ephi, ev, ew, tau, n)
+
+        status = jnp.where(
+            (acc.status == M.STATUS_OK) & (e_pos > M.DIVERGENCE_LIMIT),
+            jnp.int8(M.STATUS_DIVERGED),
+            acc.status,
+        )
+        d = brush_force(plant, key, k)
+        new = integrate(plant, obs, tau, d, t, dt, grid.substeps, unroll)
+        finite = jnp.all(jnp.stack([jnp.isfinite(x) for x in new]))
+        status = jnp.where((status == M.STATUS_OK) & ~finite, jnp.int8(M.STATUS_NONFINITE), status)
+        keep = status == M.STATUS_OK
+        new = PlantState(*(jnp.where(keep, a, b) for a, b in zip(new, obs)))
+        out = _Carry(state=new, cstate=cstate, acc=acc._replace(status=status))
+        if padded:  # steps past N (only in the last block) change nothing
+            active = k < n
+            out = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), out, carry)
+
+        sig = Signals(
+            t=t,
+            X=obs.X,
+            Y=obs.Y,
+            phi=obs.phi,
+            v=obs.v,
+            omega=obs.omega,
+            Xr=ref.X,
+            Yr=ref.Y,
+            phir=ref.phi,
+            ex=e.ex,
+            ey=e.ey,
+            ephi=e.ephi,
+            ev=ev,
+            eomega=ew,
+            tau_R=tau[0],
+            tau_L=tau[1],
+            dcm=cm_shift(plant, t),
+        )
+        return out, sig
+
+    def block(carry: _Carry, ks: Any) -> tuple[_Carry, Any]:
+        carry, sigs = jax.lax.scan(step, carry, ks)
+        first = jax.tree_util.tree_map(lambda x: x[0], sigs)
+        return carry, observe(first)
+
+    carry0 = _Carry(
+        state=initial_state(path, dtype),
+        cstate=controller.init(cparams),
+        acc=M.accumulator_init(dtype),
+    )
+    ks = jnp.arange(n_blocks * every, dtype=jnp.int32).reshape(n_blocks, every)
+    carry, recorded = jax.lax.scan(block, carry0, ks)
+    return M.finalize(carry.acc, n, dt), recorded
