@@ -8,10 +8,30 @@ Public API::
     res = ductjax.open_results(path)                        # numpy arrays + the config
 """
 
+import os
+
 import jax
 
 # Float64 is the default on CPU (spec §5); float32 studies cast their arrays explicitly.
 jax.config.update("jax_enable_x64", True)
+
+
+def _use_every_core() -> None:
+    """Expose one XLA CPU device per core, unless the user chose a count.
+
+    One CPU device runs one computation on one thread, so the engine splits each chunk over
+    the local devices (see montecarlo._run). This must happen before JAX starts its backend;
+    if it already has, the setting is left as it is.
+    """
+    if "JAX_NUM_CPU_DEVICES" in os.environ or "device_count" in os.environ.get("XLA_FLAGS", ""):
+        return
+    try:
+        jax.config.update("jax_num_cpu_devices", len(os.sched_getaffinity(0)))
+    except (RuntimeError, AttributeError, ValueError):  # backend already up, or no affinity API
+        pass
+
+
+_use_every_core()
 
 __version__ = "0.1.0"
 

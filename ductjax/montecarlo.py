@@ -160,21 +160,45 @@ def _padded(indices: np.ndarray, size: int) -> np.ndarray:
     return np.concatenate([indices, np.full(pad, indices[-1], indices.dtype)]) if pad else indices
 
 
+# Each device's batch is a multiple of this. XLA's CPU kernels for a batch of 1 or 4 differ
+# from the general vectorised loop in the last bits (measured 1e-18 and 1e-15 on pos_rms);
+# from 8 on, every size tried gives the same bits, so chunking never shows in a result.
+_LANES = 8
+
+
 def _run(config: StudyConfig, controller: str, indices: np.ndarray, pad_to: int, observe):
+    """Evaluate samples ``indices`` split evenly over every local device.
+
+    Each device runs the same single-device executable on its slice, dispatched
+    asynchronously, so the devices work in parallel and a sample's result does not depend on
+    the device count (a sample's bits depend on nothing but (seed, i), as the spec demands).
+    An SPMD-partitioned ``jit`` over a ``NamedSharding`` compiles to a different program whose
+    results differ in the last bits (measured: 4e-14 relative), so it is not used here.
+    """
+    devices = jax.local_devices()
     n = len(indices)
-    idx = _padded(np.asarray(indices, np.uint32), max(pad_to, n))
+    per_device = _LANES * -(-max(pad_to, n) // (len(devices) * _LANES))
+    idx = _padded(np.asarray(indices, np.uint32), per_device * len(devices))
     draws = draw_samples(config, idx)
     _, dist_keys = sample_keys(config.study.seed, idx)
-    out = _batch_jit(
-        plant_batch(config, draws, len(idx)),
-        controller_params(config),
-        cast(config.reference, dtype_of(config)),
-        dist_keys,
-        controller=controller,
-        grid=time_grid(config),
-        observe=observe,
+    plants = plant_batch(config, draws, len(idx))
+    shared = (controller_params(config), cast(config.reference, dtype_of(config)))
+    outs = []
+    for j, device in enumerate(devices):
+        part = slice(j * per_device, (j + 1) * per_device)
+        local = jax.device_put(
+            (jax.tree_util.tree_map(lambda x: x[part], plants), dist_keys[part], shared), device
+        )
+        plants_j, keys_j, (cparams_j, path_j) = local
+        outs.append(
+            _batch_jit(
+                plants_j, cparams_j, path_j, keys_j,
+                controller=controller, grid=time_grid(config), observe=observe,
+            )
+        )
+    return jax.tree_util.tree_map(
+        lambda *xs: np.concatenate([np.asarray(x) for x in xs])[:n], *outs
     )
-    return jax.tree_util.tree_map(lambda x: np.asarray(x)[:n], out)
 
 
 def run_samples(
