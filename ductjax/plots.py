@@ -27,6 +27,14 @@ __all__ = [
     "plot_position_error",
     "nominal_figures",
     "save_figure",
+    "plot_metric_ecdfs",
+    "plot_paired_differences",
+    "plot_error_band",
+    "plot_metric_vs_parameters",
+    "plot_elasticity_tornado",
+    "plot_param_grad_bars",
+    "plot_tuning_history",
+    "plot_sobol_indices",
 ]
 
 # Okabe & Ito (2008)
@@ -55,6 +63,15 @@ def _fig_ax(ax: Any = None, figsize=(7.0, 4.0)):
     return ax.figure, ax
 
 
+def _label(ax: Any, xlabel: str, ylabel: str, title: str, grid: str = "both", **legend) -> None:
+    """Axis labels (with units), title, legend and a light grid: every panel has them."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(**legend)
+    ax.grid(axis=grid, alpha=0.3)
+
+
 def plot_trajectory(runs: Mapping[str, Signals], ax: Any = None):
     """Fig. 6a: the reference path and each controller's path in the plane [m]."""
     fig, ax = _fig_ax(ax)
@@ -62,11 +79,7 @@ def plot_trajectory(runs: Mapping[str, Signals], ax: Any = None):
     ax.plot(first["Xr"], first["Yr"], "--", color=REFERENCE_COLOR, lw=1.2, label="reference")
     for c, s in runs.items():
         ax.plot(s["X"], s["Y"], color=color_of(c), lw=1.4, label=label_of(c))
-    ax.set_xlabel("X [m]")
-    ax.set_ylabel("Y [m]")
-    ax.set_title("Trajectory")
-    ax.legend()
-    ax.grid(alpha=0.3)
+    _label(ax, "X [m]", "Y [m]", "Trajectory")
     return fig
 
 
@@ -95,11 +108,7 @@ def plot_posture_angle(runs: Mapping[str, Signals], ax: Any = None):
     ax.plot(first["t"], first["phir"], "--", color=REFERENCE_COLOR, lw=1.2, label="reference φ_r")
     for c, s in runs.items():
         ax.plot(s["t"], s["phi"], color=color_of(c), lw=1.2, label=label_of(c))
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("φ [rad]")
-    ax.set_title("Posture angle")
-    ax.legend()
-    ax.grid(alpha=0.3)
+    _label(ax, "t [s]", "φ [rad]", "Posture angle")
     return fig
 
 
@@ -126,11 +135,7 @@ def plot_position_error(runs: Mapping[str, Signals], ax: Any = None):
     fig, ax = _fig_ax(ax)
     for c, s in runs.items():
         ax.plot(s["t"], np.hypot(s["ex"], s["ey"]), color=color_of(c), lw=1.2, label=label_of(c))
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("e_pos [m]")
-    ax.set_title("Position error")
-    ax.legend()
-    ax.grid(alpha=0.3)
+    _label(ax, "t [s]", "e_pos [m]", "Position error")
     return fig
 
 
@@ -157,3 +162,235 @@ def nominal_figures(
     """Write Figs. 6a-d and 7 from the nominal signals {controller: signals}."""
     out_dir = Path(out_dir)
     return [save_figure(fn(runs), out_dir / f"{name}.{fmt}") for name, fn in NOMINAL_FIGURES.items()]
+
+
+# ----------------------------------------------------------------------------------------
+# Monte Carlo figures. The statistics (medians, CIs, percentile bands, means of |gradient|)
+# come in as data; the functions only sort values for the ECDF and draw.
+
+
+def _unit(u: str) -> str:
+    return f" [{u}]" if u else ""
+
+
+def _per(num: str, den: str) -> str:
+    """The unit num/den, where "1" is dimensionless."""
+    if den in ("", "1"):
+        return num
+    return f"{num}/{den}" if " " not in den else f"{num}/({den})"
+
+
+def _row_axes(n: int, axes: Any = None, width: float = 4.2, height: float = 3.6):
+    if axes is None:
+        _, axes = plt.subplots(1, n, figsize=(width * n, height), constrained_layout=True,
+                               squeeze=False)
+        axes = axes[0]
+    return axes[0].figure, list(axes)
+
+
+def _grid_axes(n: int, ncols: int = 4, width: float = 3.4, height: float = 3.0):
+    nrows = -(-n // ncols)
+    ncols = min(n, ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(width * ncols, height * nrows),
+                             constrained_layout=True, squeeze=False)
+    flat = list(axes.ravel())
+    for a in flat[n:]:
+        a.set_visible(False)
+    return fig, flat[:n]
+
+
+def plot_metric_ecdfs(
+    values: Mapping[str, Mapping[str, np.ndarray]],
+    medians: Mapping[str, Mapping[str, float]],
+    units: Mapping[str, str],
+    axes: Any = None,
+):
+    """Overlaid ECDFs of each metric, one panel per metric, the medians marked.
+
+    Args:
+        values: controller -> metric -> [n_ok] values of the samples that finished ok.
+        medians: controller -> metric -> median (the p50 of /summary).
+        units: metric -> unit.
+    """
+    names = list(next(iter(values.values())))
+    fig, axes = _row_axes(len(names), axes)
+    for ax, m in zip(axes, names):
+        for c, ms in values.items():
+            x = np.sort(np.asarray(ms[m], float))
+            y = np.arange(1, len(x) + 1) / max(len(x), 1)
+            ax.step(x, y, where="post", color=color_of(c), lw=1.4, label=label_of(c))
+            med = medians.get(c, {}).get(m)
+            if med is not None:
+                ax.axvline(med, color=color_of(c), ls=":", lw=1.2)
+                ax.plot([med], [0.5], "o", color=color_of(c), ms=5)
+        ax.set_xlabel(f"{m}{_unit(units.get(m, ''))}")
+        ax.set_ylabel("share of samples ≤ x")
+        ax.set_ylim(0, 1.02)
+        ax.set_title(f"{m} (dotted: median)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize="small")
+    return fig
+
+
+def plot_paired_differences(
+    diffs: Mapping[str, np.ndarray],
+    stats: Mapping[str, Mapping[str, float]],
+    units: Mapping[str, str],
+    names: tuple[str, str] = ("backstepping", "backstepping_ipd"),
+    axes: Any = None,
+):
+    """Histograms of the per-sample difference a − b of each metric, with its mean, 95% CI
+    and the win rate of b (the share of samples where b is lower).
+
+    Args:
+        diffs: metric -> [n_ok] per-sample differences (both controllers ok).
+        stats: metric -> {mean, ci95_lo, ci95_hi, win_rate} (/summary/paired).
+        units: metric -> unit.
+        names: the controllers (a, b) of the difference.
+    """
+    a, b = names
+    fig, axes = _row_axes(len(diffs), axes)
+    for ax, (m, d) in zip(axes, diffs.items()):
+        d = np.asarray(d, float)
+        s = stats[m]
+        # Neutral colours: a difference belongs to neither controller.
+        ax.hist(d, bins=max(5, min(40, len(d) // 4)), color="#BBBBBB", label="per sample")
+        ax.plot(d, np.zeros_like(d), "|", color="#444444", ms=8)
+        ax.axvline(0.0, color=REFERENCE_COLOR, ls="--", lw=1.0, label="no difference")
+        ax.axvspan(s["ci95_lo"], s["ci95_hi"], color=REFERENCE_COLOR, alpha=0.18,
+                   label="95% CI of mean")
+        ax.axvline(s["mean"], color=REFERENCE_COLOR, lw=2.0, label=f"mean {s['mean']:.3g}")
+        ax.set_xlabel(f"Δ{m}{_unit(units.get(m, ''))}")
+        ax.set_ylabel("samples")
+        ax.set_title(f"{m}: win rate {100 * s['win_rate']:.0f}%")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize="small")
+    fig.suptitle(f"Paired difference per sample: {label_of(a)} − {label_of(b)} "
+                 f"(win rate: share of samples where {label_of(b)} is lower)")
+    return fig
+
+
+def plot_error_band(
+    t: np.ndarray, bands: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]], ax: Any = None
+):
+    """e_pos over time: the median and the p5-p95 band across samples, per controller.
+
+    Args:
+        t: [K] times [s].
+        bands: controller -> (p05, p50, p95), each [K] [m].
+    """
+    fig, ax = _fig_ax(ax)
+    for c, (lo, med, hi) in bands.items():
+        ax.fill_between(t, lo, hi, color=color_of(c), alpha=0.25, lw=0,
+                        label=f"{label_of(c)} p5–p95")
+        ax.plot(t, med, color=color_of(c), lw=1.5, label=f"{label_of(c)} median")
+    _label(ax, "t [s]", "e_pos [m]", "Position error across Monte Carlo samples")
+    return fig
+
+
+def plot_metric_vs_parameters(
+    samples: Mapping[str, np.ndarray],
+    values: Mapping[str, np.ndarray],
+    metric: str,
+    metric_unit: str,
+    param_units: Mapping[str, str],
+):
+    """A metric against each uncertain parameter, one scatter panel per parameter.
+
+    Args:
+        samples: parameter -> [n] drawn values.
+        values: controller -> [n] metric values (NaN where a sample did not finish ok).
+    """
+    fig, axes = _grid_axes(len(samples))
+    for ax, (p, x) in zip(axes, samples.items()):
+        for c, y in values.items():
+            ax.scatter(x, y, s=9, alpha=0.6, color=color_of(c), label=label_of(c), lw=0)
+        ax.set_xlabel(f"{p}{_unit(param_units.get(p, ''))}")
+        ax.set_ylabel(f"{metric}{_unit(metric_unit)}")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize="small")
+    fig.suptitle(f"{metric} against each uncertain parameter")
+    return fig
+
+
+def plot_elasticity_tornado(
+    gain_names: Any, elasticity: np.ndarray, controller: str, metric: str, ax: Any = None
+):
+    """Elasticities g·∂J/∂g / J of one controller, sorted by magnitude (largest on top)."""
+    fig, ax = _fig_ax(ax, figsize=(6.0, 0.45 * len(gain_names) + 1.5))
+    e = np.asarray(elasticity, float)
+    order = np.argsort(np.abs(e))
+    ax.barh(np.arange(len(e)), e[order], color=color_of(controller), label=label_of(controller))
+    ax.set_yticks(np.arange(len(e)), [str(gain_names[i]) for i in order])
+    ax.axvline(0.0, color=REFERENCE_COLOR, lw=0.8)
+    _label(ax, f"elasticity g·∂J/∂g / J [1]  (J = mean {metric})", "gain",
+           f"Gain elasticities: {label_of(controller)}", grid="x", loc="lower right")
+    return fig
+
+
+def plot_param_grad_bars(
+    mean_abs: Mapping[str, Mapping[str, float]],
+    metric: str,
+    metric_unit: str,
+    param_units: Mapping[str, str],
+    ax: Any = None,
+):
+    """Mean |∂metric/∂parameter| over samples: grouped horizontal bars, one colour per
+    controller. The values are scaled by nothing, so each row has its own unit.
+
+    Args:
+        mean_abs: controller -> parameter -> mean over samples of |∂metric/∂parameter|.
+    """
+    # largest on top, ranked by the largest value over controllers
+    params = sorted({p for v in mean_abs.values() for p in v},
+                    key=lambda p: max(v.get(p, 0.0) for v in mean_abs.values()))
+    fig, ax = _fig_ax(ax, figsize=(7.0, 0.5 * len(params) * max(1, len(mean_abs)) / 1.5 + 1.6))
+    h = 0.8 / max(len(mean_abs), 1)
+    y = np.arange(len(params))
+    for i, (c, v) in enumerate(mean_abs.items()):
+        ax.barh(y + i * h, [v.get(p, np.nan) for p in params], height=h, color=color_of(c),
+                label=label_of(c))
+    ax.set_yticks(y + h * (len(mean_abs) - 1) / 2,
+                  [f"{p}{_unit(_per(metric_unit, param_units.get(p, '1')))}" for p in params])
+    ax.set_xscale("log")
+    ax.set_xlabel(f"mean |∂{metric}/∂parameter| over samples (log scale)")
+    ax.set_title("Local sensitivity to the uncertain parameters")
+    ax.legend()
+    ax.grid(axis="x", alpha=0.3)
+    return fig
+
+
+def plot_tuning_history(histories: Mapping[str, np.ndarray], metric: str = "pos_rms",
+                        metric_unit: str = "m", ax: Any = None):
+    """The tuning objective (in the tuned metric's unit) per optimiser step, per tuned
+    controller."""
+    fig, ax = _fig_ax(ax)
+    for c, h in histories.items():
+        h = np.asarray(h, float)
+        ax.plot(np.arange(len(h)), h, "-o", ms=3, color=color_of(c), label=label_of(c))
+    _label(ax, "optimiser step [1]", f"training objective J of {metric}{_unit(metric_unit)}",
+           "Robust gain tuning")
+    return fig
+
+
+def plot_sobol_indices(indices: Mapping[str, Mapping[str, np.ndarray]], metric: str = "pos_rms"):
+    """Sobol first-order (S1) and total (ST) indices with their confidence intervals, one panel
+    per controller.
+
+    Args:
+        indices: controller -> {names, S1, S1_conf, ST, ST_conf}.
+    """
+    fig, axes = _row_axes(len(indices), width=5.5, height=3.8)
+    for ax, (c, g) in zip(axes, indices.items()):
+        x = np.arange(len(g["names"]))
+        ax.bar(x - 0.2, g["S1"], 0.4, yerr=g["S1_conf"], color=color_of(c), capsize=2,
+               label="first order S1")
+        ax.bar(x + 0.2, g["ST"], 0.4, yerr=g["ST_conf"], color=color_of(c), alpha=0.45,
+               hatch="//", capsize=2, label="total ST")
+        ax.set_xticks(x, [str(n) for n in g["names"]], rotation=35, ha="right")
+        ax.set_ylabel("Sobol index [1]")
+        ax.set_xlabel("uncertain parameter")
+        ax.set_title(f"{metric}: {label_of(c)}")
+        ax.legend(fontsize="small")
+        ax.grid(axis="y", alpha=0.3)
+    return fig
