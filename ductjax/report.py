@@ -1,0 +1,533 @@
+"""``ductjax report FILE.h5``: figures and one self-contained HTML page from a results file.
+
+The report reads the results file only (spec §9); nothing is re-simulated. This module turns
+the stored arrays into the data each figure needs (ok-sample masks, percentile bands, paired
+differences, means of |gradient|), hands it to :mod:`ductjax.plots`, and fills
+``templates/report.html``. Groups written by other commands (``/sensitivity``, ``/tuning``,
+``/gsa``) are drawn where present and skipped, piece by piece, where not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import dataclasses
+import html
+import os
+from pathlib import Path
+from string import Template
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from ductjax.config import StudyError
+
+__all__ = ["HELP", "FORMATS", "add_arguments", "main", "write_report", "report_figures",
+           "headline"]
+
+HELP = "figures and a self-contained report.html from a results file"
+FORMATS = ("png", "pdf", "svg")
+#: the metrics whose distributions and paired differences are drawn
+DISTRIBUTION_METRICS = ("pos_rms", "pos_ss", "pos_max")
+PAIR = ("backstepping", "backstepping_ipd")
+_MIME = {"png": "image/png", "svg": "image/svg+xml"}
+
+
+@dataclasses.dataclass(frozen=True)
+class FigureSpec:
+    """One figure of the report: its file stem, a one-sentence caption and how to draw it."""
+
+    name: str
+    caption: str
+    draw: Callable[[], Any]
+    wide: bool = False
+
+
+# ----------------------------------------------------------------------------------------
+# Data for the figures
+
+
+def _ok(results, controller: str) -> np.ndarray:
+    from ductjax.metrics import STATUS_OK
+
+    return np.asarray(results.metrics[controller]["status"]) == STATUS_OK
+
+
+def _kept_times(results, k: int) -> np.ndarray:
+    """[K] times [s] of the kept samples: the nominal run's, or rebuilt from the config."""
+    for run in results.nominal.values():
+        t = run["signals"].get("t")
+        if t is not None and len(t) == k:
+            return np.asarray(t)
+    cfg = results.config
+    return np.arange(k) * cfg.time.control_dt * cfg.study.trace_every
+
+
+def _groups(tree: Mapping[str, Any] | None) -> dict[str, dict]:
+    """The per-controller sub-groups of an extra group (its "attrs" entry left out)."""
+    return {k: v for k, v in (tree or {}).items() if k != "attrs" and isinstance(v, Mapping)}
+
+
+def _history(g: Mapping[str, Any]) -> np.ndarray | None:
+    """The per-step objective of a /tuning/<controller> group, under whichever name it has."""
+    for k in ("history", "history_J", "objective", "loss"):
+        if k in g and np.ndim(g[k]) == 1:
+            return np.asarray(g[k], float)
+    for k, v in g.items():
+        if k.startswith("history") and not isinstance(v, Mapping) and np.ndim(v) == 1:
+            return np.asarray(v, float)
+    return None
+
+
+def _mc_figures(results) -> list[FigureSpec]:
+    from ductjax import plots
+    from ductjax.metrics import METRIC_UNITS
+    from ductjax.params import PLANT_UNITS
+
+    out: list[FigureSpec] = []
+    ctrls = [c for c in results.controllers if c in results.metrics]
+    if not ctrls:
+        return out
+    ok = {c: _ok(results, c) for c in ctrls}
+    values = {c: {m: results.metrics[c][m][ok[c]] for m in DISTRIBUTION_METRICS} for c in ctrls}
+    medians = {c: {m: results.summary.get(c, {}).get(m, {}).get("p50") for m in
+                   DISTRIBUTION_METRICS} for c in ctrls}
+    medians = {c: {m: v for m, v in ms.items() if v is not None} for c, ms in medians.items()}
+    out.append(FigureSpec(
+        "mc_distributions",
+        "Empirical CDFs of pos_rms, pos_ss and pos_max over the Monte Carlo samples that "
+        "finished ok; a curve further left is better, and the dotted lines mark the medians.",
+        lambda: plots.plot_metric_ecdfs(values, medians, METRIC_UNITS),
+        wide=True,
+    ))
+
+    if all(c in results.metrics for c in PAIR) and results.paired:
+        both = ok[PAIR[0]] & ok[PAIR[1]]
+        a, b = (results.metrics[c] for c in PAIR)
+        diffs = {m: (a[m] - b[m])[both] for m in DISTRIBUTION_METRICS if m in results.paired}
+        if diffs:
+            out.append(FigureSpec(
+                "mc_paired_difference",
+                "Per-sample difference backstepping − backstepping + I-PD on the same plant and "
+                "disturbance (common random numbers): positive means I-PD is better; the band "
+                "is the 95% bootstrap CI of the mean.",
+                lambda: plots.plot_paired_differences(diffs, results.paired, METRIC_UNITS, PAIR),
+                wide=True,
+            ))
+
+    err = {c: results.errors[c][ok[c]] for c in ctrls if c in results.errors}
+    err = {c: e for c, e in err.items() if len(e)}
+    if err:
+        bands = {c: tuple(np.nanpercentile(e, [5, 50, 95], axis=0)) for c, e in err.items()}
+        t = _kept_times(results, next(iter(err.values())).shape[1])
+        out.append(FigureSpec(
+            "mc_error_band",
+            "Position error e_pos over time: the median (line) and the 5th–95th percentile "
+            "band (shaded) across all Monte Carlo samples that finished ok.",
+            lambda: plots.plot_error_band(t, bands),
+        ))
+
+    if results.samples:
+        pos = {c: np.where(ok[c], results.metrics[c]["pos_rms"], np.nan) for c in ctrls}
+        samples = dict(sorted(results.samples.items()))
+        out.append(FigureSpec(
+            "mc_pos_rms_vs_parameters",
+            "pos_rms of every sample against each uncertain plant parameter, both controllers "
+            "on the same draws: a trend shows which uncertainty drives the tracking error.",
+            lambda: plots.plot_metric_vs_parameters(samples, pos, "pos_rms",
+                                                    METRIC_UNITS["pos_rms"], PLANT_UNITS),
+            wide=True,
+        ))
+    return out
+
+
+def _sensitivity_figures(tree: Mapping[str, Any] | None) -> list[FigureSpec]:
+    from ductjax import plots
+    from ductjax.metrics import METRIC_UNITS
+    from ductjax.params import PLANT_UNITS
+
+    out: list[FigureSpec] = []
+    mean_abs: dict[str, dict[str, float]] = {}
+    metric = "pos_rms"
+    for c, g in _groups(tree).items():
+        metric = str(g.get("attrs", {}).get("metric", metric))
+        if "gain_names" in g and "elasticity" in g:
+            names, e = list(g["gain_names"]), np.asarray(g["elasticity"], float)
+            out.append(FigureSpec(
+                f"sensitivity_elasticity_{c}",
+                f"Gain elasticities g·∂J/∂g / J of {plots.label_of(c)} (J = mean {metric} over "
+                "the samples): a bar of 0.1 means a 1% larger gain changes J by 0.1%.",
+                lambda names=names, e=e, c=c, metric=metric: plots.plot_elasticity_tornado(
+                    names, e, c, metric),
+            ))
+        grads = g.get("param_grad")
+        if isinstance(grads, Mapping):
+            mean_abs[c] = {p: float(np.nanmean(np.abs(v))) for p, v in grads.items()
+                           if p != "attrs" and np.size(v)}
+    if mean_abs:
+        unit = METRIC_UNITS.get(metric, "")
+        out.append(FigureSpec(
+            "sensitivity_param_grad",
+            f"Mean over samples of |∂{metric}/∂parameter| for each uncertain plant parameter "
+            "(log scale; each row has its own unit).",
+            lambda: plots.plot_param_grad_bars(mean_abs, metric, unit, PLANT_UNITS),
+        ))
+    return out
+
+
+def _tuning_figures(tree: Mapping[str, Any] | None, metric: str) -> list[FigureSpec]:
+    from ductjax import plots
+    from ductjax.metrics import METRIC_UNITS
+
+    hist = {c: h for c, g in _groups(tree).items() if (h := _history(g)) is not None and len(h)}
+    if not hist:
+        return []
+    return [FigureSpec(
+        "tuning_history",
+        "The robust tuning objective (mean + λ·CVaR of the metric on the training samples) "
+        "at each optimiser step.",
+        lambda: plots.plot_tuning_history(hist, metric, METRIC_UNITS.get(metric, "")),
+    )]
+
+
+def _gsa_figures(tree: Mapping[str, Any] | None) -> list[FigureSpec]:
+    from ductjax import plots
+
+    idx = {}
+    for c, g in _groups(tree).items():
+        if all(k in g for k in ("names", "S1", "ST")):
+            n = len(g["names"])
+            idx[c] = {k: np.asarray(g.get(k, np.zeros(n)), float) for k in
+                      ("S1", "S1_conf", "ST", "ST_conf")} | {"names": list(g["names"])}
+    if not idx:
+        return []
+    metric = str((tree or {}).get("attrs", {}).get("metric", "pos_rms"))
+    return [FigureSpec(
+        "gsa_sobol",
+        f"Sobol first-order (S1) and total (ST) indices of {metric} for each uncertain "
+        "parameter, with their confidence intervals: the share of the variance each explains.",
+        lambda: plots.plot_sobol_indices(idx, metric),
+        wide=True,
+    )]
+
+
+def report_figures(results) -> list[FigureSpec]:
+    """Every figure the results file supports, in report order (nothing drawn yet)."""
+    from ductjax import plots
+
+    runs = {c: r["signals"] for c, r in results.nominal.items()}
+    captions = {
+        "fig6a_trajectory": "Fig. 6a: the reference path and each controller's path at nominal "
+                            "parameters.",
+        "fig6b_velocity_error": "Fig. 6b: velocity errors v_c1 − v and v_c2 − ω of the nominal "
+                                "run.",
+        "fig6c_posture_angle": "Fig. 6c: heading φ of each controller against the reference "
+                               "heading φ_r, nominal run.",
+        "fig6d_motor_torque": "Fig. 6d: right and left motor torques of the nominal run.",
+        "fig7_position_error": "Fig. 7: position error e_pos of the nominal run.",
+    }
+    # Robustness first: the page should answer "which is more robust" before scrolling.
+    out = _mc_figures(results)
+    out += _sensitivity_figures(results.extra.get("sensitivity"))
+    tuning = results.extra.get("tuning")
+    metric = str((tuning or {}).get("attrs", {}).get("metric", results.config.tuning.metric))
+    out += _tuning_figures(tuning, metric)
+    out += _gsa_figures(results.extra.get("gsa"))
+    if runs:
+        out += [FigureSpec(name, captions[name], lambda fn=fn: fn(runs))
+                for name, fn in plots.NOMINAL_FIGURES.items()]
+    return out
+
+
+# ----------------------------------------------------------------------------------------
+# The page
+
+
+def _f(v: Any) -> str:
+    try:
+        return f"{float(v):.4g}"
+    except (TypeError, ValueError):
+        return html.escape(str(v))
+
+
+def _qty(v: float, unit: str) -> str:
+    """A value for prose: lengths in mm, others in their own unit."""
+    if unit == "m":
+        return f"{1000 * v:.3g} mm"
+    return f"{v:.3g} {unit}".rstrip()
+
+
+def headline(summary: Mapping, paired: Mapping, metric: str = "pos_rms", unit: str = "m") -> str:
+    """One sentence (or two) saying which controller is more robust in ``metric`` and by how
+    much, from /summary and /summary/paired (a = backstepping, b = backstepping_ipd)."""
+    from ductjax.plots import label_of
+
+    a, b = PAIR
+    p = paired.get(metric)
+    if not p or not p.get("n_ok"):
+        return f"No paired {a} / {b} samples finished ok: no comparison of {metric}."
+    d, lo, hi, win, n = p["mean"], p["ci95_lo"], p["ci95_hi"], p["win_rate"], int(p["n_ok"])
+    ci = f"95% CI of the difference [{_qty(lo, unit)}, {_qty(hi, unit)}]"
+    if lo > 0 or hi < 0:
+        better, worse = (b, a) if lo > 0 else (a, b)
+        base = summary.get(worse, {}).get(metric, {}).get("mean")
+        rel = f"{100 * abs(d) / base:.0f}% less than {label_of(worse)}'s mean; " if base else ""
+        text = (f"{label_of(better)} is more robust: its {metric} is lower by "
+                f"{_qty(abs(d), unit)} on average ({rel}{ci}); {label_of(b)} is lower in "
+                f"{100 * win:.0f}% of the {n} paired samples.")
+    else:
+        text = (f"No clear difference in {metric}: the mean paired difference {a} − {b} is "
+                f"{_qty(d, unit)} ({ci} contains 0); {label_of(b)} is lower in "
+                f"{100 * win:.0f}% of the {n} paired samples.")
+    p95 = [summary.get(c, {}).get(metric, {}).get("p95") for c in PAIR]
+    if None not in p95:
+        text += (f" The 95th percentile of {metric} is {_qty(p95[0], unit)} for {label_of(a)} "
+                 f"and {_qty(p95[1], unit)} for {label_of(b)}.")
+    return text
+
+
+def _swatch(c: str) -> str:
+    from ductjax.plots import color_of, label_of
+
+    return (f'<span class="swatch" style="background:{color_of(c)}"></span>'
+            f"{html.escape(label_of(c))}")
+
+
+def _summary_table(results) -> str:
+    from ductjax.metrics import METRIC_UNITS
+    from ductjax.study import SUMMARY_METRICS
+
+    if not results.summary:
+        return ""
+    ctrls = list(results.summary)
+    n = results.attrs.get("n_samples", "?")
+    head1 = "".join(
+        f'<th colspan="3">{_swatch(c)} (n_ok = {_f(_n_ok(results.summary[c]))} of {n})</th>'
+        for c in ctrls)
+    head2 = "<th>mean [95% CI]</th><th>p50</th><th>p95</th>" * len(ctrls)
+    rows = []
+    for m in SUMMARY_METRICS:
+        cells = []
+        for c in ctrls:
+            s = results.summary[c].get(m)
+            if s is None:
+                cells.append("<td></td>" * 3)
+                continue
+            cells.append(f"<td>{_f(s['mean'])} [{_f(s['ci95_lo'])}, {_f(s['ci95_hi'])}]</td>"
+                         f"<td>{_f(s['p50'])}</td><td>{_f(s['p95'])}</td>")
+        cls = ' class="key"' if m in DISTRIBUTION_METRICS else ""
+        rows.append(f'<tr{cls}><td class="name">{m}</td><td class="name">'
+                    f'{html.escape(METRIC_UNITS[m])}</td>{"".join(cells)}</tr>')
+    return ("<h2>Monte Carlo summary</h2>\n<table>\n"
+            f'<tr><th class="name" rowspan="2">metric</th><th class="name" rowspan="2">unit'
+            f"</th>{head1}</tr>\n<tr>{head2}</tr>\n" + "\n".join(rows) + "\n</table>")
+
+
+def _n_ok(ms: Mapping[str, Mapping]) -> Any:
+    return next(iter(ms.values()))["n_ok"] if ms else 0
+
+
+def _paired_table(results) -> str:
+    from ductjax.metrics import METRIC_UNITS
+    from ductjax.plots import label_of
+
+    if not results.paired:
+        return ""
+    a, b = PAIR
+    rows = []
+    from ductjax.study import SUMMARY_METRICS
+
+    order = [m for m in SUMMARY_METRICS if m in results.paired]
+    for m in order + sorted(set(results.paired) - set(order)):
+        s = results.paired[m]
+        if s["ci95_lo"] > 0:
+            verdict = f"{label_of(b)} lower"
+        elif s["ci95_hi"] < 0:
+            verdict = f"{label_of(a)} lower"
+        else:
+            verdict = "no clear difference"
+        cls = ' class="key"' if m in DISTRIBUTION_METRICS else ""
+        unit = html.escape(METRIC_UNITS.get(m, ""))
+        rows.append(
+            f'<tr{cls}><td class="name">{m}</td><td class="name">{unit}</td>'
+            f"<td>{_f(s['mean'])}</td><td>[{_f(s['ci95_lo'])}, {_f(s['ci95_hi'])}]</td>"
+            f"<td>{100 * s['win_rate']:.1f}%</td><td>{_f(s.get('n_ok', ''))}</td>"
+            f'<td class="name">{verdict}</td></tr>')
+    return (f"<h2>Paired comparison: {html.escape(label_of(a))} − {html.escape(label_of(b))}"
+            "</h2>\n<p class=\"note\">Per sample, on the same plant parameters and disturbance "
+            f"(common random numbers); positive means {html.escape(label_of(b))} has the lower "
+            f"value. Win rate: the share of samples where {html.escape(label_of(b))} is lower."
+            "</p>\n<table>\n<tr><th class=\"name\">metric</th><th class=\"name\">unit</th>"
+            "<th>mean difference</th><th>95% CI</th><th>win rate</th><th>n_ok</th>"
+            "<th class=\"name\">verdict</th></tr>\n" + "\n".join(rows) + "\n</table>")
+
+
+def _nominal_table(results) -> str:
+    from ductjax.metrics import METRIC_NAMES, METRIC_UNITS
+
+    if not results.nominal:
+        return ""
+    ctrls = list(results.nominal)
+    head = "".join(f"<th>{_swatch(c)}</th>" for c in ctrls)
+    rows = [
+        f'<tr><td class="name">{m}</td><td class="name">{html.escape(METRIC_UNITS[m])}</td>'
+        + "".join(f"<td>{_f(results.nominal[c]['metrics'].get(m, ''))}</td>" for c in ctrls)
+        + "</tr>"
+        for m in METRIC_NAMES
+    ]
+    return ("<h2>Nominal run</h2>\n<p class=\"note\">Both controllers at the nominal plant "
+            "parameters, disturbance on.</p>\n<table>\n<tr><th class=\"name\">metric</th>"
+            f'<th class="name">unit</th>{head}</tr>\n' + "\n".join(rows) + "\n</table>")
+
+
+def _tuning_table(tree: Mapping[str, Any] | None) -> str:
+    parts = []
+    for c, g in _groups(tree).items():
+        if "gain_names" not in g:
+            continue
+        names = list(g["gain_names"])
+        cols = [k for k in ("initial", "tuned") if k in g and np.size(g[k]) == len(names)]
+        rows = "".join(
+            f'<tr><td class="name">{html.escape(str(n))}</td>'
+            + "".join(f"<td>{_f(np.asarray(g[k])[i])}</td>" for k in cols) + "</tr>"
+            for i, n in enumerate(names))
+        attrs = "".join(f'<tr><td class="name">{html.escape(k)}</td><td>{_f(v)}</td></tr>'
+                        for k, v in sorted(g.get("attrs", {}).items()) if np.ndim(v) == 0)
+        parts.append(
+            f"<h3>{_swatch(c)}</h3>\n<table>\n<tr><th class=\"name\">gain</th>"
+            + "".join(f"<th>{k}</th>" for k in cols) + f"</tr>\n{rows}\n</table>\n"
+            + (f"<table>\n{attrs}\n</table>" if attrs else ""))
+    return "<h2>Robust gain tuning</h2>\n" + "\n".join(parts) if parts else ""
+
+
+def _provenance(attrs: Mapping[str, Any]) -> str:
+    keys = ("ductjax_version", "jax_version", "seed", "n_samples", "dtype", "created",
+            "backend", "devices", "wall_time_s", "schema")
+    rows = []
+    for k in keys:
+        if k in attrs:
+            v = attrs[k]
+            v = f"{float(v):.1f} s" if k == "wall_time_s" else str(v)
+            rows.append(f'<tr><th class="name">{k}</th><td class="name">{html.escape(v)}</td></tr>')
+    return "<table>\n" + "\n".join(rows) + "\n</table>"
+
+
+def _figure_html(spec: FigureSpec, path: Path, fmt: str) -> str:
+    cap = html.escape(spec.caption)
+    cls = ' class="wide"' if spec.wide else ""
+    if fmt in _MIME:
+        data = base64.b64encode(path.read_bytes()).decode("ascii")
+        body = f'<img src="data:{_MIME[fmt]};base64,{data}" alt="{cap}">'
+    else:  # pdf: browsers cannot show it inline everywhere, so link the file next to the page
+        body = f'<p><a href="{html.escape(path.name)}">{html.escape(path.name)}</a></p>'
+    return (f'<figure id="{spec.name}"{cls}>\n{body}\n<figcaption><b>{spec.name}.</b> {cap}'
+            "</figcaption>\n</figure>")
+
+
+def _compared(results) -> str:
+    from ductjax.plots import label_of
+
+    cfg = results.config
+    ctrls = ", ".join(label_of(c) for c in results.controllers) or "no controllers"
+    n = int(results.attrs.get("n_samples", 0))
+    what = (f"{n} Monte Carlo samples of the uncertain plant "
+            f"({', '.join(u.name for u in cfg.uncertainty)}) on common random numbers"
+            if n else "the nominal run only (no Monte Carlo samples)")
+    return html.escape(f"{ctrls} tracking the {cfg.reference_kind} path for "
+                       f"{cfg.time.horizon:g} s: {what}.")
+
+
+def _headline(results) -> str:
+    from ductjax.plots import label_of
+
+    if results.paired:
+        return headline(results.summary, results.paired)
+    nom = {c: r["metrics"].get("pos_rms") for c, r in results.nominal.items()}
+    if nom and None not in nom.values():
+        vals = ", ".join(f"{_qty(v, 'm')} for {label_of(c)}" for c, v in nom.items())
+        return f"Nominal run only: pos_rms is {vals}. Run a Monte Carlo study for robustness."
+    return "This file holds no comparison."
+
+
+def render_html(results, figures: list[tuple[FigureSpec, Path]], fmt: str) -> str:
+    """The report page, from the results and the figure files already written."""
+    from importlib.resources import files
+
+    template = Template(files("ductjax").joinpath("templates/report.html").read_text("utf-8"))
+    return template.substitute(
+        name=html.escape(results.config.name),
+        compared=_compared(results),
+        headline=html.escape(_headline(results)),
+        summary=_summary_table(results),
+        paired=_paired_table(results),
+        nominal=_nominal_table(results),
+        extra_tables=_tuning_table(results.extra.get("tuning")),
+        figures="\n".join(_figure_html(s, p, fmt) for s, p in figures) or
+        '<p class="note">No figures: the file holds no runs.</p>',
+        config=html.escape(str(results.attrs.get("config", ""))),
+        provenance=_provenance(results.attrs),
+        source=f"<code>{html.escape(results.path.name)}</code>",
+    )
+
+
+def _write(results, out_dir: str | os.PathLike, fmt: str) -> tuple[Path, list[Path]]:
+    from ductjax.plots import save_figure
+    from ductjax.store import open_results
+
+    if fmt not in FORMATS:
+        raise StudyError(f"--format: must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    if isinstance(results, (str, os.PathLike)):
+        results = open_results(results)
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        written = [(s, save_figure(s.draw(), out_dir / f"{s.name}.{fmt}"))
+                   for s in report_figures(results)]
+        page = out_dir / "report.html"
+        tmp = page.with_name(f"report.html.tmp-{os.getpid()}")
+        tmp.write_text(render_html(results, written, fmt), encoding="utf-8")
+        os.replace(tmp, page)
+    except OSError as exc:
+        raise StudyError(f"{out_dir}: cannot write the report: {exc.strerror or exc}") from exc
+    return page, [p for _, p in written]
+
+
+def write_report(results, out_dir: str | os.PathLike, fmt: str = "png") -> Path:
+    """Write every figure the results support and ``report.html`` into ``out_dir``.
+
+    Args:
+        results: a :class:`ductjax.store.Results` or the path of a results file.
+        out_dir: where the figures and the page go (created if needed).
+        fmt: the figure format, one of ``png``, ``pdf``, ``svg``. PNG and SVG are embedded in
+            the page; PDF files are linked from it.
+
+    Returns:
+        The path of ``report.html``.
+
+    Raises:
+        StudyError: a bad format, an unreadable results file (:class:`ResultsError`) or an
+            output directory that cannot be written.
+    """
+    return _write(results, out_dir, fmt)[0]
+
+
+# ----------------------------------------------------------------------------------------
+# CLI plugin
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", type=Path, help="results file (HDF5, schema ductjax-study/1)")
+    p.add_argument("--out", type=Path, help="output directory (default: the file's directory)")
+    p.add_argument("--format", choices=FORMATS, default="png", help="figure format (default png)")
+
+
+def main(args) -> int:
+    from ductjax.store import open_results
+
+    results = open_results(args.file)
+    page, figs = _write(results, args.out if args.out is not None else args.file.parent,
+                        args.format)
+    for f in figs:
+        print(f"wrote {f}")
+    print(f"wrote {page}")
+    return 0
