@@ -1,0 +1,223 @@
+"""``ductjax report``: files, images, the HTML page, optional groups and bad input."""
+
+import base64
+import os
+import shutil
+import subprocess
+import sys
+from html.parser import HTMLParser
+from pathlib import Path
+
+import h5py
+import matplotlib.image as mpimg
+import numpy as np
+import pytest
+
+import ductjax
+from ductjax.report import headline, write_report
+from ductjax.store import write_group
+
+ROOT = Path(__file__).resolve().parents[1]
+NOMINAL = ["fig6a_trajectory", "fig6b_velocity_error", "fig6c_posture_angle",
+           "fig6d_motor_torque", "fig7_position_error"]
+MC = ["mc_distributions", "mc_paired_difference", "mc_error_band", "mc_pos_rms_vs_parameters"]
+OPTIONAL = ["sensitivity_elasticity_backstepping", "sensitivity_elasticity_backstepping_ipd",
+            "sensitivity_param_grad", "tuning_history", "gsa_sobol"]
+TINY = {"study": {"name": "tiny", "n_samples": 8, "chunk_size": 8, "trace_samples": 2},
+        "time": {"horizon": 3.0}}
+
+
+@pytest.fixture(scope="module")
+def study_file(tmp_path_factory):
+    return ductjax.run_study(TINY, out=tmp_path_factory.mktemp("study") / "tiny.h5",
+                             progress=False)
+
+
+@pytest.fixture(scope="module")
+def report_dir(study_file, tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    write_report(ductjax.open_results(study_file), out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def extended_report(study_file, tmp_path_factory):
+    """The tiny study with synthetic /sensitivity, /tuning and /gsa groups, and its report."""
+    d = tmp_path_factory.mktemp("extended")
+    path = d / "ext.h5"
+    shutil.copyfile(study_file, path)
+    res = ductjax.open_results(path)
+    n = int(res.attrs["n_samples"])
+    params = sorted(res.samples)
+    sens = {}
+    for c, gains in (("backstepping", ["k1", "k2", "k3", "k4"]),
+                     ("backstepping_ipd", ["k1", "k2", "k3", "k4", "kp", "Ti", "Td", "eta"])):
+        g = np.linspace(-0.3, 0.5, len(gains))
+        sens[c] = {"attrs": {"metric": "pos_rms", "J": 0.01},
+                   "gain_names": np.array(gains), "grad": g, "elasticity": g,
+                   "fd_grad": g, "fd_rel_err": np.full(len(gains), 1e-6),
+                   "param_grad": {p: np.linspace(0.1, 1.0 + i, n) for i, p in enumerate(params)}}
+    write_group(path, "sensitivity", sens)
+    tune_gains = ["k1", "k2", "k3", "k4", "kp", "Ti", "Td", "eta"]
+    write_group(path, "tuning", {"backstepping_ipd": {
+        "attrs": {"heldout_J_initial": 0.03, "heldout_J_tuned": 0.02},
+        "gain_names": np.array(tune_gains), "initial": np.ones(8), "tuned": np.full(8, 1.5),
+        "history": np.exp(-np.arange(10) / 4.0)}})
+    k = len(params)
+    write_group(path, "gsa", {c: {"names": np.array(params), "S1": np.linspace(0.05, 0.4, k),
+                                  "S1_conf": np.full(k, 0.02), "ST": np.linspace(0.1, 0.5, k),
+                                  "ST_conf": np.full(k, 0.03)}
+                              for c in ("backstepping", "backstepping_ipd")})
+    write_report(path, d / "out")
+    return d / "out"
+
+
+class _Page(HTMLParser):
+    """Records the open-tag stack (to check balance), every <img> src and every figure id."""
+
+    VOID = {"meta", "img", "br", "hr", "link", "input"}
+
+    def __init__(self):
+        super().__init__()
+        self.stack, self.errors, self.imgs, self.links, self.ids = [], [], [], [], []
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "img":
+            self.imgs.append(a.get("src", ""))
+        if tag == "a":
+            self.links.append(a.get("href", ""))
+        if tag == "figure":
+            self.ids.append(a.get("id"))
+        if tag not in self.VOID:
+            self.stack.append(tag)
+
+    def handle_endtag(self, tag):
+        if not self.stack or self.stack[-1] != tag:
+            self.errors.append(f"</{tag}> closes {self.stack[-1:] or 'nothing'}")
+        else:
+            self.stack.pop()
+
+
+def _parse(path: Path) -> _Page:
+    p = _Page()
+    p.feed(path.read_text(encoding="utf-8"))
+    p.close()
+    assert p.errors == [] and p.stack == [], (p.errors, p.stack)
+    return p
+
+
+def _figures(d: Path, ext="png") -> set[str]:
+    return {f.stem for f in d.glob(f"*.{ext}")}
+
+
+def test_report_writes_every_expected_file(report_dir):
+    assert _figures(report_dir) == set(NOMINAL + MC)
+    assert (report_dir / "report.html").stat().st_size > 10_000
+
+
+def test_images_are_readable_and_not_blank(report_dir, extended_report):
+    for d in (report_dir, extended_report):
+        for f in d.glob("*.png"):
+            img = mpimg.imread(f)
+            assert img.ndim == 3 and img.shape[0] > 200 and img.shape[1] > 200, f
+            assert float(img[..., :3].var()) > 1e-4, f"{f.name} is blank"
+            # more than axes and text: at least a few distinct colours (the controllers')
+            assert len(np.unique(img[..., :3].reshape(-1, 3), axis=0)) > 20, f.name
+
+
+def test_html_parses_and_embeds_every_figure(report_dir, study_file):
+    page = _parse(report_dir / "report.html")
+    assert page.ids == MC + NOMINAL
+    assert len(page.imgs) == len(MC + NOMINAL)
+    for src in page.imgs:
+        assert src.startswith("data:image/png;base64,")
+        assert base64.b64decode(src.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
+    text = (report_dir / "report.html").read_text(encoding="utf-8")
+    res = ductjax.open_results(study_file)
+    # the headline is computed from /summary/paired pos_rms
+    assert headline(res.summary, res.paired).replace("'", "&#x27;") in text
+    # the resolved configuration, escaped, and the provenance
+    assert 'name = &quot;tiny&quot;' in text and "[uncertainty" in text
+    for key in ("ductjax_version", "jax_version", "seed", "created", "backend", "devices",
+                "wall_time_s"):
+        assert f">{key}<" in text
+    # the summary table: mean with 95% CI, p50, p95, n_ok, for both controllers
+    s = res.summary["backstepping_ipd"]["pos_rms"]
+    assert f"{s['mean']:.4g} [{s['ci95_lo']:.4g}, {s['ci95_hi']:.4g}]" in text
+    assert f"{s['p95']:.4g}" in text and "n_ok = 8 of 8" in text
+    assert "Robustness study: tiny" in text
+
+
+def test_report_without_sensitivity_has_no_optional_figures(report_dir):
+    assert not _figures(report_dir) & set(OPTIONAL)
+    assert "Robust gain tuning" not in (report_dir / "report.html").read_text()
+
+
+def test_report_with_sensitivity_tuning_and_gsa_groups(extended_report):
+    assert _figures(extended_report) == set(NOMINAL + MC + OPTIONAL)
+    page = _parse(extended_report / "report.html")
+    assert set(page.ids) == set(NOMINAL + MC + OPTIONAL)
+    text = (extended_report / "report.html").read_text()
+    assert "Robust gain tuning" in text and "heldout_J_tuned" in text
+
+
+def test_simulate_file_reports_nominal_figures_only(tmp_path):
+    path, _ = ductjax.simulate({"study": {"name": "nom"}, "time": {"horizon": 3.0}},
+                               tmp_path / "nom.h5")
+    page = write_report(path, tmp_path / "out", fmt="svg")
+    assert _figures(tmp_path / "out", "svg") == set(NOMINAL)
+    p = _parse(page)
+    assert p.ids == NOMINAL
+    assert all(src.startswith("data:image/svg+xml;base64,") for src in p.imgs)
+    assert "Nominal run only" in page.read_text()
+
+
+def test_pdf_figures_are_linked(study_file, tmp_path):
+    res = ductjax.open_results(study_file)
+    res.metrics, res.summary, res.paired, res.errors, res.samples = {}, {}, {}, {}, {}
+    page = write_report(res, tmp_path, fmt="pdf")
+    p = _parse(page)
+    assert p.imgs == [] and sorted(p.links) == sorted(f"{n}.pdf" for n in NOMINAL)
+    assert all((tmp_path / link).read_bytes()[:4] == b"%PDF" for link in p.links)
+
+
+@pytest.mark.parametrize(
+    "pos_rms_diff, winner",
+    [((0.012, 0.009, 0.015, 1.0), "backstepping + I-PD is more robust"),
+     ((-0.004, -0.006, -0.002, 0.1), "backstepping is more robust"),
+     ((0.001, -0.002, 0.004, 0.6), "No clear difference")],
+)
+def test_headline_names_the_winner_and_the_margin(pos_rms_diff, winner):
+    d, lo, hi, win = pos_rms_diff
+    summary = {c: {"pos_rms": {"mean": m, "p95": 2 * m}}
+               for c, m in (("backstepping", 0.04), ("backstepping_ipd", 0.04 - d))}
+    paired = {"pos_rms": {"mean": d, "ci95_lo": lo, "ci95_hi": hi, "win_rate": win, "n_ok": 40}}
+    text = headline(summary, paired)
+    assert text.startswith(winner)
+    assert f"{1000 * abs(d):.3g} mm" in text and f"{100 * win:.0f}%" in text
+    if winner != "No clear difference":
+        worse_mean = 0.04 if d > 0 else 0.04 - d
+        assert f"{100 * abs(d) / worse_mean:.0f}% less" in text
+
+
+def _cli(*args):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "ductjax", "report", *map(str, args)],
+                          capture_output=True, text=True, env=env, timeout=300)
+
+
+def test_bad_files_exit_2_with_one_line(tmp_path):
+    text = tmp_path / "notes.h5"
+    text.write_text("not hdf5\n")
+    other = tmp_path / "other.h5"
+    with h5py.File(other, "w") as f:
+        f.attrs["schema"] = "someone-else/3"
+        f.create_dataset("x", data=np.arange(3))
+    for path, words in ((text, "not an HDF5 file"), (other, "schema is 'someone-else/3'"),
+                        (tmp_path / "missing.h5", "no such results file")):
+        r = _cli(path, "--out", tmp_path / "out")
+        assert r.returncode == 2, r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("ductjax: error:") and words in lines[0]
+    assert not (tmp_path / "out").exists()
