@@ -89,6 +89,9 @@ def _mc_figures(results) -> list[FigureSpec]:
     if not ctrls:
         return out
     ok = {c: _ok(results, c) for c in ctrls}
+    ctrls = [c for c in ctrls if ok[c].any()]  # a controller with no ok sample has no curve
+    if not ctrls:
+        return out
     values = {c: {m: results.metrics[c][m][ok[c]] for m in DISTRIBUTION_METRICS} for c in ctrls}
     medians = {c: {m: results.summary.get(c, {}).get(m, {}).get("p50") for m in
                    DISTRIBUTION_METRICS} for c in ctrls}
@@ -101,8 +104,8 @@ def _mc_figures(results) -> list[FigureSpec]:
         wide=True,
     ))
 
-    if all(c in results.metrics for c in PAIR) and results.paired:
-        both = ok[PAIR[0]] & ok[PAIR[1]]
+    both = ok[PAIR[0]] & ok[PAIR[1]] if all(c in ctrls for c in PAIR) else np.zeros(0, bool)
+    if both.any() and results.paired:
         a, b = (results.metrics[c] for c in PAIR)
         diffs = {m: (a[m] - b[m])[both] for m in DISTRIBUTION_METRICS if m in results.paired}
         if diffs:
@@ -442,6 +445,12 @@ def _headline(results) -> str:
 
     if results.paired:
         return headline(results.summary, results.paired)
+    if results.summary:  # a Monte Carlo study of one controller: nothing to compare
+        parts = [f"{label_of(c)}: mean pos_rms {_qty(ms['pos_rms']['mean'], 'm')} "
+                 f"(95% CI [{_qty(ms['pos_rms']['ci95_lo'], 'm')}, "
+                 f"{_qty(ms['pos_rms']['ci95_hi'], 'm')}]), p95 {_qty(ms['pos_rms']['p95'], 'm')}"
+                 for c, ms in results.summary.items() if "pos_rms" in ms]
+        return "No paired comparison in this file. " + "; ".join(parts) + "."
     nom = {c: r["metrics"].get("pos_rms") for c, r in results.nominal.items()}
     if nom and None not in nom.values():
         vals = ", ".join(f"{_qty(v, 'm')} for {label_of(c)}" for c, v in nom.items())

@@ -182,6 +182,18 @@ def test_pdf_figures_are_linked(study_file, tmp_path):
     assert all((tmp_path / link).read_bytes()[:4] == b"%PDF" for link in p.links)
 
 
+def test_samples_that_all_failed_draw_no_empty_figures(study_file, tmp_path):
+    res = ductjax.open_results(study_file)
+    for c in res.metrics:
+        res.metrics[c]["status"][:] = 2  # diverged
+    for m in res.paired:
+        res.paired[m] = dict(mean=np.nan, ci95_lo=np.nan, ci95_hi=np.nan, win_rate=np.nan,
+                             n_ok=0)
+    page = write_report(res, tmp_path)
+    assert _figures(tmp_path) == set(NOMINAL)
+    assert "No paired backstepping / backstepping_ipd samples finished ok" in page.read_text()
+
+
 @pytest.mark.parametrize(
     "pos_rms_diff, winner",
     [((0.012, 0.009, 0.015, 1.0), "backstepping + I-PD is more robust"),
