@@ -394,3 +394,33 @@ def plot_sobol_indices(indices: Mapping[str, Mapping[str, np.ndarray]], metric: 
         ax.legend(fontsize="small")
         ax.grid(axis="y", alpha=0.3)
     return fig
+
+
+def plot_sweep(
+    values: np.ndarray,
+    stats: Mapping[str, Mapping[str, np.ndarray]],
+    xlabel: str,
+    metric: str = "pos_rms",
+    unit: str = "m",
+    nominal: float | None = None,
+    ax: Any = None,
+):
+    """A metric's median (solid) and p95 (dashed) against a swept value, per controller.
+
+    Args:
+        values: the swept values [n_points].
+        stats: controller -> {"p50": [n_points], "p95": [n_points]}.
+        nominal: marks the controller's nominal value with a vertical line, if given.
+    """
+    fig, ax = _fig_ax(ax)
+    for c, s in stats.items():
+        ax.plot(values, s["p50"], "o-", color=color_of(c), label=f"{label_of(c)} median")
+        ax.plot(values, s["p95"], "s--", color=color_of(c), label=f"{label_of(c)} p95")
+    if nominal is not None:
+        ax.axvline(nominal, color=REFERENCE_COLOR, lw=0.8, ls=":", label="controller's nominal")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(f"{metric} [{unit}]")
+    ax.set_title(f"{metric} across the sweep")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return fig
