@@ -215,7 +215,8 @@ def _type_name(v: Any) -> str:
 
 
 def _check_type(where: str, value: Any, want: Any) -> Any:
-    """``value`` as type ``want`` (float, int, bool, str or tuple[str, ...])."""
+    """``value`` as type ``want`` (float, int, bool, str, tuple[str, ...] or
+    tuple[float, ...])."""
     if want is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise StudyError(f"{where}: expected a number, got {_type_name(value)} {value!r}")
@@ -239,6 +240,12 @@ def _check_type(where: str, value: Any, want: Any) -> Any:
         if not isinstance(value, list) or not all(isinstance(x, str) for x in value):
             raise StudyError(f"{where}: expected a list of strings, got {value!r}")
         return tuple(value)
+    if want == tuple[float, ...]:
+        if not isinstance(value, list) or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in value
+        ):
+            raise StudyError(f"{where}: expected a list of numbers, got {value!r}")
+        return tuple(_check_type(where, x, float) for x in value)
     raise TypeError(want)  # pragma: no cover
 
 
@@ -247,7 +254,11 @@ def _field_types(cls: type) -> dict[str, Any]:
     out = {}
     for f in dataclasses.fields(cls):
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        out[f.name] = tuple[str, ...] if isinstance(default, tuple) else type(default)
+        if isinstance(default, tuple):  # a list key: its default's items give the item type
+            numbers = default and all(isinstance(x, float) for x in default)
+            out[f.name] = tuple[float, ...] if numbers else tuple[str, ...]
+        else:
+            out[f.name] = type(default)
     return out
 
 
