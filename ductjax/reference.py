@@ -366,11 +366,15 @@ class PivotTurn:
     derivatives continuous. With v_ref = 0 the heading cannot come from the velocity, so this
     path overrides ``sample`` and supplies phi_r and omega_r itself (spec §3).
 
-    What the controllers do here (``docs/paths.md``): with v_ref = 0 the backstepping law
-    reduces to v_c1 = k1 e_x and v_c2 = omega_r (the k2 v_ref e_y and k3 v_ref sin e_phi terms
-    vanish), so neither e_y nor e_phi is fed back while the robot pivots; the heading error
-    left by the turn is only removed once v_ref > 0 again. The I-PD keeps integrating e_y into
-    the angular channel during the pivot, which turns the robot away from omega_r.
+    What the controllers do here (measured in ``docs/paths.md``): with v_ref = 0 the
+    backstepping law reduces to v_c1 = k1 e_x and v_c2 = omega_r (the k2 v_ref e_y and
+    k3 v_ref sin e_phi terms vanish), so neither e_y nor e_phi is fed back while the robot
+    pivots. Yaw-rate errors from the unmodelled CM shift and the disturbance integrate into
+    e_phi (about 0.07 rad after the default turn), which is only removed once v_ref > 0, via
+    k2 v_ref e_y (and k3, if > 0). The I-PD has no v_ref factor: it keeps integrating e_y into
+    the angular channel while the robot stands, so it ends the turn with a heading error of
+    the other sign and keeps turning after omega_r is back to 0 (wind-up; worse the longer
+    the stop). Advice: k3 > 0, short stops with the I-PD, or a small-radius duct_route turn.
 
     Keys: ``speed`` v_r [m/s] (> 0); ``approach`` a [s] (>= 0); ``ramp_time`` r [s] (> 0);
     ``turn_time`` T [s] (> 0); ``angle`` [rad] (!= 0, + = left).
