@@ -1,0 +1,286 @@
+"""``ductjax gsa``: global variance-based sensitivity (Sobol indices) of a per-trajectory metric
+with respect to the study's uncertain parameters, for each controller.
+
+For a metric Y = f(X_1..X_D) of the D uncertain plant parameters (``[uncertainty]``),
+
+    S1_i = Var(E[Y | X_i]) / Var(Y)                first order: X_i alone
+    ST_i = E[Var(Y | X_~i)] / Var(Y)               total: X_i with all its interactions
+
+SALib (the ``gsa`` extra) draws the Saltelli design, N (D + 2) rows for a base sample N, from
+the study's distributions (uniform -> 'unif' on [lo, hi], normal -> 'norm' with [mean, std]),
+and estimates the indices with bootstrap 95% intervals. ductjax evaluates the rows in padded
+batches of ``[study] chunk_size`` with the Monte Carlo engine.
+
+Every row sees the same brush-disturbance sequence, the nominal run's (key index
+:data:`ductjax.montecarlo.NOMINAL_INDEX` of the study seed), so Y is a deterministic function
+of the parameters and the indices apportion the parameters' effect, not disturbance noise.
+A parameter with zero spread (uniform lo = hi, normal std = 0) is held at its value and left
+out of the analysis. The Sobol design and the bootstrap are seeded with the study seed.
+
+Results go to ``/gsa/<controller>/`` (spec §9 allows extra groups): ``names``, ``S1``,
+``S1_conf``, ``ST``, ``ST_conf`` [D] and ``values`` [n_evaluations] (Y of each row), with attrs
+``metric``, ``n_base``, ``n_evaluations``, ``n_not_ok``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+__all__ = [
+    "HELP",
+    "add_arguments",
+    "main",
+    "sobol_problem",
+    "sobol_indices",
+    "evaluate_rows",
+    "run_gsa",
+    "write_gsa",
+    "format_gsa",
+]
+
+HELP = "Sobol first-order and total indices of pos_rms w.r.t. the uncertain parameters (SALib)"
+
+CONF_LEVEL = 0.95
+NUM_RESAMPLES = 200
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("study", help="study file (TOML)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="results file to add /gsa to; created (root attributes only) if absent "
+        "(default: the study's results file, which must exist)",
+    )
+    p.add_argument(
+        "--n-base",
+        type=int,
+        default=64,
+        help="Saltelli base sample N, a power of 2; each controller runs N (D + 2) "
+        "trajectories for D uncertain parameters (default 64)",
+    )
+    p.add_argument("--metric", default="pos_rms", help="metric to analyse (default pos_rms)")
+
+
+# ----------------------------------------------------------------------------------------
+# The Sobol machinery (no ductjax in it; tested on the Ishigami function)
+
+
+def sobol_problem(uncertainty: Sequence[Any]) -> tuple[dict[str, Any], dict[str, float]]:
+    """The SALib problem of the uncertain parameters with a spread, and the fixed values of
+    those without one.
+
+    Args:
+        uncertainty: :class:`ductjax.config.Uncertain` entries (name, dist, a, b).
+
+    Returns:
+        (problem with ``num_vars``, ``names``, ``bounds``, ``dists``; name -> fixed value).
+    """
+    names, bounds, dists, fixed = [], [], [], {}
+    for u in uncertainty:
+        if (u.dist == "uniform" and u.b == u.a) or (u.dist == "normal" and u.b == 0):
+            fixed[u.name] = u.a
+            continue
+        names.append(u.name)
+        bounds.append([u.a, u.b])
+        dists.append("unif" if u.dist == "uniform" else "norm")
+    problem = {"num_vars": len(names), "names": names, "bounds": bounds, "dists": dists}
+    return problem, fixed
+
+
+def sobol_indices(
+    problem: Mapping[str, Any],
+    evaluate: Callable[[np.ndarray], np.ndarray],
+    n_base: int,
+    seed: int,
+    num_resamples: int = NUM_RESAMPLES,
+) -> dict[str, np.ndarray]:
+    """First-order and total Sobol indices of ``evaluate`` with their confidence half-widths.
+
+    Args:
+        problem: a SALib problem.
+        evaluate: rows [n, D] -> values [n].
+        n_base: Saltelli base sample N (a power of 2).
+        seed: seeds the scrambled Sobol design and the bootstrap.
+
+    Returns:
+        S1, S1_conf, ST, ST_conf [D]; values [N (D + 2)], the evaluations.
+    """
+    from SALib.analyze import sobol as analyze
+    from SALib.sample import sobol as sample
+
+    rows = sample.sample(dict(problem), n_base, calc_second_order=False, scramble=True, seed=seed)
+    values = np.asarray(evaluate(rows), dtype=np.float64)
+    si = analyze.analyze(
+        dict(problem),
+        values,
+        calc_second_order=False,
+        num_resamples=num_resamples,
+        conf_level=CONF_LEVEL,
+        seed=seed,
+    )
+    out = {k: np.asarray(si[k], dtype=np.float64) for k in ("S1", "S1_conf", "ST", "ST_conf")}
+    out["values"] = values
+    return out
+
+
+# ----------------------------------------------------------------------------------------
+# ductjax as the model
+
+
+def _no_signals(s: Any) -> tuple[()]:
+    return ()
+
+
+def evaluate_rows(
+    config: Any,
+    controller: str,
+    names: Sequence[str],
+    rows: np.ndarray,
+    fixed: Mapping[str, float] | None = None,
+) -> dict[str, np.ndarray]:
+    """Every metric (name -> [n]) of the plants whose ``names`` parameters are ``rows`` [n, D],
+    run in batches of ``chunk_size`` (the last one padded) on the nominal disturbance."""
+    import jax
+
+    from ductjax import montecarlo as mc
+    from ductjax.metrics import METRIC_NAMES
+    from ductjax.params import cast
+
+    size = config.study.chunk_size
+    _, keys = mc.sample_keys(config.study.seed, np.full(size, mc.NOMINAL_INDEX, np.uint32))
+    path = cast(config.reference, mc.dtype_of(config))
+    cparams = mc.controller_params(config)
+    grid = mc.time_grid(config)
+    chunks = []
+    for start in range(0, len(rows), size):
+        block = rows[start:start + size]
+        pad = np.concatenate([block, np.repeat(block[-1:], size - len(block), 0)])
+        draws = {k: pad[:, j] for j, k in enumerate(names)}
+        draws |= {k: np.full(size, v) for k, v in (fixed or {}).items()}
+        m, _ = mc._batch_jit(
+            mc.plant_batch(config, draws, size),
+            cparams,
+            path,
+            keys,
+            controller=controller,
+            grid=grid,
+            observe=_no_signals,
+        )
+        chunks.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[: len(block)], m))
+    return {k: np.concatenate([c[i] for c in chunks]) for i, k in enumerate(METRIC_NAMES)}
+
+
+def run_gsa(config: Any, n_base: int, metric: str = "pos_rms") -> dict[str, dict[str, Any]]:
+    """Sobol indices of ``metric`` for every controller of the study.
+
+    Returns:
+        controller -> {names, S1, S1_conf, ST, ST_conf, values, attrs}.
+    """
+    from ductjax.config import StudyError
+    from ductjax.metrics import STATUS_OK
+
+    problem, fixed = sobol_problem(config.uncertainty)
+    if problem["num_vars"] == 0:
+        raise StudyError("[uncertainty]: no parameter has a spread; nothing to analyse")
+    out = {}
+    for c in config.study.controllers:
+        status: list[np.ndarray] = []
+
+        def evaluate(rows, c=c, status=status):
+            m = evaluate_rows(config, c, problem["names"], rows, fixed)
+            status.append(m["status"])
+            return m[metric]
+
+        res = sobol_indices(problem, evaluate, n_base, config.study.seed)
+        res["names"] = np.array(problem["names"])
+        res["attrs"] = {
+            "metric": metric,
+            "n_base": n_base,
+            "n_evaluations": len(res["values"]),
+            "n_not_ok": int((status[0] != STATUS_OK).sum()),
+            "conf_level": CONF_LEVEL,
+            "fixed": ", ".join(f"{k} = {v!r}" for k, v in fixed.items()),
+        }
+        out[c] = res
+    return out
+
+
+def write_gsa(path: Path, results: Mapping[str, Mapping[str, Any]]) -> None:
+    """``/gsa/<controller>/`` of an existing results file (replaced if there)."""
+    from ductjax import store
+
+    store.write_group(path, "gsa", {c: dict(r) for c, r in results.items()})
+
+
+def format_gsa(results: Mapping[str, Mapping[str, Any]]) -> str:
+    """One table per controller: S1 and ST with their 95% half-widths."""
+    lines = []
+    for c, r in results.items():
+        a = r["attrs"]
+        lines.append(
+            f"{c}: Sobol indices of {a['metric']} (n_base = {a['n_base']}, "
+            f"{a['n_evaluations']} runs, {a['n_not_ok']} not ok)"
+        )
+        w = max(9, *(len(n) for n in r["names"]))
+        lines.append(f"  {'parameter':{w}s} {'S1':>8s} {'±95%':>7s} {'ST':>8s} {'±95%':>7s}")
+        for i in np.argsort(-r["ST"], kind="stable"):
+            lines.append(
+                f"  {r['names'][i]:{w}s} {r['S1'][i]:8.3f} {r['S1_conf'][i]:7.3f} "
+                f"{r['ST'][i]:8.3f} {r['ST_conf'][i]:7.3f}"
+            )
+        if a["fixed"]:
+            lines.append(f"  held fixed (no spread): {a['fixed']}")
+    return "\n".join(lines)
+
+
+def _target(config: Any, out: Path | None) -> tuple[Path, bool]:
+    """The file to write /gsa to and whether it must be created; checked before any run."""
+    from ductjax.config import StudyError
+    from ductjax.store import is_finished, open_results
+
+    path = Path(out) if out is not None else config.default_out()
+    if not path.exists():
+        if out is None:
+            raise StudyError(
+                f"{path}: no results file for this study; run `ductjax run` first or give --out"
+            )
+        return path, True
+    if not is_finished(path):
+        raise StudyError(f"{path}: exists but is not a ductjax results file")
+    if open_results(path).config.fingerprint() != config.fingerprint():
+        raise StudyError(f"{path}: holds results of a different study configuration")
+    return path, False
+
+
+def main(args: argparse.Namespace) -> int:
+    import time
+
+    from ductjax.config import StudyError, load_study
+    from ductjax.metrics import METRIC_NAMES
+
+    config = load_study(args.study)
+    n = args.n_base
+    if n < 2 or n & (n - 1):
+        raise StudyError(f"--n-base: must be a power of 2 (>= 2), got {n}")
+    if args.metric not in METRIC_NAMES or args.metric == "status":
+        allowed = ", ".join(m for m in METRIC_NAMES if m != "status")
+        raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {allowed})")
+    path, create = _target(config, args.out)
+    t0 = time.perf_counter()
+    results = run_gsa(config, n, args.metric)
+    if create:
+        from ductjax.store import write_file
+        from ductjax.study import provenance
+
+        write_file(path, config, provenance(time.perf_counter() - t0), {})
+    write_gsa(path, results)
+    print(f"study {config.name}: global sensitivity, {time.perf_counter() - t0:.1f} s "
+          f"(every run on the nominal disturbance sequence)")
+    print(format_gsa(results))
+    print(f"wrote /gsa to {path}")
+    return 0
