@@ -149,29 +149,17 @@ def evaluate_rows(
 
     from ductjax import montecarlo as mc
     from ductjax.metrics import METRIC_NAMES
-    from ductjax.params import cast
 
     size = config.study.chunk_size
-    _, keys = mc.sample_keys(config.study.seed, np.full(size, mc.NOMINAL_INDEX, np.uint32))
-    path = cast(config.reference, mc.dtype_of(config))
-    cparams = mc.controller_params(config)
-    grid = mc.time_grid(config)
+    _, key = mc.sample_keys(config.study.seed, np.array([mc.NOMINAL_INDEX], np.uint32))
     chunks = []
     for start in range(0, len(rows), size):
         block = rows[start:start + size]
-        pad = np.concatenate([block, np.repeat(block[-1:], size - len(block), 0)])
-        draws = {k: pad[:, j] for j, k in enumerate(names)}
-        draws |= {k: np.full(size, v) for k, v in (fixed or {}).items()}
-        m, _ = mc._batch_jit(
-            mc.plant_batch(config, draws, size),
-            cparams,
-            path,
-            keys,
-            controller=controller,
-            grid=grid,
-            observe=_no_signals,
-        )
-        chunks.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[: len(block)], m))
+        draws = {k: block[:, j] for j, k in enumerate(names)}
+        draws |= {k: np.full(len(block), v) for k, v in (fixed or {}).items()}
+        keys = jax.numpy.repeat(key, len(block), axis=0)
+        m, _ = mc.evaluate(config, controller, draws, keys, pad_to=size, observe=_no_signals)
+        chunks.append(m)
     return {k: np.concatenate([c[i] for c in chunks]) for i, k in enumerate(METRIC_NAMES)}
 
 

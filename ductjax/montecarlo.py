@@ -33,6 +33,7 @@ __all__ = [
     "plant_batch",
     "controller_params",
     "batch_rollout",
+    "evaluate",
     "run_nominal",
     "run_samples",
     "run_traces",
@@ -136,68 +137,83 @@ def _signals(s: Any) -> Any:
 def run_nominal(config: StudyConfig, controller: str) -> tuple[dict, dict]:
     """The nominal run (spec §9 ``/nominal``): nominal plant, disturbance on, drawn from the
     seed. Returns (metrics: name -> scalar, signals: name -> [K])."""
-    dtype = dtype_of(config)
     _, dist_keys = sample_keys(config.study.seed, np.array([NOMINAL_INDEX]))
-    plants = plant_batch(config, {}, 1)
-    m, sig = _batch_jit(
-        plants,
-        controller_params(config),
-        cast(config.reference, dtype),
-        dist_keys,
-        controller=controller,
-        grid=time_grid(config),
-        observe=_signals,
-    )
-    metrics = {k: np.asarray(v)[0] for k, v in zip(METRIC_NAMES, m)}
-    signals = {k: np.asarray(v)[0] for k, v in zip(SIGNAL_NAMES, sig)}
+    m, sig = evaluate(config, controller, {}, dist_keys, observe=_signals)
+    metrics = {k: v[0] for k, v in zip(METRIC_NAMES, m)}
+    signals = {k: v[0] for k, v in zip(SIGNAL_NAMES, sig)}
     return metrics, signals
 
 
-def _padded(indices: np.ndarray, size: int) -> np.ndarray:
-    """``indices`` padded to ``size`` by repeating the last one (padding is never stored), so
-    every chunk has one shape and compiles once."""
-    pad = size - len(indices)
-    return np.concatenate([indices, np.full(pad, indices[-1], indices.dtype)]) if pad else indices
-
-
-# Each device's batch is a multiple of this. XLA's CPU kernels for a batch of 1 or 4 differ
-# from the general vectorised loop in the last bits (measured 1e-18 and 1e-15 on pos_rms);
-# from 8 on, every size tried gives the same bits, so chunking never shows in a result.
+# Each device call's batch is a multiple of this. XLA's CPU kernels for a batch of 1 or 4
+# differ from the general vectorised loop in the last bits (measured 1e-18 and 1e-15 on
+# pos_rms); from 8 on, every size tried gives the same bits, so chunking never shows.
 _LANES = 8
+#: Largest batch of one device call. CPU time per sample grows with the batch once the
+#: working set leaves the core's cache (measured: 6.8 ms at 128, 9.2 ms at 512, 11 ms at 1024).
+DEVICE_BATCH = 128
 
 
-def _run(config: StudyConfig, controller: str, indices: np.ndarray, pad_to: int, observe):
-    """Evaluate samples ``indices`` split evenly over every local device.
+def evaluate(
+    config: StudyConfig,
+    controller: str,
+    draws: dict[str, Any],
+    dist_keys: Any,
+    *,
+    pad_to: int = 0,
+    observe: Callable = e_pos_only,
+) -> tuple[Any, Any]:
+    """Run n trajectories with the given plant values and disturbance keys.
 
-    Each device runs the same single-device executable on its slice, dispatched
-    asynchronously, so the devices work in parallel and a sample's result does not depend on
-    the device count (a sample's bits depend on nothing but (seed, i), as the spec demands).
-    An SPMD-partitioned ``jit`` over a ``NamedSharding`` compiles to a different program whose
-    results differ in the last bits (measured: 4e-14 relative), so it is not used here.
+    The batch is cut into pieces of at most :data:`DEVICE_BATCH` (a multiple of 8), padded by
+    repeating the last sample, and the pieces are dispatched asynchronously round-robin over
+    every local device. Each device runs the same single-device executable, so a sample's
+    result depends on nothing but its own inputs: not on n, the padding or the device count.
+    (An SPMD-partitioned ``jit`` over a ``NamedSharding`` compiles to a different program whose
+    results differ in the last bits, measured 4e-14 relative, so it is not used.)
+
+    Args:
+        draws: parameter name -> [n] plant values (the other parameters stay nominal).
+        dist_keys: [n] disturbance keys.
+        pad_to: pad the batch to at least this many samples, so that a study's last, short
+            chunk has the same piece shape (and compiled program) as the others.
+        observe: what the rollout records at each kept sample.
+
+    Returns:
+        (Metrics of [n] numpy arrays, observe(signals) with leading axes [n, K]).
     """
     devices = jax.local_devices()
-    n = len(indices)
-    per_device = _LANES * -(-max(pad_to, n) // (len(devices) * _LANES))
-    idx = _padded(np.asarray(indices, np.uint32), per_device * len(devices))
-    draws = draw_samples(config, idx)
-    _, dist_keys = sample_keys(config.study.seed, idx)
-    plants = plant_batch(config, draws, len(idx))
+    n = len(dist_keys)
+    size = max(pad_to, n)
+    piece = min(DEVICE_BATCH, -(-size // len(devices)))
+    piece = _LANES * -(-piece // _LANES)
+    n_pieces = -(-size // piece)
+    total = piece * n_pieces
+    take = np.minimum(np.arange(total), n - 1)  # pad by repeating the last sample
+    plants = plant_batch(config, {k: np.asarray(v)[take] for k, v in draws.items()}, total)
+    keys = dist_keys[take]
     shared = (controller_params(config), cast(config.reference, dtype_of(config)))
+    grid = time_grid(config)
     outs = []
-    for j, device in enumerate(devices):
-        part = slice(j * per_device, (j + 1) * per_device)
-        local = jax.device_put(
-            (jax.tree_util.tree_map(lambda x: x[part], plants), dist_keys[part], shared), device
+    for j in range(n_pieces):
+        part = slice(j * piece, (j + 1) * piece)
+        plants_j, keys_j, (cparams_j, path_j) = jax.device_put(
+            (jax.tree_util.tree_map(lambda x: x[part], plants), keys[part], shared),
+            devices[j % len(devices)],
         )
-        plants_j, keys_j, (cparams_j, path_j) = local
         outs.append(
-            _batch_jit(
-                plants_j, cparams_j, path_j, keys_j,
-                controller=controller, grid=time_grid(config), observe=observe,
-            )
+            _batch_jit(plants_j, cparams_j, path_j, keys_j,
+                       controller=controller, grid=grid, observe=observe)
         )
     return jax.tree_util.tree_map(
         lambda *xs: np.concatenate([np.asarray(x) for x in xs])[:n], *outs
+    )
+
+
+def _run(config: StudyConfig, controller: str, indices: np.ndarray, pad_to: int, observe):
+    idx = np.asarray(indices, np.uint32)
+    _, dist_keys = sample_keys(config.study.seed, idx)
+    return evaluate(
+        config, controller, draw_samples(config, idx), dist_keys, pad_to=pad_to, observe=observe
     )
 
 

@@ -1,5 +1,6 @@
-"""The ductjax engine as a study runs it: ``montecarlo._batch_jit`` (``jit`` of ``vmap`` of the
-rollout ``scan``), recording e_pos at the study's ``trace_every`` like ``run_samples``.
+"""The ductjax engine as a study runs it: ``montecarlo.evaluate`` (``jit`` of ``vmap`` of the
+rollout ``scan``, pieces dispatched over every local device), recording e_pos at the study's
+``trace_every`` like ``run_samples``.
 
 The only module of :mod:`ductjax._peers` that imports ductjax (and so JAX).
 """
@@ -25,22 +26,17 @@ def run(spec: dict[str, Any], repeat: int = 1, dtype: str = "float64") -> dict[s
     from ductjax import montecarlo as mc
     from ductjax.config import study_from_toml_text
     from ductjax.metrics import METRIC_NAMES
-    from ductjax.params import cast
     from ductjax.rollout import e_pos_only
 
     cfg = study_from_toml_text(spec["study_toml"])
     cfg = dataclasses.replace(cfg, study=dataclasses.replace(cfg.study, dtype=dtype))
     batch = int(spec["batch"])
-    plants = mc.plant_batch(cfg, {"arm_phase": _model.phases(batch)}, batch)
-    cparams = mc.controller_params(cfg)
-    path = cast(cfg.reference, mc.dtype_of(cfg))
+    draws = {"arm_phase": _model.phases(batch)}
     _, dist_keys = mc.sample_keys(cfg.study.seed, np.arange(batch))  # unused: fraction is 0
     grid = mc.time_grid(cfg)
 
     def call():
-        out = mc._batch_jit(plants, cparams, path, dist_keys, controller="backstepping",
-                            grid=grid, observe=e_pos_only)
-        return jax.block_until_ready(out)
+        return mc.evaluate(cfg, "backstepping", draws, dist_keys, observe=e_pos_only)
 
     t0 = time.perf_counter()
     call()
@@ -52,5 +48,6 @@ def run(spec: dict[str, Any], repeat: int = 1, dtype: str = "float64") -> dict[s
         "indices": list(range(batch)),
         "metrics": {k: np.asarray(v, np.float64 if k != "status" else np.int8)
                     for k, v in zip(METRIC_NAMES, metrics)},
-        "extra": {"jax_backend": jax.default_backend(), "trace_every": grid.trace_every},
+        "extra": {"jax_backend": jax.default_backend(), "devices": jax.local_device_count(),
+                  "device_batch": mc.DEVICE_BATCH, "trace_every": grid.trace_every},
     }
