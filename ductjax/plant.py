@@ -126,11 +126,15 @@ def _axpy(a: Any, x: PlantState, y: PlantState) -> PlantState:
     return PlantState(*(yi + a * xi for xi, yi in zip(x, y)))
 
 
-def rk4_step(p: PlantParams, s: PlantState, tau: Any, d: Any, t: Any, h: Any) -> PlantState:
-    """One classical RK4 step of length h from time t, tau and d held (spec §5)."""
-    dcm0 = cm_shift(p, t)
-    dcm_half = cm_shift(p, t + 0.5 * h)
-    dcm1 = cm_shift(p, t + h)
+def rk4_step(
+    p: PlantParams, s: PlantState, tau: Any, d: Any, h: Any, dcm: tuple[Any, Any, Any]
+) -> PlantState:
+    """One classical RK4 step of length h, tau and d held (spec §5).
+
+    ``dcm`` is the CM shift at the step's start, midpoint and end [m]: it depends on time
+    only, so :func:`integrate` evaluates it for all the stage times of a control period at once.
+    """
+    dcm0, dcm_half, dcm1 = dcm
     k1 = dynamics(p, s, tau, d, dcm0)
     k2 = dynamics(p, _axpy(0.5 * h, k1, s), tau, d, dcm_half)
     k3 = dynamics(p, _axpy(0.5 * h, k2, s), tau, d, dcm_half)
@@ -155,10 +159,13 @@ def integrate(
 ) -> PlantState:
     """Advance the state over one control period [t0, t0 + dt) with ``substeps`` RK4 steps."""
     h = dt / substeps
+    # The 2 substeps + 1 distinct stage times t0 + j h/2; a step's end is the next one's start.
+    times = t0 + (0.5 * h) * jnp.arange(2 * substeps + 1, dtype=jnp.result_type(dt))
+    dcm = cm_shift(p, times)
+    stages = (dcm[0:-1:2], dcm[1::2], dcm[2::2])
 
-    def body(state, j):
-        return rk4_step(p, state, tau, d, t0 + j * h, h), None
+    def body(state, dcm_j):
+        return rk4_step(p, state, tau, d, h, dcm_j), None
 
-    idx = jnp.arange(substeps, dtype=jnp.result_type(dt))
-    s, _ = jax.lax.scan(body, s, idx, unroll=unroll)
+    s, _ = jax.lax.scan(body, s, stages, unroll=unroll)
     return s
