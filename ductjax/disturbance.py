@@ -1,7 +1,7 @@
 """The brush disturbance (spec §2): d_R, d_L ~ U(-delta, delta) F_p, independent, redrawn at
 every control sample and held for that period.
 
-The draw of sample k comes from ``fold_in(key, k)``, so a trajectory's disturbance sequence
+The draw of control sample k comes from ``fold_in(key, k)``, so a trajectory's disturbance sequence
 depends only on its key and never on how trajectories are batched or chunked.
 """
 
@@ -19,8 +19,13 @@ __all__ = ["brush_force", "disturbance_sequence"]
 def brush_force(p: PlantParams, key: Any, k: Any) -> Any:
     """(d_R, d_L) [N], shape [2], for control sample k."""
     dtype = jax.numpy.result_type(p.pressing_force)
-    unit = jax.random.uniform(jax.random.fold_in(key, k), (2,), dtype, minval=-1.0, maxval=1.0)
-    return unit * (p.disturbance_fraction * p.pressing_force)
+    # Drawn in float32 whatever the study dtype, so that float32 and float64 studies see the
+    # same brush forces (a float64 draw consumes other random bits); 24 bits of resolution
+    # are plenty for a U(-1, 1) force.
+    unit = jax.random.uniform(
+        jax.random.fold_in(key, k), (2,), jax.numpy.float32, minval=-1.0, maxval=1.0
+    )
+    return unit.astype(dtype) * (p.disturbance_fraction * p.pressing_force)
 
 
 def disturbance_sequence(p: PlantParams, key: Any, n_steps: int) -> Any:
