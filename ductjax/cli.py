@@ -92,12 +92,22 @@ def _simulate_args(p: argparse.ArgumentParser) -> None:
 
 
 def _run(args) -> int:
+    from ductjax import distributed
     from ductjax.config import load_study
     from ductjax.store import open_results
     from ductjax.study import run_study
 
-    config = load_study(args.study)
+    config = load_study(args.study)  # a bad study exits 2 before any process connects
+    # Before any JAX computation: jax.distributed must see the backend start.
+    distributed.initialize(args.coordinator, args.num_processes, args.process_id,
+                           heartbeat_timeout_s=args.heartbeat_timeout)
+    import jax
+
     out = run_study(config, args.out, overwrite=args.overwrite)
+    if jax.process_index() != 0:
+        print(f"ductjax: process {jax.process_index()} of {jax.process_count()}: share "
+              f"computed; process 0 wrote {out}", file=sys.stderr)
+        return 0
     results = open_results(out)
     print(f"study {config.name}: {config.study.n_samples} samples × "
           f"{len(config.study.controllers)} controllers, "
@@ -117,6 +127,18 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, help="results file (default results/<name>/<name>.h5)")
     p.add_argument("--overwrite", action="store_true", help="replace a finished results file")
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")
+    g = p.add_argument_group(
+        "several processes or hosts",
+        "give all three, or none: then a Slurm (srun) or Open MPI launch is detected, and "
+        "otherwise the study runs in one process. See docs/scaling.md.",
+    )
+    g.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="address of process 0, which runs JAX's coordination service")
+    g.add_argument("--num-processes", type=int, metavar="N", help="how many processes in all")
+    g.add_argument("--process-id", type=int, metavar="I", help="this process, 0 to N-1")
+    g.add_argument("--heartbeat-timeout", type=int, default=100, metavar="S",
+                   help="seconds without a heartbeat after which a process counts as dead "
+                        "and the study stops (default 100)")
 
 
 #: name -> (help, add_arguments(parser), run(args) -> exit status)

@@ -16,6 +16,7 @@ from typing import Any, Callable, Mapping
 import jax
 import numpy as np
 
+from ductjax import distributed as dist
 from ductjax import montecarlo as mc
 from ductjax import store
 from ductjax.config import StudyConfig, StudyError, load_study
@@ -33,7 +34,7 @@ def provenance(wall_time_s: float) -> store.Provenance:
         ductjax_version=__version__,
         jax_version=jax.__version__,
         backend=jax.default_backend(),
-        devices=jax.device_count(),
+        devices=dist.device_count(),
         wall_time_s=wall_time_s,
     )
 
@@ -148,6 +149,10 @@ def run_study(
         progress: show a progress bar (terminal) or progress lines (otherwise) on stderr.
         on_chunk: called with (start, stop) after each chunk is committed.
 
+    With several processes (:func:`ductjax.distributed.initialize` first), every process
+    calls this: each computes its share of every chunk, and process 0 alone commits the
+    chunks and writes the file; the others return its path once their shares are handed over.
+
     Returns:
         The path of the finished file.
 
@@ -157,40 +162,51 @@ def run_study(
     """
     config = _config(config)
     out = Path(out) if out is not None else config.default_out()
-    if out.exists() and not overwrite:
-        raise StudyError(f"{out}: already exists; use --overwrite to replace it")
     n, chunk = config.study.n_samples, config.study.chunk_size
     controllers = config.study.controllers
+    # Several processes (ductjax.distributed): process 0 alone reads and writes the partial
+    # directory and the results file, and tells the others which chunks remain.
+    lead, several = jax.process_index() == 0, jax.process_count() > 1
 
     partial = store.PartialStore(out)
-    partial.open(config, discard=overwrite)
+    todo = None
+    if lead:
+        try:
+            if out.exists() and not overwrite:
+                raise StudyError(f"{out}: already exists; use --overwrite to replace it")
+            partial.open(config, discard=overwrite)
+            todo = todo_ranges(partial.completed(), n, chunk)
+        except StudyError as exc:
+            if several:
+                dist.broadcast_from_0({"error": str(exc)})
+            raise
+    if several:
+        todo = [tuple(r) for r in dist.broadcast_from_0(todo)]
 
-    if not partial.has("nominal"):
+    if lead and not partial.has("nominal"):
         t0 = time.perf_counter()
         nominal = {c: mc.run_nominal(config, c) for c in controllers}
         partial.save_nominal(nominal, seconds=time.perf_counter() - t0)
     n_trace = config.n_trace
-    if n_trace and not partial.has("traces"):
+    if lead and n_trace and not partial.has("traces"):
         t0 = time.perf_counter()
         traces = {c: mc.run_traces(config, c, np.arange(n_trace)) for c in controllers}
         partial.save_traces(traces, seconds=time.perf_counter() - t0)
 
-    todo = todo_ranges(partial.completed(), n, chunk)
-    bar = _Progress(n, n - sum(b - a for a, b in todo), config.name) if progress else None
+    show = progress and lead
+    bar = _Progress(n, n - sum(b - a for a, b in todo), config.name) if show else None
     try:
         for start, stop in todo:
             t0 = time.perf_counter()
-            idx = np.arange(start, stop)
-            draws = mc.draw_samples(config, idx)
-            metrics, errors = {}, {}
-            for c in controllers:
-                metrics[c], errors[c] = mc.run_samples(config, c, idx, pad_to=chunk)
+            results = _chunk_results(config, start, stop)
+            if not lead:
+                continue
             partial.save_chunk(
                 start,
                 stop,
-                draws,
-                metrics,
-                errors if config.study.store_errors else None,
+                mc.draw_samples(config, np.arange(start, stop)),
+                {c: m for c, (m, _) in results.items()},
+                {c: e for c, (_, e) in results.items()} if config.study.store_errors else None,
                 seconds=time.perf_counter() - t0,
             )
             if bar is not None:
@@ -200,9 +216,25 @@ def run_study(
     finally:
         if bar is not None:
             bar.close()
+    if not lead:
+        return out
 
     _, metrics = partial.load_metrics()
     summary, paired = summarize_metrics(config, metrics)
     partial.assemble(config, provenance(partial.elapsed()), summary, paired)
     partial.remove()
     return out
+
+
+def _chunk_results(
+    config: StudyConfig, start: int, stop: int
+) -> dict[str, tuple[dict[str, np.ndarray], np.ndarray]] | None:
+    """controller -> (metrics, e_pos) of samples [start, stop); ``None`` on processes other
+    than 0, which compute their share and hand it to process 0."""
+    chunk = config.study.chunk_size
+    if jax.process_count() == 1:
+        idx = np.arange(start, stop)
+        return {c: mc.run_samples(config, c, idx, pad_to=chunk) for c in config.study.controllers}
+    idx, n_real, pad_to = dist.share(start, stop, chunk)
+    mine = {c: mc.run_samples(config, c, idx, pad_to=pad_to) for c in config.study.controllers}
+    return dist.gather_to_0(mine, n_real)
