@@ -83,9 +83,15 @@ def initialize(
     # The CPU backend has no cross-process collectives unless told which library to use; it
     # must be set before the backend starts. GPUs use NCCL and ignore this.
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(
-        coordinator, num_processes, process_id, heartbeat_timeout_seconds=heartbeat_timeout_s
-    )
+    try:
+        jax.distributed.initialize(
+            coordinator, num_processes, process_id, heartbeat_timeout_seconds=heartbeat_timeout_s
+        )
+    except ValueError as exc:  # a launcher JAX does not detect (e.g. Open MPI 5's mpirun)
+        raise StudyError(
+            f"a multi-process launch was detected, but jax.distributed could not set itself "
+            f"up ({exc}); give --coordinator, --num-processes and --process-id"
+        ) from exc
     return jax.process_count() > 1
 
 

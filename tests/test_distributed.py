@@ -167,3 +167,21 @@ def test_a_dead_process_stops_the_study_and_a_rerun_resumes(study, one_device):
     (rc0, _, err0), (rc1, _, err1) = _processes(study, out)
     assert rc0 == 0 and rc1 == 0, err0 + err1
     _assert_bitwise(one_device, out)
+
+
+def test_partial_flags_and_cluster_detection(monkeypatch):
+    from ductjax import distributed
+    from ductjax.config import StudyError
+
+    with pytest.raises(StudyError, match="go together"):
+        distributed.initialize(None, 2, None)
+    with pytest.raises(StudyError, match="process-id 2"):
+        distributed.initialize("127.0.0.1:1", 2, 2)
+    for k in [k for k in os.environ if k.startswith(("SLURM_", "OMPI_"))]:
+        monkeypatch.delenv(k)
+    assert not distributed.cluster_detected()
+    assert distributed.initialize() is False  # no flags, no cluster: one process
+    monkeypatch.setenv("SLURM_NTASKS", "4")  # a batch script outside srun: one process
+    assert not distributed.cluster_detected()
+    monkeypatch.setenv("SLURM_STEP_NODELIST", "node[01-04]")
+    assert distributed.cluster_detected()
