@@ -33,6 +33,7 @@ __all__ = [
     "accumulate",
     "finalize",
     "ss_start",
+    "safe_sqrt",
 ]
 
 STATUS_OK, STATUS_NONFINITE, STATUS_DIVERGED = 0, 1, 2
@@ -84,6 +85,17 @@ class Accumulator(NamedTuple):
     status: Any  # int8
 
 
+def safe_sqrt(x: Any) -> Any:
+    """sqrt(x) with derivative 0 instead of inf at x = 0; the value is unchanged everywhere.
+
+    e_pos is exactly 0 at t = 0 (the robot starts on the reference, spec §5), and
+    d sqrt/dx = inf there turns the zero tangent or cotangent into 0 * inf = NaN (the
+    "double where" trick, JAX FAQ "gradients contain NaN where using where").
+    """
+    zero = x == 0
+    return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, x)))
+
+
 def ss_start(n_steps: int) -> int:
     """First k of the steady-state window t_k >= 2T/3, i.e. 3k >= 2N (exact in integers)."""
     return -(-2 * n_steps // 3)
@@ -117,13 +129,13 @@ def finalize(acc: Accumulator, n_steps: int, dt: Any) -> Metrics:
     n = float(n_steps)
     n_ss = float(n_steps - ss_start(n_steps))
     return Metrics(
-        pos_rms=jnp.sqrt(acc.sum_pos2 / n),
+        pos_rms=safe_sqrt(acc.sum_pos2 / n),
         pos_max=acc.max_pos,
         pos_ss=acc.sum_pos_ss / n_ss,
         pos_final=acc.final_pos,
-        heading_rms=jnp.sqrt(acc.sum_phi2 / n),
-        vel_rms=jnp.sqrt(acc.sum_ev2 / n),
-        omega_rms=jnp.sqrt(acc.sum_ew2 / n),
+        heading_rms=safe_sqrt(acc.sum_phi2 / n),
+        vel_rms=safe_sqrt(acc.sum_ev2 / n),
+        omega_rms=safe_sqrt(acc.sum_ew2 / n),
         effort=acc.sum_tau2 * dt,
         tau_peak=acc.tau_peak,
         status=acc.status,

@@ -128,7 +128,7 @@ def rollout(
         obs = carry.state
         e = tracking_error(obs, ref)
         tau, cstate, info = controller.step(carry.cstate, obs, ref, cparams)
-        e_pos = jnp.sqrt(e.ex * e.ex + e.ey * e.ey)
+        e_pos = M.safe_sqrt(e.ex * e.ex + e.ey * e.ey)
         ev, ew = info.vc1 - obs.v, info.vc2 - obs.omega
         acc = M.accumulate(carry.acc, k, e_pos, e.ephi, ev, ew, tau, n)
 
