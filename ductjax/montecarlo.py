@@ -115,13 +115,14 @@ def batch_rollout(
     grid: TimeGrid,
     observe: Callable = e_pos_only,
     unroll: int | bool = 1,
+    checkpoint: bool = False,
 ) -> tuple[Any, Any]:
     """``vmap`` of :func:`~ductjax.rollout.rollout` over samples (leading axis of ``plants``
-    and ``dist_keys``); the controller is shared."""
+    and ``dist_keys``); the controller is shared. ``checkpoint``: see ``rollout``."""
     ctrl = CONTROLLERS[controller]
 
     def one(p, key):
-        return rollout(p, ctrl, cparams, path, key, grid, observe, unroll)
+        return rollout(p, ctrl, cparams, path, key, grid, observe, unroll, checkpoint=checkpoint)
 
     return jax.vmap(one)(plants, dist_keys)
 

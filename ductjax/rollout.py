@@ -99,6 +99,8 @@ def rollout(
     grid: TimeGrid,
     observe: Callable[[Signals], Any] = lambda s: s,
     unroll: int | bool = 1,
+    *,
+    checkpoint: bool = False,
 ) -> tuple[M.Metrics, Any]:
     """Simulate one trajectory.
 
@@ -111,6 +113,9 @@ def rollout(
         grid: static time grid (N, dt, substeps, trace_every).
         observe: maps the :class:`Signals` of a kept sample to what is recorded.
         unroll: ``unroll`` of the RK4 substep scan.
+        checkpoint: wrap each outer block (``trace_every`` control steps) in
+            ``jax.checkpoint``, so that reverse mode stores one carry per block and recomputes
+            the block's inside; memory for a gradient then grows with K, not with N x substeps.
 
     Returns:
         The :class:`~ductjax.metrics.Metrics` and ``observe(signals)`` stacked over the
@@ -180,5 +185,7 @@ def rollout(
         acc=M.accumulator_init(dtype),
     )
     ks = jnp.arange(n_blocks * every, dtype=jnp.int32).reshape(n_blocks, every)
-    carry, recorded = jax.lax.scan(block, carry0, ks)
+    # prevent_cse=False is safe inside scan (jax.checkpoint docs) and lets XLA fuse the block.
+    body = jax.checkpoint(block, prevent_cse=False) if checkpoint else block
+    carry, recorded = jax.lax.scan(body, carry0, ks)
     return M.finalize(carry.acc, n, dt), recorded
