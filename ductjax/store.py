@@ -39,9 +39,14 @@ __all__ = [
     "write_file",
     "write_nominal",
     "write_root",
+    "write_samples",
     "open_results",
     "PartialStore",
     "is_finished",
+    "write_group",
+    "copy_study_core",
+    "write_study_core",
+    "read_config",
 ]
 
 SCHEMA = "ductjax-study/1"
@@ -312,6 +317,43 @@ def copy_study_core(src: str | os.PathLike, dst: str | os.PathLike) -> None:
             fs.copy("samples", fd)
 
 
+def write_study_core(
+    path: str | os.PathLike,
+    config: StudyConfig,
+    prov: Provenance,
+    samples: Mapping[str, np.ndarray],
+) -> Path:
+    """A new file with the root attributes and ``/samples`` only, for a group computed without
+    a finished study (``sensitivity --out`` before ``run``)."""
+    path = Path(path)
+    with _atomic_h5(path) as f:
+        write_root(f, config, prov, config.study.n_samples)
+        write_samples(f, config, samples)
+    return path
+
+
+def write_samples(f: h5py.File, config: StudyConfig, samples: Mapping[str, np.ndarray]) -> None:
+    """``/samples/<parameter>`` with its units and distribution (spec §9)."""
+    units = {u.name: u for u in config.uncertainty}
+    for k, v in samples.items():
+        ds = f.create_dataset(f"samples/{k}", data=np.asarray(v))
+        ds.attrs["units"] = PLANT_UNITS[k]
+        ds.attrs["distribution"] = units[k].describe()
+
+
+def read_config(path: str | os.PathLike) -> StudyConfig:
+    """The study a results file was computed from (its ``config`` attribute), read alone.
+
+    Raises:
+        ResultsError: if the file is missing or not of schema ``ductjax-study/1``.
+    """
+    path = Path(path)
+    if not is_finished(path):
+        raise ResultsError(f"{path}: not a ductjax results file")
+    with h5py.File(path, "r") as f:
+        return study_from_toml_text(f.attrs["config"])
+
+
 # ----------------------------------------------------------------------------------------
 # A study in progress
 
@@ -445,15 +487,11 @@ class PartialStore:
         ):
             raise RuntimeError(f"{self.dir}: chunks do not cover samples [0, {n})")
         samples, metrics = self.load_metrics()
-        units = {u.name: u for u in config.uncertainty}
         with _atomic_h5(self.out) as f:
             write_root(f, config, prov, n)
             with h5py.File(self.dir / "nominal.h5", "r") as src:
                 src.copy("nominal", f)
-            for k, v in samples.items():
-                ds = f.create_dataset(f"samples/{k}", data=v)
-                ds.attrs["units"] = PLANT_UNITS[k]
-                ds.attrs["distribution"] = units[k].describe()
+            write_samples(f, config, samples)
             for c, ms in metrics.items():
                 for k in METRIC_NAMES:
                     ds = f.create_dataset(f"metrics/{c}/{k}", data=ms[k], **_COMPRESSION)
