@@ -124,6 +124,7 @@ class SensitivitySection:
 
     metric: str = "pos_rms"
     fd_step: float = 1e-4  # relative step of the central-difference check
+    fd_samples: int = 64  # samples 0..fd_samples-1 carry the FD check; 0 means all of them
 
 
 @dataclasses.dataclass(frozen=True)
@@ -388,6 +389,8 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
     )
     _check_metric("[sensitivity] metric", sens.metric)
     _check_bound("[sensitivity] fd_step", sens.fd_step, _POSITIVE)
+    if sens.fd_samples < 0:
+        raise StudyError(f"[sensitivity] fd_samples: must be >= 0, got {sens.fd_samples!r}")
 
     tuning = TuningSection(**_parse_section("tuning", raw.get("tuning", {}), TuningSection))
     _validate_tuning(tuning)
