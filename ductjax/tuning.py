@@ -1,0 +1,302 @@
+"""Gradient-based robust gain tuning of one controller (``ductjax tune``).
+
+Over the training samples i = 0..n_train-1 (their plants and disturbance sequences fixed, as
+in the study) the tuner minimises
+
+    F(g) = mean_i m_i + lambda CVaR_0.9(m) + mu mean_i effort_i
+
+with m = ``[tuning] metric``, lambda = ``cvar_weight`` and mu = ``effort_weight``.
+CVaR_0.9 is the mean of the worst 10 % of the samples, the boundary sample weighted by its
+fraction (so that it is exact for any n). A sample that diverges stays in F: its frozen state
+keeps falling behind the reference, so its metric keeps growing and divergence is penalised
+rather than dropped.
+
+Parameters: theta_j = log g_j for the gains that must stay positive (every gain but k3, when
+its initial value is > 0), theta_j = g_j otherwise; the controller's other gains stay fixed.
+Adam (optax) on theta. The gradient is one reverse pass (see :mod:`ductjax.sensitivity`).
+
+The tuned gains (the iterate with the lowest training objective) are judged on held-out
+samples n_train..n_train+n_heldout-1, disjoint from the training ones, against the initial
+gains on the same samples (a paired comparison on common random numbers).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from ductjax import sensitivity as sens
+from ductjax.config import StudyConfig
+from ductjax.params import GAIN_NAMES
+
+__all__ = [
+    "HELP",
+    "ALPHA",
+    "cvar",
+    "objective",
+    "train_indices",
+    "heldout_indices",
+    "TuningResult",
+    "tune",
+    "gains_toml",
+    "add_arguments",
+    "main",
+]
+
+HELP = "robust gradient-based tuning of one controller's gains, judged on held-out samples"
+
+ALPHA = 0.9  # CVaR level
+_LINEAR = ("k3",)  # may be 0 or change sign (k3 = 0 in the paper), so not in log-space
+
+
+def cvar(x: Any, alpha: float = ALPHA) -> Any:
+    """CVaR_alpha of the samples x [n]: the mean of the worst (1 - alpha) n of them, the
+    boundary sample weighted by its fraction. Differentiable almost everywhere (sort)."""
+    n = x.shape[0]
+    k = n * (1.0 - alpha)
+    w = jnp.clip(k - jnp.arange(n), 0.0, 1.0)
+    return jnp.sum(w * jnp.sort(x)[::-1]) / k
+
+
+def objective(values: Any, status: Any, theta: Any) -> Any:
+    """F of the module docstring; values [2, n] = (metric, effort), theta = (lambda, mu)."""
+    lam, mu = theta
+    return jnp.mean(values[0]) + lam * cvar(values[0]) + mu * jnp.mean(values[1])
+
+
+def train_indices(config: StudyConfig) -> np.ndarray:
+    return np.arange(config.tuning.n_train)
+
+
+def heldout_indices(config: StudyConfig) -> np.ndarray:
+    t = config.tuning
+    return np.arange(t.n_train, t.n_train + t.n_heldout)
+
+
+def _log_mask(controller: str, g0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(free, log): the gains the controller reads, and those of them tuned in log-space."""
+    free = np.array([k in sens.CONTROLLER_GAINS[controller] for k in GAIN_NAMES])
+    log = free & (g0 > 0) & np.array([k not in _LINEAR for k in GAIN_NAMES])
+    return free, log
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningResult:
+    """One tuning run; gain arrays are [8] in :data:`GAIN_NAMES` order."""
+
+    controller: str
+    metric: str
+    initial: np.ndarray
+    tuned: np.ndarray
+    history: np.ndarray  # [steps + 1] training objective at iterates 0..steps
+    gain_history: np.ndarray  # [steps + 1, 8]
+    tuned_step: int
+    train: np.ndarray  # training sample indices
+    heldout: np.ndarray  # held-out sample indices
+    heldout_initial: np.ndarray  # [n_heldout] metric with the initial gains
+    heldout_tuned: np.ndarray
+    heldout_stats: dict[str, float]
+    seconds: float
+
+    def tree(self, config: StudyConfig) -> dict[str, Any]:
+        t = config.tuning
+        return {
+            "gain_names": np.array(GAIN_NAMES),
+            "initial": self.initial,
+            "tuned": self.tuned,
+            "history": self.history,
+            "gain_history": self.gain_history,
+            "heldout_initial": self.heldout_initial,
+            "heldout_tuned": self.heldout_tuned,
+            "attrs": {
+                "metric": self.metric,
+                "steps": t.steps,
+                "learning_rate": t.learning_rate,
+                "cvar_alpha": ALPHA,
+                "cvar_weight": t.cvar_weight,
+                "effort_weight": t.effort_weight,
+                "optimizer": "optax.adam on log g (k3 and non-positive gains linear)",
+                "tuned_step": self.tuned_step,
+                "train_start": int(self.train[0]),
+                "train_stop": int(self.train[-1]) + 1,
+                "heldout_start": int(self.heldout[0]),
+                "heldout_stop": int(self.heldout[-1]) + 1,
+                "seconds": self.seconds,
+                **self.heldout_stats,
+            },
+        }
+
+
+def _heldout_stats(config: StudyConfig, a: np.ndarray, sa: np.ndarray, b: np.ndarray,
+                   sb: np.ndarray) -> dict[str, float]:
+    """J with the initial (a) and tuned (b) gains on the held-out samples, their 95 % CIs and
+    the paired improvement a - b over the samples where both are ok."""
+    from ductjax import stats
+
+    seed = config.study.seed
+    ia = stats.summarize(a, sa == 0, np.random.default_rng([seed, 7, 0]))
+    ib = stats.summarize(b, sb == 0, np.random.default_rng([seed, 7, 1]))
+    d = stats.paired_difference(a, b, (sa == 0) & (sb == 0), np.random.default_rng([seed, 7, 2]))
+    return {
+        "heldout_J_initial": ia["mean"],
+        "heldout_J_initial_ci95_lo": ia["ci95_lo"],
+        "heldout_J_initial_ci95_hi": ia["ci95_hi"],
+        "heldout_n_ok_initial": ia["n_ok"],
+        "heldout_J_tuned": ib["mean"],
+        "heldout_J_tuned_ci95_lo": ib["ci95_lo"],
+        "heldout_J_tuned_ci95_hi": ib["ci95_hi"],
+        "heldout_n_ok_tuned": ib["n_ok"],
+        "heldout_improvement": d["mean"],
+        "heldout_improvement_ci95_lo": d["ci95_lo"],
+        "heldout_improvement_ci95_hi": d["ci95_hi"],
+        "heldout_win_rate": d["win_rate"],
+    }
+
+
+def _heldout_metric(config: StudyConfig, controller: str, gains: np.ndarray, idx: np.ndarray):
+    size = min(config.study.chunk_size, len(idx))
+    vals, status = [], []
+    for a, b in sens.chunk_ranges(len(idx), size):
+        v, s = sens.evaluate(config, controller, sens.gains_from(gains),
+                             sens.Batch(config, idx[a:b], size), (config.tuning.metric,))
+        vals.append(v[0])
+        status.append(s)
+    return np.concatenate(vals), np.concatenate(status)
+
+
+def tune(config: StudyConfig, *, log: Any = None) -> TuningResult:
+    """Run the tuner of ``[tuning]`` from the study's gains.
+
+    Args:
+        config: the study.
+        log: called with (step, objective) after each evaluation, if given.
+    """
+    import optax  # the "tuning" extra
+
+    t0 = time.perf_counter()
+    t = config.tuning
+    controller, names = t.controller, (t.metric, "effort")
+    g0 = sens.gains_array(config.gains)
+    free, logm = _log_mask(controller, g0)
+    theta = np.where(logm, np.log(np.where(logm, g0, 1.0)), g0)
+    # The training samples are one batch: CVaR couples them, and checkpointing keeps the
+    # reverse pass near 0.2 MB per 60 s sample.
+    batch = sens.Batch(config, train_indices(config))
+    weights = (jnp.asarray(t.cvar_weight), jnp.asarray(t.effort_weight))
+    opt = optax.adam(t.learning_rate)
+    state = opt.init(jnp.asarray(theta))
+
+    history, gain_history = [], []
+    for step in range(t.steps + 1):
+        g = np.where(logm, np.exp(theta), theta)
+        value, _, _, g_bar, _ = sens.value_and_grads(
+            config, controller, sens.gains_from(g), batch, names, objective, weights
+        )
+        history.append(value)
+        gain_history.append(g)
+        if log is not None:
+            log(step, value)
+        if step == t.steps:
+            break
+        grad = np.where(free, g_bar * np.where(logm, g, 1.0), 0.0)  # chain rule dg/dtheta
+        updates, state = opt.update(jnp.asarray(grad), state)
+        theta = np.asarray(optax.apply_updates(jnp.asarray(theta), updates))
+
+    best = int(np.argmin(history))
+    tuned = gain_history[best]
+    held = heldout_indices(config)
+    a, sa = _heldout_metric(config, controller, g0, held)
+    b, sb = _heldout_metric(config, controller, tuned, held)
+    return TuningResult(
+        controller=controller,
+        metric=t.metric,
+        initial=g0,
+        tuned=tuned,
+        history=np.array(history),
+        gain_history=np.array(gain_history),
+        tuned_step=best,
+        train=train_indices(config),
+        heldout=held,
+        heldout_initial=a,
+        heldout_tuned=b,
+        heldout_stats=_heldout_stats(config, a, sa, b, sb),
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def gains_toml(r: TuningResult) -> str:
+    """A ``[gains]`` table with the tuned values, ready to paste into a study file."""
+    s = r.heldout_stats
+    lines = [
+        f"# ductjax tune: {r.controller}, metric {r.metric}, step {r.tuned_step} of "
+        f"{len(r.history) - 1}",
+        f"# held-out {r.metric} over samples {r.heldout[0]}..{r.heldout[-1]}: "
+        f"{s['heldout_J_initial']:.6g} (initial) -> {s['heldout_J_tuned']:.6g} (tuned), "
+        f"improvement {s['heldout_improvement']:.4g} "
+        f"[{s['heldout_improvement_ci95_lo']:.4g}, {s['heldout_improvement_ci95_hi']:.4g}]",
+        "[gains]",
+    ]
+    lines += [f"{k} = {float(v)!r}" for k, v in zip(GAIN_NAMES, r.tuned)]
+    return "\n".join(lines) + "\n"
+
+
+def format_result(r: TuningResult) -> str:
+    s = r.heldout_stats
+    unit = r.metric
+    lines = [
+        f"{r.controller}: training objective {r.history[0]:.6g} -> {r.history[r.tuned_step]:.6g} "
+        f"(step {r.tuned_step} of {len(r.history) - 1}, {r.seconds:.0f} s)",
+        f"  {'gain':5s} {'initial':>10s} {'tuned':>10s}",
+    ]
+    for k, a, b in zip(GAIN_NAMES, r.initial, r.tuned):
+        if k in sens.CONTROLLER_GAINS[r.controller]:
+            lines.append(f"  {k:5s} {a:10.4g} {b:10.4g}")
+    lines += [
+        f"  held-out {unit} ({len(r.heldout)} samples {r.heldout[0]}..{r.heldout[-1]}, "
+        f"disjoint from training 0..{r.train[-1]}):",
+        f"    initial {s['heldout_J_initial']:.6g} [{s['heldout_J_initial_ci95_lo']:.6g}, "
+        f"{s['heldout_J_initial_ci95_hi']:.6g}]",
+        f"    tuned   {s['heldout_J_tuned']:.6g} [{s['heldout_J_tuned_ci95_lo']:.6g}, "
+        f"{s['heldout_J_tuned_ci95_hi']:.6g}]",
+        f"    improvement (paired) {s['heldout_improvement']:.4g} "
+        f"[{s['heldout_improvement_ci95_lo']:.4g}, {s['heldout_improvement_ci95_hi']:.4g}] "
+        f"= {100 * s['heldout_improvement'] / s['heldout_J_initial']:.1f} %, tuned better on "
+        f"{100 * s['heldout_win_rate']:.0f} % of samples; CI excludes 0: "
+        f"{'yes' if s['heldout_improvement_ci95_lo'] > 0 else 'no'}",
+    ]
+    return "\n".join(lines)
+
+
+def add_arguments(p: Any) -> None:
+    sens.add_arguments(p)
+
+
+def main(args: Any) -> int:
+    import sys
+
+    from ductjax import store
+    from ductjax.config import load_study
+
+    config = load_study(args.study)
+    target = sens.check_target(config, args.out, args.study)
+
+    def log(step: int, value: float) -> None:
+        print(f"[tune] step {step}: objective {value:.6g}", file=sys.stderr, flush=True)
+
+    r = tune(config, log=log)
+    sens.ensure_target(config, target)
+    # Keep the other controllers' /tuning/<controller> groups.
+    tree = dict(store.open_results(target).extra.get("tuning", {}))
+    tree[r.controller] = r.tree(config)
+    store.write_group(target, "tuning", tree)
+    snippet = Path(target).with_name(f"{Path(target).stem}_tuned_{r.controller}.toml")
+    snippet.write_text(gains_toml(r))
+    print(format_result(r))
+    print(f"wrote /tuning/{r.controller} to {target}")
+    print(f"wrote {snippet}")
+    return 0
