@@ -1,0 +1,138 @@
+"""Gain and parameter gradients: against central differences, exact zeros, finiteness, CLI."""
+
+import dataclasses
+import tomllib
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ductjax import load_study, sensitivity as S
+from ductjax.cli import main as cli_main
+from ductjax.params import GAIN_NAMES
+from ductjax.store import open_results
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _short(**study):
+    return load_study({
+        "study": {"name": "sens", "n_samples": 3, "chunk_size": 2} | study,
+        "time": {"horizon": 1.0},
+    })
+
+
+def _paper_short(horizon=0.5, n=4):
+    raw = tomllib.loads((ROOT / "studies" / "paper_mc.toml").read_text())
+    raw["study"] |= {"n_samples": n, "chunk_size": n}
+    raw["time"] = raw.get("time", {}) | {"horizon": horizon}
+    return load_study(raw)
+
+
+@pytest.mark.parametrize("controller", ["backstepping", "backstepping_ipd"])
+def test_gain_gradient_matches_central_differences(controller):
+    cfg = _short()
+    J, grad, n_ok, _ = S.mean_and_grad(cfg, controller, cfg.gains, 3, "pos_rms")
+    assert n_ok == 3 and J > 0
+    fd = S.central_differences(cfg, controller, cfg.gains, 3, "pos_rms", 1e-4)
+    used = np.array([k in S.CONTROLLER_GAINS[controller] for k in GAIN_NAMES])
+    assert np.all(np.isnan(fd[~used])) and np.all(np.isfinite(fd[used]))
+    checked = used & (np.abs(grad) > 1e-6 * J)
+    assert checked.sum() >= 3
+    err = S.relative_error(fd, grad)[checked]
+    assert err.max() < 1e-4, dict(zip(np.array(GAIN_NAMES)[checked], err))
+
+
+def test_backstepping_ignores_the_ipd_gains_exactly():
+    cfg = _short()
+    _, grad, _, _ = S.mean_and_grad(cfg, "backstepping", cfg.gains, 3, "pos_rms")
+    ipd = [GAIN_NAMES.index(k) for k in ("kp", "Ti", "Td", "eta")]
+    assert np.all(grad[ipd] == 0.0)
+    assert np.all(grad[:4] != 0.0)
+
+
+def test_parameter_gradient_is_per_sample_and_matches_central_differences():
+    """One reverse pass gives dm_i/dp_i for every sample i; check sample 1's mu_y."""
+    cfg = _short()
+    b = S.Batch(cfg, np.arange(3))
+    _, values, _, _, p_bar = S.value_and_grads(
+        cfg, "backstepping_ipd", cfg.gains, b, ("pos_rms",), S._ok_weighted_sum, b.weight
+    )
+    h = 1e-5
+    out = []
+    for sign in (1.0, -1.0):
+        bb = S.Batch(cfg, np.arange(3))
+        mu_y = np.asarray(bb.plants.mu_y).copy()
+        mu_y[1] += sign * h
+        bb.plants = dataclasses.replace(bb.plants, mu_y=jnp.asarray(mu_y))
+        out.append(S.evaluate(cfg, "backstepping_ipd", cfg.gains, bb, ("pos_rms",))[0][0])
+    fd = (out[0] - out[1]) / (2 * h)
+    np.testing.assert_allclose(fd[[0, 2]], 0.0, atol=1e-14)  # other samples do not move
+    np.testing.assert_allclose(p_bar["mu_y"][1], fd[1], rtol=1e-5)
+
+
+METRICS = ("pos_rms", "pos_ss", "heading_rms", "vel_rms", "effort")
+
+
+def _sum_all(values, status, weight):
+    return jnp.sum(weight * values)
+
+
+@pytest.mark.parametrize("controller", ["backstepping", "backstepping_ipd"])
+def test_gradients_are_finite_on_the_paper_study(controller):
+    """Reverse and forward mode, through e_pos = 0 at t = 0 (sqrt), the e_phi wrap and the
+    I-PD ``where``; forward mode was NaN there before e_pos used safe_sqrt."""
+    cfg = _paper_short()
+    b = S.Batch(cfg, np.arange(4))
+    # A non-finite entry cannot cancel in a sum, so one pass checks all five metrics.
+    value, values, status, grad, params = S.value_and_grads(
+        cfg, controller, cfg.gains, b, METRICS, _sum_all, b.weight
+    )
+    assert np.all(status == 0) and np.all(np.isfinite(values)) and np.isfinite(value)
+    assert np.all(np.isfinite(grad)), grad
+    for k, v in params.items():
+        assert np.all(np.isfinite(v)), k
+    model, dt, path = S._static(cfg)
+    g = S.gains_from(jnp.asarray(S.gains_array(cfg.gains)))
+    tangent = S.gains_from(jnp.ones(len(GAIN_NAMES)))
+    _, jvp = jax.jvp(
+        lambda g: S._metrics(g, b.plants, b.keys, model, dt, path, controller, S._grid(cfg),
+                             ("pos_rms",), False)[0],
+        (g,), (tangent,),
+    )
+    assert np.all(np.isfinite(np.asarray(jvp)))
+
+
+def test_diverged_samples_keep_the_gradient_finite():
+    cfg = load_study({"study": {"n_samples": 2}, "time": {"horizon": 2.0},
+                      "gains": {"k4": -30.0}})
+    J, grad, n_ok, params = S.mean_and_grad(cfg, "backstepping", cfg.gains, 2, "pos_rms")
+    assert n_ok == 0
+    assert np.all(np.isfinite(grad))
+    assert np.all(np.isnan(params["mu_x"]))  # a diverged sample has no local sensitivity
+
+
+def test_cli_needs_a_results_file_or_out(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    study = tmp_path / "s.toml"
+    study.write_text('[study]\nname = "s"\nn_samples = 2\n[time]\nhorizon = 0.2\n'
+                     '[sensitivity]\nfd_samples = 1\n')
+    assert cli_main(["sensitivity", str(study)]) == 2
+    assert "ductjax run" in capsys.readouterr().err
+    assert not (tmp_path / "results").exists()
+    out = tmp_path / "x.h5"
+    assert cli_main(["sensitivity", str(study), "--out", str(out)]) == 0
+    res = open_results(out)
+    assert set(res.samples) == {u.name for u in res.config.uncertainty}
+    for c in ("backstepping", "backstepping_ipd"):
+        g = res.extra["sensitivity"][c]
+        assert list(g["gain_names"]) == list(GAIN_NAMES)
+        for k in ("grad", "elasticity", "fd_grad", "fd_rel_err"):
+            assert g[k].shape == (8,)
+        assert g["attrs"]["metric"] == "pos_rms" and g["attrs"]["J"] > 0
+        assert set(g["param_grad"]) - {"attrs"} == set(res.samples)
+        assert all(g["param_grad"][k].shape == (2,) for k in res.samples)
+    table = capsys.readouterr().out
+    assert "elasticity" in table and "mu_y" in table
