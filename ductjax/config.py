@@ -123,7 +123,9 @@ class SensitivitySection:
     """``[sensitivity]``: J = mean over the study's samples of ``metric``."""
 
     metric: str = "pos_rms"
-    fd_step: float = 1e-4  # relative step of the central-difference check
+    # Relative step of the central-difference check. Over 60 s the metric curves on a scale
+    # of ~1e-3 of a gain: 1e-4 gave up to 120 % error per sample, 1e-6 gives <= 1e-5.
+    fd_step: float = 1e-6
     fd_samples: int = 64  # samples 0..fd_samples-1 carry the FD check; 0 means all of them
 
 
