@@ -27,6 +27,9 @@ __all__ = [
     "plot_position_error",
     "nominal_figures",
     "save_figure",
+    "plot_elasticity_tornado",
+    "plot_parameter_sensitivity",
+    "plot_tuning_history",
 ]
 
 # Okabe & Ito (2008)
@@ -157,3 +160,59 @@ def nominal_figures(
     """Write Figs. 6a-d and 7 from the nominal signals {controller: signals}."""
     out_dir = Path(out_dir)
     return [save_figure(fn(runs), out_dir / f"{name}.{fmt}") for name, fn in NOMINAL_FIGURES.items()]
+
+
+# ----------------------------------------------------------------------------------------
+# /sensitivity and /tuning (groups as nested dicts: ``Results.extra`` or ``.tree()``)
+
+
+def plot_elasticity_tornado(group: Mapping[str, Any], controller: str, ax: Any = None):
+    """Elasticities g dJ/dg / J of one controller's gains, largest |E| on top; gains with a
+    zero gradient (the I-PD gains of plain backstepping) are left out."""
+    names = [str(n) for n in group["gain_names"]]
+    e, grad = np.asarray(group["elasticity"]), np.asarray(group["grad"])
+    keep = [i for i in np.argsort(-np.abs(e)) if grad[i] != 0][::-1]
+    fig, ax = _fig_ax(ax, figsize=(6.0, 0.4 * len(keep) + 1.5))
+    ax.barh([names[i] for i in keep], e[keep], color=color_of(controller))
+    ax.axvline(0.0, color="k", lw=0.8)
+    metric = group.get("attrs", {}).get("metric", "J")
+    ax.set_xlabel(f"elasticity of mean {metric}  (g/J) dJ/dg [-]")
+    ax.set_title(f"Gain sensitivity: {label_of(controller)}")
+    ax.grid(alpha=0.3, axis="x")
+    return fig
+
+
+def plot_parameter_sensitivity(groups: Mapping[str, Mapping[str, Any]], ax: Any = None):
+    """Mean |dm/dp| over the samples for each uncertain parameter, one bar per controller
+    (log scale: the parameters have different units)."""
+    fig, ax = _fig_ax(ax, figsize=(7.5, 4.0))
+    params = sorted(k for k in next(iter(groups.values()))["param_grad"] if k != "attrs")
+    width = 0.8 / max(len(groups), 1)
+    x = np.arange(len(params))
+    for j, (c, g) in enumerate(groups.items()):
+        means = [float(np.nanmean(np.abs(g["param_grad"][k]))) for k in params]
+        ax.bar(x + (j - (len(groups) - 1) / 2) * width, means, width, color=color_of(c),
+               label=label_of(c))
+    ax.set_xticks(x, params, rotation=30, ha="right")
+    ax.set_yscale("log")
+    metric = next(iter(groups.values())).get("attrs", {}).get("metric", "m")
+    ax.set_ylabel(f"mean |d {metric} / d p| [per unit of p]")
+    ax.set_title("Local robustness sensitivity to the uncertain parameters")
+    ax.legend()
+    ax.grid(alpha=0.3, axis="y")
+    return fig
+
+
+def plot_tuning_history(group: Mapping[str, Any], controller: str, ax: Any = None):
+    """The training objective per optimiser step; the kept (tuned) iterate is marked."""
+    h = np.asarray(group["history"])
+    best = int(group.get("attrs", {}).get("tuned_step", int(np.argmin(h))))
+    fig, ax = _fig_ax(ax)
+    ax.plot(np.arange(len(h)), h, "o-", ms=3, color=color_of(controller), label=label_of(controller))
+    ax.plot([best], [h[best]], "*", ms=12, color="k", label=f"tuned (step {best})")
+    ax.set_xlabel("step")
+    ax.set_ylabel("training objective")
+    ax.set_title("Robust tuning: mean + lambda CVaR_0.9 + mu effort")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    return fig
