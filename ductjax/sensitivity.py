@@ -455,9 +455,23 @@ def main(args: Any) -> int:
     config = load_study(args.study)
     target = check_target(config, args.out, args.study)
     results = {c: gain_sensitivity(config, c) for c in config.study.controllers}
-    store.write_group(ensure_target(config, target), "sensitivity",
-                      {c: r.tree() for c, r in results.items()})
+    trees = {c: r.tree() for c, r in results.items()}
+    store.write_group(ensure_target(config, target), "sensitivity", trees)
     for r in results.values():
         print(format_table(r, config))
     print(f"wrote /sensitivity to {target}")
+    for f in figures(trees, target.parent):
+        print(f"wrote {f}")
     return 0
+
+
+def figures(trees: dict[str, Any], out_dir: Path) -> list[Path]:
+    """The elasticity tornado per controller and the parameter bar chart."""
+    from ductjax import plots
+
+    out = [
+        plots.save_figure(plots.plot_elasticity_tornado(t, c), out_dir / f"sensitivity_{c}.png")
+        for c, t in trees.items()
+    ]
+    fig = plots.plot_parameter_sensitivity(trees)
+    return out + [plots.save_figure(fig, out_dir / "sensitivity_parameters.png")]

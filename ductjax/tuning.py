@@ -299,4 +299,8 @@ def main(args: Any) -> int:
     print(format_result(r))
     print(f"wrote /tuning/{r.controller} to {target}")
     print(f"wrote {snippet}")
+    from ductjax import plots
+
+    fig = plots.plot_tuning_history(tree[r.controller], r.controller)
+    print(f"wrote {plots.save_figure(fig, Path(target).parent / f'tuning_{r.controller}.png')}")
     return 0
