@@ -12,15 +12,23 @@ random numbers, spec §9):
 "ok" is status 0 (spec §7), as in ``/summary``. Results go to ``/sensitivity/<controller>/``.
 
 Gradient mode: reverse, with ``jax.checkpoint`` on each outer block of the rollout's nested
-scan. Sample i's metric depends only on its own plant p_i, so ONE reverse pass over
-sum_i m_i gives the gain gradient and every per-sample parameter gradient together: 8 gain and
-7 x n parameter directions. Forward mode (``jacfwd``) needs one tangent per direction; for the
-gains alone that is 4-8 tangents, and the per-sample parameter gradients cost 7 more (one
-broadcast tangent per parameter). Measured on 8 samples x 10 s, float64, 1 CPU core (see
-:func:`_mode_note`): forward J 1.0, reverse+checkpoint gains+params 3.3x, jacfwd over the 8
-gains 6.3x (and 12x with the 7 parameters too). Without checkpointing reverse mode keeps
-every RK4 stage of every step: ~50 MB per 60 s sample, 13 GB for a 256-sample chunk; with it,
-one carry per block plus one block's inside is kept, about 0.2 MB per sample.
+scan (:data:`CHECKPOINT_EVERY` control steps). Sample i's metric depends only on its own plant
+p_i, so ONE reverse pass over sum_i m_i gives the gain gradient and every per-sample parameter
+gradient together (8 gain and 7 x n parameter directions). Forward mode needs one tangent per
+direction: 8 for the gains, and 7 more (one broadcast tangent per parameter) for the
+per-sample parameter gradients. It needs no tape, but its cost grows with the directions.
+
+Measured (backstepping_ipd, 64 samples, float64, one pinned core of a shared, loaded 2-core
+box; the jitted call after compilation, best of 2; cost relative to forward J):
+
+    horizon 10 s:  forward 0.22 s; reverse + checkpoint 0.78 s (3.5x, peak RSS 710 MB);
+                   reverse without checkpoint 1.01 s (4.5x, 1216 MB); jacfwd over the
+                   8 gains 1.36 s (6.1x); jacfwd over 8 gains + 7 parameters 6.6 s (30x)
+    horizon 60 s:  forward 2.8 s; reverse + checkpoint 12.1 s (4.3x, peak RSS 714 MB)
+
+Without checkpointing the tape holds every RK4 stage of every step: 13 MB per 10 s sample
+measured, so ~80 MB per 60 s sample and ~20 GB for a 256-sample chunk. With it the tape is one
+carry per block plus one block's inside. Reverse and forward mode agree to 8 printed digits.
 """
 
 from __future__ import annotations
