@@ -52,7 +52,9 @@ __all__ = [
     "CONTROLLER_GAINS",
     "CHECKPOINT_EVERY",
     "Batch",
-    "make_batch",
+    "gains_array",
+    "gains_from",
+    "chunk_ranges",
     "evaluate",
     "value_and_grads",
     "mean_and_grad",
@@ -113,10 +115,6 @@ class Batch:
         self.plants = mc.plant_batch(config, self.draws, size)
         self.keys = mc.sample_keys(config.study.seed, idx)[1]
         self.weight = jnp.asarray(np.arange(size) < n, mc.dtype_of(config))
-
-
-def make_batch(config: StudyConfig, indices: np.ndarray, size: int | None = None) -> Batch:
-    return Batch(config, indices, size)
 
 
 def _static(config: StudyConfig) -> tuple[Any, Any, Any]:
