@@ -123,9 +123,11 @@ class SensitivitySection:
     """``[sensitivity]``: J = mean over the study's samples of ``metric``."""
 
     metric: str = "pos_rms"
-    # Relative step of the central-difference check. Over 60 s the metric curves on a scale
-    # of ~1e-3 of a gain: 1e-4 gave up to 120 % error per sample, 1e-6 gives <= 1e-5.
-    fd_step: float = 1e-6
+    # Relative step of the central-difference check. Over 60 s some samples sit near a
+    # bifurcation (paper study, backstepping, sample 25: dm/dk4 = 0.94 against a median of
+    # ~1e-3), and their metric curves on a scale of ~1e-6 of the gain: the FD error of J on
+    # samples 0..63 was 2e-1 at 1e-5, 2e-3 at 1e-6, 5e-5 at 1e-7, 1e-6 at 1e-8.
+    fd_step: float = 1e-7
     fd_samples: int = 64  # samples 0..fd_samples-1 carry the FD check; 0 means all of them
 
 
