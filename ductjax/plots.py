@@ -208,7 +208,8 @@ def plot_tuning_history(group: Mapping[str, Any], controller: str, ax: Any = Non
     h = np.asarray(group["history"])
     best = int(group.get("attrs", {}).get("tuned_step", int(np.argmin(h))))
     fig, ax = _fig_ax(ax)
-    ax.plot(np.arange(len(h)), h, "o-", ms=3, color=color_of(controller), label=label_of(controller))
+    ax.plot(np.arange(len(h)), h, "o-", ms=3, color=color_of(controller),
+            label=label_of(controller))
     ax.plot([best], [h[best]], "*", ms=12, color="k", label=f"tuned (step {best})")
     ax.set_xlabel("step")
     ax.set_ylabel("training objective")

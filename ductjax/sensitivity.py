@@ -78,8 +78,9 @@ CONTROLLER_GAINS: dict[str, tuple[str, ...]] = {
     "backstepping_ipd": GAIN_NAMES,
 }
 
-#: Control steps per checkpointed block. sqrt-balanced for N = 6000: the tape keeps N / 10
-#: carries (~25 floats each) and the recomputed block 10 steps x 10 RK4 substeps.
+#: Control steps per checkpointed block: the tape keeps N / 10 carries and one recomputed
+#: block of 10 steps x 10 RK4 substeps. Measured at 60 s, 64 samples: 10 -> 12.1 s, 714 MB;
+#: 40 -> 14.4 s, 767 MB.
 CHECKPOINT_EVERY = 10
 
 
@@ -100,21 +101,34 @@ def gains_from(values: Any) -> Gains:
     return Gains(**{k: values[i] for i, k in enumerate(GAIN_NAMES)})
 
 
+@dataclasses.dataclass(frozen=True)
 class Batch:
     """Samples ``indices`` padded to a fixed size: their true plants, disturbance keys and a
     weight of 1 per real sample and 0 per padding sample (padding only keeps one shape, so
-    every chunk compiles once)."""
+    every chunk compiles once). Build it with :meth:`of`."""
 
-    def __init__(self, config: StudyConfig, indices: np.ndarray, size: int | None = None):
+    indices: np.ndarray  # [n] the real samples
+    n: int
+    draws: dict[str, np.ndarray]  # uncertain parameter -> [size]
+    plants: Any  # PlantParams, every leaf [size]
+    keys: Any  # disturbance keys [size]
+    weight: Any  # [size]
+
+    @classmethod
+    def of(cls, config: StudyConfig, indices: np.ndarray, size: int | None = None) -> "Batch":
         indices = np.asarray(indices, np.int64)
         n = len(indices)
         size = max(size or n, n)
         idx = np.concatenate([indices, np.full(size - n, indices[-1])]).astype(np.uint32)
-        self.indices, self.n = indices, n
-        self.draws = mc.draw_samples(config, idx)
-        self.plants = mc.plant_batch(config, self.draws, size)
-        self.keys = mc.sample_keys(config.study.seed, idx)[1]
-        self.weight = jnp.asarray(np.arange(size) < n, mc.dtype_of(config))
+        draws = mc.draw_samples(config, idx)
+        return cls(
+            indices=indices,
+            n=n,
+            draws=draws,
+            plants=mc.plant_batch(config, draws, size),
+            keys=mc.sample_keys(config.study.seed, idx)[1],
+            weight=jnp.asarray(np.arange(size) < n, mc.dtype_of(config)),
+        )
 
 
 def _static(config: StudyConfig) -> tuple[Any, Any, Any]:
@@ -218,7 +232,7 @@ def mean_and_grad(
     total, g_sum, n_ok = 0.0, np.zeros(len(GAIN_NAMES)), 0
     params: dict[str, list[np.ndarray]] = {}
     for start, stop in chunk_ranges(n, size):
-        b = Batch(config, np.arange(start, stop), size)
+        b = Batch.of(config, np.arange(start, stop), size)
         value, _, status, g_bar, p_bar = value_and_grads(
             config, controller, gains, b, (metric,), _ok_weighted_sum, b.weight
         )
@@ -235,7 +249,8 @@ def mean_metric(config: StudyConfig, controller: str, gains: Gains, n: int, metr
     size = min(config.study.chunk_size, n)
     total, n_ok = 0.0, 0
     for start, stop in chunk_ranges(n, size):
-        values, status = evaluate(config, controller, gains, Batch(config, np.arange(start, stop), size), (metric,))
+        batch = Batch.of(config, np.arange(start, stop), size)
+        values, status = evaluate(config, controller, gains, batch, (metric,))
         ok = status == 0
         total, n_ok = total + float(values[0][ok].sum()), n_ok + int(ok.sum())
     return total / max(n_ok, 1)

@@ -163,7 +163,7 @@ def _heldout_metric(config: StudyConfig, controller: str, gains: np.ndarray, idx
     vals, status = [], []
     for a, b in sens.chunk_ranges(len(idx), size):
         v, s = sens.evaluate(config, controller, sens.gains_from(gains),
-                             sens.Batch(config, idx[a:b], size), (config.tuning.metric,))
+                             sens.Batch.of(config, idx[a:b], size), (config.tuning.metric,))
         vals.append(v[0])
         status.append(s)
     return np.concatenate(vals), np.concatenate(status)
@@ -186,7 +186,7 @@ def tune(config: StudyConfig, *, log: Any = None) -> TuningResult:
     theta = np.where(logm, np.log(np.where(logm, g0, 1.0)), g0)
     # The training samples are one batch: CVaR couples them, and checkpointing keeps the
     # reverse pass near 0.2 MB per 60 s sample.
-    batch = sens.Batch(config, train_indices(config))
+    batch = sens.Batch.of(config, train_indices(config))
     weights = (jnp.asarray(t.cvar_weight), jnp.asarray(t.effort_weight))
     opt = optax.adam(t.learning_rate)
     state = opt.init(jnp.asarray(theta))

@@ -56,17 +56,17 @@ def test_backstepping_ignores_the_ipd_gains_exactly():
 def test_parameter_gradient_is_per_sample_and_matches_central_differences():
     """One reverse pass gives dm_i/dp_i for every sample i; check sample 1's mu_y."""
     cfg = _short()
-    b = S.Batch(cfg, np.arange(3))
+    b = S.Batch.of(cfg, np.arange(3))
     _, values, _, _, p_bar = S.value_and_grads(
         cfg, "backstepping_ipd", cfg.gains, b, ("pos_rms",), S._ok_weighted_sum, b.weight
     )
     h = 1e-5
     out = []
     for sign in (1.0, -1.0):
-        bb = S.Batch(cfg, np.arange(3))
+        bb = S.Batch.of(cfg, np.arange(3))
         mu_y = np.asarray(bb.plants.mu_y).copy()
         mu_y[1] += sign * h
-        bb.plants = dataclasses.replace(bb.plants, mu_y=jnp.asarray(mu_y))
+        bb = dataclasses.replace(bb, plants=dataclasses.replace(bb.plants, mu_y=jnp.asarray(mu_y)))
         out.append(S.evaluate(cfg, "backstepping_ipd", cfg.gains, bb, ("pos_rms",))[0][0])
     fd = (out[0] - out[1]) / (2 * h)
     np.testing.assert_allclose(fd[[0, 2]], 0.0, atol=1e-14)  # other samples do not move
@@ -85,7 +85,7 @@ def test_gradients_are_finite_on_the_paper_study(controller):
     """Reverse and forward mode, through e_pos = 0 at t = 0 (sqrt), the e_phi wrap and the
     I-PD ``where``; forward mode was NaN there before e_pos used safe_sqrt."""
     cfg = _paper_short()
-    b = S.Batch(cfg, np.arange(4))
+    b = S.Batch.of(cfg, np.arange(4))
     # A non-finite entry cannot cancel in a sum, so one pass checks all five metrics.
     value, values, status, grad, params = S.value_and_grads(
         cfg, controller, cfg.gains, b, METRICS, _sum_all, b.weight

@@ -50,7 +50,8 @@ def test_heldout_samples_are_disjoint_from_training(tiny_result):
     assert not set(a["mu_x"]) & set(b["mu_x"])
     assert tiny_result.heldout_initial.shape == (4,)
     s = tiny_result.heldout_stats
-    assert s["heldout_J_initial_ci95_lo"] <= s["heldout_J_initial"] <= s["heldout_J_initial_ci95_hi"]
+    lo, hi = s["heldout_J_initial_ci95_lo"], s["heldout_J_initial_ci95_hi"]
+    assert lo <= s["heldout_J_initial"] <= hi
     np.testing.assert_allclose(
         s["heldout_improvement"],
         np.mean(tiny_result.heldout_initial - tiny_result.heldout_tuned),
