@@ -136,3 +136,20 @@ def test_cli_needs_a_results_file_or_out(tmp_path, monkeypatch, capsys):
         assert all(g["param_grad"][k].shape == (2,) for k in res.samples)
     table = capsys.readouterr().out
     assert "elasticity" in table and "mu_y" in table
+
+
+def test_cli_adds_the_group_to_the_study_results_file(tmp_path, monkeypatch):
+    from ductjax import run_study
+
+    monkeypatch.chdir(tmp_path)
+    study = tmp_path / "s.toml"
+    study.write_text('[study]\nname = "s"\nn_samples = 2\ntrace_samples = 1\n'
+                     '[time]\nhorizon = 0.2\n[sensitivity]\nfd_samples = 1\n')
+    out = run_study(load_study(study), progress=False)
+    assert cli_main(["sensitivity", str(study)]) == 0
+    res = open_results(out)
+    assert set(res.extra["sensitivity"]) - {"attrs"} == {"backstepping", "backstepping_ipd"}
+    assert set(res.metrics) == {"backstepping", "backstepping_ipd"}  # the study is intact
+    other = tmp_path / "o.toml"
+    other.write_text(study.read_text().replace("n_samples = 2", "n_samples = 3"))
+    assert cli_main(["sensitivity", str(other), "--out", str(out)]) == 2  # another study
