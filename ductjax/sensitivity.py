@@ -28,7 +28,10 @@ box; the jitted call after compilation, best of 2; cost relative to forward J):
 
 Without checkpointing the tape holds every RK4 stage of every step: 13 MB per 10 s sample
 measured, so ~80 MB per 60 s sample and ~20 GB for a 256-sample chunk. With it the tape is one
-carry per block plus one block's inside. Reverse and forward mode agree to 8 printed digits.
+carry per block plus one block's inside. Reverse and forward mode agree to 8 printed digits. On the paper study (256 samples x 60 s per
+chunk, both controllers) the gradient costs 3.9x (backstepping) and 3.6x (backstepping_ipd)
+one forward evaluation of J, and the whole ``sensitivity`` command peaks at 1.06 GB RSS for
+1000 samples.
 """
 
 from __future__ import annotations
