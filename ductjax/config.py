@@ -123,7 +123,12 @@ class SensitivitySection:
     """``[sensitivity]``: J = mean over the study's samples of ``metric``."""
 
     metric: str = "pos_rms"
-    fd_step: float = 1e-4  # relative step of the central-difference check
+    # Relative step of the central-difference check. Over 60 s some samples sit near a
+    # bifurcation (paper study, backstepping, sample 25: dm/dk4 = 0.94 against a median of
+    # ~1e-3), and their metric curves on a scale of ~1e-6 of the gain: the FD error of J on
+    # samples 0..63 was 2e-1 at 1e-5, 2e-3 at 1e-6, 5e-5 at 1e-7, 1e-6 at 1e-8.
+    fd_step: float = 1e-7
+    fd_samples: int = 64  # samples 0..fd_samples-1 carry the FD check; 0 means all of them
 
 
 @dataclasses.dataclass(frozen=True)
@@ -399,6 +404,8 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
     )
     _check_metric("[sensitivity] metric", sens.metric)
     _check_bound("[sensitivity] fd_step", sens.fd_step, _POSITIVE)
+    if sens.fd_samples < 0:
+        raise StudyError(f"[sensitivity] fd_samples: must be >= 0, got {sens.fd_samples!r}")
 
     tuning = TuningSection(**_parse_section("tuning", raw.get("tuning", {}), TuningSection))
     _validate_tuning(tuning)

@@ -214,6 +214,24 @@ def _gsa_figures(tree: Mapping[str, Any] | None) -> list[FigureSpec]:
     )]
 
 
+def group_figures(
+    name: str, tree: Mapping[str, Any], out_dir: str | os.PathLike, fmt: str = "png"
+) -> list[Path]:
+    """Write the figures of one optional group ("sensitivity" or "tuning") on their own, for
+    the commands that compute that group; the report draws the same ones."""
+    from ductjax.plots import save_figure
+
+    if name == "sensitivity":
+        specs = _sensitivity_figures(tree)
+    elif name == "tuning":
+        metric = next((str(g.get("attrs", {}).get("metric", "pos_rms"))
+                       for g in _groups(tree).values()), "pos_rms")
+        specs = _tuning_figures(tree, metric)
+    else:
+        raise ValueError(name)
+    return [save_figure(s.draw(), Path(out_dir) / f"{s.name}.{fmt}") for s in specs]
+
+
 def report_figures(results) -> list[FigureSpec]:
     """Every figure the results file supports, in report order (nothing drawn yet)."""
     from ductjax import plots
