@@ -19,7 +19,7 @@ from typing import Any, Mapping
 
 from ductjax.controllers import CONTROLLERS
 from ductjax.metrics import METRIC_NAMES
-from ductjax.params import Gains, PlantParams
+from ductjax.params import Gains, PlantParams, SensorParams
 from ductjax.reference import PATHS
 
 __all__ = [
@@ -33,7 +33,9 @@ __all__ = [
     "load_study",
     "to_toml",
     "PLATFORM_KEYS",
+    "PLATFORM_OPTION_KEYS",
     "BRUSH_KEYS",
+    "SENSOR_KEYS",
     "DEFAULT_UNCERTAINTY",
 ]
 
@@ -57,6 +59,11 @@ PLATFORM_KEYS = (
 )
 BRUSH_KEYS = ("arm_frequency", "arm_phase", "cm_offset", "pressing_force", "disturbance_fraction")
 UNCERTAIN_KEYS = PLATFORM_KEYS + BRUSH_KEYS  # canonical order: fixes each parameter's key
+# [platform] keys of the model extensions. They are not in UNCERTAIN_KEYS: a parameter's index
+# there is its random stream, so inserting keys would change every study's draws.
+PLATFORM_OPTION_KEYS = ("load_transfer", "tau_max")
+SENSOR_KEYS = ("sigma_xy", "sigma_phi", "sigma_v", "sigma_omega")
+_INF_OK = frozenset({"tau_max"})  # float keys where +inf (off) is a valid value
 
 _POSITIVE, _NONNEG, _ANY = "> 0", ">= 0", "finite"
 _PLANT_BOUNDS = {
@@ -71,6 +78,7 @@ _PLANT_BOUNDS = {
     "mu_y": _NONNEG,
     "gravity": _POSITIVE,
     "friction_eps": _POSITIVE,
+    "tau_max": _POSITIVE,
     "arm_frequency": _NONNEG,
     "arm_phase": _ANY,
     "cm_offset": _ANY,
@@ -174,6 +182,7 @@ class StudyConfig:
     reference_kind: str = "paper_sine"
     reference: Any = dataclasses.field(default_factory=lambda: PATHS["paper_sine"]())
     plant: PlantParams = PlantParams()
+    sensor: SensorParams = SensorParams()
     gains: Gains = Gains()
     uncertainty: tuple[Uncertain, ...] = DEFAULT_UNCERTAINTY
     sensitivity: SensitivitySection = SensitivitySection()
@@ -214,14 +223,14 @@ def _type_name(v: Any) -> str:
     )
 
 
-def _check_type(where: str, value: Any, want: Any) -> Any:
+def _check_type(where: str, value: Any, want: Any, allow_inf: bool = False) -> Any:
     """``value`` as type ``want`` (float, int, bool, str, tuple[str, ...] or
-    tuple[float, ...])."""
+    tuple[float, ...]); ``allow_inf`` lets a float be +inf."""
     if want is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise StudyError(f"{where}: expected a number, got {_type_name(value)} {value!r}")
         value = float(value)
-        if not math.isfinite(value):
+        if not math.isfinite(value) and not (allow_inf and value == math.inf):
             raise StudyError(f"{where}: must be finite, got {value!r}")
         return value
     if want is int:
@@ -274,7 +283,7 @@ def _parse_section(section: str, table: Any, cls: type, keys: tuple[str, ...] | 
             raise StudyError(
                 f"[{section}] {key}: unknown key (allowed: {', '.join(allowed)})"
             )
-        out[key] = _check_type(f"[{section}] {key}", value, types[key])
+        out[key] = _check_type(f"[{section}] {key}", value, types[key], key in _INF_OK)
     return out
 
 
@@ -316,8 +325,8 @@ def _parse_uncertainty(table: Any) -> tuple[Uncertain, ...]:
     return tuple(sorted(out, key=lambda u: UNCERTAIN_KEYS.index(u.name)))
 
 
-_SECTIONS = ("study", "time", "reference", "platform", "brush", "gains", "uncertainty",
-             "sensitivity", "tuning")
+_SECTIONS = ("study", "time", "reference", "platform", "brush", "sensor", "gains",
+             "uncertainty", "sensitivity", "tuning")
 
 
 def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
@@ -373,17 +382,25 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
         except ValueError as exc:
             raise StudyError(f"[reference] {exc}") from None
 
-    plant_kw = _parse_section("platform", raw.get("platform", {}), PlantParams, PLATFORM_KEYS)
+    plant_kw = _parse_section(
+        "platform", raw.get("platform", {}), PlantParams, PLATFORM_KEYS + PLATFORM_OPTION_KEYS
+    )
     plant_kw.update(_parse_section("brush", raw.get("brush", {}), PlantParams, BRUSH_KEYS))
     for key, value in plant_kw.items():
-        section = "platform" if key in PLATFORM_KEYS else "brush"
-        _check_bound(f"[{section}] {key}", value, _PLANT_BOUNDS[key])
+        if key in _PLANT_BOUNDS:  # every number; load_transfer is a bool
+            section = "brush" if key in BRUSH_KEYS else "platform"
+            _check_bound(f"[{section}] {key}", value, _PLANT_BOUNDS[key])
     plant = PlantParams(**plant_kw)
     if abs(plant.cm_offset) >= 0.5 * plant.track:
         raise StudyError(
             f"[brush] cm_offset: |{plant.cm_offset!r}| must be below half the track "
             f"({0.5 * plant.track!r} m)"
         )
+
+    sensor_kw = _parse_section("sensor", raw.get("sensor", {}), SensorParams)
+    for key, value in sensor_kw.items():
+        _check_bound(f"[sensor] {key}", value, _NONNEG)
+    sensor = SensorParams(**sensor_kw)
 
     gains_kw = _parse_section("gains", raw.get("gains", {}), Gains)
     for key, value in gains_kw.items():
@@ -409,6 +426,7 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
         reference_kind=kind,
         reference=reference,
         plant=plant,
+        sensor=sensor,
         gains=gains,
         uncertainty=uncertainty,
         sensitivity=sens,
@@ -486,8 +504,9 @@ def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
         "study": dataclasses.asdict(cfg.study) | {"controllers": list(cfg.study.controllers)},
         "time": dataclasses.asdict(cfg.time),
         "reference": {"kind": cfg.reference_kind} | _plain(dataclasses.asdict(cfg.reference)),
-        "platform": {k: plant[k] for k in PLATFORM_KEYS},
+        "platform": {k: plant[k] for k in PLATFORM_KEYS + PLATFORM_OPTION_KEYS},
         "brush": {k: plant[k] for k in BRUSH_KEYS},
+        "sensor": dataclasses.asdict(cfg.sensor),
         "gains": dataclasses.asdict(cfg.gains),
         "uncertainty": {u.name: {u.dist: [u.a, u.b]} for u in cfg.uncertainty},
         "sensitivity": dataclasses.asdict(cfg.sensitivity),

@@ -1,6 +1,8 @@
 """Per-trajectory metrics (spec §7), accumulated in the scan carry so that no trajectory is kept.
 
-Each metric is taken over the control samples k = 0..N-1 with e_pos = sqrt(e_x^2 + e_y^2):
+Each metric is taken over the control samples k = 0..N-1 with e_pos = sqrt(e_x^2 + e_y^2),
+on the true state (not the controller's noisy measurement) and the *applied* torque, i.e.
+after the motor saturation clip (so tau_peak <= tau_max):
 
     pos_rms     sqrt(mean e_pos^2)                       [m]
     pos_max     max e_pos                                [m]
@@ -11,6 +13,7 @@ Each metric is taken over the control samples k = 0..N-1 with e_pos = sqrt(e_x^2
     omega_rms   sqrt(mean (v_c2 - omega)^2)              [rad/s]
     effort      sum (tau_R^2 + tau_L^2) dt               [N^2 m^2 s]
     tau_peak    max_k max(|tau_R|, |tau_L|)              [N m]
+    sat_fraction  share of samples with |tau_R| or |tau_L| at tau_max   [-]
     status      0 ok, 1 a non-finite value, 2 diverged (e_pos > 1 m)
 """
 
@@ -51,6 +54,7 @@ class Metrics(NamedTuple):
     omega_rms: Any
     effort: Any
     tau_peak: Any
+    sat_fraction: Any
     status: Any
 
 
@@ -65,6 +69,7 @@ METRIC_UNITS: dict[str, str] = {
     "omega_rms": "rad/s",
     "effort": "N^2 m^2 s",
     "tau_peak": "N m",
+    "sat_fraction": "1",
     "status": "",
 }
 
@@ -81,6 +86,7 @@ class Accumulator(NamedTuple):
     sum_ew2: Any
     sum_tau2: Any
     tau_peak: Any
+    n_sat: Any  # number of samples at the torque limit
     status: Any  # int8
 
 
@@ -91,13 +97,22 @@ def ss_start(n_steps: int) -> int:
 
 def accumulator_init(dtype: Any) -> Accumulator:
     z = jnp.zeros((), dtype)
-    return Accumulator(z, z, z, z, z, z, z, z, z, jnp.int8(STATUS_OK))
+    return Accumulator(z, z, z, z, z, z, z, z, z, z, jnp.int8(STATUS_OK))
 
 
 def accumulate(
-    acc: Accumulator, k: Any, e_pos: Any, ephi: Any, ev: Any, ew: Any, tau: Any, n_steps: int
+    acc: Accumulator,
+    k: Any,
+    e_pos: Any,
+    ephi: Any,
+    ev: Any,
+    ew: Any,
+    tau: Any,
+    n_steps: int,
+    saturated: Any = False,
 ) -> Accumulator:
-    """Add control sample k. ``tau`` has shape [2]; ``n_steps`` (N) is static."""
+    """Add control sample k. ``tau`` [2] is the applied torque, ``saturated`` whether either
+    side was at the limit; ``n_steps`` (N) is static."""
     in_ss = 3 * k >= 2 * n_steps
     return acc._replace(
         sum_pos2=acc.sum_pos2 + e_pos * e_pos,
@@ -109,6 +124,7 @@ def accumulate(
         sum_ew2=acc.sum_ew2 + ew * ew,
         sum_tau2=acc.sum_tau2 + tau[0] * tau[0] + tau[1] * tau[1],
         tau_peak=jnp.maximum(acc.tau_peak, jnp.max(jnp.abs(tau))),
+        n_sat=acc.n_sat + jnp.where(saturated, 1.0, 0.0),
     )
 
 
@@ -126,5 +142,6 @@ def finalize(acc: Accumulator, n_steps: int, dt: Any) -> Metrics:
         omega_rms=jnp.sqrt(acc.sum_ew2 / n),
         effort=acc.sum_tau2 * dt,
         tau_peak=acc.tau_peak,
+        sat_fraction=acc.n_sat / n,
         status=acc.status,
     )

@@ -5,7 +5,9 @@ Keys (spec §8-9, common random numbers): with ``root = key(seed)``, sample i us
 index in the canonical key list) is drawn from ``fold_in(plant_key, j)``. A sample's draws
 therefore depend only on (seed, i), never on chunking, batching or which controller runs it;
 both controllers of a sample see the same plant and the same disturbance sequence. The nominal
-run uses the reserved index :data:`NOMINAL_INDEX`.
+run uses the reserved index :data:`NOMINAL_INDEX`. The sensor noise, when on, comes from a
+stream derived from the disturbance key (``ductjax.sensor``), so it too is common to both
+controllers and turning it on leaves the brush forces as they were.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import numpy as np
 from ductjax.config import UNCERTAIN_KEYS, StudyConfig
 from ductjax.controllers import CONTROLLERS
 from ductjax.metrics import METRIC_NAMES
-from ductjax.params import ControllerParams, PlantParams, TimeGrid, cast
+from ductjax.params import ControllerParams, PlantParams, SensorParams, TimeGrid, cast, is_static
 from ductjax.rollout import SIGNAL_NAMES, e_pos_only, rollout
 
 __all__ = [
@@ -32,6 +34,7 @@ __all__ = [
     "draw_samples",
     "plant_batch",
     "controller_params",
+    "sensor_params",
     "batch_rollout",
     "evaluate",
     "run_nominal",
@@ -86,13 +89,18 @@ def draw_samples(config: StudyConfig, indices: Any) -> dict[str, np.ndarray]:
 
 
 def plant_batch(config: StudyConfig, draws: dict[str, Any], n: int) -> PlantParams:
-    """The true plants of n samples: every leaf a [n] array in the study dtype."""
+    """The true plants of n samples: every leaf a [n] array in the study dtype (static fields,
+    such as ``load_transfer``, stay the study's)."""
     dtype = dtype_of(config)
-    base = dataclasses.asdict(config.plant)
-    leaves = {
-        k: jnp.asarray(draws[k], dtype) if k in draws else jnp.full((n,), v, dtype)
-        for k, v in base.items()
-    }
+    leaves = {}
+    for f in dataclasses.fields(PlantParams):
+        v = getattr(config.plant, f.name)
+        if is_static(f):
+            leaves[f.name] = v
+        elif f.name in draws:
+            leaves[f.name] = jnp.asarray(draws[f.name], dtype)
+        else:
+            leaves[f.name] = jnp.full((n,), v, dtype)
     return PlantParams(**leaves)
 
 
@@ -106,11 +114,20 @@ def controller_params(config: StudyConfig, gains: Any = None) -> ControllerParam
     )
 
 
+def sensor_params(config: StudyConfig) -> SensorParams | None:
+    """The ``[sensor]`` std devs in the study dtype, or None when every one is 0 (noise off:
+    the rollout then draws no noise at all)."""
+    if config.sensor.is_off():
+        return None
+    return cast(config.sensor, dtype_of(config))
+
+
 def batch_rollout(
     plants: PlantParams,
     cparams: ControllerParams,
     path: Any,
     dist_keys: Any,
+    sensor: SensorParams | None = None,
     *,
     controller: str,
     grid: TimeGrid,
@@ -118,11 +135,11 @@ def batch_rollout(
     unroll: int | bool = 1,
 ) -> tuple[Any, Any]:
     """``vmap`` of :func:`~ductjax.rollout.rollout` over samples (leading axis of ``plants``
-    and ``dist_keys``); the controller is shared."""
+    and ``dist_keys``); the controller and the sensor are shared."""
     ctrl = CONTROLLERS[controller]
 
     def one(p, key):
-        return rollout(p, ctrl, cparams, path, key, grid, observe, unroll)
+        return rollout(p, ctrl, cparams, path, key, grid, observe, unroll, sensor)
 
     return jax.vmap(one)(plants, dist_keys)
 
@@ -191,17 +208,21 @@ def evaluate(
     take = np.minimum(np.arange(total), n - 1)  # pad by repeating the last sample
     plants = plant_batch(config, {k: np.asarray(v)[take] for k, v in draws.items()}, total)
     keys = dist_keys[take]
-    shared = (controller_params(config), cast(config.reference, dtype_of(config)))
+    shared = (
+        controller_params(config),
+        cast(config.reference, dtype_of(config)),
+        sensor_params(config),
+    )
     grid = time_grid(config)
     outs = []
     for j in range(n_pieces):
         part = slice(j * piece, (j + 1) * piece)
-        plants_j, keys_j, (cparams_j, path_j) = jax.device_put(
+        plants_j, keys_j, (cparams_j, path_j, sensor_j) = jax.device_put(
             (jax.tree_util.tree_map(lambda x: x[part], plants), keys[part], shared),
             devices[j % len(devices)],
         )
         outs.append(
-            _batch_jit(plants_j, cparams_j, path_j, keys_j,
+            _batch_jit(plants_j, cparams_j, path_j, keys_j, sensor_j,
                        controller=controller, grid=grid, observe=observe)
         )
     return jax.tree_util.tree_map(

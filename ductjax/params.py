@@ -2,7 +2,9 @@
 
 Physical values are array leaves, so ``vmap`` (over Monte Carlo samples) and ``grad``
 (gain sensitivity) reach them. Values that fix a shape (number of control steps, RK4
-substeps, trace decimation) live in :class:`TimeGrid`, which is static.
+substeps, trace decimation) live in :class:`TimeGrid`, which is static. A switch that picks
+a model (``PlantParams.load_transfer``) is a static (meta) field: it is part of the pytree
+structure, not a leaf, so ``jit`` traces one branch and ``vmap``/``grad`` never see it.
 
 Symbols follow the paper (see ``docs/model.md``); defaults are the spec's table §6.
 """
@@ -15,14 +17,38 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-__all__ = ["PlantParams", "Gains", "TimeGrid", "ControllerParams", "PLANT_UNITS", "cast"]
+__all__ = [
+    "PlantParams",
+    "SensorParams",
+    "Gains",
+    "TimeGrid",
+    "ControllerParams",
+    "PLANT_UNITS",
+    "SENSOR_UNITS",
+    "cast",
+    "static",
+    "is_static",
+]
+
+
+def static(default: Any) -> Any:
+    """A dataclass field that is pytree metadata (static under ``jit``), not a leaf."""
+    return dataclasses.field(default=default, metadata={"static": True})
+
+
+def is_static(f: dataclasses.Field) -> bool:
+    return bool(f.metadata.get("static", False))
 
 
 def _pytree(cls: type) -> type:
-    """Freeze a dataclass and register every field as a pytree leaf."""
+    """Freeze a dataclass and register its fields as pytree leaves, except :func:`static`
+    ones, which go to the tree structure."""
     cls = dataclasses.dataclass(frozen=True)(cls)
+    fields = dataclasses.fields(cls)
     return jax.tree_util.register_dataclass(
-        cls, data_fields=[f.name for f in dataclasses.fields(cls)], meta_fields=[]
+        cls,
+        data_fields=[f.name for f in fields if not is_static(f)],
+        meta_fields=[f.name for f in fields if is_static(f)],
     )
 
 
@@ -45,6 +71,14 @@ class PlantParams:
     mu_y: Any = 0.50  # lateral scrubbing coefficient [-]
     gravity: Any = 9.81  # g [m/s^2]
     friction_eps: Any = 0.01  # eps of the smoothed sign tanh(x/eps) [m/s]
+    # The extensions (docs/model.md, "Extensions"). Both are static (pytree metadata, not
+    # leaves): each picks a model, so jit traces only the branch in use and with the defaults
+    # the compiled program is the one without extensions, bit for bit. (A traced clip at
+    # +-inf returns tau exactly, but it changes XLA's fusion and so the last bits of every
+    # result, ~1e-15.) The price: no vmap over tau_max (a sweep recompiles per value) and no
+    # grad with respect to it (d/d tau_max of a clip is 0 or 1 anyway).
+    load_transfer: bool = static(False)  # per-side normal loads from the moment balance
+    tau_max: float = static(float("inf"))  # motor torque limit per side [N m]; inf = off
     # [brush]
     arm_frequency: Any = 0.25  # f_arm [Hz]
     arm_phase: Any = 0.0  # psi_arm [rad]
@@ -65,11 +99,38 @@ PLANT_UNITS: dict[str, str] = {
     "mu_y": "1",
     "gravity": "m/s^2",
     "friction_eps": "m/s",
+    "tau_max": "N m",
     "arm_frequency": "Hz",
     "arm_phase": "rad",
     "cm_offset": "m",
     "pressing_force": "N",
     "disturbance_fraction": "1",
+}
+
+
+@_pytree
+class SensorParams:
+    """``[sensor]``: Gaussian noise on the pose and velocities the controller measures.
+
+    Standard deviations; all 0 (the default) means the controller reads the exact state and
+    the rollout draws no noise at all.
+    """
+
+    sigma_xy: Any = 0.0  # on X and Y, each [m]
+    sigma_phi: Any = 0.0  # on phi [rad]
+    sigma_v: Any = 0.0  # on v [m/s]
+    sigma_omega: Any = 0.0  # on omega [rad/s]
+
+    def is_off(self) -> bool:
+        """True if every std is exactly 0 (concrete values only: decide it at the edge)."""
+        return all(float(getattr(self, f.name)) == 0.0 for f in dataclasses.fields(self))
+
+
+SENSOR_UNITS: dict[str, str] = {
+    "sigma_xy": "m",
+    "sigma_phi": "rad",
+    "sigma_v": "m/s",
+    "sigma_omega": "rad/s",
 }
 
 

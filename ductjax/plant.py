@@ -16,6 +16,12 @@ Notation (paper's equation numbers; SI units throughout):
     M_lat = mu_y m g (L/2) s(omega L/2)                                  lateral scrub, eq. 3-4
     M_r = M_lat + W_R R_R - W_L R_L                                      eq. 11
 
+Extensions (off by default; docs/model.md "Extensions"):
+
+    load_transfer:  N_R = m g W_L / W,  N_L = m g W_R / W   (static moment balance about the
+                    CM), and R_R = mu_x N_R s(v_R), R_L = mu_x N_L s(v_L) replace the m g / 2
+    tau_max:        the plant receives clip(tau, -tau_max, tau_max)
+
     X' = v cos phi,  Y' = v sin phi,  phi' = omega
     m v'     = (tau_R + tau_L)/r - R_x + d_R + d_L                       eq. 5 projected, 6-9
     I omega' = (W_R tau_R - W_L tau_L)/r - M_r + W_R d_R - W_L d_L
@@ -26,6 +32,7 @@ dCM evaluated at every stage time (spec §5).
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -39,7 +46,10 @@ __all__ = [
     "arm_angle",
     "cm_shift",
     "smooth_sign",
+    "normal_loads",
     "resistance",
+    "saturate",
+    "at_limit",
     "dynamics",
     "rk4_step",
     "integrate",
@@ -80,15 +90,37 @@ def cm_shift(p: PlantParams, t: Any) -> Any:
     return p.cm_offset + (p.tool_mass / p.mass) * p.arm_length * jnp.cos(arm_angle(p, t))
 
 
-def resistance(p: PlantParams, v: Any, omega: Any, W_R: Any, W_L: Any) -> Resistance:
+def normal_loads(p: PlantParams, W_R: Any, W_L: Any) -> tuple[Any, Any]:
+    """(N_R, N_L) [N] from the static moment balance about the CM (load transfer).
+
+    The right wheels carry m g W_L / W and the left m g W_R / W (W_R + W_L = W): the side the
+    CM moves towards carries more. With dCM = 0 both are m g / 2 in exact arithmetic.
+    """
+    weight_per_track = p.mass * p.gravity / p.track
+    return weight_per_track * W_L, weight_per_track * W_R
+
+
+def resistance(
+    p: PlantParams, v: Any, omega: Any, W_R: Any, W_L: Any, load_transfer: bool = False
+) -> Resistance:
     """Rolling resistance and resistive yaw moment at speeds (v, omega) (eqs. 2-4, 11).
 
-    Each side carries the normal load m g / 2. The controller calls this with
-    W_R = W_L = W/2 and its nominal parameters.
+    Each side carries the normal load m g / 2, or with ``load_transfer`` (static) the loads
+    of :func:`normal_loads`. The lateral scrubbing M_lat is the same either way: it depends
+    on the front/rear split of the weight, which a lateral CM shift leaves at half and half.
+    The controller calls this with W_R = W_L = W/2, its nominal parameters and no load
+    transfer.
     """
-    side_load = 0.5 * p.mu_x * p.mass * p.gravity
-    R_R = side_load * smooth_sign(v + omega * W_R, p.friction_eps)
-    R_L = side_load * smooth_sign(v - omega * W_L, p.friction_eps)
+    s_R = smooth_sign(v + omega * W_R, p.friction_eps)
+    s_L = smooth_sign(v - omega * W_L, p.friction_eps)
+    if load_transfer:
+        N_R, N_L = normal_loads(p, W_R, W_L)
+        R_R = p.mu_x * N_R * s_R
+        R_L = p.mu_x * N_L * s_L
+    else:
+        side_load = 0.5 * p.mu_x * p.mass * p.gravity
+        R_R = side_load * s_R
+        R_L = side_load * s_L
     half_L = 0.5 * p.length
     M_lat = p.mu_y * p.mass * p.gravity * half_L * smooth_sign(omega * half_L, p.friction_eps)
     return Resistance(R_R=R_R, R_L=R_L, R_x=R_R + R_L, M_r=M_lat + W_R * R_R - W_L * R_L)
@@ -109,7 +141,7 @@ def dynamics(p: PlantParams, s: PlantState, tau: Any, d: Any, dcm: Any) -> Plant
     half_W = 0.5 * p.track
     W_R = half_W + dcm
     W_L = half_W - dcm
-    res = resistance(p, s.v, s.omega, W_R, W_L)
+    res = resistance(p, s.v, s.omega, W_R, W_L, p.load_transfer)
     inv_r = 1.0 / p.wheel_radius
     force = (tau_R + tau_L) * inv_r - res.R_x + d_R + d_L
     moment = (W_R * tau_R - W_L * tau_L) * inv_r - res.M_r + W_R * d_R - W_L * d_L
@@ -120,6 +152,24 @@ def dynamics(p: PlantParams, s: PlantState, tau: Any, d: Any, dcm: Any) -> Plant
         v=force / p.mass,
         omega=moment / p.inertia,
     )
+
+
+def saturate(p: PlantParams, tau: Any) -> Any:
+    """The torque the motors apply: tau [2] clipped to [-tau_max, tau_max] [N m].
+
+    ``p.tau_max`` is static: at inf (the default) no clip is traced and tau comes back as is.
+    """
+    if math.isinf(p.tau_max):
+        return tau
+    return jnp.clip(tau, -p.tau_max, p.tau_max)
+
+
+def at_limit(p: PlantParams, tau: Any) -> Any:
+    """True if either side of the commanded tau [2] is at or beyond the limit; constant False
+    at tau_max = inf, so that ``sat_fraction`` is exactly 0 with saturation off."""
+    if math.isinf(p.tau_max):
+        return jnp.bool_(False)
+    return jnp.any(jnp.abs(tau) >= p.tau_max)
 
 
 def _axpy(a: Any, x: PlantState, y: PlantState) -> PlantState:

@@ -2,7 +2,13 @@
 
 A control step is a short list of pure stages:
 
-    reference(t_k) -> measure -> controller.step -> metrics -> integrate over [t_k, t_k + dt)
+    reference(t_k) -> measure -> controller.step -> saturate -> metrics -> integrate
+    over [t_k, t_k + dt)
+
+``measure`` adds the sensor noise (``ductjax.sensor``; the identity when it is off) and
+``saturate`` clips the torque to the motor limit (``plant.saturate``; the identity at
+tau_max = inf). The controller sees the measurement; the metrics, the recorded signals and
+the plant use the true state and the applied (clipped) torque.
 
 The scan is nested: an outer scan over the K kept samples and an inner scan over the
 ``trace_every`` control steps between them, so only decimated signals ever leave the loop.
@@ -22,8 +28,9 @@ import jax.numpy as jnp
 from ductjax import metrics as M
 from ductjax.controllers.base import Controller
 from ductjax.disturbance import brush_force
-from ductjax.params import ControllerParams, PlantParams, TimeGrid
-from ductjax.plant import PlantState, cm_shift, integrate
+from ductjax.params import ControllerParams, PlantParams, SensorParams, TimeGrid
+from ductjax.plant import PlantState, at_limit, cm_shift, integrate, saturate
+from ductjax.sensor import measure, noise_key
 from ductjax.tracking import tracking_error
 
 __all__ = ["Signals", "SIGNAL_NAMES", "SIGNAL_UNITS", "initial_state", "rollout", "e_pos_only"]
@@ -46,7 +53,7 @@ class Signals(NamedTuple):
     ephi: Any  # [rad]
     ev: Any  # v_c1 - v [m/s]
     eomega: Any  # v_c2 - omega [rad/s]
-    tau_R: Any  # torque applied from t_k on [N m]
+    tau_R: Any  # torque applied from t_k on, after saturation [N m]
     tau_L: Any  # [N m]
     dcm: Any  # CM shift [m]
 
@@ -99,6 +106,7 @@ def rollout(
     grid: TimeGrid,
     observe: Callable[[Signals], Any] = lambda s: s,
     unroll: int | bool = 1,
+    sensor: SensorParams | None = None,
 ) -> tuple[M.Metrics, Any]:
     """Simulate one trajectory.
 
@@ -107,10 +115,11 @@ def rollout(
         controller: an (init, step) pair.
         cparams: the controller's gains, nominal model and period.
         path: a reference path (``ductjax.reference``).
-        key: the trajectory's disturbance key.
+        key: the trajectory's disturbance key (the sensor noise key is derived from it).
         grid: static time grid (N, dt, substeps, trace_every).
         observe: maps the :class:`Signals` of a kept sample to what is recorded.
         unroll: ``unroll`` of the RK4 substep scan.
+        sensor: the sensor noise std devs, or None for exact measurements (static choice).
 
     Returns:
         The :class:`~ductjax.metrics.Metrics` and ``observe(signals)`` stacked over the
@@ -121,16 +130,21 @@ def rollout(
     padded = n_blocks * every != n
     dtype = jnp.result_type(plant.mass)
     dt = jnp.asarray(grid.dt, dtype)
+    nkey = noise_key(key) if sensor is not None else None
 
     def step(carry: _Carry, k: Any) -> tuple[_Carry, Signals]:
         t = k.astype(dtype) * dt
         ref = path.sample(t)
-        obs = carry.state
-        e = tracking_error(obs, ref)
-        tau, cstate, info = controller.step(carry.cstate, obs, ref, cparams)
+        state = carry.state
+        obs = measure(sensor, state, nkey, k)
+        e = tracking_error(state, ref)
+        tau_cmd, cstate, info = controller.step(carry.cstate, obs, ref, cparams)
+        tau = saturate(plant, tau_cmd)
         e_pos = jnp.sqrt(e.ex * e.ex + e.ey * e.ey)
-        ev, ew = info.vc1 - obs.v, info.vc2 - obs.omega
-        acc = M.accumulate(carry.acc, k, e_pos, e.ephi, ev, ew, tau, n)
+        ev, ew = info.vc1 - state.v, info.vc2 - state.omega
+        acc = M.accumulate(
+            carry.acc, k, e_pos, e.ephi, ev, ew, tau, n, at_limit(plant, tau_cmd)
+        )
 
         status = jnp.where(
             (acc.status == M.STATUS_OK) & (e_pos > M.DIVERGENCE_LIMIT),
@@ -138,11 +152,11 @@ def rollout(
             acc.status,
         )
         d = brush_force(plant, key, k)
-        new = integrate(plant, obs, tau, d, t, dt, grid.substeps, unroll)
+        new = integrate(plant, state, tau, d, t, dt, grid.substeps, unroll)
         finite = jnp.all(jnp.stack([jnp.isfinite(x) for x in new]))
         status = jnp.where((status == M.STATUS_OK) & ~finite, jnp.int8(M.STATUS_NONFINITE), status)
         keep = status == M.STATUS_OK
-        new = PlantState(*(jnp.where(keep, a, b) for a, b in zip(new, obs)))
+        new = PlantState(*(jnp.where(keep, a, b) for a, b in zip(new, state)))
         out = _Carry(state=new, cstate=cstate, acc=acc._replace(status=status))
         if padded:  # steps past N (only in the last block) change nothing
             active = k < n
@@ -150,11 +164,11 @@ def rollout(
 
         sig = Signals(
             t=t,
-            X=obs.X,
-            Y=obs.Y,
-            phi=obs.phi,
-            v=obs.v,
-            omega=obs.omega,
+            X=state.X,
+            Y=state.Y,
+            phi=state.phi,
+            v=state.v,
+            omega=state.omega,
             Xr=ref.X,
             Yr=ref.Y,
             phir=ref.phi,

@@ -29,7 +29,7 @@ __all__ = ["Plant", "Gains", "Sine", "Packed", "pack", "phases", "build", "final
 
 #: the metrics of spec §7, in the order of :class:`ductjax.metrics.Metrics`
 METRIC_NAMES = ("pos_rms", "pos_max", "pos_ss", "pos_final", "heading_rms", "vel_rms",
-                "omega_rms", "effort", "tau_peak", "status")
+                "omega_rms", "effort", "tau_peak", "sat_fraction", "status")
 #: running sums: sum e_pos^2, max e_pos, sum e_pos (t >= 2T/3), last e_pos, sum e_phi^2,
 #: sum (v_c1 - v)^2, sum (v_c2 - omega)^2, sum (tau_R^2 + tau_L^2), max |tau|
 N_ACC = 9
@@ -249,5 +249,7 @@ def finalize(acc: np.ndarray, status: np.ndarray, n_steps: int, dt: float) -> di
         "omega_rms": np.sqrt(acc[:, 6] / n),
         "effort": acc[:, 7] * dt,
         "tau_peak": acc[:, 8],
+        # the bench loop has no torque limit (tau_max = inf), so never at it
+        "sat_fraction": np.zeros_like(acc[:, 8]),
         "status": np.asarray(status, np.int8),
     }
