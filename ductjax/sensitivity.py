@@ -134,31 +134,33 @@ class Batch:
         )
 
 
-def _static(config: StudyConfig) -> tuple[Any, Any, Any]:
-    """(nominal model, dt, path) of the controller, in the study dtype."""
+def _static(config: StudyConfig) -> tuple[Any, Any, Any, Any]:
+    """(nominal model, dt, path, sensor) of the controller, in the study dtype."""
     cp = mc.controller_params(config)
-    return cp.model, cp.dt, cast(config.reference, mc.dtype_of(config))
+    return cp.model, cp.dt, cast(config.reference, mc.dtype_of(config)), mc.sensor_params(config)
 
 
-def _metrics(gains, plants, keys, model, dt, path, controller, grid, names, checkpoint):
+def _metrics(gains, plants, keys, model, dt, path, sensor, controller, grid, names, checkpoint):
     cparams = ControllerParams(gains=gains, model=model, dt=dt)
     m, _ = mc.batch_rollout(
-        plants, cparams, path, keys, controller=controller, grid=grid, observe=_nothing,
+        plants, cparams, path, keys, sensor, controller=controller, grid=grid, observe=_nothing,
         checkpoint=checkpoint,
     )
     return jnp.stack([getattr(m, k) for k in names]), m.status
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "grid", "names"))
-def _forward(gains, plants, keys, model, dt, path, *, controller, grid, names):
-    return _metrics(gains, plants, keys, model, dt, path, controller, grid, names, False)
+def _forward(gains, plants, keys, model, dt, path, sensor, *, controller, grid, names):
+    return _metrics(gains, plants, keys, model, dt, path, sensor, controller, grid, names, False)
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "grid", "names", "reduce"))
-def _value_and_grads(gains, plants, keys, model, dt, path, theta, *, controller, grid, names,
-                     reduce):
+def _value_and_grads(gains, plants, keys, model, dt, path, sensor, theta, *, controller, grid,
+                     names, reduce):
     def f(g, p):
-        values, status = _metrics(g, p, keys, model, dt, path, controller, grid, names, True)
+        values, status = _metrics(
+            g, p, keys, model, dt, path, sensor, controller, grid, names, True
+        )
         return reduce(values, status, theta), (values, status)
 
     (value, (values, status)), (g_bar, p_bar) = jax.value_and_grad(
@@ -171,9 +173,9 @@ def evaluate(
     config: StudyConfig, controller: str, gains: Gains, batch: Batch, names: tuple[str, ...]
 ) -> tuple[np.ndarray, np.ndarray]:
     """Forward only: (metric values [len(names), n], status [n]) of the batch's real samples."""
-    model, dt, path = _static(config)
+    model, dt, path, sensor = _static(config)
     values, status = _forward(
-        cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, path,
+        cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, path, sensor,
         controller=controller, grid=_grid(config), names=names,
     )
     return np.asarray(values)[:, : batch.n], np.asarray(status)[: batch.n]
@@ -196,10 +198,10 @@ def value_and_grads(
         (value, values [len(names), n], status [n], d value/d gains [8] in GAIN_NAMES order,
         d value/d p [n] for each uncertain parameter p).
     """
-    model, dt, path = _static(config)
+    model, dt, path, sensor = _static(config)
     value, values, status, g_bar, p_bar = _value_and_grads(
-        cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, path, theta,
-        controller=controller, grid=_grid(config), names=names, reduce=reduce,
+        cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, path, sensor,
+        theta, controller=controller, grid=_grid(config), names=names, reduce=reduce,
     )
     n = batch.n
     params = {k: np.asarray(getattr(p_bar, k))[:n] for k in batch.draws}
