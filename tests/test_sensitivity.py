@@ -94,12 +94,12 @@ def test_gradients_are_finite_on_the_paper_study(controller):
     assert np.all(np.isfinite(grad)), grad
     for k, v in params.items():
         assert np.all(np.isfinite(v)), k
-    model, dt, path = S._static(cfg)
+    model, dt, path, sensor = S._static(cfg)
     g = S.gains_from(jnp.asarray(S.gains_array(cfg.gains)))
     tangent = S.gains_from(jnp.ones(len(GAIN_NAMES)))
     _, jvp = jax.jvp(
-        lambda g: S._metrics(g, b.plants, b.keys, model, dt, path, controller, S._grid(cfg),
-                             ("pos_rms",), False)[0],
+        lambda g: S._metrics(g, b.plants, b.keys, model, dt, path, sensor, controller,
+                             S._grid(cfg), ("pos_rms",), False)[0],
         (g,), (tangent,),
     )
     assert np.all(np.isfinite(np.asarray(jvp)))
