@@ -371,27 +371,32 @@ class PartialStore:
     # -- lifecycle -------------------------------------------------------------------------
 
     def open(self, config: StudyConfig, discard: bool = False) -> None:
-        """Create the directory, or check that an existing one is from this configuration.
+        """Create the directory, or resume an existing one from this configuration.
+
+        A partial study from the *same* configuration is always resumed (so rerunning a killed
+        ``ductjax run ... --overwrite`` loses nothing); one from another configuration is
+        discarded if ``discard``, else refused.
 
         Raises:
             StudyError: if a partial study from another configuration is there and
                 ``discard`` is false.
         """
         stamp = self.dir / "study.toml"
-        if self.dir.exists() and discard:
-            shutil.rmtree(self.dir)
-        if self.dir.exists() and stamp.exists():
-            stored = stamp.read_text()
-            first = stored.splitlines()[0] if stored else ""
-            if first != f"# fingerprint {config.fingerprint()}":
-                raise StudyError(
-                    f"{self.dir}: holds a partial study from a different configuration; "
-                    f"rerun with --overwrite to discard it, or give another --out"
-                )
-        else:
+        mine = f"# fingerprint {config.fingerprint()}"
+        if self.dir.exists() and not stamp.exists():
+            shutil.rmtree(self.dir)  # killed before the stamp was written: nothing committed
+        if self.dir.exists():
+            if stamp.read_text().splitlines()[:1] != [mine]:
+                if not discard:
+                    raise StudyError(
+                        f"{self.dir}: holds a partial study from a different configuration; "
+                        f"rerun with --overwrite to discard it, or give another --out"
+                    )
+                shutil.rmtree(self.dir)
+        if not stamp.exists():
             self.dir.mkdir(parents=True, exist_ok=True)
             tmp = stamp.with_name(f"study.toml.tmp-{os.getpid()}")
-            tmp.write_text(f"# fingerprint {config.fingerprint()}\n{config.to_toml()}")
+            tmp.write_text(f"{mine}\n{config.to_toml()}")
             os.replace(tmp, stamp)
         for stale in self.dir.glob("*.tmp-*"):  # left by a killed writer
             stale.unlink(missing_ok=True)

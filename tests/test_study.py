@@ -239,3 +239,34 @@ def test_todo_ranges_resume_around_committed_chunks():
     assert todo_ranges([], 10, 4) == [(0, 4), (4, 8), (8, 10)]
     assert todo_ranges([(0, 4), (8, 10)], 10, 3) == [(4, 7), (7, 8)]
     assert todo_ranges([(0, 10)], 10, 4) == []
+
+
+def test_overwrite_resumes_a_partial_study_of_the_same_configuration(tmp_path):
+    """Rerunning a killed ``run --overwrite`` (the README's main job) resumes: a committed
+    chunk of the same configuration is kept, not recomputed."""
+    cfg = {"study": {"n_samples": 16, "chunk_size": 8, "trace_samples": 0},
+           "time": {"horizon": 1.0}}
+    out = tmp_path / "o.h5"
+    ductjax.run_study(cfg, out=out, progress=False)
+    partial = store.PartialStore(out)
+    config = ductjax.load_study(cfg)
+    partial.open(config)
+    fake = {c: {k: np.full(8, 7.0) if k != "status" else np.zeros(8, np.int8)
+                for k in METRIC_NAMES} for c in config.study.controllers}
+    partial.save_chunk(0, 8, ductjax.montecarlo.draw_samples(config, np.arange(8)), fake,
+                       {c: np.zeros((8, 10), np.float32) for c in config.study.controllers})
+    ductjax.run_study(cfg, out=out, overwrite=True, progress=False)
+    r = ductjax.open_results(out)
+    # the committed (marked) chunk was resumed, the rest computed
+    assert np.all(r.metrics["backstepping"]["pos_rms"][:8] == 7.0)
+    assert np.all(r.metrics["backstepping"]["pos_rms"][8:] < 1.0)
+
+
+def test_a_partial_directory_without_its_stamp_is_started_afresh(tmp_path):
+    out = tmp_path / "s.h5"
+    d = store.PartialStore(out).dir
+    d.mkdir()
+    (d / "junk.h5.tmp-1").write_text("x")
+    ductjax.run_study({"study": {"n_samples": 8, "trace_samples": 0},
+                       "time": {"horizon": 1.0}}, out=out, progress=False)
+    assert ductjax.open_results(out).attrs["n_samples"] == 8
