@@ -83,22 +83,27 @@ def plot_trajectory(runs: Mapping[str, Signals], ax: Any = None):
     return fig
 
 
-def plot_velocity_error(runs: Mapping[str, Signals], axes: Any = None):
-    """Fig. 6b: velocity errors v_c1 - v [m/s] and v_c2 - omega [rad/s] over time."""
+def _two_panels(runs, signals, ylabels, title, lw, axes):
+    """Two signals of every run over time, one above the other."""
     if axes is None:
         fig, axes = plt.subplots(2, 1, figsize=(7.0, 5.0), sharex=True, constrained_layout=True)
     fig = axes[0].figure
     for c, s in runs.items():
-        axes[0].plot(s["t"], s["ev"], color=color_of(c), lw=1.0, label=label_of(c))
-        axes[1].plot(s["t"], s["eomega"], color=color_of(c), lw=1.0, label=label_of(c))
-    axes[0].set_ylabel("v_c1 − v [m/s]")
-    axes[1].set_ylabel("v_c2 − ω [rad/s]")
-    axes[1].set_xlabel("t [s]")
-    axes[0].set_title("Velocity error")
-    for a in axes:
+        for a, name in zip(axes, signals):
+            a.plot(s["t"], s[name], color=color_of(c), lw=lw, label=label_of(c))
+    for a, ylabel in zip(axes, ylabels):
+        a.set_ylabel(ylabel)
         a.grid(alpha=0.3)
         a.legend(loc="upper right")
+    axes[1].set_xlabel("t [s]")
+    axes[0].set_title(title)
     return fig
+
+
+def plot_velocity_error(runs: Mapping[str, Signals], axes: Any = None):
+    """Fig. 6b: velocity errors v_c1 - v [m/s] and v_c2 - omega [rad/s] over time."""
+    return _two_panels(runs, ("ev", "eomega"), ("v_c1 − v [m/s]", "v_c2 − ω [rad/s]"),
+                       "Velocity error", 1.0, axes)
 
 
 def plot_posture_angle(runs: Mapping[str, Signals], ax: Any = None):
@@ -114,20 +119,8 @@ def plot_posture_angle(runs: Mapping[str, Signals], ax: Any = None):
 
 def plot_motor_torque(runs: Mapping[str, Signals], axes: Any = None):
     """Fig. 6d: right and left motor torques over time [N m]."""
-    if axes is None:
-        fig, axes = plt.subplots(2, 1, figsize=(7.0, 5.0), sharex=True, constrained_layout=True)
-    fig = axes[0].figure
-    for c, s in runs.items():
-        axes[0].plot(s["t"], s["tau_R"], color=color_of(c), lw=0.8, label=label_of(c))
-        axes[1].plot(s["t"], s["tau_L"], color=color_of(c), lw=0.8, label=label_of(c))
-    axes[0].set_ylabel("τ_R [N m]")
-    axes[1].set_ylabel("τ_L [N m]")
-    axes[1].set_xlabel("t [s]")
-    axes[0].set_title("Motor torque")
-    for a in axes:
-        a.grid(alpha=0.3)
-        a.legend(loc="upper right")
-    return fig
+    return _two_panels(runs, ("tau_R", "tau_L"), ("τ_R [N m]", "τ_L [N m]"), "Motor torque",
+                       0.8, axes)
 
 
 def plot_position_error(runs: Mapping[str, Signals], ax: Any = None):
