@@ -171,6 +171,10 @@ def _plugin(name: str):
     return importlib.import_module(PLUGINS[name])
 
 
+#: optional package -> the extra that installs it
+_EXTRA_OF = {"optax": "tuning", "SALib": "gsa", "numba": "bench", "scipy": "bench"}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ductjax",
@@ -197,6 +201,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args._fn(args)
     except StudyError as exc:
         print(f"ductjax: error: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        extra = _EXTRA_OF.get((exc.name or "").split(".")[0])
+        if extra is None:
+            raise
+        print(f"ductjax: error: {args.command} needs the optional package {exc.name}: "
+              f"pip install 'ductjax[{extra}]'", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("ductjax: interrupted; rerun the same command to resume", file=sys.stderr)
