@@ -34,7 +34,6 @@ def _hwm_mb(pid: int) -> float:
 
 def compile_seconds(config) -> dict[str, float]:
     """Seconds to trace and compile one chunk's program, per controller."""
-    import jax
     import numpy as np
 
     from ductjax import montecarlo as mc

@@ -24,7 +24,7 @@ def kernel():
     import numba
 
     M = _model.build(numba.njit)
-    cm_shift, rk4_step, reference = M.cm_shift, M.rk4_step, M.reference
+    rk4_step, reference = M.rk4_step, M.reference
     initial_state, control, accumulate = M.initial_state, M.control, M.accumulate
     limit = _model.DIVERGENCE_LIMIT
 
