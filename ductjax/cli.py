@@ -172,7 +172,8 @@ def _plugin(name: str):
 
 
 #: optional package -> the extra that installs it
-_EXTRA_OF = {"optax": "tuning", "SALib": "gsa", "numba": "bench", "scipy": "bench"}
+_EXTRA_OF = {"optax": "tuning", "SALib": "gsa", "numba": "bench", "scipy": "bench",
+             "pandas": "analysis", "xarray": "analysis"}
 
 
 def build_parser() -> argparse.ArgumentParser:

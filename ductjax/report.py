@@ -55,12 +55,7 @@ def _ok(results, controller: str) -> np.ndarray:
 
 def _kept_times(results, k: int) -> np.ndarray:
     """[K] times [s] of the kept samples: the nominal run's, or rebuilt from the config."""
-    for run in results.nominal.values():
-        t = run["signals"].get("t")
-        if t is not None and len(t) == k:
-            return np.asarray(t)
-    cfg = results.config
-    return np.arange(k) * cfg.time.control_dt * cfg.study.trace_every
+    return results.kept_times(k)
 
 
 def _groups(tree: Mapping[str, Any] | None) -> dict[str, dict]:

@@ -21,7 +21,7 @@ import os
 import re
 import shutil
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import TYPE_CHECKING, Any, Iterable, Mapping
 
 import h5py
 import numpy as np
@@ -30,6 +30,10 @@ from ductjax.config import StudyConfig, StudyError, study_from_toml_text
 from ductjax.metrics import METRIC_NAMES, METRIC_UNITS
 from ductjax.params import PLANT_UNITS
 from ductjax.rollout import SIGNAL_NAMES, SIGNAL_UNITS
+
+if TYPE_CHECKING:  # the "analysis" extra, imported only by the methods that need it
+    import pandas
+    import xarray
 
 __all__ = [
     "SCHEMA",
@@ -192,6 +196,143 @@ class Results:
     @property
     def controllers(self) -> tuple[str, ...]:
         return tuple(self.nominal) or tuple(self.metrics)
+
+    def kept_times(self, k: int) -> np.ndarray:
+        """[k] times [s] of the kept control samples (every ``trace_every``-th control period,
+        docs/model.md §10): the nominal run's ``t``, or rebuilt from the config."""
+        for run in self.nominal.values():
+            t = run["signals"].get("t")
+            if t is not None and len(t) == k:
+                return np.asarray(t)
+        cfg = self.config
+        return np.arange(k) * cfg.time.control_dt * cfg.study.trace_every
+
+    def to_pandas(self) -> pandas.DataFrame:
+        """The Monte Carlo samples as one long-format table, one row per (sample, controller).
+
+        Columns: ``sample`` (the Monte Carlo index i of docs/model.md §8), ``controller``,
+        every drawn parameter of ``/samples`` (the same value on both rows of a sample), then
+        every metric of ``/metrics`` with ``status`` (int8). Rows are grouped by controller,
+        each in sample order. ``df.attrs["units"]`` maps each parameter and metric column to
+        its unit, ``df.attrs["distributions"]`` each parameter to the distribution it was
+        drawn from. A file without Monte Carlo samples (``ductjax simulate``) gives a table
+        with the columns and no rows.
+
+        Needs pandas (the ``analysis`` extra). Returns a DataFrame [n_controllers * n_samples
+        rows]. Raises ResultsError if the arrays of the file disagree in length.
+        """
+        pd = _optional("pandas", "Results.to_pandas")
+        ctrls, n, names = self._mc_layout()
+        cols: dict[str, np.ndarray] = {
+            "sample": np.tile(np.arange(n, dtype=np.int64), len(ctrls)),
+            "controller": np.repeat(np.array(ctrls, dtype=object), n),
+        }
+        for p, v in self.samples.items():
+            cols[p] = np.tile(v, len(ctrls))
+        for m in names:
+            cols[m] = _concat([self._metric(c, m, n) for c in ctrls], m)
+        df = pd.DataFrame(cols)
+        df["controller"] = df["controller"].astype(str)  # one dtype, with or without rows
+        df.attrs.update(self._units_attrs(names))
+        return df
+
+    def to_xarray(self) -> xarray.Dataset:
+        """The Monte Carlo samples as an xarray Dataset, dimensions controller, sample, time.
+
+        Data variables: ``e_pos`` [controller, sample, time] float32 in m (only if the file
+        has ``/errors``, i.e. ``store_errors = true``); every metric [controller, sample]
+        (``status`` int8); every drawn parameter [sample]. Coordinates: ``controller``,
+        ``sample`` (the Monte Carlo index), ``time`` [s] of the kept control samples (see
+        :meth:`kept_times`). Each variable's ``units`` attribute holds its unit; parameters
+        also carry ``distribution``. A file without Monte Carlo samples gives sample length 0.
+
+        Needs xarray and pandas (the ``analysis`` extra). Raises ResultsError if the arrays
+        of the file disagree in length.
+        """
+        xr = _optional("xarray", "Results.to_xarray")
+        ctrls, n, names = self._mc_layout()
+        units = self._units_attrs(names)
+        coords: dict[str, Any] = {"controller": list(ctrls), "sample": np.arange(n, dtype=np.int64)}
+        data: dict[str, Any] = {}
+        if self.errors:
+            e = np.stack([self._checked(f"errors/{c}/e_pos", self.errors[c], n) for c in ctrls])
+            coords["time"] = ("time", self.kept_times(e.shape[2]),
+                              {"units": "s", "long_name": "time of the kept control samples"})
+            data["e_pos"] = (("controller", "sample", "time"), e,
+                             {"units": "m", "long_name": "position error"})
+        for m in names:
+            arr = np.stack([self._metric(c, m, n) for c in ctrls]) if ctrls else np.empty((0, n))
+            data[m] = (("controller", "sample"), arr, {"units": units["units"][m]})
+        for p, v in self.samples.items():
+            data[p] = (("sample",), v, {"units": units["units"][p],
+                                        "distribution": units["distributions"].get(p, "")})
+        keep = ("schema", "ductjax_version", "created", "seed", "dtype", "config")
+        attrs = {k: self.attrs[k] for k in keep if k in self.attrs} | {"source": str(self.path)}
+        return xr.Dataset(data, coords=coords, attrs=attrs)
+
+    # -- the shared layout of to_pandas and to_xarray -----------------------------------------
+
+    def _mc_layout(self) -> tuple[tuple[str, ...], int, list[str]]:
+        """(controllers, n_samples, metric names) of the Monte Carlo part of the file."""
+        ctrls = tuple(self.metrics) or self.controllers
+        first = next(iter(self.metrics.values()), None) or self.samples
+        n = len(next(iter(first.values()))) if first else 0
+        names = [m for m in METRIC_NAMES if not self.metrics or m in self.metrics[ctrls[0]]]
+        names += [m for m in (self.metrics[ctrls[0]] if self.metrics else ()) if m not in names]
+        for p, v in self.samples.items():
+            self._checked(f"samples/{p}", v, n)
+        clash = set(self.samples) & (set(names) | {"sample", "controller"})
+        if clash:
+            raise ResultsError(f"{self.path}: parameter and metric names overlap: {sorted(clash)}")
+        return ctrls, n, names
+
+    def _metric(self, c: str, m: str, n: int) -> np.ndarray:
+        """[n] metric ``m`` of controller ``c`` (status as int8); empty if the file has no
+        Monte Carlo samples."""
+        v = self.metrics.get(c, {}).get(m)
+        if v is None:
+            if n:
+                raise ResultsError(f"{self.path}: /metrics/{c}/{m} is missing")
+            v = np.zeros(0, np.int8 if m == "status" else np.float64)
+        v = self._checked(f"metrics/{c}/{m}", v, n)
+        return v.astype(np.int8, copy=False) if m == "status" else v
+
+    def _checked(self, name: str, v: np.ndarray, n: int) -> np.ndarray:
+        if len(v) != n:
+            raise ResultsError(f"{self.path}: /{name} has {len(v)} samples, expected {n}")
+        return np.asarray(v)
+
+    def _units_attrs(self, names: Iterable[str]) -> dict[str, dict[str, str]]:
+        """The ``units`` of every parameter and metric and the ``distributions`` of the
+        parameters (docs/model.md §7, §10)."""
+        dists = {u.name: u.describe() for u in self.config.uncertainty}
+        units = {p: PLANT_UNITS.get(p, "") for p in self.samples}
+        units |= {m: METRIC_UNITS.get(m, "") for m in names}
+        return {"units": units, "distributions": {p: dists.get(p, "") for p in self.samples}}
+
+
+def _concat(parts: list[np.ndarray], name: str) -> np.ndarray:
+    """``parts`` end to end (an empty float array, int8 for status, if there are none)."""
+    if parts:
+        return np.concatenate(parts)
+    return np.zeros(0, np.int8 if name == "status" else np.float64)
+
+
+def _optional(module: str, what: str) -> Any:
+    """Import an optional package of the ``analysis`` extra, or say which extra installs it.
+
+    The ModuleNotFoundError keeps the missing package's ``name``, so that the CLI maps it to
+    its extra as it does for every optional package.
+    """
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        raise ModuleNotFoundError(
+            f"{what} needs the optional package {exc.name}: pip install 'ductjax[analysis]'",
+            name=exc.name,
+        ) from exc
 
 
 def _attrs(obj: Any) -> dict[str, Any]:
