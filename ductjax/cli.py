@@ -36,8 +36,10 @@ def format_metrics_table(columns: dict[str, dict[str, float]]) -> str:
 def format_summary(results) -> str:
     """The study summary: per controller mean [95% CI], p50, p95; then the paired comparison."""
     from ductjax.study import SUMMARY_METRICS
+    from ductjax.verdicts import format_verdicts
 
-    out = []
+    # The verdicts open the summary: "does it meet the requirements" comes first.
+    out = [format_verdicts(results.requirements)] if results.requirements else []
     for c, ms in results.summary.items():
         n_ok = next(iter(ms.values()))["n_ok"] if ms else 0
         out.append(f"{c}  (n_ok = {n_ok} of {results.attrs['n_samples']})")
@@ -159,6 +161,7 @@ PLUGINS: dict[str, str] = {
     "report": "ductjax.report",
     "bench": "ductjax.bench",
     "gsa": "ductjax.gsa",
+    "verify": "ductjax.verify",
 }
 
 

@@ -28,6 +28,7 @@ __all__ = [
     "TimeSection",
     "SensitivitySection",
     "TuningSection",
+    "RequirementsSection",
     "Uncertain",
     "StudyConfig",
     "load_study",
@@ -154,6 +155,20 @@ class TuningSection:
 
 
 @dataclasses.dataclass(frozen=True)
+class RequirementsSection:
+    """``[requirements]``: the largest acceptable value of each named metric, and the
+    statistics of the verdicts (docs/results-format.md, "/requirements").
+
+    ``limits`` is ((metric, limit), ...) in the order of the study file; empty means the study
+    has no requirements (and its results file no ``/requirements`` group).
+    """
+
+    limits: tuple[tuple[str, float], ...] = ()
+    confidence: float = 0.95  # of every interval and certificate
+    target_p_fail: float = 0.01  # the epsilon of "p_fail <= epsilon is certified"
+
+
+@dataclasses.dataclass(frozen=True)
 class Uncertain:
     """One ``[uncertainty]`` entry: ``dist`` is "uniform" (a=lo, b=hi) or "normal" (a=mean,
     b=std)."""
@@ -192,6 +207,7 @@ class StudyConfig:
     uncertainty: tuple[Uncertain, ...] = DEFAULT_UNCERTAINTY
     sensitivity: SensitivitySection = SensitivitySection()
     tuning: TuningSection = TuningSection()
+    requirements: RequirementsSection = RequirementsSection()
 
     @property
     def name(self) -> str:
@@ -215,6 +231,9 @@ class StudyConfig:
         data = _as_dict(self)
         data["study"].pop("chunk_size")
         data["study"].pop("out")
+        # The verdicts are computed from the metrics, which the limits do not change: a study
+        # resumes, and ``verify`` accepts its file, whatever its [requirements] say.
+        data.pop("requirements", None)
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -331,7 +350,7 @@ def _parse_uncertainty(table: Any) -> tuple[Uncertain, ...]:
 
 
 _SECTIONS = ("study", "time", "reference", "platform", "brush", "sensor", "gains",
-             "uncertainty", "sensitivity", "tuning")
+             "uncertainty", "sensitivity", "tuning", "requirements")
 
 
 def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
@@ -427,6 +446,11 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
     tuning = TuningSection(**_parse_section("tuning", raw.get("tuning", {}), TuningSection))
     _validate_tuning(tuning)
 
+    requirements = (
+        _parse_requirements(raw["requirements"]) if "requirements" in raw
+        else RequirementsSection()
+    )
+
     return StudyConfig(
         study=study,
         time=time,
@@ -438,7 +462,38 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
         uncertainty=uncertainty,
         sensitivity=sens,
         tuning=tuning,
+        requirements=requirements,
     )
+
+
+_REQUIREMENT_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
+
+
+def _parse_requirements(table: Any) -> RequirementsSection:
+    """``[requirements]``: metric = limit (> 0, finite), confidence and target_p_fail in
+    (0, 1). A table must name at least one metric."""
+    if not isinstance(table, dict):
+        raise StudyError(f"[requirements]: expected a table, got {_type_name(table)}")
+    limits, kw = [], {}
+    for key, value in table.items():
+        where = f"[requirements] {key}"
+        if key in ("confidence", "target_p_fail"):
+            v = _check_type(where, value, float)
+            if not 0.0 < v < 1.0:
+                raise StudyError(f"{where}: must be in (0, 1), got {v!r}")
+            kw[key] = v
+        elif key in _REQUIREMENT_METRICS:
+            v = _check_type(where, value, float)
+            _check_bound(where, v, _POSITIVE)
+            limits.append((key, v))
+        else:
+            raise StudyError(
+                f"{where}: unknown key (allowed: a metric, {', '.join(_REQUIREMENT_METRICS)}; "
+                f"or confidence, target_p_fail)"
+            )
+    if not limits:
+        raise StudyError("[requirements]: names no metric limit (e.g. pos_max = 0.05)")
+    return RequirementsSection(limits=tuple(limits), **kw)
 
 
 def _check_metric(where: str, metric: str) -> None:
@@ -518,7 +573,16 @@ def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
         "uncertainty": {u.name: {u.dist: [u.a, u.b]} for u in cfg.uncertainty},
         "sensitivity": dataclasses.asdict(cfg.sensitivity),
         "tuning": dataclasses.asdict(cfg.tuning),
-    }
+    } | _requirements_dict(cfg.requirements)
+
+
+def _requirements_dict(r: RequirementsSection) -> dict[str, dict[str, Any]]:
+    """The [requirements] table, or nothing for a study without one (so that its resolved
+    config, and every results file of it, stays as it was before requirements existed)."""
+    if not r.limits:
+        return {}
+    table = dict(r.limits) | {"confidence": r.confidence, "target_p_fail": r.target_p_fail}
+    return {"requirements": table}
 
 
 def _plain(d: dict[str, Any]) -> dict[str, Any]:

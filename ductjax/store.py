@@ -175,6 +175,9 @@ class Results:
         paired: metric -> {mean, ci95_lo, ci95_hi, win_rate, n}.
         extra: any other top-level group, as nested dicts of arrays and attributes
             (``/sensitivity``, ``/tuning``, ``/gsa``, ...).
+        requirements: the ``/requirements`` group (docs/results-format.md) as a nested dict:
+            {"attrs": {...}, controller: {requirement: {"attrs": {...}, "worst_samples": ...}},
+            "paired": {...}}; empty without the group.
     """
 
     path: Path
@@ -188,6 +191,7 @@ class Results:
     summary: dict[str, dict[str, dict[str, float]]]
     paired: dict[str, dict[str, float]]
     extra: dict[str, Any]
+    requirements: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     @property
     def controllers(self) -> tuple[str, ...]:
@@ -244,8 +248,9 @@ def open_results(path: str | os.PathLike) -> Results:
             c: {k: _attrs(g[k]) for k in g} for c, g in groups("summary").items() if c != "paired"
         }
         paired = {k: _attrs(v) for k, v in groups("summary").get("paired", {}).items()}
-        known = {"nominal", "samples", "metrics", "traces", "errors", "summary"}
+        known = {"nominal", "samples", "metrics", "traces", "errors", "summary", "requirements"}
         extra = {k: _tree(v) for k, v in f.items() if k not in known and isinstance(v, h5py.Group)}
+        requirements = _tree(f["requirements"]) if "requirements" in f else {}
     return Results(
         path=path,
         config=config,
@@ -258,6 +263,7 @@ def open_results(path: str | os.PathLike) -> Results:
         summary=summary,
         paired=paired,
         extra=extra,
+        requirements=requirements,
     )
 
 
@@ -483,8 +489,11 @@ class PartialStore:
         prov: Provenance,
         summary: Mapping[str, Mapping[str, Mapping[str, float]]],
         paired: Mapping[str, Mapping[str, float]],
+        groups: Mapping[str, Mapping[str, Any]] | None = None,
     ) -> Path:
-        """Write the finished ``<out>`` atomically from the committed pieces."""
+        """Write the finished ``<out>`` atomically from the committed pieces; ``groups`` maps
+        further top-level group names to trees as :func:`write_group` takes them
+        (``/requirements``)."""
         n = config.study.n_samples
         ranges = self.completed()
         if not ranges or ranges[0][0] != 0 or ranges[-1][1] != n or any(
@@ -515,6 +524,8 @@ class PartialStore:
                 g = f.require_group(f"summary/paired/{k}")
                 for sk, sv in stats.items():
                     g.attrs[sk] = sv
+            for name, tree in (groups or {}).items():
+                _write_tree(f.create_group(name), tree)
         return self.out
 
     def _copy_errors(self, f: h5py.File, config: StudyConfig, ranges: Iterable) -> None:

@@ -22,7 +22,8 @@ from ductjax import store
 from ductjax.config import StudyConfig, StudyError, load_study
 from ductjax.metrics import METRIC_NAMES, STATUS_OK
 
-__all__ = ["simulate", "run_study", "summarize_metrics", "provenance", "todo_ranges"]
+__all__ = ["simulate", "run_study", "summarize_metrics", "provenance", "todo_ranges",
+           "verdict_groups"]
 
 SUMMARY_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
 
@@ -221,9 +222,25 @@ def run_study(
 
     _, metrics = partial.load_metrics()
     summary, paired = summarize_metrics(config, metrics)
-    partial.assemble(config, provenance(partial.elapsed()), summary, paired)
+    partial.assemble(config, provenance(partial.elapsed()), summary, paired,
+                     groups=verdict_groups(config, metrics))
     partial.remove()
     return out
+
+
+def verdict_groups(
+    config: StudyConfig, metrics: Mapping[str, Mapping[str, np.ndarray]]
+) -> dict[str, dict]:
+    """{"requirements": tree} of the study's [requirements] (docs/results-format.md), or {}
+    for a study without them; ``run`` and ``verify`` both write exactly this."""
+    req = config.requirements
+    if not req.limits:
+        return {}
+    from ductjax.verdicts import requirements_tree
+
+    tree = requirements_tree(metrics, config.study.controllers, req.limits, req.confidence,
+                             req.target_p_fail)
+    return {"requirements": tree}
 
 
 def _chunk_results(

@@ -1,0 +1,68 @@
+"""``ductjax verify STUDY.toml [--out FILE]``: the requirement verdicts of a finished results
+file, from its stored metrics and the limits of the study file's ``[requirements]``, without
+re-simulating. Writes ``/requirements`` (docs/results-format.md) and prints the verdict table.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from ductjax.config import StudyError
+
+__all__ = ["HELP", "add_arguments", "main", "verify"]
+
+HELP = "requirement verdicts (p_fail with exact bounds) of a results file, without re-simulating"
+
+
+def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict]:
+    """Compute the study's verdicts on its results file (``out`` or its own) and write them.
+
+    The file is chosen and checked as for ``ductjax sensitivity`` (same samples and model),
+    but it must already hold the Monte Carlo metrics of every controller of the study.
+
+    Returns:
+        The file written and the ``/requirements`` tree.
+
+    Raises:
+        StudyError: no ``[requirements]``, no such file, a file of another study, or one
+            without the metrics.
+    """
+    from ductjax import store
+    from ductjax.sensitivity import check_target
+    from ductjax.study import verdict_groups
+
+    if not config.requirements.limits:
+        raise StudyError(f"{study_arg}: has no [requirements] table to verify")
+    target = check_target(config, out, study_arg)
+    if not target.exists():
+        raise StudyError(f"{target}: no such results file; run `ductjax run {study_arg}` first")
+    results = store.open_results(target)
+    missing = [c for c in config.study.controllers if "status" not in results.metrics.get(c, {})]
+    if missing:
+        raise StudyError(
+            f"{target}: holds no Monte Carlo metrics of {', '.join(missing)}; run "
+            f"`ductjax run {study_arg}` first"
+        )
+    groups = verdict_groups(config, results.metrics)
+    store.write_group(target, "requirements", groups["requirements"])
+    return target, groups["requirements"]
+
+
+def add_arguments(p: Any) -> None:
+    p.add_argument("study", help="study file (TOML) with a [requirements] table")
+    p.add_argument(
+        "--out", type=Path,
+        help="the results file to verify and write to (default: the study's results file)",
+    )
+
+
+def main(args: Any) -> int:
+    from ductjax.config import load_study
+    from ductjax.verdicts import format_verdicts
+
+    config = load_study(args.study)
+    target, tree = verify(config, args.out, args.study)
+    print(format_verdicts(tree))
+    print(f"wrote /requirements to {target}")
+    return 0
