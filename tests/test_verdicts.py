@@ -1,0 +1,308 @@
+"""Requirement verdicts: exact bounds against scipy's binomial test, failure rules on hand-made
+metrics, the [requirements] table, and `run` / `verify` end to end."""
+
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from scipy import stats
+
+import ductjax
+from ductjax import verdicts as vd
+from ductjax.config import StudyError, load_study, study_from_toml_text
+from ductjax.metrics import METRIC_NAMES, STATUS_DIVERGED, STATUS_NONFINITE
+
+ROOT = Path(__file__).resolve().parents[1]
+
+KN = [(0, 1), (1, 1), (0, 5), (5, 5), (2, 5), (0, 16), (3, 16), (16, 16), (0, 299), (1, 299),
+      (7, 1000), (0, 1000), (999, 1000), (1000, 1000), (50, 10000), (0, 10000)]
+
+
+@pytest.mark.parametrize("confidence", [0.8, 0.95, 0.99])
+@pytest.mark.parametrize("k,n", KN)
+def test_clopper_pearson_matches_scipy_exact_interval(k, n, confidence):
+    ref = stats.binomtest(k, n).proportion_ci(confidence_level=confidence, method="exact")
+    lo, hi = vd.clopper_pearson(k, n, confidence)
+    # scipy finds the bounds by root-finding on the binomial tail (brentq, xtol ~1e-12)
+    assert lo == pytest.approx(ref.low, rel=1e-8, abs=1e-11)
+    assert hi == pytest.approx(ref.high, rel=1e-8, abs=1e-11)
+    # and the bounds solve their defining equations: P(X >= k | lo) = P(X <= k | hi) = α/2
+    a = (1 - confidence) / 2
+    if k > 0:
+        assert stats.binom.sf(k - 1, n, lo) == pytest.approx(a, rel=1e-9)
+    if k < n:
+        assert stats.binom.cdf(k, n, hi) == pytest.approx(a, rel=1e-9)
+
+
+@pytest.mark.parametrize("confidence", [0.9, 0.95])
+@pytest.mark.parametrize("k,n", KN)
+def test_one_sided_upper_bound_matches_scipy(k, n, confidence):
+    ref = stats.binomtest(k, n, alternative="less").proportion_ci(
+        confidence_level=confidence, method="exact")
+    assert vd.upper_bound(k, n, confidence) == pytest.approx(ref.high, rel=1e-8, abs=1e-11)
+
+
+def test_clopper_pearson_vectorised_equals_scalar():
+    k = np.array([0, 3, 10, 10])
+    lo, hi = vd.clopper_pearson(k, 10, 0.95)
+    for i, ki in enumerate(k):
+        assert (lo[i], hi[i]) == vd.clopper_pearson(int(ki), 10, 0.95)
+
+
+@pytest.mark.parametrize("b,c", [(0, 0), (0, 1), (1, 0), (3, 3), (0, 7), (2, 9), (12, 4),
+                                 (40, 25), (100, 130), (0, 30)])
+def test_mcnemar_exact_matches_binomial_test(b, c):
+    ref = 1.0 if b + c == 0 else stats.binomtest(b, b + c, 0.5).pvalue
+    assert vd.mcnemar_exact(b, c) == pytest.approx(ref, rel=1e-12)
+
+
+@pytest.mark.parametrize("conf,eps,n", [(0.95, 0.01, 299), (0.99, 0.01, 459), (0.95, 0.05, 59),
+                                        (0.9, 0.1, 22), (0.5, 0.5, 1)])
+def test_zero_failure_sample_size(conf, eps, n):
+    # by hand: ln(0.05)/ln(0.99) = 298.07, ln(0.01)/ln(0.99) = 458.2, ln(0.05)/ln(0.95) =
+    # 58.4, ln(0.1)/ln(0.9) = 21.85, ln(0.5)/ln(0.5) = 1 exactly
+    assert vd.n_zero_fail(conf, eps) == n
+    # it is the smallest n whose zero-failure bound certifies eps
+    assert vd.upper_bound(0, n, conf) <= eps
+    if n > 1:
+        assert vd.upper_bound(0, n - 1, conf) > eps
+
+
+def test_n_more():
+    assert vd.n_more(0, 100, 0.95, 0.01) == 199  # 299 - 100
+    assert vd.n_more(0, 400, 0.95, 0.01) == 0  # already certified
+    assert vd.n_more(2, 100, 0.95, 0.01) == vd.NOT_CERTIFIABLE  # 2% observed > 1%
+    assert vd.n_more(1, 100, 0.95, 0.01) == vd.NOT_CERTIFIABLE  # p̂ = eps: never below
+    assert vd.n_more(3, 1000, 0.95, 0.01) == 0  # bound 0.0078 < 0.01
+    for k, n in [(1, 300), (3, 500), (5, 700)]:  # bounds 0.016, 0.015, 0.015
+        more = vd.n_more(k, n, 0.95, 0.01)
+        assert more > 0
+        big, p = n + more, k / n
+        assert vd.upper_bound(p * big, big, 0.95) < 0.01
+        assert vd.upper_bound(p * (big - 1), big - 1, 0.95) >= 0.01
+    # at n + more samples with the observed count rounded down the bound certifies
+    big = 500 + vd.n_more(3, 500, 0.95, 0.01)
+    assert vd.upper_bound(math.floor(3 / 500 * big), big, 0.95) < 0.01
+
+
+def _metrics(pos_max, pos_ss, status):
+    n = len(status)
+    m = {k: np.zeros(n) for k in METRIC_NAMES}
+    m["pos_max"], m["pos_ss"] = np.asarray(pos_max, float), np.asarray(pos_ss, float)
+    m["status"] = np.asarray(status, np.int8)
+    return m
+
+
+LIMITS = (("pos_max", 0.05), ("pos_ss", 0.02))
+
+
+def test_fail_rules_on_hand_made_metrics():
+    m = _metrics(
+        pos_max=[0.01, 0.05, 0.0500001, 0.01, 0.01, 0.01, np.nan],
+        pos_ss=[0.01, 0.02, 0.01, 0.03, 0.01, 0.01, 0.01],
+        status=[0, 0, 0, 0, STATUS_DIVERGED, STATUS_NONFINITE, 0],
+    )
+    f = vd.fail_masks(m, LIMITS)
+    # exactly at the limit passes (sample 1); a not-ok status fails all (4, 5); NaN fails (6)
+    assert f["pos_max"].tolist() == [False, False, True, False, True, True, True]
+    assert f["pos_ss"].tolist() == [False, False, False, True, True, True, False]
+    assert f["all"].tolist() == [False, False, True, True, True, True, True]
+    v = vd.requirement_verdict(vd.margins(m, LIMITS)["pos_max"], 0.05, 0.95, 0.01)
+    a = v["attrs"]
+    assert (a["n"], a["n_fail"], a["p_fail"]) == (7, 4, 4 / 7)
+    assert not a["certified"] and a["n_more"] == vd.NOT_CERTIFIABLE
+    # worst: the not-ok (and non-finite) samples first in index order, then by margin
+    assert v["worst_samples"].tolist()[:4] == [4, 5, 6, 2]
+    assert v["worst_samples"].tolist()[4:] == [1, 0, 3]  # margin 0 before -0.04 (0 and 3 tie)
+    assert v["worst_margins"][3] == pytest.approx(1e-7)
+
+
+def test_worst_samples_are_the_ten_largest_margins():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0, 0.1, 50)
+    m = _metrics(x, np.zeros(50), np.zeros(50))
+    v = vd.requirement_verdict(vd.margins(m, LIMITS)["pos_max"], 0.05, 0.95, 0.01)
+    assert v["worst_samples"].tolist() == np.argsort(-x)[:10].tolist()
+    assert v["attrs"]["n_fail"] == int((x > 0.05).sum())
+
+
+def test_tree_is_generic_over_controllers_first_is_baseline():
+    rng = np.random.default_rng(1)
+    n = 40
+    metrics = {c: _metrics(rng.uniform(0, 0.1, n), rng.uniform(0, 0.04, n), np.zeros(n))
+               for c in ("a", "b", "c")}
+    t = vd.requirements_tree(metrics, ("b", "a", "c"), LIMITS, 0.9, 0.05)
+    assert t["attrs"]["baseline"] == "b" and t["attrs"]["requirements"] == ["pos_max", "pos_ss",
+                                                                              "all"]
+    assert set(t["paired"]) == {"a", "c"}
+    for c in ("a", "c"):
+        for r in ("pos_max", "pos_ss", "all"):
+            p = t["paired"][c][r]
+            fb = vd.fail_masks(metrics["b"], LIMITS)[r]
+            fc = vd.fail_masks(metrics[c], LIMITS)[r]
+            assert p["only_baseline_fails"].tolist() == np.flatnonzero(fb & ~fc).tolist()
+            assert p["only_controller_fails"].tolist() == np.flatnonzero(fc & ~fb).tolist()
+            bb, cc = len(p["only_baseline_fails"]), len(p["only_controller_fails"])
+            ref = 1.0 if bb + cc == 0 else stats.binomtest(bb, bb + cc, 0.5).pvalue
+            assert p["attrs"]["mcnemar_p"] == pytest.approx(ref)
+            assert p["attrs"]["baseline"] == "b"
+    assert "paired" not in vd.requirements_tree(metrics, ("a",), LIMITS, 0.9, 0.05)
+    text = vd.format_verdicts(t)
+    assert "pos_max <= 0.05" in text and "c against b" in text
+
+
+def test_exceedance_curve_at_the_limit_is_p_fail():
+    rng = np.random.default_rng(2)
+    n = 200
+    m = _metrics(rng.uniform(0, 0.1, n), rng.uniform(0, 0.04, n), rng.integers(0, 2, n) * 2)
+    curves = vd.exceedance_curves({"x": m}, LIMITS, 0.95, n_points=7)
+    for name, limit in LIMITS:
+        c = curves[name]["x"]
+        vals = np.where(m["status"] == 0, m[name], np.inf)
+        for xi, p, lo, hi in zip(c["x"], c["p"], c["lo"], c["hi"]):
+            k = int((vals > xi).sum())
+            assert p == k / n
+            assert (lo, hi) == pytest.approx(vd.clopper_pearson(k, n, 0.95))
+        # the verdict is the curve at x = limit
+        k = vd.requirement_verdict(vd.margins(m, LIMITS)[name], limit, 0.95, 0.01)["attrs"]
+        assert k["n_fail"] == int((vals > limit).sum())
+
+
+# ----------------------------------------------------------------------------------------
+# The [requirements] table
+
+
+def test_requirements_table_round_trips_and_leaves_other_studies_alone():
+    base = load_study({"study": {"n_samples": 8}})
+    cfg = load_study({"study": {"n_samples": 8},
+                      "requirements": {"pos_max": 0.05, "pos_ss": 0.02, "confidence": 0.9}})
+    assert cfg.requirements.limits == (("pos_max", 0.05), ("pos_ss", 0.02))
+    assert cfg.requirements.confidence == 0.9 and cfg.requirements.target_p_fail == 0.01
+    assert study_from_toml_text(cfg.to_toml()) == cfg
+    assert "[requirements]" not in base.to_toml()
+    # the limits do not change what the samples are: a study resumes across an edit of them
+    assert cfg.fingerprint() == base.fingerprint()
+
+
+@pytest.mark.parametrize("table,key", [
+    ({"pos_maxx": 0.05}, "pos_maxx"),
+    ({"status": 1.0}, "status"),
+    ({"pos_max": 0.0}, "pos_max"),
+    ({"pos_max": -1}, "pos_max"),
+    ({"pos_max": float("nan")}, "pos_max"),
+    ({"pos_max": "5 cm"}, "pos_max"),
+    ({"pos_max": 0.05, "confidence": 1.0}, "confidence"),
+    ({"pos_max": 0.05, "target_p_fail": 0}, "target_p_fail"),
+    ({"confidence": 0.9}, "[requirements]"),
+])
+def test_bad_requirements_name_the_key(table, key):
+    with pytest.raises(StudyError, match=key.replace("[", r"\[").replace("]", r"\]")):
+        load_study({"requirements": table})
+
+
+# ----------------------------------------------------------------------------------------
+# End to end: `run` writes /requirements, `verify` writes the same from the stored metrics
+
+STUDY = """[study]
+name = "v"
+n_samples = 16
+chunk_size = 16
+trace_samples = 0
+store_errors = false
+[time]
+horizon = 2.0
+[requirements]
+pos_max = 0.012
+pos_ss = 0.006
+confidence = 0.9
+target_p_fail = 0.05
+"""
+
+
+def _cli(*args, cwd):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "ductjax", *args], capture_output=True,
+                          text=True, env=env, cwd=cwd, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def ran(tmp_path_factory):
+    d = tmp_path_factory.mktemp("verify")
+    (d / "v.toml").write_text(STUDY)
+    out = ductjax.run_study(load_study(d / "v.toml"), out=d / "v.h5", progress=False)
+    return d, out
+
+
+def _attrs(path):
+    """Every attribute and dataset under /requirements, as {path: value}."""
+    got = {}
+    with h5py.File(path, "r") as f:
+        def visit(name, obj):
+            for k, v in obj.attrs.items():
+                got[f"{name}@{k}"] = np.asarray(v).tolist()
+            if isinstance(obj, h5py.Dataset):
+                got[name] = (obj.dtype.str, obj[()].tolist())
+        f["requirements"].visititems(visit)
+        for k, v in f["requirements"].attrs.items():
+            got[f"@{k}"] = np.asarray(v).tolist()
+    return got
+
+
+def test_run_writes_requirements_and_verify_writes_the_same(ran):
+    d, out = ran
+    r = ductjax.open_results(out)
+    req = r.requirements
+    assert "requirements" not in r.extra
+    for c in ("backstepping", "backstepping_ipd"):
+        for name in ("pos_max", "pos_ss", "all"):
+            a = req[c][name]["attrs"]
+            for key in ("limit", "n", "n_fail", "p_fail", "p_fail_lo", "p_fail_hi",
+                        "confidence", "target_p_fail", "n_zero_fail", "certified", "n_more"):
+                assert key in a, key
+            assert a["n"] == 16 and a["confidence"] == 0.9
+            assert a["n_zero_fail"] == vd.n_zero_fail(0.9, 0.05) == 45
+            if name != "all":
+                metric = r.metrics[c][name]
+                assert a["n_fail"] == int((metric > a["limit"]).sum())
+            assert len(req[c][name]["worst_samples"]) == 10
+        a = req["backstepping_ipd"]["pos_max"]["attrs"]
+        assert (a["p_fail_lo"], a["p_fail_hi"]) == pytest.approx(
+            tuple(stats.binomtest(a["n_fail"], 16).proportion_ci(0.9)))
+    p = req["paired"]["backstepping_ipd"]["all"]["attrs"]
+    assert p["baseline"] == "backstepping"
+    before = _attrs(out)
+
+    copy = d / "copy.h5"
+    shutil.copyfile(out, copy)
+    with h5py.File(copy, "a") as f:
+        del f["requirements"]
+    res = _cli("verify", "v.toml", "--out", "copy.h5", cwd=d)
+    assert res.returncode == 0, res.stderr
+    assert "certified" in res.stdout and "pos_max <= 0.012" in res.stdout
+    assert _attrs(copy) == before  # bitwise the same values and dtypes
+
+
+def test_verify_refuses_bad_input_with_one_line(ran):
+    d, out = ran
+    stamp = out.read_bytes()
+    (d / "bad.toml").write_text(STUDY.replace("pos_ss = 0.006", "pos_sss = 0.006"))
+    res = _cli("verify", "bad.toml", "--out", "v.h5", cwd=d)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [res.stderr.strip()]
+    assert res.stderr.startswith("ductjax: error: [requirements] pos_sss")
+    (d / "none.toml").write_text(STUDY.split("[requirements]")[0])
+    res = _cli("verify", "none.toml", "--out", "v.h5", cwd=d)
+    assert res.returncode == 2 and "no [requirements]" in res.stderr
+    (d / "other.toml").write_text(STUDY.replace("n_samples = 16", "n_samples = 17"))
+    res = _cli("verify", "other.toml", "--out", "v.h5", cwd=d)
+    assert res.returncode == 2 and "different study" in res.stderr
+    res = _cli("verify", "v.toml", "--out", "missing.h5", cwd=d)
+    assert res.returncode == 2 and "missing.h5" in res.stderr
+    assert out.read_bytes() == stamp
+    assert not (d / "missing.h5").exists()
