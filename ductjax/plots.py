@@ -35,6 +35,7 @@ __all__ = [
     "plot_param_grad_bars",
     "plot_tuning_history",
     "plot_sobol_indices",
+    "plot_p_fail_vs_limit",
 ]
 
 # Okabe & Ito (2008)
@@ -303,6 +304,52 @@ def plot_metric_vs_parameters(
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize="small")
     fig.suptitle(f"{metric} against each uncertain parameter")
+    return fig
+
+
+def plot_p_fail_vs_limit(
+    curves: Mapping[str, Mapping[str, Any]],
+    units: Mapping[str, str],
+    confidence: float = 0.95,
+    target_p_fail: float | None = None,
+    axes: Any = None,
+):
+    """p_fail against the limit: per requirement metric, the empirical P(metric > x) of each
+    controller with its exact Clopper–Pearson band, a vertical line at the study's limit and
+    a horizontal one at target_p_fail (log scale, so small probabilities stay visible).
+
+    Args:
+        curves: metric -> {"limit": float, controller: {"x", "p", "lo", "hi": [P]}}
+            (``ductjax.verdicts.exceedance_curves``).
+        units: metric -> unit.
+    """
+    names = list(curves)
+    fig, axes = _row_axes(len(names), axes)
+    for ax, m in zip(axes, names):
+        limit = curves[m]["limit"]
+        runs = {c: d for c, d in curves[m].items() if c != "limit"}
+        # Bottom of the log axis: below the smallest upper bound (p = 0 has none) and the
+        # target, so both show; a lower bound of 0 is drawn at that bottom.
+        floor = min([float(np.min(d["hi"])) for d in runs.values()] + [target_p_fail or 1.0])
+        bottom = max(floor / 3.0, 1e-6)
+        for c, d in runs.items():
+            x = np.asarray(d["x"], float)
+            ax.fill_between(x, np.maximum(d["lo"], bottom), d["hi"], step="post",
+                            color=color_of(c), alpha=0.2, lw=0)
+            ax.step(x, d["p"], where="post", color=color_of(c), lw=1.4, label=label_of(c))
+        ax.axvline(limit, color=REFERENCE_COLOR, ls="--", lw=1.0, label=f"limit {limit:g}")
+        if target_p_fail is not None:
+            ax.axhline(target_p_fail, color=REFERENCE_COLOR, ls=":", lw=1.0,
+                       label=f"target {target_p_fail:g}")
+        ax.set_yscale("log", nonpositive="mask")
+        ax.set_ylim(bottom, 1.5)
+        ax.set_xlabel(f"limit x on {m}{_unit(units.get(m, ''))}")
+        ax.set_ylabel("P(fail) = P(metric > x)")
+        ax.set_title(f"{m}: p_fail against the limit")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(loc="upper right", fontsize="small")
+    fig.suptitle(f"p_fail against the limit (shaded: exact {100 * confidence:g}% "
+                 "Clopper–Pearson band)")
     return fig
 
 

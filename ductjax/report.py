@@ -144,6 +144,42 @@ def _mc_figures(results) -> list[FigureSpec]:
     return out
 
 
+def _stored_limits(req: Mapping[str, Any]) -> tuple[list[str], tuple[tuple[str, float], ...]]:
+    """(controllers, ((metric, limit), ...)) of a /requirements tree."""
+    from ductjax.verdicts import ALL
+
+    attrs = req.get("attrs", {})
+    ctrls = [str(c) for c in attrs.get("controllers", [])]
+    names = [str(r) for r in attrs.get("requirements", []) if str(r) != ALL]
+    if not ctrls or not names:
+        return [], ()
+    return ctrls, tuple((r, float(req[ctrls[0]][r]["attrs"]["limit"])) for r in names)
+
+
+def _requirements_figures(results) -> list[FigureSpec]:
+    from ductjax import plots
+    from ductjax.metrics import METRIC_UNITS
+    from ductjax.verdicts import exceedance_curves
+
+    req = results.requirements
+    ctrls, limits = _stored_limits(req)
+    ctrls = [c for c in ctrls if c in results.metrics]
+    if not ctrls or not limits:
+        return []
+    conf = float(req["attrs"]["confidence"])
+    eps = float(req["attrs"]["target_p_fail"])
+    curves = exceedance_curves({c: results.metrics[c] for c in ctrls}, limits, conf)
+    return [FigureSpec(
+        "requirements_p_fail",
+        "p_fail against the limit: for every limit x, the share of Monte Carlo samples whose "
+        f"metric exceeds x, with its exact {100 * conf:g}% Clopper–Pearson band; the dashed "
+        "line is the study's limit (the verdict table reads the curves there), the dotted one "
+        "the target p_fail.",
+        lambda: plots.plot_p_fail_vs_limit(curves, METRIC_UNITS, conf, eps),
+        wide=True,
+    )]
+
+
 def _sensitivity_figures(tree: Mapping[str, Any] | None) -> list[FigureSpec]:
     from ductjax import plots
     from ductjax.metrics import METRIC_UNITS
@@ -248,7 +284,7 @@ def report_figures(results) -> list[FigureSpec]:
         "fig7_position_error": "Fig. 7: position error e_pos of the nominal run.",
     }
     # Robustness first: the page should answer "which is more robust" before scrolling.
-    out = _mc_figures(results)
+    out = _requirements_figures(results) + _mc_figures(results)
     out += _sensitivity_figures(results.extra.get("sensitivity"))
     tuning = results.extra.get("tuning")
     metric = str((tuning or {}).get("attrs", {}).get("metric", results.config.tuning.metric))
@@ -312,6 +348,56 @@ def _swatch(c: str) -> str:
 
     return (f'<span class="swatch" style="background:{color_of(c)}"></span>'
             f"{html.escape(label_of(c))}")
+
+
+def _verdict_table(results) -> str:
+    """The requirement verdicts, controller × requirement (docs/results-format.md)."""
+    from ductjax.verdicts import ALL, NOT_CERTIFIABLE
+
+    req = results.requirements
+    ctrls, limits = _stored_limits(req)
+    if not ctrls:
+        return ""
+    a = req["attrs"]
+    conf, eps = float(a["confidence"]), float(a["target_p_fail"])
+    names = [r for r, _ in limits] + [ALL]
+    head = "".join(f"<th>{_swatch(c)}</th>" for c in ctrls)
+    rows = []
+    for r in names:
+        cells = []
+        for c in ctrls:
+            v = req[c][r]["attrs"]
+            more = int(v["n_more"])
+            tag = ("<b>certified</b>" if v["certified"] else
+                   "not certifiable" if more == NOT_CERTIFIABLE else f"needs +{more} samples")
+            cells.append(f"<td>{_f(v['p_fail'])} [{_f(v['p_fail_lo'])}, {_f(v['p_fail_hi'])}]"
+                         f" ({int(v['n_fail'])} of {int(v['n'])}); {tag}</td>")
+        label = "any of them" if r == ALL else f"{r} ≤ {dict(limits)[r]:g}"
+        rows.append(f'<tr><td class="name">{html.escape(label)}</td>{"".join(cells)}</tr>')
+    n0 = int(req[ctrls[0]][ALL]["attrs"]["n_zero_fail"])
+    paired = []
+    for c, reqs in ((c, req.get("paired", {}).get(c)) for c in ctrls[1:]):
+        if not reqs:
+            continue
+        cells = "".join(
+            f"<td>{int(reqs[r]['attrs']['n_only_baseline_fails'])} / "
+            f"{int(reqs[r]['attrs']['n_only_controller_fails'])}, p = "
+            f"{_f(reqs[r]['attrs']['mcnemar_p'])}</td>" for r in names)
+        paired.append(f'<tr><td class="name">{_swatch(c)}</td>{cells}</tr>')
+    paired_html = ""
+    if paired:
+        heads = "".join(f"<th>{html.escape(r)}</th>" for r in names)
+        paired_html = (
+            f'<p class="note">Paired against {_swatch(ctrls[0])} on the same samples: failed '
+            f"only by {html.escape(ctrls[0])} / only by the controller, and the exact McNemar "
+            "p-value of that split.</p>\n<table>\n<tr><th class=\"name\">controller</th>"
+            f"{heads}</tr>\n" + "\n".join(paired) + "\n</table>")
+    return ("<h2>Requirement verdicts</h2>\n<p class=\"note\">p_fail [exact "
+            f"{100 * conf:g}% Clopper–Pearson interval]: the share of samples that exceed the "
+            "limit (a sample that did not finish ok fails all). <i>Certified</i>: the one-sided "
+            f"{100 * conf:g}% upper bound is below the target p_fail = {eps:g}; with no failure "
+            f"that takes {n0} samples.</p>\n<table>\n<tr><th class=\"name\">requirement</th>"
+            f"{head}</tr>\n" + "\n".join(rows) + "\n</table>\n" + paired_html)
 
 
 def _summary_table(results) -> str:
@@ -485,6 +571,7 @@ def render_html(results, figures: list[tuple[FigureSpec, Path]], fmt: str) -> st
         name=html.escape(results.config.name),
         compared=_compared(results),
         headline=html.escape(_headline(results)),
+        verdicts=_verdict_table(results),
         summary=_summary_table(results),
         paired=_paired_table(results),
         nominal=_nominal_table(results),

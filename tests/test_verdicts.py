@@ -239,18 +239,24 @@ def ran(tmp_path_factory):
     return d, out
 
 
+def _bits(v):
+    """A value as (dtype, bytes), so that NaN == NaN; strings as a list."""
+    a = np.asarray(v)
+    return a.tolist() if a.dtype.kind == "O" else (a.dtype.str, a.shape, a.tobytes())
+
+
 def _attrs(path):
-    """Every attribute and dataset under /requirements, as {path: value}."""
+    """Every attribute and dataset under /requirements, as {path: bits}."""
     got = {}
     with h5py.File(path, "r") as f:
         def visit(name, obj):
             for k, v in obj.attrs.items():
-                got[f"{name}@{k}"] = np.asarray(v).tolist()
+                got[f"{name}@{k}"] = _bits(v)
             if isinstance(obj, h5py.Dataset):
-                got[name] = (obj.dtype.str, obj[()].tolist())
+                got[name] = _bits(obj[()])
         f["requirements"].visititems(visit)
         for k, v in f["requirements"].attrs.items():
-            got[f"@{k}"] = np.asarray(v).tolist()
+            got[f"@{k}"] = _bits(v)
     return got
 
 
@@ -286,6 +292,27 @@ def test_run_writes_requirements_and_verify_writes_the_same(ran):
     assert res.returncode == 0, res.stderr
     assert "certified" in res.stdout and "pos_max <= 0.012" in res.stdout
     assert _attrs(copy) == before  # bitwise the same values and dtypes
+    assert len(before) > 100
+
+
+def test_summary_and_report_open_with_the_verdicts(ran, tmp_path):
+    from ductjax.cli import format_summary
+    from ductjax.report import write_report
+
+    d, out = ran
+    r = ductjax.open_results(out)
+    text = format_summary(r)
+    assert text.startswith("requirements: p_fail")
+    assert "pos_ss <= 0.006" in text.splitlines()[3]
+    page = write_report(r, tmp_path).read_text()
+    assert page.index("Requirement verdicts") < page.index("Monte Carlo summary")
+    assert (tmp_path / "requirements_p_fail.png").stat().st_size > 1000
+    # a study without [requirements] keeps its summary and report as they were
+    bare = ductjax.open_results(out)
+    bare.requirements = {}
+    assert not format_summary(bare).startswith("requirements")
+    assert "Requirement verdicts" not in write_report(bare, tmp_path / "b").read_text()
+    assert not (tmp_path / "b" / "requirements_p_fail.png").exists()
 
 
 def test_verify_refuses_bad_input_with_one_line(ran):
