@@ -188,6 +188,12 @@ def test_requirements_table_round_trips_and_leaves_other_studies_alone():
     assert "[requirements]" not in base.to_toml()
     # the limits do not change what the samples are: a study resumes across an edit of them
     assert cfg.fingerprint() == base.fingerprint()
+    # and a study without them writes no /requirements group
+    from ductjax.study import verdict_groups
+
+    m = {c: _metrics([0.1], [0.1], [0]) for c in base.study.controllers}
+    assert verdict_groups(base, m) == {}
+    assert set(verdict_groups(cfg, m)) == {"requirements"}
 
 
 @pytest.mark.parametrize("table,key", [
@@ -319,10 +325,12 @@ def test_verify_refuses_bad_input_with_one_line(ran):
     d, out = ran
     stamp = out.read_bytes()
     (d / "bad.toml").write_text(STUDY.replace("pos_ss = 0.006", "pos_sss = 0.006"))
-    res = _cli("verify", "bad.toml", "--out", "v.h5", cwd=d)
-    assert res.returncode == 2
-    assert res.stderr.strip().splitlines() == [res.stderr.strip()]
-    assert res.stderr.startswith("ductjax: error: [requirements] pos_sss")
+    for cmd in ("verify", "run"):
+        res = _cli(cmd, "bad.toml", "--out", "v.h5" if cmd == "verify" else "new.h5", cwd=d)
+        assert res.returncode == 2
+        assert res.stderr.strip().splitlines() == [res.stderr.strip()]
+        assert res.stderr.startswith("ductjax: error: [requirements] pos_sss")
+    assert not (d / "new.h5").exists() and not (d / "new.h5.partial").exists()
     (d / "none.toml").write_text(STUDY.split("[requirements]")[0])
     res = _cli("verify", "none.toml", "--out", "v.h5", cwd=d)
     assert res.returncode == 2 and "no [requirements]" in res.stderr
