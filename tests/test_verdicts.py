@@ -305,7 +305,7 @@ def test_summary_and_report_open_with_the_verdicts(ran, tmp_path):
     from ductjax.cli import format_summary
     from ductjax.report import write_report
 
-    d, out = ran
+    _, out = ran
     r = ductjax.open_results(out)
     text = format_summary(r)
     assert text.startswith("requirements: p_fail")
