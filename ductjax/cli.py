@@ -75,7 +75,7 @@ def _simulate(args) -> int:
     from ductjax.study import simulate
 
     config = load_study(args.study)
-    out, nominal = simulate(config, args.out)
+    out, nominal = simulate(config, args.out, force=args.force)
     figs = nominal_figures({c: sig for c, (_, sig) in nominal.items()}, out.parent)
     print(f"study {config.name}: nominal run, {config.time.horizon:g} s, "
           f"dt = {config.time.control_dt:g} s, {config.time.substeps} RK4 substeps")
@@ -86,24 +86,30 @@ def _simulate(args) -> int:
     return 0
 
 
+_FORCE_HELP = ("run a study whose estimated memory, disk or run time is over the limits "
+               "(docs/model.md §9)")
+
+
 def _simulate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("study", help="study file (TOML)")
     p.add_argument("--out", type=Path, help="results file (default results/<name>/<name>.h5)")
+    p.add_argument("--force", action="store_true", help=_FORCE_HELP)
 
 
 def _run(args) -> int:
-    from ductjax import distributed
+    from ductjax import budget, distributed
     from ductjax.config import load_study
     from ductjax.store import open_results
     from ductjax.study import run_study
 
     config = load_study(args.study)  # a bad study exits 2 before any process connects
+    budget.check(config, force=args.force, out=args.out or config.default_out())
     # Before any JAX computation: jax.distributed must see the backend start.
     distributed.initialize(args.coordinator, args.num_processes, args.process_id,
                            heartbeat_timeout_s=args.heartbeat_timeout)
     import jax
 
-    out = run_study(config, args.out, overwrite=args.overwrite)
+    out = run_study(config, args.out, overwrite=args.overwrite, force=args.force)
     if jax.process_index() != 0:
         print(f"ductjax: process {jax.process_index()} of {jax.process_count()}: share "
               f"computed; process 0 wrote {out}", file=sys.stderr)
@@ -127,6 +133,7 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, help="results file (default results/<name>/<name>.h5)")
     p.add_argument("--overwrite", action="store_true", help="replace a finished results file")
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")
+    p.add_argument("--force", action="store_true", help=_FORCE_HELP)
     g = p.add_argument_group(
         "several processes or hosts",
         "give all three, or none: then a Slurm (srun) or Open MPI launch is detected, and "

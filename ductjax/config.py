@@ -155,16 +155,32 @@ class TuningSection:
 
 @dataclasses.dataclass(frozen=True)
 class Uncertain:
-    """One ``[uncertainty]`` entry: ``dist`` is "uniform" (a=lo, b=hi) or "normal" (a=mean,
-    b=std)."""
+    """One ``[uncertainty]`` entry: ``dist`` is "uniform" (a=lo, b=hi), "normal" (a=mean,
+    b=std) or "truncated_normal" (a=mean, b=std, cut to [lo, hi]; docs/model.md §8)."""
 
     name: str
     dist: str
     a: float
     b: float
+    lo: float = -math.inf  # truncated_normal only
+    hi: float = math.inf
+
+    def numbers(self) -> list[float]:
+        """The numbers of the study file's entry, ``{ dist = numbers }``."""
+        if self.dist == "truncated_normal":
+            return [self.a, self.b, self.lo, self.hi]
+        return [self.a, self.b]
+
+    def support(self) -> tuple[float, float]:
+        """The closed range [lo, hi] of the values a draw can take."""
+        if self.dist == "uniform":
+            return self.a, self.b
+        if self.dist == "truncated_normal":
+            return self.lo, self.hi
+        return (self.a, self.a) if self.b == 0 else (-math.inf, math.inf)
 
     def describe(self) -> str:
-        return f"{self.dist}({self.a!r}, {self.b!r})"
+        return f"{self.dist}({', '.join(repr(x) for x in self.numbers())})"
 
 
 DEFAULT_UNCERTAINTY: tuple[Uncertain, ...] = (  # spec §6, in the canonical order
@@ -299,35 +315,117 @@ def _check_bound(where: str, value: float, bound: str) -> None:
         raise StudyError(f"{where}: must be >= 0, got {value!r}")
 
 
+_DIST_NUMBERS = {
+    "uniform": "[lo, hi]",
+    "normal": "[mean, std]",
+    "truncated_normal": "[mean, std, lo, hi]",
+}
+
+
 def _parse_uncertainty(table: Any) -> tuple[Uncertain, ...]:
+    """The ``[uncertainty]`` entries, in canonical order; the support of each distribution is
+    checked against its parameter's bounds by :func:`_check_supports`."""
     if not isinstance(table, dict):
         raise StudyError(f"[uncertainty]: expected a table, got {_type_name(table)}")
+    forms = " or ".join(f"{{ {d} = {n} }}" for d, n in _DIST_NUMBERS.items())
     out = []
     for key, spec in table.items():
         where = f"[uncertainty] {key}"
         if key not in UNCERTAIN_KEYS:
             raise StudyError(f"{where}: unknown parameter (allowed: {', '.join(UNCERTAIN_KEYS)})")
         if not isinstance(spec, dict) or len(spec) != 1:
+            raise StudyError(f"{where}: expected {forms}")
+        (dist, numbers), = spec.items()
+        if dist not in _DIST_NUMBERS:
             raise StudyError(
-                f"{where}: expected {{ uniform = [lo, hi] }} or {{ normal = [mean, std] }}"
+                f"{where}: unknown distribution {dist!r} (use {', '.join(_DIST_NUMBERS)})"
             )
-        (dist, pair), = spec.items()
-        if dist not in ("uniform", "normal"):
-            raise StudyError(f"{where}: unknown distribution {dist!r} (use uniform or normal)")
-        if not isinstance(pair, list) or len(pair) != 2:
-            raise StudyError(f"{where}: {dist} expects a list of two numbers, got {pair!r}")
-        a, b = (_check_type(f"{where}.{dist}", x, float) for x in pair)
-        bound = _PLANT_BOUNDS[key]
+        want = _DIST_NUMBERS[dist]
+        if not isinstance(numbers, list) or len(numbers) != want.count(",") + 1:
+            raise StudyError(f"{where}: {dist} expects {want}, got {numbers!r}")
+        x = [_check_type(f"{where}.{dist}", v, float) for v in numbers]
         if dist == "uniform":
-            if a > b:
-                raise StudyError(f"{where}: uniform lo > hi ({a!r} > {b!r})")
-            _check_bound(f"{where}: uniform lo", a, bound)
-        else:
-            if b < 0:
-                raise StudyError(f"{where}: normal std must be >= 0, got {b!r}")
-            _check_bound(f"{where}: normal mean", a, bound)
-        out.append(Uncertain(key, dist, a, b))
+            if x[0] > x[1]:
+                raise StudyError(f"{where}: uniform lo > hi ({x[0]!r} > {x[1]!r})")
+            out.append(Uncertain(key, dist, x[0], x[1]))
+            continue
+        if x[1] < 0:
+            raise StudyError(f"{where}: {dist} std must be >= 0, got {x[1]!r}")
+        if dist == "normal":
+            out.append(Uncertain(key, dist, x[0], x[1]))
+            continue
+        mean, std, lo, hi = x
+        if not std > 0 or not lo < hi:
+            raise StudyError(
+                f"{where}: truncated_normal needs std > 0 and lo < hi, got {numbers!r}"
+            )
+        if _normal_mass(mean, std, lo, hi) == 0.0:
+            raise StudyError(
+                f"{where}: truncated_normal [lo, hi] = [{lo!r}, {hi!r}] lies too far in the "
+                f"tail of normal({mean!r}, {std!r}) to draw from in float64"
+            )
+        out.append(Uncertain(key, dist, mean, std, lo, hi))
     return tuple(sorted(out, key=lambda u: UNCERTAIN_KEYS.index(u.name)))
+
+
+def _normal_mass(mean: float, std: float, lo: float, hi: float) -> float:
+    """P(lo <= X <= hi) for X ~ normal(mean, std), taken in the tail nearer the interval, as
+    ``montecarlo`` draws it (docs/model.md §8)."""
+    alpha, beta = (lo - mean) / std, (hi - mean) / std
+    if alpha > 0:  # upper tail: mirror it, where the CDF keeps its precision
+        alpha, beta = -beta, -alpha
+    return 0.5 * (math.erfc(-beta / math.sqrt(2)) - math.erfc(-alpha / math.sqrt(2)))
+
+
+def _check_supports(uncertainty: tuple[Uncertain, ...], plant: PlantParams) -> None:
+    """Every value a distribution can draw must satisfy its parameter's bound, not only the
+    nominal value (docs/model.md §9): a normal has unbounded support, so it is refused on a
+    bounded parameter; |cm_offset| stays below half of the smallest track drawn."""
+    support = {u.name: u.support() for u in uncertainty}
+    for u in uncertainty:
+        where = f"[uncertainty] {u.name}: {u.describe()}"
+        lo, hi = support[u.name]
+        bound = _PLANT_BOUNDS[u.name]
+        if not (lo > 0 if bound == _POSITIVE else lo >= 0 if bound == _NONNEG else True):
+            how = (
+                "draws values on the whole real line"
+                if math.isinf(lo) else f"can draw {lo!r}"
+            )
+            fix = " (use uniform or truncated_normal)" if u.dist == "normal" else ""
+            raise StudyError(f"{where} {how}, but {u.name} must be {bound}{fix}")
+    if "cm_offset" in support or "track" in support:
+        lo, hi = support.get("cm_offset", (plant.cm_offset, plant.cm_offset))
+        half = 0.5 * support.get("track", (plant.track, plant.track))[0]
+        if not max(-lo, hi) < half:
+            drawn = [u.describe() for u in uncertainty if u.name in ("cm_offset", "track")]
+            raise StudyError(
+                f"[uncertainty] cm_offset: with {' and '.join(drawn)}, |cm_offset| can reach "
+                f"{max(-lo, hi)!r} m, not below half the smallest track ({half!r} m)"
+            )
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    """The table of a study file; a file that cannot be read or is not UTF-8 TOML is a
+    :class:`StudyError`. A UTF-8 byte order mark at the head is allowed (some editors write
+    one)."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise StudyError(f"{path}: no such study file") from None
+    except IsADirectoryError:
+        raise StudyError(f"{path}: is a directory, not a study file") from None
+    except OSError as exc:
+        raise StudyError(f"{path}: cannot read the study file ({exc.strerror})") from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise StudyError(
+            f"{path}: not a UTF-8 text file (byte {exc.start} is {data[exc.start]:#04x})"
+        ) from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise StudyError(f"{path}: not valid TOML ({exc})") from None
 
 
 _SECTIONS = ("study", "time", "reference", "platform", "brush", "sensor", "gains",
@@ -352,12 +450,7 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
     else:
         path = Path(source)
         default_name = path.stem
-        try:
-            raw = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise StudyError(f"{path}: no such study file") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise StudyError(f"{path}: not valid TOML ({exc})") from None
+        raw = _read_toml(path)
     for section in raw:
         if section not in _SECTIONS:
             raise StudyError(f"[{section}]: unknown section (allowed: {', '.join(_SECTIONS)})")
@@ -415,6 +508,7 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
     uncertainty = (
         _parse_uncertainty(raw["uncertainty"]) if "uncertainty" in raw else DEFAULT_UNCERTAINTY
     )
+    _check_supports(uncertainty, plant)
 
     sens = SensitivitySection(
         **_parse_section("sensitivity", raw.get("sensitivity", {}), SensitivitySection)
@@ -447,13 +541,34 @@ def _check_metric(where: str, metric: str) -> None:
         raise StudyError(f"{where}: unknown metric {metric!r} (allowed: {', '.join(allowed)})")
 
 
+#: Longest study name, in UTF-8 bytes: it becomes a file name (``<name>.h5``, and beside it
+#: ``<name>.h5.partial`` and ``<name>.h5.tmp-<pid>``), which most file systems cap at 255.
+MAX_NAME_BYTES = 200
+#: Sample indices are uint32 (``fold_in``) and 2^32 - 1 is the nominal run's (docs/model.md §8).
+MAX_SAMPLES = 2**32 - 1
+
+
 def _validate_study(s: StudySection) -> None:
     if not s.name or any(c in s.name for c in "/\\") or s.name.startswith("."):
         raise StudyError(f"[study] name: must be a plain file name, got {s.name!r}")
+    if not s.name.isprintable():
+        raise StudyError(f"[study] name: must not hold control characters, got {s.name!r}")
+    if len(s.name.encode("utf-8", "surrogatepass")) > MAX_NAME_BYTES:
+        raise StudyError(
+            f"[study] name: at most {MAX_NAME_BYTES} bytes (it names files), got "
+            f"{len(s.name.encode('utf-8', 'surrogatepass'))}"
+        )
+    if "\0" in s.out:
+        raise StudyError(f"[study] out: must not hold a NUL character, got {s.out!r}")
     if not 0 <= s.seed < 2**32:
         raise StudyError(f"[study] seed: must be in [0, 2^32), got {s.seed!r}")
     if s.n_samples < 1:
         raise StudyError(f"[study] n_samples: must be >= 1, got {s.n_samples!r}")
+    if s.n_samples > MAX_SAMPLES:
+        raise StudyError(
+            f"[study] n_samples: at most 2^32 - 1 = {MAX_SAMPLES} (sample indices are 32-bit and "
+            f"2^32 - 1 is the nominal run's), got {s.n_samples!r}"
+        )
     if not s.controllers:
         raise StudyError("[study] controllers: must name at least one controller")
     for c in s.controllers:
@@ -473,16 +588,31 @@ def _validate_study(s: StudySection) -> None:
         raise StudyError(f"[study] dtype: must be \"float64\" or \"float32\", got {s.dtype!r}")
 
 
+#: Fewest control periods N of a horizon: the steady-state window of pos_ss is k >= 2N/3.
+MIN_STEPS = 3
+
+
 def _validate_time(t: TimeSection) -> None:
     _check_bound("[time] horizon", t.horizon, _POSITIVE)
     _check_bound("[time] control_dt", t.control_dt, _POSITIVE)
     if t.substeps < 1:
         raise StudyError(f"[time] substeps: must be >= 1, got {t.substeps!r}")
     ratio = t.horizon / t.control_dt
+    if not math.isfinite(ratio):
+        raise StudyError(
+            f"[time] control_dt: {t.control_dt!r} s makes horizon / control_dt = {ratio!r} "
+            f"control periods"
+        )
     if t.n_steps < 1 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
         raise StudyError(
             f"[time] horizon: must be a whole number of control periods "
             f"({t.horizon!r} / {t.control_dt!r} = {ratio!r})"
+        )
+    if t.n_steps < MIN_STEPS:
+        # pos_ss averages t_k >= 2T/3, empty below N = 3 (docs/model.md §7).
+        raise StudyError(
+            f"[time] horizon: at least {MIN_STEPS} control periods ({MIN_STEPS * t.control_dt!r}"
+            f" s), so that the steady-state window t >= 2T/3 holds a sample; got {t.n_steps}"
         )
 
 
@@ -515,7 +645,7 @@ def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
         "brush": {k: plant[k] for k in BRUSH_KEYS},
         "sensor": dataclasses.asdict(cfg.sensor),
         "gains": dataclasses.asdict(cfg.gains),
-        "uncertainty": {u.name: {u.dist: [u.a, u.b]} for u in cfg.uncertainty},
+        "uncertainty": {u.name: {u.dist: u.numbers()} for u in cfg.uncertainty},
         "sensitivity": dataclasses.asdict(cfg.sensitivity),
         "tuning": dataclasses.asdict(cfg.tuning),
     }

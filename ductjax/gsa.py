@@ -7,7 +7,8 @@ For a metric Y = f(X_1..X_D) of the D uncertain plant parameters (``[uncertainty
     ST_i = E[Var(Y | X_~i)] / Var(Y)               total: X_i with all its interactions
 
 SALib (the ``gsa`` extra) draws the Saltelli design, N (D + 2) rows for a base sample N, from
-the study's distributions (uniform -> 'unif' on [lo, hi], normal -> 'norm' with [mean, std]),
+the study's distributions (uniform -> 'unif' on [lo, hi], normal -> 'norm' with [mean, std],
+truncated_normal -> 'truncnorm'),
 and estimates the indices with bootstrap 95% intervals. ductjax evaluates the rows in padded
 batches of ``[study] chunk_size`` with the Monte Carlo engine.
 
@@ -86,6 +87,10 @@ def sobol_problem(uncertainty: Sequence[Any]) -> tuple[dict[str, Any], dict[str,
             fixed[u.name] = u.a
             continue
         names.append(u.name)
+        if u.dist == "truncated_normal":  # SALib's order: [lo, hi, mean, std]
+            bounds.append([u.lo, u.hi, u.a, u.b])
+            dists.append("truncnorm")
+            continue
         bounds.append([u.a, u.b])
         dists.append("unif" if u.dist == "uniform" else "norm")
     problem = {"num_vars": len(names), "names": names, "bounds": bounds, "dists": dists}

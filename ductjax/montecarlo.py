@@ -19,11 +19,12 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.special
 import numpy as np
 
 from ductjax.config import UNCERTAIN_KEYS, StudyConfig
 from ductjax.controllers import CONTROLLERS
-from ductjax.metrics import METRIC_NAMES
+from ductjax.metrics import METRIC_NAMES, STATUS_OK
 from ductjax.params import ControllerParams, PlantParams, SensorParams, TimeGrid, cast, is_static
 from ductjax.rollout import SIGNAL_NAMES, e_pos_only, rollout
 
@@ -40,6 +41,7 @@ __all__ = [
     "evaluate",
     "run_nominal",
     "run_samples",
+    "defined_metrics",
     "run_traces",
 ]
 
@@ -77,10 +79,26 @@ def _draw(plant_keys: Any, uncertainty: tuple) -> dict[str, Any]:
         if u.dist == "uniform":
             x = jax.vmap(lambda k: jax.random.uniform(k, (), jnp.float64))(ks)
             out[u.name] = u.a + (u.b - u.a) * x
+        elif u.dist == "truncated_normal":
+            x = jax.vmap(lambda k: jax.random.uniform(k, (), jnp.float64))(ks)
+            out[u.name] = _truncated_normal(x, u.a, u.b, u.lo, u.hi)
         else:
             x = jax.vmap(lambda k: jax.random.normal(k, (), jnp.float64))(ks)
             out[u.name] = u.a + u.b * x
     return out
+
+
+def _truncated_normal(u: Any, mean: float, std: float, lo: float, hi: float) -> Any:
+    """Inverse-CDF draws of normal(mean, std) cut to [lo, hi] from uniforms ``u`` in [0, 1)
+    (docs/model.md §8). In the upper tail the mirror image is drawn, where the CDF keeps its
+    precision; the clip only absorbs the last bit of rounding at the ends."""
+    alpha, beta = (lo - mean) / std, (hi - mean) / std
+    sign = 1.0
+    if alpha > 0:
+        alpha, beta, sign, u = -beta, -alpha, -1.0, 1.0 - u
+    pa, pb = jax.scipy.special.ndtr(alpha), jax.scipy.special.ndtr(beta)
+    z = jax.scipy.special.ndtri(pa + u * (pb - pa))
+    return jnp.clip(mean + sign * std * z, lo, hi)
 
 
 def draw_samples(config: StudyConfig, indices: Any) -> dict[str, np.ndarray]:
@@ -161,7 +179,7 @@ def run_nominal(config: StudyConfig, controller: str) -> tuple[dict, dict]:
     seed. Returns (metrics: name -> scalar, signals: name -> [K])."""
     _, dist_keys = sample_keys(config.study.seed, np.array([NOMINAL_INDEX]))
     m, sig = evaluate(config, controller, {}, dist_keys, observe=_signals)
-    metrics = {k: v[0] for k, v in zip(METRIC_NAMES, m)}
+    metrics = {k: v[0] for k, v in defined_metrics(m).items()}
     signals = {k: v[0] for k, v in zip(SIGNAL_NAMES, sig)}
     return metrics, signals
 
@@ -252,12 +270,28 @@ def _run(config: StudyConfig, controller: str, indices: np.ndarray, pad_to: int,
     )
 
 
+def defined_metrics(m: Any) -> dict[str, np.ndarray]:
+    """Metrics (name -> [n]) with NaN in every metric of a sample whose status is not ok.
+
+    A diverged or non-finite trajectory's sums hold whatever its frozen state gave (inf, NaN
+    or huge), so they are not metrics of anything (docs/model.md §7); NaN keeps them out of
+    any statistic that forgets to filter on status, and the status says why."""
+    out = {k: np.asarray(v) for k, v in zip(METRIC_NAMES, m)}
+    bad = out["status"] != STATUS_OK
+    if bad.any():
+        for k in METRIC_NAMES:
+            if k != "status":
+                out[k] = np.where(bad, np.nan, out[k])
+    return out
+
+
 def run_samples(
     config: StudyConfig, controller: str, indices: np.ndarray, pad_to: int = 0
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Metrics (name -> [n]) and float32 e_pos [n, K] of Monte Carlo samples ``indices``."""
+    """Metrics (name -> [n]; NaN where status is not ok) and float32 e_pos [n, K] of Monte
+    Carlo samples ``indices``."""
     m, e_pos = _run(config, controller, indices, pad_to, e_pos_only)
-    return dict(zip(METRIC_NAMES, m)), e_pos
+    return defined_metrics(m), e_pos
 
 
 def run_traces(config: StudyConfig, controller: str, indices: np.ndarray) -> dict[str, np.ndarray]:

@@ -116,6 +116,9 @@ class PaperSine:
     def position(self, t: Any) -> tuple[Any, Any]:
         return self.speed * t, self.amplitude * jnp.sin(2.0 * jnp.pi * t / self.period)
 
+    def validate(self) -> None:
+        _positive(speed=self.speed, period=self.period)  # t / period: period 0 is all NaN
+
     def sample(self, t: Any) -> RefSample:
         return sample_from_position(self.position, t)
 

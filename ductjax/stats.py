@@ -60,7 +60,8 @@ def paired_difference(
     ``win_rate`` is the share of those samples where b is lower than a.
     """
     ok = np.asarray(ok, bool)
-    d = (np.asarray(a, np.float64) - np.asarray(b, np.float64))[ok]
+    # Mask first: a not-ok sample's metrics may be NaN or inf, and inf - inf warns.
+    d = np.asarray(a, np.float64)[ok] - np.asarray(b, np.float64)[ok]
     if len(d) == 0:
         nan = float("nan")
         return dict(mean=nan, ci95_lo=nan, ci95_hi=nan, win_rate=nan, n_ok=0)

@@ -11,11 +11,12 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Callable, Iterator, Mapping
 
 import jax
 import numpy as np
 
+from ductjax import budget
 from ductjax import distributed as dist
 from ductjax import montecarlo as mc
 from ductjax import store
@@ -44,14 +45,18 @@ def _config(config: StudyConfig | str | os.PathLike | Mapping) -> StudyConfig:
 
 
 def simulate(
-    config: StudyConfig | str | os.PathLike | Mapping, out: str | os.PathLike | None = None
+    config: StudyConfig | str | os.PathLike | Mapping, out: str | os.PathLike | None = None,
+    *, force: bool = False,
 ) -> tuple[Path, dict[str, tuple[dict, dict]]]:
     """The nominal run of each controller, written to ``out`` (root attrs and ``/nominal``).
+
+    ``force`` runs it even when :func:`ductjax.budget.check` finds it too large.
 
     Returns:
         The file written and {controller: (metrics, signals)}.
     """
     config = _config(config)
+    budget.check(config, force=force, nominal_only=True)
     out = Path(out) if out is not None else config.default_out()
     t0 = time.perf_counter()
     nominal = {c: mc.run_nominal(config, c) for c in config.study.controllers}
@@ -59,15 +64,28 @@ def simulate(
     return out, nominal
 
 
-def todo_ranges(done: list[tuple[int, int]], n: int, chunk: int) -> list[tuple[int, int]]:
-    """The sample ranges [start, stop) of at most ``chunk`` samples not yet in ``done``."""
+def missing_ranges(done: list[tuple[int, int]], n: int) -> list[tuple[int, int]]:
+    """The gaps [start, stop) of samples 0..n-1 not covered by ``done``: at most one more than
+    there are committed chunks, however large n is."""
     out, pos = [], 0
     for start, stop in sorted(done) + [(n, n)]:
-        while pos < start:
-            out.append((pos, min(pos + chunk, start)))
-            pos = out[-1][1]
+        if pos < start:
+            out.append((pos, start))
         pos = max(pos, stop)
     return out
+
+
+def iter_chunks(gaps: list[tuple[int, int]], chunk: int) -> Iterator[tuple[int, int]]:
+    """The gaps cut into ranges of at most ``chunk`` samples, one at a time: nothing that
+    grows with n_samples is built up front."""
+    for start, stop in gaps:
+        for a in range(start, stop, chunk):
+            yield a, min(a + chunk, stop)
+
+
+def todo_ranges(done: list[tuple[int, int]], n: int, chunk: int) -> list[tuple[int, int]]:
+    """The sample ranges [start, stop) of at most ``chunk`` samples not yet in ``done``."""
+    return list(iter_chunks(missing_ranges(done, n), chunk))
 
 
 def summarize_metrics(
@@ -138,6 +156,7 @@ def run_study(
     overwrite: bool = False,
     progress: bool = True,
     on_chunk: Callable[[int, int], None] | None = None,
+    force: bool = False,
 ) -> Path:
     """Run (or resume) a Monte Carlo study and write its results file (spec §9).
 
@@ -148,6 +167,8 @@ def run_study(
             configuration.
         progress: show a progress bar (terminal) or progress lines (otherwise) on stderr.
         on_chunk: called with (start, stop) after each chunk is committed.
+        force: run a study whose estimated memory or run time is over the limits of
+            :func:`ductjax.budget.check`.
 
     With several processes (:func:`ductjax.distributed.initialize` first), every process
     calls this: each computes its share of every chunk, and process 0 alone commits the
@@ -157,8 +178,9 @@ def run_study(
         The path of the finished file.
 
     Raises:
-        StudyError: a finished file exists and ``overwrite`` is false, or a partial study
-            from another configuration is in the way.
+        StudyError: a finished file exists and ``overwrite`` is false, a partial study
+            from another configuration is in the way, or the study is too large to run
+            (:func:`ductjax.budget.check`) and ``force`` is false.
     """
     config = _config(config)
     out = Path(out) if out is not None else config.default_out()
@@ -168,20 +190,21 @@ def run_study(
     # directory and the results file, and tells the others which chunks remain.
     lead, several = jax.process_index() == 0, jax.process_count() > 1
 
+    budget.check(config, force=force, out=out)  # before anything is written (docs/model.md §9)
     partial = store.PartialStore(out)
-    todo = None
+    gaps = None
     if lead:
         try:
             if out.exists() and not overwrite:
                 raise StudyError(f"{out}: already exists; use --overwrite to replace it")
             partial.open(config, discard=overwrite)
-            todo = todo_ranges(partial.completed(), n, chunk)
+            gaps = missing_ranges(partial.completed(), n)
         except StudyError as exc:
             if several:
                 dist.broadcast_from_0({"error": str(exc)})
             raise
     if several:
-        todo = [tuple(r) for r in dist.broadcast_from_0(todo)]
+        gaps = [tuple(r) for r in dist.broadcast_from_0(gaps)]
 
     if lead and not partial.has("nominal"):
         t0 = time.perf_counter()
@@ -194,9 +217,9 @@ def run_study(
         partial.save_traces(traces, seconds=time.perf_counter() - t0)
 
     show = progress and lead
-    bar = _Progress(n, n - sum(b - a for a, b in todo), config.name) if show else None
+    bar = _Progress(n, n - sum(b - a for a, b in gaps), config.name) if show else None
     try:
-        for start, stop in todo:
+        for start, stop in iter_chunks(gaps, chunk):
             t0 = time.perf_counter()
             results = _chunk_results(config, start, stop)
             if not lead:
@@ -231,7 +254,9 @@ def _chunk_results(
 ) -> dict[str, tuple[dict[str, np.ndarray], np.ndarray]] | None:
     """controller -> (metrics, e_pos) of samples [start, stop); ``None`` on processes other
     than 0, which compute their share and hand it to process 0."""
-    chunk = config.study.chunk_size
+    # Pad a short last chunk to the full chunk's shape (one compiled program), but never past
+    # the study: a chunk_size above n_samples would only be padding.
+    chunk = min(config.study.chunk_size, config.study.n_samples)
     if jax.process_count() == 1:
         idx = np.arange(start, stop)
         return {c: mc.run_samples(config, c, idx, pad_to=chunk) for c in config.study.controllers}

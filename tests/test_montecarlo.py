@@ -78,7 +78,8 @@ def test_destabilising_gains_are_data_not_a_crash(short_study):
     cfg = load_study(short_study() | {"gains": {"k4": -30.0}})
     m, _ = mc.run_samples(cfg, "backstepping", np.arange(6))
     assert np.all(m["status"] == STATUS_DIVERGED)
-    for name in METRIC_NAMES:
-        assert np.all(np.isfinite(m[name])), name
+    for name in METRIC_NAMES:  # a not-ok sample has no metrics (docs/model.md §7)
+        if name != "status":
+            assert np.all(np.isnan(m[name])), name
     ok, _ = mc.run_samples(load_study(short_study()), "backstepping", np.arange(6))
     assert np.all(ok["status"] == STATUS_OK)

@@ -1,0 +1,271 @@
+"""Study input a hostile but fair user can give: unreadable files, absurd sizes, degenerate
+values and distributions whose draws break a parameter's bound. Each is refused before anything
+runs, with one line naming the key, and exit status 2; none runs into NaN or a traceback."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import scipy.stats
+
+import ductjax
+from ductjax import budget, cli, load_study, montecarlo as mc, stats, study
+from ductjax.config import MAX_SAMPLES, StudyError
+from ductjax.metrics import METRIC_NAMES, STATUS_OK
+
+
+def _main(capsys, *argv) -> tuple[int, str]:
+    """``ductjax *argv`` in this process: (exit status, stderr). An exception that is not a
+    one-line error propagates and fails the test."""
+    code = cli.main([str(a) for a in argv])
+    return code, capsys.readouterr().err
+
+
+def _one_line_error(code: int, err: str, *words: str) -> None:
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("ductjax: error: "), err
+    for w in words:
+        assert w in lines[0], (w, err)
+
+
+# ----------------------------------------------------------------------------------------
+# The study file itself
+
+
+@pytest.mark.parametrize("case", ["directory", "binary", "latin-1", "tiny dt", "NUL name",
+                                  "long name", "period 0", "one period", "two periods"])
+@pytest.mark.parametrize("command", ["run", "simulate"])
+def test_bad_study_files_are_one_line_and_exit_2(tmp_path, capsys, case, command):
+    f = tmp_path / "s.toml"
+    want = {
+        "directory": (None, "is a directory"),
+        "binary": (b"\x00\x01\xff\xfe\x89HDF\r\n", "not a UTF-8"),
+        "latin-1": ('[study]\nname = "caf\xe9"\n'.encode("latin-1"), "not a UTF-8"),
+        "tiny dt": (b"[time]\ncontrol_dt = 5e-324\n", "[time] control_dt"),
+        "NUL name": (b'[study]\nname = "a\\u0000b"\n', "[study] name"),
+        "long name": (f'[study]\nname = "{"n" * 300}"\n'.encode(), "[study] name"),
+        "period 0": (b"[reference]\nperiod = 0.0\n", "[reference] period"),
+        "one period": (b"[time]\nhorizon = 0.01\n", "[time] horizon"),
+        "two periods": (b"[time]\nhorizon = 0.02\n", "[time] horizon"),
+    }
+    data, words = want[case]
+    if data is None:
+        f.mkdir()
+    else:
+        f.write_bytes(data)
+    out = tmp_path / "out" / "r.h5"
+    code, err = _main(capsys, command, f, "--out", out)
+    _one_line_error(code, err, words)
+    assert not out.parent.exists()
+
+
+def test_a_utf8_byte_order_mark_is_accepted(tmp_path):
+    f = tmp_path / "bom.toml"
+    f.write_bytes(b"\xef\xbb\xbf[study]\nn_samples = 7\n")
+    assert load_study(f).study.n_samples == 7
+
+
+def test_a_horizon_of_three_periods_defines_every_metric():
+    """The shortest horizon allowed: pos_ss's window t >= 2T/3 holds k = 2."""
+    cfg = load_study({"time": {"horizon": 0.03}, "study": {"n_samples": 8}})
+    m, _ = mc.run_samples(cfg, "backstepping_ipd", np.arange(8))
+    assert np.all(m["status"] == STATUS_OK)
+    for name in METRIC_NAMES:
+        assert np.all(np.isfinite(m[name])), name
+
+
+# ----------------------------------------------------------------------------------------
+# Sizes
+
+
+def test_n_samples_stays_within_the_sample_indices():
+    """Sample 2^32 would fold in as 0 and repeat sample 0's draws; 2^32 - 1 is the nominal's."""
+    assert MAX_SAMPLES == 2**32 - 1
+    for n in (2**32, 2**32 + 1, 10**12):
+        with pytest.raises(StudyError, match=r"n_samples: at most 2\^32 - 1.*32-bit"):
+            load_study({"study": {"n_samples": n}})
+        with pytest.raises(StudyError, match="n_samples"):
+            study.run_study({"study": {"n_samples": n}})
+    assert load_study({"study": {"n_samples": 2**32 - 1}}).study.n_samples == 2**32 - 1
+
+
+@pytest.mark.parametrize("section, key, value, words, commands", [
+    ("study", "n_samples", 2**32 - 1, "RK4 steps", ("run",)),
+    ("study", "n_samples", 10**9, "n_samples", ("run",)),
+    ("time", "control_dt", 1e-9, "control_dt", ("run", "simulate")),
+    ("time", "substeps", 10**8, "substeps", ("run",)),
+    ("time", "horizon", 1e6, "[time] horizon", ("run", "simulate")),
+])
+def test_studies_that_cannot_fit_are_refused_before_anything_runs(
+    tmp_path, capsys, monkeypatch, section, key, value, words, commands
+):
+    monkeypatch.setattr(mc, "evaluate", _must_not_run)
+    monkeypatch.setattr(budget, "total_memory", lambda: 8 * 10**9)  # an 8 GB machine
+    cfg = load_study({section: {key: value}})
+    out = tmp_path / "out" / "r.h5"
+    with pytest.raises(StudyError, match="estimated|RK4 steps"):
+        study.run_study(cfg, out)
+    assert not out.parent.exists()
+    f = tmp_path / "s.toml"
+    f.write_text(f"[{section}]\n{key} = {value!r}\n")
+    for command in commands:
+        code, err = _main(capsys, command, f, "--out", out)
+        _one_line_error(code, err, words, "--force")
+    assert not out.parent.exists()
+
+
+def _must_not_run(*args, **kwargs):
+    raise AssertionError("the study ran")
+
+
+def test_the_estimate_counts_steps_and_memory():
+    cfg = load_study({"study": {"n_samples": 1000, "chunk_size": 100, "trace_samples": 4,
+                                "trace_every": 10}, "time": {"horizon": 10.0}})
+    e = budget.estimate(cfg)
+    assert e.steps == (1000 + 4 + 1) * 2 * 1000 * 10
+    k = 100  # kept samples
+    # metrics + drawn values + index, and a copy
+    assert e.memory["stored metrics"] == 2 * 1000 * (2 * 11 * 8 + 8 * (7 + 1))
+    assert e.memory["one chunk"] == 2 * 2 * 104 * (4 * k + 11 * 8)
+    assert e.disk >= 2 * 1000 * 2 * 4 * k  # errors, twice while assembling
+    assert 0 < budget.total_memory() < 2**50
+    huge = load_study({"time": {"substeps": 10**8}})
+    assert budget.check(huge, force=True).seconds > budget.MAX_SECONDS
+
+
+def test_force_runs_a_study_over_the_limits(monkeypatch, tmp_path):
+    monkeypatch.setattr(budget, "MAX_SECONDS", 1e-9)
+    cfg = load_study({"study": {"n_samples": 8, "chunk_size": 8, "trace_samples": 0},
+                      "time": {"horizon": 0.5}})
+    with pytest.raises(StudyError, match="--force"):
+        study.run_study(cfg, tmp_path / "a.h5", progress=False)
+    assert not list(tmp_path.iterdir())
+    path = study.run_study(cfg, tmp_path / "a.h5", progress=False, force=True)
+    assert ductjax.open_results(path).metrics["backstepping"]["status"].shape == (8,)
+
+
+def test_a_chunk_is_never_padded_past_the_study(monkeypatch):
+    """chunk_size = 1e9 with 16 samples: the device batch is the 16 samples, not 1e9."""
+    seen = []
+
+    def record(config, controller, indices, pad_to=0):
+        seen.append((len(indices), pad_to))
+        return {}, None
+
+    monkeypatch.setattr(mc, "run_samples", record)
+    cfg = load_study({"study": {"n_samples": 16, "chunk_size": 10**9}})
+    study._chunk_results(cfg, 0, 16)
+    assert seen and all(pad_to <= 16 for _, pad_to in seen), seen
+
+
+def test_chunks_are_streamed_not_listed():
+    """The chunk list of 2^32 - 1 samples is not built: the gaps are one range."""
+    gaps = study.missing_ranges([(0, 256), (512, 768)], MAX_SAMPLES)
+    assert gaps == [(256, 512), (768, MAX_SAMPLES)]
+    it = study.iter_chunks(gaps, 256)
+    assert next(it) == (256, 512) and next(it) == (768, 1024)
+    assert study.todo_ranges([(0, 4), (8, 10)], 10, 3) == [(4, 7), (7, 8)]
+
+
+def test_padding_leaves_the_metrics_bitwise_unchanged():
+    cfg = load_study({"study": {"n_samples": 16, "chunk_size": 10**9}, "time": {"horizon": 1.0}})
+    small = study._chunk_results(cfg, 0, 16)
+    for c in cfg.study.controllers:
+        ref, e = mc.run_samples(cfg, c, np.arange(16), pad_to=256)
+        for m in METRIC_NAMES:
+            np.testing.assert_array_equal(small[c][0][m], ref[m], err_msg=m)
+        np.testing.assert_array_equal(small[c][1], e)
+
+
+# ----------------------------------------------------------------------------------------
+# Distributions: the bound holds on every value a distribution can draw
+
+
+@pytest.mark.parametrize("uncertainty, words", [
+    ({"mass": {"normal": [1.0, 5.0]}}, "mass: normal(1.0, 5.0) draws values on the whole"),
+    ({"mu_y": {"normal": [0.5, 0.1]}}, "mu_y must be >= 0"),
+    ({"mu_x": {"uniform": [-0.1, 0.1]}}, "can draw -0.1"),
+    ({"cm_offset": {"uniform": [-0.2, 0.2]}}, "half the smallest track"),
+    ({"cm_offset": {"normal": [0.0, 0.01]}}, "half the smallest track"),
+    ({"cm_offset": {"uniform": [0.0, 0.05]}, "track": {"uniform": [0.08, 0.3]}},
+     "half the smallest track (0.04 m)"),
+    ({"mass": {"truncated_normal": [8.0, 1.0, -1.0, 9.0]}}, "can draw -1.0"),
+    ({"mass": {"truncated_normal": [8.0, 0.0, 7.0, 9.0]}}, "std > 0"),
+    ({"mass": {"truncated_normal": [8.0, 1.0, 9.0, 7.0]}}, "lo < hi"),
+    ({"mass": {"truncated_normal": [0.0, 1.0, 50.0, 51.0]}}, "too far in the tail"),
+    ({"mass": {"truncated_normal": [8.0, 1.0, 7.0]}}, "[mean, std, lo, hi]"),
+])
+def test_distributions_that_can_break_a_bound_are_refused(uncertainty, words):
+    with pytest.raises(StudyError) as info:
+        load_study({"uncertainty": uncertainty})
+    assert words in str(info.value)
+    assert "\n" not in str(info.value)
+
+
+def test_distributions_within_their_bounds_are_accepted():
+    cfg = load_study({"uncertainty": {"arm_phase": {"normal": [0.0, 1.0]},
+                                      "mass": {"normal": [7.0, 0.0]},
+                                      "cm_offset": {"truncated_normal": [0.0, 0.05, -0.1, 0.1]}}})
+    assert {u.name: u.support() for u in cfg.uncertainty} == {
+        "mass": (7.0, 7.0), "arm_phase": (-math.inf, math.inf), "cm_offset": (-0.1, 0.1)}
+    assert load_study(ductjax.config.tomllib.loads(cfg.to_toml())) == cfg
+
+
+@pytest.mark.parametrize("mean, sd, lo, hi", [
+    (8.0, 0.5, 7.0, 9.0), (1.0, 5.0, 0.1, 20.0), (0.0, 1.0, 3.0, 4.0), (0.0, 1.0, -6.0, -5.0)])
+def test_truncated_normal_draws_follow_scipy_truncnorm(mean, sd, lo, hi):
+    n = 4000
+    tn = load_study({"uncertainty": {"arm_phase": {"truncated_normal": [mean, sd, lo, hi]}}})
+    x = mc.draw_samples(tn, np.arange(n))["arm_phase"]
+    a, b = (lo - mean) / sd, (hi - mean) / sd
+    dist = scipy.stats.truncnorm(a, b, loc=mean, scale=sd)
+    assert x.min() >= lo and x.max() <= hi
+    assert scipy.stats.kstest(x, dist.cdf).pvalue > 1e-3
+    # The inverse CDF of the uniforms of the same stream (docs/model.md §8).
+    uni = load_study({"uncertainty": {"arm_phase": {"uniform": [0.0, 1.0]}}})
+    u = mc.draw_samples(uni, np.arange(n))["arm_phase"]
+    np.testing.assert_allclose(x, dist.ppf(u), rtol=1e-9, atol=1e-12 * sd)
+
+
+def test_uniform_and_normal_draws_are_unchanged():
+    """The streams of existing studies: a uniform is lo + (hi - lo) U, a normal mean + std Z,
+    with U and Z drawn by jax.random from fold_in(plant_key, j)."""
+    import jax
+
+    cfg = load_study({"uncertainty": {"mu_x": {"uniform": [0.05, 0.15]},
+                                      "arm_phase": {"normal": [1.0, 2.0]}}})
+    d = mc.draw_samples(cfg, np.arange(5))
+    pk, _ = mc.sample_keys(0, np.arange(5))
+    j_mu, j_phase = ductjax.config.UNCERTAIN_KEYS.index("mu_x"), 12
+    assert ductjax.config.UNCERTAIN_KEYS[j_phase] == "arm_phase"
+    for i in range(5):
+        u = jax.random.uniform(jax.random.fold_in(pk[i], j_mu), (), np.float64)
+        z = jax.random.normal(jax.random.fold_in(pk[i], j_phase), (), np.float64)
+        # (to the last bit that XLA's fused multiply-add may round differently)
+        np.testing.assert_allclose(d["mu_x"][i], 0.05 + (0.15 - 0.05) * float(u), rtol=2e-16)
+        np.testing.assert_allclose(d["arm_phase"][i], 1.0 + 2.0 * float(z), rtol=4e-16)
+
+
+# ----------------------------------------------------------------------------------------
+# A sample that is not ok poisons nothing
+
+
+def test_a_failed_sample_has_no_metrics_and_no_warnings(recwarn):
+    cfg = load_study({"study": {"n_samples": 8}, "time": {"horizon": 0.5},
+                      "gains": {"k1": 1e300}})
+    metrics = {c: mc.run_samples(cfg, c, np.arange(8))[0] for c in cfg.study.controllers}
+    for c, m in metrics.items():
+        assert np.all(m["status"] != STATUS_OK), c
+        for name in METRIC_NAMES:
+            if name != "status":
+                assert np.all(np.isnan(m[name])), (c, name)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        summary, paired = study.summarize_metrics(cfg, metrics)
+        # even raw inf metrics, as an older file may hold, do not warn
+        stats.paired_difference(np.full(8, np.inf), np.full(8, np.inf), np.zeros(8, bool),
+                                np.random.default_rng(0))
+    assert summary["backstepping"]["pos_rms"]["n_ok"] == 0
+    assert paired["pos_rms"]["n_ok"] == 0
