@@ -43,6 +43,10 @@ __all__ = [
 class StudyError(ValueError):
     """A study file that cannot run; the message is one line and names the key."""
 
+    def __init__(self, message: str) -> None:
+        # One line whatever a key or value holds: control characters are shown escaped.
+        super().__init__("".join(c if c.isprintable() else repr(c)[1:-1] for c in message))
+
 
 PLATFORM_KEYS = (
     "length",

@@ -269,3 +269,77 @@ def test_a_failed_sample_has_no_metrics_and_no_warnings(recwarn):
                                 np.random.default_rng(0))
     assert summary["backstepping"]["pos_rms"]["n_ok"] == 0
     assert paired["pos_rms"]["n_ok"] == 0
+
+
+# ----------------------------------------------------------------------------------------
+# Fuzzing the parser: load_study returns a valid config or raises StudyError, nothing else
+
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+
+from ductjax.config import _SECTIONS, StudyConfig  # noqa: E402
+
+_SPECIAL_FLOATS = st.sampled_from(
+    [math.nan, math.inf, -math.inf, 5e-324, -5e-324, 1e308, -1e308, -0.0, 0.0, 1e-9, 1e300])
+_SCALARS = st.one_of(
+    st.none(), st.booleans(), st.integers(), st.integers(min_value=-2**70, max_value=2**70),
+    st.floats(allow_nan=True, allow_infinity=True), _SPECIAL_FLOATS,
+    st.text(max_size=8), st.binary(max_size=4))
+_JUNK = st.recursive(
+    _SCALARS, lambda inner: st.one_of(st.lists(inner, max_size=4),
+                                      st.dictionaries(st.text(max_size=6), inner, max_size=3)),
+    max_leaves=8)
+
+
+def _plausible(default):
+    """Values of the default's type, near it and at the extremes: they pass the type checks
+    and reach the value checks."""
+    if isinstance(default, bool):
+        return st.booleans()
+    if isinstance(default, int):
+        return st.one_of(st.integers(-2, 2 * default + 2), st.sampled_from(
+            [0, 1, 2**32 - 1, 2**32, 10**9, 10**12, -1]))
+    if isinstance(default, float):
+        return st.one_of(st.floats(-2 * abs(default) - 1, 2 * abs(default) + 1), _SPECIAL_FLOATS)
+    if isinstance(default, str):
+        return st.one_of(st.just(default), st.text(max_size=6),
+                         st.sampled_from(["a\0b", "n" * 300, ".x", "x/y", "backstepping"]))
+    if isinstance(default, list):
+        return st.lists(st.sampled_from(["backstepping", "backstepping_ipd", "nope"]),
+                        max_size=3)
+    return _JUNK
+
+
+def _section(section: str):
+    if section == "uncertainty":
+        dists = st.sampled_from(["uniform", "normal", "truncated_normal", "lognormal"])
+        numbers = st.lists(st.one_of(_SPECIAL_FLOATS, st.floats(-10, 10), st.integers(-3, 3)),
+                           max_size=5)
+        spec = st.one_of(st.dictionaries(dists, numbers, min_size=1, max_size=2), _JUNK)
+        keys = st.sampled_from(list(ductjax.config.UNCERTAIN_KEYS) + ["bogus"])
+        return st.dictionaries(keys, spec, max_size=4)
+    table = ductjax.config._as_dict(StudyConfig()).get(section, {})
+    if section == "reference":
+        table = table | {"kind": "line", "heading": 0.0, "radius": 1.0, "size": 1.0}
+    known = st.fixed_dictionaries({}, optional={k: _plausible(v) for k, v in table.items()})
+    junk = st.dictionaries(st.text(max_size=6), _JUNK, max_size=2)
+    return st.one_of(known, known, known, junk, _JUNK)
+
+
+_STUDY_DICTS = st.one_of(
+    st.fixed_dictionaries({}, optional={s: _section(s) for s in _SECTIONS}),
+    st.dictionaries(st.text(max_size=6), _JUNK, max_size=2),
+)
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=list(HealthCheck))
+@given(_STUDY_DICTS)
+def test_fuzzed_study_dicts_load_or_raise_study_error(raw):
+    try:
+        cfg = load_study(raw)
+    except StudyError as exc:
+        assert "\n" not in str(exc)
+        return
+    assert isinstance(cfg, StudyConfig)
+    # a config that loads is one that round-trips and can be estimated
+    assert load_study(ductjax.config.tomllib.loads(cfg.to_toml())) == cfg
+    budget.estimate(cfg)
