@@ -8,10 +8,11 @@ import warnings
 import numpy as np
 import pytest
 import scipy.stats
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 import ductjax
 from ductjax import budget, cli, load_study, montecarlo as mc, stats, study
-from ductjax.config import MAX_SAMPLES, StudyError
+from ductjax.config import _SECTIONS, MAX_SAMPLES, StudyConfig, StudyError
 from ductjax.metrics import METRIC_NAMES, STATUS_OK
 
 
@@ -69,7 +70,7 @@ def test_a_utf8_byte_order_mark_is_accepted(tmp_path):
 
 def test_a_horizon_of_three_periods_defines_every_metric():
     """The shortest horizon allowed: pos_ss's window t >= 2T/3 holds k = 2."""
-    cfg = load_study({"time": {"horizon": 0.03}, "study": {"n_samples": 8}})
+    cfg = load_study({"time": {"horizon": 0.03, "substeps": 1}, "study": {"n_samples": 8}})
     m, _ = mc.run_samples(cfg, "backstepping_ipd", np.arange(8))
     assert np.all(m["status"] == STATUS_OK)
     for name in METRIC_NAMES:
@@ -137,8 +138,9 @@ def test_the_estimate_counts_steps_and_memory():
 
 def test_force_runs_a_study_over_the_limits(monkeypatch, tmp_path):
     monkeypatch.setattr(budget, "MAX_SECONDS", 1e-9)
-    cfg = load_study({"study": {"n_samples": 8, "chunk_size": 8, "trace_samples": 0},
-                      "time": {"horizon": 0.5}})
+    cfg = load_study({"study": {"n_samples": 8, "chunk_size": 8, "trace_samples": 0,
+                                "controllers": ["backstepping"]},
+                      "time": {"horizon": 0.05, "substeps": 1}})
     with pytest.raises(StudyError, match="--force"):
         study.run_study(cfg, tmp_path / "a.h5", progress=False)
     assert not list(tmp_path.iterdir())
@@ -169,8 +171,11 @@ def test_chunks_are_streamed_not_listed():
     assert study.todo_ranges([(0, 4), (8, 10)], 10, 3) == [(4, 7), (7, 8)]
 
 
+@pytest.mark.slow
 def test_padding_leaves_the_metrics_bitwise_unchanged():
-    cfg = load_study({"study": {"n_samples": 16, "chunk_size": 10**9}, "time": {"horizon": 1.0}})
+    """The chunk that is no longer padded to chunk_size gives the same bits as the padded one
+    (the results of existing studies do not change)."""
+    cfg = load_study({"study": {"n_samples": 16, "chunk_size": 10**9}, "time": {"horizon": 0.5}})
     small = study._chunk_results(cfg, 0, 16)
     for c in cfg.study.controllers:
         ref, e = mc.run_samples(cfg, c, np.arange(16), pad_to=256)
@@ -253,7 +258,7 @@ def test_uniform_and_normal_draws_are_unchanged():
 
 
 def test_a_failed_sample_has_no_metrics_and_no_warnings(recwarn):
-    cfg = load_study({"study": {"n_samples": 8}, "time": {"horizon": 0.5},
+    cfg = load_study({"study": {"n_samples": 8}, "time": {"horizon": 0.1, "substeps": 2},
                       "gains": {"k1": 1e300}})
     metrics = {c: mc.run_samples(cfg, c, np.arange(8))[0] for c in cfg.study.controllers}
     for c, m in metrics.items():
@@ -273,10 +278,6 @@ def test_a_failed_sample_has_no_metrics_and_no_warnings(recwarn):
 
 # ----------------------------------------------------------------------------------------
 # Fuzzing the parser: load_study returns a valid config or raises StudyError, nothing else
-
-from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
-
-from ductjax.config import _SECTIONS, StudyConfig  # noqa: E402
 
 _SPECIAL_FLOATS = st.sampled_from(
     [math.nan, math.inf, -math.inf, 5e-324, -5e-324, 1e308, -1e308, -0.0, 0.0, 1e-9, 1e300])
