@@ -37,12 +37,12 @@ def test_draws_depend_only_on_seed_and_index(short_study):
 def test_draws_follow_their_distributions():
     cfg = load_study({"study": {"n_samples": 4000},
                       "uncertainty": {"mu_x": {"uniform": [0.05, 0.15]},
-                                      "mass": {"normal": [8.0, 0.5]}}})
+                                      "arm_phase": {"normal": [8.0, 0.5]}}})
     d = mc.draw_samples(cfg, np.arange(4000))
-    assert set(d) == {"mu_x", "mass"}
+    assert set(d) == {"mu_x", "arm_phase"}
     assert d["mu_x"].min() >= 0.05 and d["mu_x"].max() <= 0.15
     assert abs(d["mu_x"].mean() - 0.1) < 0.003  # sd of the mean is 0.0005
-    assert abs(d["mass"].mean() - 8.0) < 0.05 and abs(d["mass"].std() - 0.5) < 0.03
+    assert abs(d["arm_phase"].mean() - 8.0) < 0.05 and abs(d["arm_phase"].std() - 0.5) < 0.03
 
 
 @pytest.mark.parametrize("controller", ["backstepping", "backstepping_ipd"])
