@@ -37,12 +37,12 @@ def test_draws_depend_only_on_seed_and_index(short_study):
 def test_draws_follow_their_distributions():
     cfg = load_study({"study": {"n_samples": 4000},
                       "uncertainty": {"mu_x": {"uniform": [0.05, 0.15]},
-                                      "mass": {"normal": [8.0, 0.5]}}})
+                                      "arm_phase": {"normal": [8.0, 0.5]}}})
     d = mc.draw_samples(cfg, np.arange(4000))
-    assert set(d) == {"mu_x", "mass"}
+    assert set(d) == {"mu_x", "arm_phase"}
     assert d["mu_x"].min() >= 0.05 and d["mu_x"].max() <= 0.15
     assert abs(d["mu_x"].mean() - 0.1) < 0.003  # sd of the mean is 0.0005
-    assert abs(d["mass"].mean() - 8.0) < 0.05 and abs(d["mass"].std() - 0.5) < 0.03
+    assert abs(d["arm_phase"].mean() - 8.0) < 0.05 and abs(d["arm_phase"].std() - 0.5) < 0.03
 
 
 @pytest.mark.parametrize("controller", ["backstepping", "backstepping_ipd"])
@@ -78,7 +78,8 @@ def test_destabilising_gains_are_data_not_a_crash(short_study):
     cfg = load_study(short_study() | {"gains": {"k4": -30.0}})
     m, _ = mc.run_samples(cfg, "backstepping", np.arange(6))
     assert np.all(m["status"] == STATUS_DIVERGED)
-    for name in METRIC_NAMES:
-        assert np.all(np.isfinite(m[name])), name
+    for name in METRIC_NAMES:  # a not-ok sample has no metrics (docs/model.md §7)
+        if name != "status":
+            assert np.all(np.isnan(m[name])), name
     ok, _ = mc.run_samples(load_study(short_study()), "backstepping", np.arange(6))
     assert np.all(ok["status"] == STATUS_OK)
