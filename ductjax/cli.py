@@ -75,7 +75,7 @@ def _simulate(args) -> int:
     from ductjax.study import simulate
 
     config = load_study(args.study)
-    out, nominal = simulate(config, args.out)
+    out, nominal = simulate(config, args.out, overwrite=args.overwrite)
     figs = nominal_figures({c: sig for c, (_, sig) in nominal.items()}, out.parent)
     print(f"study {config.name}: nominal run, {config.time.horizon:g} s, "
           f"dt = {config.time.control_dt:g} s, {config.time.substeps} RK4 substeps")
@@ -88,13 +88,15 @@ def _simulate(args) -> int:
 
 def _simulate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("study", help="study file (TOML)")
-    p.add_argument("--out", type=Path, help="results file (default results/<name>/<name>.h5)")
+    p.add_argument("--out", type=Path, help="results file (default results/<name>/<name>.h5); "
+                   "a results file of the same study keeps its groups and gets /nominal")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace a results file of a different study configuration")
 
 
 def _run(args) -> int:
     from ductjax import distributed
     from ductjax.config import load_study
-    from ductjax.store import open_results
     from ductjax.study import run_study
 
     config = load_study(args.study)  # a bad study exits 2 before any process connects
@@ -103,18 +105,36 @@ def _run(args) -> int:
                            heartbeat_timeout_s=args.heartbeat_timeout)
     import jax
 
+    report = not args.no_report and _plugin("report") is not None
+    if report and not args.overwrite and jax.process_count() == 1:
+        # A finished study whose report was interrupted (Ctrl-C, a kill): finish the report.
+        from ductjax.report import report_is_current
+        from ductjax.store import existing_config, has_metrics
+
+        out = args.out if args.out is not None else config.default_out()
+        done = existing_config(out)
+        if (done is not None and done.fingerprint() == config.fingerprint()
+                and has_metrics(out) and not report_is_current(out)):
+            return _summary_and_report(config, out, report)
     out = run_study(config, args.out, overwrite=args.overwrite)
     if jax.process_index() != 0:
         print(f"ductjax: process {jax.process_index()} of {jax.process_count()}: share "
               f"computed; process 0 wrote {out}", file=sys.stderr)
         return 0
+    return _summary_and_report(config, out, report)
+
+
+def _summary_and_report(config, out: Path, report: bool) -> int:
+    """Print the summary of the finished study ``out`` and write its report."""
+    from ductjax.store import open_results
+
     results = open_results(out)
     print(f"study {config.name}: {config.study.n_samples} samples × "
           f"{len(config.study.controllers)} controllers, "
           f"wall time {results.attrs['wall_time_s']:.1f} s")
     print(format_summary(results))
     print(f"wrote {out}")
-    if not args.no_report and _plugin("report") is not None:
+    if report:
         from ductjax.report import write_report
 
         page = write_report(results, out.parent)
@@ -201,6 +221,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args._fn(args)
     except StudyError as exc:
         print(f"ductjax: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        # The machine's state (a full disk, a read-only file system, a file where a folder
+        # should be), not a bug: one line, like a bad study.
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"ductjax: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except ModuleNotFoundError as exc:
         extra = _EXTRA_OF.get((exc.name or "").split(".")[0])

@@ -229,7 +229,7 @@ def format_gsa(results: Mapping[str, Mapping[str, Any]]) -> str:
 def _target(config: Any, out: Path | None) -> tuple[Path, bool]:
     """The file to write /gsa to and whether it must be created; checked before any run."""
     from ductjax.config import StudyError
-    from ductjax.store import is_finished, open_results
+    from ductjax.store import existing_config
 
     path = Path(out) if out is not None else config.default_out()
     if not path.exists():
@@ -238,9 +238,7 @@ def _target(config: Any, out: Path | None) -> tuple[Path, bool]:
                 f"{path}: no results file for this study; run `ductjax run` first or give --out"
             )
         return path, True
-    if not is_finished(path):
-        raise StudyError(f"{path}: exists but is not a ductjax results file")
-    if open_results(path).config.fingerprint() != config.fingerprint():
+    if existing_config(path).fingerprint() != config.fingerprint():
         raise StudyError(f"{path}: holds results of a different study configuration")
     return path, False
 
@@ -258,15 +256,17 @@ def main(args: argparse.Namespace) -> int:
     if args.metric not in METRIC_NAMES or args.metric == "status":
         allowed = ", ".join(m for m in METRIC_NAMES if m != "status")
         raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {allowed})")
-    path, create = _target(config, args.out)
-    t0 = time.perf_counter()
-    results = run_gsa(config, n, args.metric)
-    if create:
-        from ductjax.store import write_file
-        from ductjax.study import provenance
+    from ductjax.store import write_file, writer_lock
+    from ductjax.study import provenance
 
-        write_file(path, config, provenance(time.perf_counter() - t0), {})
-    write_gsa(path, results)
+    # Checked before the lock (which makes the folder), and again under it.
+    with writer_lock(_target(config, args.out)[0]):
+        path, create = _target(config, args.out)
+        t0 = time.perf_counter()
+        results = run_gsa(config, n, args.metric)
+        if create:
+            write_file(path, config, provenance(time.perf_counter() - t0), {})
+        write_gsa(path, results)
     print(f"study {config.name}: global sensitivity, {time.perf_counter() - t0:.1f} s "
           f"(every run on the nominal disturbance sequence)")
     print(format_gsa(results))

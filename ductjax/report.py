@@ -23,7 +23,7 @@ import numpy as np
 from ductjax.config import StudyError
 
 __all__ = ["HELP", "FORMATS", "add_arguments", "main", "write_report", "report_figures",
-           "headline"]
+           "headline", "report_is_current"]
 
 HELP = "figures and a self-contained report.html from a results file"
 FORMATS = ("png", "pdf", "svg")
@@ -499,7 +499,7 @@ def render_html(results, figures: list[tuple[FigureSpec, Path]], fmt: str) -> st
 
 def _write(results, out_dir: str | os.PathLike, fmt: str) -> tuple[Path, list[Path]]:
     from ductjax.plots import save_figure
-    from ductjax.store import open_results
+    from ductjax.store import open_results, remove_stale_temporaries
 
     if fmt not in FORMATS:
         raise StudyError(f"--format: must be one of {', '.join(FORMATS)}, got {fmt!r}")
@@ -511,12 +511,28 @@ def _write(results, out_dir: str | os.PathLike, fmt: str) -> tuple[Path, list[Pa
         written = [(s, save_figure(s.draw(), out_dir / f"{s.name}.{fmt}"))
                    for s in report_figures(results)]
         page = out_dir / "report.html"
+        remove_stale_temporaries(page)  # of reports killed before they were renamed
         tmp = page.with_name(f"report.html.tmp-{os.getpid()}")
-        tmp.write_text(render_html(results, written, fmt), encoding="utf-8")
-        os.replace(tmp, page)
+        try:
+            tmp.write_text(render_html(results, written, fmt), encoding="utf-8")
+            os.replace(tmp, page)
+        finally:
+            tmp.unlink(missing_ok=True)
     except OSError as exc:
         raise StudyError(f"{out_dir}: cannot write the report: {exc.strerror or exc}") from exc
     return page, [p for _, p in written]
+
+
+def report_is_current(path: str | os.PathLike, out_dir: str | os.PathLike | None = None) -> bool:
+    """Whether ``report.html`` in ``out_dir`` (default: the folder of the results file
+    ``path``) was written after the results file last changed, i.e. is finished and up to
+    date; a report interrupted before its page was renamed into place is not."""
+    path = Path(path)
+    page = (path.parent if out_dir is None else Path(out_dir)) / "report.html"
+    try:
+        return page.stat().st_mtime_ns >= path.stat().st_mtime_ns
+    except FileNotFoundError:
+        return False
 
 
 def write_report(results, out_dir: str | os.PathLike, fmt: str = "png") -> Path:

@@ -402,10 +402,9 @@ def check_target(config: StudyConfig, out: Path | None, study_arg: str) -> Path:
             f"{path}: no results file for study {config.name!r}; run `ductjax run {study_arg}` "
             f"first, or give --out FILE.h5 for a new file"
         )
-    if path.exists():
-        if not store.is_finished(path):
-            raise StudyError(f"{path}: exists and is not a ductjax results file")
-        if _core_fingerprint(store.read_config(path)) != _core_fingerprint(config):
+    existing = store.existing_config(path)
+    if existing is not None:
+        if _core_fingerprint(existing) != _core_fingerprint(config):
             raise StudyError(
                 f"{path}: was computed from a different study (samples or model differ); "
                 f"give another --out"
@@ -479,10 +478,12 @@ def main(args: Any) -> int:
     from ductjax.config import load_study
 
     config = load_study(args.study)
-    target = check_target(config, args.out, args.study)
-    results = {c: gain_sensitivity(config, c) for c in config.study.controllers}
-    trees = {c: r.tree() for c, r in results.items()}
-    store.write_group(ensure_target(config, target), "sensitivity", trees)
+    # Checked before the lock (which makes the folder), and again under it.
+    with store.writer_lock(check_target(config, args.out, args.study)):
+        target = check_target(config, args.out, args.study)
+        results = {c: gain_sensitivity(config, c) for c in config.study.controllers}
+        trees = {c: r.tree() for c, r in results.items()}
+        store.write_group(ensure_target(config, target), "sensitivity", trees)
     for r in results.values():
         print(format_table(r, config))
     print(f"wrote /sensitivity to {target}")

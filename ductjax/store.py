@@ -11,17 +11,24 @@ file, or a complete new one. A Monte Carlo study in progress lives in ``<out>.pa
 Each file there is committed atomically, so a kill at any moment loses at most the chunk being
 computed. Rerunning the same study resumes from what is there; assembling writes ``<out>``
 atomically and then removes the directory.
+
+One writer per study: every command that writes ``<out>`` or ``<out>.partial/`` holds
+:func:`writer_lock` for the whole time (docs/model.md §10, "Who may replace what").
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as _dt
+import errno
+import fcntl
+import glob
 import os
 import re
 import shutil
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Iterator, Mapping
 
 import h5py
 import numpy as np
@@ -47,6 +54,11 @@ __all__ = [
     "copy_study_core",
     "write_study_core",
     "read_config",
+    "writer_lock",
+    "existing_config",
+    "has_metrics",
+    "replace_nominal",
+    "remove_stale_temporaries",
 ]
 
 SCHEMA = "ductjax-study/1"
@@ -78,21 +90,32 @@ def _atomic_h5(path: Path):
         def __enter__(self):
             path.parent.mkdir(parents=True, exist_ok=True)
             self.tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-            self.f = h5py.File(self.tmp, "w")
+            try:
+                self.f = h5py.File(self.tmp, "w")
+            except BaseException:
+                self.tmp.unlink(missing_ok=True)
+                raise
             return self.f
 
         def __exit__(self, exc_type, exc, tb):
-            self.f.close()
-            if exc_type is not None:
+            # Whatever fails (a full disk in close, fsync or replace), no temporary is left.
+            try:
+                self.f.close()
+                if exc_type is None:
+                    _commit(self.tmp, path)
+            finally:
                 self.tmp.unlink(missing_ok=True)
-                return False
-            with open(self.tmp, "rb") as fh:
-                os.fsync(fh.fileno())
-            os.replace(self.tmp, path)
-            _fsync_dir(path.parent)
             return False
 
     return _Ctx()
+
+
+def _commit(tmp: Path, path: Path) -> None:
+    """fsync ``tmp`` and rename it onto ``path`` (and fsync the folder)."""
+    with open(tmp, "rb") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
 
 
 def _fsync_dir(d: Path) -> None:
@@ -103,6 +126,98 @@ def _fsync_dir(d: Path) -> None:
     try:
         os.fsync(fd)
     finally:
+        os.close(fd)
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` exists on this machine."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+_TMP_RE = re.compile(r"\.tmp-(\d+)$")
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Remove the ``<path>.tmp-<pid>`` files left by killed writers (their pid is gone).
+
+    A writer's temporary is only ever renamed onto ``path`` or removed by that writer, so one
+    whose process no longer exists can never become a results file. Returns what was removed.
+    """
+    path = Path(path)
+    removed = []
+    for p in path.parent.glob(f"{glob.escape(path.name)}.tmp-*"):
+        m = _TMP_RE.search(p.name)
+        if m and int(m.group(1)) != os.getpid() and not _alive(int(m.group(1))):
+            p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
+
+
+def _os_error(path: Path, exc: OSError) -> ResultsError:
+    """The machine's refusal (read-only, not a folder, no space, ...) as a one-line error."""
+    where = exc.filename if exc.filename is not None else path
+    return ResultsError(f"{where}: cannot write {path}: {exc.strerror or exc}")
+
+
+@contextlib.contextmanager
+def writer_lock(out: str | os.PathLike) -> Iterator[Path]:
+    """Hold the exclusive writer's lock of the study whose results file is ``out``.
+
+    One lock covers ``out`` and ``<out>.partial/``: every command that writes a results file
+    (run, simulate, sensitivity, tune, gsa) holds it from before it computes until the file is
+    written. The lock is an ``fcntl.flock`` on ``<out>.lock``, which holds the owner's pid; the
+    kernel drops it when its process dies however it dies, so a lock file left by a killed
+    process is simply taken over. Taking the lock also proves ``out``'s folder writable, and
+    clears the temporaries of dead writers. The lock file is removed on release.
+
+    Raises:
+        ResultsError: another live process holds the lock ("in use by process N"), or the
+            folder cannot be made or written (read-only, under /proc, a file in the way).
+    """
+    out = Path(out)
+    lock = out.with_name(out.name + ".lock")
+    while True:
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise _os_error(out, exc) from exc
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise ResultsError(
+                f"{out}: in use by process {owner} (another ductjax command is writing this "
+                f"study); wait for it to finish, or give another --out"
+            ) from None
+        except OSError as exc:
+            os.close(fd)
+            raise _os_error(out, exc) from exc
+        # The previous owner may have removed the lock file between our open and our flock:
+        # then we hold a lock on a file nobody else can see, so try again on the new one.
+        try:
+            same = os.path.samestat(os.fstat(fd), os.stat(lock))
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        remove_stale_temporaries(out)
+        yield out
+    finally:
+        # Unlink before unlocking, so a waiter that opened the old file sees the mismatch.
+        with contextlib.suppress(OSError):
+            os.unlink(lock)
         os.close(fd)
 
 
@@ -211,41 +326,74 @@ def _tree(g: h5py.Group) -> dict[str, Any]:
     return out
 
 
+#: What a damaged file can make h5py or numpy raise while it is read.
+_READ_ERRORS = (OSError, KeyError, ValueError, TypeError, IndexError, AttributeError,
+                RuntimeError, ArithmeticError, MemoryError)
+_SUMMARY_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
+_SUMMARY_STATS = ("mean", "std", "p05", "p50", "p95", "ci95_lo", "ci95_hi", "n_ok")
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
 def open_results(path: str | os.PathLike) -> Results:
-    """Read a results file.
+    """Read a results file, and check that its parts fit together (spec §9).
 
     Raises:
-        ResultsError: if the file is missing, not HDF5, or not of schema ``ductjax-study/1``.
+        ResultsError: if the file is missing, a folder, not HDF5, not of schema
+            ``ductjax-study/1``, truncated or otherwise damaged, without its ``config``
+            attribute, or with arrays whose lengths disagree with ``n_samples``.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ResultsError(f"{path}: is a folder, not a results file")
     if not path.is_file():
         raise ResultsError(f"{path}: no such results file")
-    if not h5py.is_hdf5(path):
-        raise ResultsError(f"{path}: not an HDF5 file")
-    with h5py.File(path, "r") as f:
-        schema = f.attrs.get("schema")
-        if schema != SCHEMA:
-            raise ResultsError(f"{path}: schema is {schema!r}, expected {SCHEMA!r}")
-        attrs = _attrs(f)
-        config = study_from_toml_text(attrs["config"])
+    try:
+        if not h5py.is_hdf5(path):
+            raise ResultsError(f"{path}: not an HDF5 file")
+        with h5py.File(path, "r") as f:
+            r = _read(path, f)
+        _check_shapes(r)
+        return r
+    except ResultsError:
+        raise
+    except StudyError as exc:
+        raise ResultsError(f"{path}: its config attribute is not a valid study: {exc}") from exc
+    except _READ_ERRORS as exc:
+        raise ResultsError(
+            f"{path}: damaged or truncated results file ({type(exc).__name__}: "
+            f"{_one_line(exc)})"
+        ) from exc
 
-        def groups(name: str) -> dict[str, h5py.Group]:
-            return dict(f[name].items()) if name in f else {}
 
-        nominal = {
-            c: {"metrics": _attrs(g), "signals": {k: g[k][()] for k in g}}
-            for c, g in groups("nominal").items()
-        }
-        samples = {k: v[()] for k, v in groups("samples").items()}
-        metrics = {c: {k: g[k][()] for k in g} for c, g in groups("metrics").items()}
-        traces = {c: {k: g[k][()] for k in g} for c, g in groups("traces").items()}
-        errors = {c: g["e_pos"][()] for c, g in groups("errors").items()}
-        summary = {
-            c: {k: _attrs(g[k]) for k in g} for c, g in groups("summary").items() if c != "paired"
-        }
-        paired = {k: _attrs(v) for k, v in groups("summary").get("paired", {}).items()}
-        known = {"nominal", "samples", "metrics", "traces", "errors", "summary"}
-        extra = {k: _tree(v) for k, v in f.items() if k not in known and isinstance(v, h5py.Group)}
+def _read(path: Path, f: h5py.File) -> Results:
+    schema = f.attrs.get("schema")
+    if schema != SCHEMA:
+        raise ResultsError(f"{path}: schema is {schema!r}, expected {SCHEMA!r}")
+    attrs = _attrs(f)
+    if not isinstance(attrs.get("config"), str):
+        raise ResultsError(f"{path}: has no config attribute (the study it was computed from)")
+    config = study_from_toml_text(attrs["config"])
+
+    def groups(name: str) -> dict[str, h5py.Group]:
+        return dict(f[name].items()) if name in f else {}
+
+    nominal = {
+        c: {"metrics": _attrs(g), "signals": {k: g[k][()] for k in g}}
+        for c, g in groups("nominal").items()
+    }
+    samples = {k: v[()] for k, v in groups("samples").items()}
+    metrics = {c: {k: g[k][()] for k in g} for c, g in groups("metrics").items()}
+    traces = {c: {k: g[k][()] for k in g} for c, g in groups("traces").items()}
+    errors = {c: g["e_pos"][()] for c, g in groups("errors").items()}
+    summary = {
+        c: {k: _attrs(g[k]) for k in g} for c, g in groups("summary").items() if c != "paired"
+    }
+    paired = {k: _attrs(v) for k, v in groups("summary").get("paired", {}).items()}
+    known = {"nominal", "samples", "metrics", "traces", "errors", "summary"}
+    extra = {k: _tree(v) for k, v in f.items() if k not in known and isinstance(v, h5py.Group)}
     return Results(
         path=path,
         config=config,
@@ -261,13 +409,98 @@ def open_results(path: str | os.PathLike) -> Results:
     )
 
 
+def _check_shapes(r: Results) -> None:
+    """Every per-sample array has ``n_samples`` rows, every controller its metrics and
+    summary, every signal of a controller one length: what the report and the summary rely
+    on. A file that fails this was not written by ductjax whole."""
+
+    def bad(what: str) -> ResultsError:
+        return ResultsError(f"{r.path}: inconsistent results file: {what}")
+
+    n = r.attrs.get("n_samples")
+    if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 0:
+        raise bad(f"n_samples attribute is {n!r}")
+    for k, v in r.samples.items():
+        if np.ndim(v) != 1 or len(v) != n:
+            raise bad(f"/samples/{k} has shape {np.shape(v)}, expected ({n},)")
+    for c, ms in r.metrics.items():
+        for k in METRIC_NAMES:
+            if k not in ms:
+                raise bad(f"/metrics/{c}/{k} is missing")
+        for k, v in ms.items():
+            if np.ndim(v) != 1 or len(v) != n:
+                raise bad(f"/metrics/{c}/{k} has shape {np.shape(v)}, expected ({n},)")
+        for k in _SUMMARY_METRICS:
+            stats = r.summary.get(c, {}).get(k)
+            if stats is None or any(s not in stats for s in _SUMMARY_STATS):
+                raise bad(f"/summary/{c}/{k} is missing or incomplete")
+    for c, e in r.errors.items():
+        if np.ndim(e) != 2 or len(e) != n:
+            raise bad(f"/errors/{c}/e_pos has shape {np.shape(e)}, expected ({n}, K)")
+    for group, per in (("nominal", {c: v["signals"] for c, v in r.nominal.items()}),
+                       ("traces", r.traces)):
+        for c, sig in per.items():
+            shapes = {np.shape(v) for v in sig.values()}
+            missing = [k for k in SIGNAL_NAMES if k not in sig]
+            if missing or len(shapes) != 1:
+                raise bad(f"/{group}/{c} signals are missing or of unequal shapes")
+    for c, v in r.nominal.items():
+        missing = [k for k in METRIC_NAMES if k not in v["metrics"]]
+        if missing:
+            raise bad(f"/nominal/{c} lacks the metric attributes {missing}")
+
+
 def is_finished(path: str | os.PathLike) -> bool:
-    """True if ``path`` is a readable ductjax results file."""
+    """True if ``path`` is a ductjax results file (HDF5 of our schema that opens)."""
     path = Path(path)
-    if not path.is_file() or not h5py.is_hdf5(path):
+    try:
+        if not path.is_file() or not h5py.is_hdf5(path):
+            return False
+        with h5py.File(path, "r") as f:
+            return f.attrs.get("schema") == SCHEMA
+    except OSError:  # truncated or unreadable
         return False
+
+
+def has_metrics(path: str | os.PathLike) -> bool:
+    """True if the results file ``path`` holds a finished Monte Carlo study (``/metrics``)."""
     with h5py.File(path, "r") as f:
-        return f.attrs.get("schema") == SCHEMA
+        return "metrics" in f
+
+
+def existing_config(path: str | os.PathLike) -> StudyConfig | None:
+    """The study of the results file already at ``path``, or None if nothing is there;
+    checked by every writing command before it computes.
+
+    Raises:
+        ResultsError: ``path`` is a folder, or a file that is not a readable ductjax results
+            file. Such a file is never replaced, ``--overwrite`` or not: it may be anything.
+    """
+    path = Path(path)
+    if not os.path.lexists(path):
+        return None
+    if path.is_dir():
+        raise ResultsError(f"{path}: is a folder; give a file name as --out")
+    if not is_finished(path):
+        raise ResultsError(
+            f"{path}: exists and is not a ductjax results file; it is never replaced, even "
+            f"with --overwrite (remove it, or give another --out)"
+        )
+    return read_config(path)
+
+
+def _rewrite(path: Path, edit: Callable[[h5py.File], None]) -> None:
+    """Apply ``edit`` to a copy of the finished file ``path`` and rename the copy onto it, so
+    that ``path`` is at every moment the old file or the new one. The copy is inside the
+    ``try``: a full disk half-way through the copy leaves no temporary behind."""
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    try:
+        shutil.copyfile(path, tmp)
+        with h5py.File(tmp, "a") as f:
+            edit(f)
+        _commit(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def write_group(path: str | os.PathLike, name: str, tree: Mapping[str, Any]) -> None:
@@ -276,19 +509,25 @@ def write_group(path: str | os.PathLike, name: str, tree: Mapping[str, Any]) -> 
     ``tree`` maps dataset names to arrays and sub-group names to nested mappings; the key
     ``"attrs"`` of any mapping holds that group's attributes. Strings become UTF-8 datasets.
     """
-    path = Path(path)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    shutil.copyfile(path, tmp)
-    try:
-        with h5py.File(tmp, "a") as f:
-            if name in f:
-                del f[name]
-            _write_tree(f.create_group(name), tree)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+
+    def edit(f: h5py.File) -> None:
+        if name in f:
+            del f[name]
+        _write_tree(f.create_group(name), tree)
+
+    _rewrite(Path(path), edit)
+
+
+def replace_nominal(path: str | os.PathLike, nominal: Mapping[str, tuple[dict, dict]]) -> None:
+    """Add (or refresh) ``/nominal`` of a finished results file atomically, keeping every
+    other group and the root attributes (``simulate`` on a study's own file)."""
+
+    def edit(f: h5py.File) -> None:
+        if "nominal" in f:
+            del f["nominal"]
+        write_nominal(f, nominal)
+
+    _rewrite(Path(path), edit)
 
 
 def _write_tree(g: h5py.Group, tree: Mapping[str, Any]) -> None:
@@ -350,8 +589,19 @@ def read_config(path: str | os.PathLike) -> StudyConfig:
     path = Path(path)
     if not is_finished(path):
         raise ResultsError(f"{path}: not a ductjax results file")
-    with h5py.File(path, "r") as f:
-        return study_from_toml_text(f.attrs["config"])
+    try:
+        with h5py.File(path, "r") as f:
+            text = f.attrs.get("config")
+            if not isinstance(text, str):
+                raise ResultsError(f"{path}: has no config attribute (the study it was "
+                                   f"computed from)")
+            return study_from_toml_text(text)
+    except ResultsError:
+        raise
+    except StudyError as exc:
+        raise ResultsError(f"{path}: its config attribute is not a valid study: {exc}") from exc
+    except _READ_ERRORS as exc:
+        raise ResultsError(f"{path}: damaged results file ({_one_line(exc)})") from exc
 
 
 # ----------------------------------------------------------------------------------------
@@ -483,8 +733,11 @@ class PartialStore:
         prov: Provenance,
         summary: Mapping[str, Mapping[str, Mapping[str, float]]],
         paired: Mapping[str, Mapping[str, float]],
+        keep: str | os.PathLike | None = None,
     ) -> Path:
-        """Write the finished ``<out>`` atomically from the committed pieces."""
+        """Write the finished ``<out>`` atomically from the committed pieces; the top-level
+        groups of the results file ``keep`` that the study does not write (``/sensitivity``,
+        ``/tuning``, ``/gsa``, ...) are carried over."""
         n = config.study.n_samples
         ranges = self.completed()
         if not ranges or ranges[0][0] != 0 or ranges[-1][1] != n or any(
@@ -515,6 +768,11 @@ class PartialStore:
                 g = f.require_group(f"summary/paired/{k}")
                 for sk, sv in stats.items():
                     g.attrs[sk] = sv
+            if keep is not None:
+                with h5py.File(keep, "r") as src:
+                    for k in src:
+                        if k not in f:
+                            src.copy(k, f)
         return self.out
 
     def _copy_errors(self, f: h5py.File, config: StudyConfig, ranges: Iterable) -> None:

@@ -7,6 +7,7 @@ progress lines.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import time
@@ -44,18 +45,42 @@ def _config(config: StudyConfig | str | os.PathLike | Mapping) -> StudyConfig:
 
 
 def simulate(
-    config: StudyConfig | str | os.PathLike | Mapping, out: str | os.PathLike | None = None
+    config: StudyConfig | str | os.PathLike | Mapping,
+    out: str | os.PathLike | None = None,
+    *,
+    overwrite: bool = False,
 ) -> tuple[Path, dict[str, tuple[dict, dict]]]:
     """The nominal run of each controller, written to ``out`` (root attrs and ``/nominal``).
 
+    ``out`` is often the study's own results file (the default path is the same as
+    ``run``'s). If a results file of the same configuration is there, its ``/nominal`` is
+    added or refreshed in place (atomically) and every other group is kept; a results file of
+    another configuration is refused unless ``overwrite``, which replaces it. Anything else
+    at ``out`` (a folder, a file that is not a ductjax results file) is always refused. All
+    of this is checked, under the study's writer lock, before anything is computed.
+
     Returns:
         The file written and {controller: (metrics, signals)}.
+
+    Raises:
+        StudyError: ``out`` is refused (see above) or in use by another process.
     """
     config = _config(config)
     out = Path(out) if out is not None else config.default_out()
-    t0 = time.perf_counter()
-    nominal = {c: mc.run_nominal(config, c) for c in config.study.controllers}
-    store.write_file(out, config, provenance(time.perf_counter() - t0), nominal)
+    with store.writer_lock(out):
+        existing = store.existing_config(out)
+        same = existing is not None and existing.fingerprint() == config.fingerprint()
+        if existing is not None and not same and not overwrite:
+            raise StudyError(
+                f"{out}: holds results of a different study configuration; use --overwrite "
+                f"to replace it, or give another --out"
+            )
+        t0 = time.perf_counter()
+        nominal = {c: mc.run_nominal(config, c) for c in config.study.controllers}
+        if same:
+            store.replace_nominal(out, nominal)
+        else:
+            store.write_file(out, config, provenance(time.perf_counter() - t0), nominal)
     return out, nominal
 
 
@@ -157,23 +182,71 @@ def run_study(
         The path of the finished file.
 
     Raises:
-        StudyError: a finished file exists and ``overwrite`` is false, or a partial study
-            from another configuration is in the way.
+        StudyError: a finished file exists and ``overwrite`` is false, a partial study
+            from another configuration is in the way, ``out`` is not a results file (never
+            replaced), or another process is writing this study (its writer lock).
     """
     config = _config(config)
     out = Path(out) if out is not None else config.default_out()
+    # Several processes (ductjax.distributed): process 0 alone reads and writes the partial
+    # directory and the results file, and tells the others which chunks remain; it alone
+    # holds the writer lock, for the whole run.
+    lead, several = jax.process_index() == 0, jax.process_count() > 1
+
+    with contextlib.ExitStack() as held:
+        try:
+            if lead:
+                held.enter_context(store.writer_lock(out))
+        except StudyError as exc:
+            if several:
+                dist.broadcast_from_0({"error": str(exc)})
+            raise
+        return _run_study(config, out, overwrite, progress, on_chunk)
+
+
+def _check_out(config: StudyConfig, out: Path, overwrite: bool) -> Path | None:
+    """Whether ``run`` may write ``out``, checked before anything is computed; returns the
+    file whose other groups the new one keeps (or None).
+
+    A finished study is replaced only with ``overwrite``; a file of the same configuration
+    without ``/metrics`` (written by ``simulate``, ``sensitivity --out``, ...) is completed,
+    keeping its groups; a file of another configuration needs ``overwrite``; a folder or a
+    file that is not a ductjax results file is always refused.
+    """
+    existing = store.existing_config(out)
+    if existing is None:
+        return None
+    if existing.fingerprint() != config.fingerprint():
+        if not overwrite:
+            raise StudyError(
+                f"{out}: already exists, from a different study configuration; use "
+                f"--overwrite to replace it"
+            )
+        return None
+    if store.has_metrics(out):
+        if not overwrite:
+            raise StudyError(f"{out}: already exists; use --overwrite to replace it")
+        return None
+    return out
+
+
+def _run_study(
+    config: StudyConfig,
+    out: Path,
+    overwrite: bool,
+    progress: bool,
+    on_chunk: Callable[[int, int], None] | None,
+) -> Path:
+    """:func:`run_study` once process 0 holds the study's writer lock."""
     n, chunk = config.study.n_samples, config.study.chunk_size
     controllers = config.study.controllers
-    # Several processes (ductjax.distributed): process 0 alone reads and writes the partial
-    # directory and the results file, and tells the others which chunks remain.
     lead, several = jax.process_index() == 0, jax.process_count() > 1
 
     partial = store.PartialStore(out)
-    todo = None
+    todo, keep = None, None
     if lead:
         try:
-            if out.exists() and not overwrite:
-                raise StudyError(f"{out}: already exists; use --overwrite to replace it")
+            keep = _check_out(config, out, overwrite)
             partial.open(config, discard=overwrite)
             todo = todo_ranges(partial.completed(), n, chunk)
         except StudyError as exc:
@@ -221,7 +294,7 @@ def run_study(
 
     _, metrics = partial.load_metrics()
     summary, paired = summarize_metrics(config, metrics)
-    partial.assemble(config, provenance(partial.elapsed()), summary, paired)
+    partial.assemble(config, provenance(partial.elapsed()), summary, paired, keep=keep)
     partial.remove()
     return out
 

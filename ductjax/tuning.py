@@ -284,17 +284,19 @@ def main(args: Any) -> int:
     from ductjax.config import load_study
 
     config = load_study(args.study)
-    target = sens.check_target(config, args.out, args.study)
 
     def log(step: int, value: float) -> None:
         print(f"[tune] step {step}: objective {value:.6g}", file=sys.stderr, flush=True)
 
-    r = tune(config, log=log)
-    sens.ensure_target(config, target)
-    # Keep the other controllers' /tuning/<controller> groups.
-    tree = dict(store.open_results(target).extra.get("tuning", {}))
-    tree[r.controller] = r.tree(config)
-    store.write_group(target, "tuning", tree)
+    # Checked before the lock (which makes the folder), and again under it.
+    with store.writer_lock(sens.check_target(config, args.out, args.study)):
+        target = sens.check_target(config, args.out, args.study)
+        r = tune(config, log=log)
+        sens.ensure_target(config, target)
+        # Keep the other controllers' /tuning/<controller> groups.
+        tree = dict(store.open_results(target).extra.get("tuning", {}))
+        tree[r.controller] = r.tree(config)
+        store.write_group(target, "tuning", tree)
     snippet = Path(target).with_name(f"{Path(target).stem}_tuned_{r.controller}.toml")
     snippet.write_text(gains_toml(r))
     print(format_result(r))
