@@ -403,12 +403,11 @@ def check_target(config: StudyConfig, out: Path | None, study_arg: str) -> Path:
             f"first, or give --out FILE.h5 for a new file"
         )
     existing = store.existing_config(path)
-    if existing is not None:
-        if _core_fingerprint(existing) != _core_fingerprint(config):
-            raise StudyError(
-                f"{path}: was computed from a different study (samples or model differ); "
-                f"give another --out"
-            )
+    if existing is not None and _core_fingerprint(existing) != _core_fingerprint(config):
+        raise StudyError(
+            f"{path}: was computed from a different study (samples or model differ); "
+            f"give another --out"
+        )
     return path
 
 

@@ -12,6 +12,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from ductjax import store
 from ductjax.cli import main
@@ -182,7 +184,7 @@ def test_a_second_writer_is_refused_at_once(built, tmp_path, capsys):
         t0 = time.perf_counter()
         r = subprocess.run([sys.executable, "-m", "ductjax", "run", str(study), "--out",
                             str(out), "--no-report"], capture_output=True, text=True,
-                           env=_env(), timeout=300)
+                           env=_env(), timeout=300, check=False)
         assert r.returncode == 2, r.stderr
         assert r.stderr.strip() == r.stderr.strip().splitlines()[0]
         assert f"in use by process {holder.pid}" in r.stderr
@@ -402,10 +404,6 @@ def test_an_interrupted_report_is_finished_by_the_rerun(built, tmp_path, capsys,
 
 # ----------------------------------------------------------------------------------------
 # open_results on mutated files: it reads them or raises ResultsError, nothing else
-
-from hypothesis import HealthCheck, given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
-
 
 def _objects(path: Path) -> tuple[list[str], list[tuple[str, str]], list[str]]:
     """(every group and dataset, every (object, attribute), every dataset) of a file."""
