@@ -38,7 +38,7 @@ __version__ = "0.1.0"
 from ductjax.config import StudyConfig, StudyError, load_study  # noqa: E402
 from ductjax.controllers import CONTROLLERS, ControlInfo, Controller  # noqa: E402
 from ductjax.metrics import METRIC_NAMES, Metrics  # noqa: E402
-from ductjax.params import ControllerParams, Gains, PlantParams, SensorParams, TimeGrid  # noqa: E402,E501
+from ductjax.params import ControllerParams, Gains, GainSet, PlantParams, SensorParams, TimeGrid  # noqa: E402,E501
 from ductjax.plant import PlantState  # noqa: E402
 from ductjax.reference import PATHS, RefSample  # noqa: E402
 from ductjax.rollout import SIGNAL_NAMES, Signals, rollout  # noqa: E402
@@ -51,6 +51,7 @@ __all__ = [
     "Controller",
     "ControllerParams",
     "Gains",
+    "GainSet",
     "METRIC_NAMES",
     "Metrics",
     "PATHS",

@@ -34,11 +34,14 @@ def format_metrics_table(columns: dict[str, dict[str, float]]) -> str:
 
 
 def format_summary(results) -> str:
-    """The study summary: per controller mean [95% CI], p50, p95; then the paired comparison."""
+    """The study summary: per controller mean [95% CI], p50, p95; then each controller's
+    paired comparison with the baseline (the first of the study's controllers)."""
     from ductjax.study import SUMMARY_METRICS
 
     out = []
-    for c, ms in results.summary.items():
+    order = [c for c in results.controllers if c in results.summary]
+    for c in order + [c for c in results.summary if c not in order]:
+        ms = results.summary[c]
         n_ok = next(iter(ms.values()))["n_ok"] if ms else 0
         out.append(f"{c}  (n_ok = {n_ok} of {results.attrs['n_samples']})")
         out.append(f"  {'metric':12s} {'mean':>11s} {'95% CI':>25s} {'p50':>11s} {'p95':>11s}")
@@ -48,15 +51,18 @@ def format_summary(results) -> str:
             out.append(
                 f"  {m:12s} {s['mean']:11.4g} {ci:>25s} {s['p50']:11.4g} {s['p95']:11.4g}"
             )
-    if results.paired:
-        out.append("paired: backstepping − backstepping_ipd per sample (common random numbers)")
-        out.append(f"  {'metric':12s} {'mean diff':>11s} {'95% CI':>25s} {'ipd wins':>9s}")
+    base = results.controllers[0] if results.controllers else ""
+    for c in [c for c in results.controllers[1:] if c in results.paired]:
+        out.append(f"paired: {base} − {c} per sample (common random numbers)")
+        out.append(f"  {'metric':12s} {'mean diff':>11s} {'95% CI':>25s} {c + ' wins':>12s}")
         for m in SUMMARY_METRICS:
-            s = results.paired[m]
+            s = results.paired[c][m]
             ci = f"[{s['ci95_lo']:.4g}, {s['ci95_hi']:.4g}]"
-            out.append(f"  {m:12s} {s['mean']:11.4g} {ci:>25s} {100 * s['win_rate']:8.1f}%")
+            out.append(f"  {m:12s} {s['mean']:11.4g} {ci:>25s} {100 * s['win_rate']:11.1f}%")
     n = results.attrs["n_samples"]
-    for c, ms in results.metrics.items():
+    order = [c for c in results.controllers if c in results.metrics]
+    for c in order + [c for c in results.metrics if c not in order]:
+        ms = results.metrics[c]
         status = ms["status"]
         bad = int((status != 0).sum())
         out.append(
@@ -71,11 +77,12 @@ def format_summary(results) -> str:
 
 def _simulate(args) -> int:
     from ductjax.config import load_study
-    from ductjax.plots import nominal_figures
+    from ductjax.plots import nominal_figures, use_study
     from ductjax.study import simulate
 
     config = load_study(args.study)
     out, nominal = simulate(config, args.out)
+    use_study(config)
     figs = nominal_figures({c: sig for c, (_, sig) in nominal.items()}, out.parent)
     print(f"study {config.name}: nominal run, {config.time.horizon:g} s, "
           f"dt = {config.time.control_dt:g} s, {config.time.substeps} RK4 substeps")

@@ -17,9 +17,9 @@ import tomllib
 from pathlib import Path
 from typing import Any, Mapping
 
-from ductjax.controllers import CONTROLLERS
+from ductjax.controllers import Controller, ControllerNotFound, is_external, resolve
 from ductjax.metrics import METRIC_NAMES
-from ductjax.params import Gains, PlantParams, SensorParams
+from ductjax.params import GAIN_NAMES, Gains, GainSet, PlantParams, SensorParams
 from ductjax.reference import PATHS
 
 __all__ = [
@@ -104,7 +104,13 @@ class StudySection:
     name: str = "study"
     seed: int = 0
     n_samples: int = 1000
+    # Each entry is a built-in name or "module:attribute"; the first is the baseline of the
+    # paired comparisons (docs/model.md, "Controllers").
     controllers: tuple[str, ...] = ("backstepping", "backstepping_ipd")
+    # The folder put on sys.path to import "module:attribute" entries. In a study file it
+    # defaults to the file's folder (a relative one is taken from there); the resolved config
+    # holds it absolute, so that a results file names where its controllers came from.
+    controller_path: str = ""
     chunk_size: int = 256
     trace_samples: int = 16  # clamped to n_samples
     trace_every: int = 10
@@ -143,7 +149,7 @@ class SensitivitySection:
 class TuningSection:
     """``[tuning]``: robust gain tuning, mean + cvar_weight CVaR_0.9 + effort_weight effort."""
 
-    controller: str = "backstepping_ipd"
+    controller: str = ""  # a controller's name; "" means the last of [study] controllers
     metric: str = "pos_rms"
     steps: int = 40
     learning_rate: float = 0.05
@@ -192,6 +198,10 @@ class StudyConfig:
     uncertainty: tuple[Uncertain, ...] = DEFAULT_UNCERTAINTY
     sensitivity: SensitivitySection = SensitivitySection()
     tuning: TuningSection = TuningSection()
+    # The controllers' own gains, [gains.<controller name>]: ((controller, ((gain, value),
+    # ...)), ...), every own gain of every controller of the study (a tuple: the config is
+    # hashable). The shared gains k1 ... eta are ``gains``.
+    controller_gains: tuple[tuple[str, tuple[tuple[str, float], ...]], ...] = ()
 
     @property
     def name(self) -> str:
@@ -201,6 +211,40 @@ class StudyConfig:
     def n_trace(self) -> int:
         """Number of Monte Carlo samples whose full traces are kept."""
         return min(self.study.trace_samples, self.study.n_samples)
+
+    def controllers(self) -> tuple[Controller, ...]:
+        """The study's controllers, in ``[study] controllers`` order (the first is the baseline).
+
+        Raises:
+            StudyError: an entry names no controller (e.g. a results file read where its
+                "module:attribute" controller cannot be imported).
+        """
+        return _resolve_all(self.study.controllers, self.study.controller_path)
+
+    @property
+    def controller_names(self) -> tuple[str, ...]:
+        """The controllers' names: the groups of the results file, in study order."""
+        return tuple(c.name for c in self.controllers())
+
+    def controller(self, name: str | Controller) -> Controller:
+        """The study's controller called ``name`` (a :class:`Controller` is returned as is)."""
+        if isinstance(name, Controller):
+            return name
+        for c in self.controllers():
+            if c.name == name:
+                return c
+        raise StudyError(f"no controller {name!r} in [study] controllers "
+                         f"(names: {', '.join(self.controller_names)})")
+
+    def gains_of(self, controller: str | Controller) -> GainSet:
+        """The gains of one controller (Python floats, in the controller's order): a shared
+        gain from ``[gains]``, an own gain from ``[gains.<name>]`` or the default."""
+        c = self.controller(controller)
+        own = dict(dict(self.controller_gains).get(c.name, ()))
+        return GainSet(
+            (k, float(getattr(self.gains, k)) if k in GAIN_NAMES else own.get(k, v))
+            for k, v in c.gains.items()
+        )
 
     def default_out(self) -> Path:
         if self.study.out:
@@ -215,6 +259,7 @@ class StudyConfig:
         data = _as_dict(self)
         data["study"].pop("chunk_size")
         data["study"].pop("out")
+        data["study"].pop("controller_path", None)  # where the code is, not what it computes
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -334,11 +379,16 @@ _SECTIONS = ("study", "time", "reference", "platform", "brush", "sensor", "gains
              "uncertainty", "sensitivity", "tuning")
 
 
-def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
+def load_study(
+    source: str | os.PathLike | Mapping[str, Any], *, import_controllers: bool = True
+) -> StudyConfig:
     """Parse and validate a study.
 
     Args:
         source: a path to a TOML study file, or the same content as a dict.
+        import_controllers: import the "module:attribute" controllers and check their gains.
+            False (for a results file's stored config) accepts them unchecked, so that a file
+            opens for its metrics where their module is absent.
 
     Returns:
         The resolved :class:`StudyConfig`.
@@ -347,11 +397,13 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
         StudyError: with a one-line message naming the offending key.
     """
     default_name = "study"
+    folder = Path.cwd()
     if isinstance(source, Mapping):
         raw = dict(source)
     else:
         path = Path(source)
         default_name = path.stem
+        folder = path.resolve().parent
         try:
             raw = tomllib.loads(path.read_text())
         except FileNotFoundError:
@@ -364,8 +416,14 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
 
     study_kw = _parse_section("study", raw.get("study", {}), StudySection)
     study_kw.setdefault("name", default_name)
+    if any(is_external(c) for c in study_kw.get("controllers", ())) or study_kw.get(
+        "controller_path"
+    ):
+        study_kw["controller_path"] = str(folder / study_kw.get("controller_path", ""))
     study = StudySection(**study_kw)
     _validate_study(study)
+    resolved = import_controllers or not any(map(is_external, study.controllers))
+    ctrls = _resolve_all(study.controllers, study.controller_path) if resolved else None
 
     time = TimeSection(**_parse_section("time", raw.get("time", {}), TimeSection))
     _validate_time(time)
@@ -407,7 +465,12 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
         _check_bound(f"[sensor] {key}", value, _NONNEG)
     sensor = SensorParams(**sensor_kw)
 
-    gains_kw = _parse_section("gains", raw.get("gains", {}), Gains)
+    gains_table = raw.get("gains", {})
+    own_tables = {}
+    if isinstance(gains_table, dict):
+        own_tables = {k: v for k, v in gains_table.items() if isinstance(v, dict)}
+        gains_table = {k: v for k, v in gains_table.items() if k not in own_tables}
+    gains_kw = _parse_section("gains", gains_table, Gains)
     for key, value in gains_kw.items():
         _check_bound(f"[gains] {key}", value, _GAIN_BOUNDS[key])
     gains = Gains(**gains_kw)
@@ -424,8 +487,12 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
     if sens.fd_samples < 0:
         raise StudyError(f"[sensitivity] fd_samples: must be >= 0, got {sens.fd_samples!r}")
 
-    tuning = TuningSection(**_parse_section("tuning", raw.get("tuning", {}), TuningSection))
-    _validate_tuning(tuning)
+    controller_gains = _parse_own_gains(own_tables, ctrls)
+    tuning_kw = _parse_section("tuning", raw.get("tuning", {}), TuningSection)
+    if not tuning_kw.get("controller") and ctrls is not None:
+        tuning_kw["controller"] = ctrls[-1].name
+    tuning = TuningSection(**tuning_kw)
+    _validate_tuning(tuning, ctrls)
 
     return StudyConfig(
         study=study,
@@ -438,7 +505,53 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
         uncertainty=uncertainty,
         sensitivity=sens,
         tuning=tuning,
+        controller_gains=controller_gains,
     )
+
+
+def _resolve_all(entries: tuple[str, ...], folder: str) -> tuple[Controller, ...]:
+    """The controllers of ``[study] controllers``, their names checked distinct."""
+    out = []
+    for entry in entries:
+        try:
+            out.append(resolve(entry, folder or None))
+        except ControllerNotFound as exc:
+            raise StudyError(f"[study] controllers: {exc}") from None
+    names = [c.name for c in out]
+    if len(set(names)) != len(names):
+        raise StudyError(f"[study] controllers: duplicate controller names in {names!r}")
+    return tuple(out)
+
+
+def _parse_own_gains(
+    tables: Mapping[str, Any], ctrls: tuple[Controller, ...] | None
+) -> tuple[tuple[str, tuple[tuple[str, float], ...]], ...]:
+    """Every own gain of every controller, from the ``[gains.<controller name>]`` tables and
+    the controllers' defaults. ``ctrls`` None (not imported): the tables as they are."""
+    by_name = {c.name: c for c in ctrls} if ctrls is not None else None
+    values: dict[str, dict[str, float]] = {}
+    for name, table in tables.items():
+        where = f"[gains.{name}]"
+        if by_name is not None and name not in by_name:
+            raise StudyError(f"{where}: no controller {name!r} in [study] controllers "
+                             f"(names: {', '.join(by_name)})")
+        own = () if by_name is None else tuple(k for k in by_name[name].gains
+                                               if k not in GAIN_NAMES)
+        values[name] = {}
+        for key, value in table.items():
+            if by_name is not None and key not in own:
+                if key in GAIN_NAMES:
+                    raise StudyError(f"{where} {key}: a shared gain; set it in [gains]")
+                raise StudyError(f"{where} {key}: unknown gain (own gains of {name}: "
+                                 f"{', '.join(own) or 'none'})")
+            values[name][key] = _check_type(f"{where} {key}", value, float)
+    if by_name is not None:
+        for c in ctrls:
+            own = {k: v for k, v in c.gains.items() if k not in GAIN_NAMES}
+            if own:
+                values[c.name] = own | values.get(c.name, {})
+        values = {c.name: values[c.name] for c in ctrls if c.name in values}  # study order
+    return tuple((c, tuple(g.items())) for c, g in values.items())
 
 
 def _check_metric(where: str, metric: str) -> None:
@@ -456,11 +569,6 @@ def _validate_study(s: StudySection) -> None:
         raise StudyError(f"[study] n_samples: must be >= 1, got {s.n_samples!r}")
     if not s.controllers:
         raise StudyError("[study] controllers: must name at least one controller")
-    for c in s.controllers:
-        if c not in CONTROLLERS:
-            raise StudyError(
-                f"[study] controllers: unknown controller {c!r} (allowed: {', '.join(CONTROLLERS)})"
-            )
     if len(set(s.controllers)) != len(s.controllers):
         raise StudyError(f"[study] controllers: duplicate names in {list(s.controllers)!r}")
     if s.chunk_size < 1:
@@ -486,11 +594,12 @@ def _validate_time(t: TimeSection) -> None:
         )
 
 
-def _validate_tuning(t: TuningSection) -> None:
-    if t.controller not in CONTROLLERS:
+def _validate_tuning(t: TuningSection, ctrls: tuple[Controller, ...] | None) -> None:
+    names = [c.name for c in ctrls] if ctrls is not None else None
+    if names is not None and t.controller not in names:
         raise StudyError(
-            f"[tuning] controller: unknown controller {t.controller!r} "
-            f"(allowed: {', '.join(CONTROLLERS)})"
+            f"[tuning] controller: {t.controller!r} is not in [study] controllers "
+            f"(names: {', '.join(names)})"
         )
     _check_metric("[tuning] metric", t.metric)
     for key in ("steps", "n_train", "n_heldout"):
@@ -507,14 +616,18 @@ def _validate_tuning(t: TuningSection) -> None:
 
 def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
     plant = dataclasses.asdict(cfg.plant)
+    study = dataclasses.asdict(cfg.study) | {"controllers": list(cfg.study.controllers)}
+    if not study["controller_path"]:
+        del study["controller_path"]  # only "module:attribute" entries need one
+    own = {c: dict(g) for c, g in cfg.controller_gains}
     return {
-        "study": dataclasses.asdict(cfg.study) | {"controllers": list(cfg.study.controllers)},
+        "study": study,
         "time": dataclasses.asdict(cfg.time),
         "reference": {"kind": cfg.reference_kind} | _plain(dataclasses.asdict(cfg.reference)),
         "platform": {k: plant[k] for k in PLATFORM_KEYS + PLATFORM_OPTION_KEYS},
         "brush": {k: plant[k] for k in BRUSH_KEYS},
         "sensor": dataclasses.asdict(cfg.sensor),
-        "gains": dataclasses.asdict(cfg.gains),
+        "gains": dataclasses.asdict(cfg.gains) | own,  # own gains: [gains.<controller>]
         "uncertainty": {u.name: {u.dist: [u.a, u.b]} for u in cfg.uncertainty},
         "sensitivity": dataclasses.asdict(cfg.sensitivity),
         "tuning": dataclasses.asdict(cfg.tuning),
@@ -556,9 +669,10 @@ def to_toml(cfg: StudyConfig) -> str:
     return "\n".join(lines)
 
 
-def study_from_toml_text(text: str) -> StudyConfig:
-    """Rebuild a config from the ``config`` attribute of a results file."""
+def study_from_toml_text(text: str, import_controllers: bool = False) -> StudyConfig:
+    """Rebuild a config from the ``config`` attribute of a results file (see
+    :func:`load_study` for ``import_controllers``)."""
     try:
-        return load_study(tomllib.loads(text))
+        return load_study(tomllib.loads(text), import_controllers=import_controllers)
     except tomllib.TOMLDecodeError as exc:
         raise StudyError(f"stored config is not valid TOML ({exc})") from None

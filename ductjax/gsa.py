@@ -176,7 +176,7 @@ def run_gsa(config: Any, n_base: int, metric: str = "pos_rms") -> dict[str, dict
     if problem["num_vars"] == 0:
         raise StudyError("[uncertainty]: no parameter has a spread; nothing to analyse")
     out = {}
-    for c in config.study.controllers:
+    for c in config.controller_names:
         status: list[np.ndarray] = []
 
         def evaluate(rows, c=c, status=status):

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ductjax.config import UNCERTAIN_KEYS, StudyConfig
-from ductjax.controllers import CONTROLLERS
+from ductjax.controllers import Controller
 from ductjax.metrics import METRIC_NAMES
 from ductjax.params import ControllerParams, PlantParams, SensorParams, TimeGrid, cast, is_static
 from ductjax.rollout import SIGNAL_NAMES, e_pos_only, rollout
@@ -105,11 +105,19 @@ def plant_batch(config: StudyConfig, draws: dict[str, Any], n: int) -> PlantPara
     return PlantParams(**leaves)
 
 
-def controller_params(config: StudyConfig, gains: Any = None) -> ControllerParams:
-    """The controller's gains, nominal model and period, in the study dtype."""
+def controller_params(
+    config: StudyConfig, controller: str | Controller | None = None, gains: Any = None
+) -> ControllerParams:
+    """The controller's gains, nominal model and period, in the study dtype.
+
+    The gains are ``gains`` if given, else the study's :class:`~ductjax.params.GainSet` of
+    ``controller``; with neither, the shared ``[gains]`` table (which every built-in reads).
+    """
     dtype = dtype_of(config)
+    if gains is None:
+        gains = config.gains if controller is None else config.gains_of(controller)
     return ControllerParams(
-        gains=cast(config.gains if gains is None else gains, dtype),
+        gains=cast(gains, dtype),
         model=cast(config.plant, dtype),
         dt=jnp.asarray(config.time.control_dt, dtype),
     )
@@ -130,7 +138,7 @@ def batch_rollout(
     dist_keys: Any,
     sensor: SensorParams | None = None,
     *,
-    controller: str,
+    controller: Controller,
     grid: TimeGrid,
     observe: Callable = e_pos_only,
     unroll: int | bool = 1,
@@ -139,11 +147,10 @@ def batch_rollout(
     """``vmap`` of :func:`~ductjax.rollout.rollout` over samples (leading axis of ``plants``
     and ``dist_keys``); the controller and the sensor are shared. ``checkpoint``: see
     ``rollout``."""
-    ctrl = CONTROLLERS[controller]
 
     def one(p, key):
         return rollout(
-            p, ctrl, cparams, path, key, grid, observe, unroll, sensor, checkpoint=checkpoint
+            p, controller, cparams, path, key, grid, observe, unroll, sensor, checkpoint=checkpoint
         )
 
     return jax.vmap(one)(plants, dist_keys)
@@ -156,7 +163,7 @@ def _signals(s: Any) -> Any:
     return s
 
 
-def run_nominal(config: StudyConfig, controller: str) -> tuple[dict, dict]:
+def run_nominal(config: StudyConfig, controller: str | Controller) -> tuple[dict, dict]:
     """The nominal run (spec §9 ``/nominal``): nominal plant, disturbance on, drawn from the
     seed. Returns (metrics: name -> scalar, signals: name -> [K])."""
     _, dist_keys = sample_keys(config.study.seed, np.array([NOMINAL_INDEX]))
@@ -177,7 +184,7 @@ DEVICE_BATCH = 128
 
 def evaluate(
     config: StudyConfig,
-    controller: str,
+    controller: str | Controller,
     draws: dict[str, Any],
     dist_keys: Any,
     *,
@@ -194,6 +201,7 @@ def evaluate(
     results differ in the last bits, measured 4e-14 relative, so it is not used.)
 
     Args:
+        controller: the study's controller, or its name.
         draws: parameter name -> [n] plant values (the other parameters stay nominal).
         dist_keys: [n] disturbance keys.
         pad_to: pad the batch to at least this many samples, so that a study's last, short
@@ -213,8 +221,9 @@ def evaluate(
     take = np.minimum(np.arange(total), n - 1)  # pad by repeating the last sample
     plants = plant_batch(config, {k: np.asarray(v)[take] for k, v in draws.items()}, total)
     keys = dist_keys[take]
+    controller = config.controller(controller)
     shared = (
-        controller_params(config),
+        controller_params(config, controller),
         cast(config.reference, dtype_of(config)),
         sensor_params(config),
     )
@@ -244,7 +253,7 @@ def evaluate(
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *outs)
 
 
-def _run(config: StudyConfig, controller: str, indices: np.ndarray, pad_to: int, observe):
+def _run(config: StudyConfig, controller: str | Controller, indices: np.ndarray, pad_to: int, observe):
     idx = np.asarray(indices, np.uint32)
     _, dist_keys = sample_keys(config.study.seed, idx)
     return evaluate(
@@ -253,14 +262,14 @@ def _run(config: StudyConfig, controller: str, indices: np.ndarray, pad_to: int,
 
 
 def run_samples(
-    config: StudyConfig, controller: str, indices: np.ndarray, pad_to: int = 0
+    config: StudyConfig, controller: str | Controller, indices: np.ndarray, pad_to: int = 0
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Metrics (name -> [n]) and float32 e_pos [n, K] of Monte Carlo samples ``indices``."""
     m, e_pos = _run(config, controller, indices, pad_to, e_pos_only)
     return dict(zip(METRIC_NAMES, m)), e_pos
 
 
-def run_traces(config: StudyConfig, controller: str, indices: np.ndarray) -> dict[str, np.ndarray]:
+def run_traces(config: StudyConfig, controller: str | Controller, indices: np.ndarray) -> dict[str, np.ndarray]:
     """All signals (name -> [n, K]) of Monte Carlo samples ``indices`` (``/traces``)."""
     _, sig = _run(config, controller, indices, 0, _signals)
     return dict(zip(SIGNAL_NAMES, sig))

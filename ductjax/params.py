@@ -21,6 +21,8 @@ __all__ = [
     "PlantParams",
     "SensorParams",
     "Gains",
+    "GAIN_NAMES",
+    "GainSet",
     "TimeGrid",
     "ControllerParams",
     "PLANT_UNITS",
@@ -152,18 +154,87 @@ class Gains:
     eta: Any = 0.1  # derivative filter ratio [-]
 
 
+#: The gains shared by name between controllers: a controller that reads one of these names
+#: takes its value from the study's ``[gains]`` table (docs/model.md, "Controllers").
 GAIN_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Gains))
+
+
+@jax.tree_util.register_pytree_node_class
+class GainSet:
+    """One controller's gains: an ordered name -> value table that is a pytree.
+
+    Its leaves are the values, in the controller's order, so ``vmap`` and ``grad`` reach
+    every gain, a user controller's own ones included; the names are the tree structure.
+    Read a gain as ``g.k1`` or ``g["k1"]``.
+    """
+
+    __slots__ = ("_values",)
+
+    def __init__(self, values: Any) -> None:
+        object.__setattr__(self, "_values", dict(values))
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(self._values)
+
+    def values(self) -> tuple[Any, ...]:
+        return tuple(self._values.values())
+
+    def items(self) -> Any:
+        return self._values.items()
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return self._values[name]
+        except KeyError:
+            raise AttributeError(f"no gain {name!r} (gains: {', '.join(self._values)})") from None
+
+    def __getitem__(self, name: str) -> Any:
+        return self._values[name]
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._values
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError("GainSet is immutable")
+
+    def __repr__(self) -> str:
+        return f"GainSet({self._values!r})"
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, GainSet) and self._values == other._values
+
+    __hash__ = None  # type: ignore[assignment]  # holds arrays
+
+    def replace(self, values: Any) -> "GainSet":
+        """The same names with new ``values`` (a sequence in :attr:`names` order)."""
+        values = list(values)
+        if len(values) != len(self._values):
+            raise ValueError(f"expected {len(self._values)} gain values, got {len(values)}")
+        return GainSet(zip(self._values, values))
+
+    def tree_flatten(self) -> tuple[tuple[Any, ...], tuple[str, ...]]:
+        return tuple(self._values.values()), tuple(self._values)
+
+    @classmethod
+    def tree_unflatten(cls, names: tuple[str, ...], leaves: Any) -> "GainSet":
+        return cls(zip(names, leaves))
 
 
 @_pytree
 class ControllerParams:
-    """What a controller knows: its gains, its nominal plant model and its period.
+    """What a controller knows: its own gains, its nominal plant model and its period.
+
+    ``gains`` is a :class:`GainSet` of the controller's gains (``Controller.gains`` order).
 
     ``model`` is the *nominal* robot: the controller uses its mass, inertia, geometry and
     friction, with W_R = W_L = W/2, and knows nothing of the CM shift or the brush (spec §4).
     """
 
-    gains: Gains
+    gains: GainSet
     model: PlantParams
     dt: Any  # control period [s]
 

@@ -1,12 +1,13 @@
 """Figures. Each plot function takes data (never computes it), an optional ``ax`` and returns
-the figure. The palette is Okabe-Ito (colour-blind safe) and a controller has the same colour
-in every figure."""
+the figure. The palette is Okabe-Ito (colour-blind safe): a controller's colour is the one at
+its position in the study's list of controllers, the same in every figure. Call
+:func:`use_controllers` with the study's controllers (in order) before drawing."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import matplotlib
 
@@ -15,9 +16,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 __all__ = [
-    "CONTROLLER_COLORS",
-    "CONTROLLER_LABELS",
+    "OKABE_ITO",
     "REFERENCE_COLOR",
+    "use_controllers",
+    "use_study",
     "color_of",
     "label_of",
     "plot_trajectory",
@@ -37,23 +39,53 @@ __all__ = [
     "plot_sobol_indices",
 ]
 
-# Okabe & Ito (2008)
-OKABE_ITO = ["#E69F00", "#0072B2", "#009E73", "#CC79A7", "#D55E00", "#56B4E9", "#F0E442"]
-CONTROLLER_COLORS = {"backstepping": "#E69F00", "backstepping_ipd": "#0072B2"}
-CONTROLLER_LABELS = {"backstepping": "backstepping", "backstepping_ipd": "backstepping + I-PD"}
+# Okabe & Ito (2008), without black (the reference) and in the order controllers take them;
+# the 8th controller starts the cycle again.
+OKABE_ITO = ("#E69F00", "#0072B2", "#009E73", "#CC79A7", "#D55E00", "#56B4E9", "#F0E442")
 REFERENCE_COLOR = "#000000"
 
 Signals = Mapping[str, np.ndarray]
 
+# name -> position and label of the controllers being drawn (set by use_controllers); a name
+# not there takes the next free position when first drawn.
+_POSITION: dict[str, int] = {}
+_LABEL: dict[str, str] = {}
+
+
+def use_controllers(names: Sequence[str], labels: Mapping[str, str] | None = None) -> None:
+    """Colour and label the controllers ``names`` by their position in that list (the study's
+    order) from now on."""
+    from ductjax.controllers import CONTROLLERS
+
+    _POSITION.clear()
+    _POSITION.update({c: i for i, c in enumerate(names)})
+    _LABEL.clear()
+    _LABEL.update({c: CONTROLLERS[c].label for c in names if c in CONTROLLERS})
+    _LABEL.update(labels or {})
+
+
+def use_study(config: Any) -> None:
+    """:func:`use_controllers` with a study config's controllers and labels."""
+    ctrls = config.controllers()
+    use_controllers([c.name for c in ctrls], {c.name: c.label for c in ctrls})
+
 
 def color_of(controller: str) -> str:
-    if controller in CONTROLLER_COLORS:
-        return CONTROLLER_COLORS[controller]
-    return OKABE_ITO[2 + sum(map(ord, controller)) % (len(OKABE_ITO) - 2)]
+    """The colour of ``controller``: Okabe-Ito by its position in the study's list."""
+    if controller not in _POSITION:
+        _POSITION[controller] = len(_POSITION)
+    return OKABE_ITO[_POSITION[controller] % len(OKABE_ITO)]
 
 
 def label_of(controller: str) -> str:
-    return CONTROLLER_LABELS.get(controller, controller)
+    if controller not in _LABEL:
+        from ductjax.controllers import CONTROLLERS
+
+        return CONTROLLERS[controller].label if controller in CONTROLLERS else controller
+    return _LABEL[controller]
+
+
+use_controllers(("backstepping", "backstepping_ipd"))  # the default study's order
 
 
 def _fig_ax(ax: Any = None, figsize=(7.0, 4.0)):

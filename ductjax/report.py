@@ -29,7 +29,6 @@ HELP = "figures and a self-contained report.html from a results file"
 FORMATS = ("png", "pdf", "svg")
 #: the metrics whose distributions and paired differences are drawn
 DISTRIBUTION_METRICS = ("pos_rms", "pos_ss", "pos_max")
-PAIR = ("backstepping", "backstepping_ipd")
 _MIME = {"png": "image/png", "svg": "image/svg+xml"}
 
 
@@ -104,17 +103,23 @@ def _mc_figures(results) -> list[FigureSpec]:
         wide=True,
     ))
 
-    both = ok[PAIR[0]] & ok[PAIR[1]] if all(c in ctrls for c in PAIR) else np.zeros(0, bool)
-    if both.any() and results.paired:
-        a, b = (results.metrics[c] for c in PAIR)
-        diffs = {m: (a[m] - b[m])[both] for m in DISTRIBUTION_METRICS if m in results.paired}
+    base = results.controllers[0] if results.controllers else None
+    compared = [c for c in results.controllers[1:] if c in results.paired]
+    for c in compared:
+        if base not in ctrls or c not in ctrls or not (ok[base] & ok[c]).any():
+            continue
+        both = ok[base] & ok[c]
+        a, b, stats = results.metrics[base], results.metrics[c], results.paired[c]
+        diffs = {m: (a[m] - b[m])[both] for m in DISTRIBUTION_METRICS if m in stats}
         if diffs:
             out.append(FigureSpec(
-                "mc_paired_difference",
-                "Per-sample difference backstepping − backstepping + I-PD on the same plant and "
-                "disturbance (common random numbers): positive means I-PD is better; the band "
-                "is the 95% bootstrap CI of the mean.",
-                lambda: plots.plot_paired_differences(diffs, results.paired, METRIC_UNITS, PAIR),
+                # one comparison keeps the name it always had
+                "mc_paired_difference" if len(compared) == 1 else f"mc_paired_difference_{c}",
+                f"Per-sample difference {plots.label_of(base)} − {plots.label_of(c)} on the "
+                f"same plant and disturbance (common random numbers): positive means "
+                f"{plots.label_of(c)} is better; the band is the 95% bootstrap CI of the mean.",
+                lambda diffs=diffs, stats=stats, c=c: plots.plot_paired_differences(
+                    diffs, stats, METRIC_UNITS, (base, c)),
                 wide=True,
             ))
 
@@ -135,7 +140,7 @@ def _mc_figures(results) -> list[FigureSpec]:
         samples = dict(sorted(results.samples.items()))
         out.append(FigureSpec(
             "mc_pos_rms_vs_parameters",
-            "pos_rms of every sample against each uncertain plant parameter, both controllers "
+            "pos_rms of every sample against each uncertain plant parameter, every controller "
             "on the same draws: a trend shows which uncertainty drives the tracking error.",
             lambda: plots.plot_metric_vs_parameters(samples, pos, "pos_rms",
                                                     METRIC_UNITS["pos_rms"], PLANT_UNITS),
@@ -278,12 +283,27 @@ def _qty(v: float, unit: str) -> str:
     return f"{v:.3g} {unit}".rstrip()
 
 
-def headline(summary: Mapping, paired: Mapping, metric: str = "pos_rms", unit: str = "m") -> str:
-    """One sentence (or two) saying which controller is more robust in ``metric`` and by how
-    much, from /summary and /summary/paired (a = backstepping, b = backstepping_ipd)."""
+def headline(summary: Mapping, paired: Mapping, metric: str = "pos_rms", unit: str = "m",
+             baseline: str | None = None) -> str:
+    """Which controller is more robust in ``metric`` than the baseline and by how much, one or
+    two sentences per compared controller, from /summary and /summary/paired.
+
+    Args:
+        summary: controller -> metric -> stats.
+        paired: controller -> metric -> stats of baseline − controller.
+        baseline: the baseline's name; by default the controller of ``summary`` that is not
+            in ``paired``.
+    """
+    if baseline is None:
+        baseline = next((c for c in summary if c not in paired), "baseline")
+    return " ".join(_headline_pair(summary, paired[c], baseline, c, metric, unit)
+                    for c in paired)
+
+
+def _headline_pair(summary: Mapping, paired: Mapping, a: str, b: str, metric: str,
+                   unit: str) -> str:
     from ductjax.plots import label_of
 
-    a, b = PAIR
     p = paired.get(metric)
     if not p or not p.get("n_ok"):
         return f"No paired {a} / {b} samples finished ok: no comparison of {metric}."
@@ -300,7 +320,7 @@ def headline(summary: Mapping, paired: Mapping, metric: str = "pos_rms", unit: s
         text = (f"No clear difference in {metric}: the mean paired difference {a} − {b} is "
                 f"{_qty(d, unit)} ({ci} contains 0); {label_of(b)} is lower in "
                 f"{100 * win:.0f}% of the {n} paired samples.")
-    p95 = [summary.get(c, {}).get(metric, {}).get("p95") for c in PAIR]
+    p95 = [summary.get(c, {}).get(metric, {}).get("p95") for c in (a, b)]
     if None not in p95:
         text += (f" The 95th percentile of {metric} is {_qty(p95[0], unit)} for {label_of(a)} "
                  f"and {_qty(p95[1], unit)} for {label_of(b)}.")
@@ -320,7 +340,8 @@ def _summary_table(results) -> str:
 
     if not results.summary:
         return ""
-    ctrls = list(results.summary)
+    ctrls = [c for c in results.controllers if c in results.summary]
+    ctrls += [c for c in results.summary if c not in ctrls]
     n = results.attrs.get("n_samples", "?")
     head1 = "".join(
         f'<th colspan="3">{_swatch(c)} (n_ok = {_f(_n_ok(results.summary[c]))} of {n})</th>'
@@ -349,18 +370,23 @@ def _n_ok(ms: Mapping[str, Mapping]) -> Any:
 
 
 def _paired_table(results) -> str:
-    from ductjax.metrics import METRIC_UNITS
-    from ductjax.plots import label_of
-
+    """One table per controller compared with the baseline."""
     if not results.paired:
         return ""
-    a, b = PAIR
-    rows = []
+    a = results.controllers[0]
+    return "\n".join(_paired_table_of(a, b, results.paired[b])
+                     for b in results.controllers[1:] if b in results.paired)
+
+
+def _paired_table_of(a: str, b: str, paired: Mapping[str, Mapping[str, float]]) -> str:
+    from ductjax.metrics import METRIC_UNITS
+    from ductjax.plots import label_of
     from ductjax.study import SUMMARY_METRICS
 
-    order = [m for m in SUMMARY_METRICS if m in results.paired]
-    for m in order + sorted(set(results.paired) - set(order)):
-        s = results.paired[m]
+    rows = []
+    order = [m for m in SUMMARY_METRICS if m in paired]
+    for m in order + sorted(set(paired) - set(order)):
+        s = paired[m]
         if s["ci95_lo"] > 0:
             verdict = f"{label_of(b)} lower"
         elif s["ci95_hi"] < 0:
@@ -462,7 +488,8 @@ def _headline(results) -> str:
     from ductjax.plots import label_of
 
     if results.paired:
-        return headline(results.summary, results.paired)
+        compared = {c: results.paired[c] for c in results.controllers[1:] if c in results.paired}
+        return headline(results.summary, compared, baseline=results.controllers[0])
     if results.summary:  # a Monte Carlo study of one controller: nothing to compare
         parts = [f"{label_of(c)}: mean pos_rms {_qty(ms['pos_rms']['mean'], 'm')} "
                  f"(95% CI [{_qty(ms['pos_rms']['ci95_lo'], 'm')}, "
@@ -505,6 +532,9 @@ def _write(results, out_dir: str | os.PathLike, fmt: str) -> tuple[Path, list[Pa
         raise StudyError(f"--format: must be one of {', '.join(FORMATS)}, got {fmt!r}")
     if isinstance(results, (str, os.PathLike)):
         results = open_results(results)
+    from ductjax.plots import use_controllers
+
+    use_controllers(results.controllers, results.labels)  # colours by position in the study
     out_dir = Path(out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -543,7 +573,7 @@ def write_report(results, out_dir: str | os.PathLike, fmt: str = "png") -> Path:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", type=Path, help="results file (HDF5, schema ductjax-study/1)")
+    p.add_argument("file", type=Path, help="results file (HDF5, schema ductjax-study/2 or /1)")
     p.add_argument("--out", type=Path, help="output directory (default: the file's directory)")
     p.add_argument("--format", choices=FORMATS, default="png", help="figure format (default png)")
 

@@ -4,7 +4,7 @@ For each controller, with the study's samples and disturbance sequences held fix
 random numbers, spec §9):
 
     J(g)       = (1 / n_ok) sum_{i ok} m_i(g, p_i)       m = ``[sensitivity] metric``
-    dJ/dg                                                gradient w.r.t. every gain of Gains
+    dJ/dg                                                gradient w.r.t. each of its gains
     E_g        = g (dJ/dg) / J                           elasticity [-]
     dm_i/dp_i                                            per-sample local robustness sensitivity
                                                          to each uncertain plant parameter p
@@ -48,11 +48,10 @@ import numpy as np
 
 from ductjax import montecarlo as mc
 from ductjax.config import SensitivitySection, StudyConfig, StudyError, TuningSection
-from ductjax.params import GAIN_NAMES, ControllerParams, Gains, TimeGrid, cast
+from ductjax.params import ControllerParams, GainSet, TimeGrid, cast
 
 __all__ = [
     "HELP",
-    "CONTROLLER_GAINS",
     "CHECKPOINT_EVERY",
     "Batch",
     "gains_array",
@@ -74,13 +73,6 @@ __all__ = [
 
 HELP = "gradient of the mean metric w.r.t. the gains, elasticities, FD check, parameter gradients"
 
-#: The gains each controller reads (spec §4). Backstepping ignores the I-PD four, so its
-#: gradient entries for them are exactly zero; the FD check and the tuner skip them.
-CONTROLLER_GAINS: dict[str, tuple[str, ...]] = {
-    "backstepping": ("k1", "k2", "k3", "k4"),
-    "backstepping_ipd": GAIN_NAMES,
-}
-
 #: Control steps per checkpointed block: the tape keeps N / 10 carries and one recomputed
 #: block of 10 steps x 10 RK4 substeps. Measured at 60 s, 64 samples: 10 -> 12.1 s, 714 MB;
 #: 40 -> 14.4 s, 767 MB.
@@ -95,13 +87,14 @@ def _grid(config: StudyConfig) -> TimeGrid:
     return mc.time_grid(config, trace_every=min(CHECKPOINT_EVERY, config.time.n_steps))
 
 
-def gains_array(gains: Gains) -> np.ndarray:
-    """The 8 gains in :data:`GAIN_NAMES` order, float64 [8]."""
-    return np.array([float(getattr(gains, k)) for k in GAIN_NAMES])
+def gains_array(gains: GainSet) -> np.ndarray:
+    """A controller's gains in its order (``Controller.gains``), float64 [n_gains]."""
+    return np.array([float(v) for v in gains.values()])
 
 
-def gains_from(values: Any) -> Gains:
-    return Gains(**{k: values[i] for i, k in enumerate(GAIN_NAMES)})
+def gains_from(like: GainSet, values: Any) -> GainSet:
+    """The gains named as in ``like`` with ``values`` [n_gains] (in that order)."""
+    return like.replace(values[i] for i in range(len(like)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,13 +163,13 @@ def _value_and_grads(gains, plants, keys, model, dt, path, sensor, theta, *, con
 
 
 def evaluate(
-    config: StudyConfig, controller: str, gains: Gains, batch: Batch, names: tuple[str, ...]
+    config: StudyConfig, controller: str, gains: GainSet, batch: Batch, names: tuple[str, ...]
 ) -> tuple[np.ndarray, np.ndarray]:
     """Forward only: (metric values [len(names), n], status [n]) of the batch's real samples."""
     model, dt, path, sensor = _static(config)
     values, status = _forward(
         cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, path, sensor,
-        controller=controller, grid=_grid(config), names=names,
+        controller=config.controller(controller), grid=_grid(config), names=names,
     )
     return np.asarray(values)[:, : batch.n], np.asarray(status)[: batch.n]
 
@@ -184,7 +177,7 @@ def evaluate(
 def value_and_grads(
     config: StudyConfig,
     controller: str,
-    gains: Gains,
+    gains: GainSet,
     batch: Batch,
     names: tuple[str, ...],
     reduce: Callable[[Any, Any, Any], Any],
@@ -195,13 +188,15 @@ def value_and_grads(
     ``reduce`` must be a module-level function (it is a static argument of ``jit``).
 
     Returns:
-        (value, values [len(names), n], status [n], d value/d gains [8] in GAIN_NAMES order,
+        (value, values [len(names), n], status [n], d value/d gains [n_gains] in the
+        controller's order,
         d value/d p [n] for each uncertain parameter p).
     """
     model, dt, path, sensor = _static(config)
     value, values, status, g_bar, p_bar = _value_and_grads(
         cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, path, sensor,
-        theta, controller=controller, grid=_grid(config), names=names, reduce=reduce,
+        theta, controller=config.controller(controller), grid=_grid(config), names=names,
+        reduce=reduce,
     )
     n = batch.n
     params = {k: np.asarray(getattr(p_bar, k))[:n] for k in batch.draws}
@@ -224,17 +219,17 @@ def chunk_ranges(n: int, size: int) -> list[tuple[int, int]]:
 
 
 def mean_and_grad(
-    config: StudyConfig, controller: str, gains: Gains, n: int, metric: str
+    config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str
 ) -> tuple[float, np.ndarray, int, dict[str, np.ndarray]]:
     """J over samples 0..n-1 (status 0 only) and its gradient, accumulated over chunks of
     ``[study] chunk_size`` samples so that memory does not grow with n.
 
     Returns:
-        (J, dJ/dg [8] in GAIN_NAMES order, n_ok, dm_i/dp_i [n] per uncertain parameter; NaN
+        (J, dJ/dg [n_gains] in the controller's order, n_ok, dm_i/dp_i [n] per uncertain parameter; NaN
         where sample i is not ok).
     """
     size = min(config.study.chunk_size, n)
-    total, g_sum, n_ok = 0.0, np.zeros(len(GAIN_NAMES)), 0
+    total, g_sum, n_ok = 0.0, np.zeros(len(gains)), 0
     params: dict[str, list[np.ndarray]] = {}
     for start, stop in chunk_ranges(n, size):
         b = Batch.of(config, np.arange(start, stop), size)
@@ -249,7 +244,7 @@ def mean_and_grad(
     return total / denom, g_sum / denom, n_ok, {k: np.concatenate(v) for k, v in params.items()}
 
 
-def mean_metric(config: StudyConfig, controller: str, gains: Gains, n: int, metric: str) -> float:
+def mean_metric(config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str) -> float:
     """J over samples 0..n-1 (status 0 only), forward only, in chunks."""
     size = min(config.study.chunk_size, n)
     total, n_ok = 0.0, 0
@@ -262,21 +257,19 @@ def mean_metric(config: StudyConfig, controller: str, gains: Gains, n: int, metr
 
 
 def central_differences(
-    config: StudyConfig, controller: str, gains: Gains, n: int, metric: str, step: float
+    config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str, step: float
 ) -> np.ndarray:
-    """(J(g + h e_j) - J(g - h e_j)) / 2h for each gain the controller reads, with
-    h = step |g_j| (step itself where g_j = 0); NaN for the gains it ignores."""
+    """(J(g + h e_j) - J(g - h e_j)) / 2h for each of the controller's gains, with
+    h = step |g_j| (step itself where g_j = 0)."""
     g0 = gains_array(gains)
-    out = np.full(len(GAIN_NAMES), np.nan)
-    for j, name in enumerate(GAIN_NAMES):
-        if name not in CONTROLLER_GAINS[controller]:
-            continue
+    out = np.full(len(g0), np.nan)
+    for j in range(len(g0)):
         h = step * (abs(g0[j]) or 1.0)
         plus, minus = g0.copy(), g0.copy()
         plus[j] += h
         minus[j] -= h
-        jp = mean_metric(config, controller, gains_from(plus), n, metric)
-        jm = mean_metric(config, controller, gains_from(minus), n, metric)
+        jp = mean_metric(config, controller, gains_from(gains, plus), n, metric)
+        jm = mean_metric(config, controller, gains_from(gains, minus), n, metric)
         out[j] = (jp - jm) / (2.0 * h)
     return out
 
@@ -290,10 +283,12 @@ def relative_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class GainSensitivity:
-    """The sensitivity of one controller; gain arrays are [8] in :data:`GAIN_NAMES` order."""
+    """The sensitivity of one controller; gain arrays are [n_gains] in ``gain_names`` order
+    (the controller's)."""
 
     controller: str
     metric: str
+    gain_names: tuple[str, ...]
     J: float
     n_samples: int
     n_ok: int
@@ -319,7 +314,7 @@ class GainSensitivity:
     def tree(self) -> dict[str, Any]:
         """The ``/sensitivity/<controller>/`` group for :func:`ductjax.store.write_group`."""
         return {
-            "gain_names": np.array(GAIN_NAMES),
+            "gain_names": np.array(self.gain_names),
             "gains": self.gains,
             "grad": self.grad,
             "elasticity": self.elasticity,
@@ -347,16 +342,18 @@ def gain_sensitivity(config: StudyConfig, controller: str) -> GainSensitivity:
     t0 = time.perf_counter()
     s = config.sensitivity
     n = config.study.n_samples
-    J, grad, n_ok, params = mean_and_grad(config, controller, config.gains, n, s.metric)
+    gains = config.gains_of(controller)
+    J, grad, n_ok, params = mean_and_grad(config, controller, gains, n, s.metric)
     m = n if s.fd_samples == 0 else min(s.fd_samples, n)
-    grad_m = grad if m == n else mean_and_grad(config, controller, config.gains, m, s.metric)[1]
-    fd = central_differences(config, controller, config.gains, m, s.metric, s.fd_step)
-    g0 = gains_array(config.gains)
+    grad_m = grad if m == n else mean_and_grad(config, controller, gains, m, s.metric)[1]
+    fd = central_differences(config, controller, gains, m, s.metric, s.fd_step)
+    g0 = gains_array(gains)
     with np.errstate(invalid="ignore", divide="ignore"):
         elasticity = g0 * grad / J
     return GainSensitivity(
         controller=controller,
         metric=s.metric,
+        gain_names=gains.names,
         J=J,
         n_samples=n,
         n_ok=n_ok,
@@ -449,10 +446,9 @@ def format_table(r: GainSensitivity, config: StudyConfig) -> str:
         f"  {'gain':5s} {'value':>9s} {'dJ/dg':>12s} {'elasticity':>11s} | FD set: "
         f"{'AD dJ/dg':>12s} {'FD dJ/dg':>12s} {'rel err':>9s}",
     ]
-    used = [j for j, k in enumerate(GAIN_NAMES) if k in CONTROLLER_GAINS[r.controller]]
-    for j in sorted(used, key=lambda j: -abs(r.elasticity[j])):
+    for j in sorted(range(len(r.gain_names)), key=lambda j: -abs(r.elasticity[j])):
         lines.append(
-            f"  {GAIN_NAMES[j]:5s} {r.gains[j]:9.4g} {r.grad[j]:12.4e} {r.elasticity[j]:11.4f} |"
+            f"  {r.gain_names[j]:5s} {r.gains[j]:9.4g} {r.grad[j]:12.4e} {r.elasticity[j]:11.4f} |"
             f"         {r.fd_grad_ad[j]:12.4e} {r.fd_grad[j]:12.4e} {r.fd_rel_err[j]:9.1e}"
         )
     samples = mc.draw_samples(config, np.arange(r.n_samples))
@@ -480,7 +476,10 @@ def main(args: Any) -> int:
 
     config = load_study(args.study)
     target = check_target(config, args.out, args.study)
-    results = {c: gain_sensitivity(config, c) for c in config.study.controllers}
+    results = {c: gain_sensitivity(config, c) for c in config.controller_names}
+    from ductjax.plots import use_study
+
+    use_study(config)
     trees = {c: r.tree() for c, r in results.items()}
     store.write_group(ensure_target(config, target), "sensitivity", trees)
     for r in results.values():

@@ -1,4 +1,5 @@
-"""HDF5 results (spec §9, schema "ductjax-study/1"). The only module that imports h5py.
+"""HDF5 results (docs/model.md, "Results file"; schema "ductjax-study/2", and "ductjax-study/1"
+files are still read). The only module that imports h5py.
 
 Crash safety. A results file is only ever created by writing ``<out>.tmp-<pid>`` and then
 ``os.replace``-ing it onto ``<out>``, so ``<out>`` is at every moment either absent, the old
@@ -49,7 +50,11 @@ __all__ = [
     "read_config",
 ]
 
-SCHEMA = "ductjax-study/1"
+SCHEMA = "ductjax-study/2"
+#: Older schemas that :func:`open_results` still reads. In "ductjax-study/1" the study had
+#: exactly the two built-in controllers and ``/summary/paired/<metric>`` was of
+#: backstepping − backstepping_ipd.
+READABLE_SCHEMAS = (SCHEMA, "ductjax-study/1")
 _COMPRESSION = dict(compression="gzip", compression_opts=4, shuffle=True)
 
 
@@ -120,6 +125,11 @@ def write_root(f: h5py.File, config: StudyConfig, prov: Provenance, n_samples: i
     a["backend"] = prov.backend
     a["devices"] = prov.devices
     a["wall_time_s"] = float(prov.wall_time_s)
+    # The controllers in study order (the first is the baseline) and their labels, so that a
+    # file reads without their code: HDF5 lists groups by name, not in study order.
+    ctrls = config.controllers()
+    a["controllers"] = np.array([c.name for c in ctrls], dtype=h5py.string_dtype())
+    a["controller_labels"] = np.array([c.label for c in ctrls], dtype=h5py.string_dtype())
 
 
 def write_nominal(f: h5py.File, nominal: Mapping[str, tuple[dict, dict]]) -> None:
@@ -172,7 +182,8 @@ class Results:
         traces: controller -> signal -> [trace_samples, K].
         errors: controller -> e_pos [n_samples, K] (float32).
         summary: controller -> metric -> {mean, std, p05, p50, p95, ci95_lo, ci95_hi, n_ok}.
-        paired: metric -> {mean, ci95_lo, ci95_hi, win_rate, n}.
+        paired: controller -> metric -> {mean, ci95_lo, ci95_hi, win_rate, n_ok}, of
+            baseline − controller for every controller but the baseline (the first).
         extra: any other top-level group, as nested dicts of arrays and attributes
             (``/sensitivity``, ``/tuning``, ``/gsa``, ...).
     """
@@ -186,16 +197,39 @@ class Results:
     traces: dict[str, dict[str, np.ndarray]]
     errors: dict[str, np.ndarray]
     summary: dict[str, dict[str, dict[str, float]]]
-    paired: dict[str, dict[str, float]]
+    paired: dict[str, dict[str, dict[str, float]]]
     extra: dict[str, Any]
 
     @property
     def controllers(self) -> tuple[str, ...]:
+        """The controllers in study order; the first is the baseline."""
+        names = self.attrs.get("controllers")
+        if names is not None and len(names):
+            return tuple(str(c) for c in names)
         return tuple(self.nominal) or tuple(self.metrics)
+
+    @property
+    def labels(self) -> dict[str, str]:
+        """controller -> its label in figures and the report."""
+        from ductjax.controllers import CONTROLLERS
+
+        out = {c: CONTROLLERS[c].label if c in CONTROLLERS else c for c in self.controllers}
+        stored = self.attrs.get("controller_labels")
+        if stored is not None and len(stored) == len(self.controllers):
+            out.update(zip(self.controllers, (str(x) for x in stored)))
+        return out
 
 
 def _attrs(obj: Any) -> dict[str, Any]:
-    return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in obj.attrs.items()}
+    return {k: _plain_attr(v) for k, v in obj.attrs.items()}
+
+
+def _plain_attr(v: Any) -> Any:
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray) and v.dtype.kind in "SO":
+        return np.array([x.decode() if isinstance(x, bytes) else x for x in v])
+    return v
 
 
 def _tree(g: h5py.Group) -> dict[str, Any]:
@@ -215,7 +249,8 @@ def open_results(path: str | os.PathLike) -> Results:
     """Read a results file.
 
     Raises:
-        ResultsError: if the file is missing, not HDF5, or not of schema ``ductjax-study/1``.
+        ResultsError: if the file is missing, not HDF5, or of none of
+            :data:`READABLE_SCHEMAS`.
     """
     path = Path(path)
     if not path.is_file():
@@ -224,8 +259,9 @@ def open_results(path: str | os.PathLike) -> Results:
         raise ResultsError(f"{path}: not an HDF5 file")
     with h5py.File(path, "r") as f:
         schema = f.attrs.get("schema")
-        if schema != SCHEMA:
-            raise ResultsError(f"{path}: schema is {schema!r}, expected {SCHEMA!r}")
+        if schema not in READABLE_SCHEMAS:
+            raise ResultsError(f"{path}: schema is {schema!r}, expected one of "
+                               f"{', '.join(READABLE_SCHEMAS)}")
         attrs = _attrs(f)
         config = study_from_toml_text(attrs["config"])
 
@@ -243,7 +279,12 @@ def open_results(path: str | os.PathLike) -> Results:
         summary = {
             c: {k: _attrs(g[k]) for k in g} for c, g in groups("summary").items() if c != "paired"
         }
-        paired = {k: _attrs(v) for k, v in groups("summary").get("paired", {}).items()}
+        paired_group = groups("summary").get("paired", {})
+        if schema == "ductjax-study/1":  # /summary/paired/<metric>: backstepping − ipd
+            paired = {"backstepping_ipd": {k: _attrs(v) for k, v in paired_group.items()}}
+            paired = {c: ms for c, ms in paired.items() if ms}
+        else:
+            paired = {c: {k: _attrs(v) for k, v in g.items()} for c, g in paired_group.items()}
         known = {"nominal", "samples", "metrics", "traces", "errors", "summary"}
         extra = {k: _tree(v) for k, v in f.items() if k not in known and isinstance(v, h5py.Group)}
     return Results(
@@ -267,7 +308,7 @@ def is_finished(path: str | os.PathLike) -> bool:
     if not path.is_file() or not h5py.is_hdf5(path):
         return False
     with h5py.File(path, "r") as f:
-        return f.attrs.get("schema") == SCHEMA
+        return f.attrs.get("schema") in READABLE_SCHEMAS
 
 
 def write_group(path: str | os.PathLike, name: str, tree: Mapping[str, Any]) -> None:
@@ -345,7 +386,7 @@ def read_config(path: str | os.PathLike) -> StudyConfig:
     """The study a results file was computed from (its ``config`` attribute), read alone.
 
     Raises:
-        ResultsError: if the file is missing or not of schema ``ductjax-study/1``.
+        ResultsError: if the file is missing or not a readable ductjax results file.
     """
     path = Path(path)
     if not is_finished(path):
@@ -482,7 +523,7 @@ class PartialStore:
         config: StudyConfig,
         prov: Provenance,
         summary: Mapping[str, Mapping[str, Mapping[str, float]]],
-        paired: Mapping[str, Mapping[str, float]],
+        paired: Mapping[str, Mapping[str, Mapping[str, float]]],
     ) -> Path:
         """Write the finished ``<out>`` atomically from the committed pieces."""
         n = config.study.n_samples
@@ -511,15 +552,18 @@ class PartialStore:
                     g = f.require_group(f"summary/{c}/{k}")
                     for sk, sv in stats.items():
                         g.attrs[sk] = sv
-            for k, stats in paired.items():
-                g = f.require_group(f"summary/paired/{k}")
-                for sk, sv in stats.items():
-                    g.attrs[sk] = sv
+            if paired:
+                f.require_group("summary/paired").attrs["baseline"] = config.controller_names[0]
+            for c, ms in paired.items():
+                for k, stats in ms.items():
+                    g = f.require_group(f"summary/paired/{c}/{k}")
+                    for sk, sv in stats.items():
+                        g.attrs[sk] = sv
         return self.out
 
     def _copy_errors(self, f: h5py.File, config: StudyConfig, ranges: Iterable) -> None:
         n = config.study.n_samples
-        for c in config.study.controllers:
+        for c in config.controller_names:
             ds = None
             for start, stop in ranges:
                 with h5py.File(self.dir / f"chunk_{start:010d}_{stop:010d}.h5", "r") as src:

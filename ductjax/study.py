@@ -54,7 +54,7 @@ def simulate(
     config = _config(config)
     out = Path(out) if out is not None else config.default_out()
     t0 = time.perf_counter()
-    nominal = {c: mc.run_nominal(config, c) for c in config.study.controllers}
+    nominal = {c.name: mc.run_nominal(config, c) for c in config.controllers()}
     store.write_file(out, config, provenance(time.perf_counter() - t0), nominal)
     return out, nominal
 
@@ -73,7 +73,13 @@ def todo_ranges(done: list[tuple[int, int]], n: int, chunk: int) -> list[tuple[i
 def summarize_metrics(
     config: StudyConfig, metrics: Mapping[str, Mapping[str, np.ndarray]]
 ) -> tuple[dict, dict]:
-    """(/summary per controller, /summary/paired) of spec §9 from the per-sample metrics."""
+    """(/summary per controller, /summary/paired) from the per-sample metrics
+    (docs/model.md, "Results file").
+
+    The paired statistics compare every controller with the baseline, the first of the
+    study's controllers: ``paired[c][metric]`` is of baseline − c over the samples where both
+    are ok, so a positive mean and a win rate above 1/2 favour c.
+    """
     from ductjax import stats
 
     seed = config.study.seed
@@ -84,15 +90,27 @@ def summarize_metrics(
             m: stats.summarize(metrics[c][m], ok, np.random.default_rng([seed, ci, mi]))
             for mi, m in enumerate(SUMMARY_METRICS)
         }
-    paired: dict[str, dict] = {}
-    if "backstepping" in metrics and "backstepping_ipd" in metrics:
-        a, b = metrics["backstepping"], metrics["backstepping_ipd"]
+    paired: dict[str, dict[str, dict]] = {}
+    names = [c for c in config.controller_names if c in metrics]
+    if not names:
+        return summary, paired
+    a = metrics[names[0]]
+    for k, c in enumerate(names[1:]):
+        b = metrics[c]
         ok = (a["status"] == STATUS_OK) & (b["status"] == STATUS_OK)
-        paired = {
-            m: stats.paired_difference(a[m], b[m], ok, np.random.default_rng([seed, 99, mi]))
+        paired[c] = {
+            m: stats.paired_difference(a[m], b[m], ok, np.random.default_rng(_paired_seed(seed, mi, k)))
             for mi, m in enumerate(SUMMARY_METRICS)
         }
     return summary, paired
+
+
+def _paired_seed(seed: int, metric_index: int, k: int) -> list[int]:
+    """The bootstrap stream of the k-th compared controller (0 = the second of the list).
+
+    k = 0 keeps the stream that the two-controller studies have always used, so their
+    confidence intervals stay bitwise the same."""
+    return [seed, 99, metric_index] if k == 0 else [seed, 99, metric_index, k]
 
 
 class _Progress:
@@ -163,7 +181,7 @@ def run_study(
     config = _config(config)
     out = Path(out) if out is not None else config.default_out()
     n, chunk = config.study.n_samples, config.study.chunk_size
-    controllers = config.study.controllers
+    controllers = config.controllers()
     # Several processes (ductjax.distributed): process 0 alone reads and writes the partial
     # directory and the results file, and tells the others which chunks remain.
     lead, several = jax.process_index() == 0, jax.process_count() > 1
@@ -185,12 +203,12 @@ def run_study(
 
     if lead and not partial.has("nominal"):
         t0 = time.perf_counter()
-        nominal = {c: mc.run_nominal(config, c) for c in controllers}
+        nominal = {c.name: mc.run_nominal(config, c) for c in controllers}
         partial.save_nominal(nominal, seconds=time.perf_counter() - t0)
     n_trace = config.n_trace
     if lead and n_trace and not partial.has("traces"):
         t0 = time.perf_counter()
-        traces = {c: mc.run_traces(config, c, np.arange(n_trace)) for c in controllers}
+        traces = {c.name: mc.run_traces(config, c, np.arange(n_trace)) for c in controllers}
         partial.save_traces(traces, seconds=time.perf_counter() - t0)
 
     show = progress and lead
@@ -234,7 +252,7 @@ def _chunk_results(
     chunk = config.study.chunk_size
     if jax.process_count() == 1:
         idx = np.arange(start, stop)
-        return {c: mc.run_samples(config, c, idx, pad_to=chunk) for c in config.study.controllers}
+        return {c.name: mc.run_samples(config, c, idx, pad_to=chunk) for c in config.controllers()}
     idx, n_real, pad_to = dist.share(start, stop, chunk)
-    mine = {c: mc.run_samples(config, c, idx, pad_to=pad_to) for c in config.study.controllers}
+    mine = {c.name: mc.run_samples(config, c, idx, pad_to=pad_to) for c in config.controllers()}
     return dist.gather_to_0(mine, n_real)

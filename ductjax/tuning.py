@@ -12,7 +12,7 @@ keeps falling behind the reference, so its metric keeps growing and divergence i
 rather than dropped.
 
 Parameters: theta_j = log g_j for the gains that must stay positive (every gain but k3, when
-its initial value is > 0), theta_j = g_j otherwise; the controller's other gains stay fixed.
+its initial value is > 0), theta_j = g_j otherwise. Every gain of the controller is tuned.
 Adam (optax) on theta. The gradient is one reverse pass (see :mod:`ductjax.sensitivity`).
 
 The tuned gains (the iterate with the lowest training objective) are judged on held-out
@@ -32,7 +32,7 @@ import numpy as np
 
 from ductjax import sensitivity as sens
 from ductjax.config import StudyConfig
-from ductjax.params import GAIN_NAMES
+from ductjax.params import GAIN_NAMES, GainSet
 
 __all__ = [
     "HELP",
@@ -78,23 +78,22 @@ def heldout_indices(config: StudyConfig) -> np.ndarray:
     return np.arange(t.n_train, t.n_train + t.n_heldout)
 
 
-def _log_mask(controller: str, g0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(free, log): the gains the controller reads, and those of them tuned in log-space."""
-    free = np.array([k in sens.CONTROLLER_GAINS[controller] for k in GAIN_NAMES])
-    log = free & (g0 > 0) & np.array([k not in _LINEAR for k in GAIN_NAMES])
-    return free, log
+def _log_mask(names: tuple[str, ...], g0: np.ndarray) -> np.ndarray:
+    """The gains tuned in log-space (every positive one but those in :data:`_LINEAR`)."""
+    return (g0 > 0) & np.array([k not in _LINEAR for k in names], bool)
 
 
 @dataclasses.dataclass(frozen=True)
 class TuningResult:
-    """One tuning run; gain arrays are [8] in :data:`GAIN_NAMES` order."""
+    """One tuning run; gain arrays are [n_gains] in ``gain_names`` order (the controller's)."""
 
     controller: str
     metric: str
+    gain_names: tuple[str, ...]
     initial: np.ndarray
     tuned: np.ndarray
     history: np.ndarray  # [steps + 1] training objective at iterates 0..steps
-    gain_history: np.ndarray  # [steps + 1, 8]
+    gain_history: np.ndarray  # [steps + 1, n_gains]
     tuned_step: int
     train: np.ndarray  # training sample indices
     heldout: np.ndarray  # held-out sample indices
@@ -106,7 +105,7 @@ class TuningResult:
     def tree(self, config: StudyConfig) -> dict[str, Any]:
         t = config.tuning
         return {
-            "gain_names": np.array(GAIN_NAMES),
+            "gain_names": np.array(self.gain_names),
             "initial": self.initial,
             "tuned": self.tuned,
             "history": self.history,
@@ -158,11 +157,11 @@ def _heldout_stats(config: StudyConfig, a: np.ndarray, sa: np.ndarray, b: np.nda
     }
 
 
-def _heldout_metric(config: StudyConfig, controller: str, gains: np.ndarray, idx: np.ndarray):
+def _heldout_metric(config: StudyConfig, controller: str, gains: GainSet, idx: np.ndarray):
     size = min(config.study.chunk_size, len(idx))
     vals, status = [], []
     for a, b in sens.chunk_ranges(len(idx), size):
-        v, s = sens.evaluate(config, controller, sens.gains_from(gains),
+        v, s = sens.evaluate(config, controller, gains,
                              sens.Batch.of(config, idx[a:b], size), (config.tuning.metric,))
         vals.append(v[0])
         status.append(s)
@@ -181,8 +180,9 @@ def tune(config: StudyConfig, *, log: Any = None) -> TuningResult:
     t0 = time.perf_counter()
     t = config.tuning
     controller, names = t.controller, (t.metric, "effort")
-    g0 = sens.gains_array(config.gains)
-    free, logm = _log_mask(controller, g0)
+    start = config.gains_of(controller)
+    g0 = sens.gains_array(start)
+    logm = _log_mask(start.names, g0)
     theta = np.where(logm, np.log(np.where(logm, g0, 1.0)), g0)
     # The training samples are one batch: CVaR couples them. With checkpointing the reverse
     # pass costs ~2 MB per 60 s sample (peak RSS 885 MB for 256 samples, both controllers,
@@ -196,7 +196,7 @@ def tune(config: StudyConfig, *, log: Any = None) -> TuningResult:
     for step in range(t.steps + 1):
         g = np.where(logm, np.exp(theta), theta)
         value, _, _, g_bar, _ = sens.value_and_grads(
-            config, controller, sens.gains_from(g), batch, names, objective, weights
+            config, controller, sens.gains_from(start, g), batch, names, objective, weights
         )
         history.append(value)
         gain_history.append(g)
@@ -204,18 +204,19 @@ def tune(config: StudyConfig, *, log: Any = None) -> TuningResult:
             log(step, value)
         if step == t.steps:
             break
-        grad = np.where(free, g_bar * np.where(logm, g, 1.0), 0.0)  # chain rule dg/dtheta
+        grad = g_bar * np.where(logm, g, 1.0)  # chain rule dg/dtheta
         updates, state = opt.update(jnp.asarray(grad), state)
         theta = np.asarray(optax.apply_updates(jnp.asarray(theta), updates))
 
     best = int(np.argmin(history))
     tuned = gain_history[best]
     held = heldout_indices(config)
-    a, sa = _heldout_metric(config, controller, g0, held)
-    b, sb = _heldout_metric(config, controller, tuned, held)
+    a, sa = _heldout_metric(config, controller, start, held)
+    b, sb = _heldout_metric(config, controller, sens.gains_from(start, tuned), held)
     return TuningResult(
         controller=controller,
         metric=t.metric,
+        gain_names=start.names,
         initial=g0,
         tuned=tuned,
         history=np.array(history),
@@ -231,7 +232,8 @@ def tune(config: StudyConfig, *, log: Any = None) -> TuningResult:
 
 
 def gains_toml(r: TuningResult) -> str:
-    """A ``[gains]`` table with the tuned values, ready to paste into a study file."""
+    """The tuned values as study-file tables, ready to paste: the shared gains in ``[gains]``,
+    the controller's own ones in ``[gains.<controller>]``."""
     s = r.heldout_stats
     lines = [
         f"# ductjax tune: {r.controller}, metric {r.metric}, step {r.tuned_step} of "
@@ -240,9 +242,14 @@ def gains_toml(r: TuningResult) -> str:
         f"{s['heldout_J_initial']:.6g} (initial) -> {s['heldout_J_tuned']:.6g} (tuned), "
         f"improvement {s['heldout_improvement']:.4g} "
         f"[{s['heldout_improvement_ci95_lo']:.4g}, {s['heldout_improvement_ci95_hi']:.4g}]",
-        "[gains]",
     ]
-    lines += [f"{k} = {float(v)!r}" for k, v in zip(GAIN_NAMES, r.tuned)]
+    tuned = dict(zip(r.gain_names, r.tuned))
+    shared = [k for k in r.gain_names if k in GAIN_NAMES]
+    own = [k for k in r.gain_names if k not in GAIN_NAMES]
+    if shared:
+        lines += ["[gains]"] + [f"{k} = {float(tuned[k])!r}" for k in shared]
+    if own:
+        lines += [f"[gains.{r.controller}]"] + [f"{k} = {float(tuned[k])!r}" for k in own]
     return "\n".join(lines) + "\n"
 
 
@@ -254,9 +261,8 @@ def format_result(r: TuningResult) -> str:
         f"(step {r.tuned_step} of {len(r.history) - 1}, {r.seconds:.0f} s)",
         f"  {'gain':5s} {'initial':>10s} {'tuned':>10s}",
     ]
-    for k, a, b in zip(GAIN_NAMES, r.initial, r.tuned):
-        if k in sens.CONTROLLER_GAINS[r.controller]:
-            lines.append(f"  {k:5s} {a:10.4g} {b:10.4g}")
+    for k, a, b in zip(r.gain_names, r.initial, r.tuned):
+        lines.append(f"  {k:5s} {a:10.4g} {b:10.4g}")
     lines += [
         f"  held-out {unit} ({len(r.heldout)} samples {r.heldout[0]}..{r.heldout[-1]}, "
         f"disjoint from training 0..{r.train[-1]}):",
@@ -300,8 +306,10 @@ def main(args: Any) -> int:
     print(format_result(r))
     print(f"wrote /tuning/{r.controller} to {target}")
     print(f"wrote {snippet}")
+    from ductjax.plots import use_study
     from ductjax.report import group_figures
 
+    use_study(config)
     for f in group_figures("tuning", tree, Path(target).parent):
         print(f"wrote {f}")
     return 0

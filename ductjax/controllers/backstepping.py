@@ -19,7 +19,7 @@ from typing import Any
 import jax.numpy as jnp
 
 from ductjax.controllers.base import ControlInfo, Controller
-from ductjax.params import ControllerParams, Gains, PlantParams
+from ductjax.params import ControllerParams, Gains, GainSet, PlantParams
 from ductjax.plant import PlantState, resistance
 from ductjax.reference import RefSample
 from ductjax.tracking import TrackingError, tracking_error
@@ -27,7 +27,7 @@ from ductjax.tracking import TrackingError, tracking_error
 __all__ = ["velocity_command", "backstepping_input", "computed_torque", "backstepping"]
 
 
-def velocity_command(e: TrackingError, ref: RefSample, g: Gains) -> tuple[Any, Any, Any, Any]:
+def velocity_command(e: TrackingError, ref: RefSample, g: GainSet) -> tuple[Any, Any, Any, Any]:
     """(v_c1, v_c2, v_c1', v_c2') of eq. 13 [m/s, rad/s, m/s^2, rad/s^2]."""
     ce, se = jnp.cos(e.ephi), jnp.sin(e.ephi)
     vc1 = ref.v * ce + g.k1 * e.ex
@@ -42,7 +42,7 @@ def velocity_command(e: TrackingError, ref: RefSample, g: Gains) -> tuple[Any, A
 
 
 def backstepping_input(
-    obs: PlantState, ref: RefSample, g: Gains
+    obs: PlantState, ref: RefSample, g: GainSet
 ) -> tuple[Any, ControlInfo, TrackingError]:
     """u of eq. 14, shape [2] [m/s^2, rad/s^2], with the command and the tracking error."""
     e = tracking_error(obs, ref)
@@ -69,4 +69,10 @@ def _step(cstate: tuple[()], obs: PlantState, ref: RefSample, params: Controller
     return computed_torque(params.model, obs, u), cstate, info
 
 
-backstepping = Controller(init=_init, step=_step)
+backstepping = Controller(
+    name="backstepping",
+    label="backstepping",
+    init=_init,
+    step=_step,
+    gains={k: getattr(Gains(), k) for k in ("k1", "k2", "k3", "k4")},  # docs/model.md defaults
+)

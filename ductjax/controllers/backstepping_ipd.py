@@ -17,9 +17,9 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from ductjax.controllers.backstepping import backstepping_input, computed_torque
+from ductjax.controllers.backstepping import backstepping, backstepping_input, computed_torque
 from ductjax.controllers.base import Controller
-from ductjax.params import ControllerParams, Gains
+from ductjax.params import ControllerParams, Gains, GainSet
 from ductjax.plant import PlantState
 from ductjax.reference import RefSample
 
@@ -40,7 +40,7 @@ def ipd_init(params: ControllerParams) -> IPDState:
     return IPDState(e_prev=zero, d_prev=zero, u_prev=zero, started=jnp.bool_(False))
 
 
-def ipd_update(state: IPDState, e: Any, g: Gains, dt: Any) -> tuple[Any, IPDState]:
+def ipd_update(state: IPDState, e: Any, g: GainSet, dt: Any) -> tuple[Any, IPDState]:
     """One sample of eq. 15. ``e`` has shape [2]; returns (u_PID,k, new state)."""
     e_prev = jnp.where(state.started, state.e_prev, e)
     de = e - e_prev
@@ -57,4 +57,10 @@ def _step(cstate: IPDState, obs: PlantState, ref: RefSample, params: ControllerP
     return computed_torque(params.model, obs, u + u_pid), cstate, info
 
 
-backstepping_ipd = Controller(init=ipd_init, step=_step)
+backstepping_ipd = Controller(
+    name="backstepping_ipd",
+    label="backstepping + I-PD",
+    init=ipd_init,
+    step=_step,
+    gains=backstepping.gains | {k: getattr(Gains(), k) for k in ("kp", "Ti", "Td", "eta")},
+)
