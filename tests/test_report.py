@@ -186,9 +186,9 @@ def test_samples_that_all_failed_draw_no_empty_figures(study_file, tmp_path):
     res = ductjax.open_results(study_file)
     for c in res.metrics:
         res.metrics[c]["status"][:] = 2  # diverged
-    for m in res.paired:
-        res.paired[m] = dict(mean=np.nan, ci95_lo=np.nan, ci95_hi=np.nan, win_rate=np.nan,
-                             n_ok=0)
+    for m in res.paired["backstepping_ipd"]:
+        res.paired["backstepping_ipd"][m] = dict(
+            mean=np.nan, ci95_lo=np.nan, ci95_hi=np.nan, win_rate=np.nan, n_ok=0)
     page = write_report(res, tmp_path)
     assert _figures(tmp_path) == set(NOMINAL)
     assert "No paired backstepping / backstepping_ipd samples finished ok" in page.read_text()
@@ -204,7 +204,8 @@ def test_headline_names_the_winner_and_the_margin(pos_rms_diff, winner):
     d, lo, hi, win = pos_rms_diff
     summary = {c: {"pos_rms": {"mean": m, "p95": 2 * m}}
                for c, m in (("backstepping", 0.04), ("backstepping_ipd", 0.04 - d))}
-    paired = {"pos_rms": {"mean": d, "ci95_lo": lo, "ci95_hi": hi, "win_rate": win, "n_ok": 40}}
+    paired = {"backstepping_ipd": {
+        "pos_rms": {"mean": d, "ci95_lo": lo, "ci95_hi": hi, "win_rate": win, "n_ok": 40}}}
     text = headline(summary, paired)
     assert text.startswith(winner)
     assert f"{1000 * abs(d):.3g} mm" in text and f"{100 * win:.0f}%" in text

@@ -11,7 +11,6 @@ import pytest
 
 from ductjax import load_study, sensitivity as S
 from ductjax.cli import main as cli_main
-from ductjax.params import GAIN_NAMES
 from ductjax.store import open_results
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,23 +33,23 @@ def _paper_short(horizon=0.5, n=4):
 @pytest.mark.parametrize("controller", ["backstepping", "backstepping_ipd"])
 def test_gain_gradient_matches_central_differences(controller):
     cfg = _short()
-    J, grad, n_ok, _ = S.mean_and_grad(cfg, controller, cfg.gains, 3, "pos_rms")
+    gains = cfg.gains_of(controller)
+    J, grad, n_ok, _ = S.mean_and_grad(cfg, controller, gains, 3, "pos_rms")
     assert n_ok == 3 and J > 0
-    fd = S.central_differences(cfg, controller, cfg.gains, 3, "pos_rms", 1e-4)
-    used = np.array([k in S.CONTROLLER_GAINS[controller] for k in GAIN_NAMES])
-    assert np.all(np.isnan(fd[~used])) and np.all(np.isfinite(fd[used]))
-    checked = used & (np.abs(grad) > 1e-6 * J)
+    fd = S.central_differences(cfg, controller, gains, 3, "pos_rms", 1e-4)
+    assert grad.shape == fd.shape == (len(gains),) and np.all(np.isfinite(fd))
+    checked = np.abs(grad) > 1e-6 * J
     assert checked.sum() >= 3
     err = S.relative_error(fd, grad)[checked]
-    assert err.max() < 1e-4, dict(zip(np.array(GAIN_NAMES)[checked], err))
+    assert err.max() < 1e-4, dict(zip(np.array(gains.names)[checked], err))
 
 
-def test_backstepping_ignores_the_ipd_gains_exactly():
+def test_backstepping_reads_only_its_own_gains():
     cfg = _short()
-    _, grad, _, _ = S.mean_and_grad(cfg, "backstepping", cfg.gains, 3, "pos_rms")
-    ipd = [GAIN_NAMES.index(k) for k in ("kp", "Ti", "Td", "eta")]
-    assert np.all(grad[ipd] == 0.0)
-    assert np.all(grad[:4] != 0.0)
+    gains = cfg.gains_of("backstepping")
+    assert gains.names == ("k1", "k2", "k3", "k4")
+    _, grad, _, _ = S.mean_and_grad(cfg, "backstepping", gains, 3, "pos_rms")
+    assert np.all(grad != 0.0)
 
 
 def test_parameter_gradient_is_per_sample_and_matches_central_differences():
@@ -58,7 +57,7 @@ def test_parameter_gradient_is_per_sample_and_matches_central_differences():
     cfg = _short()
     b = S.Batch.of(cfg, np.arange(3))
     _, values, _, _, p_bar = S.value_and_grads(
-        cfg, "backstepping_ipd", cfg.gains, b, ("pos_rms",), S._ok_weighted_sum, b.weight
+        cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), b, ("pos_rms",), S._ok_weighted_sum, b.weight
     )
     h = 1e-5
     out = []
@@ -67,7 +66,7 @@ def test_parameter_gradient_is_per_sample_and_matches_central_differences():
         mu_y = np.asarray(bb.plants.mu_y).copy()
         mu_y[1] += sign * h
         bb = dataclasses.replace(bb, plants=dataclasses.replace(bb.plants, mu_y=jnp.asarray(mu_y)))
-        out.append(S.evaluate(cfg, "backstepping_ipd", cfg.gains, bb, ("pos_rms",))[0][0])
+        out.append(S.evaluate(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), bb, ("pos_rms",))[0][0])
     fd = (out[0] - out[1]) / (2 * h)
     np.testing.assert_allclose(fd[[0, 2]], 0.0, atol=1e-14)  # other samples do not move
     np.testing.assert_allclose(p_bar["mu_y"][1], fd[1], rtol=1e-5)
@@ -88,17 +87,18 @@ def test_gradients_are_finite_on_the_paper_study(controller):
     b = S.Batch.of(cfg, np.arange(4))
     # A non-finite entry cannot cancel in a sum, so one pass checks all five metrics.
     value, values, status, grad, params = S.value_and_grads(
-        cfg, controller, cfg.gains, b, METRICS, _sum_all, b.weight
+        cfg, controller, cfg.gains_of(controller), b, METRICS, _sum_all, b.weight
     )
     assert np.all(status == 0) and np.all(np.isfinite(values)) and np.isfinite(value)
     assert np.all(np.isfinite(grad)), grad
     for k, v in params.items():
         assert np.all(np.isfinite(v)), k
     model, dt, path, sensor = S._static(cfg)
-    g = S.gains_from(jnp.asarray(S.gains_array(cfg.gains)))
-    tangent = S.gains_from(jnp.ones(len(GAIN_NAMES)))
+    g0 = cfg.gains_of(controller)
+    g = S.gains_from(g0, jnp.asarray(S.gains_array(g0)))
+    tangent = S.gains_from(g, jnp.ones(len(g)))
     _, jvp = jax.jvp(
-        lambda g: S._metrics(g, b.plants, b.keys, model, dt, path, sensor, controller,
+        lambda g: S._metrics(g, b.plants, b.keys, model, dt, path, sensor, cfg.controller(controller),
                              S._grid(cfg), ("pos_rms",), False)[0],
         (g,), (tangent,),
     )
@@ -108,7 +108,8 @@ def test_gradients_are_finite_on_the_paper_study(controller):
 def test_diverged_samples_keep_the_gradient_finite():
     cfg = load_study({"study": {"n_samples": 2}, "time": {"horizon": 2.0},
                       "gains": {"k4": -30.0}})
-    J, grad, n_ok, params = S.mean_and_grad(cfg, "backstepping", cfg.gains, 2, "pos_rms")
+    J, grad, n_ok, params = S.mean_and_grad(
+        cfg, "backstepping", cfg.gains_of("backstepping"), 2, "pos_rms")
     assert n_ok == 0
     assert np.all(np.isfinite(grad))
     assert np.all(np.isnan(params["mu_x"]))  # a diverged sample has no local sensitivity
@@ -128,9 +129,10 @@ def test_cli_needs_a_results_file_or_out(tmp_path, monkeypatch, capsys):
     assert set(res.samples) == {u.name for u in res.config.uncertainty}
     for c in ("backstepping", "backstepping_ipd"):
         g = res.extra["sensitivity"][c]
-        assert list(g["gain_names"]) == list(GAIN_NAMES)
+        names = res.config.controller(c).gain_names
+        assert list(g["gain_names"]) == list(names)
         for k in ("grad", "elasticity", "fd_grad", "fd_rel_err"):
-            assert g[k].shape == (8,)
+            assert g[k].shape == (len(names),)
         assert g["attrs"]["metric"] == "pos_rms" and g["attrs"]["J"] > 0
         assert set(g["param_grad"]) - {"attrs"} == set(res.samples)
         assert all(g["param_grad"][k].shape == (2,) for k in res.samples)

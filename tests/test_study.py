@@ -66,7 +66,10 @@ def test_results_file_has_the_spec_layout(finished):
             for a in ("mean", "std", "p05", "p50", "p95", "ci95_lo", "ci95_hi", "n_ok"):
                 assert a in g.attrs, a
         for a in ("mean", "ci95_lo", "ci95_hi", "win_rate"):
-            assert a in f["summary/paired/pos_rms"].attrs
+            assert a in f["summary/paired/backstepping_ipd/pos_rms"].attrs
+        assert f["summary/paired"].attrs["baseline"] == "backstepping"
+        assert f.attrs["schema"] == "ductjax-study/2"
+        assert list(f.attrs["controllers"]) == ["backstepping", "backstepping_ipd"]
         for p in ("cm_offset", "arm_length", "arm_frequency", "arm_phase", "mu_x", "mu_y",
                   "pressing_force"):
             ds = f[f"samples/{p}"]
@@ -81,7 +84,7 @@ def test_open_results_round_trip(finished):
     pos = r.metrics["backstepping"]["pos_rms"]
     assert r.summary["backstepping"]["pos_rms"]["mean"] == pytest.approx(pos.mean())
     d = pos - r.metrics["backstepping_ipd"]["pos_rms"]
-    assert r.paired["pos_rms"]["win_rate"] == pytest.approx(np.mean(d > 0))
+    assert r.paired["backstepping_ipd"]["pos_rms"]["win_rate"] == pytest.approx(np.mean(d > 0))
     # e_pos in /errors is the metric's integrand: pos_max is at least its max over kept samples
     assert np.all(r.errors["backstepping"].max(axis=1) <= pos.max() * 10)
     np.testing.assert_allclose(r.errors["backstepping"][:3], np.hypot(

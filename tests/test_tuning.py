@@ -38,7 +38,7 @@ def test_tuning_lowers_the_training_objective(tiny_result):
     assert np.mean(np.diff(h)) < 0 and np.sum(np.diff(h) < 0) >= 3
     assert h[tiny_result.tuned_step] == h.min() < h[0]
     # log-space keeps the gains that must be positive positive
-    g = dict(zip(T.GAIN_NAMES, tiny_result.tuned))
+    g = dict(zip(tiny_result.gain_names, tiny_result.tuned))
     assert g["Ti"] > 0 and g["Td"] > 0 and g["eta"] > 0
 
 
@@ -60,8 +60,8 @@ def test_heldout_samples_are_disjoint_from_training(tiny_result):
 
 def test_backstepping_tunes_only_its_own_gains():
     r = T.tune(_tiny(controller="backstepping", steps=1))
-    np.testing.assert_array_equal(r.tuned[4:], r.initial[4:])
-    assert np.any(r.gain_history[1][:4] != r.initial[:4])
+    assert r.gain_names == ("k1", "k2", "k3", "k4") and r.gain_history.shape == (2, 4)
+    assert np.all(r.gain_history[1] != r.initial)
 
 
 def test_cli_writes_the_group_and_a_loadable_gains_snippet(tmp_path, capsys):
@@ -72,7 +72,7 @@ def test_cli_writes_the_group_and_a_loadable_gains_snippet(tmp_path, capsys):
     assert cli_main(["tune", str(study), "--out", str(out)]) == 0
     g = open_results(out).extra["tuning"]["backstepping_ipd"]
     for k in ("gain_names", "initial", "tuned"):
-        assert g[k].shape == (8,)
+        assert g[k].shape == (8,)  # backstepping_ipd reads all eight shared gains
     assert g["history"].shape == (2,)
     for k in ("heldout_J_initial", "heldout_J_tuned", "heldout_J_tuned_ci95_lo"):
         assert np.isfinite(g["attrs"][k])
