@@ -45,13 +45,14 @@ def compile_seconds(config) -> dict[str, float]:
     idx = np.arange(piece)
     plants = mc.plant_batch(config, mc.draw_samples(config, idx), piece)
     _, keys = mc.sample_keys(config.study.seed, idx)
-    for c in config.study.controllers:
+    for c in config.controllers():
         t0 = time.perf_counter()
         mc._batch_jit.lower(
-            plants, mc.controller_params(config), cast(config.reference, mc.dtype_of(config)),
+            plants, mc.controller_params(config, c),
+            cast(config.reference, mc.dtype_of(config)),
             keys, controller=c, grid=mc.time_grid(config), observe=e_pos_only,
         ).compile()
-        out[c] = time.perf_counter() - t0
+        out[c.name] = time.perf_counter() - t0
     return out
 
 
