@@ -39,8 +39,7 @@ def format_summary(results) -> str:
     from ductjax.study import SUMMARY_METRICS
 
     out = []
-    order = [c for c in results.controllers if c in results.summary]
-    for c in order + [c for c in results.summary if c not in order]:
+    for c in results.in_order(results.summary):
         ms = results.summary[c]
         n_ok = next(iter(ms.values()))["n_ok"] if ms else 0
         out.append(f"{c}  (n_ok = {n_ok} of {results.attrs['n_samples']})")
@@ -60,8 +59,7 @@ def format_summary(results) -> str:
             ci = f"[{s['ci95_lo']:.4g}, {s['ci95_hi']:.4g}]"
             out.append(f"  {m:12s} {s['mean']:11.4g} {ci:>25s} {100 * s['win_rate']:11.1f}%")
     n = results.attrs["n_samples"]
-    order = [c for c in results.controllers if c in results.metrics]
-    for c in order + [c for c in results.metrics if c not in order]:
+    for c in results.in_order(results.metrics):
         ms = results.metrics[c]
         status = ms["status"]
         bad = int((status != 0).sum())

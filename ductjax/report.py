@@ -340,8 +340,7 @@ def _summary_table(results) -> str:
 
     if not results.summary:
         return ""
-    ctrls = [c for c in results.controllers if c in results.summary]
-    ctrls += [c for c in results.summary if c not in ctrls]
+    ctrls = results.in_order(results.summary)
     n = results.attrs.get("n_samples", "?")
     head1 = "".join(
         f'<th colspan="3">{_swatch(c)} (n_ok = {_f(_n_ok(results.summary[c]))} of {n})</th>'
@@ -414,7 +413,7 @@ def _nominal_table(results) -> str:
 
     if not results.nominal:
         return ""
-    ctrls = list(results.nominal)
+    ctrls = results.in_order(results.nominal)
     head = "".join(f"<th>{_swatch(c)}</th>" for c in ctrls)
     rows = [
         f'<tr><td class="name">{m}</td><td class="name">{html.escape(METRIC_UNITS[m])}</td>'
@@ -422,7 +421,7 @@ def _nominal_table(results) -> str:
         + "</tr>"
         for m in METRIC_NAMES
     ]
-    return ("<h2>Nominal run</h2>\n<p class=\"note\">Both controllers at the nominal plant "
+    return ("<h2>Nominal run</h2>\n<p class=\"note\">Every controller at the nominal plant "
             "parameters, disturbance on.</p>\n<table>\n<tr><th class=\"name\">metric</th>"
             f'<th class="name">unit</th>{head}</tr>\n' + "\n".join(rows) + "\n</table>")
 

@@ -208,6 +208,12 @@ class Results:
             return tuple(str(c) for c in names)
         return tuple(self.nominal) or tuple(self.metrics)
 
+    def in_order(self, names: Iterable[str]) -> list[str]:
+        """``names`` (controllers) in study order, any not of the study after them."""
+        names = list(names)
+        return [c for c in self.controllers if c in names] + [
+            c for c in names if c not in self.controllers]
+
     @property
     def labels(self) -> dict[str, str]:
         """controller -> its label in figures and the report."""
