@@ -52,12 +52,13 @@ def format_summary(results) -> str:
             )
     base = results.controllers[0] if results.controllers else ""
     for c in [c for c in results.controllers[1:] if c in results.paired]:
-        out.append(f"paired: {base} − {c} per sample (common random numbers)")
-        out.append(f"  {'metric':12s} {'mean diff':>11s} {'95% CI':>25s} {c + ' wins':>12s}")
+        out.append(f"paired: {base} − {c} per sample (common random numbers); "
+                   f"wins: {c} lower")
+        out.append(f"  {'metric':12s} {'mean diff':>11s} {'95% CI':>25s} {'wins':>9s}")
         for m in SUMMARY_METRICS:
             s = results.paired[c][m]
             ci = f"[{s['ci95_lo']:.4g}, {s['ci95_hi']:.4g}]"
-            out.append(f"  {m:12s} {s['mean']:11.4g} {ci:>25s} {100 * s['win_rate']:11.1f}%")
+            out.append(f"  {m:12s} {s['mean']:11.4g} {ci:>25s} {100 * s['win_rate']:8.1f}%")
     n = results.attrs["n_samples"]
     for c in results.in_order(results.metrics):
         ms = results.metrics[c]
