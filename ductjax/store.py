@@ -1,5 +1,5 @@
-"""HDF5 results (docs/model.md, "Results file"; schema "ductjax-study/2", and "ductjax-study/1"
-files are still read). The only module that imports h5py.
+"""HDF5 results (docs/model.md, "Results file"; schema "ductjax-study/2"; files of schema
+"ductjax-study/1" are still read). The only module that imports h5py.
 
 Crash safety. A results file is only ever created by writing ``<out>.tmp-<pid>`` and then
 ``os.replace``-ing it onto ``<out>``, so ``<out>`` is at every moment either absent, the old

@@ -84,7 +84,7 @@ def test_tiny_robot_gsa_writes_the_group(tmp_path, capsys):
     assert main(["gsa", str(study), "--out", str(out), "--n-base", "4"]) == 0
     assert "mu_x" in capsys.readouterr().out
     with h5py.File(out, "r") as f:
-        assert f.attrs["schema"] == "ductjax-study/1" and "config" in f.attrs
+        assert f.attrs["schema"] == "ductjax-study/2" and "config" in f.attrs
         g = f["gsa/backstepping"]
         assert [n.decode() for n in g["names"][()]] == ["mu_x", "pressing_force"]
         for k in ("S1", "S1_conf", "ST", "ST_conf"):

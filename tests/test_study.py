@@ -50,7 +50,7 @@ def test_results_file_has_the_spec_layout(finished):
         for a in ("schema", "ductjax_version", "jax_version", "created", "config", "seed",
                   "n_samples", "dtype", "backend", "devices", "wall_time_s"):
             assert a in f.attrs, a
-        assert f.attrs["schema"] == "ductjax-study/1" and f.attrs["n_samples"] == 10
+        assert f.attrs["schema"] == "ductjax-study/2" and f.attrs["n_samples"] == 10
         K = 2.0 / 0.01 / 5
         for c in ("backstepping", "backstepping_ipd"):
             for s in SIGNAL_NAMES:
