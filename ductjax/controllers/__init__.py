@@ -68,10 +68,11 @@ def resolve(entry: str, folder: str | os.PathLike | None = None) -> Controller:
             raise ControllerNotFound(
                 f"{entry!r}: no module {module!r}" + (f" in {where} or on sys.path" if where else "")
             ) from None
-        raise ControllerNotFound(f"{entry!r}: importing {module!r} failed: {exc}") from None
+        raise ControllerNotFound(
+            f"{entry!r}: importing {module!r} failed: {_first_line(exc)}") from None
     except Exception as exc:  # the user's module raised: say so on one line
         raise ControllerNotFound(
-            f"{entry!r}: importing {module!r} failed: {type(exc).__name__}: {exc}"
+            f"{entry!r}: importing {module!r} failed: {type(exc).__name__}: {_first_line(exc)}"
         ) from None
     finally:
         if added:
@@ -86,3 +87,8 @@ def resolve(entry: str, folder: str | os.PathLike | None = None) -> Controller:
             f"{entry!r}: {attr} is a {type(obj).__name__}, not a ductjax.Controller"
         )
     return obj
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else ""
