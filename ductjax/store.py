@@ -1,4 +1,5 @@
-"""HDF5 results (spec §9, schema "ductjax-study/1"). The only module that imports h5py.
+"""HDF5 results (docs/model.md, "Results file"; schema "ductjax-study/2"; files of schema
+"ductjax-study/1" are still read). The only module that imports h5py.
 
 Crash safety. A results file is only ever created by writing ``<out>.tmp-<pid>`` and then
 ``os.replace``-ing it onto ``<out>``, so ``<out>`` is at every moment either absent, the old
@@ -65,7 +66,11 @@ __all__ = [
     "remove_stale_temporaries",
 ]
 
-SCHEMA = "ductjax-study/1"
+SCHEMA = "ductjax-study/2"
+#: Older schemas that :func:`open_results` still reads. In "ductjax-study/1" the study had
+#: exactly the two built-in controllers and ``/summary/paired/<metric>`` was of
+#: backstepping − backstepping_ipd.
+READABLE_SCHEMAS = (SCHEMA, "ductjax-study/1")
 _COMPRESSION = dict(compression="gzip", compression_opts=4, shuffle=True)
 
 
@@ -239,6 +244,11 @@ def write_root(f: h5py.File, config: StudyConfig, prov: Provenance, n_samples: i
     a["backend"] = prov.backend
     a["devices"] = prov.devices
     a["wall_time_s"] = float(prov.wall_time_s)
+    # The controllers in study order (the first is the baseline) and their labels, so that a
+    # file reads without their code: HDF5 lists groups by name, not in study order.
+    ctrls = config.controllers()
+    a["controllers"] = np.array([c.name for c in ctrls], dtype=h5py.string_dtype())
+    a["controller_labels"] = np.array([c.label for c in ctrls], dtype=h5py.string_dtype())
 
 
 def write_nominal(f: h5py.File, nominal: Mapping[str, tuple[dict, dict]]) -> None:
@@ -291,7 +301,8 @@ class Results:
         traces: controller -> signal -> [trace_samples, K].
         errors: controller -> e_pos [n_samples, K] (float32).
         summary: controller -> metric -> {mean, std, p05, p50, p95, ci95_lo, ci95_hi, n_ok}.
-        paired: metric -> {mean, ci95_lo, ci95_hi, win_rate, n}.
+        paired: controller -> metric -> {mean, ci95_lo, ci95_hi, win_rate, n_ok}, of
+            baseline − controller for every controller but the baseline (the first).
         extra: any other top-level group, as nested dicts of arrays and attributes
             (``/sensitivity``, ``/tuning``, ``/gsa``, ...).
         requirements: the ``/requirements`` group (docs/results-format.md) as a nested dict:
@@ -308,14 +319,34 @@ class Results:
     traces: dict[str, dict[str, np.ndarray]]
     errors: dict[str, np.ndarray]
     summary: dict[str, dict[str, dict[str, float]]]
-    paired: dict[str, dict[str, float]]
+    paired: dict[str, dict[str, dict[str, float]]]
     extra: dict[str, Any]
     requirements: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     @property
     def controllers(self) -> tuple[str, ...]:
+        """The controllers in study order; the first is the baseline."""
+        names = self.attrs.get("controllers")
+        if names is not None and len(names):
+            return tuple(str(c) for c in names)
         return tuple(self.nominal) or tuple(self.metrics)
 
+    def in_order(self, names: Iterable[str]) -> list[str]:
+        """``names`` (controllers) in study order, any not of the study after them."""
+        names = list(names)
+        return [c for c in self.controllers if c in names] + [
+            c for c in names if c not in self.controllers]
+
+    @property
+    def labels(self) -> dict[str, str]:
+        """controller -> its label in figures and the report."""
+        from ductjax.controllers import CONTROLLERS
+
+        out = {c: CONTROLLERS[c].label if c in CONTROLLERS else c for c in self.controllers}
+        stored = self.attrs.get("controller_labels")
+        if stored is not None and len(stored) == len(self.controllers):
+            out.update(zip(self.controllers, (str(x) for x in stored)))
+        return out
     def kept_times(self, k: int) -> np.ndarray:
         """[k] times [s] of the kept control samples (every ``trace_every``-th control period,
         docs/model.md §10): the nominal run's ``t``, or rebuilt from the config."""
@@ -455,7 +486,15 @@ def _optional(module: str, what: str) -> Any:
 
 
 def _attrs(obj: Any) -> dict[str, Any]:
-    return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in obj.attrs.items()}
+    return {k: _plain_attr(v) for k, v in obj.attrs.items()}
+
+
+def _plain_attr(v: Any) -> Any:
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray) and v.dtype.kind in "SO":
+        return np.array([x.decode() if isinstance(x, bytes) else x for x in v])
+    return v
 
 
 def _tree(g: h5py.Group) -> dict[str, Any]:
@@ -486,8 +525,8 @@ def open_results(path: str | os.PathLike) -> Results:
     """Read a results file, and check that its parts fit together (spec §9).
 
     Raises:
-        ResultsError: if the file is missing, a folder, not HDF5, not of schema
-            ``ductjax-study/1``, truncated or otherwise damaged, without its ``config``
+        ResultsError: if the file is missing, a folder, not HDF5, of none of
+            :data:`READABLE_SCHEMAS`, truncated or otherwise damaged, without its ``config``
             attribute, or with arrays whose lengths disagree with ``n_samples``.
     """
     path = Path(path)
@@ -515,8 +554,9 @@ def open_results(path: str | os.PathLike) -> Results:
 
 def _read(path: Path, f: h5py.File) -> Results:
     schema = f.attrs.get("schema")
-    if schema != SCHEMA:
-        raise ResultsError(f"{path}: schema is {schema!r}, expected {SCHEMA!r}")
+    if schema not in READABLE_SCHEMAS:
+        raise ResultsError(f"{path}: schema is {schema!r}, expected one of "
+                           f"{', '.join(READABLE_SCHEMAS)}")
     attrs = _attrs(f)
     if not isinstance(attrs.get("config"), str):
         raise ResultsError(f"{path}: has no config attribute (the study it was computed from)")
@@ -536,7 +576,12 @@ def _read(path: Path, f: h5py.File) -> Results:
     summary = {
         c: {k: _attrs(g[k]) for k in g} for c, g in groups("summary").items() if c != "paired"
     }
-    paired = {k: _attrs(v) for k, v in groups("summary").get("paired", {}).items()}
+    paired_group = groups("summary").get("paired", {})
+    if schema == "ductjax-study/1":  # /summary/paired/<metric>: backstepping − ipd
+        paired = {"backstepping_ipd": {k: _attrs(v) for k, v in paired_group.items()}}
+        paired = {c: ms for c, ms in paired.items() if ms}
+    else:
+        paired = {c: {k: _attrs(v) for k, v in g.items()} for c, g in paired_group.items()}
     known = {"nominal", "samples", "metrics", "traces", "errors", "summary", "requirements"}
     extra = {k: _tree(v) for k, v in f.items() if k not in known and isinstance(v, h5py.Group)}
     requirements = _tree(f["requirements"]) if "requirements" in f else {}
@@ -604,7 +649,7 @@ def is_finished(path: str | os.PathLike) -> bool:
         if not path.is_file() or not h5py.is_hdf5(path):
             return False
         with h5py.File(path, "r") as f:
-            return f.attrs.get("schema") == SCHEMA
+            return f.attrs.get("schema") in READABLE_SCHEMAS
     except OSError:  # truncated or unreadable
         return False
 
@@ -731,7 +776,7 @@ def read_config(path: str | os.PathLike) -> StudyConfig:
     """The study a results file was computed from (its ``config`` attribute), read alone.
 
     Raises:
-        ResultsError: if the file is missing or not of schema ``ductjax-study/1``.
+        ResultsError: if the file is missing or not a readable ductjax results file.
     """
     path = Path(path)
     if not is_finished(path):
@@ -879,7 +924,7 @@ class PartialStore:
         config: StudyConfig,
         prov: Provenance,
         summary: Mapping[str, Mapping[str, Mapping[str, float]]],
-        paired: Mapping[str, Mapping[str, float]],
+        paired: Mapping[str, Mapping[str, Mapping[str, float]]],
         groups: Mapping[str, Mapping[str, Any]] | None = None,
         keep: str | os.PathLike | None = None,
     ) -> Path:
@@ -913,10 +958,13 @@ class PartialStore:
                     g = f.require_group(f"summary/{c}/{k}")
                     for sk, sv in stats.items():
                         g.attrs[sk] = sv
-            for k, stats in paired.items():
-                g = f.require_group(f"summary/paired/{k}")
-                for sk, sv in stats.items():
-                    g.attrs[sk] = sv
+            if paired:
+                f.require_group("summary/paired").attrs["baseline"] = config.controller_names[0]
+            for c, ms in paired.items():
+                for k, stats in ms.items():
+                    g = f.require_group(f"summary/paired/{c}/{k}")
+                    for sk, sv in stats.items():
+                        g.attrs[sk] = sv
             for name, tree in (groups or {}).items():
                 _write_tree(f.create_group(name), tree)
             if keep is not None:
@@ -928,7 +976,7 @@ class PartialStore:
 
     def _copy_errors(self, f: h5py.File, config: StudyConfig, ranges: Iterable) -> None:
         n = config.study.n_samples
-        for c in config.study.controllers:
+        for c in config.controller_names:
             ds = None
             for start, stop in ranges:
                 with h5py.File(self.dir / f"chunk_{start:010d}_{stop:010d}.h5", "r") as src:

@@ -38,7 +38,7 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict]:
     if not target.exists():
         raise StudyError(f"{target}: no such results file; run `ductjax run {study_arg}` first")
     results = store.open_results(target)
-    missing = [c for c in config.study.controllers if "status" not in results.metrics.get(c, {})]
+    missing = [c for c in config.controller_names if "status" not in results.metrics.get(c, {})]
     if missing:
         raise StudyError(
             f"{target}: holds no Monte Carlo metrics of {', '.join(missing)}; run "
