@@ -159,6 +159,8 @@ PLUGINS: dict[str, str] = {
     "report": "ductjax.report",
     "bench": "ductjax.bench",
     "gsa": "ductjax.gsa",
+    "worst-case": "ductjax.worstcase",
+    "margin": "ductjax.margin",
 }
 
 

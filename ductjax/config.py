@@ -28,6 +28,7 @@ __all__ = [
     "TimeSection",
     "SensitivitySection",
     "TuningSection",
+    "WorstCaseSection",
     "Uncertain",
     "StudyConfig",
     "load_study",
@@ -154,6 +155,20 @@ class TuningSection:
 
 
 @dataclasses.dataclass(frozen=True)
+class WorstCaseSection:
+    """``[worst_case]``: the gradient worst-case search and the margin bisection
+    (``ductjax worst-case``, ``ductjax margin``; docs/model.md, "Worst case and margins")."""
+
+    sigma_box: float = 3.0  # a normal parameter's support is mean +- sigma_box std
+    n_starts: int = 8  # ascent starts: the file's worst Monte Carlo samples, then random ones
+    steps: int = 20  # projected Adam steps per start
+    learning_rate: float = 0.1  # Adam step on box-normalised coordinates u in [0, 1]
+    n_disturbances: int = 4  # R brush-disturbance draws shared by every candidate plant
+    margin_starts: int = 3  # the cheaper search inside each bisection step of ``margin``
+    margin_steps: int = 6
+
+
+@dataclasses.dataclass(frozen=True)
 class Uncertain:
     """One ``[uncertainty]`` entry: ``dist`` is "uniform" (a=lo, b=hi) or "normal" (a=mean,
     b=std)."""
@@ -192,6 +207,7 @@ class StudyConfig:
     uncertainty: tuple[Uncertain, ...] = DEFAULT_UNCERTAINTY
     sensitivity: SensitivitySection = SensitivitySection()
     tuning: TuningSection = TuningSection()
+    worst_case: WorstCaseSection = WorstCaseSection()
 
     @property
     def name(self) -> str:
@@ -215,6 +231,7 @@ class StudyConfig:
         data = _as_dict(self)
         data["study"].pop("chunk_size")
         data["study"].pop("out")
+        data.pop("worst_case")  # only steers the searches; the samples and runs stay the same
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -331,7 +348,7 @@ def _parse_uncertainty(table: Any) -> tuple[Uncertain, ...]:
 
 
 _SECTIONS = ("study", "time", "reference", "platform", "brush", "sensor", "gains",
-             "uncertainty", "sensitivity", "tuning")
+             "uncertainty", "sensitivity", "tuning", "worst_case")
 
 
 def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
@@ -427,6 +444,11 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
     tuning = TuningSection(**_parse_section("tuning", raw.get("tuning", {}), TuningSection))
     _validate_tuning(tuning)
 
+    worst_case = WorstCaseSection(
+        **_parse_section("worst_case", raw.get("worst_case", {}), WorstCaseSection)
+    )
+    _validate_worst_case(worst_case)
+
     return StudyConfig(
         study=study,
         time=time,
@@ -438,6 +460,7 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
         uncertainty=uncertainty,
         sensitivity=sens,
         tuning=tuning,
+        worst_case=worst_case,
     )
 
 
@@ -501,6 +524,14 @@ def _validate_tuning(t: TuningSection) -> None:
     _check_bound("[tuning] effort_weight", t.effort_weight, _NONNEG)
 
 
+def _validate_worst_case(w: WorstCaseSection) -> None:
+    _check_bound("[worst_case] sigma_box", w.sigma_box, _POSITIVE)
+    _check_bound("[worst_case] learning_rate", w.learning_rate, _POSITIVE)
+    for key in ("n_starts", "steps", "n_disturbances", "margin_starts", "margin_steps"):
+        if getattr(w, key) < 1:
+            raise StudyError(f"[worst_case] {key}: must be >= 1, got {getattr(w, key)!r}")
+
+
 # ----------------------------------------------------------------------------------------
 # Writing the resolved study back as TOML (the results file's ``config`` attribute)
 
@@ -518,6 +549,7 @@ def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
         "uncertainty": {u.name: {u.dist: [u.a, u.b]} for u in cfg.uncertainty},
         "sensitivity": dataclasses.asdict(cfg.sensitivity),
         "tuning": dataclasses.asdict(cfg.tuning),
+        "worst_case": dataclasses.asdict(cfg.worst_case),
     }
 
 

@@ -1,0 +1,627 @@
+"""The worst plant in the study's uncertainty box, found with gradients (``ductjax worst-case``),
+and how far the box can grow before the worst case breaks a requirement (``ductjax margin``).
+
+Notation (docs/model.md, "Worst case and margins"): the d uncertain parameters x (the
+``[uncertainty]`` entries) range over the support box [lo, hi]: a uniform parameter's
+interval, mean +- ``[worst_case] sigma_box`` std of a normal one. The search runs on the
+box-normalised coordinates u = (x - lo) / (hi - lo) in [0, 1]^d.
+
+The brush disturbance is random, so the objective fixes it: R = ``[worst_case]
+n_disturbances`` disturbance keys from the named stream :data:`WORST_CASE_STREAM` of the study
+seed, the same for every candidate plant and for every controller. The objective of a plant x
+is the worst of the R runs,
+
+    f(x) = max_r m(x, d_r)            m = the metric, e.g. pos_max [m]
+
+the max, not the mean, because a requirement holds per run: a plant fails when any brush
+sequence makes it fail, and the Monte Carlo maximum it is compared with is a max over
+(plant, brush) pairs too.
+
+The search is projected gradient ascent: Adam (optax) on u, clipped to [0, 1]^d after each
+step, from ``n_starts`` starts (the file's worst Monte Carlo samples of that controller, then
+random points of the box). f is a max over time (pos_max) and over r: it is differentiable
+almost everywhere and its gradient is that of the active run at its active time step, which
+is the ascent direction of f itself; Adam's normalised steps do not need a smooth surrogate.
+The gradient is the reverse pass of :mod:`ductjax.sensitivity` (the same engine as
+``ductjax sensitivity``). The reported ``value`` is the metric of the best plant re-evaluated
+with the forward Monte Carlo engine (:func:`ductjax.montecarlo.evaluate`), not the gradient
+code.
+
+Cost: ``n_simulations`` counts forward trajectories plus :data:`GRADIENT_COST` per
+trajectory of a gradient evaluation (its measured cost in forward runs).
+
+The margin scales the box about the nominal plant x0 (the study's ``[platform]``/``[brush]``
+value of a uniform parameter, clipped into its interval; the mean of a normal one):
+box(alpha) = [x0 + alpha (lo - x0), x0 + alpha (hi - x0)]. It bisects alpha in [0, 1] with a
+cheaper worst-case search inside (``margin_starts``, ``margin_steps``), until
+alpha_hi - alpha_lo <= :data:`ALPHA_TOL`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ductjax import montecarlo as mc
+from ductjax import sensitivity as sens
+from ductjax.config import StudyConfig, StudyError
+
+__all__ = [
+    "HELP",
+    "WORST_CASE_STREAM",
+    "GRADIENT_COST",
+    "ALPHA_TOL",
+    "Box",
+    "WorstCase",
+    "Margin",
+    "support_box",
+    "disturbance_keys",
+    "requirement_limits",
+    "forward_values",
+    "objective_and_grad",
+    "search",
+    "mc_starts",
+    "worst_case",
+    "margin",
+    "influence_ranking",
+    "add_arguments",
+    "main",
+]
+
+HELP = "gradient worst-case plant of each controller in the uncertainty box (/worst_case)"
+
+#: fold_in index of the study seed reserved for the worst-case disturbance keys and random
+#: starts (the Monte Carlo samples use 0..n-1, the nominal run 2^32 - 1).
+WORST_CASE_STREAM = 2**32 - 2
+
+#: Forward runs one gradient trajectory costs: the reverse pass with checkpointing, measured
+#: against the forward pass on the same batch (see docs/model.md, "Worst case and margins").
+GRADIENT_COST = 4.0
+
+#: The margin bisection stops when alpha_hi - alpha_lo <= ALPHA_TOL.
+ALPHA_TOL = 0.01
+
+
+# ----------------------------------------------------------------------------------------
+# The box
+
+
+@dataclasses.dataclass(frozen=True)
+class Box:
+    """The support box of the uncertain parameters ``names`` [d]: ``lo``, ``hi``, ``nominal``
+    are float64 [d] in the parameters' own units."""
+
+    names: tuple[str, ...]
+    lo: np.ndarray
+    hi: np.ndarray
+    nominal: np.ndarray
+
+    def scaled(self, alpha: float) -> "Box":
+        """The box scaled about the nominal plant by ``alpha`` (1: this box, 0: the point)."""
+        return Box(self.names, self.nominal + alpha * (self.lo - self.nominal),
+                   self.nominal + alpha * (self.hi - self.nominal), self.nominal)
+
+    def only(self, name: str) -> "Box":
+        """Only ``name`` uncertain: every other parameter pinned at its nominal value."""
+        keep = np.array([n == name for n in self.names])
+        return Box(self.names, np.where(keep, self.lo, self.nominal),
+                   np.where(keep, self.hi, self.nominal), self.nominal)
+
+    def to_x(self, u: np.ndarray) -> np.ndarray:
+        """Plant values [..., d] of box coordinates u [..., d] in [0, 1]."""
+        return self.lo + (self.hi - self.lo) * u
+
+    def to_u(self, x: np.ndarray) -> np.ndarray:
+        """Box coordinates of plant values x [..., d], clipped into [0, 1] (0 on a flat axis)."""
+        width = self.hi - self.lo
+        u = np.divide(x - self.lo, width, out=np.zeros(np.broadcast(x, width).shape),
+                      where=width > 0)
+        return np.clip(u, 0.0, 1.0)
+
+    def faces(self, x: np.ndarray, tol: float = 1e-6) -> dict[str, str]:
+        """Which face of the box the plant x [d] sits on: name -> "lo" or "hi" (within
+        ``tol`` of the width; flat axes are left out)."""
+        out = {}
+        for j, n in enumerate(self.names):
+            w = self.hi[j] - self.lo[j]
+            if w <= 0:
+                continue
+            if x[j] - self.lo[j] <= tol * w:
+                out[n] = "lo"
+            elif self.hi[j] - x[j] <= tol * w:
+                out[n] = "hi"
+        return out
+
+
+def support_box(config: StudyConfig) -> Box:
+    """The study's support box: [lo, hi] of a uniform parameter, mean +- sigma_box std of a
+    normal one; nominal = the study's plant value (uniform, clipped into [lo, hi]) or the
+    mean (normal)."""
+    k = config.worst_case.sigma_box
+    names, lo, hi, nom = [], [], [], []
+    for u in config.uncertainty:
+        if u.dist == "uniform":
+            a, b = u.a, u.b
+            x0 = min(max(float(getattr(config.plant, u.name)), a), b)
+        else:
+            a, b, x0 = u.a - k * u.b, u.a + k * u.b, u.a
+        names.append(u.name)
+        lo.append(a)
+        hi.append(b)
+        nom.append(x0)
+    return Box(tuple(names), np.array(lo, float), np.array(hi, float), np.array(nom, float))
+
+
+def _stream(seed: int) -> tuple[Any, Any]:
+    """(disturbance root, random-start key) of the worst-case stream of ``seed``."""
+    root = jax.random.fold_in(jax.random.key(seed), WORST_CASE_STREAM)
+    dist_root, start_key = jax.random.split(root)
+    return dist_root, start_key
+
+
+def disturbance_keys(config: StudyConfig) -> Any:
+    """The R shared disturbance keys [R]: draw r is ``fold_in(dist_root, r)``."""
+    dist_root, _ = _stream(config.study.seed)
+    r = jnp.arange(config.worst_case.n_disturbances, dtype=jnp.uint32)
+    return jax.vmap(lambda i: jax.random.fold_in(dist_root, i))(r)
+
+
+def random_starts(config: StudyConfig, n: int, d: int) -> np.ndarray:
+    """n uniform random points of [0, 1]^d, from the worst-case stream (float64 [n, d])."""
+    _, key = _stream(config.study.seed)
+    return np.asarray(jax.random.uniform(key, (n, d), jnp.float64))
+
+
+def requirement_limits(config: StudyConfig) -> dict[str, float]:
+    """metric -> limit of the study's ``[requirements]`` (empty when it has none). Read
+    through ``getattr`` so that a config without requirements works too; confidence and
+    target_p_fail are settings, not metrics."""
+    req = getattr(config, "requirements", None)
+    if req is None:
+        return {}
+    limits = getattr(req, "limits", req)
+    if not hasattr(limits, "items"):
+        limits = dataclasses.asdict(limits) if dataclasses.is_dataclass(limits) else {}
+    from ductjax.metrics import METRIC_NAMES
+
+    return {k: float(v) for k, v in limits.items() if k in METRIC_NAMES and v is not None}
+
+
+# ----------------------------------------------------------------------------------------
+# The objective: forward engine and gradient engine
+
+
+def _draws(box: Box, x: np.ndarray, r: int) -> dict[str, np.ndarray]:
+    """Plant values of candidates x [S, d], each repeated for the R draws: name -> [S R]."""
+    return {n: np.repeat(x[:, j], r) for j, n in enumerate(box.names)}
+
+
+def forward_values(
+    config: StudyConfig, controller: str, box: Box, x: np.ndarray, metric: str
+) -> np.ndarray:
+    """f of candidates x [S, d] with the forward Monte Carlo engine: max over the R shared
+    disturbance draws of the metric, float64 [S]. A non-finite run counts as +inf."""
+    keys = disturbance_keys(config)
+    r = len(keys)
+    m, _ = mc.evaluate(config, controller, _draws(box, x, r), jnp.tile(keys, len(x)),
+                       pad_to=config.worst_case.n_starts * r)  # one compiled shape
+    values = np.asarray(getattr(m, metric), float).reshape(len(x), r)
+    return np.where(np.isfinite(values), values, np.inf).max(axis=1)
+
+
+def _max_over_draws(values: Any, status: Any, theta: Any) -> Any:
+    """sum_s max_r m_{s r}; ``theta`` [S, R] only carries the shape. Candidates are
+    independent, so one reverse pass of the sum gives every candidate's gradient."""
+    v = values[0].reshape(theta.shape)
+    v = jnp.where(jnp.isfinite(v), v, 0.0)  # a frozen non-finite run has no useful gradient
+    return jnp.sum(jnp.max(v, axis=1))
+
+
+def objective_and_grad(
+    config: StudyConfig, controller: str, box: Box, u: np.ndarray, metric: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """f and df/du of candidates u [S, d] with the gradient engine.
+
+    Returns:
+        (f [S] (max over the R draws), df/du [S, d] (box-normalised: df/dx times the width)).
+    """
+    keys = disturbance_keys(config)
+    r, s = len(keys), len(u)
+    # Padded to n_starts candidates (repeats of the last one), so that every search of a
+    # study, the margin's smaller ones too, runs one compiled program: compiling the reverse
+    # pass takes minutes.
+    size = max(s, config.worst_case.n_starts)
+    x = box.to_x(np.concatenate([u, np.repeat(u[-1:], size - s, axis=0)]))
+    draws = _draws(box, x, r)
+    n = size * r
+    batch = sens.Batch(
+        indices=np.arange(n), n=n, draws=draws, plants=mc.plant_batch(config, draws, n),
+        keys=jnp.tile(keys, size), weight=jnp.ones(n, mc.dtype_of(config)),
+    )
+    _, values, _, _, p_bar = sens.value_and_grads(
+        config, controller, config.gains, batch, (metric,), _max_over_draws,
+        jnp.zeros((size, r)),
+    )
+    v = values[0].reshape(size, r)[:s]
+    p_bar = {k: g[: s * r] for k, g in p_bar.items()}
+    f = np.where(np.isfinite(v), v, np.inf).max(axis=1)
+    g_x = np.stack([p_bar[nm].reshape(s, r).sum(axis=1) for nm in box.names], axis=1)
+    return f, g_x * (box.hi - box.lo)
+
+
+# ----------------------------------------------------------------------------------------
+# The search
+
+
+@dataclasses.dataclass(frozen=True)
+class WorstCase:
+    """One search's result: the worst plant found in ``box`` for ``controller``."""
+
+    controller: str
+    metric: str
+    box: Box
+    x: np.ndarray  # [d] the worst plant
+    value: float  # f(x), forward engine
+    history: np.ndarray  # [steps, starts] f per step per start, gradient engine
+    best_per_start: np.ndarray  # [starts] forward f at each start's best point
+    grad_u: np.ndarray  # [d] df/du at x (gradient engine), for the influence ranking
+    n_disturbances: int  # R
+    n_simulations: float
+    seconds: float
+
+    @property
+    def params(self) -> dict[str, float]:
+        return {n: float(v) for n, v in zip(self.box.names, self.x)}
+
+
+def search(
+    config: StudyConfig,
+    controller: str,
+    metric: str,
+    box: Box,
+    starts: np.ndarray,
+    steps: int,
+    learning_rate: float,
+) -> WorstCase:
+    """Projected Adam ascent of f on u in [0, 1]^d from ``starts`` [S, d] (box coordinates).
+
+    Each start keeps its best point over the steps (gradient engine); those S points are
+    re-evaluated with the forward engine and the largest is the worst case.
+    """
+    import optax  # the "tuning" extra
+
+    t0 = time.perf_counter()
+    u = np.clip(np.asarray(starts, float), 0.0, 1.0)
+    s, r = len(u), config.worst_case.n_disturbances
+    opt = optax.adam(learning_rate)
+    state = opt.init(jnp.asarray(u))
+    history = np.empty((steps, s))
+    best_u, best_f = u.copy(), np.full(s, -np.inf)
+    best_g = np.zeros_like(u)
+    for k in range(steps):
+        f, g = objective_and_grad(config, controller, box, u, metric)
+        history[k] = f
+        better = f > best_f
+        best_f = np.where(better, f, best_f)
+        best_u[better], best_g[better] = u[better], g[better]
+        # optax minimises: ascend f by descending -f; then project back onto the box.
+        g = np.where(np.isfinite(g), g, 0.0)
+        updates, state = opt.update(jnp.asarray(-g), state, jnp.asarray(u))
+        u = np.clip(np.asarray(optax.apply_updates(jnp.asarray(u), updates)), 0.0, 1.0)
+    xs = box.to_x(best_u)
+    fwd = forward_values(config, controller, box, xs, metric)
+    i = int(np.argmax(fwd))
+    return WorstCase(
+        controller=controller,
+        metric=metric,
+        box=box,
+        x=xs[i],
+        value=float(fwd[i]),
+        history=history,
+        best_per_start=fwd,
+        grad_u=best_g[i],
+        n_disturbances=r,
+        n_simulations=float(steps * s * r * GRADIENT_COST + s * r),
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def mc_starts(
+    samples: dict[str, np.ndarray] | None, values: np.ndarray | None, box: Box, n: int
+) -> np.ndarray:
+    """Box coordinates [<= n, d] of the n worst Monte Carlo samples (largest ``values`` [N]
+    first, non-finite ones last); empty without samples."""
+    if not samples or values is None or n <= 0:
+        return np.zeros((0, len(box.names)))
+    v = np.where(np.isfinite(values), values, -np.inf)
+    idx = np.argsort(-v, kind="stable")[:n]
+    x = np.stack([np.asarray(samples[nm], float)[idx] for nm in box.names], axis=1)
+    return box.to_u(x)
+
+
+def _starts(config: StudyConfig, box: Box, mc_u: np.ndarray, n: int) -> np.ndarray:
+    """Half the starts (rounded up) from the Monte Carlo worst, the rest random."""
+    take = mc_u[: -(-n // 2)]
+    rand = random_starts(config, n - len(take), len(box.names))
+    return np.concatenate([take, rand]) if len(take) else rand
+
+
+def worst_case(
+    config: StudyConfig, controller: str, metric: str, mc_u: np.ndarray, box: Box | None = None
+) -> WorstCase:
+    """The full search with the ``[worst_case]`` settings in ``box`` (default: the support
+    box), started from ``mc_u`` [m, d] (the file's worst samples, box coordinates) and
+    random points."""
+    w = config.worst_case
+    box = support_box(config) if box is None else box
+    starts = _starts(config, box, mc_u, w.n_starts)
+    return search(config, controller, metric, box, starts, w.steps, w.learning_rate)
+
+
+# ----------------------------------------------------------------------------------------
+# The margin
+
+
+@dataclasses.dataclass(frozen=True)
+class Margin:
+    """The bisection bracket: the worst case meets ``metric <= limit`` at ``alpha_lo`` and
+    breaks it at ``alpha_hi`` (None when even alpha = 1 meets it); ``at_hi`` is the worst
+    case found at alpha_hi."""
+
+    controller: str
+    metric: str
+    limit: float
+    alpha_lo: float
+    alpha_hi: float | None
+    at_hi: WorstCase | None
+    at_one: WorstCase  # the search in the unscaled box (alpha = 1)
+    n_searches: int
+    n_simulations: float
+    seconds: float
+
+    def tree(self) -> dict[str, Any]:
+        attrs: dict[str, Any] = {
+            "metric": self.metric, "limit": self.limit, "alpha_lo": self.alpha_lo,
+            "n_searches": self.n_searches, "n_simulations": self.n_simulations,
+            "seconds": self.seconds,
+        }
+        out: dict[str, Any] = {"attrs": attrs}
+        if self.at_hi is None:
+            attrs["meets_at_study_box"] = True  # no alpha_hi: the study's box itself passes
+        else:
+            attrs["meets_at_study_box"] = False
+            attrs["alpha_hi"] = self.alpha_hi
+            attrs["value_hi"] = self.at_hi.value
+            out["params"] = {"attrs": self.at_hi.params}
+        return out
+
+
+def margin(
+    config: StudyConfig,
+    controller: str,
+    metric: str,
+    limit: float,
+    box: Box,
+    mc_u: np.ndarray,
+    seeds: Sequence[np.ndarray] = (),
+) -> Margin:
+    """Largest alpha in [0, 1] at which the worst case of ``box.scaled(alpha)`` meets
+    ``metric <= limit``, bracketed to :data:`ALPHA_TOL` by bisection.
+
+    Each search (alpha = 1 first) uses the ``margin_starts``/``margin_steps`` settings and
+    starts from the previous violating plant (at alpha = 1: ``seeds`` [d] plants, e.g. the
+    file's ``/worst_case`` plant), then the Monte Carlo worst samples (``mc_u``, coordinates
+    of ``box``), mapped into the scaled box, then random points. alpha = 0 is the nominal plant alone: if it fails,
+    alpha_lo = alpha_hi = 0.
+    """
+    t0 = time.perf_counter()
+    w = config.worst_case
+    n_sim, n_search = 0.0, 0
+
+    def run(alpha: float, seed_x: list[np.ndarray]) -> WorstCase:
+        nonlocal n_sim, n_search
+        b = box.scaled(alpha)
+        mc_x = box.to_x(mc_u) if len(mc_u) else np.zeros((0, len(box.names)))
+        guided = [b.to_u(x[None]) for x in seed_x] + [b.to_u(mc_x)]
+        starts = np.concatenate(guided)[: w.margin_starts]
+        if len(starts) < w.margin_starts:
+            rand = random_starts(config, w.margin_starts - len(starts), len(box.names))
+            starts = np.concatenate([starts, rand])
+        wc = search(config, controller, metric, b, starts, w.margin_steps, w.learning_rate)
+        n_sim, n_search = n_sim + wc.n_simulations, n_search + 1
+        return wc
+
+    at_one = hi_wc = run(1.0, list(seeds))
+    if hi_wc.value <= limit:
+        return Margin(controller, metric, limit, 1.0, None, None, at_one, n_search, n_sim,
+                      time.perf_counter() - t0)
+    nominal = forward_values(config, controller, box, box.nominal[None], metric)[0]
+    n_sim += config.worst_case.n_disturbances
+    lo, hi = 0.0, 1.0
+    if nominal > limit:
+        point = dataclasses.replace(hi_wc, box=box.scaled(0.0), x=box.nominal.copy(),
+                                    value=float(nominal))
+        return Margin(controller, metric, limit, 0.0, 0.0, point, at_one, n_search, n_sim,
+                      time.perf_counter() - t0)
+    while hi - lo > ALPHA_TOL:
+        mid = 0.5 * (lo + hi)
+        wc = run(mid, [hi_wc.x])
+        if wc.value > limit:
+            hi, hi_wc = mid, wc
+        else:
+            lo = mid
+    return Margin(controller, metric, limit, lo, hi, hi_wc, at_one, n_search, n_sim,
+                  time.perf_counter() - t0)
+
+
+def influence_ranking(
+    box: Box, gsa: dict[str, Any] | None, grad_u: np.ndarray
+) -> tuple[list[str], str]:
+    """The uncertain parameters, most influential first, and where the ranking comes from:
+    the total Sobol index ST of ``/gsa/<controller>`` when given, else |df/du| at the worst
+    case (the change of f across the whole box width, to first order)."""
+    flat = {n for j, n in enumerate(box.names) if box.hi[j] <= box.lo[j]}
+    if gsa is not None and "names" in gsa and "ST" in gsa:
+        st = dict(zip((str(n) for n in gsa["names"]), np.asarray(gsa["ST"], float)))
+        ranked = sorted((n for n in box.names if n in st and n not in flat), key=lambda n: -st[n])
+        return ranked, "sobol ST (/gsa)"
+    order = np.argsort(-np.abs(grad_u), kind="stable")
+    return [box.names[j] for j in order if box.names[j] not in flat], "gradient |df/du|"
+
+
+# ----------------------------------------------------------------------------------------
+# Output trees (``/worst_case``, ``/margin``; docs/results-format in docs/model.md)
+
+
+def worst_case_tree(wc: WorstCase, mc_max: float, cross: dict[str, float]) -> dict[str, Any]:
+    """The ``/worst_case/<controller>/`` group for :func:`ductjax.store.write_group`."""
+    faces = wc.box.faces(wc.x)
+    return {
+        "attrs": {
+            "metric": wc.metric,
+            "value": wc.value,
+            "mc_max": mc_max,
+            "n_simulations": wc.n_simulations,
+            "gradient_cost": GRADIENT_COST,
+            "objective": "max over the shared disturbance draws",
+            "n_disturbances": wc.n_disturbances,
+            "n_starts": wc.history.shape[1],
+            "faces": ", ".join(f"{k} {v}" for k, v in faces.items()) or "interior",
+            "seconds": wc.seconds,
+        },
+        "params": {"attrs": wc.params},
+        "history": wc.history,
+        "best_per_start": wc.best_per_start,
+        "cross": {"attrs": dict(cross)},
+    }
+
+
+def _mc_data(path: Path) -> tuple[dict[str, np.ndarray], dict[str, dict[str, np.ndarray]],
+                                   dict[str, Any]]:
+    """(samples, metrics, extra groups) of a results file (empty where absent)."""
+    from ductjax import store
+
+    r = store.open_results(path)
+    return r.samples, r.metrics, r.extra
+
+
+def _metric_of(args: Any, config: StudyConfig) -> str:
+    if args.metric is not None:
+        return args.metric
+    limits = requirement_limits(config)
+    return next(iter(limits)) if limits else "pos_max"
+
+
+def _check_args(args: Any, config: StudyConfig) -> tuple[str, ...]:
+    """The controllers to search; bad flags raise StudyError before anything runs."""
+    from ductjax.metrics import METRIC_NAMES
+
+    allowed = tuple(m for m in METRIC_NAMES if m != "status")
+    if args.metric is not None and args.metric not in allowed:
+        raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {', '.join(allowed)})")
+    ctrls = config.study.controllers
+    if args.controller is not None and args.controller not in ctrls:
+        raise StudyError(f"--controller: {args.controller!r} is not a controller of the study "
+                         f"(study controllers: {', '.join(ctrls)})")
+    if getattr(args, "limit", None) is not None:
+        if not np.isfinite(args.limit) or args.limit <= 0:
+            raise StudyError(f"--limit: must be a finite number > 0, got {args.limit!r}")
+    if not config.uncertainty:
+        raise StudyError("[uncertainty]: the study has no uncertain parameter to search")
+    return ctrls if args.controller is None else (args.controller,)
+
+
+def _mc_max(metrics: dict[str, dict[str, np.ndarray]], controller: str, metric: str) -> float:
+    v = metrics.get(controller, {}).get(metric)
+    return float(np.nanmax(v)) if v is not None and len(v) else float("nan")
+
+
+def _merged(extra: dict[str, Any], name: str, new: dict[str, Any]) -> dict[str, Any]:
+    """The existing ``/name`` group with ``new``'s subgroups replacing their namesakes, so that
+    ``--controller`` keeps the other controllers' results."""
+    old = {k: v for k, v in extra.get(name, {}).items() if k != "attrs"}
+    return old | new
+
+
+def format_worst_case(results: dict[str, WorstCase], cross: dict[str, dict[str, float]],
+                      mc_max: dict[str, float]) -> str:
+    """One block per controller: value, MC max, simulations, faces, the worst plant; then the
+    cross table (row: controller evaluated, column: whose worst plant)."""
+    lines = []
+    for c, wc in results.items():
+        faces = wc.box.faces(wc.x)
+        lines.append(
+            f"{c}: worst {wc.metric} = {wc.value:.6g} (forward) vs Monte Carlo max "
+            f"{mc_max[c]:.6g}; {wc.n_simulations:.0f} simulations, {wc.seconds:.1f} s"
+        )
+        for n, v in wc.params.items():
+            lines.append(f"  {n:15s} {v:12.6g}  {faces.get(n, '')}")
+    names = list(results)
+    lines.append("cross: row controller at column's worst plant")
+    lines.append(" " * 18 + "".join(f"{n:>18s}" for n in names))
+    for c in names:
+        lines.append(f"{c:18s}" + "".join(f"{cross[c][w]:18.6g}" for w in names))
+    return "\n".join(lines)
+
+
+def add_arguments(p: Any) -> None:
+    p.add_argument("study", help="study file (TOML)")
+    p.add_argument("--controller", help="search only this controller (default: every one)")
+    p.add_argument("--metric", help="metric to maximise (default: the first requirement's "
+                                    "metric, else pos_max)")
+    p.add_argument("--out", type=Path,
+                   help="write to this file instead of the study's results file (made if absent)")
+
+
+def _prepare(args: Any) -> tuple[StudyConfig, Path, tuple[str, ...], Any, Any, Any]:
+    from ductjax.config import load_study
+
+    config = load_study(args.study)
+    ctrls = _check_args(args, config)
+    target = sens.check_target(config, args.out, args.study)
+    if target.exists():
+        samples, metrics, extra = _mc_data(target)
+    else:
+        samples, metrics, extra = {}, {}, {}
+    return config, target, ctrls, samples, metrics, extra
+
+
+def run_worst_case(config: StudyConfig, ctrls: Sequence[str], metric: str,
+                   samples: Any, metrics: Any) -> tuple[dict[str, WorstCase],
+                                                        dict[str, dict[str, float]]]:
+    """Search each controller of ``ctrls``, then evaluate every study controller at every
+    worst plant found: cross[c][w] = f of controller c at w's worst plant (forward)."""
+    box = support_box(config)
+    results = {}
+    for c in ctrls:
+        mc_u = mc_starts(samples, metrics.get(c, {}).get(metric), box, config.worst_case.n_starts)
+        results[c] = worst_case(config, c, metric, mc_u, box)
+    cross: dict[str, dict[str, float]] = {}
+    for c in ctrls:
+        cross[c] = {}
+        for w, wc in results.items():
+            cross[c][w] = wc.value if c == w else float(
+                forward_values(config, c, box, wc.x[None], metric)[0]
+            )
+    return results, cross
+
+
+def main(args: Any) -> int:
+    from ductjax import store
+
+    config, target, ctrls, samples, metrics, extra = _prepare(args)
+    metric = _metric_of(args, config)
+    results, cross = run_worst_case(config, ctrls, metric, samples, metrics)
+    mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
+    trees = {c: worst_case_tree(results[c], mc_max[c], cross[c]) for c in ctrls}
+    store.write_group(sens.ensure_target(config, target), "worst_case",
+                      _merged(extra, "worst_case", trees))
+    print(format_worst_case(results, cross, mc_max))
+    print(f"wrote /worst_case to {target}")
+    return 0
