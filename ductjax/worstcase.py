@@ -233,10 +233,11 @@ def objective_and_grad(
     """
     keys = disturbance_keys(config)
     r, s = len(keys), len(u)
-    # Padded to n_starts candidates (repeats of the last one), so that every search of a
-    # study, the margin's smaller ones too, runs one compiled program: compiling the reverse
-    # pass takes minutes.
-    size = max(s, config.worst_case.n_starts)
+    # Padded (repeats of the last candidate) to margin_starts or n_starts candidates, so that
+    # a study's searches run at most two compiled programs: compiling the reverse pass takes
+    # minutes.
+    w = config.worst_case
+    size = max(s, w.margin_starts if s <= w.margin_starts else w.n_starts)
     x = box.to_x(np.concatenate([u, np.repeat(u[-1:], size - s, axis=0)]))
     draws = _draws(box, x, r)
     n = size * r
