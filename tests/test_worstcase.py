@@ -23,7 +23,7 @@ pytest.importorskip("optax")
 
 CTRL, METRIC = "backstepping", "pos_max"
 SETTINGS = {"n_starts": 4, "steps": 12, "learning_rate": 0.2, "n_disturbances": 2,
-            "margin_starts": 2, "margin_steps": 6}
+            "margin_starts": 4, "margin_steps": 6}
 
 
 def study(uncertainty: dict, **extra) -> dict:
@@ -62,11 +62,15 @@ def test_one_parameter_monotone_worst_case_is_the_bound():
     box = W.support_box(config)
     grid = box_grid(box, 5)
     f = grid_values(config, box, grid)
-    assert np.all(np.diff(f) > 0), f  # the premise: pos_max grows with mu_y on this grid
+    # the premise: pos_max is monotone in mu_y on this grid (it falls: less lateral grip,
+    # more side slip)
+    rising = f[-1] > f[0]
+    assert np.all(np.diff(f) > 0 if rising else np.diff(f) < 0), f
     wc = W.worst_case(config, CTRL, METRIC, NO_MC, box)
-    assert wc.x[0] == pytest.approx(0.7, abs=1e-12)
-    assert box.faces(wc.x) == {"mu_y": "hi"}
-    assert wc.value == pytest.approx(f[-1], rel=1e-9)  # forward re-evaluation at the bound
+    assert wc.x[0] == pytest.approx(0.7 if rising else 0.3, abs=1e-12)
+    assert box.faces(wc.x) == {"mu_y": "hi" if rising else "lo"}
+    # the forward re-evaluation at the bound
+    assert wc.value == pytest.approx(f[-1] if rising else f[0], rel=1e-9)
     assert wc.history.shape == (SETTINGS["steps"], SETTINGS["n_starts"])
 
 
