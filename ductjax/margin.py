@@ -89,7 +89,7 @@ def main(args: Any) -> int:
     from ductjax import sensitivity as sens
     from ductjax import worstcase as W
 
-    config, target, ctrls, samples, metrics, extra = W._prepare(args)
+    config, target, ctrls, samples, metrics, extra = W.command_inputs(args)
     reqs = requirements_of(args, config)
     box = W.support_box(config)
     n = config.worst_case.margin_starts
@@ -118,7 +118,7 @@ def main(args: Any) -> int:
             tree["per_parameter"] = {p: pm.tree() for p, pm in per[c][metric].items()}
             trees[c][metric] = tree
     store.write_group(sens.ensure_target(config, target), "margin",
-                      W._merged(extra, "margin", trees))
+                      W.merged_group(extra, "margin", trees))
     print(format_margins(rows, per, ranking))
     print(f"wrote /margin to {target}")
     return 0

@@ -70,6 +70,11 @@ __all__ = [
     "worst_case",
     "margin",
     "influence_ranking",
+    "worst_case_tree",
+    "run_worst_case",
+    "command_inputs",
+    "merged_group",
+    "format_worst_case",
     "add_arguments",
     "main",
 ]
@@ -543,7 +548,7 @@ def _mc_max(metrics: dict[str, dict[str, np.ndarray]], controller: str, metric: 
     return float(np.nanmax(v)) if v is not None and len(v) else float("nan")
 
 
-def _merged(extra: dict[str, Any], name: str, new: dict[str, Any]) -> dict[str, Any]:
+def merged_group(extra: dict[str, Any], name: str, new: dict[str, Any]) -> dict[str, Any]:
     """The existing ``/name`` group with ``new``'s subgroups replacing their namesakes, so that
     ``--controller`` keeps the other controllers' results."""
     old = {k: v for k, v in extra.get(name, {}).items() if k != "attrs"}
@@ -580,7 +585,9 @@ def add_arguments(p: Any) -> None:
                    help="write to this file instead of the study's results file (made if absent)")
 
 
-def _prepare(args: Any) -> tuple[StudyConfig, Path, tuple[str, ...], Any, Any, Any]:
+def command_inputs(args: Any) -> tuple[StudyConfig, Path, tuple[str, ...], Any, Any, Any]:
+    """(config, target file, controllers, samples, metrics, extra groups of the target) of a
+    worst-case or margin command; bad flags or a bad target raise StudyError first."""
     from ductjax.config import load_study
 
     config = load_study(args.study)
@@ -616,13 +623,13 @@ def run_worst_case(config: StudyConfig, ctrls: Sequence[str], metric: str,
 def main(args: Any) -> int:
     from ductjax import store
 
-    config, target, ctrls, samples, metrics, extra = _prepare(args)
+    config, target, ctrls, samples, metrics, extra = command_inputs(args)
     metric = _metric_of(args, config)
     results, cross = run_worst_case(config, ctrls, metric, samples, metrics)
     mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
     trees = {c: worst_case_tree(results[c], mc_max[c], cross[c]) for c in ctrls}
     store.write_group(sens.ensure_target(config, target), "worst_case",
-                      _merged(extra, "worst_case", trees))
+                      merged_group(extra, "worst_case", trees))
     print(format_worst_case(results, cross, mc_max))
     print(f"wrote /worst_case to {target}")
     return 0

@@ -58,19 +58,17 @@ NO_MC = np.zeros((0, 1))
 
 
 def test_one_parameter_monotone_worst_case_is_the_bound():
-    config = load_study(study({"mu_y": {"uniform": [0.3, 0.7]}}))
+    # Over 2 s, pos_max falls steeply with mu_y below the nominal 0.5 and rises gently
+    # above it (measured on a grid: 94.8, 47.7, 1.08, 1.15, 1.18 mm at mu_y = 0.3..0.7).
+    config = load_study(study({"mu_y": {"uniform": [0.5, 0.7]}}))
     box = W.support_box(config)
     grid = box_grid(box, 5)
     f = grid_values(config, box, grid)
-    # the premise: pos_max is monotone in mu_y on this grid (it falls: less lateral grip,
-    # more side slip)
-    rising = f[-1] > f[0]
-    assert np.all(np.diff(f) > 0 if rising else np.diff(f) < 0), f
+    assert np.all(np.diff(f) > 0), f  # the premise: monotone on [0.5, 0.7]
     wc = W.worst_case(config, CTRL, METRIC, NO_MC, box)
-    assert wc.x[0] == pytest.approx(0.7 if rising else 0.3, abs=1e-12)
-    assert box.faces(wc.x) == {"mu_y": "hi" if rising else "lo"}
-    # the forward re-evaluation at the bound
-    assert wc.value == pytest.approx(f[-1] if rising else f[0], rel=1e-9)
+    assert wc.x[0] == pytest.approx(0.7, abs=1e-12)
+    assert box.faces(wc.x) == {"mu_y": "hi"}
+    assert wc.value == pytest.approx(f[-1], rel=1e-9)  # the forward re-evaluation at the bound
     assert wc.history.shape == (SETTINGS["steps"], SETTINGS["n_starts"])
 
 
