@@ -68,6 +68,8 @@ def format_margins(rows: dict[str, dict[str, Any]], per: dict[str, dict[str, dic
         lines.append(f"{c:18s}" + "".join(f"{_fmt(ms[k]):>24s}" for k in reqs))
     for c, by_req in per.items():
         for k, by_p in by_req.items():
+            if not by_p:
+                continue
             lines.append(f"{c}, {k}, one parameter uncertain at a time (ranked by {ranking[c]}):")
             for p, m in by_p.items():
                 lines.append(f"  {p:15s} {_fmt(m):>24s}")
@@ -80,6 +82,9 @@ def add_arguments(p: Any) -> None:
     p.add_argument("--metric", help="only this requirement's metric")
     p.add_argument("--limit", type=float,
                    help="the limit of --metric (default: its [requirements] value)")
+    p.add_argument("--parameters", type=int, default=N_PER_PARAMETER, metavar="N",
+                   help=f"per-parameter margins for the N most influential parameters "
+                        f"(default {N_PER_PARAMETER}; 0: none)")
     p.add_argument("--out", type=Path,
                    help="write to this file instead of the study's results file (made if absent)")
 
@@ -89,6 +94,8 @@ def main(args: Any) -> int:
     from ductjax import sensitivity as sens
     from ductjax import worstcase as W
 
+    if args.parameters < 0:
+        raise StudyError(f"--parameters: must be >= 0, got {args.parameters!r}")
     config, target, ctrls, samples, metrics, extra = W.command_inputs(args)
     reqs = requirements_of(args, config)
     box = W.support_box(config)
@@ -110,7 +117,7 @@ def main(args: Any) -> int:
             names, ranking[c] = W.influence_ranking(box, extra.get("gsa", {}).get(c),
                                                     m.at_one.grad_u)
             per[c][metric] = {}
-            for p in names[:N_PER_PARAMETER]:
+            for p in names[: args.parameters]:
                 per[c][metric][p] = W.margin(config, c, metric, limit, box.only(p), mc_u,
                                              [m.at_one.x])
             tree = m.tree()

@@ -184,6 +184,7 @@ def test_cli_writes_worst_case_and_margin(tmp_path, capsys):
     ["worst-case", "{toml}", "--metric", "nope"],
     ["worst-case", "{toml}", "--controller", "backstepping_ipd"],
     ["margin", "{toml}", "--limit", "-1"],
+    ["margin", "{toml}", "--limit", "0.01", "--parameters", "-1"],
     ["margin", "{toml}"],  # no [requirements] and no --limit
 ])
 def test_bad_flags_exit_2_and_write_nothing(tmp_path, capsys, argv):
