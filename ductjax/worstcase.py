@@ -187,15 +187,20 @@ def requirement_limits(config: StudyConfig) -> dict[str, float]:
     """metric -> limit of the study's ``[requirements]`` (empty when it has none). Read
     through ``getattr`` so that a config without requirements works too; confidence and
     target_p_fail are settings, not metrics."""
+    from ductjax.metrics import METRIC_NAMES
+
     req = getattr(config, "requirements", None)
     if req is None:
         return {}
     limits = getattr(req, "limits", req)
-    if not hasattr(limits, "items"):
-        limits = dataclasses.asdict(limits) if dataclasses.is_dataclass(limits) else {}
-    from ductjax.metrics import METRIC_NAMES
-
-    return {k: float(v) for k, v in limits.items() if k in METRIC_NAMES and v is not None}
+    if dataclasses.is_dataclass(limits) and not isinstance(limits, type):
+        limits = dataclasses.asdict(limits)
+    if hasattr(limits, "items"):
+        pairs = list(limits.items())
+    else:  # a sequence of (metric, limit) pairs or of objects with .metric and .limit
+        pairs = [(getattr(x, "metric", None), getattr(x, "limit", None))
+                 if not isinstance(x, (tuple, list)) else tuple(x) for x in limits]
+    return {k: float(v) for k, v in pairs if k in METRIC_NAMES and v is not None}
 
 
 # ----------------------------------------------------------------------------------------

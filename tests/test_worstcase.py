@@ -197,6 +197,18 @@ def test_bad_flags_exit_2_and_write_nothing(tmp_path, capsys, argv):
     assert not out.exists()
 
 
+def test_requirement_limits_read_whatever_form_the_table_takes():
+    from types import SimpleNamespace as NS
+
+    assert W.requirement_limits(NS()) == {}
+    table = {"pos_max": 0.05, "pos_ss": 0.02, "confidence": 0.95, "target_p_fail": 0.01}
+    want = {"pos_max": 0.05, "pos_ss": 0.02}
+    assert W.requirement_limits(NS(requirements=table)) == want
+    assert list(W.requirement_limits(NS(requirements=table))) == ["pos_max", "pos_ss"]
+    assert W.requirement_limits(NS(requirements=NS(limits=want, confidence=0.9))) == want
+    assert W.requirement_limits(NS(requirements=(("pos_max", 0.05), ("pos_ss", 0.02)))) == want
+
+
 def test_worst_case_section_is_validated():
     with pytest.raises(StudyError, match=r"\[worst_case\] bogus: unknown key"):
         load_study({"worst_case": {"bogus": 1}})
