@@ -161,7 +161,7 @@ class WorstCaseSection:
 
     sigma_box: float = 3.0  # a normal parameter's support is mean +- sigma_box std
     n_starts: int = 8  # ascent starts: the file's worst Monte Carlo samples, then random ones
-    steps: int = 20  # projected Adam steps per start
+    steps: int = 6  # projected Adam steps per start
     learning_rate: float = 0.1  # Adam step on box-normalised coordinates u in [0, 1]
     n_disturbances: int = 4  # R brush-disturbance draws shared by every candidate plant
     margin_starts: int = 3  # the cheaper search inside each bisection step of ``margin``
