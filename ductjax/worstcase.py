@@ -85,9 +85,13 @@ HELP = "gradient worst-case plant of each controller in the uncertainty box (/wo
 #: starts (the Monte Carlo samples use 0..n-1, the nominal run 2^32 - 1).
 WORST_CASE_STREAM = 2**32 - 2
 
-#: Forward runs one gradient trajectory costs: the reverse pass with checkpointing, measured
-#: against the forward pass on the same batch (see docs/model.md, "Worst case and margins").
-GRADIENT_COST = 4.0
+#: Forward runs one gradient trajectory costs: the checkpointed reverse pass against the
+#: forward pass of the same batch, 4.3x at the paper's 60 s horizon on one pinned core (the
+#: measurements in :mod:`ductjax.sensitivity`; 3.5x at 10 s). Process CPU time on a 2-core
+#: machine loaded ~10 deep gave 6.3x (backstepping) and 5.8x (I-PD) at 10 s, 32 runs: a
+#: loaded box penalises the memory-heavy reverse pass more (docs/model.md, "Worst case and
+#: margins").
+GRADIENT_COST = 4.3
 
 #: The margin bisection stops when alpha_hi - alpha_lo <= ALPHA_TOL.
 ALPHA_TOL = 0.01
