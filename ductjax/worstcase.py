@@ -544,9 +544,9 @@ def _check_args(args: Any, config: StudyConfig) -> tuple[str, ...]:
     if args.controller is not None and args.controller not in ctrls:
         raise StudyError(f"--controller: {args.controller!r} is not a controller of the study "
                          f"(study controllers: {', '.join(ctrls)})")
-    if getattr(args, "limit", None) is not None:
-        if not np.isfinite(args.limit) or args.limit <= 0:
-            raise StudyError(f"--limit: must be a finite number > 0, got {args.limit!r}")
+    limit = getattr(args, "limit", None)
+    if limit is not None and (not np.isfinite(limit) or limit <= 0):
+        raise StudyError(f"--limit: must be a finite number > 0, got {args.limit!r}")
     if not config.uncertainty:
         raise StudyError("[uncertainty]: the study has no uncertain parameter to search")
     return ctrls if args.controller is None else (args.controller,)
