@@ -158,8 +158,10 @@ def support_box(config: StudyConfig) -> Box:
         if u.dist == "uniform":
             a, b = u.a, u.b
             x0 = min(max(float(getattr(config.plant, u.name)), a), b)
-        else:
-            a, b, x0 = u.a - k * u.b, u.a + k * u.b, u.a
+        else:  # normal; a truncated normal (fields lo, hi) is also cut to its bounds
+            a = max(u.a - k * u.b, getattr(u, "lo", -np.inf))
+            b = min(u.a + k * u.b, getattr(u, "hi", np.inf))
+            x0 = min(max(u.a, a), b)
         names.append(u.name)
         lo.append(a)
         hi.append(b)
