@@ -195,6 +195,8 @@ PLUGINS: dict[str, str] = {
     "bench": "ductjax.bench",
     "gsa": "ductjax.gsa",
     "verify": "ductjax.verify",
+    "worst-case": "ductjax.worstcase",
+    "margin": "ductjax.margin",
 }
 
 

@@ -29,6 +29,7 @@ __all__ = [
     "SensitivitySection",
     "TuningSection",
     "RequirementsSection",
+    "WorstCaseSection",
     "Uncertain",
     "StudyConfig",
     "load_study",
@@ -179,6 +180,20 @@ class RequirementsSection:
 
 
 @dataclasses.dataclass(frozen=True)
+class WorstCaseSection:
+    """``[worst_case]``: the gradient worst-case search and the margin bisection
+    (``ductjax worst-case``, ``ductjax margin``; docs/model.md, "Worst case and margins")."""
+
+    sigma_box: float = 3.0  # a normal parameter's support is mean +- sigma_box std
+    n_starts: int = 8  # ascent starts: the file's worst Monte Carlo samples, then random ones
+    steps: int = 6  # projected Adam steps per start
+    learning_rate: float = 0.1  # Adam step on box-normalised coordinates u in [0, 1]
+    n_disturbances: int = 4  # R brush-disturbance draws shared by every candidate plant
+    margin_starts: int = 3  # the cheaper search inside each bisection step of ``margin``
+    margin_steps: int = 6
+
+
+@dataclasses.dataclass(frozen=True)
 class Uncertain:
     """One ``[uncertainty]`` entry: ``dist`` is "uniform" (a=lo, b=hi), "normal" (a=mean,
     b=std) or "truncated_normal" (a=mean, b=std, cut to [lo, hi]; docs/model.md §8)."""
@@ -238,6 +253,7 @@ class StudyConfig:
     # ...)), ...), every own gain of every controller of the study (a tuple: the config is
     # hashable). The shared gains k1 ... eta are ``gains``.
     controller_gains: tuple[tuple[str, tuple[tuple[str, float], ...]], ...] = ()
+    worst_case: WorstCaseSection = WorstCaseSection()
 
     @property
     def name(self) -> str:
@@ -299,6 +315,7 @@ class StudyConfig:
         # resumes, and ``verify`` accepts its file, whatever its [requirements] say.
         data.pop("requirements", None)
         data["study"].pop("controller_path", None)  # where the code is, not what it computes
+        data.pop("worst_case")  # only steers the searches; the samples and runs stay the same
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -497,7 +514,7 @@ def _read_toml(path: Path) -> dict[str, Any]:
 
 
 _SECTIONS = ("study", "time", "reference", "platform", "brush", "sensor", "gains",
-             "uncertainty", "sensitivity", "tuning", "requirements")
+             "uncertainty", "sensitivity", "tuning", "requirements", "worst_case")
 
 
 def load_study(
@@ -616,6 +633,11 @@ def load_study(
         else RequirementsSection()
     )
 
+    worst_case = WorstCaseSection(
+        **_parse_section("worst_case", raw.get("worst_case", {}), WorstCaseSection)
+    )
+    _validate_worst_case(worst_case)
+
     return StudyConfig(
         study=study,
         time=time,
@@ -629,6 +651,7 @@ def load_study(
         tuning=tuning,
         requirements=requirements,
         controller_gains=controller_gains,
+        worst_case=worst_case,
     )
 
 
@@ -799,6 +822,14 @@ def _validate_tuning(t: TuningSection, ctrls: tuple[Controller, ...] | None) -> 
     _check_bound("[tuning] effort_weight", t.effort_weight, _NONNEG)
 
 
+def _validate_worst_case(w: WorstCaseSection) -> None:
+    _check_bound("[worst_case] sigma_box", w.sigma_box, _POSITIVE)
+    _check_bound("[worst_case] learning_rate", w.learning_rate, _POSITIVE)
+    for key in ("n_starts", "steps", "n_disturbances", "margin_starts", "margin_steps"):
+        if getattr(w, key) < 1:
+            raise StudyError(f"[worst_case] {key}: must be >= 1, got {getattr(w, key)!r}")
+
+
 # ----------------------------------------------------------------------------------------
 # Writing the resolved study back as TOML (the results file's ``config`` attribute)
 
@@ -820,6 +851,7 @@ def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
         "uncertainty": {u.name: {u.dist: u.numbers()} for u in cfg.uncertainty},
         "sensitivity": dataclasses.asdict(cfg.sensitivity),
         "tuning": dataclasses.asdict(cfg.tuning),
+        "worst_case": dataclasses.asdict(cfg.worst_case),
     } | _requirements_dict(cfg.requirements)
 
 
