@@ -52,7 +52,7 @@ def test_results_file_has_the_spec_layout(finished):
             assert a in f.attrs, a
         assert f.attrs["schema"] == "ductjax-study/1" and f.attrs["n_samples"] == 10
         K = 2.0 / 0.01 / 5
-        for c in ("backstepping", "backstepping_ipd"):
+        for c in ductjax.load_study(cfg).study.controllers:
             for s in SIGNAL_NAMES:
                 assert f[f"nominal/{c}/{s}"].shape == (K,)
                 assert f[f"traces/{c}/{s}"].shape == (3, K)
@@ -82,8 +82,14 @@ def test_open_results_round_trip(finished):
     assert r.summary["backstepping"]["pos_rms"]["mean"] == pytest.approx(pos.mean())
     d = pos - r.metrics["backstepping_ipd"]["pos_rms"]
     assert r.paired["pos_rms"]["win_rate"] == pytest.approx(np.mean(d > 0))
-    # e_pos in /errors is the metric's integrand: pos_max is at least its max over kept samples
-    assert np.all(r.errors["backstepping"].max(axis=1) <= pos.max() * 10)
+    # e_pos in /errors is the metric's integrand at the kept samples, so per sample its max
+    # is at most pos_max; /errors is float32, whose rounding may lift it by <= 2^-24 relative
+    for c in r.config.study.controllers:
+        kept_max = r.errors[c].max(axis=1).astype(np.float64)
+        pos_max = r.metrics[c]["pos_max"]
+        assert kept_max.shape == pos_max.shape == (10,)
+        assert np.all(kept_max <= pos_max * (1 + 2.0**-24)), (c, kept_max - pos_max)
+        assert np.all(kept_max > 0.5 * pos_max)  # the kept samples see most of the error
     np.testing.assert_allclose(r.errors["backstepping"][:3], np.hypot(
         r.traces["backstepping"]["ex"], r.traces["backstepping"]["ey"]), rtol=1e-6)
 
@@ -148,7 +154,7 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
     resumed = ductjax.open_results(out)
     clean = ductjax.open_results(ductjax.run_study(cfg, out=tmp_path / "clean.h5",
                                                    progress=False))
-    for c in ("backstepping", "backstepping_ipd"):
+    for c in clean.config.study.controllers:
         for m in METRIC_NAMES:
             np.testing.assert_array_equal(resumed.metrics[c][m], clean.metrics[c][m])
         np.testing.assert_array_equal(resumed.errors[c], clean.errors[c])
