@@ -1,11 +1,15 @@
 """Robust tuning: the CVaR, a tiny problem that must improve, disjoint held-out samples, CLI."""
 
+import dataclasses
+import itertools
+
 import numpy as np
 import pytest
 
 from ductjax import load_study, tuning as T
 from ductjax.cli import main as cli_main
-from ductjax.montecarlo import draw_samples
+from ductjax.montecarlo import run_samples
+from ductjax.params import Gains
 from ductjax.store import open_results
 
 pytest.importorskip("optax")
@@ -43,19 +47,49 @@ def test_tuning_lowers_the_training_objective(tiny_result):
 
 
 def test_heldout_samples_are_disjoint_from_training(tiny_result):
-    cfg = _tiny()
     train, held = set(tiny_result.train), set(tiny_result.heldout)
-    assert train == set(range(3)) and len(held) == 4 and not train & held
-    a, b = draw_samples(cfg, tiny_result.train), draw_samples(cfg, tiny_result.heldout)
-    assert not set(a["mu_x"]) & set(b["mu_x"])
+    assert train == set(range(3)) and held == set(range(3, 7))
     assert tiny_result.heldout_initial.shape == (4,)
-    s = tiny_result.heldout_stats
-    lo, hi = s["heldout_J_initial_ci95_lo"], s["heldout_J_initial_ci95_hi"]
-    assert lo <= s["heldout_J_initial"] <= hi
-    np.testing.assert_allclose(
-        s["heldout_improvement"],
-        np.mean(tiny_result.heldout_initial - tiny_result.heldout_tuned),
-    )
+
+
+def test_heldout_values_are_the_study_metrics_of_the_heldout_samples(tiny_result):
+    """The held-out J values are what ``ductjax run`` gives on samples 3..6 (the study path,
+    not the gradient engine), with the initial and with the tuned gains."""
+    cfg, r = _tiny(), tiny_result
+    c, m = cfg.tuning.controller, cfg.tuning.metric
+    tuned_cfg = dataclasses.replace(cfg, gains=Gains(**dict(zip(T.GAIN_NAMES, map(float,
+                                                                                 r.tuned)))))
+    initial, _ = run_samples(cfg, c, r.heldout)
+    tuned, _ = run_samples(tuned_cfg, c, r.heldout)
+    np.testing.assert_allclose(r.heldout_initial, initial[m], rtol=1e-10)
+    np.testing.assert_allclose(r.heldout_tuned, tuned[m], rtol=1e-10)
+    assert not np.allclose(r.heldout_initial, r.heldout_tuned)  # the tuning changed something
+
+
+def _exact_bootstrap_quantiles(x, qs):
+    """Quantiles of the exact bootstrap distribution of the mean of a small sample: all n^n
+    equally likely resamples, enumerated."""
+    x = np.asarray(x, np.float64)
+    idx = np.array(list(itertools.product(range(len(x)), repeat=len(x))))
+    return np.quantile(x[idx].mean(axis=1), qs)
+
+
+def test_heldout_statistics_recomputed_from_the_arrays(tiny_result):
+    """Means, win rate and CIs against the held-out arrays. The CIs are percentile bootstraps
+    of 2000 resamples of 4 values; the exact bootstrap distribution (4^4 resamples) brackets
+    its 2.5 % and 97.5 % quantiles between its 1 % and 5 % (95 % and 99 %) ones: ~4 sd of an
+    empirical quantile of 2000 draws."""
+    s, a, b = tiny_result.heldout_stats, tiny_result.heldout_initial, tiny_result.heldout_tuned
+    assert s["heldout_n_ok_initial"] == s["heldout_n_ok_tuned"] == 4
+    assert s["heldout_J_initial"] == pytest.approx(np.mean(a), rel=1e-14)
+    assert s["heldout_J_tuned"] == pytest.approx(np.mean(b), rel=1e-14)
+    assert s["heldout_improvement"] == pytest.approx(np.mean(a - b), rel=1e-12)
+    assert s["heldout_win_rate"] == np.mean(a > b)
+    for key, x in (("heldout_J_initial", a), ("heldout_J_tuned", b),
+                   ("heldout_improvement", a - b)):
+        q01, q05, q95, q99 = _exact_bootstrap_quantiles(x, [0.01, 0.05, 0.95, 0.99])
+        assert q01 <= s[key + "_ci95_lo"] <= q05, key
+        assert q95 <= s[key + "_ci95_hi"] <= q99, key
 
 
 def test_backstepping_tunes_only_its_own_gains():
