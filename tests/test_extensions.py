@@ -52,7 +52,7 @@ def test_load_transfer_without_cm_shift_gives_the_same_trajectory():
                       "platform": {"tool_mass": 0.0}})
     on = dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, load_transfer=True))
     _, keys = mc.sample_keys(0, np.array([0]))
-    for c in ("backstepping", "backstepping_ipd"):
+    for c in sorted(CONTROLLERS):
         m_off, _ = mc.evaluate(cfg, c, {}, keys)
         m_on, _ = mc.evaluate(on, c, {}, keys)
         for name, a, b in zip(METRIC_NAMES, m_off, m_on):
@@ -180,7 +180,7 @@ def test_controller_sees_the_drawn_noise_and_both_controllers_the_same_draws():
     plant = cast(PlantParams(), F64)
     sensor = cast(SensorParams(**SENSOR), F64)
     seen = {}
-    for c in ("backstepping", "backstepping_ipd"):
+    for c in sorted(CONTROLLERS):
         _, sig, key, grid = _trace_run(plant, _spy(CONTROLLERS[c]), sensor=sensor)
         meas_X = np.asarray(sig.ev) + np.asarray(sig.v)
         meas_phi = np.asarray(sig.eomega) + np.asarray(sig.omega)

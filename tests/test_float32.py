@@ -5,6 +5,7 @@ import pytest
 
 import ductjax
 from ductjax import montecarlo as mc
+from ductjax.controllers import CONTROLLERS
 
 # Stated tolerance: over the full 60 s paper study, every sample's float32 pos_rms is within
 # 1% of float64's (measured on 64 samples: median 1e-5, max 6e-4 relative), and the other
@@ -13,7 +14,7 @@ POS_RMS_TOL = 0.01
 OTHER_TOL = 0.02
 
 
-@pytest.mark.parametrize("controller", ["backstepping", "backstepping_ipd"])
+@pytest.mark.parametrize("controller", sorted(CONTROLLERS))
 def test_float32_metrics_drift_less_than_stated(controller):
     out = {}
     for dtype in ("float64", "float32"):

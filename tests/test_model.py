@@ -23,7 +23,7 @@ def _cparams(plant, gains=Gains(), dt=0.01):
     return ControllerParams(gains=cast(gains, F64), model=cast(plant, F64), dt=jnp.float64(dt))
 
 
-@pytest.mark.parametrize("controller", ["backstepping", "backstepping_ipd"])
+@pytest.mark.parametrize("controller", sorted(CONTROLLERS))
 def test_straight_line_balances_rolling_resistance(controller):
     """No disturbance, no CM shift, a straight line at constant speed: e stays 0 and
     tau_R = tau_L = (r/2) R_x with R_x = mu_x m g tanh(v/eps) at every sample."""
@@ -107,7 +107,7 @@ def _rhs_numpy(t, y, p, tau, d):
     return [v * np.cos(phi), v * np.sin(phi), w, dv, dw]
 
 
-@pytest.mark.parametrize("controller", ["backstepping", "backstepping_ipd"])
+@pytest.mark.parametrize("controller", sorted(CONTROLLERS))
 def test_closed_loop_against_solve_ivp(controller):
     """The closed loop, with the plant integrated by scipy's DOP853 at tight tolerances and
     the torques held per control period, agrees with the RK4 rollout."""

@@ -45,7 +45,7 @@ def test_draws_follow_their_distributions():
     assert abs(d["mass"].mean() - 8.0) < 0.05 and abs(d["mass"].std() - 0.5) < 0.03
 
 
-@pytest.mark.parametrize("controller", ["backstepping", "backstepping_ipd"])
+@pytest.mark.parametrize("controller", sorted(CONTROLLERS))
 def test_sample_equals_a_single_run(short_study, controller):
     """Sample i of the batch is the single trajectory with sample i's plant and disturbance."""
     cfg = load_study(short_study())
