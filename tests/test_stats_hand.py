@@ -126,7 +126,7 @@ def test_summarize_one_and_zero_ok_samples():
     assert s == dict(mean=2.0, std=0.0, p05=2.0, p50=2.0, p95=2.0, ci95_lo=2.0, ci95_hi=2.0,
                      n_ok=1)
     e = stats.summarize(np.array([7.0, 2.0]), np.array([False, False]), _rng())
-    assert e["n_ok"] == 0
+    assert set(e) == set(s) and e["n_ok"] == 0  # the same keys as a full summary
     assert all(math.isnan(e[k]) for k in e if k != "n_ok")
 
 
@@ -167,4 +167,30 @@ def test_paired_win_rate_all_ties_is_zero_and_direction_matters():
 
 def test_paired_difference_no_ok_sample():
     p = stats.paired_difference(A, B, np.zeros(8, bool), _rng())
+    assert set(p) == {"mean", "ci95_lo", "ci95_hi", "win_rate", "n_ok"}
     assert p["n_ok"] == 0 and all(math.isnan(p[k]) for k in p if k != "n_ok")
+
+
+def test_paired_difference_accepts_an_integer_mask():
+    """ok as 0/1 integers is a mask (as a bool array), not a list of indices."""
+    want = stats.paired_difference(A, B, PAIR_OK, _rng(5))
+    assert stats.paired_difference(list(A), list(B), PAIR_OK.astype(np.int64), _rng(5)) == want
+
+
+# A value exactly between two float64 numbers, representable where long double is wider
+# (x86: 64-bit mantissa); the statistics are float64, so it must round to 1.0 first.
+_LD_WIDER = np.finfo(np.longdouble).nmant > np.finfo(np.float64).nmant
+_TINY = np.longdouble(2.0) ** -60
+
+
+@pytest.mark.skipif(not _LD_WIDER, reason="long double is float64 here")
+def test_statistics_are_taken_in_float64():
+    x = np.array([1.0, 1.0], np.longdouble) + np.array([0.0, _TINY])
+    s = stats.summarize(x, np.ones(2, bool), _rng())
+    assert s["std"] == 0.0 and s["mean"] == 1.0
+    ok = np.ones(2, bool)
+    one = np.ones(2)
+    # a - b is 0 in float64 on either side, so no win and a zero mean
+    for a, b in ((x, one), (one, 2.0 - x)):
+        p = stats.paired_difference(a, b, ok, _rng())
+        assert p["win_rate"] == 0.0 and p["mean"] == 0.0
