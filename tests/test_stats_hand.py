@@ -194,3 +194,14 @@ def test_statistics_are_taken_in_float64():
     for a, b in ((x, one), (one, 2.0 - x)):
         p = stats.paired_difference(a, b, ok, _rng())
         assert p["win_rate"] == 0.0 and p["mean"] == 0.0
+
+
+@pytest.mark.skipif(not _LD_WIDER, reason="long double is float64 here")
+def test_bootstrap_means_are_float64_sums():
+    """x = (2^53, 1, 1): a resample with two 2^53 sums to 2^54 in float64 (the 1 is lost)
+    but to 2^54 + 1 in long double. At level 0.7 the upper quantile (0.85) lies inside the
+    mass of those resamples (P(at most one 2^53) = 0.741, P(at most two) = 0.963)."""
+    x = np.array([2.0**53, 1.0, 1.0], np.longdouble)
+    lo, hi = stats.bootstrap_mean_ci(x, _rng(), level=0.7)
+    assert lo == 1.0
+    assert hi == np.float64(2.0**54) / 3.0
