@@ -113,3 +113,16 @@ def test_every_controller_step_keeps_its_state_layout(name):
     tau, cs1, _ = _step(name, cs0, *CASES["across_pi"])
     assert np.shape(tau) == (2,) and np.all(np.isfinite(tau))
     assert jax.tree_util.tree_structure(cs1) == jax.tree_util.tree_structure(cs0)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_ipd_state_is_in_the_study_dtype(dtype):
+    """The I-PD memory takes the dtype of dt, so a float32 study stays float32 in the scan
+    carry (a float64 zero would silently promote every later sample)."""
+    from ductjax.controllers.backstepping_ipd import ipd_init
+
+    cp = ControllerParams(gains=cast(GAINS, dtype), model=cast(MODEL, dtype), dt=dtype(DT))
+    state = ipd_init(cp)
+    for leaf in (state.e_prev, state.d_prev, state.u_prev):
+        assert leaf.dtype == dtype and leaf.shape == (2,) and not np.any(leaf)
+    assert not bool(state.started)
