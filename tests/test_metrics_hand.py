@@ -231,6 +231,6 @@ def test_a_nan_torque_gives_status_1_and_a_frozen_finite_state():
     assert float(m.pos_max) < M.DIVERGENCE_LIMIT
 
 
-def test_divergence_first_then_nan_keeps_status_2():
+def test_a_rollout_that_diverges_then_goes_nan_keeps_status_2():
     m, _ = _roll_scheduled(F64(5.0), F64(90.0))
     assert int(m.status) == M.STATUS_DIVERGED
