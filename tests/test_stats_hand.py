@@ -171,6 +171,13 @@ def test_paired_difference_no_ok_sample():
     assert p["n_ok"] == 0 and all(math.isnan(p[k]) for k in p if k != "n_ok")
 
 
+def test_paired_difference_one_ok_sample():
+    ok = np.zeros(8, bool)
+    ok[4] = True  # a - b = 5
+    p = stats.paired_difference(A, B, ok, _rng())
+    assert p == dict(mean=5.0, ci95_lo=5.0, ci95_hi=5.0, win_rate=1.0, n_ok=1)
+
+
 def test_paired_difference_accepts_an_integer_mask():
     """ok as 0/1 integers is a mask (as a bool array), not a list of indices."""
     want = stats.paired_difference(A, B, PAIR_OK, _rng(5))
