@@ -126,3 +126,14 @@ def test_ipd_state_is_in_the_study_dtype(dtype):
     for leaf in (state.e_prev, state.d_prev, state.u_prev):
         assert leaf.dtype == dtype and leaf.shape == (2,) and not np.any(leaf)
     assert not bool(state.started)
+
+
+def test_computed_torque_of_a_numpy_input():
+    """Eq. 9 on a plain numpy u [2] (JAX clamps an out-of-range index, numpy does not, so
+    this also pins the index of each channel)."""
+    from ductjax.controllers.backstepping import computed_torque
+
+    s = CASES["ahead_left"][0]
+    u = np.array([0.7, -1.3])
+    tau = computed_torque(cast(MODEL, F64), PlantState(*(F64(x) for x in s)), u)
+    np.testing.assert_allclose(tau, _np_torque(MODEL, s[3], s[4], u), rtol=1e-13)

@@ -127,6 +127,15 @@ def test_effort_uses_both_sides_and_dt():
                                                                   rel=1e-15)
 
 
+def test_saturation_is_not_counted_unless_passed():
+    """``saturated`` defaults to False: a caller without a torque limit counts none."""
+    acc = M.accumulator_init(F64)
+    for k in range(3):
+        acc = M.accumulate(acc, jnp.int32(k), F64(0.1), F64(0.0), F64(0.0), F64(0.0),
+                           jnp.array([9.0, -9.0], F64), 3)
+    assert float(M.finalize(acc, 3, F64(DT)).sat_fraction) == 0.0
+
+
 def test_finalize_passes_status_through():
     acc = M.accumulator_init(F64)
     assert int(acc.status) == M.STATUS_OK and acc.status.dtype == jnp.int8
