@@ -136,6 +136,14 @@ def test_saturation_is_not_counted_unless_passed():
     assert float(M.finalize(acc, 3, F64(DT)).sat_fraction) == 0.0
 
 
+def test_effort_of_a_numpy_torque():
+    """A plain numpy tau [2] (JAX clamps an out-of-range index, numpy does not, so this also
+    pins the index of each side)."""
+    acc = M.accumulate(M.accumulator_init(F64), 0, 0.1, 0.0, 0.0, 0.0, np.array([-3.0, 2.0]), 1)
+    m = M.finalize(acc, 1, F64(0.5))
+    assert float(m.effort) == (9.0 + 4.0) * 0.5 and float(m.tau_peak) == 3.0
+
+
 def test_finalize_passes_status_through():
     acc = M.accumulator_init(F64)
     assert int(acc.status) == M.STATUS_OK and acc.status.dtype == jnp.int8
