@@ -144,6 +144,13 @@ def test_effort_of_a_numpy_torque():
     assert float(m.effort) == (9.0 + 4.0) * 0.5 and float(m.tau_peak) == 3.0
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_accumulator_is_in_the_study_dtype(dtype):
+    """A float32 study keeps float32 sums (a float64 zero would promote the scan carry)."""
+    acc = M.accumulator_init(dtype)
+    assert all(x.dtype == dtype and x.shape == () for x in acc[:-1])
+
+
 def test_finalize_passes_status_through():
     acc = M.accumulator_init(F64)
     assert int(acc.status) == M.STATUS_OK and acc.status.dtype == jnp.int8
