@@ -197,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from ductjax import cache
+
+    cache.enable()  # a command's programs are compiled once per machine, not once per run
     try:
         return args._fn(args)
     except StudyError as exc:

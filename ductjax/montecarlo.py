@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable
 
@@ -25,7 +26,7 @@ from ductjax.config import UNCERTAIN_KEYS, StudyConfig
 from ductjax.controllers import CONTROLLERS
 from ductjax.metrics import METRIC_NAMES
 from ductjax.params import ControllerParams, PlantParams, SensorParams, TimeGrid, cast, is_static
-from ductjax.rollout import SIGNAL_NAMES, e_pos_only, rollout
+from ductjax.rollout import SIGNAL_NAMES, Signals, e_pos_only, rollout
 
 __all__ = [
     "NOMINAL_INDEX",
@@ -41,6 +42,8 @@ __all__ = [
     "run_nominal",
     "run_samples",
     "run_traces",
+    "run_nominal_and_traces",
+    "piece_size",
 ]
 
 NOMINAL_INDEX = 2**32 - 1  # fold_in index reserved for the nominal run's disturbance
@@ -61,14 +64,16 @@ def time_grid(config: StudyConfig, trace_every: int | None = None) -> TimeGrid:
 
 def sample_keys(seed: int, indices: Any) -> tuple[Any, Any]:
     """(plant keys, disturbance keys) for sample ``indices`` [n] (uint32)."""
+    plant_keys, dist_keys, _ = _keys_and_draws(seed, indices, ())
+    return plant_keys, dist_keys
+
+
+def _split_keys(seed: Any, indices: Any) -> tuple[Any, Any]:
     root = jax.random.key(seed)
-    keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(root, i)))(
-        jnp.asarray(indices, jnp.uint32)
-    )
+    keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(root, i)))(indices)
     return keys[:, 0], keys[:, 1]
 
 
-@functools.partial(jax.jit, static_argnames=("uncertainty",))
 def _draw(plant_keys: Any, uncertainty: tuple) -> dict[str, Any]:
     out = {}
     for u in uncertainty:
@@ -83,10 +88,39 @@ def _draw(plant_keys: Any, uncertainty: tuple) -> dict[str, Any]:
     return out
 
 
+@functools.partial(jax.jit, static_argnames=("uncertainty",))
+def _keys_and_draws_jit(seed: Any, indices: Any, uncertainty: tuple) -> tuple[Any, Any, dict]:
+    plant_keys, dist_keys = _split_keys(seed, indices)
+    return plant_keys, dist_keys, _draw(plant_keys, uncertainty)
+
+
+#: Key and draw batches are padded to a power of two of at least this many samples, so that a
+#: study's nominal run, traces and chunks share one compiled program (the draws are
+#: elementwise, so the padding does not change a bit; see docs/performance.md).
+_DRAW_BUCKET = 256
+
+
+def _keys_and_draws(seed: int, indices: Any, uncertainty: tuple) -> tuple[Any, Any, dict]:
+    """(plant keys [n], disturbance keys [n], drawn values: name -> float64 numpy [n])."""
+    idx = np.asarray(indices, np.uint32).reshape(-1)
+    n = len(idx)
+    size = max(_DRAW_BUCKET, 1 << max(n - 1, 0).bit_length())
+    padded = np.concatenate([idx, np.zeros(size - n, np.uint32)])
+    plant_keys, dist_keys, draws = _keys_and_draws_jit(
+        np.int64(seed), padded, uncertainty=uncertainty)
+    return (_take_keys(plant_keys, n), _take_keys(dist_keys, n),
+            {k: np.array(v[:n]) for k, v in draws.items()})
+
+
+def _take_keys(keys: Any, n: int) -> Any:
+    """The first n keys, sliced on the host (a device slice would compile per shape)."""
+    data = np.asarray(jax.random.key_data(keys))[:n]
+    return jax.random.wrap_key_data(data, impl=jax.random.key_impl(keys))
+
+
 def draw_samples(config: StudyConfig, indices: Any) -> dict[str, np.ndarray]:
     """The drawn plant values of samples ``indices``: parameter name -> float64 [n]."""
-    plant_keys, _ = sample_keys(config.study.seed, indices)
-    return {k: np.asarray(v) for k, v in _draw(plant_keys, config.uncertainty).items()}
+    return _keys_and_draws(config.study.seed, indices, config.uncertainty)[2]
 
 
 def plant_batch(config: StudyConfig, draws: dict[str, Any], n: int) -> PlantParams:
@@ -99,9 +133,9 @@ def plant_batch(config: StudyConfig, draws: dict[str, Any], n: int) -> PlantPara
         if is_static(f):
             leaves[f.name] = v
         elif f.name in draws:
-            leaves[f.name] = jnp.asarray(draws[f.name], dtype)
-        else:
-            leaves[f.name] = jnp.full((n,), v, dtype)
+            leaves[f.name] = np.asarray(draws[f.name], dtype)
+        else:  # numpy, not jnp: a device fill would compile one small program per shape
+            leaves[f.name] = np.full((n,), v, dtype)
     return PlantParams(**leaves)
 
 
@@ -156,14 +190,36 @@ def _signals(s: Any) -> Any:
     return s
 
 
-def run_nominal(config: StudyConfig, controller: str) -> tuple[dict, dict]:
+def run_nominal(config: StudyConfig, controller: str, batch_like: int = 0) -> tuple[dict, dict]:
     """The nominal run (spec §9 ``/nominal``): nominal plant, disturbance on, drawn from the
     seed. Returns (metrics: name -> scalar, signals: name -> [K])."""
-    _, dist_keys = sample_keys(config.study.seed, np.array([NOMINAL_INDEX]))
-    m, sig = evaluate(config, controller, {}, dist_keys, observe=_signals)
-    metrics = {k: v[0] for k, v in zip(METRIC_NAMES, m)}
-    signals = {k: v[0] for k, v in zip(SIGNAL_NAMES, sig)}
-    return metrics, signals
+    (nominal, _), = run_nominal_and_traces(config, [controller], 0, batch_like=batch_like)
+    return nominal[controller]
+
+
+def run_nominal_and_traces(
+    config: StudyConfig, controllers: Any, n_trace: int, *, batch_like: int = 0
+) -> tuple[dict, dict]:
+    """The nominal run of each controller and the traces of Monte Carlo samples 0..n_trace-1,
+    in one batch per controller (nominal first) on the study's one compiled program.
+
+    Returns:
+        ({controller: (metrics: name -> scalar, signals: name -> [K])},
+         {controller: signals: name -> [n_trace, K]}; empty when n_trace is 0).
+    """
+    idx = np.concatenate([[NOMINAL_INDEX], np.arange(n_trace)]).astype(np.uint32)
+    _, dist_keys, draws = _keys_and_draws(config.study.seed, idx, config.uncertainty)
+    for name, v in draws.items():  # the nominal row runs the nominal plant
+        v[0] = getattr(config.plant, name)
+    outs = _evaluate_many(config, controllers, draws, dist_keys, pad_to=0,
+                          batch_like=batch_like, observe=_signals)
+    nominal, traces = {}, {}
+    for c, (m, sig) in zip(controllers, outs):
+        nominal[c] = ({k: v[0] for k, v in zip(METRIC_NAMES, m)},
+                      {k: v[0] for k, v in zip(SIGNAL_NAMES, sig)})
+        if n_trace:
+            traces[c] = {k: v[1:] for k, v in zip(SIGNAL_NAMES, sig)}
+    return nominal, traces
 
 
 # Each device call's batch is a multiple of this. XLA's CPU kernels for a batch of 1 or 4
@@ -171,8 +227,106 @@ def run_nominal(config: StudyConfig, controller: str) -> tuple[dict, dict]:
 # pos_rms); from 8 on, every size tried gives the same bits, so chunking never shows.
 _LANES = 8
 #: Largest batch of one device call. CPU time per sample grows with the batch once the
-#: working set leaves the core's cache (measured: 6.8 ms at 128, 9.2 ms at 512, 11 ms at 1024).
+#: working set leaves the core's cache (docs/performance.md).
 DEVICE_BATCH = 128
+#: Compiled programs kept in this process: (signature) -> [executable per device].
+_EXECUTABLES: dict[Any, list[Any]] = {}
+_EXECUTABLES_MAX = 16
+_EXECUTABLES_LOCK = threading.Lock()
+
+
+def piece_size(n: int, n_devices: int) -> int:
+    """Samples per device call for a batch of n: at most :data:`DEVICE_BATCH`, a multiple
+    of 8, and small enough that every device gets a piece."""
+    piece = min(DEVICE_BATCH, -(-max(n, 1) // n_devices))
+    return _LANES * -(-piece // _LANES)
+
+
+def _load_for(data: bytes, in_tree: Any, out_tree: Any, device: Any) -> Any:
+    """A serialised single-device executable (``jax.experimental.serialize_executable``)
+    loaded for ``device``, with its device assignment replaced: the same machine code, so
+    the same bits, without compiling again."""
+    import io
+
+    from jax._src import compiler
+    from jax.experimental import serialize_executable as se
+
+    class _Unpickler(se._JaxPjrtUnpickler):
+        def persistent_load(self, pid: Any) -> Any:
+            if pid[0] == "device":
+                return device
+            if pid[0] == "exec":
+                opts = compiler.get_compile_options(
+                    num_replicas=1, num_partitions=1, device_assignment=[device])
+                return self.backend.deserialize_executable(
+                    pid[1], executable_devices=self.execution_devices, compile_options=opts)
+            return super().persistent_load(pid)
+
+    unloaded, args_info, no_kwargs = _Unpickler(io.BytesIO(data), device.client,
+                                                [device]).load()
+    return jax.stages.Compiled(
+        unloaded.load(), [], in_tree.unflatten(args_info), out_tree, no_kwargs=no_kwargs)
+
+
+class _CacheHits:
+    """Counts JAX persistent-cache hits (``jax.monitoring`` events)."""
+
+    count = 0
+
+    @classmethod
+    def listen(cls, event: str, **_: Any) -> None:
+        if event == "/jax/compilation_cache/cache_hits":
+            cls.count += 1
+
+
+jax.monitoring.register_event_listener(_CacheHits.listen)
+
+
+def _compile_all(args: tuple, static: dict, devices: list) -> list[Any]:
+    """``batch_rollout`` for each device from one compilation.
+
+    The first device's program is compiled (or found in the executable store of
+    :mod:`ductjax.cache`, keyed by its lowered text) and its serialised machine code loaded
+    onto every device. XLA's CPU client cannot serialise again an executable that JAX's own
+    persistent cache loaded; when that is what the compile returned, or when loading fails in
+    any way (a private JAX API moved), each device gets its own compile, as without this."""
+    from ductjax import cache
+    from jax.experimental import serialize_executable as se
+
+    lowered = _batch_jit.lower(*jax.device_put(args, devices[0]), **static)
+    in_tree = jax.tree_util.tree_flatten(lowered.args_info)[1]
+    name = f"ductjax-rollout-{cache.key_of(lowered.as_text())}.bin"
+    data = cache.load_bytes(name)
+    if data is None:
+        hits = _CacheHits.count
+        first = lowered.compile()
+        if _CacheHits.count == hits:  # compiled here: its serialisation is whole
+            try:
+                data = se.serialize(first)[0]
+                cache.save_bytes(name, data)
+            except Exception:  # noqa: BLE001 - not serialisable here: compile per device
+                data = None
+    try:
+        if data is None:
+            raise ValueError("no serialised executable")
+        return [_load_for(data, in_tree, lowered.out_tree, d) for d in devices]
+    except Exception:  # noqa: BLE001
+        return [_batch_jit.lower(*jax.device_put(args, d), **static).compile() for d in devices]
+
+
+def _executables(args: tuple, static: dict, devices: list) -> list[Any]:
+    """One executable of ``batch_rollout`` per device (:func:`_compile_all`), kept for the
+    process."""
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    sig = (tuple(sorted(static.items(), key=lambda kv: kv[0])), treedef,
+           tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves),
+           tuple(d.id for d in devices))
+    with _EXECUTABLES_LOCK:
+        exes = _EXECUTABLES.pop(sig, None) or _compile_all(args, static, devices)
+        _EXECUTABLES[sig] = exes  # most recently used last
+        while len(_EXECUTABLES) > _EXECUTABLES_MAX:
+            _EXECUTABLES.pop(next(iter(_EXECUTABLES)))
+        return exes
 
 
 def evaluate(
@@ -182,85 +336,112 @@ def evaluate(
     dist_keys: Any,
     *,
     pad_to: int = 0,
+    batch_like: int = 0,
     observe: Callable = e_pos_only,
 ) -> tuple[Any, Any]:
     """Run n trajectories with the given plant values and disturbance keys.
 
-    The batch is cut into pieces of at most :data:`DEVICE_BATCH` (a multiple of 8), padded by
-    repeating the last sample, and the pieces are dispatched asynchronously round-robin over
-    every local device. Each device runs the same single-device executable, so a sample's
-    result depends on nothing but its own inputs: not on n, the padding or the device count.
-    (An SPMD-partitioned ``jit`` over a ``NamedSharding`` compiles to a different program whose
-    results differ in the last bits, measured 4e-14 relative, so it is not used.)
+    The batch is cut into pieces of :func:`piece_size` samples (a multiple of 8), padded by
+    repeating the last sample, and the pieces are dispatched round-robin over every local
+    device, one thread per device. The program is compiled once and the same executable is
+    loaded onto each device, so a sample's result depends on nothing but its own inputs: not
+    on n, the padding or the device count. (An SPMD-partitioned ``jit`` over a
+    ``NamedSharding`` compiles to a different program whose results differ in the last
+    bits, measured 4e-14 relative, so it is not used.)
 
     Args:
         draws: parameter name -> [n] plant values (the other parameters stay nominal).
         dist_keys: [n] disturbance keys.
-        pad_to: pad the batch to at least this many samples, so that a study's last, short
-            chunk has the same piece shape (and compiled program) as the others.
+        pad_to: pad the batch to at least this many samples.
+        batch_like: cut the batch into pieces as for a batch of at least this many samples,
+            so that calls of different sizes (a study's nominal run, traces and chunks) run
+            one compiled program.
         observe: what the rollout records at each kept sample.
 
     Returns:
         (Metrics of [n] numpy arrays, observe(signals) with leading axes [n, K]).
     """
+    return _evaluate_many(config, [controller], draws, dist_keys, pad_to=pad_to,
+                          batch_like=batch_like, observe=observe)[0]
+
+
+def _evaluate_many(config: StudyConfig, controllers: Any, draws: dict[str, Any],
+                   dist_keys: Any, *, pad_to: int, batch_like: int,
+                   observe: Callable) -> list[tuple[Any, Any]]:
+    """:func:`evaluate` of the same samples under each controller, every piece of every
+    controller dispatched over the devices together."""
     devices = jax.local_devices()
     n = len(dist_keys)
     size = max(pad_to, n)
-    piece = min(DEVICE_BATCH, -(-size // len(devices)))
-    piece = _LANES * -(-piece // _LANES)
+    piece = piece_size(max(size, batch_like), len(devices))
     n_pieces = -(-size // piece)
     total = piece * n_pieces
     take = np.minimum(np.arange(total), n - 1)  # pad by repeating the last sample
+    dtype = dtype_of(config)
     plants = plant_batch(config, {k: np.asarray(v)[take] for k, v in draws.items()}, total)
-    keys = dist_keys[take]
-    shared = (
-        controller_params(config),
-        cast(config.reference, dtype_of(config)),
-        sensor_params(config),
-    )
+    key_data = np.asarray(jax.random.key_data(dist_keys))[take]
+    impl = jax.random.key_impl(dist_keys)
+    shared = (controller_params(config), cast(config.reference, dtype), sensor_params(config))
     grid = time_grid(config)
+    jobs = [(c, j) for c in controllers for j in range(n_pieces)]
+    used = devices[: min(len(devices), len(jobs))]
 
-    def piece_on(j: int) -> Any:
+    def piece_args(j: int, device: Any) -> tuple:
         part = slice(j * piece, (j + 1) * piece)
         plants_j, keys_j, (cparams_j, path_j, sensor_j) = jax.device_put(
-            (jax.tree_util.tree_map(lambda x: x[part], plants), keys[part], shared),
-            devices[j % len(devices)],
-        )
-        out = _batch_jit(plants_j, cparams_j, path_j, keys_j, sensor_j,
-                         controller=controller, grid=grid, observe=observe)
-        return jax.tree_util.tree_map(np.asarray, out)
+            (jax.tree_util.tree_map(lambda x: x[part], plants), key_data[part], shared),
+            device)
+        keys_j = jax.random.wrap_key_data(keys_j, impl=impl)
+        return plants_j, cparams_j, path_j, keys_j, sensor_j
+
+    exes = {c: _executables(piece_args(0, used[0]), dict(controller=c, grid=grid,
+                                                           observe=observe), used)
+            for c in controllers}
 
     def device_worker(d: int) -> list[tuple[int, Any]]:
-        return [(j, piece_on(j)) for j in range(d, n_pieces, len(devices))]
+        done = []
+        for i in range(d, len(jobs), len(used)):
+            c, j = jobs[i]
+            out = exes[c][d](*piece_args(j, used[d]))
+            done.append((i, jax.tree_util.tree_map(np.asarray, out)))
+        return done
 
     # One thread per device: a CPU device runs a computation in the thread that waits for it,
     # so asynchronous dispatch from one thread runs the devices one after the other. Measured
     # (2 cores, 256 samples, 10 s): one thread 5.6e6 RK4 steps/s, a thread per device 1.2e7,
     # the same as an SPMD jit, and bitwise equal to one device.
-    with ThreadPoolExecutor(max_workers=len(devices)) as pool:
-        done = [r for rs in pool.map(device_worker, range(min(len(devices), n_pieces)))
-                for r in rs]
-    outs = [out for _, out in sorted(done, key=lambda r: r[0])]
-    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *outs)
+    with ThreadPoolExecutor(max_workers=len(used)) as pool:
+        done = dict(r for rs in pool.map(device_worker, range(len(used))) for r in rs)
+    results = []
+    for ci in range(len(controllers)):
+        outs = [done[ci * n_pieces + j] for j in range(n_pieces)]
+        results.append(jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *outs))
+    return results
 
 
-def _run(config: StudyConfig, controller: str, indices: np.ndarray, pad_to: int, observe):
-    idx = np.asarray(indices, np.uint32)
-    _, dist_keys = sample_keys(config.study.seed, idx)
-    return evaluate(
-        config, controller, draw_samples(config, idx), dist_keys, pad_to=pad_to, observe=observe
-    )
+def _run(config: StudyConfig, controller: str, indices: np.ndarray, pad_to: int,
+         batch_like: int) -> tuple[Any, Any]:
+    _, dist_keys, draws = _keys_and_draws(config.study.seed, indices, config.uncertainty)
+    return evaluate(config, controller, draws, dist_keys, pad_to=pad_to,
+                    batch_like=batch_like, observe=_signals)
 
 
 def run_samples(
-    config: StudyConfig, controller: str, indices: np.ndarray, pad_to: int = 0
+    config: StudyConfig, controller: str, indices: np.ndarray, pad_to: int = 0,
+    batch_like: int = 0,
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Metrics (name -> [n]) and float32 e_pos [n, K] of Monte Carlo samples ``indices``."""
-    m, e_pos = _run(config, controller, indices, pad_to, e_pos_only)
-    return dict(zip(METRIC_NAMES, m)), e_pos
+    """Metrics (name -> [n]) and float32 e_pos [n, K] of Monte Carlo samples ``indices``.
+
+    It runs the same program as :func:`run_traces` (every signal recorded) and takes e_pos
+    from ex and ey on the host: the same IEEE operations as :func:`e_pos_only`, so the same
+    bits, and one compiled program fewer per controller (docs/performance.md)."""
+    m, sig = _run(config, controller, indices, pad_to, batch_like)
+    s = Signals(*sig)
+    return dict(zip(METRIC_NAMES, m)), np.sqrt(s.ex * s.ex + s.ey * s.ey).astype(np.float32)
 
 
-def run_traces(config: StudyConfig, controller: str, indices: np.ndarray) -> dict[str, np.ndarray]:
+def run_traces(config: StudyConfig, controller: str, indices: np.ndarray,
+               batch_like: int = 0) -> dict[str, np.ndarray]:
     """All signals (name -> [n, K]) of Monte Carlo samples ``indices`` (``/traces``)."""
-    _, sig = _run(config, controller, indices, 0, _signals)
+    _, sig = _run(config, controller, indices, 0, batch_like)
     return dict(zip(SIGNAL_NAMES, sig))

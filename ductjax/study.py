@@ -54,7 +54,7 @@ def simulate(
     config = _config(config)
     out = Path(out) if out is not None else config.default_out()
     t0 = time.perf_counter()
-    nominal = {c: mc.run_nominal(config, c) for c in config.study.controllers}
+    nominal, _ = mc.run_nominal_and_traces(config, config.study.controllers, 0)
     store.write_file(out, config, provenance(time.perf_counter() - t0), nominal)
     return out, nominal
 
@@ -183,15 +183,19 @@ def run_study(
     if several:
         todo = [tuple(r) for r in dist.broadcast_from_0(todo)]
 
-    if lead and not partial.has("nominal"):
-        t0 = time.perf_counter()
-        nominal = {c: mc.run_nominal(config, c) for c in controllers}
-        partial.save_nominal(nominal, seconds=time.perf_counter() - t0)
     n_trace = config.n_trace
-    if lead and n_trace and not partial.has("traces"):
+    need_nominal = lead and not partial.has("nominal")
+    need_traces = lead and bool(n_trace) and not partial.has("traces")
+    if need_nominal or need_traces:
+        # One batch per controller, on the chunks' compiled program (docs/performance.md).
         t0 = time.perf_counter()
-        traces = {c: mc.run_traces(config, c, np.arange(n_trace)) for c in controllers}
-        partial.save_traces(traces, seconds=time.perf_counter() - t0)
+        nominal, traces = mc.run_nominal_and_traces(
+            config, controllers, n_trace if need_traces else 0, batch_like=min(chunk, n))
+        seconds = time.perf_counter() - t0
+        if need_nominal:
+            partial.save_nominal(nominal, seconds=seconds)
+        if need_traces:
+            partial.save_traces(traces, seconds=0.0 if need_nominal else seconds)
 
     show = progress and lead
     bar = _Progress(n, n - sum(b - a for a, b in todo), config.name) if show else None
@@ -231,10 +235,12 @@ def _chunk_results(
 ) -> dict[str, tuple[dict[str, np.ndarray], np.ndarray]] | None:
     """controller -> (metrics, e_pos) of samples [start, stop); ``None`` on processes other
     than 0, which compute their share and hand it to process 0."""
-    chunk = config.study.chunk_size
+    chunk, n = config.study.chunk_size, config.study.n_samples
     if jax.process_count() == 1:
         idx = np.arange(start, stop)
-        return {c: mc.run_samples(config, c, idx, pad_to=chunk) for c in config.study.controllers}
+        return {c: mc.run_samples(config, c, idx, pad_to=chunk, batch_like=min(chunk, n))
+                for c in config.study.controllers}
     idx, n_real, pad_to = dist.share(start, stop, chunk)
-    mine = {c: mc.run_samples(config, c, idx, pad_to=pad_to) for c in config.study.controllers}
+    mine = {c: mc.run_samples(config, c, idx, pad_to=pad_to, batch_like=pad_to)
+            for c in config.study.controllers}
     return dist.gather_to_0(mine, n_real)

@@ -1,0 +1,103 @@
+"""The persistent compilation cache: where it lives, that importing the library leaves JAX
+alone, and that it can never change a result (docs/performance.md)."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from ductjax import cache
+
+
+def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("DUCTJAX_CACHE_DIR", str(tmp_path / "c"))
+    assert cache.cache_dir() == tmp_path / "c"
+    monkeypatch.setenv("DUCTJAX_CACHE_DIR", "none")
+    assert cache.cache_dir() is None
+    monkeypatch.setenv("DUCTJAX_CACHE_DIR", "NONE")
+    assert cache.cache_dir() is None
+    monkeypatch.delenv("DUCTJAX_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache.cache_dir() == tmp_path / "xdg" / "ductjax"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cache.cache_dir() == tmp_path / "home" / ".cache" / "ductjax"
+
+
+def test_importing_the_library_leaves_the_cache_setting_alone(tmp_path):
+    env = os.environ | {"DUCTJAX_CACHE_DIR": str(tmp_path / "c")}
+    out = subprocess.run(
+        [sys.executable, "-c",
+         "import ductjax, jax; print(jax.config.jax_compilation_cache_dir)"],
+        env=env, capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "None"
+    assert not (tmp_path / "c").exists()
+
+
+def _run(study: Path, out: Path, cache_dir: Path) -> subprocess.CompletedProcess:
+    env = os.environ | {"DUCTJAX_CACHE_DIR": str(cache_dir)}
+    return subprocess.run(
+        [sys.executable, "-m", "ductjax", "run", str(study), "--out", str(out), "--no-report"],
+        env=env, capture_output=True, text=True)
+
+
+def _datasets(path: Path) -> dict[str, np.ndarray]:
+    out = {}
+    with h5py.File(path) as f:
+        f.visititems(lambda k, v: out.__setitem__(k, v[()]) if isinstance(v, h5py.Dataset)
+                     else None)
+    return out
+
+
+def _assert_bitwise_equal(a: Path, b: Path) -> None:
+    da, db = _datasets(a), _datasets(b)
+    assert sorted(da) == sorted(db)
+    for k in da:
+        if da[k].dtype.kind in "fiub":
+            assert np.array_equal(da[k], db[k], equal_nan=da[k].dtype.kind == "f"), k
+
+
+@pytest.mark.slow
+def test_warm_and_corrupt_cache_give_the_cold_results_bitwise(tmp_path):
+    study = tmp_path / "s.toml"
+    study.write_text('[study]\nname = "c"\nn_samples = 12\nchunk_size = 8\n'
+                     'trace_samples = 2\n[time]\nhorizon = 2.0\n')
+    cdir = tmp_path / "cache"
+    cold = _run(study, tmp_path / "cold.h5", cdir)
+    assert cold.returncode == 0, cold.stderr
+    entries = sorted(p for p in cdir.rglob("*") if p.is_file())
+    assert entries, "the cold run wrote no cache entry"
+    stamp = {p: p.stat().st_mtime_ns for p in entries}
+
+    warm = _run(study, tmp_path / "warm.h5", cdir)
+    assert warm.returncode == 0, warm.stderr
+    _assert_bitwise_equal(tmp_path / "cold.h5", tmp_path / "warm.h5")
+    # A second run compiles nothing: it writes no new entry.
+    assert sorted(p for p in cdir.rglob("*") if p.is_file()) == entries
+    assert {p: p.stat().st_mtime_ns for p in entries} == stamp
+
+    rng = np.random.default_rng(0)
+    for p in entries:  # overwrite bytes of every entry, keeping its size
+        data = bytearray(p.read_bytes())
+        at = rng.integers(0, len(data), size=max(1, len(data) // 16))
+        for i in at:
+            data[i] ^= 0xFF
+        p.write_bytes(bytes(data))
+    bad = _run(study, tmp_path / "bad.h5", cdir)
+    assert bad.returncode == 0, bad.stderr
+    _assert_bitwise_equal(tmp_path / "cold.h5", tmp_path / "bad.h5")
+    (tmp_path / "bad.h5").unlink()
+    for p in entries:  # and truncated entries
+        p.write_bytes(p.read_bytes()[:7])
+    short = _run(study, tmp_path / "bad.h5", cdir)
+    assert short.returncode == 0, short.stderr
+    _assert_bitwise_equal(tmp_path / "cold.h5", tmp_path / "bad.h5")
+
+
+def test_cache_off(tmp_path, monkeypatch):
+    monkeypatch.setenv("DUCTJAX_CACHE_DIR", "none")
+    assert cache.enable() is None
