@@ -1,12 +1,17 @@
-"""Benchmark a whole study as a user runs it: wall time, RK4 trajectory-steps per second,
-compile time and peak memory.
+"""Benchmark a whole study as a user runs it: wall time cold and warm, XLA compile time, RK4
+trajectory-steps per second and peak memory; optionally ``ductjax sensitivity`` and
+``ductjax tune`` on the same study.
 
     python studies/benchmark_study.py studies/paper_mc.toml [--n-samples N] [--horizon T]
+        [--no-report] [--warm] [--commands sensitivity,tune] [--json FILE]
 
-The study runs in a child process (``ductjax run ... --no-report`` into a temporary
-directory), so its wall time includes start-up and compilation, and its peak RSS is its own
-(the kernel's high-water mark ``VmHWM``, read while it runs). Compile time is measured apart,
-in this process, with JAX's ahead-of-time API on the study's chunk shape.
+Every command runs in a child process (``ductjax run ...`` into a temporary directory, the
+report included unless ``--no-report``), so its wall time includes start-up, compilation and
+the report, and its peak RSS is its own (the kernel's high-water mark ``VmHWM``, read while
+it runs). The compilation cache (``DUCTJAX_CACHE_DIR``) is a fresh, empty folder, so the
+first run is cold; ``--warm`` runs the study again on the same folder. The compile time is
+the sum of the "Finished XLA compilation" times JAX logs (``JAX_LOG_COMPILES=1``) in the
+cold run, with the count of rollout compiles. See docs/performance.md.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import argparse
 import dataclasses
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -32,27 +38,38 @@ def _hwm_mb(pid: int) -> float:
     return float("nan")
 
 
-def compile_seconds(config) -> dict[str, float]:
-    """Seconds to trace and compile one chunk's program, per controller."""
-    import numpy as np
+def run_child(argv: list[str], cache_dir: Path) -> dict:
+    """Run ``python -m ductjax ARGV`` with the cache in ``cache_dir``: wall time [s], peak RSS
+    [MB], total XLA compile time [s], the number of XLA compiles and of rollout compiles."""
+    env = os.environ | {"DUCTJAX_CACHE_DIR": str(cache_dir), "JAX_LOG_COMPILES": "1"}
+    t0 = time.perf_counter()
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "ductjax", *argv], env=env,
+                                stdout=subprocess.DEVNULL, stderr=err, text=True)
+        peak = 0.0
+        while proc.poll() is None:
+            peak = max(peak, _hwm_mb(proc.pid))
+            time.sleep(0.2)
+        wall = time.perf_counter() - t0
+        err.seek(0)
+        log = err.read()
+    if proc.returncode != 0:
+        sys.exit(f"ductjax {' '.join(argv)} failed: {log[-3000:]}")
+    compiled, loaded, hit = [], [], False
+    for line in log.splitlines():  # a cache hit logs a line, then "Finished" for its load
+        if "Persistent compilation cache hit" in line:
+            hit = True
+        elif m := _COMPILED.search(line):
+            (loaded if hit else compiled).append((m.group(1), float(m.group(2))))
+            hit = False
+    return {"wall_s": wall, "peak_rss_mb": peak,
+            "compile_s": sum(t for _, t in compiled),
+            "xla_compiles": len(compiled),
+            "cache_hits": len(loaded),
+            "rollout_compiles": sum(1 for name, _ in compiled if name == "batch_rollout")}
 
-    from ductjax import montecarlo as mc
-    from ductjax.params import cast
-    from ductjax.rollout import e_pos_only
 
-    out = {}
-    piece = min(mc.DEVICE_BATCH, config.study.chunk_size)
-    idx = np.arange(piece)
-    plants = mc.plant_batch(config, mc.draw_samples(config, idx), piece)
-    _, keys = mc.sample_keys(config.study.seed, idx)
-    for c in config.study.controllers:
-        t0 = time.perf_counter()
-        mc._batch_jit.lower(
-            plants, mc.controller_params(config), cast(config.reference, mc.dtype_of(config)),
-            keys, controller=c, grid=mc.time_grid(config), observe=e_pos_only,
-        ).compile()
-        out[c] = time.perf_counter() - t0
-    return out
+_COMPILED = re.compile(r"Finished XLA compilation of jit\(([^)]*)\) in ([0-9.eE+-]+) sec")
 
 
 def main() -> None:
@@ -61,6 +78,11 @@ def main() -> None:
     ap.add_argument("--n-samples", type=int)
     ap.add_argument("--horizon", type=float)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--no-report", action="store_true", help="run with --no-report")
+    ap.add_argument("--warm", action="store_true",
+                    help="run the study a second time on the now warm cache")
+    ap.add_argument("--commands", help="also time these commands on the study, e.g. "
+                                        "sensitivity,tune (each with a cold cache)")
     args = ap.parse_args()
 
     import tomllib
@@ -74,53 +96,46 @@ def main() -> None:
     if args.horizon:
         raw.setdefault("time", {})["horizon"] = args.horizon
     config = ductjax.load_study(raw)
-    compile_s = compile_seconds(config)
-
-    with tempfile.TemporaryDirectory() as tmp:
-        study = Path(tmp) / "study.toml"
-        study.write_text(to_toml(dataclasses.replace(
-            config, study=dataclasses.replace(config.study, out=""))))
-        t0 = time.perf_counter()
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "ductjax", "run", str(study), "--out",
-             str(Path(tmp) / "out.h5"), "--no-report"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-        )
-        peak = 0.0
-        while proc.poll() is None:
-            peak = max(peak, _hwm_mb(proc.pid))
-            time.sleep(0.2)
-        wall = time.perf_counter() - t0
-        if proc.returncode != 0:
-            sys.exit(f"study failed: {proc.stderr.read()}")
 
     n_ctrl = len(config.study.controllers)
     steps = config.study.n_samples * n_ctrl * config.time.n_steps * config.time.substeps
-    import jax
-
     result = {
         "study": args.study,
         "n_samples": config.study.n_samples,
         "controllers": n_ctrl,
         "horizon_s": config.time.horizon,
         "rk4_steps": steps,
-        "wall_s": wall,
-        "rk4_steps_per_s": steps / wall,
-        "compile_s": compile_s,
-        "peak_rss_mb": peak,
-        "devices": jax.local_device_count(),
         "cpu": next((ln.split(":", 1)[1].strip() for ln in
                      Path("/proc/cpuinfo").read_text().splitlines()
                      if ln.startswith("model name")), "?"),
         "cores": os.cpu_count(),
     }
     print(f"{args.study}: {config.study.n_samples} samples × {n_ctrl} controllers × "
-          f"{config.time.horizon:g} s = {steps:.3g} RK4 steps")
-    print(f"  wall {wall:.1f} s (start-up and compile included), "
-          f"{steps / wall:.3g} RK4 steps/s")
-    print("  compile " + ", ".join(f"{c} {s:.1f} s" for c, s in compile_s.items()))
-    print(f"  peak RSS {peak:.0f} MB, {result['devices']} CPU devices on {result['cores']} cores"
-          f" ({result['cpu']})")
+          f"{config.time.horizon:g} s = {steps:.3g} RK4 steps, {result['cores']} cores "
+          f"({result['cpu']})")
+    with tempfile.TemporaryDirectory() as tmp:
+        study = Path(tmp) / "study.toml"
+        study.write_text(to_toml(dataclasses.replace(
+            config, study=dataclasses.replace(config.study, out=""))))
+        cache = Path(tmp) / "cache"
+        runs = ["cold", "warm"] if args.warm else ["cold"]
+        for i, name in enumerate(runs):
+            argv = ["run", str(study), "--out", str(Path(tmp) / f"out{i}" / "out.h5")]
+            r = run_child(argv + (["--no-report"] if args.no_report else []), cache)
+            r["rk4_steps_per_s"] = steps / r["wall_s"]
+            result[name] = r
+            print(f"  run, {name} cache{'' if args.no_report else ', report included'}: "
+                  f"wall {r['wall_s']:.1f} s, {r['rk4_steps_per_s']:.3g} RK4 steps/s, "
+                  f"XLA compile {r['compile_s']:.1f} s in {r['xla_compiles']} compiles "
+                  f"({r['rollout_compiles']} of the rollout, "
+                  f"{r['cache_hits']} cache hits), peak RSS {r['peak_rss_mb']:.0f} MB")
+        for cmd in filter(None, (args.commands or "").split(",")):
+            r = run_child([cmd, str(study), "--out", str(Path(tmp) / cmd / "out.h5")],
+                          Path(tmp) / f"cache-{cmd}")
+            result[cmd] = r
+            print(f"  {cmd}, cold cache: wall {r['wall_s']:.1f} s, XLA compile "
+                  f"{r['compile_s']:.1f} s in {r['xla_compiles']} compiles, "
+                  f"peak RSS {r['peak_rss_mb']:.0f} MB")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
 

@@ -18,3 +18,26 @@ def short_study():
         }
 
     return make
+
+
+@pytest.fixture
+def assert_bitwise_equal():
+    """Asserts that two results files hold the same datasets with the same bits."""
+    import h5py
+    import numpy as np
+
+    def datasets(path):
+        out = {}
+        with h5py.File(path) as f:
+            f.visititems(lambda k, v: out.__setitem__(k, v[()])
+                         if isinstance(v, h5py.Dataset) else None)
+        return out
+
+    def check(a, b):
+        da, db = datasets(a), datasets(b)
+        assert sorted(da) == sorted(db)
+        for k in da:
+            if da[k].dtype.kind in "fiub":
+                assert np.array_equal(da[k], db[k], equal_nan=da[k].dtype.kind == "f"), k
+
+    return check

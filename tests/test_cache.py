@@ -6,7 +6,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pytest
 
@@ -45,24 +44,8 @@ def _run(study: Path, out: Path, cache_dir: Path) -> subprocess.CompletedProcess
         env=env, capture_output=True, text=True)
 
 
-def _datasets(path: Path) -> dict[str, np.ndarray]:
-    out = {}
-    with h5py.File(path) as f:
-        f.visititems(lambda k, v: out.__setitem__(k, v[()]) if isinstance(v, h5py.Dataset)
-                     else None)
-    return out
-
-
-def _assert_bitwise_equal(a: Path, b: Path) -> None:
-    da, db = _datasets(a), _datasets(b)
-    assert sorted(da) == sorted(db)
-    for k in da:
-        if da[k].dtype.kind in "fiub":
-            assert np.array_equal(da[k], db[k], equal_nan=da[k].dtype.kind == "f"), k
-
-
 @pytest.mark.slow
-def test_warm_and_corrupt_cache_give_the_cold_results_bitwise(tmp_path):
+def test_warm_and_corrupt_cache_give_the_cold_results_bitwise(tmp_path, assert_bitwise_equal):
     study = tmp_path / "s.toml"
     study.write_text('[study]\nname = "c"\nn_samples = 12\nchunk_size = 8\n'
                      'trace_samples = 2\n[time]\nhorizon = 2.0\n')
@@ -75,7 +58,7 @@ def test_warm_and_corrupt_cache_give_the_cold_results_bitwise(tmp_path):
 
     warm = _run(study, tmp_path / "warm.h5", cdir)
     assert warm.returncode == 0, warm.stderr
-    _assert_bitwise_equal(tmp_path / "cold.h5", tmp_path / "warm.h5")
+    assert_bitwise_equal(tmp_path / "cold.h5", tmp_path / "warm.h5")
     # A second run compiles nothing: it writes no new entry.
     assert sorted(p for p in cdir.rglob("*") if p.is_file()) == entries
     assert {p: p.stat().st_mtime_ns for p in entries} == stamp
@@ -89,13 +72,13 @@ def test_warm_and_corrupt_cache_give_the_cold_results_bitwise(tmp_path):
         p.write_bytes(bytes(data))
     bad = _run(study, tmp_path / "bad.h5", cdir)
     assert bad.returncode == 0, bad.stderr
-    _assert_bitwise_equal(tmp_path / "cold.h5", tmp_path / "bad.h5")
+    assert_bitwise_equal(tmp_path / "cold.h5", tmp_path / "bad.h5")
     (tmp_path / "bad.h5").unlink()
     for p in entries:  # and truncated entries
         p.write_bytes(p.read_bytes()[:7])
     short = _run(study, tmp_path / "bad.h5", cdir)
     assert short.returncode == 0, short.stderr
-    _assert_bitwise_equal(tmp_path / "cold.h5", tmp_path / "bad.h5")
+    assert_bitwise_equal(tmp_path / "cold.h5", tmp_path / "bad.h5")
 
 
 def test_cache_off(tmp_path, monkeypatch):

@@ -82,3 +82,29 @@ def test_destabilising_gains_are_data_not_a_crash(short_study):
         assert np.all(np.isfinite(m[name])), name
     ok, _ = mc.run_samples(load_study(short_study()), "backstepping", np.arange(6))
     assert np.all(ok["status"] == STATUS_OK)
+
+
+@pytest.mark.slow
+def test_one_compile_per_controller_and_device_count_free_bits(tmp_path, assert_bitwise_equal):
+    """A study compiles its rollout once per controller (nominal, traces and samples share
+    one program, and the devices share one executable), and its results are bitwise those
+    of a one-device run."""
+    import os
+    import subprocess
+    import sys
+
+    study = tmp_path / "s.toml"
+    study.write_text('[study]\nname = "d"\nn_samples = 20\nchunk_size = 16\n'
+                     'trace_samples = 3\n[time]\nhorizon = 2.0\n')
+    runs = {}
+    for n_dev in ("2", "1"):
+        env = os.environ | {"DUCTJAX_CACHE_DIR": "none", "JAX_LOG_COMPILES": "1",
+                            "JAX_NUM_CPU_DEVICES": n_dev}
+        out = tmp_path / f"dev{n_dev}.h5"
+        runs[n_dev] = subprocess.run(
+            [sys.executable, "-m", "ductjax", "run", str(study), "--out", str(out),
+             "--no-report"], env=env, capture_output=True, text=True)
+        assert runs[n_dev].returncode == 0, runs[n_dev].stderr
+    compiles = runs["2"].stderr.count("Finished XLA compilation of jit(batch_rollout)")
+    assert compiles == 2, runs["2"].stderr[-2000:]
+    assert_bitwise_equal(tmp_path / "dev2.h5", tmp_path / "dev1.h5")
