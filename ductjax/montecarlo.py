@@ -222,9 +222,8 @@ def run_nominal_and_traces(
     return nominal, traces
 
 
-# Each device call's batch is a multiple of this. XLA's CPU kernels for a batch of 1 or 4
-# differ from the general vectorised loop in the last bits (measured 1e-18 and 1e-15 on
-# pos_rms); from 8 on, every size tried gives the same bits, so chunking never shows.
+# Each device call's batch is a multiple of this: XLA's CPU kernels for a batch of 1 or 4
+# differ in the last bits from 8 on, which all agree (docs/performance.md).
 _LANES = 8
 #: Largest batch of one device call. CPU time per sample grows with the batch once the
 #: working set leaves the core's cache (docs/performance.md).
@@ -345,9 +344,8 @@ def evaluate(
     repeating the last sample, and the pieces are dispatched round-robin over every local
     device, one thread per device. The program is compiled once and the same executable is
     loaded onto each device, so a sample's result depends on nothing but its own inputs: not
-    on n, the padding or the device count. (An SPMD-partitioned ``jit`` over a
-    ``NamedSharding`` compiles to a different program whose results differ in the last
-    bits, measured 4e-14 relative, so it is not used.)
+    on n, the padding or the device count. (An SPMD-partitioned ``jit`` changes the last
+    bits, so it is not used: docs/performance.md.)
 
     Args:
         draws: parameter name -> [n] plant values (the other parameters stay nominal).
@@ -406,10 +404,8 @@ def _evaluate_many(config: StudyConfig, controllers: Any, draws: dict[str, Any],
             done.append((i, jax.tree_util.tree_map(np.asarray, out)))
         return done
 
-    # One thread per device: a CPU device runs a computation in the thread that waits for it,
-    # so asynchronous dispatch from one thread runs the devices one after the other. Measured
-    # (2 cores, 256 samples, 10 s): one thread 5.6e6 RK4 steps/s, a thread per device 1.2e7,
-    # the same as an SPMD jit, and bitwise equal to one device.
+    # One thread per device: a CPU device computes in the thread that waits for it, so one
+    # dispatching thread would run the devices one after the other (docs/performance.md).
     with ThreadPoolExecutor(max_workers=len(used)) as pool:
         done = dict(r for rs in pool.map(device_worker, range(len(used))) for r in rs)
     results = []
