@@ -26,7 +26,7 @@ from ductjax.config import UNCERTAIN_KEYS, StudyConfig
 from ductjax.controllers import CONTROLLERS
 from ductjax.metrics import METRIC_NAMES
 from ductjax.params import ControllerParams, PlantParams, SensorParams, TimeGrid, cast, is_static
-from ductjax.rollout import SIGNAL_NAMES, Signals, e_pos_only, rollout
+from ductjax.rollout import SIGNAL_NAMES, e_pos_only, rollout
 
 __all__ = [
     "NOMINAL_INDEX",
@@ -190,10 +190,17 @@ def _signals(s: Any) -> Any:
     return s
 
 
+def _signals_and_e_pos(s: Any) -> tuple[Any, Any]:
+    """What a study records: every signal (for the nominal run and the traces) and the
+    rollout's float32 e_pos (for ``/errors``), so that all three run one program. (e_pos
+    taken from ex, ey on the host is bitwise equal in float64, but not in float32.)"""
+    return s, e_pos_only(s)
+
+
 def run_nominal(config: StudyConfig, controller: str, batch_like: int = 0) -> tuple[dict, dict]:
     """The nominal run (spec §9 ``/nominal``): nominal plant, disturbance on, drawn from the
     seed. Returns (metrics: name -> scalar, signals: name -> [K])."""
-    (nominal, _), = run_nominal_and_traces(config, [controller], 0, batch_like=batch_like)
+    nominal, _ = run_nominal_and_traces(config, [controller], 0, batch_like=batch_like)
     return nominal[controller]
 
 
@@ -212,9 +219,9 @@ def run_nominal_and_traces(
     for name, v in draws.items():  # the nominal row runs the nominal plant
         v[0] = getattr(config.plant, name)
     outs = _evaluate_many(config, controllers, draws, dist_keys, pad_to=0,
-                          batch_like=batch_like, observe=_signals)
+                          batch_like=batch_like, observe=_signals_and_e_pos)
     nominal, traces = {}, {}
-    for c, (m, sig) in zip(controllers, outs):
+    for c, (m, (sig, _)) in zip(controllers, outs):
         nominal[c] = ({k: v[0] for k, v in zip(METRIC_NAMES, m)},
                       {k: v[0] for k, v in zip(SIGNAL_NAMES, sig)})
         if n_trace:
@@ -419,7 +426,7 @@ def _run(config: StudyConfig, controller: str, indices: np.ndarray, pad_to: int,
          batch_like: int) -> tuple[Any, Any]:
     _, dist_keys, draws = _keys_and_draws(config.study.seed, indices, config.uncertainty)
     return evaluate(config, controller, draws, dist_keys, pad_to=pad_to,
-                    batch_like=batch_like, observe=_signals)
+                    batch_like=batch_like, observe=_signals_and_e_pos)
 
 
 def run_samples(
@@ -428,16 +435,14 @@ def run_samples(
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Metrics (name -> [n]) and float32 e_pos [n, K] of Monte Carlo samples ``indices``.
 
-    It runs the same program as :func:`run_traces` (every signal recorded) and takes e_pos
-    from ex and ey on the host: the same IEEE operations as :func:`e_pos_only`, so the same
-    bits, and one compiled program fewer per controller (docs/performance.md)."""
-    m, sig = _run(config, controller, indices, pad_to, batch_like)
-    s = Signals(*sig)
-    return dict(zip(METRIC_NAMES, m)), np.sqrt(s.ex * s.ex + s.ey * s.ey).astype(np.float32)
+    It runs the same program as :func:`run_traces` (:func:`_signals_and_e_pos`), so a study
+    compiles one rollout per controller (docs/performance.md)."""
+    m, (_, e_pos) = _run(config, controller, indices, pad_to, batch_like)
+    return dict(zip(METRIC_NAMES, m)), e_pos
 
 
 def run_traces(config: StudyConfig, controller: str, indices: np.ndarray,
                batch_like: int = 0) -> dict[str, np.ndarray]:
     """All signals (name -> [n, K]) of Monte Carlo samples ``indices`` (``/traces``)."""
-    _, sig = _run(config, controller, indices, 0, batch_like)
+    _, (sig, _) = _run(config, controller, indices, 0, batch_like)
     return dict(zip(SIGNAL_NAMES, sig))

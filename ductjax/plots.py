@@ -297,7 +297,9 @@ def plot_metric_vs_parameters(
     fig, axes = _grid_axes(len(samples))
     for ax, (p, x) in zip(axes, samples.items()):
         for c, y in values.items():
-            ax.scatter(x, y, s=9, alpha=0.6, color=color_of(c), label=label_of(c), lw=0)
+            # rasterized: one image, not one vector path per point, in a PDF or SVG
+            ax.scatter(x, y, s=9, alpha=0.6, color=color_of(c), label=label_of(c), lw=0,
+                       rasterized=True)
         ax.set_xlabel(f"{p}{_unit(param_units.get(p, ''))}")
         ax.set_ylabel(f"{metric}{_unit(metric_unit)}")
         ax.grid(alpha=0.3)

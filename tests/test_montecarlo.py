@@ -108,3 +108,40 @@ def test_one_compile_per_controller_and_device_count_free_bits(tmp_path, assert_
     compiles = runs["2"].stderr.count("Finished XLA compilation of jit(batch_rollout)")
     assert compiles == 2, runs["2"].stderr[-2000:]
     assert_bitwise_equal(tmp_path / "dev2.h5", tmp_path / "dev1.h5")
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_one_study_program_gives_each_single_programs_bits(short_study, dtype):
+    """run_samples and run_traces run one program that records every signal and e_pos; its
+    e_pos, signals and metrics are bitwise those of the programs recording one of them."""
+    from ductjax.rollout import SIGNAL_NAMES, e_pos_only
+
+    cfg = load_study(short_study(dtype=dtype) | {"time": {"horizon": 1.0}})
+    idx = np.arange(8)
+    m, e_pos = mc.run_samples(cfg, "backstepping_ipd", idx)
+    _, keys, draws = mc._keys_and_draws(cfg.study.seed, idx, cfg.uncertainty)
+    m_ref, e_ref = mc.evaluate(cfg, "backstepping_ipd", draws, keys, observe=e_pos_only)
+    assert e_pos.dtype == np.float32 and np.array_equal(e_pos, e_ref)
+    for k, v in zip(METRIC_NAMES, m_ref):
+        assert np.array_equal(m[k], v, equal_nan=True), k
+    traces = mc.run_traces(cfg, "backstepping_ipd", idx)
+    _, sig_ref = mc.evaluate(cfg, "backstepping_ipd", draws, keys, observe=mc._signals)
+    for k, v in zip(SIGNAL_NAMES, sig_ref):
+        assert np.array_equal(traces[k], v, equal_nan=True), k
+
+
+def test_draws_and_keys_do_not_depend_on_the_batch(short_study):
+    """Keys and draws are padded to a power of two; a sample's draws and keys are the same
+    bits in a batch of 3 (padded to 256) as in one of 300 (padded to 512)."""
+    cfg = load_study(short_study())
+    pk_a, dk_a, a = mc._keys_and_draws(cfg.study.seed, np.arange(3), cfg.uncertainty)
+    pk_b, dk_b, b = mc._keys_and_draws(cfg.study.seed, np.arange(300), cfg.uncertainty)
+    assert set(a) == set(b) and a
+    for k in a:
+        assert np.array_equal(a[k], b[k][:3]), k
+    for x, y in ((pk_a, pk_b), (dk_a, dk_b)):
+        assert np.array_equal(jax.random.key_data(x), jax.random.key_data(y)[:3])
+    # and the same as an unpadded, unjitted draw
+    root = jax.random.key(cfg.study.seed)
+    ref = jax.random.split(jax.random.fold_in(root, 2))
+    assert np.array_equal(jax.random.key_data(dk_a[2]), jax.random.key_data(ref[1]))
