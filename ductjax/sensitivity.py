@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable
 
@@ -51,6 +52,7 @@ __all__ = [
     "value_and_grads",
     "mean_and_grad",
     "mean_metric",
+    "on_every_device",
     "central_differences",
     "GainSensitivity",
     "gain_sensitivity",
@@ -224,11 +226,14 @@ def mean_and_grad(
     size = min(config.study.chunk_size, n)
     total, g_sum, n_ok = 0.0, np.zeros(len(GAIN_NAMES)), 0
     params: dict[str, list[np.ndarray]] = {}
-    for start, stop in chunk_ranges(n, size):
-        b = Batch.of(config, np.arange(start, stop), size)
-        value, _, status, g_bar, p_bar = value_and_grads(
-            config, controller, gains, b, (metric,), _ok_weighted_sum, b.weight
-        )
+
+    def chunk(r: tuple[int, int]) -> tuple:
+        b = Batch.of(config, np.arange(*r), size)
+        return value_and_grads(config, controller, gains, b, (metric,), _ok_weighted_sum,
+                               b.weight)
+
+    # Accumulated in chunk order, whichever device ran a chunk: the same sums, bit for bit.
+    for value, _, status, g_bar, p_bar in on_every_device(chunk, chunk_ranges(n, size)):
         ok = status == 0
         total, g_sum, n_ok = total + value, g_sum + g_bar, n_ok + int(ok.sum())
         for k, v in p_bar.items():
@@ -237,13 +242,39 @@ def mean_and_grad(
     return total / denom, g_sum / denom, n_ok, {k: np.concatenate(v) for k, v in params.items()}
 
 
+def on_every_device(fn: Callable[[Any], Any], items: list) -> list:
+    """[fn(item) for item in items], item j computed on local device j mod D, one thread
+    per device (a CPU device computes in the thread that waits for it; see
+    ``montecarlo.evaluate``). Each call is the same program on the same inputs wherever it
+    runs, so the results are bitwise those of one device; they come back in item order."""
+    devices = _devices()
+    if len(devices) == 1 or len(items) == 1:
+        return [fn(it) for it in items]
+
+    def worker(d: int) -> list[tuple[int, Any]]:
+        with jax.default_device(devices[d]):
+            return [(j, fn(items[j])) for j in range(d, len(items), len(devices))]
+
+    with ThreadPoolExecutor(max_workers=len(devices)) as pool:
+        done = dict(r for rs in pool.map(worker, range(min(len(devices), len(items))))
+                    for r in rs)
+    return [done[j] for j in range(len(items))]
+
+
+def _devices() -> list:
+    return jax.local_devices()
+
+
 def mean_metric(config: StudyConfig, controller: str, gains: Gains, n: int, metric: str) -> float:
     """J over samples 0..n-1 (status 0 only), forward only, in chunks."""
     size = min(config.study.chunk_size, n)
     total, n_ok = 0.0, 0
-    for start, stop in chunk_ranges(n, size):
-        batch = Batch.of(config, np.arange(start, stop), size)
-        values, status = evaluate(config, controller, gains, batch, (metric,))
+
+    def chunk(r: tuple[int, int]) -> tuple:
+        return evaluate(config, controller, gains, Batch.of(config, np.arange(*r), size),
+                        (metric,))
+
+    for values, status in on_every_device(chunk, chunk_ranges(n, size)):
         ok = status == 0
         total, n_ok = total + float(values[0][ok].sum()), n_ok + int(ok.sum())
     return total / max(n_ok, 1)

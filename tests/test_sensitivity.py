@@ -153,3 +153,22 @@ def test_cli_adds_the_group_to_the_study_results_file(tmp_path, monkeypatch):
     other = tmp_path / "o.toml"
     other.write_text(study.read_text().replace("n_samples = 2", "n_samples = 3"))
     assert cli_main(["sensitivity", str(other), "--out", str(out)]) == 2  # another study
+
+
+def test_gradient_on_every_device_is_one_devices_bitwise(monkeypatch):
+    """mean_and_grad and mean_metric split their chunks over the devices; the sums are
+    bitwise those of one device."""
+    import jax
+
+    assert jax.local_device_count() > 1, "needs several CPU devices"
+    cfg = load_study({"study": {"name": "g", "n_samples": 24, "chunk_size": 8},
+                      "time": {"horizon": 1.0}})
+    many = S.mean_and_grad(cfg, "backstepping_ipd", cfg.gains, 24, "pos_rms")
+    j_many = S.mean_metric(cfg, "backstepping_ipd", cfg.gains, 24, "pos_rms")
+    monkeypatch.setattr(S, "_devices", lambda: jax.local_devices()[:1])
+    one = S.mean_and_grad(cfg, "backstepping_ipd", cfg.gains, 24, "pos_rms")
+    j_one = S.mean_metric(cfg, "backstepping_ipd", cfg.gains, 24, "pos_rms")
+    assert many[0] == one[0] and many[2] == one[2] and j_many == j_one
+    assert np.array_equal(many[1], one[1])
+    for k in one[3]:
+        assert np.array_equal(many[3][k], one[3][k], equal_nan=True), k
