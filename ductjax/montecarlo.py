@@ -275,17 +275,22 @@ def _load_for(data: bytes, in_tree: Any, out_tree: Any, device: Any) -> Any:
 
 
 class _CacheHits:
-    """Counts JAX persistent-cache hits (``jax.monitoring`` events)."""
+    """Counts JAX persistent-cache hits (``jax.monitoring`` events), from the first compile
+    on (registered then, not on import)."""
 
     count = 0
+    listening = False
 
     @classmethod
     def listen(cls, event: str, **_: Any) -> None:
         if event == "/jax/compilation_cache/cache_hits":
             cls.count += 1
 
-
-jax.monitoring.register_event_listener(_CacheHits.listen)
+    @classmethod
+    def start(cls) -> None:
+        if not cls.listening:
+            jax.monitoring.register_event_listener(cls.listen)
+            cls.listening = True
 
 
 def _compile_all(args: tuple, static: dict, devices: list) -> list[Any]:
@@ -299,6 +304,7 @@ def _compile_all(args: tuple, static: dict, devices: list) -> list[Any]:
     from ductjax import cache
     from jax.experimental import serialize_executable as se
 
+    _CacheHits.start()
     lowered = _batch_jit.lower(*jax.device_put(args, devices[0]), **static)
     in_tree = jax.tree_util.tree_flatten(lowered.args_info)[1]
     name = f"ductjax-rollout-{cache.key_of(lowered.as_text())}.bin"
