@@ -18,20 +18,9 @@ gradient together (8 gain and 7 x n parameter directions). Forward mode needs on
 direction: 8 for the gains, and 7 more (one broadcast tangent per parameter) for the
 per-sample parameter gradients. It needs no tape, but its cost grows with the directions.
 
-Measured (backstepping_ipd, 64 samples, float64, one pinned core of a shared, loaded 2-core
-box; the jitted call after compilation, best of 2; cost relative to forward J):
-
-    horizon 10 s:  forward 0.22 s; reverse + checkpoint 0.78 s (3.5x, peak RSS 710 MB);
-                   reverse without checkpoint 1.01 s (4.5x, 1216 MB); jacfwd over the
-                   8 gains 1.36 s (6.1x); jacfwd over 8 gains + 7 parameters 6.6 s (30x)
-    horizon 60 s:  forward 2.8 s; reverse + checkpoint 12.1 s (4.3x, peak RSS 714 MB)
-
-Without checkpointing the tape holds every RK4 stage of every step: 13 MB per 10 s sample
-measured, so ~80 MB per 60 s sample and ~20 GB for a 256-sample chunk. With it the tape is one
-carry per block plus one block's inside. Reverse and forward mode agree to 8 printed digits. On the paper study (256 samples x 60 s per
-chunk, both controllers) the gradient costs 3.9x (backstepping) and 3.6x (backstepping_ipd)
-one forward evaluation of J, and the whole ``sensitivity`` command peaks at 1.06 GB RSS for
-1000 samples.
+Reverse mode with checkpointing is the cheapest of these (3.5-4.3x one forward evaluation,
+against 6.1x for forward mode over the gains alone) and keeps memory flat; the measurements
+are in docs/performance.md.
 """
 
 from __future__ import annotations
@@ -39,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable
 
@@ -61,6 +51,7 @@ __all__ = [
     "value_and_grads",
     "mean_and_grad",
     "mean_metric",
+    "on_every_device",
     "central_differences",
     "GainSensitivity",
     "gain_sensitivity",
@@ -74,8 +65,7 @@ __all__ = [
 HELP = "gradient of the mean metric w.r.t. the gains, elasticities, FD check, parameter gradients"
 
 #: Control steps per checkpointed block: the tape keeps N / 10 carries and one recomputed
-#: block of 10 steps x 10 RK4 substeps. Measured at 60 s, 64 samples: 10 -> 12.1 s, 714 MB;
-#: 40 -> 14.4 s, 767 MB.
+#: block; 10 was faster and smaller than 40 (docs/performance.md).
 CHECKPOINT_EVERY = 10
 
 
@@ -231,11 +221,14 @@ def mean_and_grad(
     size = min(config.study.chunk_size, n)
     total, g_sum, n_ok = 0.0, np.zeros(len(gains)), 0
     params: dict[str, list[np.ndarray]] = {}
-    for start, stop in chunk_ranges(n, size):
-        b = Batch.of(config, np.arange(start, stop), size)
-        value, _, status, g_bar, p_bar = value_and_grads(
-            config, controller, gains, b, (metric,), _ok_weighted_sum, b.weight
-        )
+
+    def chunk(r: tuple[int, int]) -> tuple:
+        b = Batch.of(config, np.arange(*r), size)
+        return value_and_grads(config, controller, gains, b, (metric,), _ok_weighted_sum,
+                               b.weight)
+
+    # Accumulated in chunk order, whichever device ran a chunk: the same sums, bit for bit.
+    for value, _, status, g_bar, p_bar in on_every_device(chunk, chunk_ranges(n, size)):
         ok = status == 0
         total, g_sum, n_ok = total + value, g_sum + g_bar, n_ok + int(ok.sum())
         for k, v in p_bar.items():
@@ -244,13 +237,39 @@ def mean_and_grad(
     return total / denom, g_sum / denom, n_ok, {k: np.concatenate(v) for k, v in params.items()}
 
 
+def on_every_device(fn: Callable[[Any], Any], items: list) -> list:
+    """[fn(item) for item in items], item j computed on local device j mod D, one thread
+    per device (a CPU device computes in the thread that waits for it; see
+    ``montecarlo.evaluate``). Each call is the same program on the same inputs wherever it
+    runs, so the results are bitwise those of one device; they come back in item order."""
+    devices = _devices()
+    if len(devices) == 1 or len(items) == 1:
+        return [fn(it) for it in items]
+
+    def worker(d: int) -> list[tuple[int, Any]]:
+        with jax.default_device(devices[d]):
+            return [(j, fn(items[j])) for j in range(d, len(items), len(devices))]
+
+    with ThreadPoolExecutor(max_workers=len(devices)) as pool:
+        done = dict(r for rs in pool.map(worker, range(min(len(devices), len(items))))
+                    for r in rs)
+    return [done[j] for j in range(len(items))]
+
+
+def _devices() -> list:
+    return jax.local_devices()
+
+
 def mean_metric(config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str) -> float:
     """J over samples 0..n-1 (status 0 only), forward only, in chunks."""
     size = min(config.study.chunk_size, n)
     total, n_ok = 0.0, 0
-    for start, stop in chunk_ranges(n, size):
-        batch = Batch.of(config, np.arange(start, stop), size)
-        values, status = evaluate(config, controller, gains, batch, (metric,))
+
+    def chunk(r: tuple[int, int]) -> tuple:
+        return evaluate(config, controller, gains, Batch.of(config, np.arange(*r), size),
+                        (metric,))
+
+    for values, status in on_every_device(chunk, chunk_ranges(n, size)):
         ok = status == 0
         total, n_ok = total + float(values[0][ok].sum()), n_ok + int(ok.sum())
     return total / max(n_ok, 1)

@@ -82,7 +82,7 @@ def simulate(
                 f"to replace it, or give another --out"
             )
         t0 = time.perf_counter()
-        nominal = {c.name: mc.run_nominal(config, c) for c in config.controllers()}
+        nominal, _ = mc.run_nominal_and_traces(config, config.controllers(), 0)
         if same:
             store.replace_nominal(out, nominal)
         else:
@@ -298,15 +298,19 @@ def _run_study(
     if several:
         gaps = [tuple(r) for r in dist.broadcast_from_0(gaps)]
 
-    if lead and not partial.has("nominal"):
-        t0 = time.perf_counter()
-        nominal = {c.name: mc.run_nominal(config, c) for c in controllers}
-        partial.save_nominal(nominal, seconds=time.perf_counter() - t0)
     n_trace = config.n_trace
-    if lead and n_trace and not partial.has("traces"):
+    need_nominal = lead and not partial.has("nominal")
+    need_traces = lead and bool(n_trace) and not partial.has("traces")
+    if need_nominal or need_traces:
+        # One batch per controller, on the chunks' compiled program (docs/performance.md).
         t0 = time.perf_counter()
-        traces = {c.name: mc.run_traces(config, c, np.arange(n_trace)) for c in controllers}
-        partial.save_traces(traces, seconds=time.perf_counter() - t0)
+        nominal, traces = mc.run_nominal_and_traces(
+            config, controllers, n_trace if need_traces else 0, batch_like=min(chunk, n))
+        seconds = time.perf_counter() - t0
+        if need_nominal:
+            partial.save_nominal(nominal, seconds=seconds)
+        if need_traces:
+            partial.save_traces(traces, seconds=0.0 if need_nominal else seconds)
 
     show = progress and lead
     bar = _Progress(n, n - sum(b - a for a, b in gaps), config.name) if show else None
@@ -367,7 +371,9 @@ def _chunk_results(
     chunk = min(config.study.chunk_size, config.study.n_samples)
     if jax.process_count() == 1:
         idx = np.arange(start, stop)
-        return {c.name: mc.run_samples(config, c, idx, pad_to=chunk) for c in config.controllers()}
+        return {c.name: mc.run_samples(config, c, idx, pad_to=chunk, batch_like=chunk)
+                for c in config.controllers()}
     idx, n_real, pad_to = dist.share(start, stop, chunk)
-    mine = {c.name: mc.run_samples(config, c, idx, pad_to=pad_to) for c in config.controllers()}
+    mine = {c.name: mc.run_samples(config, c, idx, pad_to=pad_to, batch_like=pad_to)
+            for c in config.controllers()}
     return dist.gather_to_0(mine, n_real)
