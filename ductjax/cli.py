@@ -162,6 +162,7 @@ PLUGINS: dict[str, str] = {
     "bench": "ductjax.bench",
     "gsa": "ductjax.gsa",
     "verify": "ductjax.verify",
+    "rare": "ductjax.rare",
 }
 
 

@@ -29,6 +29,7 @@ __all__ = [
     "SensitivitySection",
     "TuningSection",
     "RequirementsSection",
+    "RareSection",
     "Uncertain",
     "StudyConfig",
     "load_study",
@@ -169,6 +170,20 @@ class RequirementsSection:
 
 
 @dataclasses.dataclass(frozen=True)
+class RareSection:
+    """``[rare]``: subset simulation of P(fail) (``ductjax rare``; docs/model.md, "Rare
+    failures")."""
+
+    p0: float = 0.1  # conditional probability of a level; 1/p0 and n_per_level p0 integers
+    n_per_level: int = 1000  # samples per level N
+    max_levels: int = 10  # levels at most, the Monte Carlo level included
+    seed: int = 0  # of the proposals and of level 0 (disturbances: fresh keys, see rare.py)
+    spread: float = 1.0  # std dev of the component-wise proposal in standard-normal space
+    key_redraw: float = 0.5  # probability that a chain move redraws the disturbance key
+    curve_down_to: float = 1.0  # extra levels past the limit, for the P(fail) curve only
+
+
+@dataclasses.dataclass(frozen=True)
 class Uncertain:
     """One ``[uncertainty]`` entry: ``dist`` is "uniform" (a=lo, b=hi) or "normal" (a=mean,
     b=std)."""
@@ -208,6 +223,7 @@ class StudyConfig:
     sensitivity: SensitivitySection = SensitivitySection()
     tuning: TuningSection = TuningSection()
     requirements: RequirementsSection = RequirementsSection()
+    rare: RareSection = RareSection()
 
     @property
     def name(self) -> str:
@@ -234,6 +250,7 @@ class StudyConfig:
         # The verdicts are computed from the metrics, which the limits do not change: a study
         # resumes, and ``verify`` accepts its file, whatever its [requirements] say.
         data.pop("requirements", None)
+        data.pop("rare", None)  # ``ductjax rare`` settings: no sample of the study changes
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -350,7 +367,7 @@ def _parse_uncertainty(table: Any) -> tuple[Uncertain, ...]:
 
 
 _SECTIONS = ("study", "time", "reference", "platform", "brush", "sensor", "gains",
-             "uncertainty", "sensitivity", "tuning", "requirements")
+             "uncertainty", "sensitivity", "tuning", "requirements", "rare")
 
 
 def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
@@ -451,6 +468,9 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
         else RequirementsSection()
     )
 
+    rare = RareSection(**_parse_section("rare", raw.get("rare", {}), RareSection))
+    _validate_rare(rare)
+
     return StudyConfig(
         study=study,
         time=time,
@@ -463,6 +483,7 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
         sensitivity=sens,
         tuning=tuning,
         requirements=requirements,
+        rare=rare,
     )
 
 
@@ -541,6 +562,26 @@ def _validate_time(t: TimeSection) -> None:
         )
 
 
+def _validate_rare(r: RareSection) -> None:
+    if not 0.0 < r.p0 < 1.0 or abs(1.0 / r.p0 - round(1.0 / r.p0)) > 1e-9:
+        raise StudyError(f"[rare] p0: must be 1/k for an integer k >= 2, got {r.p0!r}")
+    nc = r.n_per_level * r.p0
+    if r.n_per_level < 2 or abs(nc - round(nc)) > 1e-9 or round(nc) < 1:
+        raise StudyError(
+            f"[rare] n_per_level: must be a multiple of 1/p0 = {round(1.0 / r.p0)}, got "
+            f"{r.n_per_level!r}"
+        )
+    if r.max_levels < 1:
+        raise StudyError(f"[rare] max_levels: must be >= 1, got {r.max_levels!r}")
+    if not 0 <= r.seed < 2**32:
+        raise StudyError(f"[rare] seed: must be in [0, 2^32), got {r.seed!r}")
+    _check_bound("[rare] spread", r.spread, _POSITIVE)
+    if not 0.0 <= r.key_redraw <= 1.0:
+        raise StudyError(f"[rare] key_redraw: must be in [0, 1], got {r.key_redraw!r}")
+    if not 0.0 < r.curve_down_to <= 1.0:
+        raise StudyError(f"[rare] curve_down_to: must be in (0, 1], got {r.curve_down_to!r}")
+
+
 def _validate_tuning(t: TuningSection) -> None:
     if t.controller not in CONTROLLERS:
         raise StudyError(
@@ -573,7 +614,13 @@ def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
         "uncertainty": {u.name: {u.dist: [u.a, u.b]} for u in cfg.uncertainty},
         "sensitivity": dataclasses.asdict(cfg.sensitivity),
         "tuning": dataclasses.asdict(cfg.tuning),
-    } | _requirements_dict(cfg.requirements)
+    } | _requirements_dict(cfg.requirements) | _rare_dict(cfg.rare)
+
+
+def _rare_dict(r: RareSection) -> dict[str, dict[str, Any]]:
+    """The [rare] table, or nothing when it is all defaults (so that the resolved config of
+    every other study stays as it was)."""
+    return {} if r == RareSection() else {"rare": dataclasses.asdict(r)}
 
 
 def _requirements_dict(r: RequirementsSection) -> dict[str, dict[str, Any]]:

@@ -15,6 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 __all__ = [
+    "plot_rare_p_fail_curve",
     "CONTROLLER_COLORS",
     "CONTROLLER_LABELS",
     "REFERENCE_COLOR",
@@ -350,6 +351,56 @@ def plot_p_fail_vs_limit(
         ax.legend(loc="upper right", fontsize="small")
     fig.suptitle(f"p_fail against the limit (shaded: exact {100 * confidence:g}% "
                  "Clopper–Pearson band)")
+    return fig
+
+
+def plot_rare_p_fail_curve(
+    curves: Mapping[str, Mapping[str, Any]],
+    xlabel: str,
+    limit: float,
+    confidence: float = 0.95,
+    floor: float = 1e-5,
+    ax: Any = None,
+):
+    """P(fail) against the requirement limit, down to ``floor``, one curve per controller:
+    the subset-simulation CCDF (solid), its p_fail at the study's limit with the interval
+    (marker and bar), and plain Monte Carlo's P(fail) with its exact band where present
+    (dashed, shaded), on a log axis from 1e-1 to ``floor``.
+
+    Args:
+        curves: controller -> {"x": [P] limit values, "p": [P] subset-simulation P(fail),
+            "p_fail", "lo", "hi": at ``limit``; optional "mc_x", "mc_p", "mc_lo", "mc_hi"}.
+        xlabel: what x is (the requirement limit, or the factor on every limit).
+        limit: the study's limit on the x axis.
+    """
+    fig, ax = _fig_ax(ax, figsize=(7.0, 4.6))
+    shown = []  # the x where some curve is on the axis, to fit the x range to them
+    for c, d in curves.items():
+        col = color_of(c)
+        p = np.where(np.asarray(d["p"], float) > 0, d["p"], np.nan)  # log axis: no zeros
+        x = np.asarray(d["x"], float)
+        shown.append(x[(p >= floor / 3) & (p <= 0.15)])
+        if "mc_x" in d:
+            ax.fill_between(d["mc_x"], np.maximum(d["mc_lo"], floor / 3), d["mc_hi"],
+                            step="post", color=col, alpha=0.15, lw=0)
+            ax.step(d["mc_x"], d["mc_p"], where="post", color=col, ls="--", lw=1.0,
+                    label=f"{label_of(c)}: plain Monte Carlo")
+        ax.plot(x, p, color=col, lw=1.8, label=f"{label_of(c)}: subset simulation")
+        if d["p_fail"] > 0:
+            ax.errorbar([limit], [d["p_fail"]], yerr=[[d["p_fail"] - d["lo"]],
+                        [d["hi"] - d["p_fail"]]], fmt="o", color=col, capsize=4, ms=5)
+    ax.axvline(limit, color=REFERENCE_COLOR, ls=":", lw=1.0, label=f"study limit {limit:g}")
+    ax.set_yscale("log")
+    ax.set_ylim(floor / 3, 1e-1 * 1.5)
+    xs = np.concatenate(shown + [np.array([limit])])
+    pad = 0.05 * (xs.max() - xs.min() or abs(limit) or 1.0)
+    ax.set_xlim(xs.min() - pad, xs.max() + pad)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("P(fail)")
+    ax.set_title(f"P(fail) against the limit (bars: {100 * confidence:g}% interval at the "
+                 "study's limit)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize="small", loc="upper right")
     return fig
 
 

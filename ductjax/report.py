@@ -180,6 +180,60 @@ def _requirements_figures(results) -> list[FigureSpec]:
     )]
 
 
+def _rare_figures(results) -> list[FigureSpec]:
+    """P(fail) against the limit from /rare, with plain Monte Carlo where the file has it.
+
+    The limit state is g = max_r metric_r / limit_r − 1, so P(g > x) is P(fail) when every
+    limit is scaled by 1 + x: with one requirement the x axis is that requirement's limit,
+    with several it is the factor on every limit (docs/model.md, "Rare failures")."""
+    from ductjax import plots
+    from ductjax.verdicts import ALL, clopper_pearson, margins
+
+    tree = results.extra.get("rare")
+    if not tree:
+        return []
+    a = tree.get("attrs", {})
+    names = [str(r) for r in a.get("requirements", [])]
+    lims = [float(v) for v in np.atleast_1d(a.get("limits", []))]
+    conf = float(a.get("confidence", 0.95))
+    if not names or len(lims) != len(names):
+        return []
+    one = len(names) == 1
+    scale = lims[0] if one else 1.0
+    curves = {}
+    for c in [str(c) for c in a.get("controllers", [])]:
+        g = tree.get(c)
+        if not g or "curve_g" not in g:
+            continue
+        ga = g["attrs"]
+        d = {"x": scale * (1 + np.asarray(g["curve_g"], float)),
+             "p": np.asarray(g["curve_p"], float), "p_fail": float(ga["p_fail"]),
+             "lo": float(ga["p_fail_lo"]), "hi": float(ga["p_fail_hi"])}
+        ms = results.metrics.get(c, {})
+        if "status" in ms and all(r in ms for r in names):
+            mg = np.sort(margins(ms, tuple(zip(names, lims)))[ALL])
+            x = np.linspace(min(d["x"].min() / scale - 1, mg[0]), max(mg[np.isfinite(mg)].max(),
+                            d["x"].max() / scale - 1), 300)
+            k = len(mg) - np.searchsorted(mg, x, side="right")
+            lo, hi = clopper_pearson(k, len(mg), conf)
+            d |= {"mc_x": scale * (1 + x), "mc_p": k / len(mg), "mc_lo": lo, "mc_hi": hi}
+        curves[c] = d
+    if not curves:
+        return []
+    xlabel = (f"limit on {names[0]}" if one
+              else f"factor on every limit ({', '.join(names)})")
+    return [FigureSpec(
+        "rare_p_fail",
+        f"P(fail) against the requirement limit by subset simulation (p0 = {a.get('p0')}, "
+        f"{a.get('n_per_level')} samples per level; solid: the curve read from the levels' "
+        "samples; marker: p_fail at the study's limit with its lognormal "
+        f"{100 * conf:g}% interval) and plain Monte Carlo where the file has it (dashed, "
+        "shaded: its exact Clopper–Pearson band).",
+        lambda: plots.plot_rare_p_fail_curve(curves, xlabel, scale, conf),
+        wide=True,
+    )]
+
+
 def _sensitivity_figures(tree: Mapping[str, Any] | None) -> list[FigureSpec]:
     from ductjax import plots
     from ductjax.metrics import METRIC_UNITS
@@ -284,7 +338,7 @@ def report_figures(results) -> list[FigureSpec]:
         "fig7_position_error": "Fig. 7: position error e_pos of the nominal run.",
     }
     # Robustness first: the page should answer "which is more robust" before scrolling.
-    out = _requirements_figures(results) + _mc_figures(results)
+    out = _requirements_figures(results) + _rare_figures(results) + _mc_figures(results)
     out += _sensitivity_figures(results.extra.get("sensitivity"))
     tuning = results.extra.get("tuning")
     metric = str((tuning or {}).get("attrs", {}).get("metric", results.config.tuning.metric))
