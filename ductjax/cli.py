@@ -40,6 +40,8 @@ def format_summary(results) -> str:
 
     # The verdicts open the summary: "does it meet the requirements" comes first.
     out = [format_verdicts(results.requirements)] if results.requirements else []
+    if "stop_reason" in results.attrs:  # a [study] stop_when study that stopped early
+        out.append(str(results.attrs["stop_reason"]))
     for c, ms in results.summary.items():
         n_ok = next(iter(ms.values()))["n_ok"] if ms else 0
         out.append(f"{c}  (n_ok = {n_ok} of {results.attrs['n_samples']})")
@@ -111,7 +113,7 @@ def _run(args) -> int:
               f"computed; process 0 wrote {out}", file=sys.stderr)
         return 0
     results = open_results(out)
-    print(f"study {config.name}: {config.study.n_samples} samples × "
+    print(f"study {config.name}: {int(results.attrs['n_samples'])} samples × "
           f"{len(config.study.controllers)} controllers, "
           f"wall time {results.attrs['wall_time_s']:.1f} s")
     print(format_summary(results))

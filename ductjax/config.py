@@ -30,6 +30,7 @@ __all__ = [
     "TuningSection",
     "RequirementsSection",
     "RareSection",
+    "StopWhen",
     "Uncertain",
     "StudyConfig",
     "load_study",
@@ -100,6 +101,24 @@ _GAIN_BOUNDS = {
 
 
 @dataclasses.dataclass(frozen=True)
+class StopWhen:
+    """``[study] stop_when``: stop ``run`` after the chunk at which this holds (n_samples is
+    then the cap). ``kind`` "ci_halfwidth": the 95% bootstrap CI of the mean of metric
+    ``name`` is at most ``target`` wide on each side, for every controller; "p_fail_upper":
+    requirement ``name`` (a metric of ``[requirements]`` or "all") is certified below
+    ``target`` (one-sided upper bound < target) or shown above it (two-sided lower bound >
+    target), for every controller."""
+
+    kind: str
+    name: str
+    target: float
+
+    def as_table(self) -> dict[str, Any]:
+        key = "metric" if self.kind == "ci_halfwidth" else "requirement"
+        return {key: self.name, self.kind: self.target}
+
+
+@dataclasses.dataclass(frozen=True)
 class StudySection:
     """``[study]``: what to run and what to keep."""
 
@@ -113,6 +132,7 @@ class StudySection:
     store_errors: bool = True
     dtype: str = "float64"
     out: str = ""  # "" means results/<name>/<name>.h5
+    stop_when: StopWhen | None = None  # stop once precise enough (n_samples is the cap)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,6 +267,9 @@ class StudyConfig:
         data = _as_dict(self)
         data["study"].pop("chunk_size")
         data["study"].pop("out")
+        # stop_when decides how many of the same samples run, and n_samples caps them: a
+        # study resumes, with the same chunks, whatever its criterion says
+        data["study"].pop("stop_when", None)
         # The verdicts are computed from the metrics, which the limits do not change: a study
         # resumes, and ``verify`` accepts its file, whatever its [requirements] say.
         data.pop("requirements", None)
@@ -398,7 +421,12 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
         if section not in _SECTIONS:
             raise StudyError(f"[{section}]: unknown section (allowed: {', '.join(_SECTIONS)})")
 
-    study_kw = _parse_section("study", raw.get("study", {}), StudySection)
+    study_table = raw.get("study", {})
+    stop_table = None
+    if isinstance(study_table, dict) and "stop_when" in study_table:
+        study_table = dict(study_table)
+        stop_table = study_table.pop("stop_when")
+    study_kw = _parse_section("study", study_table, StudySection)
     study_kw.setdefault("name", default_name)
     study = StudySection(**study_kw)
     _validate_study(study)
@@ -471,6 +499,9 @@ def load_study(source: str | os.PathLike | Mapping[str, Any]) -> StudyConfig:
     rare = RareSection(**_parse_section("rare", raw.get("rare", {}), RareSection))
     _validate_rare(rare)
 
+    if stop_table is not None:
+        study = dataclasses.replace(study, stop_when=_parse_stop_when(stop_table, requirements))
+
     return StudyConfig(
         study=study,
         time=time,
@@ -515,6 +546,34 @@ def _parse_requirements(table: Any) -> RequirementsSection:
     if not limits:
         raise StudyError("[requirements]: names no metric limit (e.g. pos_max = 0.05)")
     return RequirementsSection(limits=tuple(limits), **kw)
+
+
+def _parse_stop_when(table: Any, req: RequirementsSection) -> StopWhen:
+    """``{ metric = M, ci_halfwidth = H }`` or ``{ requirement = R, p_fail_upper = P }``."""
+    where = "[study] stop_when"
+    forms = "{ metric = \"pos_rms\", ci_halfwidth = 0.001 } or " \
+            "{ requirement = \"pos_max\", p_fail_upper = 0.01 }"
+    if not isinstance(table, dict):
+        raise StudyError(f"{where}: expected {forms}, got {_type_name(table)}")
+    if set(table) == {"metric", "ci_halfwidth"}:
+        name = _check_type(f"{where}.metric", table["metric"], str)
+        _check_metric(f"{where}.metric", name)
+        h = _check_type(f"{where}.ci_halfwidth", table["ci_halfwidth"], float)
+        _check_bound(f"{where}.ci_halfwidth", h, _POSITIVE)
+        return StopWhen("ci_halfwidth", name, h)
+    if set(table) == {"requirement", "p_fail_upper"}:
+        name = _check_type(f"{where}.requirement", table["requirement"], str)
+        names = [k for k, _ in req.limits] + ["all"]
+        if not req.limits:
+            raise StudyError(f"{where}.requirement: the study has no [requirements] table")
+        if name not in names:
+            raise StudyError(f"{where}.requirement: {name!r} is not in [requirements] "
+                             f"(allowed: {', '.join(names)})")
+        p = _check_type(f"{where}.p_fail_upper", table["p_fail_upper"], float)
+        if not 0.0 < p < 1.0:
+            raise StudyError(f"{where}.p_fail_upper: must be in (0, 1), got {p!r}")
+        return StopWhen("p_fail_upper", name, p)
+    raise StudyError(f"{where}: expected {forms}, got keys {sorted(table)}")
 
 
 def _check_metric(where: str, metric: str) -> None:
@@ -604,7 +663,7 @@ def _validate_tuning(t: TuningSection) -> None:
 def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
     plant = dataclasses.asdict(cfg.plant)
     return {
-        "study": dataclasses.asdict(cfg.study) | {"controllers": list(cfg.study.controllers)},
+        "study": _study_dict(cfg.study),
         "time": dataclasses.asdict(cfg.time),
         "reference": {"kind": cfg.reference_kind} | _plain(dataclasses.asdict(cfg.reference)),
         "platform": {k: plant[k] for k in PLATFORM_KEYS + PLATFORM_OPTION_KEYS},
@@ -615,6 +674,16 @@ def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
         "sensitivity": dataclasses.asdict(cfg.sensitivity),
         "tuning": dataclasses.asdict(cfg.tuning),
     } | _requirements_dict(cfg.requirements) | _rare_dict(cfg.rare)
+
+
+def _study_dict(s: StudySection) -> dict[str, Any]:
+    """[study], with stop_when only where it is set (so that every other study's resolved
+    config stays as it was)."""
+    d = {f.name: getattr(s, f.name) for f in dataclasses.fields(s) if f.name != "stop_when"}
+    d["controllers"] = list(s.controllers)
+    if s.stop_when is not None:
+        d["stop_when"] = s.stop_when.as_table()
+    return d
 
 
 def _rare_dict(r: RareSection) -> dict[str, dict[str, Any]]:

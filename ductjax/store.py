@@ -490,11 +490,15 @@ class PartialStore:
         summary: Mapping[str, Mapping[str, Mapping[str, float]]],
         paired: Mapping[str, Mapping[str, float]],
         groups: Mapping[str, Mapping[str, Any]] | None = None,
+        root_attrs: Mapping[str, Any] | None = None,
+        n_used: int | None = None,
     ) -> Path:
         """Write the finished ``<out>`` atomically from the committed pieces; ``groups`` maps
         further top-level group names to trees as :func:`write_group` takes them
-        (``/requirements``)."""
-        n = config.study.n_samples
+        (``/requirements``); ``root_attrs`` are added to the root's (a stopped study's
+        ``stop_reason``, ``n_samples_cap``); ``n_used``: the samples [0, n_used) a stopped
+        study used (default n_samples)."""
+        n = config.study.n_samples if n_used is None else n_used
         ranges = self.completed()
         if not ranges or ranges[0][0] != 0 or ranges[-1][1] != n or any(
             a[1] != b[0] for a, b in zip(ranges, ranges[1:])
@@ -514,7 +518,7 @@ class PartialStore:
                 with h5py.File(self.dir / "traces.h5", "r") as src:
                     src.copy("traces", f)
             if config.study.store_errors:
-                self._copy_errors(f, config, ranges)
+                self._copy_errors(f, config, ranges, n)
             for c, ms in summary.items():
                 for k, stats in ms.items():
                     g = f.require_group(f"summary/{c}/{k}")
@@ -526,10 +530,19 @@ class PartialStore:
                     g.attrs[sk] = sv
             for name, tree in (groups or {}).items():
                 _write_tree(f.create_group(name), tree)
+            for k, v in (root_attrs or {}).items():
+                f.attrs[k] = v
         return self.out
 
-    def _copy_errors(self, f: h5py.File, config: StudyConfig, ranges: Iterable) -> None:
-        n = config.study.n_samples
+    def truncate(self, n: int) -> None:
+        """Drop the committed chunks at or after sample ``n`` (a study that stopped at n,
+        resumed from a run that had gone further)."""
+        for start, stop in self.completed():
+            if start >= n:
+                (self.dir / f"chunk_{start:010d}_{stop:010d}.h5").unlink()
+
+    def _copy_errors(self, f: h5py.File, config: StudyConfig, ranges: Iterable,
+                     n: int) -> None:
         for c in config.study.controllers:
             ds = None
             for start, stop in ranges:

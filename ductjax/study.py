@@ -23,7 +23,7 @@ from ductjax.config import StudyConfig, StudyError, load_study
 from ductjax.metrics import METRIC_NAMES, STATUS_OK
 
 __all__ = ["simulate", "run_study", "summarize_metrics", "provenance", "todo_ranges",
-           "verdict_groups"]
+           "verdict_groups", "stop_check"]
 
 SUMMARY_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
 
@@ -112,9 +112,11 @@ class _Progress:
                 dynamic_ncols=True,
             )
 
-    def update(self, n: int) -> None:
+    def update(self, n: int, note: str = "") -> None:
         self.done += n
         if self.bar is not None:
+            if note:
+                self.bar.set_postfix_str(note, refresh=False)
             self.bar.update(n)
             return
         elapsed = time.perf_counter() - self.t0
@@ -122,7 +124,7 @@ class _Progress:
         eta = (self.total - self.done) / rate if rate > 0 else float("nan")
         print(
             f"[{self.name}] {self.done}/{self.total} samples ({100 * self.done / self.total:.1f}%)"
-            f", {rate:.1f} samples/s, ETA {eta:.0f} s",
+            f", {rate:.1f} samples/s, ETA {eta:.0f} s" + (f"; {note}" if note else ""),
             file=self.stream,
             flush=True,
         )
@@ -194,38 +196,141 @@ def run_study(
         traces = {c: mc.run_traces(config, c, np.arange(n_trace)) for c in controllers}
         partial.save_traces(traces, seconds=time.perf_counter() - t0)
 
+    crit = config.study.stop_when
+    stop_at, reason = None, ""
+    if crit is not None and lead:
+        # A resumed study replays the decision at every committed chunk boundary, so it
+        # stops where the first run would have (the chunks are the same samples).
+        stop_at, reason = _replay_stop(config, partial)
+        if stop_at is not None:
+            todo = []
+    if crit is not None and several:
+        stop_at, reason = dist.broadcast_from_0((stop_at, reason))
+        todo = [] if stop_at is not None else todo
+
     show = progress and lead
     bar = _Progress(n, n - sum(b - a for a, b in todo), config.name) if show else None
     try:
         for start, stop in todo:
             t0 = time.perf_counter()
             results = _chunk_results(config, start, stop)
-            if not lead:
-                continue
-            partial.save_chunk(
-                start,
-                stop,
-                mc.draw_samples(config, np.arange(start, stop)),
-                {c: m for c, (m, _) in results.items()},
-                {c: e for c, (_, e) in results.items()} if config.study.store_errors else None,
-                seconds=time.perf_counter() - t0,
-            )
-            if bar is not None:
-                bar.update(stop - start)
-            if on_chunk is not None:
-                on_chunk(start, stop)
+            note, decided = "", None
+            if lead:
+                partial.save_chunk(
+                    start,
+                    stop,
+                    mc.draw_samples(config, np.arange(start, stop)),
+                    {c: m for c, (m, _) in results.items()},
+                    {c: e for c, (_, e) in results.items()} if config.study.store_errors
+                    else None,
+                    seconds=time.perf_counter() - t0,
+                )
+                if crit is not None:
+                    decided, note = _stop_after(config, partial, stop)
+                if bar is not None:
+                    bar.update(stop - start, note)
+                if on_chunk is not None:
+                    on_chunk(start, stop)
+            if crit is not None:
+                if several:
+                    decided = dist.broadcast_from_0(decided)
+                if decided is not None:
+                    stop_at, reason = decided
+                    break
     finally:
         if bar is not None:
             bar.close()
     if not lead:
         return out
 
+    root = {}
+    if stop_at is not None:
+        partial.truncate(stop_at)
+        root = {"stop_reason": reason, "n_samples_cap": n, "stop_when": str(crit.as_table())}
     _, metrics = partial.load_metrics()
     summary, paired = summarize_metrics(config, metrics)
     partial.assemble(config, provenance(partial.elapsed()), summary, paired,
-                     groups=verdict_groups(config, metrics))
+                     groups=verdict_groups(config, metrics), root_attrs=root,
+                     n_used=stop_at)
     partial.remove()
     return out
+
+
+def _prefix(partial: store.PartialStore) -> list[int]:
+    """The chunk ends k at which samples [0, k) are all committed, ascending."""
+    ends, pos = [], 0
+    for a, b in partial.completed():
+        if a != pos:
+            break
+        ends.append(pos := b)
+    return ends
+
+
+def _stop_after(config: StudyConfig, partial: store.PartialStore, k: int
+                ) -> tuple[tuple[int, str] | None, str]:
+    """((k, reason) if stop_when holds on samples [0, k), else None; the progress note)."""
+    if k not in _prefix(partial):
+        return None, ""
+    _, metrics = partial.load_metrics()
+    holds, line = stop_check(config, {c: {m: v[:k] for m, v in ms.items()}
+                                      for c, ms in metrics.items()})
+    return ((k, f"stopped at {k} of {config.study.n_samples} samples: {line}") if holds
+            else None), line
+
+
+def _replay_stop(config: StudyConfig, partial: store.PartialStore) -> tuple[int | None, str]:
+    ends = _prefix(partial)
+    if not ends:
+        return None, ""
+    _, metrics = partial.load_metrics()
+    for k in ends:
+        holds, line = stop_check(config, {c: {m: v[:k] for m, v in ms.items()}
+                                          for c, ms in metrics.items()})
+        if holds:
+            return k, f"stopped at {k} of {config.study.n_samples} samples: {line}"
+    return None, ""
+
+
+def stop_check(
+    config: StudyConfig, metrics: Mapping[str, Mapping[str, np.ndarray]]
+) -> tuple[bool, str]:
+    """Whether ``[study] stop_when`` holds on these samples' metrics (controller -> metric
+    -> [k]), and a one-line account: the current value against the target, worst
+    controller first.
+
+    "ci_halfwidth": the 95% bootstrap CI of the mean, computed exactly as ``/summary`` does
+    (same resamples), so the summary of a stopped study shows the half-width that stopped
+    it. "p_fail_upper": every controller is certified (exact one-sided upper bound at
+    ``[requirements] confidence`` below the target) or shown above it (exact two-sided
+    lower bound above it)."""
+    from ductjax import stats
+    from ductjax.verdicts import clopper_pearson, margins, upper_bound
+
+    crit = config.study.stop_when
+    seed = config.study.seed
+    if crit.kind == "ci_halfwidth":
+        mi = SUMMARY_METRICS.index(crit.name)
+        halves = []
+        for ci, c in enumerate(metrics):
+            ok = metrics[c]["status"] == STATUS_OK
+            s = stats.summarize(metrics[c][crit.name], ok, np.random.default_rng([seed, ci, mi]))
+            halves.append(0.5 * (s["ci95_hi"] - s["ci95_lo"]))
+        worst = float(np.nanmax(halves)) if halves else float("inf")
+        holds = bool(np.isfinite(worst) and worst <= crit.target)
+        return holds, (f"{crit.name} 95% CI half-width {worst:.4g} (target "
+                       f"{crit.target:g})")
+    req = config.requirements
+    parts, decided = [], True
+    for c, ms in metrics.items():
+        fail = margins(ms, req.limits)[crit.name] > 0
+        k, n = int(fail.sum()), len(fail)
+        ub = upper_bound(k, n, req.confidence)
+        lo, _ = clopper_pearson(k, n, req.confidence)
+        state = ("certified" if ub < crit.target else
+                 "shown above target" if lo > crit.target else "undecided")
+        decided &= state != "undecided"
+        parts.append(f"{c} p_fail {k}/{n}, upper bound {ub:.4g}, lower {lo:.4g}: {state}")
+    return decided, (f"{crit.name} p_fail against {crit.target:g}: " + "; ".join(parts))
 
 
 def verdict_groups(
