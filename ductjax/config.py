@@ -133,6 +133,8 @@ class StudySection:
     dtype: str = "float64"
     out: str = ""  # "" means results/<name>/<name>.h5
     stop_when: StopWhen | None = None  # stop once precise enough (n_samples is the cap)
+    sampling: str = "random"  # or "sobol": scrambled Sobol points for the plant parameters
+    qmc_replicates: int = 8  # independent scrambles of "sobol"; sample i is in i mod R
 
 
 @dataclasses.dataclass(frozen=True)
@@ -604,6 +606,10 @@ def _validate_study(s: StudySection) -> None:
         raise StudyError(f"[study] trace_samples: must be >= 0, got {s.trace_samples!r}")
     if s.trace_every < 1:
         raise StudyError(f"[study] trace_every: must be >= 1, got {s.trace_every!r}")
+    if s.sampling not in ("random", "sobol"):
+        raise StudyError(f"[study] sampling: must be \"random\" or \"sobol\", got {s.sampling!r}")
+    if s.qmc_replicates < 2:
+        raise StudyError(f"[study] qmc_replicates: must be >= 2, got {s.qmc_replicates!r}")
     if s.dtype not in ("float64", "float32"):
         raise StudyError(f"[study] dtype: must be \"float64\" or \"float32\", got {s.dtype!r}")
 
@@ -679,7 +685,10 @@ def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
 def _study_dict(s: StudySection) -> dict[str, Any]:
     """[study], with stop_when only where it is set (so that every other study's resolved
     config stays as it was)."""
-    d = {f.name: getattr(s, f.name) for f in dataclasses.fields(s) if f.name != "stop_when"}
+    # the sampling keys only where they are not the defaults: every other study's resolved
+    # config, and so its fingerprint, stays as it was
+    quiet = {"stop_when"} | ({"sampling", "qmc_replicates"} if s.sampling == "random" else set())
+    d = {f.name: getattr(s, f.name) for f in dataclasses.fields(s) if f.name not in quiet}
     d["controllers"] = list(s.controllers)
     if s.stop_when is not None:
         d["stop_when"] = s.stop_when.as_table()

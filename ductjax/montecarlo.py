@@ -85,6 +85,10 @@ def _draw(plant_keys: Any, uncertainty: tuple) -> dict[str, Any]:
 
 def draw_samples(config: StudyConfig, indices: Any) -> dict[str, np.ndarray]:
     """The drawn plant values of samples ``indices``: parameter name -> float64 [n]."""
+    if config.study.sampling == "sobol":  # docs/model.md, "Quasi-Monte Carlo"
+        from ductjax.qmc import sobol_draws
+
+        return sobol_draws(config, np.asarray(indices, np.int64))
     plant_keys, _ = sample_keys(config.study.seed, indices)
     return {k: np.asarray(v) for k, v in _draw(plant_keys, config.uncertainty).items()}
 

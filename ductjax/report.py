@@ -479,7 +479,12 @@ def _summary_table(results) -> str:
         cls = ' class="key"' if m in DISTRIBUTION_METRICS else ""
         rows.append(f'<tr{cls}><td class="name">{m}</td><td class="name">'
                     f'{html.escape(METRIC_UNITS[m])}</td>{"".join(cells)}</tr>')
-    return ("<h2>Monte Carlo summary</h2>\n<table>\n"
+    note = ""
+    if "ci_method" in results.attrs:  # Sobol sampling: intervals from the scrambles
+        note = (f'<p class="note">Sampling: {html.escape(str(results.attrs.get("sampling")))}'
+                f'; the CIs are {html.escape(str(results.attrs["ci_method"]))}, not '
+                "bootstraps (quasi-random samples are not independent).</p>\n")
+    return ("<h2>Monte Carlo summary</h2>\n" + note + "<table>\n"
             f'<tr><th class="name" rowspan="2">metric</th><th class="name" rowspan="2">unit'
             f"</th>{head1}</tr>\n<tr>{head2}</tr>\n" + "\n".join(rows) + "\n</table>")
 

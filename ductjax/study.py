@@ -85,6 +85,8 @@ def summarize_metrics(
             m: stats.summarize(metrics[c][m], ok, np.random.default_rng([seed, ci, mi]))
             for mi, m in enumerate(SUMMARY_METRICS)
         }
+    if config.study.sampling == "sobol":
+        _qmc_intervals(config, metrics, summary)
     paired: dict[str, dict] = {}
     if "backstepping" in metrics and "backstepping_ipd" in metrics:
         a, b = metrics["backstepping"], metrics["backstepping_ipd"]
@@ -94,6 +96,23 @@ def summarize_metrics(
             for mi, m in enumerate(SUMMARY_METRICS)
         }
     return summary, paired
+
+
+def _qmc_intervals(config: StudyConfig, metrics: Mapping, summary: dict) -> None:
+    """Sobol sampling: the samples are not independent, so the bootstrap CI of the mean is
+    replaced by the Student-t interval over the R scrambles, and p95 gets one too
+    (docs/model.md, "Quasi-Monte Carlo"); ``ci_method`` says which interval it is."""
+    from ductjax.qmc import replicate_interval
+
+    R = config.study.qmc_replicates
+    for c, ms in metrics.items():
+        ok = ms["status"] == STATUS_OK
+        for m in SUMMARY_METRICS:
+            _, lo, hi = replicate_interval(ms[m], ok, R, np.mean)
+            _, plo, phi = replicate_interval(ms[m], ok, R, lambda v: np.quantile(v, 0.95))
+            summary[c][m] |= {"ci95_lo": lo, "ci95_hi": hi, "p95_ci95_lo": plo,
+                              "p95_ci95_hi": phi,
+                              "ci_method": f"Student t over {R} Sobol scrambles"}
 
 
 class _Progress:
@@ -244,9 +263,12 @@ def run_study(
         return out
 
     root = {}
+    if config.study.sampling == "sobol":
+        root = {"sampling": "sobol", "qmc_replicates": config.study.qmc_replicates,
+                "ci_method": "Student t over the replicates (independent scrambles)"}
     if stop_at is not None:
         partial.truncate(stop_at)
-        root = {"stop_reason": reason, "n_samples_cap": n, "stop_when": str(crit.as_table())}
+        root |= {"stop_reason": reason, "n_samples_cap": n, "stop_when": str(crit.as_table())}
     _, metrics = partial.load_metrics()
     summary, paired = summarize_metrics(config, metrics)
     partial.assemble(config, provenance(partial.elapsed()), summary, paired,
