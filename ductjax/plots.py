@@ -386,7 +386,10 @@ def plot_rare_p_fail_curve(
             ax.step(d["mc_x"], d["mc_p"], where="post", color=col, ls="--", lw=1.0,
                     label=f"{label_of(c)}: plain Monte Carlo")
         ax.plot(x, p, color=col, lw=1.8, label=f"{label_of(c)}: subset simulation")
-        if d["p_fail"] > 0:
+        if not d.get("converged", True):  # unresolved: only the bound P(fail) <= hi
+            ax.plot([limit], [d["hi"]], marker="v", ms=8, color=col, ls="none",
+                    label=f"{label_of(c)}: P(fail) ≤ {d['hi']:.2g} at the limit")
+        elif d["p_fail"] > 0:
             ax.errorbar([limit], [d["p_fail"]], yerr=[[d["p_fail"] - d["lo"]],
                         [d["hi"] - d["p_fail"]]], fmt="o", color=col, capsize=4, ms=5)
     ax.axvline(limit, color=REFERENCE_COLOR, ls=":", lw=1.0, label=f"study limit {limit:g}")

@@ -392,6 +392,12 @@ def rare_tree(config: StudyConfig, results: dict[str, SubsetResult],
     }}
     for c, s in results.items():
         lo, hi = lognormal_interval(s.p_fail, s.cov, conf)
+        if not s.converged and len(s.level_p) > 1:
+            # Below the limit after max_levels: failing implies g > b_last, so P(fail) is at
+            # most the last level's probability; its interval's top bounds it (lo stays 0)
+            ev = float(np.prod(s.level_p[:-1]))
+            lo, hi = 0.0, lognormal_interval(ev, float(np.sqrt(np.sum(s.level_cov[:-1] ** 2))),
+                                             conf)[1]
         fz = s.fail_z.reshape(-1, len(names))
         tree[c] = {
             "attrs": {
@@ -426,8 +432,9 @@ def format_rare(tree: dict[str, Any]) -> str:
              f"p_fail of all requirements [{100 * conf:g}% interval, lognormal on the c.o.v.]"]
     for c in a["controllers"]:
         s = tree[str(c)]["attrs"]
-        note = "" if s["converged"] else "  (max_levels reached before the limit: an upper "
-        note += "" if s["converged"] else "estimate; raise [rare] max_levels)"
+        note = "" if s["converged"] else (
+            f"  (max_levels reached below the limit: P(fail) <= {s['p_fail_hi']:.3g}, the "
+            "last level's probability; raise [rare] max_levels to resolve it)")
         lines.append(f"  {str(c):18s} p_fail = {s['p_fail']:.3g} [{s['p_fail_lo']:.3g}, "
                      f"{s['p_fail_hi']:.3g}], cov {s['cov']:.2f}, {int(s['n_levels'])} levels, "
                      f"{int(s['n_simulations'])} simulations, {int(s['n_failing'])} failing "

@@ -208,7 +208,8 @@ def _rare_figures(results) -> list[FigureSpec]:
         ga = g["attrs"]
         d = {"x": scale * (1 + np.asarray(g["curve_g"], float)),
              "p": np.asarray(g["curve_p"], float), "p_fail": float(ga["p_fail"]),
-             "lo": float(ga["p_fail_lo"]), "hi": float(ga["p_fail_hi"])}
+             "lo": float(ga["p_fail_lo"]), "hi": float(ga["p_fail_hi"]),
+             "converged": bool(ga.get("converged", True))}
         ms = results.metrics.get(c, {})
         if "status" in ms and all(r in ms for r in names):
             mg = np.sort(margins(ms, tuple(zip(names, lims)))[ALL])

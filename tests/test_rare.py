@@ -96,7 +96,7 @@ def test_disturbance_key_block_moves_cover_the_exact_answer():
 @pytest.mark.slow
 def test_disturbance_key_redraw_is_unbiased():
     """The redraw is an exact move, so the estimate converges to the right P as N grows
-    (measured: mean of 20 at N = 8000 is 1.007 ± 0.017 of P; at N = 500 a +10% finite-N
+    (measured: mean of 20 at N = 8000 is 0.999 ± 0.017 of P; at N = 500-2000 a +15% finite-N
     bias of subset simulation with slowly mixing chains, docs/model.md)."""
     g = _with_disturbance(float(stats.norm.isf(1e-3)))
     est = np.array([rare.subset_simulation(g, 4, n_per_level=8000, seed=300 + rep,
