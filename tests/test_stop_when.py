@@ -70,7 +70,7 @@ def test_uncertifiable_stops_at_once_and_samples_equal_the_full_run(tmp_path):
         np.testing.assert_array_equal(v, b.metrics["backstepping_ipd"][m][:8])
 
 
-def test_ci_halfwidth_stop_and_resume_make_the_same_decision(tmp_path):
+def test_ci_halfwidth_stop_and_resume_make_the_same_decision(tmp_path, capsys):
     # find the half-width after each chunk on a full run, then pick a target between the
     # values after chunks 2 and 3: the study must stop at 24, also when killed and resumed
     from ductjax.study import stop_check
@@ -85,8 +85,11 @@ def test_ci_halfwidth_stop_and_resume_make_the_same_decision(tmp_path):
     assert halves[2] < halves[1] and halves[2] < halves[0]
     target = 0.5 * (halves[2] + min(halves[:2]))
     crit = {"metric": "pos_rms", "ci_halfwidth": target}
-    once = open_results(run_study(_study(tmp_path, crit, name="once"), progress=False))
+    once = open_results(run_study(_study(tmp_path, crit, name="once"), progress=True))
     assert once.attrs["n_samples"] == 24
+    # progress lines show the criterion against its target, not only samples/s
+    err = capsys.readouterr().err
+    assert f"pos_rms 95% CI half-width {halves[0]:.4g} (target {target:g})" in err
 
     def kill(start, stop):
         if stop == 16:
