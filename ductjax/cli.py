@@ -41,6 +41,8 @@ def format_summary(results) -> str:
 
     # The verdicts open the summary: "does it meet the requirements" comes first.
     out = [format_verdicts(results.requirements)] if results.requirements else []
+    if "stop_reason" in results.attrs:  # a [study] stop_when study that stopped early
+        out.append(str(results.attrs["stop_reason"]))
     for c in results.in_order(results.summary):
         ms = results.summary[c]
         n_ok = next(iter(ms.values()))["n_ok"] if ms else 0
@@ -143,7 +145,7 @@ def _summary_and_report(config, out: Path, report: bool) -> int:
     from ductjax.store import open_results
 
     results = open_results(out)
-    print(f"study {config.name}: {config.study.n_samples} samples × "
+    print(f"study {config.name}: {int(results.attrs['n_samples'])} samples × "
           f"{len(config.study.controllers)} controllers, "
           f"wall time {results.attrs['wall_time_s']:.1f} s")
     print(format_summary(results))
@@ -197,6 +199,7 @@ PLUGINS: dict[str, str] = {
     "verify": "ductjax.verify",
     "worst-case": "ductjax.worstcase",
     "margin": "ductjax.margin",
+    "rare": "ductjax.rare",
 }
 
 

@@ -30,6 +30,8 @@ __all__ = [
     "TuningSection",
     "RequirementsSection",
     "WorstCaseSection",
+    "RareSection",
+    "StopWhen",
     "Uncertain",
     "StudyConfig",
     "load_study",
@@ -104,6 +106,24 @@ _GAIN_BOUNDS = {
 
 
 @dataclasses.dataclass(frozen=True)
+class StopWhen:
+    """``[study] stop_when``: stop ``run`` after the chunk at which this holds (n_samples is
+    then the cap). ``kind`` "ci_halfwidth": the 95% bootstrap CI of the mean of metric
+    ``name`` is at most ``target`` wide on each side, for every controller; "p_fail_upper":
+    requirement ``name`` (a metric of ``[requirements]`` or "all") is certified below
+    ``target`` (one-sided upper bound < target) or shown above it (two-sided lower bound >
+    target), for every controller."""
+
+    kind: str
+    name: str
+    target: float
+
+    def as_table(self) -> dict[str, Any]:
+        key = "metric" if self.kind == "ci_halfwidth" else "requirement"
+        return {key: self.name, self.kind: self.target}
+
+
+@dataclasses.dataclass(frozen=True)
 class StudySection:
     """``[study]``: what to run and what to keep."""
 
@@ -123,6 +143,9 @@ class StudySection:
     store_errors: bool = True
     dtype: str = "float64"
     out: str = ""  # "" means results/<name>/<name>.h5
+    stop_when: StopWhen | None = None  # stop once precise enough (n_samples is the cap)
+    sampling: str = "random"  # or "sobol": scrambled Sobol points for the plant parameters
+    qmc_replicates: int = 8  # independent scrambles of "sobol"; sample i is in i mod R
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,6 +217,20 @@ class WorstCaseSection:
 
 
 @dataclasses.dataclass(frozen=True)
+class RareSection:
+    """``[rare]``: subset simulation of P(fail) (``ductjax rare``; docs/model.md, "Rare
+    failures")."""
+
+    p0: float = 0.1  # conditional probability of a level; 1/p0 and n_per_level p0 integers
+    n_per_level: int = 1000  # samples per level N
+    max_levels: int = 10  # levels at most, the Monte Carlo level included
+    seed: int = 0  # of the proposals and of level 0 (disturbances: fresh keys, see rare.py)
+    spread: float = 1.0  # std dev of the component-wise proposal in standard-normal space
+    key_redraw: float = 0.5  # probability that a chain move redraws the disturbance key
+    curve_down_to: float = 1.0  # extra levels past the limit, for the P(fail) curve only
+
+
+@dataclasses.dataclass(frozen=True)
 class Uncertain:
     """One ``[uncertainty]`` entry: ``dist`` is "uniform" (a=lo, b=hi), "normal" (a=mean,
     b=std) or "truncated_normal" (a=mean, b=std, cut to [lo, hi]; docs/model.md §8)."""
@@ -254,6 +291,7 @@ class StudyConfig:
     # hashable). The shared gains k1 ... eta are ``gains``.
     controller_gains: tuple[tuple[str, tuple[tuple[str, float], ...]], ...] = ()
     worst_case: WorstCaseSection = WorstCaseSection()
+    rare: RareSection = RareSection()
 
     @property
     def name(self) -> str:
@@ -311,11 +349,15 @@ class StudyConfig:
         data = _as_dict(self)
         data["study"].pop("chunk_size")
         data["study"].pop("out")
+        # stop_when decides how many of the same samples run, and n_samples caps them: a
+        # study resumes, with the same chunks, whatever its criterion says
+        data["study"].pop("stop_when", None)
         # The verdicts are computed from the metrics, which the limits do not change: a study
         # resumes, and ``verify`` accepts its file, whatever its [requirements] say.
         data.pop("requirements", None)
         data["study"].pop("controller_path", None)  # where the code is, not what it computes
         data.pop("worst_case")  # only steers the searches; the samples and runs stay the same
+        data.pop("rare", None)  # ``ductjax rare`` settings: no sample of the study changes
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -514,7 +556,7 @@ def _read_toml(path: Path) -> dict[str, Any]:
 
 
 _SECTIONS = ("study", "time", "reference", "platform", "brush", "sensor", "gains",
-             "uncertainty", "sensitivity", "tuning", "requirements", "worst_case")
+             "uncertainty", "sensitivity", "tuning", "requirements", "worst_case", "rare")
 
 
 def load_study(
@@ -547,7 +589,12 @@ def load_study(
         if section not in _SECTIONS:
             raise StudyError(f"[{section}]: unknown section (allowed: {', '.join(_SECTIONS)})")
 
-    study_kw = _parse_section("study", raw.get("study", {}), StudySection)
+    study_table = raw.get("study", {})
+    stop_table = None
+    if isinstance(study_table, dict) and "stop_when" in study_table:
+        study_table = dict(study_table)
+        stop_table = study_table.pop("stop_when")
+    study_kw = _parse_section("study", study_table, StudySection)
     study_kw.setdefault("name", default_name)
     if any(is_external(c) for c in study_kw.get("controllers", ())) or study_kw.get(
         "controller_path"
@@ -637,6 +684,11 @@ def load_study(
         **_parse_section("worst_case", raw.get("worst_case", {}), WorstCaseSection)
     )
     _validate_worst_case(worst_case)
+    rare = RareSection(**_parse_section("rare", raw.get("rare", {}), RareSection))
+    _validate_rare(rare)
+
+    if stop_table is not None:
+        study = dataclasses.replace(study, stop_when=_parse_stop_when(stop_table, requirements))
 
     return StudyConfig(
         study=study,
@@ -652,6 +704,7 @@ def load_study(
         requirements=requirements,
         controller_gains=controller_gains,
         worst_case=worst_case,
+        rare=rare,
     )
 
 
@@ -730,6 +783,34 @@ def _parse_own_gains(
     return tuple((c, tuple(g.items())) for c, g in values.items())
 
 
+def _parse_stop_when(table: Any, req: RequirementsSection) -> StopWhen:
+    """``{ metric = M, ci_halfwidth = H }`` or ``{ requirement = R, p_fail_upper = P }``."""
+    where = "[study] stop_when"
+    forms = "{ metric = \"pos_rms\", ci_halfwidth = 0.001 } or " \
+            "{ requirement = \"pos_max\", p_fail_upper = 0.01 }"
+    if not isinstance(table, dict):
+        raise StudyError(f"{where}: expected {forms}, got {_type_name(table)}")
+    if set(table) == {"metric", "ci_halfwidth"}:
+        name = _check_type(f"{where}.metric", table["metric"], str)
+        _check_metric(f"{where}.metric", name)
+        h = _check_type(f"{where}.ci_halfwidth", table["ci_halfwidth"], float)
+        _check_bound(f"{where}.ci_halfwidth", h, _POSITIVE)
+        return StopWhen("ci_halfwidth", name, h)
+    if set(table) == {"requirement", "p_fail_upper"}:
+        name = _check_type(f"{where}.requirement", table["requirement"], str)
+        names = [k for k, _ in req.limits] + ["all"]
+        if not req.limits:
+            raise StudyError(f"{where}.requirement: the study has no [requirements] table")
+        if name not in names:
+            raise StudyError(f"{where}.requirement: {name!r} is not in [requirements] "
+                             f"(allowed: {', '.join(names)})")
+        p = _check_type(f"{where}.p_fail_upper", table["p_fail_upper"], float)
+        if not 0.0 < p < 1.0:
+            raise StudyError(f"{where}.p_fail_upper: must be in (0, 1), got {p!r}")
+        return StopWhen("p_fail_upper", name, p)
+    raise StudyError(f"{where}: expected {forms}, got keys {sorted(table)}")
+
+
 def _check_metric(where: str, metric: str) -> None:
     allowed = tuple(m for m in METRIC_NAMES if m != "status")
     if metric not in allowed:
@@ -774,6 +855,10 @@ def _validate_study(s: StudySection) -> None:
         raise StudyError(f"[study] trace_samples: must be >= 0, got {s.trace_samples!r}")
     if s.trace_every < 1:
         raise StudyError(f"[study] trace_every: must be >= 1, got {s.trace_every!r}")
+    if s.sampling not in ("random", "sobol"):
+        raise StudyError(f"[study] sampling: must be \"random\" or \"sobol\", got {s.sampling!r}")
+    if s.qmc_replicates < 2:
+        raise StudyError(f"[study] qmc_replicates: must be >= 2, got {s.qmc_replicates!r}")
     if s.dtype not in ("float64", "float32"):
         raise StudyError(f"[study] dtype: must be \"float64\" or \"float32\", got {s.dtype!r}")
 
@@ -806,6 +891,26 @@ def _validate_time(t: TimeSection) -> None:
         )
 
 
+def _validate_rare(r: RareSection) -> None:
+    if not 0.0 < r.p0 < 1.0 or abs(1.0 / r.p0 - round(1.0 / r.p0)) > 1e-9:
+        raise StudyError(f"[rare] p0: must be 1/k for an integer k >= 2, got {r.p0!r}")
+    nc = r.n_per_level * r.p0
+    if r.n_per_level < 2 or abs(nc - round(nc)) > 1e-9 or round(nc) < 1:
+        raise StudyError(
+            f"[rare] n_per_level: must be a multiple of 1/p0 = {round(1.0 / r.p0)}, got "
+            f"{r.n_per_level!r}"
+        )
+    if r.max_levels < 1:
+        raise StudyError(f"[rare] max_levels: must be >= 1, got {r.max_levels!r}")
+    if not 0 <= r.seed < 2**32:
+        raise StudyError(f"[rare] seed: must be in [0, 2^32), got {r.seed!r}")
+    _check_bound("[rare] spread", r.spread, _POSITIVE)
+    if not 0.0 <= r.key_redraw <= 1.0:
+        raise StudyError(f"[rare] key_redraw: must be in [0, 1], got {r.key_redraw!r}")
+    if not 0.0 < r.curve_down_to <= 1.0:
+        raise StudyError(f"[rare] curve_down_to: must be in (0, 1], got {r.curve_down_to!r}")
+
+
 def _validate_tuning(t: TuningSection, ctrls: tuple[Controller, ...] | None) -> None:
     names = [c.name for c in ctrls] if ctrls is not None else None
     if names is not None and t.controller not in names:
@@ -836,12 +941,9 @@ def _validate_worst_case(w: WorstCaseSection) -> None:
 
 def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
     plant = dataclasses.asdict(cfg.plant)
-    study = dataclasses.asdict(cfg.study) | {"controllers": list(cfg.study.controllers)}
-    if not study["controller_path"]:
-        del study["controller_path"]  # only "module:attribute" entries need one
     own = {c: dict(g) for c, g in cfg.controller_gains}
     return {
-        "study": study,
+        "study": _study_dict(cfg.study),
         "time": dataclasses.asdict(cfg.time),
         "reference": {"kind": cfg.reference_kind} | _plain(dataclasses.asdict(cfg.reference)),
         "platform": {k: plant[k] for k in PLATFORM_KEYS + PLATFORM_OPTION_KEYS},
@@ -852,7 +954,28 @@ def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
         "sensitivity": dataclasses.asdict(cfg.sensitivity),
         "tuning": dataclasses.asdict(cfg.tuning),
         "worst_case": dataclasses.asdict(cfg.worst_case),
-    } | _requirements_dict(cfg.requirements)
+    } | _requirements_dict(cfg.requirements) | _rare_dict(cfg.rare)
+
+
+def _study_dict(s: StudySection) -> dict[str, Any]:
+    """[study], with stop_when only where it is set (so that every other study's resolved
+    config stays as it was)."""
+    # the sampling keys only where they are not the defaults: every other study's resolved
+    # config, and so its fingerprint, stays as it was
+    quiet = {"stop_when"} | ({"sampling", "qmc_replicates"} if s.sampling == "random" else set())
+    d = {f.name: getattr(s, f.name) for f in dataclasses.fields(s) if f.name not in quiet}
+    d["controllers"] = list(s.controllers)
+    if not d["controller_path"]:
+        del d["controller_path"]  # only "module:attribute" entries need one
+    if s.stop_when is not None:
+        d["stop_when"] = s.stop_when.as_table()
+    return d
+
+
+def _rare_dict(r: RareSection) -> dict[str, dict[str, Any]]:
+    """The [rare] table, or nothing when it is all defaults (so that the resolved config of
+    every other study stays as it was)."""
+    return {} if r == RareSection() else {"rare": dataclasses.asdict(r)}
 
 
 def _requirements_dict(r: RequirementsSection) -> dict[str, dict[str, Any]]:

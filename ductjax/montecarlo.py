@@ -138,7 +138,25 @@ def _take_keys(keys: Any, n: int) -> Any:
 
 def draw_samples(config: StudyConfig, indices: Any) -> dict[str, np.ndarray]:
     """The drawn plant values of samples ``indices``: parameter name -> float64 [n]."""
+    if config.study.sampling == "sobol":  # docs/model.md, "Quasi-Monte Carlo"
+        from ductjax.qmc import sobol_draws
+
+        return sobol_draws(config, np.asarray(indices, np.int64))
     return _keys_and_draws(config.study.seed, indices, config.uncertainty)[2]
+
+
+def _study_draws(config: StudyConfig, indices: Any) -> tuple[Any, dict[str, np.ndarray]]:
+    """(disturbance keys [n], drawn plant values) of samples ``indices``: the keys always from
+    the sample's own key, the values from the Sobol points under ``sampling = "sobol"``."""
+    _, dist_keys, draws = _keys_and_draws(config.study.seed, indices, config.uncertainty)
+    if config.study.sampling == "sobol":
+        idx = np.asarray(indices, np.int64).reshape(-1)
+        real = idx != NOMINAL_INDEX  # the nominal row's values are replaced by the nominal plant
+        points = draw_samples(config, idx[real])
+        draws = {k: np.zeros(len(idx)) for k in points}
+        for k, v in points.items():
+            draws[k][real] = v
+    return dist_keys, draws
 
 
 def plant_batch(config: StudyConfig, draws: dict[str, Any], n: int) -> PlantParams:
@@ -243,7 +261,7 @@ def run_nominal_and_traces(
          {controller: signals: name -> [n_trace, K]}; empty when n_trace is 0).
     """
     idx = np.concatenate([[NOMINAL_INDEX], np.arange(n_trace)]).astype(np.uint32)
-    _, dist_keys, draws = _keys_and_draws(config.study.seed, idx, config.uncertainty)
+    dist_keys, draws = _study_draws(config, idx)
     for name, v in draws.items():  # the nominal row runs the nominal plant
         v[0] = getattr(config.plant, name)
     outs = _evaluate_many(config, controllers, draws, dist_keys, pad_to=0,
@@ -462,7 +480,7 @@ def _evaluate_many(config: StudyConfig, controllers: Any, draws: dict[str, Any],
 
 def _run(config: StudyConfig, controller: str | Controller, indices: np.ndarray, pad_to: int,
          batch_like: int) -> tuple[Any, Any]:
-    _, dist_keys, draws = _keys_and_draws(config.study.seed, indices, config.uncertainty)
+    dist_keys, draws = _study_draws(config, indices)
     return evaluate(config, controller, draws, dist_keys, pad_to=pad_to,
                     batch_like=batch_like, observe=_signals_and_e_pos)
 
