@@ -174,13 +174,19 @@ def _os_error(path: Path, exc: OSError) -> ResultsError:
     return ResultsError(f"{where}: cannot write {path}: {exc.strerror or exc}")
 
 
+#: The results files whose writer lock this process holds: the lock is re-entrant, so a
+#: command that holds it for its whole run can still write its group with write_group.
+_HELD: set[str] = set()
+
+
 @contextlib.contextmanager
 def writer_lock(out: str | os.PathLike) -> Iterator[Path]:
     """Hold the exclusive writer's lock of the study whose results file is ``out``.
 
     One lock covers ``out`` and ``<out>.partial/``: every command that writes a results file
-    (run, simulate, sensitivity, tune, gsa) holds it from before it computes until the file is
-    written. The lock is an ``fcntl.flock`` on ``<out>.lock``, which holds the owner's pid; the
+    holds it: run, simulate, sensitivity, tune and gsa from before they compute until the file
+    is written, and every group written with :func:`write_group` (verify, worst-case, margin,
+    rare) while it is written. The lock is an ``fcntl.flock`` on ``<out>.lock``, which holds the owner's pid; the
     kernel drops it when its process dies however it dies, so a lock file left by a killed
     process is simply taken over. Taking the lock also proves ``out``'s folder writable, and
     clears the temporaries of dead writers. The lock file is removed on release.
@@ -190,6 +196,10 @@ def writer_lock(out: str | os.PathLike) -> Iterator[Path]:
             folder cannot be made or written (read-only, under /proc, a file in the way).
     """
     out = Path(out)
+    key = os.path.abspath(out)
+    if key in _HELD:  # this process holds it already (a command writing a group of its file)
+        yield out
+        return
     lock = out.with_name(out.name + ".lock")
     while True:
         try:
@@ -222,8 +232,10 @@ def writer_lock(out: str | os.PathLike) -> Iterator[Path]:
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         remove_stale_temporaries(out)
+        _HELD.add(key)
         yield out
     finally:
+        _HELD.discard(key)
         # Unlink before unlocking, so a waiter that opened the old file sees the mismatch.
         with contextlib.suppress(OSError):
             os.unlink(lock)
@@ -707,7 +719,10 @@ def write_group(path: str | os.PathLike, name: str, tree: Mapping[str, Any]) -> 
             del f[name]
         _write_tree(f.create_group(name), tree)
 
-    _rewrite(Path(path), edit)
+    # Under the study's writer lock: two commands adding groups to one file (worst-case and
+    # rare, say) take turns, and each copy starts from the other's finished file.
+    with writer_lock(path):
+        _rewrite(Path(path), edit)
 
 
 def replace_nominal(path: str | os.PathLike, nominal: Mapping[str, tuple[dict, dict]]) -> None:

@@ -215,6 +215,26 @@ def test_the_lock_of_a_killed_process_is_taken_over(tmp_path):
     assert not lock.exists()
 
 
+def test_a_group_is_written_under_the_lock_and_the_lock_is_reentrant(built, tmp_path):
+    # verify, worst-case, margin and rare add their groups with write_group: it takes the
+    # study's lock, so it waits for no one silently and never interleaves with another writer.
+    out = tmp_path / "s.h5"
+    shutil.copyfile(built[1], out)
+    before = out.read_bytes()
+    holder = _hold(out, 600)
+    try:
+        with pytest.raises(store.ResultsError, match=f"in use by process {holder.pid}"):
+            store.write_group(out, "extra", {"attrs": {"x": 1}})
+        assert out.read_bytes() == before
+    finally:
+        holder.kill()
+        holder.wait()
+    with store.writer_lock(out):  # a command holding the lock writes its own group
+        store.write_group(out, "extra", {"attrs": {"x": 1}})
+    assert store.open_results(out).extra["extra"]["attrs"]["x"] == 1
+    assert not Path(f"{out}.lock").exists()
+
+
 @pytest.mark.slow
 def test_two_concurrent_runs_one_writes_the_other_is_refused(tmp_path):
     study = tmp_path / "tiny.toml"
