@@ -38,6 +38,7 @@ __all__ = [
     "plot_tuning_history",
     "plot_sobol_indices",
     "plot_p_fail_vs_limit",
+    "plot_worst_case_runs",
 ]
 
 # Okabe & Ito (2008), without black (the reference) and in the order controllers take them;
@@ -495,4 +496,25 @@ def plot_sweep(
     ax.set_title(f"{metric} across the sweep")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
+    return fig
+
+
+def plot_worst_case_runs(nominal: Mapping[str, Signals], worst: Mapping[str, Signals]):
+    """Each controller at its worst plant (dashed) against its nominal run (solid), one colour
+    per controller: position error e_pos(t) [m] (left) and the X-Y path [m] (right).
+
+    Args:
+        nominal: controller -> nominal-run signals (t, X, Y, Xr, Yr, ex, ey; [K] each).
+        worst: controller -> the same signals at that controller's worst plant.
+    """
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11.0, 4.2), constrained_layout=True)
+    ref = next(iter(nominal.values()), None) or next(iter(worst.values()))
+    b.plot(ref["Xr"], ref["Yr"], ":", color=REFERENCE_COLOR, lw=1.0, label="reference")
+    for runs, ls, tag in ((nominal, "-", "nominal"), (worst, "--", "worst plant")):
+        for c, s in runs.items():
+            kw = dict(color=color_of(c), ls=ls, lw=1.3, label=f"{label_of(c)}, {tag}")
+            a.plot(s["t"], np.hypot(s["ex"], s["ey"]), **kw)
+            b.plot(s["X"], s["Y"], **kw)
+    _label(a, "t [s]", "e_pos [m]", "Position error: worst plant vs nominal", fontsize="small")
+    _label(b, "X [m]", "Y [m]", "Path: worst plant vs nominal", fontsize="small")
     return fig

@@ -268,6 +268,28 @@ def group_figures(
     return [save_figure(s.draw(), Path(out_dir) / f"{s.name}.{fmt}") for s in specs]
 
 
+def _worst_case_figures(results) -> list[FigureSpec]:
+    """The worst-case trajectories (``/worst_case/<c>/signals``, docs/model.md §13) against
+    the nominal run; none when no controller's group stores its signals."""
+    from ductjax import plots
+
+    worst = {c: g["signals"] for c, g in _groups(results.extra.get("worst_case")).items()
+             if isinstance(g.get("signals"), Mapping)}
+    if not worst:
+        return []
+    nominal = {c: results.nominal[c]["signals"] for c in worst if c in results.nominal}
+    metric = next(str(g["attrs"].get("metric", "")) for c, g in
+                  _groups(results.extra["worst_case"]).items() if c in worst)
+    return [FigureSpec(
+        "worst_case_trajectories",
+        f"Each controller at the worst plant of its {metric} search (dashed) against its "
+        "nominal run (solid): position error e_pos(t) and the path in the plane. The worst "
+        "plant's run uses the first of the search's shared disturbance draws.",
+        lambda: plots.plot_worst_case_runs(nominal, worst),
+        wide=True,
+    )]
+
+
 def report_figures(results) -> list[FigureSpec]:
     """Every figure the results file supports, in report order (nothing drawn yet)."""
     from ductjax import plots
@@ -290,6 +312,7 @@ def report_figures(results) -> list[FigureSpec]:
     metric = str((tuning or {}).get("attrs", {}).get("metric", results.config.tuning.metric))
     out += _tuning_figures(tuning, metric)
     out += _gsa_figures(results.extra.get("gsa"))
+    out += _worst_case_figures(results)
     if runs:
         out += [FigureSpec(name, captions[name], lambda fn=fn: fn(runs))
                 for name, fn in plots.NOMINAL_FIGURES.items()]
@@ -539,6 +562,83 @@ def _provenance(attrs: Mapping[str, Any]) -> str:
     return "<table>\n" + "\n".join(rows) + "\n</table>"
 
 
+def _worst_case_table(results) -> str:
+    """``/worst_case``: controller x (metric, value, mc_max, n_simulations, faces, the worst
+    plant), then the cross-evaluation (docs/model.md §13)."""
+    groups = {c: g for c, g in _groups(results.extra.get("worst_case")).items()
+              if "attrs" in g}
+    if not groups:
+        return ""
+    params = list(dict.fromkeys(p for g in groups.values()
+                                for p in g.get("params", {}).get("attrs", {})))
+    cols = ("metric", "value", "mc_max", "n_simulations", "faces")
+    head = "".join(f"<th>{html.escape(k)}</th>" for k in cols + tuple(params))
+    rows = []
+    for c, g in groups.items():
+        a, x = g["attrs"], g.get("params", {}).get("attrs", {})
+        cells = "".join(f"<td>{_f(a.get(k, ''))}</td>" for k in cols)
+        cells += "".join(f"<td>{_f(x.get(p, ''))}</td>" for p in params)
+        rows.append(f'<tr><td class="name">{_swatch(c)}</td>{cells}</tr>')
+    ctrls = list(groups)
+    cross = [f'<tr><td class="name">{_swatch(c)}</td>'
+             + "".join(f"<td>{_f(groups[c].get('cross', {}).get('attrs', {}).get(w, ''))}</td>"
+                       for w in ctrls) + "</tr>" for c in ctrls]
+    return ("<h2>Worst case</h2>\n<p class=\"note\">The worst plant of each controller in the "
+            "uncertainty box, found by projected gradient ascent: <i>value</i> is the metric "
+            "there (forward engine, worst of the shared disturbance draws), <i>mc_max</i> the "
+            "largest among the Monte Carlo samples, <i>faces</i> the box faces it sits on."
+            "</p>\n<table id=\"worst_case\">\n<tr><th class=\"name\">controller</th>"
+            f"{head}</tr>\n" + "\n".join(rows) + "\n</table>\n<p class=\"note\">Each "
+            "controller (row) at every controller's worst plant (column).</p>\n"
+            "<table id=\"worst_case_cross\">\n<tr><th class=\"name\">controller \\ worst "
+            "plant of</th>" + "".join(f"<th>{_swatch(w)}</th>" for w in ctrls) + "</tr>\n"
+            + "\n".join(cross) + "\n</table>")
+
+
+def _alpha(a: Mapping[str, Any]) -> str:
+    """The margin bracket of one /margin group's attrs."""
+    if bool(a.get("meets_at_study_box")) or "alpha_hi" not in a:
+        return "≥ 1: meets at the study box"
+    return f"{_f(a['alpha_lo'])} … {_f(a['alpha_hi'])}"
+
+
+def _margin_table(results) -> str:
+    """``/margin``: controller x requirement -> alpha_lo … alpha_hi and value_hi, then the
+    per-parameter margins where present (docs/model.md §13)."""
+    groups = {c: {k: v for k, v in _groups(g).items() if "attrs" in v}
+              for c, g in _groups(results.extra.get("margin")).items()}
+    groups = {c: g for c, g in groups.items() if g}
+    if not groups:
+        return ""
+    reqs = list(dict.fromkeys(k for g in groups.values() for k in g))
+    limits = {k: next(g[k]["attrs"].get("limit") for g in groups.values() if k in g)
+              for k in reqs}
+    head = "".join(f"<th>{html.escape(f'{k} ≤ {_f(limits[k])}')}</th>" for k in reqs)
+    rows, per = [], []
+    for c, g in groups.items():
+        cells = "".join(
+            f"<td>{_alpha(g[k]['attrs'])}; value_hi {_f(g[k]['attrs'].get('value_hi', '–'))}"
+            "</td>" if k in g else "<td></td>" for k in reqs)
+        rows.append(f'<tr><td class="name">{_swatch(c)}</td>{cells}</tr>')
+        for k in reqs:
+            for p, m in _groups(g.get(k, {}).get("per_parameter")).items():
+                a = m.get("attrs", {})
+                per.append(f'<tr><td class="name">{_swatch(c)}</td><td class="name">'
+                           f"{html.escape(k)}</td><td class=\"name\">{html.escape(p)}</td>"
+                           f"<td>{_alpha(a)}</td><td>{_f(a.get('value_hi', '–'))}</td></tr>")
+    per_html = ("" if not per else
+                "<p class=\"note\">Only one parameter uncertain at a time.</p>\n"
+                "<table id=\"margin_per_parameter\">\n<tr><th class=\"name\">controller</th>"
+                "<th class=\"name\">requirement</th><th class=\"name\">parameter</th>"
+                "<th>α</th><th>value_hi</th></tr>\n" + "\n".join(per) + "\n</table>")
+    return ("<h2>Robustness margins</h2>\n<p class=\"note\">The largest scaling α of the "
+            "uncertainty box about the nominal plant (α = 1: the study's box) at which the "
+            "worst case still meets the requirement: it meets it at α_lo and breaks it at "
+            "α_hi, where the worst plant's metric is value_hi.</p>\n<table id=\"margin\">\n"
+            f"<tr><th class=\"name\">controller</th>{head}</tr>\n" + "\n".join(rows)
+            + "\n</table>\n" + per_html)
+
+
 def _figure_html(spec: FigureSpec, path: Path, fmt: str) -> str:
     cap = html.escape(spec.caption)
     cls = ' class="wide"' if spec.wide else ""
@@ -593,6 +693,7 @@ def render_html(results, figures: list[tuple[FigureSpec, Path]], fmt: str) -> st
         compared=_compared(results),
         headline=html.escape(_headline(results)),
         verdicts=_verdict_table(results),
+        robust=_worst_case_table(results) + _margin_table(results),
         summary=_summary_table(results),
         paired=_paired_table(results),
         nominal=_nominal_table(results),

@@ -70,6 +70,7 @@ __all__ = [
     "worst_case",
     "margin",
     "influence_ranking",
+    "worst_case_signals",
     "worst_case_tree",
     "run_worst_case",
     "command_inputs",
@@ -496,10 +497,33 @@ def influence_ranking(
 # Output trees (``/worst_case``, ``/margin``; docs/results-format in docs/model.md)
 
 
-def worst_case_tree(wc: WorstCase, mc_max: float, cross: dict[str, float]) -> dict[str, Any]:
-    """The ``/worst_case/<controller>/`` group for :func:`ductjax.store.write_group`."""
+def worst_case_signals(
+    config: StudyConfig, results: dict[str, WorstCase]
+) -> dict[str, dict[str, np.ndarray]]:
+    """The trajectory of each controller at its worst plant, for the report's figure: the
+    forward engine (:func:`ductjax.montecarlo.evaluate`, as the nominal run) with the plant
+    set to ``results[c].x`` and the first of the R shared disturbance draws.
+
+    Returns:
+        controller -> {signal name (``SIGNAL_NAMES``): [K] float}, the layout of ``/nominal``.
+        Its metric can be below ``value``, the max over all R draws.
+    """
+    key = disturbance_keys(config)[:1]
+    out = {}
+    for c, wc in results.items():
+        _, sig = mc.evaluate(config, c, _draws(wc.box, wc.x[None], 1), key,
+                             observe=mc._signals)
+        out[c] = {k: np.asarray(v[0]) for k, v in zip(mc.SIGNAL_NAMES, sig)}
+    return out
+
+
+def worst_case_tree(wc: WorstCase, mc_max: float, cross: dict[str, float],
+                    signals: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    """The ``/worst_case/<controller>/`` group for :func:`ductjax.store.write_group`;
+    ``signals`` (name -> [K], :func:`worst_case_signals`) become its ``signals/`` subgroup."""
     faces = wc.box.faces(wc.x)
-    return {
+    extra = {} if signals is None else {"signals": dict(signals)}
+    return extra | {
         "attrs": {
             "metric": wc.metric,
             "value": wc.value,
@@ -638,7 +662,8 @@ def main(args: Any) -> int:
     metric = _metric_of(args, config)
     results, cross = run_worst_case(config, ctrls, metric, samples, metrics)
     mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
-    trees = {c: worst_case_tree(results[c], mc_max[c], cross[c]) for c in ctrls}
+    signals = worst_case_signals(config, results)
+    trees = {c: worst_case_tree(results[c], mc_max[c], cross[c], signals[c]) for c in ctrls}
     store.write_group(sens.ensure_target(config, target), "worst_case",
                       merged_group(extra, "worst_case", trees))
     print(format_worst_case(results, cross, mc_max))

@@ -1,0 +1,216 @@
+"""The report's worst-case and margin sections: the tables carry the numbers of the file's
+``/worst_case`` and ``/margin`` attributes, the worst-case figure is drawn from the stored
+signals, and neither section appears without its group."""
+
+import os
+import subprocess
+import sys
+from html.parser import HTMLParser
+from pathlib import Path
+
+import h5py
+import matplotlib.image as mpimg
+import numpy as np
+import pytest
+
+import ductjax
+from ductjax.report import write_report
+from ductjax.store import write_group
+
+ROOT = Path(__file__).resolve().parents[1]
+CTRLS = ("backstepping", "backstepping_ipd")
+
+
+class Tables(HTMLParser):
+    """The cell texts of every <table id=...> of a page: id -> rows -> cells."""
+
+    def __init__(self):
+        super().__init__()
+        self.tables: dict[str, list[list[str]]] = {}
+        self._id = None
+        self._cell = None
+
+    def handle_starttag(self, tag, attrs):
+        if tag == "table":
+            self._id = dict(attrs).get("id")
+            if self._id:
+                self.tables[self._id] = []
+        elif tag == "tr" and self._id:
+            self.tables[self._id].append([])
+        elif tag in ("td", "th") and self._id:
+            self._cell = []
+
+    def handle_endtag(self, tag):
+        if tag == "table":
+            self._id = None
+        elif tag in ("td", "th") and self._id and self._cell is not None:
+            self.tables[self._id][-1].append("".join(self._cell).strip())
+            self._cell = None
+
+    def handle_data(self, data):
+        if self._cell is not None:
+            self._cell.append(data)
+
+
+def tables_of(page: Path) -> dict[str, list[list[str]]]:
+    p = Tables()
+    p.feed(page.read_text("utf-8"))
+    return p.tables
+
+
+def g4(v) -> str:
+    """How the report prints a number (4 significant digits)."""
+    return f"{float(v):.4g}"
+
+
+def assert_figure(path: Path) -> None:
+    img = mpimg.imread(path)
+    assert img.ndim == 3 and img.shape[0] > 200 and img.shape[1] > 400
+    assert np.std(img[..., :3]) > 0.01  # not blank: lines drawn on the white canvas
+
+
+def check_worst_case_table(page: Path, wc: dict) -> None:
+    """Every cell of the worst-case and cross tables against the file's attributes ``wc``
+    (controller -> {"attrs", "params", "cross"})."""
+    t = tables_of(page)
+    params = sorted(next(iter(wc.values()))["params"])
+    head = t["worst_case"][0]
+    assert head[1:6] == ["metric", "value", "mc_max", "n_simulations", "faces"]
+    assert sorted(head[6:]) == params
+    rows = {r[0]: r for r in t["worst_case"][1:]}
+    labels = {c: ductjax.plots.label_of(c) for c in wc}
+    assert sorted(rows) == sorted(labels.values())
+    for c, g in wc.items():
+        r = rows[labels[c]]
+        a = g["attrs"]
+        assert r[1] == a["metric"] and r[5] == a["faces"]
+        assert [r[2], r[3], r[4]] == [g4(a["value"]), g4(a["mc_max"]), g4(a["n_simulations"])]
+        assert [r[6 + j] for j in range(len(params))] == [g4(g["params"][p])
+                                                          for p in head[6:]]
+    cross = t["worst_case_cross"]
+    whose = cross[0][1:]
+    for r in cross[1:]:
+        c = next(k for k, v in labels.items() if v == r[0])
+        w = [next(k for k, v in labels.items() if v == h) for h in whose]
+        assert r[1:] == [g4(wc[c]["cross"][x]) for x in w]
+
+
+def read_groups(path: Path) -> tuple[dict, dict]:
+    """(/worst_case, /margin) attributes of a results file, read with h5py directly."""
+    with h5py.File(path, "r") as f:
+        wc = {c: {"attrs": dict(g.attrs), "params": dict(g["params"].attrs),
+                  "cross": dict(g["cross"].attrs)} for c, g in f["worst_case"].items()}
+        mg = {c: {k: {"attrs": dict(m.attrs),
+                      "per": {p: dict(q.attrs) for p, q in m.get("per_parameter", {}).items()}}
+                  for k, m in g.items()} for c, g in f["margin"].items()} if "margin" in f else {}
+    return wc, mg
+
+
+def alpha_text(a: dict) -> str:
+    if a["meets_at_study_box"]:
+        return "≥ 1: meets at the study box"
+    return f"{g4(a['alpha_lo'])} … {g4(a['alpha_hi'])}"
+
+
+def check_margin_table(page: Path, mg: dict) -> None:
+    t = tables_of(page)
+    labels = {c: ductjax.plots.label_of(c) for c in mg}
+    reqs = [h.split(" ≤ ")[0] for h in t["margin"][0][1:]]
+    assert sorted(reqs) == sorted({k for g in mg.values() for k in g})
+    for r in t["margin"][1:]:
+        c = next(k for k, v in labels.items() if v == r[0])
+        for k, cell in zip(reqs, r[1:]):
+            a = mg[c][k]["attrs"]
+            hi = g4(a["value_hi"]) if "value_hi" in a else "–"
+            assert cell == f"{alpha_text(a)}; value_hi {hi}"
+    per = [(c, k, p, a) for c, g in mg.items() for k, m in g.items() for p, a in m["per"].items()]
+    if not per:
+        assert "margin_per_parameter" not in t
+        return
+    got = {(r[0], r[1], r[2]): r[3:] for r in t["margin_per_parameter"][1:]}
+    assert len(got) == len(per)
+    for c, k, p, a in per:
+        hi = g4(a["value_hi"]) if "value_hi" in a else "–"
+        assert got[(labels[c], k, p)] == [alpha_text(a), hi]
+
+
+@pytest.fixture(scope="module")
+def plain(tmp_path_factory):
+    d = tmp_path_factory.mktemp("robust")
+    path = ductjax.run_study({"study": {"name": "tiny", "n_samples": 8}, "time": {"horizon": 2.0}},
+                             out=d / "tiny.h5", progress=False)
+    return d, path
+
+
+def test_no_groups_no_sections(plain):
+    d, path = plain
+    page = write_report(ductjax.open_results(path), d / "plain")
+    text = page.read_text("utf-8")
+    assert "Worst case</h2>" not in text and "Robustness margins" not in text
+    assert not (d / "plain" / "worst_case_trajectories.png").exists()
+
+
+def test_synthetic_groups_tables_and_figure(plain, tmp_path):
+    """Hand-made groups with distinct numbers: each lands in its own cell."""
+    _, src = plain
+    path = tmp_path / "syn.h5"
+    path.write_bytes(src.read_bytes())
+    res = ductjax.open_results(path)
+    wc = {}
+    for i, c in enumerate(CTRLS):
+        sig = dict(res.nominal[c]["signals"])
+        sig["ex"] = sig["ex"] + 0.01 * (i + 1)  # a visibly different worst-case run
+        wc[c] = {"attrs": {"metric": "pos_max", "value": 0.0123 + i, "mc_max": 0.0111 + i,
+                           "n_simulations": 1234.0 + i, "faces": "mu_y hi" if i else "interior"},
+                 "params": {"attrs": {"mu_y": 0.61 + i, "mu_x": 0.071 + i}},
+                 "cross": {"attrs": {w: 0.5 + i + 0.01 * j for j, w in enumerate(CTRLS)}},
+                 "history": np.ones((2, 2)), "signals": sig}
+    write_group(path, "worst_case", wc)
+    mg = {CTRLS[0]: {"pos_max": {"attrs": {"metric": "pos_max", "limit": 0.02, "alpha_lo": 0.375,
+                                           "alpha_hi": 0.3828, "value_hi": 0.0201,
+                                           "meets_at_study_box": False},
+                                 "per_parameter": {"mu_y": {"attrs": {
+                                     "limit": 0.02, "alpha_lo": 1.0,
+                                     "meets_at_study_box": True}}}}},
+          CTRLS[1]: {"pos_max": {"attrs": {"metric": "pos_max", "limit": 0.02, "alpha_lo": 1.0,
+                                           "meets_at_study_box": True}}}}
+    write_group(path, "margin", mg)
+    out = tmp_path / "rep"
+    page = write_report(ductjax.open_results(path), out)
+    wc_f, mg_f = read_groups(path)
+    check_worst_case_table(page, wc_f)
+    check_margin_table(page, mg_f)
+    assert "0.375 … 0.3828; value_hi 0.0201" in page.read_text("utf-8")
+    assert_figure(out / "worst_case_trajectories.png")
+
+
+@pytest.mark.slow
+def test_cli_worst_case_margin_report(tmp_path):
+    """The commands end to end: worst-case stores the signals, margin its bracket, and the
+    report shows both with the file's numbers and draws the worst-case figure."""
+    toml = tmp_path / "tiny.toml"
+    toml.write_text("\n".join([
+        "[study]", 'name = "tiny"', "n_samples = 16", f'out = "{tmp_path / "r.h5"}"', "[time]", "horizon = 2.0",
+        "[worst_case]", "n_starts = 2", "steps = 2", "n_disturbances = 1",
+        "margin_starts = 2", "margin_steps = 2"]) + "\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+
+    def cli(*args):
+        subprocess.run([sys.executable, "-m", "ductjax", *args], cwd=tmp_path, env=env,
+                       check=True, capture_output=True, text=True)
+
+    cli("run", str(toml))
+    path = tmp_path / "r.h5"
+    cli("worst-case", str(toml))
+    with h5py.File(path, "r") as f:
+        g = f["worst_case"][CTRLS[0]]
+        k = len(f["nominal"][CTRLS[0]]["t"])
+        assert g["signals"]["ex"].shape == (k,)
+        limit = 0.5 * float(g.attrs["value"])
+    cli("margin", str(toml), "--metric", "pos_max", "--limit", repr(limit), "--parameters", "1")
+    cli("report", str(path), "--out", str(tmp_path / "rep"))
+    page = tmp_path / "rep" / "report.html"
+    wc, mg = read_groups(path)
+    check_worst_case_table(page, wc)
+    check_margin_table(page, mg)
+    assert_figure(tmp_path / "rep" / "worst_case_trajectories.png")
