@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import ductjax
+from ductjax.plots import label_of
 from ductjax.report import write_report
 from ductjax.store import write_group
 
@@ -78,7 +79,7 @@ def check_worst_case_table(page: Path, wc: dict) -> None:
     assert head[1:6] == ["metric", "value", "mc_max", "n_simulations", "faces"]
     assert sorted(head[6:]) == params
     rows = {r[0]: r for r in t["worst_case"][1:]}
-    labels = {c: ductjax.plots.label_of(c) for c in wc}
+    labels = {c: label_of(c) for c in wc}
     assert sorted(rows) == sorted(labels.values())
     for c, g in wc.items():
         r = rows[labels[c]]
@@ -114,7 +115,7 @@ def alpha_text(a: dict) -> str:
 
 def check_margin_table(page: Path, mg: dict) -> None:
     t = tables_of(page)
-    labels = {c: ductjax.plots.label_of(c) for c in mg}
+    labels = {c: label_of(c) for c in mg}
     reqs = [h.split(" ≤ ")[0] for h in t["margin"][0][1:]]
     assert sorted(reqs) == sorted({k for g in mg.values() for k in g})
     for r in t["margin"][1:]:
@@ -190,7 +191,8 @@ def test_cli_worst_case_margin_report(tmp_path):
     report shows both with the file's numbers and draws the worst-case figure."""
     toml = tmp_path / "tiny.toml"
     toml.write_text("\n".join([
-        "[study]", 'name = "tiny"', "n_samples = 16", f'out = "{tmp_path / "r.h5"}"', "[time]", "horizon = 2.0",
+        "[study]", 'name = "tiny"', "n_samples = 16", f'out = "{tmp_path / "r.h5"}"',
+        "trace_every = 1", "[time]", "horizon = 2.0",
         "[worst_case]", "n_starts = 2", "steps = 2", "n_disturbances = 1",
         "margin_starts = 2", "margin_steps = 2"]) + "\n")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -205,7 +207,11 @@ def test_cli_worst_case_margin_report(tmp_path):
     with h5py.File(path, "r") as f:
         g = f["worst_case"][CTRLS[0]]
         k = len(f["nominal"][CTRLS[0]]["t"])
-        assert g["signals"]["ex"].shape == (k,)
+        for c in CTRLS:  # one disturbance draw, every control step kept: the stored run's
+            s = f["worst_case"][c]["signals"]  # max e_pos is the forward value itself
+            assert s["ex"].shape == (k,)
+            assert np.hypot(s["ex"][()], s["ey"][()]).max() == pytest.approx(
+                f["worst_case"][c].attrs["value"], rel=1e-9)
         limit = 0.5 * float(g.attrs["value"])
     cli("margin", str(toml), "--metric", "pos_max", "--limit", repr(limit), "--parameters", "1")
     cli("report", str(path), "--out", str(tmp_path / "rep"))
