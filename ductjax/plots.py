@@ -512,7 +512,7 @@ def plot_worst_case_runs(nominal: Mapping[str, Signals], worst: Mapping[str, Sig
     b.plot(ref["Xr"], ref["Yr"], ":", color=REFERENCE_COLOR, lw=1.0, label="reference")
     for runs, ls, tag in ((nominal, "-", "nominal"), (worst, "--", "worst plant")):
         for c, s in runs.items():
-            kw = dict(color=color_of(c), ls=ls, lw=1.3, label=f"{label_of(c)}, {tag}")
+            kw = {"color": color_of(c), "ls": ls, "lw": 1.3, "label": f"{label_of(c)}, {tag}"}
             a.plot(s["t"], np.hypot(s["ex"], s["ey"]), **kw)
             b.plot(s["X"], s["Y"], **kw)
     _label(a, "t [s]", "e_pos [m]", "Position error: worst plant vs nominal", fontsize="small")
