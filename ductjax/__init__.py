@@ -12,7 +12,7 @@ import os
 
 import jax
 
-# Float64 is the default on CPU (spec §5); float32 studies cast their arrays explicitly.
+# Float64 is the default on CPU (docs/model.md §5); float32 studies cast their arrays explicitly.
 jax.config.update("jax_enable_x64", True)
 
 

@@ -2,7 +2,7 @@
 
 Every peer runs the backstepping controller on the nominal plant, with its time-varying CM
 shift, for ``batch`` trajectories of ``horizon`` seconds: dt = 0.01 s, ``substeps`` classical
-RK4 steps per period, torques held (spec §5). The brush disturbance is **zero** in every peer
+RK4 steps per period, torques held (docs/model.md §5). The brush disturbance is **zero** in every peer
 (``disturbance_fraction = 0``), so that they agree without sharing a random stream; the engine
 still draws it (and multiplies it by 0), as a study would. Trajectory i starts on the
 reference like every other but has its own arm phase 2 pi i / batch, so the batch's
@@ -19,7 +19,7 @@ The figures:
                     trajectory of one step; none for NumPy and scipy
     peak_rss_mb     the child's peak RSS (VmHWM; see ``_peers._child.peak_rss_mb`` for why
                     not ru_maxrss, which the JSON keeps as ``ru_maxrss_mb``)
-    metrics         every metric of spec §7 per timed trajectory; the table shows trajectory 0
+    metrics         every metric of docs/model.md §7 per timed trajectory; the table shows trajectory 0
 
 Agreement: each peer's metrics are compared with ductjax-f64's on the same trajectories; the
 largest relative difference must stay within the peer's tolerance (:data:`TOLERANCES`), else

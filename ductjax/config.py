@@ -1,4 +1,4 @@
-"""Study files (spec §8): parsed with tomllib into typed, frozen config objects, validated here
+"""Study files (docs/model.md §9): parsed with tomllib into typed, frozen config objects, validated here
 and nowhere else.
 
 Every key is optional; an empty file is a valid study. A wrong key, type or value raises
@@ -223,7 +223,7 @@ class Uncertain:
         return f"{self.dist}({', '.join(repr(x) for x in self.numbers())})"
 
 
-DEFAULT_UNCERTAINTY: tuple[Uncertain, ...] = (  # spec §6, in the canonical order
+DEFAULT_UNCERTAINTY: tuple[Uncertain, ...] = (  # docs/model.md §6, in the canonical order
     Uncertain("arm_length", "uniform", 0.15, 0.25),
     Uncertain("mu_x", "uniform", 0.05, 0.15),
     Uncertain("mu_y", "uniform", 0.3, 0.7),

@@ -1,4 +1,4 @@
-"""The brush disturbance (spec §2): d_R, d_L ~ U(-delta, delta) F_p, independent, redrawn at
+"""The brush disturbance (docs/model.md §2): d_R, d_L ~ U(-delta, delta) F_p, independent, redrawn at
 every control sample and held for that period.
 
 The draw of control sample k comes from ``fold_in(key, k)``, so a trajectory's disturbance sequence

@@ -18,7 +18,7 @@ of the parameters and the indices apportion the parameters' effect, not disturba
 A parameter with zero spread (uniform lo = hi, normal std = 0) is held at its value and left
 out of the analysis. The Sobol design and the bootstrap are seeded with the study seed.
 
-Results go to ``/gsa/<controller>/`` (spec §9 allows extra groups): ``names``, ``S1``,
+Results go to ``/gsa/<controller>/`` (docs/results-format.md): ``names``, ``S1``,
 ``S1_conf``, ``ST``, ``ST_conf`` [D] and ``values`` [n_evaluations] (Y of each row), with attrs
 ``metric``, ``n_base``, ``n_evaluations``, ``n_not_ok``.
 """

@@ -1,4 +1,4 @@
-"""Per-trajectory metrics (spec §7), accumulated in the scan carry so that no trajectory is kept.
+"""Per-trajectory metrics (docs/model.md §7), accumulated in the scan carry so that no trajectory is kept.
 
 Each metric is taken over the control samples k = 0..N-1 with e_pos = sqrt(e_x^2 + e_y^2),
 on the true state (not the controller's noisy measurement) and the *applied* torque, i.e.
@@ -94,7 +94,7 @@ class Accumulator(NamedTuple):
 def safe_sqrt(x: Any) -> Any:
     """sqrt(x) with derivative 0 instead of inf at x = 0; the value is unchanged everywhere.
 
-    e_pos is exactly 0 at t = 0 (the robot starts on the reference, spec §5), and
+    e_pos is exactly 0 at t = 0 (the robot starts on the reference, docs/model.md §5), and
     d sqrt/dx = inf there turns the zero tangent or cotangent into 0 * inf = NaN (the
     "double where" trick, JAX FAQ "gradients contain NaN where using where").
     """

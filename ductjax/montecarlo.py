@@ -1,6 +1,6 @@
 """The batched engine: sampling with per-sample keys, ``vmap`` over samples, ``jit`` once.
 
-Keys (spec §8-9, common random numbers): with ``root = key(seed)``, sample i uses
+Keys (docs/model.md §8, common random numbers): with ``root = key(seed)``, sample i uses
 ``fold_in(root, i)``, split into a plant key and a disturbance key. Uncertain parameter j (its
 index in the canonical key list) is drawn from ``fold_in(plant_key, j)``. A sample's draws
 therefore depend only on (seed, i), never on chunking, batching or which controller runs it;
@@ -182,7 +182,7 @@ def _signals(s: Any) -> Any:
 
 
 def run_nominal(config: StudyConfig, controller: str | Controller) -> tuple[dict, dict]:
-    """The nominal run (spec §9 ``/nominal``): nominal plant, disturbance on, drawn from the
+    """The nominal run (docs/results-format.md ``/nominal``): nominal plant, disturbance on, drawn from the
     seed. Returns (metrics: name -> scalar, signals: name -> [K])."""
     _, dist_keys = sample_keys(config.study.seed, np.array([NOMINAL_INDEX]))
     m, sig = evaluate(config, controller, {}, dist_keys, observe=_signals)

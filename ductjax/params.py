@@ -6,7 +6,7 @@ substeps, trace decimation) live in :class:`TimeGrid`, which is static. A switch
 a model (``PlantParams.load_transfer``) is a static (meta) field: it is part of the pytree
 structure, not a leaf, so ``jit`` traces one branch and ``vmap``/``grad`` never see it.
 
-Symbols follow the paper (see ``docs/model.md``); defaults are the spec's table §6.
+Symbols follow the paper (see ``docs/model.md``); defaults are the table of docs/model.md §6.
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def _pytree(cls: type) -> type:
 
 @_pytree
 class PlantParams:
-    """The true robot, its brush arm and the brush disturbance (spec §2, §6).
+    """The true robot, its brush arm and the brush disturbance (docs/model.md §2, §6).
 
     The field names are the study-file keys of ``[platform]`` and ``[brush]``.
     """
@@ -138,7 +138,7 @@ SENSOR_UNITS: dict[str, str] = {
 
 @_pytree
 class Gains:
-    """Every controller gain (spec §4, §6). Backstepping ignores the I-PD four.
+    """Every controller gain (docs/model.md §4, §6). Backstepping ignores the I-PD four.
 
     Keeping all eight in one pytree gives both controllers the same gradient layout, and the
     I-PD entries of a backstepping gradient are exactly zero.
@@ -231,7 +231,7 @@ class ControllerParams:
     ``gains`` is a :class:`GainSet` of the controller's gains (``Controller.gains`` order).
 
     ``model`` is the *nominal* robot: the controller uses its mass, inertia, geometry and
-    friction, with W_R = W_L = W/2, and knows nothing of the CM shift or the brush (spec §4).
+    friction, with W_R = W_L = W/2, and knows nothing of the CM shift or the brush (docs/model.md §4).
     """
 
     gains: GainSet
@@ -241,7 +241,7 @@ class ControllerParams:
 
 @dataclasses.dataclass(frozen=True)
 class TimeGrid:
-    """The static time grid (spec §5): N control steps of ``dt``, ``substeps`` RK4 steps each.
+    """The static time grid (docs/model.md §5): N control steps of ``dt``, ``substeps`` RK4 steps each.
 
     ``trace_every`` keeps every trace_every-th control sample in the recorded signals.
     """

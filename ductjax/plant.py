@@ -1,4 +1,4 @@
-"""The true skid-steer robot: shifting CM, smoothed friction, brush disturbance (spec §2).
+"""The true skid-steer robot: shifting CM, smoothed friction, brush disturbance (docs/model.md §2).
 
 Notation (paper's equation numbers; SI units throughout):
 
@@ -27,7 +27,7 @@ Extensions (off by default; docs/model.md "Extensions"):
     I omega' = (W_R tau_R - W_L tau_L)/r - M_r + W_R d_R - W_L d_L
 
 Integration is classical RK4 with the torques and the disturbance held (zero-order hold) and
-dCM evaluated at every stage time (spec §5).
+dCM evaluated at every stage time (docs/model.md §5).
 """
 
 from __future__ import annotations
@@ -76,12 +76,12 @@ class Resistance(NamedTuple):
 
 
 def smooth_sign(x: Any, eps: Any) -> Any:
-    """s(x) = tanh(x / eps), the differentiable stand-in for sgn(x) (spec §2)."""
+    """s(x) = tanh(x / eps), the differentiable stand-in for sgn(x) (docs/model.md §2)."""
     return jnp.tanh(x / eps)
 
 
 def arm_angle(p: PlantParams, t: Any) -> Any:
-    """Brush-arm angle theta(t) in [0, pi] [rad] (eq. 10, spec §2)."""
+    """Brush-arm angle theta(t) in [0, pi] [rad] (eq. 10, docs/model.md §2)."""
     return 0.5 * jnp.pi * (1.0 - jnp.cos(2.0 * jnp.pi * p.arm_frequency * t + p.arm_phase))
 
 
@@ -127,7 +127,7 @@ def resistance(
 
 
 def dynamics(p: PlantParams, s: PlantState, tau: Any, d: Any, dcm: Any) -> PlantState:
-    """Time derivative of the state (spec §2).
+    """Time derivative of the state (docs/model.md §2).
 
     Args:
         p: the true plant.
@@ -179,7 +179,7 @@ def _axpy(a: Any, x: PlantState, y: PlantState) -> PlantState:
 def rk4_step(
     p: PlantParams, s: PlantState, tau: Any, d: Any, h: Any, dcm: tuple[Any, Any, Any]
 ) -> PlantState:
-    """One classical RK4 step of length h, tau and d held (spec §5).
+    """One classical RK4 step of length h, tau and d held (docs/model.md §5).
 
     ``dcm`` is the CM shift at the step's start, midpoint and end [m]: it depends on time
     only, so :func:`integrate` evaluates it for all the stage times of a control period at once.

@@ -1,4 +1,4 @@
-"""Reference paths (spec §3).
+"""Reference paths (docs/model.md §3).
 
 A path is a frozen pytree with a ``position(t) -> (x_r, y_r)`` method [m]. Heading, speed, yaw
 rate and their time derivatives follow from it exactly, through nested ``jax.jvp`` (no finite
@@ -73,7 +73,7 @@ def _derivatives(position: Callable[[Any], Any], t: Any) -> tuple[Any, Any, Any,
 
 
 def sample_from_position(position: Callable[[Any], Any], t: Any) -> RefSample:
-    """The full reference at t from a position function p_r(t) -> (x, y) (spec §3)."""
+    """The full reference at t from a position function p_r(t) -> (x, y) (docs/model.md §3)."""
     (x, y), (dx, dy), (ddx, ddy), (dddx, dddy) = _derivatives(
         lambda s: jnp.stack(position(s)), t
     )
@@ -367,7 +367,7 @@ class PivotTurn:
 
     Every profile is a quintic smoothstep, so phi_r, omega_r and v_ref are C^2 and their
     derivatives continuous. With v_ref = 0 the heading cannot come from the velocity, so this
-    path overrides ``sample`` and supplies phi_r and omega_r itself (spec §3).
+    path overrides ``sample`` and supplies phi_r and omega_r itself (docs/model.md §3).
 
     What the controllers do here (measured in ``docs/paths.md``): with v_ref = 0 the
     backstepping law reduces to v_c1 = k1 e_x and v_c2 = omega_r (the k2 v_ref e_y and

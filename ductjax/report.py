@@ -1,6 +1,6 @@
 """``ductjax report FILE.h5``: figures and one self-contained HTML page from a results file.
 
-The report reads the results file only (spec §9); nothing is re-simulated. This module turns
+The report reads the results file only (docs/results-format.md); nothing is re-simulated. This module turns
 the stored arrays into the data each figure needs (ok-sample masks, percentile bands, paired
 differences, means of |gradient|), hands it to :mod:`ductjax.plots`, and fills
 ``templates/report.html``. Groups written by other commands (``/sensitivity``, ``/tuning``,

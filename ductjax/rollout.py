@@ -1,4 +1,4 @@
-"""One closed-loop trajectory as a ``lax.scan`` over control periods (spec §4-5, §7).
+"""One closed-loop trajectory as a ``lax.scan`` over control periods (docs/model.md §4-5, §7).
 
 A control step is a short list of pure stages:
 
@@ -14,7 +14,7 @@ The scan is nested: an outer scan over the K kept samples and an inner scan over
 ``trace_every`` control steps between them, so only decimated signals ever leave the loop.
 Batching (``vmap``) and compilation (``jit``) happen outside, in :mod:`ductjax.montecarlo`.
 
-A trajectory that diverges (e_pos > 1 m) or goes non-finite gets its status (spec §7) and its
+A trajectory that diverges (e_pos > 1 m) or goes non-finite gets its status (docs/model.md §7) and its
 state is frozen from then on, so its metrics stay finite and the batch carries on.
 """
 
@@ -37,7 +37,7 @@ __all__ = ["Signals", "SIGNAL_NAMES", "SIGNAL_UNITS", "initial_state", "rollout"
 
 
 class Signals(NamedTuple):
-    """The recorded signals at one kept control sample k (spec §9 ``/nominal``)."""
+    """The recorded signals at one kept control sample k (docs/results-format.md ``/nominal``)."""
 
     t: Any  # t_k [s]
     X: Any  # [m]
@@ -81,12 +81,12 @@ SIGNAL_UNITS: dict[str, str] = {
 
 
 def e_pos_only(s: Signals) -> Any:
-    """An ``observe`` function that keeps only e_pos [m] as float32 (spec §9 ``/errors``)."""
+    """An ``observe`` function that keeps only e_pos [m] as float32 (docs/results-format.md ``/errors``)."""
     return jnp.sqrt(s.ex * s.ex + s.ey * s.ey).astype(jnp.float32)
 
 
 def initial_state(path: Any, dtype: Any = None) -> PlantState:
-    """On the reference at t = 0: (X_r, Y_r, phi_r, v_ref, omega_r) (spec §5)."""
+    """On the reference at t = 0: (X_r, Y_r, phi_r, v_ref, omega_r) (docs/model.md §5)."""
     ref = path.sample(jnp.zeros((), dtype))
     return PlantState(X=ref.X, Y=ref.Y, phi=ref.phi, v=ref.v, omega=ref.omega)
 

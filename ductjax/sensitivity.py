@@ -1,7 +1,7 @@
 """Gradient-based gain sensitivity of the Monte Carlo study (``ductjax sensitivity``).
 
 For each controller, with the study's samples and disturbance sequences held fixed (common
-random numbers, spec §9):
+random numbers, docs/model.md §8):
 
     J(g)       = (1 / n_ok) sum_{i ok} m_i(g, p_i)       m = ``[sensitivity] metric``
     dJ/dg                                                gradient w.r.t. each of its gains
@@ -9,7 +9,7 @@ random numbers, spec §9):
     dm_i/dp_i                                            per-sample local robustness sensitivity
                                                          to each uncertain plant parameter p
 
-"ok" is status 0 (spec §7), as in ``/summary``. Results go to ``/sensitivity/<controller>/``.
+"ok" is status 0 (docs/model.md §7), as in ``/summary``. Results go to ``/sensitivity/<controller>/``.
 
 Gradient mode: reverse, with ``jax.checkpoint`` on each outer block of the rollout's nested
 scan (:data:`CHECKPOINT_EVERY` control steps). Sample i's metric depends only on its own plant

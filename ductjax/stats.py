@@ -1,4 +1,4 @@
-"""Summary statistics of a study (spec §9 ``/summary``): percentiles, a percentile bootstrap
+"""Summary statistics of a study (docs/results-format.md ``/summary``): percentiles, a percentile bootstrap
 CI of the mean, and paired comparisons on common random numbers. Plain numpy, with an explicit
 ``numpy.random.Generator`` (never the global RNG)."""
 

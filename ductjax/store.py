@@ -231,7 +231,7 @@ def writer_lock(out: str | os.PathLike) -> Iterator[Path]:
 
 
 def write_root(f: h5py.File, config: StudyConfig, prov: Provenance, n_samples: int) -> None:
-    """The root attributes of spec §9."""
+    """The root attributes of docs/results-format.md."""
     a = f.attrs
     a["schema"] = SCHEMA
     a["ductjax_version"] = prov.ductjax_version
@@ -522,7 +522,7 @@ def _one_line(exc: BaseException) -> str:
 
 
 def open_results(path: str | os.PathLike) -> Results:
-    """Read a results file, and check that its parts fit together (spec §9).
+    """Read a results file, and check that its parts fit together (docs/results-format.md).
 
     Raises:
         ResultsError: if the file is missing, a folder, not HDF5, of none of
@@ -764,7 +764,7 @@ def write_study_core(
 
 
 def write_samples(f: h5py.File, config: StudyConfig, samples: Mapping[str, np.ndarray]) -> None:
-    """``/samples/<parameter>`` with its units and distribution (spec §9)."""
+    """``/samples/<parameter>`` with its units and distribution (docs/results-format.md)."""
     units = {u.name: u for u in config.uncertainty}
     for k, v in samples.items():
         ds = f.create_dataset(f"samples/{k}", data=np.asarray(v))

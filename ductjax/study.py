@@ -202,7 +202,7 @@ def run_study(
     on_chunk: Callable[[int, int], None] | None = None,
     force: bool = False,
 ) -> Path:
-    """Run (or resume) a Monte Carlo study and write its results file (spec §9).
+    """Run (or resume) a Monte Carlo study and write its results file (docs/results-format.md).
 
     Args:
         config: a :class:`StudyConfig`, a study-file path or a dict.

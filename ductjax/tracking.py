@@ -1,4 +1,4 @@
-"""Tracking error in the body frame and its derivative (eq. 12, spec §4).
+"""Tracking error in the body frame and its derivative (eq. 12, docs/model.md §4).
 
     e_x   =  cos phi (X_r - X) + sin phi (Y_r - Y)
     e_y   = -sin phi (X_r - X) + cos phi (Y_r - Y)

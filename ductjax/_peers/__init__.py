@@ -2,7 +2,7 @@
 
 Each peer runs the same closed loop as the engine: the backstepping controller (eqs. 13, 14,
 computed torque eq. 9) on the nominal plant with its time-varying CM shift (eq. 10), sampled
-every dt and integrated with ``substeps`` classical RK4 steps, torques held (spec §5). The
+every dt and integrated with ``substeps`` classical RK4 steps, torques held (docs/model.md §5). The
 brush disturbance is zero in every peer (``disturbance_fraction = 0``), so that they agree
 without sharing a random stream. Trajectory i has its own arm phase 2 pi i / batch.
 

@@ -1,12 +1,12 @@
 """The closed loop written once for the NumPy, numba and scipy peers.
 
-Notation is that of :mod:`ductjax.plant` and :mod:`ductjax.controllers.backstepping` (spec §2,
+Notation is that of :mod:`ductjax.plant` and :mod:`ductjax.controllers.backstepping` (docs/model.md §2,
 §4). Every function here is written with NumPy functions and tuples only, so that the same
 source runs on [batch] arrays (the NumPy port), on Python floats (the scipy port) and, each
 function wrapped in ``numba.njit``, on scalars in compiled code (the numba port). Build the
 functions with :func:`build`, passing the wrapper (``lambda f: f`` for plain Python).
 
-The reference is the paper's sine (spec §3) with its derivatives written out:
+The reference is the paper's sine (docs/model.md §3) with its derivatives written out:
 
     x = v_r t,  y = A sin(w t),  w = 2 pi / P
     x' = v_r,   y' = A w cos(w t),   y'' = -A w^2 sin(w t),   y''' = -A w^3 cos(w t)
@@ -27,7 +27,7 @@ import numpy as np
 __all__ = ["Plant", "Gains", "Sine", "Packed", "pack", "phases", "build", "finalize",
            "METRIC_NAMES", "N_ACC"]
 
-#: the metrics of spec §7, in the order of :class:`ductjax.metrics.Metrics`
+#: the metrics of docs/model.md §7, in the order of :class:`ductjax.metrics.Metrics`
 METRIC_NAMES = ("pos_rms", "pos_max", "pos_ss", "pos_final", "heading_rms", "vel_rms",
                 "omega_rms", "effort", "tau_peak", "sat_fraction", "status")
 #: running sums: sum e_pos^2, max e_pos, sum e_pos (t >= 2T/3), last e_pos, sum e_phi^2,
@@ -37,7 +37,7 @@ DIVERGENCE_LIMIT = 1.0  # [m], as ductjax.metrics
 
 
 class Plant(NamedTuple):
-    """The robot's parameters as floats (spec §6 names); the arm phase is per trajectory."""
+    """The robot's parameters as floats (docs/model.md §6 names); the arm phase is per trajectory."""
 
     length: float
     track: float
@@ -134,7 +134,7 @@ def build(jit: Callable[[Callable], Callable]) -> Model:
 
     @jit
     def dynamics(p, s, tau_R, tau_L, dcm):
-        """s' for s = (X, Y, phi, v, omega), no disturbance (spec §2)."""
+        """s' for s = (X, Y, phi, v, omega), no disturbance (docs/model.md §2)."""
         X, Y, phi, v, omega = s
         half_W = 0.5 * p.track
         W_R = half_W + dcm
@@ -147,7 +147,7 @@ def build(jit: Callable[[Callable], Callable]) -> Model:
 
     @jit
     def rk4_step(p, psi, s, tau_R, tau_L, t, h):
-        """One classical RK4 step from t, torques held, dCM at each stage time (spec §5)."""
+        """One classical RK4 step from t, torques held, dCM at each stage time (docs/model.md §5)."""
         X, Y, phi, v, omega = s
         dcm_half = cm_shift(p, psi, t + 0.5 * h)
         a = dynamics(p, s, tau_R, tau_L, cm_shift(p, psi, t))
@@ -183,7 +183,7 @@ def build(jit: Callable[[Callable], Callable]) -> Model:
 
     @jit
     def initial_state(r):
-        """On the reference at t = 0 (spec §5)."""
+        """On the reference at t = 0 (docs/model.md §5)."""
         ref = reference(r, 0.0)
         return (ref[0], ref[1], ref[2], ref[3], ref[4])
 

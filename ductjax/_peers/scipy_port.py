@@ -1,6 +1,6 @@
 """The usual single-trajectory approach: one ``scipy.integrate.solve_ivp`` call per control
 period, per trajectory, with the torques held over the call and dCM(t) evaluated wherever the
-solver asks (spec §5). The controller and the metrics are :mod:`._model`'s, on Python floats.
+solver asks (docs/model.md §5). The controller and the metrics are :mod:`._model`'s, on Python floats.
 
 The solver is RK45 (``solve_ivp``'s default method) with tight tolerances, ``rtol = 1e-8``
 and ``atol = 1e-10``, so that it converges to the exact solution of the sampled loop (to about

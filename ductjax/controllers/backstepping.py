@@ -1,4 +1,4 @@
-"""Backstepping kinematic controller with computed torque (eqs. 9, 13, 14; spec §4).
+"""Backstepping kinematic controller with computed torque (eqs. 9, 13, 14; docs/model.md §4).
 
     v_c1  = v_ref cos e_phi + k1 e_x                                           eq. 13
     v_c2  = omega_r + k2 v_ref e_y + k3 v_ref sin e_phi

@@ -1,4 +1,4 @@
-"""Backstepping plus the discrete I-PD of eqs. 15-16, exactly as printed (spec §4).
+"""Backstepping plus the discrete I-PD of eqs. 15-16, exactly as printed (docs/model.md §4).
 
 On e_k = (e_x, e_y) at each sample, with beta = Td / (dt + eta Td):
 
