@@ -1,4 +1,4 @@
-"""``ductjax bench``: the engine against its peers on the same closed loop (issue 6).
+"""``ductjax bench``: the engine against its peers on the same closed loop.
 
 Every peer runs the backstepping controller on the nominal plant, with its time-varying CM
 shift, for ``batch`` trajectories of ``horizon`` seconds: dt = 0.01 s, ``substeps`` classical
@@ -52,7 +52,7 @@ SCHEMA = "ductjax-bench/1"
 #: error (2.6e-5 of pos_rms, see ``_peers.scipy_port``). float32 is checked loosely, for a
 #: wrong model rather than for drift: its positions accumulate rounding (X ~ 1 m against
 #: tracking errors ~ 1e-4 m), which put pos_rms 1.5% off at batch 1024, horizon 10 s. The 1%
-#: aim of issue 6 is the float32-mode test's to hold; the bench reports the figure.
+#: aim is tests/test_float32.py's to hold; the bench reports the figure.
 TOLERANCES: dict[str, float] = {"ductjax-f32": 5e-2, "scipy": 1e-4}
 DEFAULT_TOLERANCE = 1e-6
 #: metrics float32 is checked on. pos_final and pos_ss (one sample, a short window) carry the

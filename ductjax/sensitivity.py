@@ -305,8 +305,8 @@ class GainSensitivity:
 
     @property
     def fd_max_rel_err(self) -> float:
-        """The worst relative error over the entries with |grad| > 1e-6 |J| (the issue's
-        correctness goal)."""
+        """The worst relative error over the entries with |grad| > 1e-6 |J| (the
+        correctness goal of the FD check)."""
         big = np.abs(self.fd_grad_ad) > 1e-6 * abs(self.J)
         big &= np.isfinite(self.fd_grad)
         return float(self.fd_rel_err[big].max()) if big.any() else 0.0

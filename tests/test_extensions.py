@@ -1,4 +1,4 @@
-"""The model extensions (issue 8): load transfer with the CM, motor torque saturation with
+"""The model extensions (docs/model.md §11): load transfer with the CM, motor torque saturation with
 ``sat_fraction``, sensor noise. Each is off by default; each is checked on a case solvable by
 hand, and the closed loop is checked one step at a time against the plant."""
 

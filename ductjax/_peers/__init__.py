@@ -1,4 +1,4 @@
-"""Peer implementations of the ductjax closed loop, for ``ductjax bench`` (issue 6).
+"""Peer implementations of the ductjax closed loop, for ``ductjax bench``.
 
 Each peer runs the same closed loop as the engine: the backstepping controller (eqs. 13, 14,
 computed torque eq. 9) on the nominal plant with its time-varying CM shift (eq. 10), sampled
