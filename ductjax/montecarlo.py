@@ -192,11 +192,11 @@ def run_nominal(config: StudyConfig, controller: str | Controller) -> tuple[dict
 
 
 # Each device call's batch is a multiple of this. XLA's CPU kernels for a batch of 1 or 4
-# differ from the general vectorised loop in the last bits (measured 1e-18 and 1e-15 on
-# pos_rms); from 8 on, every size tried gives the same bits, so chunking never shows.
+# differ from the general vectorised loop in the last bits (docs/performance.md); from 8 on,
+# every size tried gives the same bits, so chunking never shows.
 _LANES = 8
 #: Largest batch of one device call. CPU time per sample grows with the batch once the
-#: working set leaves the core's cache (measured: 6.8 ms at 128, 9.2 ms at 512, 11 ms at 1024).
+#: working set leaves the core's cache (docs/performance.md).
 DEVICE_BATCH = 128
 
 
@@ -261,9 +261,8 @@ def evaluate(
         return [(j, piece_on(j)) for j in range(d, n_pieces, len(devices))]
 
     # One thread per device: a CPU device runs a computation in the thread that waits for it,
-    # so asynchronous dispatch from one thread runs the devices one after the other. Measured
-    # (2 cores, 256 samples, 10 s): one thread 5.6e6 RK4 steps/s, a thread per device 1.2e7,
-    # the same as an SPMD jit, and bitwise equal to one device.
+    # so asynchronous dispatch from one thread runs the devices one after the other
+    # (docs/performance.md); a thread per device is bitwise equal to one device.
     with ThreadPoolExecutor(max_workers=len(devices)) as pool:
         done = [r for rs in pool.map(device_worker, range(min(len(devices), n_pieces)))
                 for r in rs]

@@ -18,20 +18,7 @@ gradient together (8 gain and 7 x n parameter directions). Forward mode needs on
 direction: 8 for the gains, and 7 more (one broadcast tangent per parameter) for the
 per-sample parameter gradients. It needs no tape, but its cost grows with the directions.
 
-Measured (backstepping_ipd, 64 samples, float64, one pinned core of a shared, loaded 2-core
-box; the jitted call after compilation, best of 2; cost relative to forward J):
-
-    horizon 10 s:  forward 0.22 s; reverse + checkpoint 0.78 s (3.5x, peak RSS 710 MB);
-                   reverse without checkpoint 1.01 s (4.5x, 1216 MB); jacfwd over the
-                   8 gains 1.36 s (6.1x); jacfwd over 8 gains + 7 parameters 6.6 s (30x)
-    horizon 60 s:  forward 2.8 s; reverse + checkpoint 12.1 s (4.3x, peak RSS 714 MB)
-
-Without checkpointing the tape holds every RK4 stage of every step: 13 MB per 10 s sample
-measured, so ~80 MB per 60 s sample and ~20 GB for a 256-sample chunk. With it the tape is one
-carry per block plus one block's inside. Reverse and forward mode agree to 8 printed digits. On the paper study (256 samples x 60 s per
-chunk, both controllers) the gradient costs 3.9x (backstepping) and 3.6x (backstepping_ipd)
-one forward evaluation of J, and the whole ``sensitivity`` command peaks at 1.06 GB RSS for
-1000 samples.
+The measured cost and memory of each mode are in docs/performance.md.
 """
 
 from __future__ import annotations
@@ -74,8 +61,7 @@ __all__ = [
 HELP = "gradient of the mean metric w.r.t. the gains, elasticities, FD check, parameter gradients"
 
 #: Control steps per checkpointed block: the tape keeps N / 10 carries and one recomputed
-#: block of 10 steps x 10 RK4 substeps. Measured at 60 s, 64 samples: 10 -> 12.1 s, 714 MB;
-#: 40 -> 14.4 s, 767 MB.
+#: block of 10 steps x 10 RK4 substeps; 10 is faster and smaller than 40 (docs/performance.md).
 CHECKPOINT_EVERY = 10
 
 

@@ -185,8 +185,7 @@ def tune(config: StudyConfig, *, log: Any = None) -> TuningResult:
     logm = _log_mask(start.names, g0)
     theta = np.where(logm, np.log(np.where(logm, g0, 1.0)), g0)
     # The training samples are one batch: CVaR couples them. With checkpointing the reverse
-    # pass costs ~2 MB per 60 s sample (peak RSS 885 MB for 256 samples, both controllers,
-    # against ~390 MB for an idle JAX process): n_train = 1000 needs about 2 GB.
+    # pass costs ~2 MB per 60 s sample: n_train = 1000 needs about 2 GB (docs/performance.md).
     batch = sens.Batch.of(config, train_indices(config))
     weights = (jnp.asarray(t.cvar_weight), jnp.asarray(t.effort_weight))
     opt = optax.adam(t.learning_rate)
