@@ -79,7 +79,7 @@ def estimate(config: StudyConfig, *, nominal_only: bool = False) -> Estimate:
     s, t = config.study, config.time
     n_ctrl = len(s.controllers)
     n_steps = t.n_steps
-    k = -(-n_steps // s.trace_every)  # kept samples K
+    k = -(-n_steps // s.trace_every)  # kept steps K
     word = 4 if s.dtype == "float32" else 8
     signals = len(SIGNAL_NAMES) * k * word  # one trajectory's traces [bytes]
     nominal = n_ctrl * _LANES * signals

@@ -1,7 +1,7 @@
 """The brush disturbance (docs/model.md §2): d_R, d_L ~ U(-delta, delta) F_p, independent, redrawn at
-every control sample and held for that period.
+every control step and held for that period.
 
-The draw of control sample k comes from ``fold_in(key, k)``, so a trajectory's disturbance sequence
+The draw of control step k comes from ``fold_in(key, k)``, so a trajectory's disturbance sequence
 depends only on its key and never on how trajectories are batched or chunked.
 """
 
@@ -17,7 +17,7 @@ __all__ = ["brush_force", "disturbance_sequence"]
 
 
 def brush_force(p: PlantParams, key: Any, k: Any) -> Any:
-    """(d_R, d_L) [N], shape [2], for control sample k."""
+    """(d_R, d_L) [N], shape [2], for control step k."""
     dtype = jax.numpy.result_type(p.pressing_force)
     # Drawn in float32 whatever the study dtype, so that float32 and float64 studies see the
     # same brush forces (a float64 draw consumes other random bits); 24 bits of resolution

@@ -1,6 +1,6 @@
 """Per-trajectory metrics (docs/model.md §7), accumulated in the scan carry so that no trajectory is kept.
 
-Each metric is taken over the control samples k = 0..N-1 with e_pos = sqrt(e_x^2 + e_y^2),
+Each metric is taken over the control steps k = 0..N-1 with e_pos = sqrt(e_x^2 + e_y^2),
 on the true state (not the controller's noisy measurement) and the *applied* torque, i.e.
 after the motor saturation clip (so tau_peak <= tau_max):
 
@@ -76,7 +76,7 @@ METRIC_UNITS: dict[str, str] = {
 
 
 class Accumulator(NamedTuple):
-    """Running sums over the control samples."""
+    """Running sums over the control steps."""
 
     sum_pos2: Any
     max_pos: Any
@@ -123,7 +123,7 @@ def accumulate(
     n_steps: int,
     saturated: Any = False,
 ) -> Accumulator:
-    """Add control sample k. ``tau`` [2] is the applied torque, ``saturated`` whether either
+    """Add control step k. ``tau`` [2] is the applied torque, ``saturated`` whether either
     side was at the limit; ``n_steps`` (N) is static."""
     in_ss = 3 * k >= 2 * n_steps
     return acc._replace(

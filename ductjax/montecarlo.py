@@ -224,7 +224,7 @@ def evaluate(
         dist_keys: [n] disturbance keys.
         pad_to: pad the batch to at least this many samples, so that a study's last, short
             chunk has the same piece shape (and compiled program) as the others.
-        observe: what the rollout records at each kept sample.
+        observe: what the rollout records at each kept step.
 
     Returns:
         (Metrics of [n] numpy arrays, observe(signals) with leading axes [n, K]).

@@ -243,7 +243,7 @@ class ControllerParams:
 class TimeGrid:
     """The static time grid (docs/model.md §5): N control steps of ``dt``, ``substeps`` RK4 steps each.
 
-    ``trace_every`` keeps every trace_every-th control sample in the recorded signals.
+    ``trace_every`` keeps every trace_every-th control step in the recorded signals.
     """
 
     n_steps: int = 6000
@@ -253,7 +253,7 @@ class TimeGrid:
 
     @property
     def n_kept(self) -> int:
-        """Number of kept samples K = ceil(N / trace_every)."""
+        """Number of kept steps K = ceil(N / trace_every)."""
         return -(-self.n_steps // self.trace_every)
 
     @property

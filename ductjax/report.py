@@ -53,7 +53,7 @@ def _ok(results, controller: str) -> np.ndarray:
 
 
 def _kept_times(results, k: int) -> np.ndarray:
-    """[K] times [s] of the kept samples: the nominal run's, or rebuilt from the config."""
+    """[K] times [s] of the kept steps: the nominal run's, or rebuilt from the config."""
     return results.kept_times(k)
 
 

@@ -10,7 +10,7 @@ A control step is a short list of pure stages:
 tau_max = inf). The controller sees the measurement; the metrics, the recorded signals and
 the plant use the true state and the applied (clipped) torque.
 
-The scan is nested: an outer scan over the K kept samples and an inner scan over the
+The scan is nested: an outer scan over the K kept steps and an inner scan over the
 ``trace_every`` control steps between them, so only decimated signals ever leave the loop.
 Batching (``vmap``) and compilation (``jit``) happen outside, in :mod:`ductjax.montecarlo`.
 
@@ -37,7 +37,7 @@ __all__ = ["Signals", "SIGNAL_NAMES", "SIGNAL_UNITS", "initial_state", "rollout"
 
 
 class Signals(NamedTuple):
-    """The recorded signals at one kept control sample k (docs/results-format.md ``/nominal``)."""
+    """The recorded signals at one kept control step k (docs/results-format.md ``/nominal``)."""
 
     t: Any  # t_k [s]
     X: Any  # [m]
@@ -119,7 +119,7 @@ def rollout(
         path: a reference path (``ductjax.reference``).
         key: the trajectory's disturbance key (the sensor noise key is derived from it).
         grid: static time grid (N, dt, substeps, trace_every).
-        observe: maps the :class:`Signals` of a kept sample to what is recorded.
+        observe: maps the :class:`Signals` of a kept step to what is recorded.
         unroll: ``unroll`` of the RK4 substep scan.
         sensor: the sensor noise std devs, or None for exact measurements (static choice).
         checkpoint: wrap each outer block (``trace_every`` control steps) in
@@ -128,7 +128,7 @@ def rollout(
 
     Returns:
         The :class:`~ductjax.metrics.Metrics` and ``observe(signals)`` stacked over the
-        K = ceil(N / trace_every) kept samples (leading axis K).
+        K = ceil(N / trace_every) kept steps (leading axis K).
     """
     n, every = grid.n_steps, grid.trace_every
     n_blocks = grid.n_kept

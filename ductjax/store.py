@@ -348,7 +348,7 @@ class Results:
             out.update(zip(self.controllers, (str(x) for x in stored)))
         return out
     def kept_times(self, k: int) -> np.ndarray:
-        """[k] times [s] of the kept control samples (every ``trace_every``-th control period,
+        """[k] times [s] of the kept control steps (every ``trace_every``-th control period,
         docs/model.md §10): the nominal run's ``t``, or rebuilt from the config."""
         for run in self.nominal.values():
             t = run["signals"].get("t")
@@ -392,7 +392,7 @@ class Results:
         Data variables: ``e_pos`` [controller, sample, time] float32 in m (only if the file
         has ``/errors``, i.e. ``store_errors = true``); every metric [controller, sample]
         (``status`` int8); every drawn parameter [sample]. Coordinates: ``controller``,
-        ``sample`` (the Monte Carlo index), ``time`` [s] of the kept control samples (see
+        ``sample`` (the Monte Carlo index), ``time`` [s] of the kept control steps (see
         :meth:`kept_times`). Each variable's ``units`` attribute holds its unit; parameters
         also carry ``distribution``. A file without Monte Carlo samples gives sample length 0.
 

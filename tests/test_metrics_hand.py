@@ -27,7 +27,7 @@ DT = 0.01
 
 
 def _trajectory(n: int) -> dict[str, np.ndarray]:
-    """A short trajectory of n control samples: fixed, irregular values (no pattern that a
+    """A short trajectory of n control steps: fixed, irregular values (no pattern that a
     wrong index or sign could reproduce by chance)."""
     k = np.arange(n, dtype=np.float64)
     e_pos = 0.01 * (1.0 + k) + 0.003 * (k % 4)  # largest near the end but not at k = N-1

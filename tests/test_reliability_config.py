@@ -126,7 +126,7 @@ def test_the_estimate_counts_steps_and_memory():
                                 "trace_every": 10}, "time": {"horizon": 10.0}})
     e = budget.estimate(cfg)
     assert e.steps == (1000 + 4 + 1) * 2 * 1000 * 10
-    k = 100  # kept samples
+    k = 100  # kept steps
     # metrics + drawn values + index, and a copy
     assert e.memory["stored metrics"] == 2 * 1000 * (2 * 11 * 8 + 8 * (7 + 1))
     assert e.memory["one chunk"] == 2 * 2 * 104 * (4 * k + 11 * 8)

@@ -85,14 +85,14 @@ def test_open_results_round_trip(finished):
     assert r.summary["backstepping"]["pos_rms"]["mean"] == pytest.approx(pos.mean())
     d = pos - r.metrics["backstepping_ipd"]["pos_rms"]
     assert r.paired["backstepping_ipd"]["pos_rms"]["win_rate"] == pytest.approx(np.mean(d > 0))
-    # e_pos in /errors is the metric's integrand at the kept samples, so per sample its max
+    # e_pos in /errors is the metric's integrand at the kept steps, so per sample its max
     # is at most pos_max; /errors is float32, whose rounding may lift it by <= 2^-24 relative
     for c in r.config.controller_names:
         kept_max = r.errors[c].max(axis=1).astype(np.float64)
         pos_max = r.metrics[c]["pos_max"]
         assert kept_max.shape == pos_max.shape == (10,)
         assert np.all(kept_max <= pos_max * (1 + 2.0**-24)), (c, kept_max - pos_max)
-        assert np.all(kept_max > 0.5 * pos_max)  # the kept samples see most of the error
+        assert np.all(kept_max > 0.5 * pos_max)  # the kept steps see most of the error
     np.testing.assert_allclose(r.errors["backstepping"][:3], np.hypot(
         r.traces["backstepping"]["ex"], r.traces["backstepping"]["ey"]), rtol=1e-6)
 

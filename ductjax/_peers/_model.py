@@ -218,7 +218,7 @@ def build(jit: Callable[[Callable], Callable]) -> Model:
 
     @jit
     def accumulate(acc, in_ss, e_pos, ephi, ev, ew, tau_R, tau_L):
-        """Add one control sample to the running sums; ``in_ss``: t_k >= 2T/3 (a bool)."""
+        """Add one control step to the running sums; ``in_ss``: t_k >= 2T/3 (a bool)."""
         return (acc[0] + e_pos * e_pos,
                 np.maximum(acc[1], e_pos),
                 acc[2] + (e_pos if in_ss else 0.0 * e_pos),
