@@ -134,13 +134,13 @@ def _forward(gains, plants, keys, model, dt, path, sensor, *, controller, grid, 
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "grid", "names", "reduce"))
-def _value_and_grads(gains, plants, keys, model, dt, path, sensor, theta, *, controller, grid,
+def _value_and_grads(gains, plants, keys, model, dt, path, sensor, weights, *, controller, grid,
                      names, reduce):
     def f(g, p):
         values, status = _metrics(
             g, p, keys, model, dt, path, sensor, controller, grid, names, True
         )
-        return reduce(values, status, theta), (values, status)
+        return reduce(values, status, weights), (values, status)
 
     (value, (values, status)), (g_bar, p_bar) = jax.value_and_grad(
         f, argnums=(0, 1), has_aux=True
@@ -167,9 +167,9 @@ def value_and_grads(
     batch: Batch,
     names: tuple[str, ...],
     reduce: Callable[[Any, Any, Any], Any],
-    theta: Any,
+    weights: Any,
 ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-    """One reverse pass of ``reduce(values [len(names), size], status [size], theta)``.
+    """One reverse pass of ``reduce(values [len(names), size], status [size], weights)``.
 
     ``reduce`` must be a module-level function (it is a static argument of ``jit``).
 
@@ -181,7 +181,7 @@ def value_and_grads(
     model, dt, path, sensor = _static(config)
     value, values, status, g_bar, p_bar = _value_and_grads(
         cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, path, sensor,
-        theta, controller=config.controller(controller), grid=_grid(config), names=names,
+        weights, controller=config.controller(controller), grid=_grid(config), names=names,
         reduce=reduce,
     )
     n = batch.n

@@ -63,9 +63,9 @@ def cvar(x: Any, alpha: float = ALPHA) -> Any:
     return jnp.sum(w * jnp.sort(x)[::-1]) / k
 
 
-def objective(values: Any, status: Any, theta: Any) -> Any:
-    """F of the module docstring; values [2, n] = (metric, effort), theta = (lambda, mu)."""
-    lam, mu = theta
+def objective(values: Any, status: Any, weights: Any) -> Any:
+    """F of the module docstring; values [2, n] = (metric, effort), weights = (lambda, mu)."""
+    lam, mu = weights
     return jnp.mean(values[0]) + lam * cvar(values[0]) + mu * jnp.mean(values[1])
 
 
