@@ -153,7 +153,7 @@ def batch_rollout(
     plants: PlantParams,
     cparams: ControllerParams,
     path: Any,
-    dist_keys: Any,
+    disturbance_keys: Any,
     sensor: SensorParams | None = None,
     *,
     controller: Controller,
@@ -163,7 +163,7 @@ def batch_rollout(
     checkpoint: bool = False,
 ) -> tuple[Any, Any]:
     """``vmap`` of :func:`~ductjax.rollout.rollout` over samples (leading axis of ``plants``
-    and ``dist_keys``); the controller and the sensor are shared. ``checkpoint``: see
+    and ``disturbance_keys``); the controller and the sensor are shared. ``checkpoint``: see
     ``rollout``."""
 
     def one(p, key):
@@ -171,7 +171,7 @@ def batch_rollout(
             p, controller, cparams, path, key, grid, observe, unroll, sensor, checkpoint=checkpoint
         )
 
-    return jax.vmap(one)(plants, dist_keys)
+    return jax.vmap(one)(plants, disturbance_keys)
 
 
 _batch_jit = jax.jit(batch_rollout, static_argnames=("controller", "grid", "observe", "unroll"))
@@ -184,8 +184,8 @@ def _signals(s: Any) -> Any:
 def run_nominal(config: StudyConfig, controller: str | Controller) -> tuple[dict, dict]:
     """The nominal run (docs/results-format.md ``/nominal``): nominal plant, disturbance on, drawn from the
     seed. Returns (metrics: name -> scalar, signals: name -> [K])."""
-    _, dist_keys = sample_keys(config.study.seed, np.array([NOMINAL_INDEX]))
-    m, sig = evaluate(config, controller, {}, dist_keys, observe=_signals)
+    _, disturbance_keys = sample_keys(config.study.seed, np.array([NOMINAL_INDEX]))
+    m, sig = evaluate(config, controller, {}, disturbance_keys, observe=_signals)
     metrics = {k: v[0] for k, v in defined_metrics(m).items()}
     signals = {k: v[0] for k, v in zip(SIGNAL_NAMES, sig)}
     return metrics, signals
@@ -204,7 +204,7 @@ def evaluate(
     config: StudyConfig,
     controller: str | Controller,
     draws: dict[str, Any],
-    dist_keys: Any,
+    disturbance_keys: Any,
     *,
     pad_to: int = 0,
     observe: Callable = e_pos_only,
@@ -221,7 +221,7 @@ def evaluate(
     Args:
         controller: the study's controller, or its name.
         draws: parameter name -> [n] plant values (the other parameters stay nominal).
-        dist_keys: [n] disturbance keys.
+        disturbance_keys: [n] disturbance keys.
         pad_to: pad the batch to at least this many samples, so that a study's last, short
             chunk has the same piece shape (and compiled program) as the others.
         observe: what the rollout records at each kept step.
@@ -230,7 +230,7 @@ def evaluate(
         (Metrics of [n] numpy arrays, observe(signals) with leading axes [n, K]).
     """
     devices = jax.local_devices()
-    n = len(dist_keys)
+    n = len(disturbance_keys)
     size = max(pad_to, n)
     piece = min(DEVICE_BATCH, -(-size // len(devices)))
     piece = _LANES * -(-piece // _LANES)
@@ -238,7 +238,7 @@ def evaluate(
     total = piece * n_pieces
     take = np.minimum(np.arange(total), n - 1)  # pad by repeating the last sample
     plants = plant_batch(config, {k: np.asarray(v)[take] for k, v in draws.items()}, total)
-    keys = dist_keys[take]
+    keys = disturbance_keys[take]
     controller = config.controller(controller)
     shared = (
         controller_params(config, controller),
@@ -272,9 +272,9 @@ def evaluate(
 
 def _run(config: StudyConfig, controller: str | Controller, indices: np.ndarray, pad_to: int, observe):
     idx = np.asarray(indices, np.uint32)
-    _, dist_keys = sample_keys(config.study.seed, idx)
+    _, keys = sample_keys(config.study.seed, idx)
     return evaluate(
-        config, controller, draw_samples(config, idx), dist_keys, pad_to=pad_to, observe=observe
+        config, controller, draw_samples(config, idx), keys, pad_to=pad_to, observe=observe
     )
 
 

@@ -18,7 +18,7 @@ import jax
 import numpy as np
 
 from ductjax import budget
-from ductjax import distributed as dist
+from ductjax import distributed
 from ductjax import montecarlo as mc
 from ductjax import store
 from ductjax.config import StudyConfig, StudyError, load_study
@@ -37,7 +37,7 @@ def provenance(wall_time_s: float) -> store.Provenance:
         ductjax_version=__version__,
         jax_version=jax.__version__,
         backend=jax.default_backend(),
-        devices=dist.device_count(),
+        devices=distributed.device_count(),
         wall_time_s=wall_time_s,
     )
 
@@ -241,7 +241,7 @@ def run_study(
                 held.enter_context(store.writer_lock(out))
         except StudyError as exc:
             if several:
-                dist.broadcast_from_0({"error": str(exc)})
+                distributed.broadcast_from_0({"error": str(exc)})
             raise
         return _run_study(config, out, overwrite, progress, on_chunk)
 
@@ -293,10 +293,10 @@ def _run_study(
             gaps = missing_ranges(partial.completed(), n)
         except StudyError as exc:
             if several:
-                dist.broadcast_from_0({"error": str(exc)})
+                distributed.broadcast_from_0({"error": str(exc)})
             raise
     if several:
-        gaps = [tuple(r) for r in dist.broadcast_from_0(gaps)]
+        gaps = [tuple(r) for r in distributed.broadcast_from_0(gaps)]
 
     if lead and not partial.has("nominal"):
         t0 = time.perf_counter()
@@ -368,6 +368,6 @@ def _chunk_results(
     if jax.process_count() == 1:
         idx = np.arange(start, stop)
         return {c.name: mc.run_samples(config, c, idx, pad_to=chunk) for c in config.controllers()}
-    idx, n_real, pad_to = dist.share(start, stop, chunk)
+    idx, n_real, pad_to = distributed.share(start, stop, chunk)
     mine = {c.name: mc.run_samples(config, c, idx, pad_to=pad_to) for c in config.controllers()}
-    return dist.gather_to_0(mine, n_real)
+    return distributed.gather_to_0(mine, n_real)

@@ -122,7 +122,7 @@ def test_closed_loop_against_solve_ivp(controller):
     cp = _cparams(plant)
     p64, path64 = cast(plant, F64), cast(path, F64)
     _, sig = jax.jit(lambda: rollout(p64, ctrl, cp, path64, key, grid))()
-    dist = np.asarray(disturbance_sequence(p64, key, n))
+    forces = np.asarray(disturbance_sequence(p64, key, n))
 
     step = jax.jit(lambda cs, obs, t: ctrl.step(cs, obs, path64.sample(t), cp))
     y = np.array([sig.X[0], sig.Y[0], sig.phi[0], sig.v[0], sig.omega[0]])
@@ -133,7 +133,7 @@ def test_closed_loop_against_solve_ivp(controller):
         states.append(y)
         tau, cstate, _ = step(cstate, PlantState(*map(jnp.float64, y)), jnp.float64(t))
         sol = solve_ivp(_rhs_numpy, (t, t + dt), y, method="DOP853", rtol=1e-11, atol=1e-13,
-                        args=(plant, np.asarray(tau), dist[k]))
+                        args=(plant, np.asarray(tau), forces[k]))
         y = sol.y[:, -1]
     states = np.array(states)
     rk4 = np.stack([sig.X, sig.Y, sig.phi, sig.v, sig.omega], axis=1)

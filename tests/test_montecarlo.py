@@ -53,10 +53,10 @@ def test_sample_equals_a_single_run(short_study, controller):
     batch, e_pos = mc.run_samples(cfg, controller, np.arange(8))
     draws = {k: float(v[0]) for k, v in mc.draw_samples(cfg, np.array([i])).items()}
     plant = cast(PlantParams(**(dict(cfg.plant.__dict__) | draws)), jnp.float64)
-    _, dist_keys = mc.sample_keys(cfg.study.seed, np.array([i]))
+    _, disturbance_keys = mc.sample_keys(cfg.study.seed, np.array([i]))
     m, sig = jax.jit(
         lambda: rollout(plant, CONTROLLERS[controller], mc.controller_params(cfg),
-                        cast(cfg.reference, jnp.float64), dist_keys[0], mc.time_grid(cfg))
+                        cast(cfg.reference, jnp.float64), disturbance_keys[0], mc.time_grid(cfg))
     )()
     for name, value in zip(METRIC_NAMES, m):
         np.testing.assert_allclose(batch[name][i], value, rtol=1e-12, err_msg=name)

@@ -32,11 +32,11 @@ def run(spec: dict[str, Any], repeat: int = 1, dtype: str = "float64") -> dict[s
     cfg = dataclasses.replace(cfg, study=dataclasses.replace(cfg.study, dtype=dtype))
     batch = int(spec["batch"])
     draws = {"arm_phase": _model.phases(batch)}
-    _, dist_keys = mc.sample_keys(cfg.study.seed, np.arange(batch))  # unused: fraction is 0
+    _, disturbance_keys = mc.sample_keys(cfg.study.seed, np.arange(batch))  # unused: fraction is 0
     grid = mc.time_grid(cfg)
 
     def call():
-        return mc.evaluate(cfg, "backstepping", draws, dist_keys, observe=e_pos_only)
+        return mc.evaluate(cfg, "backstepping", draws, disturbance_keys, observe=e_pos_only)
 
     t0 = time.perf_counter()
     call()
