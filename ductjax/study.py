@@ -28,6 +28,9 @@ __all__ = ["simulate", "run_study", "summarize_metrics", "provenance", "todo_ran
            "verdict_groups"]
 
 SUMMARY_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
+#: The bootstrap streams of /summary/paired: ``[seed, PAIRED_STREAM, metric index(, k)]``
+#: (docs/model.md §8); /summary/<controller> uses ``[seed, controller index, metric index]``.
+PAIRED_STREAM = 99
 
 
 def provenance(wall_time_s: float) -> store.Provenance:
@@ -154,7 +157,9 @@ def _paired_seed(seed: int, metric_index: int, k: int) -> list[int]:
 
     k = 0 keeps the stream that the two-controller studies have always used, so their
     confidence intervals stay bitwise the same."""
-    return [seed, 99, metric_index] if k == 0 else [seed, 99, metric_index, k]
+    if k == 0:
+        return [seed, PAIRED_STREAM, metric_index]
+    return [seed, PAIRED_STREAM, metric_index, k]
 
 
 class _Progress:

@@ -32,6 +32,7 @@ import numpy as np
 
 from ductjax import sensitivity as sens
 from ductjax.config import StudyConfig
+from ductjax.metrics import STATUS_OK
 from ductjax.params import GAIN_NAMES, GainSet
 
 __all__ = [
@@ -51,6 +52,9 @@ __all__ = [
 HELP = "robust gradient-based tuning of one controller's gains, judged on held-out samples"
 
 ALPHA = 0.9  # CVaR level
+#: The bootstrap streams of the held-out statistics: ``[seed, HELDOUT_STREAM, 0 | 1 | 2]``
+#: for the initial gains, the tuned gains and their paired difference (docs/model.md §8).
+HELDOUT_STREAM = 7
 _LINEAR = ("k3",)  # may be 0 or change sign (k3 = 0 in the paper), so not in log-space
 
 
@@ -138,9 +142,10 @@ def _heldout_stats(config: StudyConfig, a: np.ndarray, sa: np.ndarray, b: np.nda
     from ductjax import stats
 
     seed = config.study.seed
-    ia = stats.summarize(a, sa == 0, np.random.default_rng([seed, 7, 0]))
-    ib = stats.summarize(b, sb == 0, np.random.default_rng([seed, 7, 1]))
-    d = stats.paired_difference(a, b, (sa == 0) & (sb == 0), np.random.default_rng([seed, 7, 2]))
+    ok_a, ok_b = sa == STATUS_OK, sb == STATUS_OK
+    ia = stats.summarize(a, ok_a, np.random.default_rng([seed, HELDOUT_STREAM, 0]))
+    ib = stats.summarize(b, ok_b, np.random.default_rng([seed, HELDOUT_STREAM, 1]))
+    d = stats.paired_difference(a, b, ok_a & ok_b, np.random.default_rng([seed, HELDOUT_STREAM, 2]))
     return {
         "heldout_J_initial": ia["mean"],
         "heldout_J_initial_ci95_lo": ia["ci95_lo"],
