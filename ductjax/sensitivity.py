@@ -35,6 +35,7 @@ import numpy as np
 
 from ductjax import montecarlo as mc
 from ductjax.config import SensitivitySection, StudyConfig, StudyError, TuningSection
+from ductjax.metrics import STATUS_OK
 from ductjax.params import ControllerParams, GainSet, TimeGrid, cast
 
 __all__ = [
@@ -114,31 +115,31 @@ class Batch:
 
 
 def _static(config: StudyConfig) -> tuple[Any, Any, Any, Any]:
-    """(nominal model, dt, path, sensor) of the controller, in the study dtype."""
+    """(nominal model, dt, route, sensor) of the controller, in the study dtype."""
     cp = mc.controller_params(config)
     return cp.model, cp.dt, cast(config.reference, mc.dtype_of(config)), mc.sensor_params(config)
 
 
-def _metrics(gains, plants, keys, model, dt, path, sensor, controller, grid, names, checkpoint):
+def _metrics(gains, plants, keys, model, dt, route, sensor, controller, grid, names, checkpoint):
     cparams = ControllerParams(gains=gains, model=model, dt=dt)
     m, _ = mc.batch_rollout(
-        plants, cparams, path, keys, sensor, controller=controller, grid=grid, observe=_nothing,
+        plants, cparams, route, keys, sensor, controller=controller, grid=grid, observe=_nothing,
         checkpoint=checkpoint,
     )
     return jnp.stack([getattr(m, k) for k in names]), m.status
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "grid", "names"))
-def _forward(gains, plants, keys, model, dt, path, sensor, *, controller, grid, names):
-    return _metrics(gains, plants, keys, model, dt, path, sensor, controller, grid, names, False)
+def _forward(gains, plants, keys, model, dt, route, sensor, *, controller, grid, names):
+    return _metrics(gains, plants, keys, model, dt, route, sensor, controller, grid, names, False)
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "grid", "names", "reduce"))
-def _value_and_grads(gains, plants, keys, model, dt, path, sensor, weights, *, controller, grid,
+def _value_and_grads(gains, plants, keys, model, dt, route, sensor, weights, *, controller, grid,
                      names, reduce):
     def f(g, p):
         values, status = _metrics(
-            g, p, keys, model, dt, path, sensor, controller, grid, names, True
+            g, p, keys, model, dt, route, sensor, controller, grid, names, True
         )
         return reduce(values, status, weights), (values, status)
 
@@ -152,9 +153,9 @@ def evaluate(
     config: StudyConfig, controller: str, gains: GainSet, batch: Batch, names: tuple[str, ...]
 ) -> tuple[np.ndarray, np.ndarray]:
     """Forward only: (metric values [len(names), n], status [n]) of the batch's real samples."""
-    model, dt, path, sensor = _static(config)
+    model, dt, route, sensor = _static(config)
     values, status = _forward(
-        cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, path, sensor,
+        cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, route, sensor,
         controller=config.controller(controller), grid=_grid(config), names=names,
     )
     return np.asarray(values)[:, : batch.n], np.asarray(status)[: batch.n]
@@ -178,9 +179,9 @@ def value_and_grads(
         controller's order,
         d value/d p [n] for each uncertain parameter p).
     """
-    model, dt, path, sensor = _static(config)
+    model, dt, route, sensor = _static(config)
     value, values, status, g_bar, p_bar = _value_and_grads(
-        cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, path, sensor,
+        cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, route, sensor,
         weights, controller=config.controller(controller), grid=_grid(config), names=names,
         reduce=reduce,
     )
@@ -197,7 +198,7 @@ def value_and_grads(
 
 def _ok_weighted_sum(values: Any, status: Any, weight: Any) -> Any:
     """sum_i weight_i m_i over the samples with status 0 (``values`` has one row)."""
-    return jnp.sum(weight * jnp.where(status == 0, values[0], 0.0))
+    return jnp.sum(weight * jnp.where(status == STATUS_OK, values[0], 0.0))
 
 
 def chunk_ranges(n: int, size: int) -> list[tuple[int, int]]:
@@ -222,7 +223,7 @@ def mean_and_grad(
         value, _, status, g_bar, p_bar = value_and_grads(
             config, controller, gains, b, (metric,), _ok_weighted_sum, b.weight
         )
-        ok = status == 0
+        ok = status == STATUS_OK
         total, g_sum, n_ok = total + value, g_sum + g_bar, n_ok + int(ok.sum())
         for k, v in p_bar.items():
             params.setdefault(k, []).append(np.where(ok, v, np.nan))
@@ -237,7 +238,7 @@ def mean_metric(config: StudyConfig, controller: str, gains: GainSet, n: int, me
     for start, stop in chunk_ranges(n, size):
         batch = Batch.of(config, np.arange(start, stop), size)
         values, status = evaluate(config, controller, gains, batch, (metric,))
-        ok = status == 0
+        ok = status == STATUS_OK
         total, n_ok = total + float(values[0][ok].sum()), n_ok + int(ok.sum())
     return total / max(n_ok, 1)
 
