@@ -6,6 +6,7 @@ import pytest
 import ductjax
 from ductjax import montecarlo as mc
 from ductjax.controllers import CONTROLLERS
+from ductjax.metrics import STATUS_OK
 
 # Stated tolerance: over the full 60 s paper study, every sample's float32 pos_rms is within
 # 1% of float64's (measured on 64 samples: median 1e-5, max 6e-4 relative), and the other
@@ -21,7 +22,7 @@ def test_float32_metrics_drift_less_than_stated(controller):
         cfg = ductjax.load_study({"study": {"dtype": dtype, "n_samples": 16}})
         out[dtype], _ = mc.run_samples(cfg, controller, np.arange(16))
     assert out["float32"]["pos_rms"].dtype == np.float32
-    assert np.all(out["float32"]["status"] == 0)
+    assert np.all(out["float32"]["status"] == STATUS_OK)
 
     def rel(k):
         return np.abs(out["float32"][k] - out["float64"][k]) / np.abs(out["float64"][k])

@@ -11,6 +11,7 @@ import pytest
 
 from ductjax import load_study, sensitivity as S
 from ductjax.cli import main as cli_main
+from ductjax.metrics import STATUS_OK
 from ductjax.store import open_results
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,7 +90,7 @@ def test_gradients_are_finite_on_the_paper_study(controller):
     value, values, status, grad, params = S.value_and_grads(
         cfg, controller, cfg.gains_of(controller), b, METRICS, _sum_all, b.weight
     )
-    assert np.all(status == 0) and np.all(np.isfinite(values)) and np.isfinite(value)
+    assert np.all(status == STATUS_OK) and np.all(np.isfinite(values)) and np.isfinite(value)
     assert np.all(np.isfinite(grad)), grad
     for k, v in params.items():
         assert np.all(np.isfinite(v)), k

@@ -34,6 +34,7 @@ METRIC_NAMES = ("pos_rms", "pos_max", "pos_ss", "pos_final", "heading_rms", "vel
 #: sum (v_c1 - v)^2, sum (v_c2 - omega)^2, sum (tau_R^2 + tau_L^2), max |tau|
 N_ACC = 9
 DIVERGENCE_LIMIT = 1.0  # [m], as ductjax.metrics
+STATUS_OK, STATUS_NONFINITE, STATUS_DIVERGED = 0, 1, 2  # as ductjax.metrics
 
 
 class Plant(NamedTuple):

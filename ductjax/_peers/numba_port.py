@@ -27,6 +27,7 @@ def kernel():
     rk4_step, reference = M.rk4_step, M.reference
     initial_state, control, accumulate = M.initial_state, M.control, M.accumulate
     limit = _model.DIVERGENCE_LIMIT
+    ok, nonfinite, diverged = _model.STATUS_OK, _model.STATUS_NONFINITE, _model.STATUS_DIVERGED
 
     @numba.njit(parallel=True)
     def run_batch(p, c, g, r, psi, dt, substeps, n_steps, acc_out, status_out):
@@ -34,23 +35,23 @@ def kernel():
         for i in numba.prange(psi.shape[0]):
             s = initial_state(r)
             acc = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-            status = 0
+            status = ok
             for k in range(n_steps):
                 t = k * dt
                 tau_R, tau_L, ex, ey, ephi, vc1, vc2 = control(c, g, s, reference(r, t))
                 e_pos = np.sqrt(ex * ex + ey * ey)
                 acc = accumulate(acc, 3 * k >= 2 * n_steps, e_pos, ephi, vc1 - s[3],
                                  vc2 - s[4], tau_R, tau_L)
-                if status == 0 and e_pos > limit:
-                    status = 2
+                if status == ok and e_pos > limit:
+                    status = diverged
                 new = s
                 for j in range(substeps):
                     new = rk4_step(p, psi[i], new, tau_R, tau_L, t + j * h, h)
-                if status == 0 and not (np.isfinite(new[0]) and np.isfinite(new[1])
+                if status == ok and not (np.isfinite(new[0]) and np.isfinite(new[1])
                                         and np.isfinite(new[2]) and np.isfinite(new[3])
                                         and np.isfinite(new[4])):
-                    status = 1
-                if status == 0:  # a failed trajectory is frozen, as in ductjax.rollout
+                    status = nonfinite
+                if status == ok:  # a failed trajectory is frozen, as in ductjax.rollout
                     s = new
             for m in range(len(acc)):
                 acc_out[i, m] = acc[m]

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from . import _model
+from ._model import STATUS_DIVERGED, STATUS_NONFINITE, STATUS_OK
 from ._timing import best_of
 
 __all__ = ["simulate", "run"]
@@ -29,13 +30,13 @@ def simulate(pk: _model.Packed, psi: np.ndarray) -> dict[str, np.ndarray]:
         e_pos = np.sqrt(ex * ex + ey * ey)
         acc = _M.accumulate(acc, 3 * k >= 2 * n, e_pos, ephi, vc1 - s[3], vc2 - s[4], tau_R,
                             tau_L)
-        status[(status == 0) & (e_pos > _model.DIVERGENCE_LIMIT)] = 2
+        status[(status == STATUS_OK) & (e_pos > _model.DIVERGENCE_LIMIT)] = STATUS_DIVERGED
         new = s
         for j in range(pk.substeps):
             new = _M.rk4_step(pk.plant, psi, new, tau_R, tau_L, t + j * h, h)
         finite = np.logical_and.reduce([np.isfinite(x) for x in new])
-        status[(status == 0) & ~finite] = 1
-        keep = status == 0  # a failed trajectory is frozen, as in ductjax.rollout
+        status[(status == STATUS_OK) & ~finite] = STATUS_NONFINITE
+        keep = status == STATUS_OK  # a failed trajectory is frozen, as in ductjax.rollout
         s = tuple(np.where(keep, a, b) for a, b in zip(new, s))
     return _model.finalize(np.stack(acc, axis=1), status, n, dt)
 

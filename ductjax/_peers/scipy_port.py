@@ -39,7 +39,7 @@ def trajectory(pk: _model.Packed, psi: float, solve_ivp: Any) -> tuple[np.ndarra
 
     s = tuple(float(x) for x in _M.initial_state(pk.sine))
     acc = (0.0,) * _model.N_ACC
-    status, nfev = 0, 0
+    status, nfev = _model.STATUS_OK, 0
     for k in range(n):
         t = k * dt
         tau_R, tau_L, ex, ey, ephi, vc1, vc2 = _M.control(pk.model, pk.gains, s,
@@ -47,16 +47,16 @@ def trajectory(pk: _model.Packed, psi: float, solve_ivp: Any) -> tuple[np.ndarra
         e_pos = float(np.sqrt(ex * ex + ey * ey))
         acc = _M.accumulate(acc, 3 * k >= 2 * n, e_pos, ephi, vc1 - s[3], vc2 - s[4], tau_R,
                             tau_L)
-        if status == 0 and e_pos > _model.DIVERGENCE_LIMIT:
-            status = 2
-        if status != 0:  # frozen, as in ductjax.rollout
+        if status == _model.STATUS_OK and e_pos > _model.DIVERGENCE_LIMIT:
+            status = _model.STATUS_DIVERGED
+        if status != _model.STATUS_OK:  # frozen, as in ductjax.rollout
             continue
         sol = solve_ivp(rhs, (t, t + dt), s, method="RK45", rtol=RTOL, atol=ATOL,
                         args=(tau_R, tau_L))
         nfev += sol.nfev
         new = sol.y[:, -1]
         if sol.status != 0 or not np.all(np.isfinite(new)):
-            status = 1
+            status = _model.STATUS_NONFINITE
             continue
         s = tuple(float(x) for x in new)
     return np.asarray(acc, np.float64), status, nfev
