@@ -36,6 +36,7 @@ def format_metrics_table(columns: dict[str, dict[str, float]]) -> str:
 def format_summary(results) -> str:
     """The study summary: per controller mean [95% CI], p50, p95; then each controller's
     paired comparison with the baseline (the first of the study's controllers)."""
+    from ductjax.metrics import STATUS_OK
     from ductjax.study import SUMMARY_METRICS
     from ductjax.verdicts import format_verdicts
 
@@ -65,7 +66,7 @@ def format_summary(results) -> str:
     for c in results.in_order(results.metrics):
         ms = results.metrics[c]
         status = ms["status"]
-        bad = int((status != 0).sum())
+        bad = int((status != STATUS_OK).sum())
         out.append(
             f"{c}: {bad} of {n} samples not ok "
             f"({int((status == 1).sum())} non-finite, {int((status == 2).sum())} diverged)"
