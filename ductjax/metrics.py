@@ -44,7 +44,7 @@ DIVERGENCE_LIMIT = 1.0  # e_pos above this [m] marks a trajectory as diverged
 
 
 class Metrics(NamedTuple):
-    """Spec §7 metrics of one trajectory; scalars ([batch] once vmapped)."""
+    """The metrics of docs/model.md §7 of one trajectory; scalars ([batch] once vmapped)."""
 
     pos_rms: Any
     pos_max: Any

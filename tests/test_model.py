@@ -93,7 +93,7 @@ def test_ipd_hand_sequence():
 
 
 def _rhs_numpy(t, y, p, tau, d):
-    """Spec §2 written again in plain numpy, independently of ductjax.plant."""
+    """docs/model.md §2 written again in plain numpy, independently of ductjax.plant."""
     X, Y, phi, v, w = y
     theta = 0.5 * np.pi * (1 - np.cos(2 * np.pi * p.arm_frequency * t + p.arm_phase))
     dcm = p.cm_offset + p.tool_mass / p.mass * p.arm_length * np.cos(theta)
