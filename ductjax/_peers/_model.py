@@ -235,7 +235,7 @@ def build(jit: Callable[[Callable], Callable]) -> Model:
 
 
 def finalize(acc: np.ndarray, status: np.ndarray, n_steps: int, dt: float) -> dict[str, np.ndarray]:
-    """The docs/model.md §7 metrics from the running sums ``acc`` [batch, N_ACC] and ``status`` [batch]."""
+    """docs/model.md §7 metrics from the running sums ``acc`` [batch, N_ACC] and ``status``."""
     n = float(n_steps)
     n_ss = float(n_steps - (-(-2 * n_steps // 3)))  # the window t_k >= 2T/3 is 3k >= 2N
     with np.errstate(invalid="ignore", divide="ignore"):  # n_ss = 0 in a warm-up run
