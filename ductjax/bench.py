@@ -1,8 +1,8 @@
-"""``ductjax bench``: the engine against its peers on the same closed loop (issue 6).
+"""``ductjax bench``: the engine against its peers on the same closed loop.
 
 Every peer runs the backstepping controller on the nominal plant, with its time-varying CM
 shift, for ``batch`` trajectories of ``horizon`` seconds: dt = 0.01 s, ``substeps`` classical
-RK4 steps per period, torques held (spec §5). The brush disturbance is **zero** in every peer
+RK4 steps per period, torques held (docs/model.md §5). The brush disturbance is **zero** in every peer
 (``disturbance_fraction = 0``), so that they agree without sharing a random stream; the engine
 still draws it (and multiplies it by 0), as a study would. Trajectory i starts on the
 reference like every other but has its own arm phase 2 pi i / batch, so the batch's
@@ -19,7 +19,7 @@ The figures:
                     trajectory of one step; none for NumPy and scipy
     peak_rss_mb     the child's peak RSS (VmHWM; see ``_peers._child.peak_rss_mb`` for why
                     not ru_maxrss, which the JSON keeps as ``ru_maxrss_mb``)
-    metrics         every metric of spec §7 per timed trajectory; the table shows trajectory 0
+    metrics         every metric of docs/model.md §7 per timed trajectory; the table shows trajectory 0
 
 Agreement: each peer's metrics are compared with ductjax-f64's on the same trajectories; the
 largest relative difference must stay within the peer's tolerance (:data:`TOLERANCES`), else
@@ -52,7 +52,7 @@ SCHEMA = "ductjax-bench/1"
 #: error (2.6e-5 of pos_rms, see ``_peers.scipy_port``). float32 is checked loosely, for a
 #: wrong model rather than for drift: its positions accumulate rounding (X ~ 1 m against
 #: tracking errors ~ 1e-4 m), which put pos_rms 1.5% off at batch 1024, horizon 10 s. The 1%
-#: aim of issue 6 is the float32-mode test's to hold; the bench reports the figure.
+#: aim is tests/test_float32.py's to hold; the bench reports the figure.
 TOLERANCES: dict[str, float] = {"ductjax-f32": 5e-2, "scipy": 1e-4}
 DEFAULT_TOLERANCE = 1e-6
 #: metrics float32 is checked on. pos_final and pos_ss (one sample, a short window) carry the

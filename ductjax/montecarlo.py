@@ -1,6 +1,6 @@
 """The batched engine: sampling with per-sample keys, ``vmap`` over samples, ``jit`` once.
 
-Keys (spec §8-9, common random numbers): with ``root = key(seed)``, sample i uses
+Keys (docs/model.md §8, common random numbers): with ``root = key(seed)``, sample i uses
 ``fold_in(root, i)``, split into a plant key and a disturbance key. Uncertain parameter j (its
 index in the canonical key list) is drawn from ``fold_in(plant_key, j)``. A sample's draws
 therefore depend only on (seed, i), never on chunking, batching or which controller runs it;
@@ -66,8 +66,8 @@ def time_grid(config: StudyConfig, trace_every: int | None = None) -> TimeGrid:
 
 def sample_keys(seed: int, indices: Any) -> tuple[Any, Any]:
     """(plant keys, disturbance keys) for sample ``indices`` [n] (uint32)."""
-    plant_keys, dist_keys, _ = _keys_and_draws(seed, indices, ())
-    return plant_keys, dist_keys
+    plant_keys, disturbance_keys, _ = _keys_and_draws(seed, indices, ())
+    return plant_keys, disturbance_keys
 
 
 def _split_keys(seed: Any, indices: Any) -> tuple[Any, Any]:
@@ -108,8 +108,8 @@ def _truncated_normal(u: Any, mean: float, std: float, lo: float, hi: float) -> 
 
 @functools.partial(jax.jit, static_argnames=("uncertainty",))
 def _keys_and_draws_jit(seed: Any, indices: Any, uncertainty: tuple) -> tuple[Any, Any, dict]:
-    plant_keys, dist_keys = _split_keys(seed, indices)
-    return plant_keys, dist_keys, _draw(plant_keys, uncertainty)
+    plant_keys, disturbance_keys = _split_keys(seed, indices)
+    return plant_keys, disturbance_keys, _draw(plant_keys, uncertainty)
 
 
 #: Key and draw batches are padded to a power of two of at least this many samples, so that a
@@ -124,9 +124,9 @@ def _keys_and_draws(seed: int, indices: Any, uncertainty: tuple) -> tuple[Any, A
     n = len(idx)
     size = max(_DRAW_BUCKET, 1 << max(n - 1, 0).bit_length())
     padded = np.concatenate([idx, np.zeros(size - n, np.uint32)])
-    plant_keys, dist_keys, draws = _keys_and_draws_jit(
+    plant_keys, disturbance_keys, draws = _keys_and_draws_jit(
         np.int64(seed), padded, uncertainty=uncertainty)
-    return (_take_keys(plant_keys, n), _take_keys(dist_keys, n),
+    return (_take_keys(plant_keys, n), _take_keys(disturbance_keys, n),
             {k: np.array(v[:n]) for k, v in draws.items()})
 
 
@@ -148,7 +148,7 @@ def draw_samples(config: StudyConfig, indices: Any) -> dict[str, np.ndarray]:
 def _study_draws(config: StudyConfig, indices: Any) -> tuple[Any, dict[str, np.ndarray]]:
     """(disturbance keys [n], drawn plant values) of samples ``indices``: the keys always from
     the sample's own key, the values from the Sobol points under ``sampling = "sobol"``."""
-    _, dist_keys, draws = _keys_and_draws(config.study.seed, indices, config.uncertainty)
+    _, disturbance_keys, draws = _keys_and_draws(config.study.seed, indices, config.uncertainty)
     if config.study.sampling == "sobol":
         idx = np.asarray(indices, np.int64).reshape(-1)
         real = idx != NOMINAL_INDEX  # the nominal row's values are replaced by the nominal plant
@@ -156,7 +156,7 @@ def _study_draws(config: StudyConfig, indices: Any) -> tuple[Any, dict[str, np.n
         draws = {k: np.zeros(len(idx)) for k in points}
         for k, v in points.items():
             draws[k][real] = v
-    return dist_keys, draws
+    return disturbance_keys, draws
 
 
 def plant_batch(config: StudyConfig, draws: dict[str, Any], n: int) -> PlantParams:
@@ -205,7 +205,7 @@ def batch_rollout(
     plants: PlantParams,
     cparams: ControllerParams,
     path: Any,
-    dist_keys: Any,
+    disturbance_keys: Any,
     sensor: SensorParams | None = None,
     *,
     controller: Controller,
@@ -215,7 +215,7 @@ def batch_rollout(
     checkpoint: bool = False,
 ) -> tuple[Any, Any]:
     """``vmap`` of :func:`~ductjax.rollout.rollout` over samples (leading axis of ``plants``
-    and ``dist_keys``); the controller and the sensor are shared. ``checkpoint``: see
+    and ``disturbance_keys``); the controller and the sensor are shared. ``checkpoint``: see
     ``rollout``."""
 
     def one(p, key):
@@ -223,7 +223,7 @@ def batch_rollout(
             p, controller, cparams, path, key, grid, observe, unroll, sensor, checkpoint=checkpoint
         )
 
-    return jax.vmap(one)(plants, dist_keys)
+    return jax.vmap(one)(plants, disturbance_keys)
 
 
 _batch_jit = jax.jit(batch_rollout, static_argnames=("controller", "grid", "observe", "unroll"))
@@ -243,7 +243,7 @@ def _signals_and_e_pos(s: Any) -> tuple[Any, Any]:
 def run_nominal(
     config: StudyConfig, controller: str | Controller, batch_like: int = 0
 ) -> tuple[dict, dict]:
-    """The nominal run (spec §9 ``/nominal``): nominal plant, disturbance on, drawn from the
+    """The nominal run (docs/results-format.md ``/nominal``): nominal plant, disturbance on, drawn from the
     seed. Returns (metrics: name -> scalar, signals: name -> [K])."""
     name = config.controller(controller).name
     nominal, _ = run_nominal_and_traces(config, [controller], 0, batch_like=batch_like)
@@ -261,10 +261,10 @@ def run_nominal_and_traces(
          {controller: signals: name -> [n_trace, K]}; empty when n_trace is 0).
     """
     idx = np.concatenate([[NOMINAL_INDEX], np.arange(n_trace)]).astype(np.uint32)
-    dist_keys, draws = _study_draws(config, idx)
+    disturbance_keys, draws = _study_draws(config, idx)
     for name, v in draws.items():  # the nominal row runs the nominal plant
         v[0] = getattr(config.plant, name)
-    outs = _evaluate_many(config, controllers, draws, dist_keys, pad_to=0,
+    outs = _evaluate_many(config, controllers, draws, disturbance_keys, pad_to=0,
                           batch_like=batch_like, observe=_signals_and_e_pos)
     nominal, traces = {}, {}
     for c, (m, (sig, _)) in zip(controllers, outs):
@@ -276,8 +276,9 @@ def run_nominal_and_traces(
     return nominal, traces
 
 
-# Each device call's batch is a multiple of this: XLA's CPU kernels for a batch of 1 or 4
-# differ in the last bits from 8 on, which all agree (docs/performance.md).
+# Each device call's batch is a multiple of this. XLA's CPU kernels for a batch of 1 or 4
+# differ from the general vectorised loop in the last bits (docs/performance.md); from 8 on,
+# every size tried gives the same bits, so chunking never shows.
 _LANES = 8
 #: Largest batch of one device call. CPU time per sample grows with the batch once the
 #: working set leaves the core's cache (docs/performance.md).
@@ -392,7 +393,7 @@ def evaluate(
     config: StudyConfig,
     controller: str | Controller,
     draws: dict[str, Any],
-    dist_keys: Any,
+    disturbance_keys: Any,
     *,
     pad_to: int = 0,
     batch_like: int = 0,
@@ -410,28 +411,28 @@ def evaluate(
     Args:
         controller: the study's controller, or its name.
         draws: parameter name -> [n] plant values (the other parameters stay nominal).
-        dist_keys: [n] disturbance keys.
+        disturbance_keys: [n] disturbance keys.
         pad_to: pad the batch to at least this many samples.
         batch_like: cut the batch into pieces as for a batch of at least this many samples,
             so that calls of different sizes (a study's nominal run, traces and chunks) run
             one compiled program.
-        observe: what the rollout records at each kept sample.
+        observe: what the rollout records at each kept step.
 
     Returns:
         (Metrics of [n] numpy arrays, observe(signals) with leading axes [n, K]).
     """
-    return _evaluate_many(config, [controller], draws, dist_keys, pad_to=pad_to,
+    return _evaluate_many(config, [controller], draws, disturbance_keys, pad_to=pad_to,
                           batch_like=batch_like, observe=observe)[0]
 
 
 def _evaluate_many(config: StudyConfig, controllers: Any, draws: dict[str, Any],
-                   dist_keys: Any, *, pad_to: int, batch_like: int,
+                   disturbance_keys: Any, *, pad_to: int, batch_like: int,
                    observe: Callable) -> list[tuple[Any, Any]]:
     """:func:`evaluate` of the same samples under each controller, every piece of every
     controller dispatched over the devices together."""
     controllers = [config.controller(c) for c in controllers]
     devices = jax.local_devices()
-    n = len(dist_keys)
+    n = len(disturbance_keys)
     size = max(pad_to, n)
     piece = piece_size(max(size, batch_like), len(devices))
     n_pieces = -(-size // piece)
@@ -439,8 +440,8 @@ def _evaluate_many(config: StudyConfig, controllers: Any, draws: dict[str, Any],
     take = np.minimum(np.arange(total), n - 1)  # pad by repeating the last sample
     dtype = dtype_of(config)
     plants = plant_batch(config, {k: np.asarray(v)[take] for k, v in draws.items()}, total)
-    key_data = np.asarray(jax.random.key_data(dist_keys))[take]
-    impl = jax.random.key_impl(dist_keys)
+    key_data = np.asarray(jax.random.key_data(disturbance_keys))[take]
+    impl = jax.random.key_impl(disturbance_keys)
     shared = {c: (controller_params(config, c), cast(config.reference, dtype), sensor_params(config))
               for c in controllers}
     grid = time_grid(config)
@@ -480,8 +481,8 @@ def _evaluate_many(config: StudyConfig, controllers: Any, draws: dict[str, Any],
 
 def _run(config: StudyConfig, controller: str | Controller, indices: np.ndarray, pad_to: int,
          batch_like: int) -> tuple[Any, Any]:
-    dist_keys, draws = _study_draws(config, indices)
-    return evaluate(config, controller, draws, dist_keys, pad_to=pad_to,
+    disturbance_keys, draws = _study_draws(config, indices)
+    return evaluate(config, controller, draws, disturbance_keys, pad_to=pad_to,
                     batch_like=batch_like, observe=_signals_and_e_pos)
 
 

@@ -1,7 +1,7 @@
 """Gradient-based gain sensitivity of the Monte Carlo study (``ductjax sensitivity``).
 
 For each controller, with the study's samples and disturbance sequences held fixed (common
-random numbers, spec §9):
+random numbers, docs/model.md §8):
 
     J(g)       = (1 / n_ok) sum_{i ok} m_i(g, p_i)       m = ``[sensitivity] metric``
     dJ/dg                                                gradient w.r.t. each of its gains
@@ -9,7 +9,7 @@ random numbers, spec §9):
     dm_i/dp_i                                            per-sample local robustness sensitivity
                                                          to each uncertain plant parameter p
 
-"ok" is status 0 (spec §7), as in ``/summary``. Results go to ``/sensitivity/<controller>/``.
+"ok" is status 0 (docs/model.md §7), as in ``/summary``. Results go to ``/sensitivity/<controller>/``.
 
 Gradient mode: reverse, with ``jax.checkpoint`` on each outer block of the rollout's nested
 scan (:data:`CHECKPOINT_EVERY` control steps). Sample i's metric depends only on its own plant
@@ -18,9 +18,7 @@ gradient together (8 gain and 7 x n parameter directions). Forward mode needs on
 direction: 8 for the gains, and 7 more (one broadcast tangent per parameter) for the
 per-sample parameter gradients. It needs no tape, but its cost grows with the directions.
 
-Reverse mode with checkpointing is the cheapest of these (3.5-4.3x one forward evaluation,
-against 6.1x for forward mode over the gains alone) and keeps memory flat; the measurements
-are in docs/performance.md.
+The measured cost and memory of each mode are in docs/performance.md.
 """
 
 from __future__ import annotations
@@ -38,6 +36,7 @@ import numpy as np
 
 from ductjax import montecarlo as mc
 from ductjax.config import SensitivitySection, StudyConfig, StudyError, TuningSection
+from ductjax.metrics import STATUS_OK
 from ductjax.params import ControllerParams, GainSet, TimeGrid, cast
 
 __all__ = [
@@ -65,7 +64,7 @@ __all__ = [
 HELP = "gradient of the mean metric w.r.t. the gains, elasticities, FD check, parameter gradients"
 
 #: Control steps per checkpointed block: the tape keeps N / 10 carries and one recomputed
-#: block; 10 was faster and smaller than 40 (docs/performance.md).
+#: block of 10 steps x 10 RK4 substeps; 10 is faster and smaller than 40 (docs/performance.md).
 CHECKPOINT_EVERY = 10
 
 
@@ -118,33 +117,33 @@ class Batch:
 
 
 def _static(config: StudyConfig) -> tuple[Any, Any, Any, Any]:
-    """(nominal model, dt, path, sensor) of the controller, in the study dtype."""
+    """(nominal model, dt, route, sensor) of the controller, in the study dtype."""
     cp = mc.controller_params(config)
     return cp.model, cp.dt, cast(config.reference, mc.dtype_of(config)), mc.sensor_params(config)
 
 
-def _metrics(gains, plants, keys, model, dt, path, sensor, controller, grid, names, checkpoint):
+def _metrics(gains, plants, keys, model, dt, route, sensor, controller, grid, names, checkpoint):
     cparams = ControllerParams(gains=gains, model=model, dt=dt)
     m, _ = mc.batch_rollout(
-        plants, cparams, path, keys, sensor, controller=controller, grid=grid, observe=_nothing,
+        plants, cparams, route, keys, sensor, controller=controller, grid=grid, observe=_nothing,
         checkpoint=checkpoint,
     )
     return jnp.stack([getattr(m, k) for k in names]), m.status
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "grid", "names"))
-def _forward(gains, plants, keys, model, dt, path, sensor, *, controller, grid, names):
-    return _metrics(gains, plants, keys, model, dt, path, sensor, controller, grid, names, False)
+def _forward(gains, plants, keys, model, dt, route, sensor, *, controller, grid, names):
+    return _metrics(gains, plants, keys, model, dt, route, sensor, controller, grid, names, False)
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "grid", "names", "reduce"))
-def _value_and_grads(gains, plants, keys, model, dt, path, sensor, theta, *, controller, grid,
+def _value_and_grads(gains, plants, keys, model, dt, route, sensor, weights, *, controller, grid,
                      names, reduce):
     def f(g, p):
         values, status = _metrics(
-            g, p, keys, model, dt, path, sensor, controller, grid, names, True
+            g, p, keys, model, dt, route, sensor, controller, grid, names, True
         )
-        return reduce(values, status, theta), (values, status)
+        return reduce(values, status, weights), (values, status)
 
     (value, (values, status)), (g_bar, p_bar) = jax.value_and_grad(
         f, argnums=(0, 1), has_aux=True
@@ -156,9 +155,9 @@ def evaluate(
     config: StudyConfig, controller: str, gains: GainSet, batch: Batch, names: tuple[str, ...]
 ) -> tuple[np.ndarray, np.ndarray]:
     """Forward only: (metric values [len(names), n], status [n]) of the batch's real samples."""
-    model, dt, path, sensor = _static(config)
+    model, dt, route, sensor = _static(config)
     values, status = _forward(
-        cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, path, sensor,
+        cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, route, sensor,
         controller=config.controller(controller), grid=_grid(config), names=names,
     )
     return np.asarray(values)[:, : batch.n], np.asarray(status)[: batch.n]
@@ -171,9 +170,9 @@ def value_and_grads(
     batch: Batch,
     names: tuple[str, ...],
     reduce: Callable[[Any, Any, Any], Any],
-    theta: Any,
+    weights: Any,
 ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-    """One reverse pass of ``reduce(values [len(names), size], status [size], theta)``.
+    """One reverse pass of ``reduce(values [len(names), size], status [size], weights)``.
 
     ``reduce`` must be a module-level function (it is a static argument of ``jit``).
 
@@ -182,10 +181,10 @@ def value_and_grads(
         controller's order,
         d value/d p [n] for each uncertain parameter p).
     """
-    model, dt, path, sensor = _static(config)
+    model, dt, route, sensor = _static(config)
     value, values, status, g_bar, p_bar = _value_and_grads(
-        cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, path, sensor,
-        theta, controller=config.controller(controller), grid=_grid(config), names=names,
+        cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, route, sensor,
+        weights, controller=config.controller(controller), grid=_grid(config), names=names,
         reduce=reduce,
     )
     n = batch.n
@@ -201,7 +200,7 @@ def value_and_grads(
 
 def _ok_weighted_sum(values: Any, status: Any, weight: Any) -> Any:
     """sum_i weight_i m_i over the samples with status 0 (``values`` has one row)."""
-    return jnp.sum(weight * jnp.where(status == 0, values[0], 0.0))
+    return jnp.sum(weight * jnp.where(status == STATUS_OK, values[0], 0.0))
 
 
 def chunk_ranges(n: int, size: int) -> list[tuple[int, int]]:
@@ -229,7 +228,7 @@ def mean_and_grad(
 
     # Accumulated in chunk order, whichever device ran a chunk: the same sums, bit for bit.
     for value, _, status, g_bar, p_bar in on_every_device(chunk, chunk_ranges(n, size)):
-        ok = status == 0
+        ok = status == STATUS_OK
         total, g_sum, n_ok = total + value, g_sum + g_bar, n_ok + int(ok.sum())
         for k, v in p_bar.items():
             params.setdefault(k, []).append(np.where(ok, v, np.nan))
@@ -270,7 +269,7 @@ def mean_metric(config: StudyConfig, controller: str, gains: GainSet, n: int, me
                         (metric,))
 
     for values, status in on_every_device(chunk, chunk_ranges(n, size)):
-        ok = status == 0
+        ok = status == STATUS_OK
         total, n_ok = total + float(values[0][ok].sum()), n_ok + int(ok.sum())
     return total / max(n_ok, 1)
 
@@ -324,8 +323,8 @@ class GainSensitivity:
 
     @property
     def fd_max_rel_err(self) -> float:
-        """The worst relative error over the entries with |grad| > 1e-6 |J| (the issue's
-        correctness goal)."""
+        """The worst relative error over the entries with |grad| > 1e-6 |J| (the
+        correctness goal of the FD check)."""
         big = np.abs(self.fd_grad_ad) > 1e-6 * abs(self.J)
         big &= np.isfinite(self.fd_grad)
         return float(self.fd_rel_err[big].max()) if big.any() else 0.0

@@ -243,7 +243,7 @@ def writer_lock(out: str | os.PathLike) -> Iterator[Path]:
 
 
 def write_root(f: h5py.File, config: StudyConfig, prov: Provenance, n_samples: int) -> None:
-    """The root attributes of spec §9."""
+    """The root attributes of docs/results-format.md."""
     a = f.attrs
     a["schema"] = SCHEMA
     a["ductjax_version"] = prov.ductjax_version
@@ -360,7 +360,7 @@ class Results:
             out.update(zip(self.controllers, (str(x) for x in stored)))
         return out
     def kept_times(self, k: int) -> np.ndarray:
-        """[k] times [s] of the kept control samples (every ``trace_every``-th control period,
+        """[k] times [s] of the kept control steps (every ``trace_every``-th control period,
         docs/model.md §10): the nominal run's ``t``, or rebuilt from the config."""
         for run in self.nominal.values():
             t = run["signals"].get("t")
@@ -404,7 +404,7 @@ class Results:
         Data variables: ``e_pos`` [controller, sample, time] float32 in m (only if the file
         has ``/errors``, i.e. ``store_errors = true``); every metric [controller, sample]
         (``status`` int8); every drawn parameter [sample]. Coordinates: ``controller``,
-        ``sample`` (the Monte Carlo index), ``time`` [s] of the kept control samples (see
+        ``sample`` (the Monte Carlo index), ``time`` [s] of the kept control steps (see
         :meth:`kept_times`). Each variable's ``units`` attribute holds its unit; parameters
         also carry ``distribution``. A file without Monte Carlo samples gives sample length 0.
 
@@ -534,7 +534,7 @@ def _one_line(exc: BaseException) -> str:
 
 
 def open_results(path: str | os.PathLike) -> Results:
-    """Read a results file, and check that its parts fit together (spec §9).
+    """Read a results file, and check that its parts fit together (docs/results-format.md).
 
     Raises:
         ResultsError: if the file is missing, a folder, not HDF5, of none of
@@ -779,7 +779,7 @@ def write_study_core(
 
 
 def write_samples(f: h5py.File, config: StudyConfig, samples: Mapping[str, np.ndarray]) -> None:
-    """``/samples/<parameter>`` with its units and distribution (spec §9)."""
+    """``/samples/<parameter>`` with its units and distribution (docs/results-format.md)."""
     units = {u.name: u for u in config.uncertainty}
     for k, v in samples.items():
         ds = f.create_dataset(f"samples/{k}", data=np.asarray(v))

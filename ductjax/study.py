@@ -18,7 +18,7 @@ import jax
 import numpy as np
 
 from ductjax import budget
-from ductjax import distributed as dist
+from ductjax import distributed
 from ductjax import montecarlo as mc
 from ductjax import store
 from ductjax.config import StudyConfig, StudyError, load_study
@@ -28,6 +28,9 @@ __all__ = ["simulate", "run_study", "summarize_metrics", "provenance", "todo_ran
            "verdict_groups", "stop_check"]
 
 SUMMARY_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
+#: The bootstrap streams of /summary/paired: ``[seed, PAIRED_STREAM, metric index(, k)]``
+#: (docs/model.md §8); /summary/<controller> uses ``[seed, controller index, metric index]``.
+PAIRED_STREAM = 99
 
 
 def provenance(wall_time_s: float) -> store.Provenance:
@@ -37,7 +40,7 @@ def provenance(wall_time_s: float) -> store.Provenance:
         ductjax_version=__version__,
         jax_version=jax.__version__,
         backend=jax.default_backend(),
-        devices=dist.device_count(),
+        devices=distributed.device_count(),
         wall_time_s=wall_time_s,
     )
 
@@ -156,7 +159,9 @@ def _paired_seed(seed: int, metric_index: int, k: int) -> list[int]:
 
     k = 0 keeps the stream that the two-controller studies have always used, so their
     confidence intervals stay bitwise the same."""
-    return [seed, 99, metric_index] if k == 0 else [seed, 99, metric_index, k]
+    if k == 0:
+        return [seed, PAIRED_STREAM, metric_index]
+    return [seed, PAIRED_STREAM, metric_index, k]
 
 
 def _qmc_intervals(config: StudyConfig, metrics: Mapping, summary: dict) -> None:
@@ -223,7 +228,7 @@ def run_study(
     on_chunk: Callable[[int, int], None] | None = None,
     force: bool = False,
 ) -> Path:
-    """Run (or resume) a Monte Carlo study and write its results file (spec §9).
+    """Run (or resume) a Monte Carlo study and write its results file (docs/results-format.md).
 
     Args:
         config: a :class:`StudyConfig`, a study-file path or a dict.
@@ -262,7 +267,7 @@ def run_study(
                 held.enter_context(store.writer_lock(out))
         except StudyError as exc:
             if several:
-                dist.broadcast_from_0({"error": str(exc)})
+                distributed.broadcast_from_0({"error": str(exc)})
             raise
         return _run_study(config, out, overwrite, progress, on_chunk)
 
@@ -314,10 +319,10 @@ def _run_study(
             gaps = missing_ranges(partial.completed(), n)
         except StudyError as exc:
             if several:
-                dist.broadcast_from_0({"error": str(exc)})
+                distributed.broadcast_from_0({"error": str(exc)})
             raise
     if several:
-        gaps = [tuple(r) for r in dist.broadcast_from_0(gaps)]
+        gaps = [tuple(r) for r in distributed.broadcast_from_0(gaps)]
 
     n_trace = config.n_trace
     need_nominal = lead and not partial.has("nominal")
@@ -342,7 +347,7 @@ def _run_study(
         if stop_at is not None:
             gaps = []
     if crit is not None and several:
-        stop_at, reason = dist.broadcast_from_0((stop_at, reason))
+        stop_at, reason = distributed.broadcast_from_0((stop_at, reason))
         gaps = [] if stop_at is not None else gaps
 
     show = progress and lead
@@ -370,7 +375,7 @@ def _run_study(
                     on_chunk(start, stop)
             if crit is not None:
                 if several:
-                    decided = dist.broadcast_from_0(decided)
+                    decided = distributed.broadcast_from_0(decided)
                 if decided is not None:
                     stop_at, reason = decided
                     break
@@ -500,7 +505,7 @@ def _chunk_results(
         idx = np.arange(start, stop)
         return {c.name: mc.run_samples(config, c, idx, pad_to=chunk, batch_like=chunk)
                 for c in config.controllers()}
-    idx, n_real, pad_to = dist.share(start, stop, chunk)
+    idx, n_real, pad_to = distributed.share(start, stop, chunk)
     mine = {c.name: mc.run_samples(config, c, idx, pad_to=pad_to, batch_like=pad_to)
             for c in config.controllers()}
-    return dist.gather_to_0(mine, n_real)
+    return distributed.gather_to_0(mine, n_real)
