@@ -29,13 +29,19 @@ import sys
 import time
 from typing import IO, Any, Callable
 
-__all__ = ["Progress", "add_quiet_argument"]
+__all__ = ["Progress", "add_quiet_argument", "silent"]
 
 
 def add_quiet_argument(parser: argparse.ArgumentParser) -> None:
     """Add ``-q/--quiet`` (no progress display, for scripts) to a command's parser."""
     parser.add_argument("-q", "--quiet", action="store_true",
                         help="show no progress (for scripts); errors are still reported")
+
+
+def silent(progress: "Progress | None") -> "Progress":
+    """``progress``, or a display that shows nothing where it is None: the analysis functions
+    take an optional display from their command and stay silent without one."""
+    return progress if progress is not None else Progress("", quiet=True)
 
 
 def _fmt(v: Any) -> str:

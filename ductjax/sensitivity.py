@@ -49,6 +49,7 @@ import numpy as np
 from ductjax import montecarlo as mc
 from ductjax.config import SensitivitySection, StudyConfig, StudyError, TuningSection
 from ductjax.params import ControllerParams, GainSet, TimeGrid, cast
+from ductjax.progress import Progress, add_quiet_argument, silent
 
 __all__ = [
     "HELP",
@@ -219,10 +220,12 @@ def chunk_ranges(n: int, size: int) -> list[tuple[int, int]]:
 
 
 def mean_and_grad(
-    config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str
+    config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str,
+    progress: Progress | None = None,
 ) -> tuple[float, np.ndarray, int, dict[str, np.ndarray]]:
     """J over samples 0..n-1 (status 0 only) and its gradient, accumulated over chunks of
-    ``[study] chunk_size`` samples so that memory does not grow with n.
+    ``[study] chunk_size`` samples so that memory does not grow with n. ``progress`` (if
+    given, in a phase the caller started) gets one update per chunk.
 
     Returns:
         (J, dJ/dg [n_gains] in the controller's order, n_ok, dm_i/dp_i [n] per uncertain parameter; NaN
@@ -238,14 +241,17 @@ def mean_and_grad(
         )
         ok = status == 0
         total, g_sum, n_ok = total + value, g_sum + g_bar, n_ok + int(ok.sum())
+        silent(progress).update(samples=stop)
         for k, v in p_bar.items():
             params.setdefault(k, []).append(np.where(ok, v, np.nan))
     denom = max(n_ok, 1)
     return total / denom, g_sum / denom, n_ok, {k: np.concatenate(v) for k, v in params.items()}
 
 
-def mean_metric(config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str) -> float:
-    """J over samples 0..n-1 (status 0 only), forward only, in chunks."""
+def mean_metric(config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str,
+                progress: Progress | None = None) -> float:
+    """J over samples 0..n-1 (status 0 only), forward only, in chunks (one ``progress``
+    update per chunk)."""
     size = min(config.study.chunk_size, n)
     total, n_ok = 0.0, 0
     for start, stop in chunk_ranges(n, size):
@@ -253,14 +259,17 @@ def mean_metric(config: StudyConfig, controller: str, gains: GainSet, n: int, me
         values, status = evaluate(config, controller, gains, batch, (metric,))
         ok = status == 0
         total, n_ok = total + float(values[0][ok].sum()), n_ok + int(ok.sum())
+        silent(progress).update()
     return total / max(n_ok, 1)
 
 
 def central_differences(
-    config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str, step: float
+    config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str, step: float,
+    progress: Progress | None = None,
 ) -> np.ndarray:
     """(J(g + h e_j) - J(g - h e_j)) / 2h for each of the controller's gains, with
-    h = step |g_j| (step itself where g_j = 0)."""
+    h = step |g_j| (step itself where g_j = 0); ``progress`` gets one update per forward
+    chunk (2 n_gains ceil(n / chunk_size) of them)."""
     g0 = gains_array(gains)
     out = np.full(len(g0), np.nan)
     for j in range(len(g0)):
@@ -268,8 +277,8 @@ def central_differences(
         plus, minus = g0.copy(), g0.copy()
         plus[j] += h
         minus[j] -= h
-        jp = mean_metric(config, controller, gains_from(gains, plus), n, metric)
-        jm = mean_metric(config, controller, gains_from(gains, minus), n, metric)
+        jp = mean_metric(config, controller, gains_from(gains, plus), n, metric, progress)
+        jm = mean_metric(config, controller, gains_from(gains, minus), n, metric, progress)
         out[j] = (jp - jm) / (2.0 * h)
     return out
 
@@ -336,17 +345,28 @@ class GainSensitivity:
         }
 
 
-def gain_sensitivity(config: StudyConfig, controller: str) -> GainSensitivity:
+def gain_sensitivity(config: StudyConfig, controller: str,
+                     progress: Progress | None = None) -> GainSensitivity:
     """J, its gain gradient and elasticities, the FD check and the per-sample parameter
-    gradients of one controller at the study's gains (``[sensitivity]`` keys)."""
+    gradients of one controller at the study's gains (``[sensitivity]`` keys).
+
+    ``progress`` (silent if None) shows the phases ``<controller>: gradient`` (forward and
+    reverse pass, one step per chunk) and ``<controller>: fd check`` (the forward passes of
+    the central differences, one step per chunk)."""
     t0 = time.perf_counter()
+    p = silent(progress)
     s = config.sensitivity
     n = config.study.n_samples
     gains = config.gains_of(controller)
-    J, grad, n_ok, params = mean_and_grad(config, controller, gains, n, s.metric)
+    size = config.study.chunk_size
     m = n if s.fd_samples == 0 else min(s.fd_samples, n)
-    grad_m = grad if m == n else mean_and_grad(config, controller, gains, m, s.metric)[1]
-    fd = central_differences(config, controller, gains, m, s.metric, s.fd_step)
+    chunks_n, chunks_m = len(chunk_ranges(n, min(size, n))), len(chunk_ranges(m, min(size, m)))
+    p.phase(f"{controller}: gradient", chunks_n + (chunks_m if m != n else 0), "chunk")
+    J, grad, n_ok, params = mean_and_grad(config, controller, gains, n, s.metric, p)
+    grad_m = grad if m == n else mean_and_grad(config, controller, gains, m, s.metric, p)[1]
+    p.phase(f"{controller}: fd check", 2 * len(gains) * chunks_m, "chunk")
+    fd = central_differences(config, controller, gains, m, s.metric, s.fd_step, p)
+    p.end()
     g0 = gains_array(gains)
     with np.errstate(invalid="ignore", divide="ignore"):
         elasticity = g0 * grad / J
@@ -466,6 +486,7 @@ def add_arguments(p: Any) -> None:
         "--out", type=Path,
         help="write to this file instead of the study's results file (made if absent)",
     )
+    add_quiet_argument(p)
 
 
 def main(args: Any) -> int:
@@ -476,7 +497,8 @@ def main(args: Any) -> int:
     # Checked before the lock (which makes the folder), and again under it.
     with store.writer_lock(check_target(config, args.out, args.study)):
         target = check_target(config, args.out, args.study)
-        results = {c: gain_sensitivity(config, c) for c in config.controller_names}
+        with Progress("sensitivity", quiet=args.quiet) as p:
+            results = {c: gain_sensitivity(config, c, p) for c in config.controller_names}
         from ductjax.plots import use_study
 
         use_study(config)

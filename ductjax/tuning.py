@@ -33,6 +33,7 @@ import numpy as np
 from ductjax import sensitivity as sens
 from ductjax.config import StudyConfig
 from ductjax.params import GAIN_NAMES, GainSet
+from ductjax.progress import Progress, silent
 
 __all__ = [
     "HELP",
@@ -157,7 +158,8 @@ def _heldout_stats(config: StudyConfig, a: np.ndarray, sa: np.ndarray, b: np.nda
     }
 
 
-def _heldout_metric(config: StudyConfig, controller: str, gains: GainSet, idx: np.ndarray):
+def _heldout_metric(config: StudyConfig, controller: str, gains: GainSet, idx: np.ndarray,
+                    progress: Progress | None = None):
     size = min(config.study.chunk_size, len(idx))
     vals, status = [], []
     for a, b in sens.chunk_ranges(len(idx), size):
@@ -165,16 +167,21 @@ def _heldout_metric(config: StudyConfig, controller: str, gains: GainSet, idx: n
                              sens.Batch.of(config, idx[a:b], size), (config.tuning.metric,))
         vals.append(v[0])
         status.append(s)
+        silent(progress).update()
     return np.concatenate(vals), np.concatenate(status)
 
 
-def tune(config: StudyConfig, *, log: Any = None) -> TuningResult:
+def tune(config: StudyConfig, *, log: Any = None, progress: Progress | None = None) -> TuningResult:
     """Run the tuner of ``[tuning]`` from the study's gains.
 
     Args:
         config: the study.
         log: called with (step, objective) after each evaluation, if given.
+        progress: display (silent if None) of the phases ``descend`` (one step per
+            evaluation: the objective and the best so far) and ``held-out`` (one step per
+            chunk of the held-out evaluation of the initial and the tuned gains).
     """
+    p = silent(progress)
     import optax  # the "tuning" extra
 
     t0 = time.perf_counter()
@@ -193,6 +200,7 @@ def tune(config: StudyConfig, *, log: Any = None) -> TuningResult:
     state = opt.init(jnp.asarray(theta))
 
     history, gain_history = [], []
+    p.phase("descend", t.steps + 1, "step")
     for step in range(t.steps + 1):
         g = np.where(logm, np.exp(theta), theta)
         value, _, _, g_bar, _ = sens.value_and_grads(
@@ -202,6 +210,7 @@ def tune(config: StudyConfig, *, log: Any = None) -> TuningResult:
         gain_history.append(g)
         if log is not None:
             log(step, value)
+        p.update(objective=float(value), best=float(min(history)))
         if step == t.steps:
             break
         grad = g_bar * np.where(logm, g, 1.0)  # chain rule dg/dtheta
@@ -211,8 +220,10 @@ def tune(config: StudyConfig, *, log: Any = None) -> TuningResult:
     best = int(np.argmin(history))
     tuned = gain_history[best]
     held = heldout_indices(config)
-    a, sa = _heldout_metric(config, controller, start, held)
-    b, sb = _heldout_metric(config, controller, sens.gains_from(start, tuned), held)
+    p.phase("held-out", 2 * len(sens.chunk_ranges(len(held), config.study.chunk_size)), "chunk")
+    a, sa = _heldout_metric(config, controller, start, held, p)
+    b, sb = _heldout_metric(config, controller, sens.gains_from(start, tuned), held, p)
+    p.end()
     return TuningResult(
         controller=controller,
         metric=t.metric,
@@ -284,20 +295,16 @@ def add_arguments(p: Any) -> None:
 
 
 def main(args: Any) -> int:
-    import sys
-
     from ductjax import store
     from ductjax.config import load_study
 
     config = load_study(args.study)
 
-    def log(step: int, value: float) -> None:
-        print(f"[tune] step {step}: objective {value:.6g}", file=sys.stderr, flush=True)
-
     # Checked before the lock (which makes the folder), and again under it.
     with store.writer_lock(sens.check_target(config, args.out, args.study)):
         target = sens.check_target(config, args.out, args.study)
-        r = tune(config, log=log)
+        with Progress("tune", quiet=args.quiet) as p:
+            r = tune(config, progress=p)
         sens.ensure_target(config, target)
         # Keep the other controllers' /tuning/<controller> groups.
         tree = dict(store.open_results(target).extra.get("tuning", {}))

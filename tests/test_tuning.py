@@ -113,4 +113,17 @@ def test_cli_writes_the_group_and_a_loadable_gains_snippet(tmp_path, capsys):
     snippet = tmp_path / "x_tuned_backstepping_ipd.toml"
     tuned = load_study(snippet).gains
     np.testing.assert_allclose([getattr(tuned, k) for k in T.GAIN_NAMES], g["tuned"])
-    assert "improvement" in capsys.readouterr().out
+    cap = capsys.readouterr()
+    assert "improvement" in cap.out
+    # The plain-line progress (what a log or CI sees) on stderr: the phase, the step count,
+    # the ETA, the objective and the best so far, then the held-out evaluation.
+    err = cap.err.splitlines()
+    steps = [ln for ln in err if ln.startswith("[tune] descend ") and "ETA" in ln]
+    assert steps[0].startswith("[tune] descend 1/2 steps (50.0%)")
+    assert steps[-1].startswith("[tune] descend 2/2 steps (100.0%)")
+    j = g["history"]
+    assert f"objective {j[1]:.4g}, best {min(j):.4g}" in steps[-1]
+    assert "[tune] descend done: 2 steps in" in cap.err
+    assert any(ln.startswith("[tune] held-out 2/2 chunks") for ln in err)
+    assert cli_main(["tune", str(study), "--out", str(out), "--quiet"]) == 0
+    assert "[tune]" not in capsys.readouterr().err
