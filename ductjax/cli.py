@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from ductjax.config import StudyError
+from ductjax.progress import add_quiet_argument
 
 __all__ = ["main", "format_metrics_table", "format_summary"]
 
@@ -130,7 +131,8 @@ def _run(args) -> int:
         if (done is not None and done.fingerprint() == config.fingerprint()
                 and has_metrics(out) and not report_is_current(out)):
             return _summary_and_report(config, out, report)
-    out = run_study(config, args.out, overwrite=args.overwrite, force=args.force)
+    out = run_study(config, args.out, overwrite=args.overwrite, force=args.force,
+                    progress=not args.quiet)
     if jax.process_index() != 0:
         print(f"ductjax: process {jax.process_index()} of {jax.process_count()}: share "
               f"computed; process 0 wrote {out}", file=sys.stderr)
@@ -162,6 +164,7 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace a finished results file")
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")
     p.add_argument("--force", action="store_true", help=_FORCE_HELP)
+    add_quiet_argument(p)
     g = p.add_argument_group(
         "several processes or hosts",
         "give all three, or none: then a Slurm (srun) or Open MPI launch is detected, and "

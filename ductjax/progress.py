@@ -38,7 +38,7 @@ def add_quiet_argument(parser: argparse.ArgumentParser) -> None:
                         help="show no progress (for scripts); errors are still reported")
 
 
-def silent(progress: "Progress | None") -> "Progress":
+def silent(progress: Progress | None) -> Progress:
     """``progress``, or a display that shows nothing where it is None: the analysis functions
     take an optional display from their command and stay silent without one."""
     return progress if progress is not None else Progress("", quiet=True)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import sys
 import time
 from pathlib import Path
 from typing import Callable, Iterator, Mapping
@@ -23,6 +22,7 @@ from ductjax import montecarlo as mc
 from ductjax import store
 from ductjax.config import StudyConfig, StudyError, load_study
 from ductjax.metrics import METRIC_NAMES, STATUS_OK
+from ductjax.progress import Progress
 
 __all__ = ["simulate", "run_study", "summarize_metrics", "provenance", "todo_ranges",
            "verdict_groups"]
@@ -157,42 +157,6 @@ def _paired_seed(seed: int, metric_index: int, k: int) -> list[int]:
     return [seed, 99, metric_index] if k == 0 else [seed, 99, metric_index, k]
 
 
-class _Progress:
-    """A tqdm bar on a terminal; plain lines otherwise (a log file, CI)."""
-
-    def __init__(self, total: int, done: int, name: str, stream=None):
-        self.stream = stream or sys.stderr
-        self.total, self.done, self.name = total, done, name
-        self.t0, self.start_done = time.perf_counter(), done
-        self.bar = None
-        if self.stream.isatty():
-            from tqdm import tqdm
-
-            self.bar = tqdm(
-                total=total, initial=done, unit="sample", desc=name, file=self.stream,
-                dynamic_ncols=True,
-            )
-
-    def update(self, n: int) -> None:
-        self.done += n
-        if self.bar is not None:
-            self.bar.update(n)
-            return
-        elapsed = time.perf_counter() - self.t0
-        rate = (self.done - self.start_done) / elapsed if elapsed > 0 else float("nan")
-        eta = (self.total - self.done) / rate if rate > 0 else float("nan")
-        print(
-            f"[{self.name}] {self.done}/{self.total} samples ({100 * self.done / self.total:.1f}%)"
-            f", {rate:.1f} samples/s, ETA {eta:.0f} s",
-            file=self.stream,
-            flush=True,
-        )
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-
-
 def run_study(
     config: StudyConfig | str | os.PathLike | Mapping,
     out: str | os.PathLike | None = None,
@@ -309,7 +273,11 @@ def _run_study(
         partial.save_traces(traces, seconds=time.perf_counter() - t0)
 
     show = progress and lead
-    bar = _Progress(n, n - sum(b - a for a, b in gaps), config.name) if show else None
+    bar = None
+    if show:
+        # One phase of samples, resumed at what the partial file already holds.
+        bar = Progress(config.name)
+        bar.phase("samples", n, "sample", done=n - sum(b - a for a, b in gaps))
     try:
         for start, stop in iter_chunks(gaps, chunk):
             t0 = time.perf_counter()

@@ -112,3 +112,19 @@ def test_quiet_argument():
     add_quiet_argument(parser)
     assert parser.parse_args(["--quiet"]).quiet and parser.parse_args(["-q"]).quiet
     assert not parser.parse_args([]).quiet
+
+
+def test_run_shows_sample_lines_on_stderr_and_quiet_silences_them(tmp_path, capsys):
+    from ductjax.cli import main as cli_main
+
+    study = tmp_path / "s.toml"
+    study.write_text('[study]\nname = "s"\nn_samples = 4\nchunk_size = 2\n[time]\nhorizon = 0.2\n')
+    out = tmp_path / "x.h5"
+    assert cli_main(["run", str(study), "--out", str(out), "--no-report"]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert any(ln.startswith("[s] samples 2/4 samples (50.0%)") and "ETA" in ln for ln in err)
+    assert any(ln.startswith("[s] samples 4/4 samples (100.0%)") for ln in err)
+    assert any(ln.startswith("[s] samples done: 4 samples in") for ln in err)
+    assert cli_main(["run", str(study), "--out", str(out), "--no-report", "--overwrite",
+                     "-q"]) == 0
+    assert "[s]" not in capsys.readouterr().err
