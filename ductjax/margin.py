@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from ductjax.config import StudyError
+from ductjax.progress import Progress, add_quiet_argument
 
 __all__ = ["HELP", "N_PER_PARAMETER", "requirements_of", "format_margins", "add_arguments",
            "main"]
@@ -87,6 +88,7 @@ def add_arguments(p: Any) -> None:
                         f"(default {N_PER_PARAMETER}; 0: none)")
     p.add_argument("--out", type=Path,
                    help="write to this file instead of the study's results file (made if absent)")
+    add_quiet_argument(p)
 
 
 def main(args: Any) -> int:
@@ -104,6 +106,7 @@ def main(args: Any) -> int:
     per: dict[str, dict[str, dict[str, Any]]] = {}
     ranking: dict[str, str] = {}
     trees: dict[str, Any] = {}
+    prog = Progress("margin", quiet=args.quiet)
     for c in ctrls:
         rows[c], per[c], trees[c] = {}, {}, {}
         old = extra.get("worst_case", {}).get(c)
@@ -112,18 +115,19 @@ def main(args: Any) -> int:
             seeds = []
             if old is not None and old.get("attrs", {}).get("metric") == metric:
                 seeds = [np.array([old["params"]["attrs"][k] for k in box.names], float)]
-            m = W.margin(config, c, metric, limit, box, mc_u, seeds)
+            m = W.margin(config, c, metric, limit, box, mc_u, seeds, prog)
             rows[c][metric] = m
             names, ranking[c] = W.influence_ranking(box, extra.get("gsa", {}).get(c),
                                                     m.at_one.grad_u)
             per[c][metric] = {}
             for p in names[: args.parameters]:
                 per[c][metric][p] = W.margin(config, c, metric, limit, box.only(p), mc_u,
-                                             [m.at_one.x])
+                                             [m.at_one.x], prog, f"{c} {metric} {p} only")
             tree = m.tree()
             tree["attrs"]["per_parameter_ranking"] = ranking[c]
             tree["per_parameter"] = {p: pm.tree() for p, pm in per[c][metric].items()}
             trees[c][metric] = tree
+    prog.close()
     store.write_group(sens.ensure_target(config, target), "margin",
                       W.merged_group(extra, "margin", trees))
     print(format_margins(rows, per, ranking))

@@ -51,6 +51,7 @@ import numpy as np
 from ductjax import montecarlo as mc
 from ductjax import sensitivity as sens
 from ductjax.config import StudyConfig, StudyError
+from ductjax.progress import Progress, add_quiet_argument, silent
 
 __all__ = [
     "HELP",
@@ -305,11 +306,15 @@ def search(
     starts: np.ndarray,
     steps: int,
     learning_rate: float,
+    progress: Progress | None = None,
+    label: str = "ascent",
 ) -> WorstCase:
     """Projected Adam ascent of f on u in [0, 1]^d from ``starts`` [S, d] (box coordinates).
 
     Each start keeps its best point over the steps (gradient engine); those S points are
-    re-evaluated with the forward engine and the largest is the worst case.
+    re-evaluated with the forward engine and the largest is the worst case. ``progress``
+    (silent if None) shows phase ``label``, one step per ascent step of all S starts at
+    once, with the best metric so far over the starts.
     """
     import optax  # the "tuning" extra
 
@@ -321,16 +326,20 @@ def search(
     history = np.empty((steps, s))
     best_u, best_f = u.copy(), np.full(s, -np.inf)
     best_g = np.zeros_like(u)
+    p = silent(progress)
+    p.phase(label, steps, "step")
     for k in range(steps):
         f, g = objective_and_grad(config, controller, box, u, metric)
         history[k] = f
         better = f > best_f
         best_f = np.where(better, f, best_f)
         best_u[better], best_g[better] = u[better], g[better]
+        p.update(starts=s, best=float(np.max(best_f)))
         # optax minimises: ascend f by descending -f; then project back onto the box.
         g = np.where(np.isfinite(g), g, 0.0)
         updates, state = opt.update(jnp.asarray(-g), state, jnp.asarray(u))
         u = np.clip(np.asarray(optax.apply_updates(jnp.asarray(u), updates)), 0.0, 1.0)
+    p.end()
     xs = box.to_x(best_u)
     fwd = forward_values(config, controller, box, xs, metric)
     i = int(np.argmax(fwd))
@@ -370,15 +379,17 @@ def _starts(config: StudyConfig, box: Box, mc_u: np.ndarray, n: int) -> np.ndarr
 
 
 def worst_case(
-    config: StudyConfig, controller: str, metric: str, mc_u: np.ndarray, box: Box | None = None
+    config: StudyConfig, controller: str, metric: str, mc_u: np.ndarray, box: Box | None = None,
+    progress: Progress | None = None,
 ) -> WorstCase:
     """The full search with the ``[worst_case]`` settings in ``box`` (default: the support
     box), started from ``mc_u`` [m, d] (the file's worst samples, box coordinates) and
-    random points."""
+    random points; ``progress`` as in :func:`search`."""
     w = config.worst_case
     box = support_box(config) if box is None else box
     starts = _starts(config, box, mc_u, w.n_starts)
-    return search(config, controller, metric, box, starts, w.steps, w.learning_rate)
+    return search(config, controller, metric, box, starts, w.steps, w.learning_rate, progress,
+                  f"{controller}: ascent from {len(starts)} starts")
 
 
 # ----------------------------------------------------------------------------------------
@@ -427,6 +438,8 @@ def margin(
     box: Box,
     mc_u: np.ndarray,
     seeds: Sequence[np.ndarray] = (),
+    progress: Progress | None = None,
+    what: str = "",
 ) -> Margin:
     """Largest alpha in [0, 1] at which the worst case of ``box.scaled(alpha)`` meets
     ``metric <= limit``, bracketed to :data:`ALPHA_TOL` by bisection.
@@ -435,7 +448,8 @@ def margin(
     starts from the previous violating plant (at alpha = 1: ``seeds`` [d] plants, e.g. the
     file's ``/worst_case`` plant), then the Monte Carlo worst samples (``mc_u``, coordinates
     of ``box``), mapped into the scaled box, then random points. alpha = 0 is the nominal plant alone: if it fails,
-    alpha_lo = alpha_hi = 0.
+    alpha_lo = alpha_hi = 0. ``progress`` (silent if None) shows each search as a phase
+    named ``what`` (default: controller and metric), the bisection step and its alpha.
     """
     t0 = time.perf_counter()
     w = config.worst_case
@@ -450,7 +464,9 @@ def margin(
         if len(starts) < w.margin_starts:
             rand = random_starts(config, w.margin_starts - len(starts), len(box.names))
             starts = np.concatenate([starts, rand])
-        wc = search(config, controller, metric, b, starts, w.margin_steps, w.learning_rate)
+        label = f"{what or controller + ' ' + metric}: bisection {n_search}, alpha {alpha:.4g}"
+        wc = search(config, controller, metric, b, starts, w.margin_steps, w.learning_rate,
+                    progress, label)
         n_sim, n_search = n_sim + wc.n_simulations, n_search + 1
         return wc
 
@@ -594,6 +610,7 @@ def add_arguments(p: Any) -> None:
                                     "metric, else pos_max)")
     p.add_argument("--out", type=Path,
                    help="write to this file instead of the study's results file (made if absent)")
+    add_quiet_argument(p)
 
 
 def command_inputs(args: Any) -> tuple[StudyConfig, Path, tuple[str, ...], Any, Any, Any]:
@@ -612,7 +629,8 @@ def command_inputs(args: Any) -> tuple[StudyConfig, Path, tuple[str, ...], Any, 
 
 
 def run_worst_case(config: StudyConfig, ctrls: Sequence[str], metric: str,
-                   samples: Any, metrics: Any) -> tuple[dict[str, WorstCase],
+                   samples: Any, metrics: Any,
+                   progress: Progress | None = None) -> tuple[dict[str, WorstCase],
                                                         dict[str, dict[str, float]]]:
     """Search each controller of ``ctrls``, then evaluate every study controller at every
     worst plant found: cross[c][w] = f of controller c at w's worst plant (forward)."""
@@ -620,7 +638,7 @@ def run_worst_case(config: StudyConfig, ctrls: Sequence[str], metric: str,
     results = {}
     for c in ctrls:
         mc_u = mc_starts(samples, metrics.get(c, {}).get(metric), box, config.worst_case.n_starts)
-        results[c] = worst_case(config, c, metric, mc_u, box)
+        results[c] = worst_case(config, c, metric, mc_u, box, progress)
     cross: dict[str, dict[str, float]] = {}
     for c in ctrls:
         cross[c] = {}
@@ -636,7 +654,8 @@ def main(args: Any) -> int:
 
     config, target, ctrls, samples, metrics, extra = command_inputs(args)
     metric = _metric_of(args, config)
-    results, cross = run_worst_case(config, ctrls, metric, samples, metrics)
+    with Progress("worst-case", quiet=args.quiet) as p:
+        results, cross = run_worst_case(config, ctrls, metric, samples, metrics, p)
     mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
     trees = {c: worst_case_tree(results[c], mc_max[c], cross[c]) for c in ctrls}
     store.write_group(sens.ensure_target(config, target), "worst_case",

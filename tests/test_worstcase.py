@@ -159,8 +159,15 @@ def test_cli_writes_worst_case_and_margin(tmp_path, capsys):
     toml = write_study(tmp_path)
     out = tmp_path / "r.h5"
     assert cli_main(["worst-case", str(toml), "--out", str(out)]) == 0
+    err = capsys.readouterr().err.splitlines()
     with h5py.File(out, "r") as f:
         g = f["worst_case"][CTRL]
+        # progress on stderr: the ascent steps of all starts, the best metric so far
+        best = np.max(g["history"][...])
+        n, s = SETTINGS["steps"], SETTINGS["n_starts"]
+        last = [ln for ln in err if ln.startswith(
+            f"[worst-case] {CTRL}: ascent from {s} starts {n}/{n} steps (100.0%)")]
+        assert last and "ETA 0 s" in last[0] and f"starts {s}, best {best:.4g}" in last[0]
         assert g.attrs["metric"] == METRIC and np.isnan(g.attrs["mc_max"])
         assert g.attrs["n_simulations"] == pytest.approx(
             SETTINGS["steps"] * 4 * 2 * W.GRADIENT_COST + 4 * 2)
@@ -170,6 +177,9 @@ def test_cli_writes_worst_case_and_margin(tmp_path, capsys):
         value = g.attrs["value"]
     limit = 0.5 * value
     assert cli_main(["margin", str(toml), "--out", str(out), "--limit", str(limit)]) == 0
+    cap = capsys.readouterr()
+    assert f"[margin] {CTRL} {METRIC}: bisection 1, alpha 0.5 " in cap.err
+    assert f"[margin] {CTRL} {METRIC} mu_x only: bisection 0, alpha 1 " in cap.err
     with h5py.File(out, "r") as f:
         assert "worst_case" in f  # kept
         g = f["margin"][CTRL][METRIC]
@@ -177,7 +187,9 @@ def test_cli_writes_worst_case_and_margin(tmp_path, capsys):
         assert g.attrs["value_hi"] > limit
         assert set(g["per_parameter"]) == {"mu_x", "mu_y"}
         assert g.attrs["per_parameter_ranking"] == "gradient |df/du|"
-    assert "margin alpha" in capsys.readouterr().out
+    assert "margin alpha" in cap.out
+    assert cli_main(["worst-case", str(toml), "--out", str(out), "--quiet"]) == 0
+    assert "[worst-case]" not in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv", [
