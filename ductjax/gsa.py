@@ -31,6 +31,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from ductjax.progress import Progress, add_quiet_argument, silent
+
 __all__ = [
     "HELP",
     "add_arguments",
@@ -65,6 +67,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "trajectories for D uncertain parameters (default 64)",
     )
     p.add_argument("--metric", default="pos_rms", help="metric to analyse (default pos_rms)")
+    add_quiet_argument(p)
 
 
 # ----------------------------------------------------------------------------------------
@@ -147,9 +150,11 @@ def evaluate_rows(
     names: Sequence[str],
     rows: np.ndarray,
     fixed: Mapping[str, float] | None = None,
+    progress: Progress | None = None,
 ) -> dict[str, np.ndarray]:
     """Every metric (name -> [n]) of the plants whose ``names`` parameters are ``rows`` [n, D],
-    run in batches of ``chunk_size`` (the last one padded) on the nominal disturbance."""
+    run in batches of ``chunk_size`` (the last one padded) on the nominal disturbance;
+    ``progress`` (if given, in a phase of the caller) counts the rows done."""
     import jax
 
     from ductjax import montecarlo as mc
@@ -165,11 +170,14 @@ def evaluate_rows(
         keys = jax.numpy.repeat(key, len(block), axis=0)
         m, _ = mc.evaluate(config, controller, draws, keys, pad_to=size, observe=_no_signals)
         chunks.append(m)
+        silent(progress).update(len(block))
     return {k: np.concatenate([c[i] for c in chunks]) for i, k in enumerate(METRIC_NAMES)}
 
 
-def run_gsa(config: Any, n_base: int, metric: str = "pos_rms") -> dict[str, dict[str, Any]]:
-    """Sobol indices of ``metric`` for every controller of the study.
+def run_gsa(config: Any, n_base: int, metric: str = "pos_rms",
+            progress: Progress | None = None) -> dict[str, dict[str, Any]]:
+    """Sobol indices of ``metric`` for every controller of the study; ``progress`` (silent if
+    None) shows one phase ``<controller>: Saltelli design`` per controller, in samples.
 
     Returns:
         controller -> {names, S1, S1_conf, ST, ST_conf, values, attrs}.
@@ -185,7 +193,10 @@ def run_gsa(config: Any, n_base: int, metric: str = "pos_rms") -> dict[str, dict
         status: list[np.ndarray] = []
 
         def evaluate(rows, c=c, status=status):
-            m = evaluate_rows(config, c, problem["names"], rows, fixed)
+            p = silent(progress)
+            p.phase(f"{c}: Saltelli design", len(rows), "sample")
+            m = evaluate_rows(config, c, problem["names"], rows, fixed, p)
+            p.end()
             status.append(m["status"])
             return m[metric]
 
@@ -268,7 +279,8 @@ def main(args: argparse.Namespace) -> int:
     with writer_lock(_target(config, args.out)[0]):
         path, create = _target(config, args.out)
         t0 = time.perf_counter()
-        results = run_gsa(config, n, args.metric)
+        with Progress("gsa", quiet=args.quiet) as p:
+            results = run_gsa(config, n, args.metric, p)
         if create:
             write_file(path, config, provenance(time.perf_counter() - t0), {})
         write_gsa(path, results)

@@ -82,7 +82,13 @@ def test_tiny_robot_gsa_writes_the_group(tmp_path, capsys):
     ])
     out = tmp_path / "gsa.h5"
     assert main(["gsa", str(study), "--out", str(out), "--n-base", "4"]) == 0
-    assert "mu_x" in capsys.readouterr().out
+    cap = capsys.readouterr()
+    assert "mu_x" in cap.out
+    # N (D + 2) = 4 (2 + 2) = 16 rows in chunks of 5: progress lines at 5, 10, 15 and 16
+    err = [ln for ln in cap.err.splitlines() if ln.startswith("[gsa] backstepping: Saltelli")]
+    assert [ln.split(" samples")[0].split()[-1] for ln in err[:4]] == ["5/16", "10/16",
+                                                                      "15/16", "16/16"]
+    assert "ETA" in err[0] and err[-1].startswith("[gsa] backstepping: Saltelli design done")
     with h5py.File(out, "r") as f:
         assert f.attrs["schema"] == "ductjax-study/2" and "config" in f.attrs
         g = f["gsa/backstepping"]
