@@ -40,6 +40,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Sequence
 
+from ductjax.progress import Progress, add_quiet_argument, silent
+
 __all__ = ["HELP", "add_arguments", "main", "bench_spec", "run_bench", "compare",
            "format_report", "machine_info", "TOLERANCES", "SCHEMA"]
 
@@ -77,6 +79,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scipy-trajectories", type=int, default=2,
                    help="trajectories solve_ivp runs before scaling to the batch (default 2)")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the report as JSON")
+    add_quiet_argument(p)
 
 
 def bench_spec(batch: int, horizon: float, substeps: int = 10, repeat: int = 1,
@@ -201,8 +204,9 @@ def machine_info() -> dict[str, Any]:
 
 def run_bench(batch: int = 1024, horizon: float = 10.0, substeps: int = 10,
               peers: Sequence[str] | None = None, repeat: int = 1, scipy_trajectories: int = 2,
-              progress: Any = None) -> dict[str, Any]:
-    """Run every peer in its own process and return the report (see the module docstring)."""
+              progress: Progress | None = None) -> dict[str, Any]:
+    """Run every peer in its own process and return the report (see the module docstring);
+    ``progress`` (silent if None) shows the phase ``peers``, one step per peer run."""
     from ductjax._peers import PEERS, REFERENCE_PEER
 
     peers = list(PEERS) if peers is None else list(peers)
@@ -217,21 +221,23 @@ def run_bench(batch: int = 1024, horizon: float = 10.0, substeps: int = 10,
     with tempfile.TemporaryDirectory(prefix="ductjax-bench-") as tmp:
         spec_path = Path(tmp) / "spec.json"
         spec_path.write_text(json.dumps(spec))
+        prog = silent(progress)
+        prog.phase("peers", len(order), "peer")
         for peer in order:
             module, dtype, description = PEERS[peer]
             entry: dict[str, Any] = {"peer": peer, "description": description, "dtype": dtype}
             if not _available(peer):
                 results[peer] = entry | {"status": "skipped",
                                          "reason": f"{PEERS[peer][0]} needs the bench extra"}
+                prog.update(peer=peer, status="skipped")
                 continue
-            if progress:
-                progress(f"running {peer} ...")
             t0 = time.perf_counter()
             res = _run_child(peer, spec_path, Path(tmp) / f"{peer}.json")
             entry["process_s"] = time.perf_counter() - t0
             if "error" in res:
                 results[peer] = entry | {"status": "error", "error": res["error"],
                                          "stderr": res.get("stderr", "")}
+                prog.update(peer=peer, status="error")
                 continue
             entry |= {"status": "ok", "wall_s": res["wall_s"], "compile_s": res["compile_s"],
                       "peak_rss_mb": res["peak_rss_mb"], "ru_maxrss_mb": res["ru_maxrss_mb"],
@@ -239,6 +245,8 @@ def run_bench(batch: int = 1024, horizon: float = 10.0, substeps: int = 10,
                       "indices": res["indices"], "extra": res.get("extra", {}),
                       "all_metrics": res["metrics"]}
             results[peer] = entry
+            prog.update(peer=peer, status="ok", wall_s=float(res["wall_s"]))
+        prog.end()
     ref = results[REFERENCE_PEER]
     for peer, entry in results.items():
         if entry["status"] != "ok":
@@ -343,7 +351,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         report = run_bench(args.batch, args.horizon, args.substeps, peers, args.repeat,
                            args.scipy_trajectories,
-                           progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+                           progress=Progress("bench", quiet=args.quiet))
     except ValueError as exc:
         print(f"ductjax bench: error: {exc}", file=sys.stderr)
         return 2

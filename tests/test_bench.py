@@ -70,9 +70,16 @@ def test_report_has_its_fields(tmp_path, capsys):
     out = tmp_path / "bench.json"
     status = cli.main(["bench", "--batch", "4", "--horizon", "0.2", "--peers", "numpy",
                        "--json", str(out)])
-    printed = capsys.readouterr().out
+    cap = capsys.readouterr()
+    printed = cap.out
     assert status == 0, printed
     assert "RK4 steps/s" in printed and "numpy" in printed
+    # one progress line per peer (the engine first), then the phase's closing line
+    lines = cap.err.splitlines()
+    assert lines[0].startswith("[bench] peers 1/2 peers (50.0%)") and "ETA" in lines[0]
+    assert "peer ductjax-f64, status ok" in lines[0]
+    assert lines[1].startswith("[bench] peers 2/2 peers (100.0%)") and "peer numpy" in lines[1]
+    assert lines[2].startswith("[bench] peers done: 2 peers in")
     report = json.loads(out.read_text())
     assert report["schema"] == bench.SCHEMA and report["ok"] is True
     m = report["machine"]
