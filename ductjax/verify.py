@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from ductjax.config import StudyError
+from ductjax.progress import add_quiet_argument
 
 __all__ = ["HELP", "add_arguments", "main", "verify"]
 
@@ -55,6 +56,8 @@ def add_arguments(p: Any) -> None:
         "--out", type=Path,
         help="the results file to verify and write to (default: the study's results file)",
     )
+    # verify only reads the file (seconds): nothing to show, but every command takes -q
+    add_quiet_argument(p)
 
 
 def main(args: Any) -> int:
