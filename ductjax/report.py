@@ -507,24 +507,150 @@ def _nominal_table(results) -> str:
             f'<th class="name">unit</th>{head}</tr>\n' + "\n".join(rows) + "\n</table>")
 
 
-def _tuning_table(tree: Mapping[str, Any] | None) -> str:
+def _ci(v: Any, lo: Any, hi: Any) -> str:
+    return f"{_f(v)} [{_f(lo)}, {_f(hi)}]"
+
+
+def _attr_details(title: str, attrs: Mapping[str, Any]) -> str:
+    """The scalar attributes of a group, folded away (the numbers behind a section)."""
+    rows = "".join(f'<tr><td class="name">{html.escape(k)}</td><td>{_f(v)}</td></tr>'
+                   for k, v in sorted(attrs.items()) if np.ndim(v) == 0)
+    return (f"<details><summary>{html.escape(title)}</summary>\n<table>\n{rows}\n</table>\n"
+            "</details>") if rows else ""
+
+
+def _section_figures(figs: list[str]) -> str:
+    return f'<div class="figures">\n{chr(10).join(figs)}\n</div>' if figs else ""
+
+
+def _tuning_table(tree: Mapping[str, Any] | None, figs: list[str] = ()) -> str:
+    """The tuning section: per tuned controller one comparison table, paper (study) gains
+    against tuned gains with the held-out metric [95% CI] of each, the paired improvement
+    [95% CI] and the win rate (docs/results-format.md, ``/tuning``); the attributes folded."""
+    from ductjax.metrics import METRIC_UNITS
+
     parts = []
     for c, g in _groups(tree).items():
         if "gain_names" not in g:
             continue
+        a = g.get("attrs", {})
         names = list(g["gain_names"])
-        cols = [k for k in ("initial", "tuned") if k in g and np.size(g[k]) == len(names)]
-        rows = "".join(
-            f'<tr><td class="name">{html.escape(str(n))}</td>'
-            + "".join(f"<td>{_f(np.asarray(g[k])[i])}</td>" for k in cols) + "</tr>"
-            for i, n in enumerate(names))
-        attrs = "".join(f'<tr><td class="name">{html.escape(k)}</td><td>{_f(v)}</td></tr>'
-                        for k, v in sorted(g.get("attrs", {}).items()) if np.ndim(v) == 0)
+        metric = str(a.get("metric", "pos_rms"))
+        unit = METRIC_UNITS.get(metric, "")
+        gain = {k: np.asarray(g[k]) for k in ("initial", "tuned")
+                if k in g and np.size(g[k]) == len(names)}
+        held = {"initial": ("heldout_J_initial", "heldout_J_initial_ci95_lo",
+                            "heldout_J_initial_ci95_hi"),
+                "tuned": ("heldout_J_tuned", "heldout_J_tuned_ci95_lo", "heldout_J_tuned_ci95_hi")}
+        has_held = all(k in a for ks in held.values() for k in ks)
+        head = ('<tr><th class="name">gains</th>'
+                + "".join(f"<th>{html.escape(str(n))}</th>" for n in names)
+                + (f"<th>held-out mean {html.escape(metric)} [{html.escape(unit)}] [95% CI]</th>"
+                   if has_held else "") + "</tr>")
+        rows = []
+        for k, label in (("initial", "paper gains (the study's)"), ("tuned", "tuned gains")):
+            if k not in gain:
+                continue
+            cells = "".join(f"<td>{_f(v)}</td>" for v in gain[k])
+            if has_held:
+                cells += f"<td>{_ci(*(a[x] for x in held[k]))}</td>"
+            rows.append(f'<tr><td class="name">{label}</td>{cells}</tr>')
+        imp = ("heldout_improvement", "heldout_improvement_ci95_lo", "heldout_improvement_ci95_hi")
+        if all(k in a for k in imp) and "heldout_win_rate" in a:
+            n_held = int(a.get("heldout_stop", 0)) - int(a.get("heldout_start", 0))
+            rows.append(
+                f'<tr class="key"><td class="name">improvement (paired, initial − tuned)</td>'
+                f'<td class="name" colspan="{len(names)}">tuned better on '
+                f"{100 * float(a['heldout_win_rate']):.0f} % of the {n_held} held-out samples "
+                f"(win rate {_f(a['heldout_win_rate'])})</td>"
+                + (f"<td>{_ci(*(a[x] for x in imp))}</td>" if has_held else "") + "</tr>")
+        note = ""
+        if "heldout_start" in a and "train_stop" in a:
+            note = (f'<p class="note">Trained on samples {int(a.get("train_start", 0))}..'
+                    f'{int(a["train_stop"]) - 1}; held out (disjoint): {int(a["heldout_start"])}..'
+                    f'{int(a.get("heldout_stop", 0)) - 1}, the same samples for both gain sets.</p>')
         parts.append(
-            f"<h3>{_swatch(c)}</h3>\n<table>\n<tr><th class=\"name\">gain</th>"
+            f"<h3>{_swatch(c)}</h3>\n<table>\n{head}\n" + "\n".join(rows) + "\n</table>\n"
+            + note + _attr_details("All tuning attributes", a))
+    if not parts:
+        return ""
+    return ("<h2>Robust gain tuning</h2>\n" + "\n".join(parts) + "\n"
+            + _section_figures(list(figs)))
+
+
+def _sensitivity_section(tree: Mapping[str, Any] | None, figs: list[str] = ()) -> str:
+    """Headline (the most influential gain of each controller, by |elasticity|), the
+    figures, then the elasticities and the attributes folded away."""
+    from ductjax.plots import label_of
+
+    lines, details = [], []
+    metric = "pos_rms"
+    for c, g in _groups(tree).items():
+        if "gain_names" not in g or "elasticity" not in g:
+            continue
+        a = g.get("attrs", {})
+        metric = str(a.get("metric", metric))
+        names, e = list(g["gain_names"]), np.asarray(g["elasticity"], float)
+        if not np.isfinite(e).any():
+            continue
+        i = int(np.nanargmax(np.abs(e)))
+        lines.append(f"{names[i]} for {label_of(c)} (elasticity {e[i]:+.3g}: 1 % more "
+                     f"{names[i]} changes J by {e[i]:+.3g} %)")
+        rows = "".join(
+            f'<tr><td class="name">{html.escape(str(n))}</td><td>{_f(e[j])}</td>'
+            + "".join(f"<td>{_f(np.asarray(g[k])[j])}</td>" for k in ("grad", "fd_rel_err")
+                      if k in g and np.size(g[k]) == len(names)) + "</tr>"
+            for j, n in enumerate(names))
+        cols = [k for k in ("grad", "fd_rel_err") if k in g and np.size(g[k]) == len(names)]
+        details.append(
+            f"<details><summary>{_swatch(c)}: elasticities and attributes</summary>\n<table>\n"
+            '<tr><th class="name">gain</th><th>elasticity</th>'
             + "".join(f"<th>{k}</th>" for k in cols) + f"</tr>\n{rows}\n</table>\n"
-            + (f"<table>\n{attrs}\n</table>" if attrs else ""))
-    return "<h2>Robust gain tuning</h2>\n" + "\n".join(parts) if parts else ""
+            + _attr_details("attributes", a) + "</details>")
+    if not lines:
+        return ""
+    head = (f"The most influential gain on the mean {html.escape(metric)} (J): "
+            + html.escape("; ".join(lines)) + ".")
+    return ("<h2>Gain sensitivity</h2>\n" f'<p class="lead">{head}</p>\n'
+            + _section_figures(list(figs)) + "\n" + "\n".join(details))
+
+
+def _gsa_section(tree: Mapping[str, Any] | None, figs: list[str] = ()) -> str:
+    """Headline (the most influential parameter of each controller, by the total Sobol
+    index ST), the figure, then the indices and the attributes folded away."""
+    from ductjax.plots import label_of
+
+    lines, details = [], []
+    metric = "pos_rms"
+    for c, g in _groups(tree).items():
+        if not all(k in g for k in ("names", "S1", "ST")):
+            continue
+        a = g.get("attrs", {})
+        metric = str(a.get("metric", metric))
+        names = [str(n) for n in g["names"]]
+        st = np.asarray(g["ST"], float)
+        if not len(st) or not np.isfinite(st).any():
+            continue
+        i = int(np.nanargmax(st))
+        lines.append(f"{names[i]} for {label_of(c)} (ST {st[i]:.2g}: it explains "
+                     f"{100 * min(st[i], 1.0):.0f} % of the variance, with its interactions)")
+        cols = [k for k in ("S1", "S1_conf", "ST", "ST_conf")
+                if k in g and np.size(g[k]) == len(names)]
+        order = np.argsort(-st, kind="stable")
+        rows = "".join(f'<tr><td class="name">{html.escape(names[j])}</td>'
+                       + "".join(f"<td>{_f(np.asarray(g[k])[j])}</td>" for k in cols) + "</tr>"
+                       for j in order)
+        details.append(
+            f"<details><summary>{_swatch(c)}: Sobol indices and attributes</summary>\n"
+            '<table>\n<tr><th class="name">parameter</th>'
+            + "".join(f"<th>{k}</th>" for k in cols) + f"</tr>\n{rows}\n</table>\n"
+            + _attr_details("attributes", a) + "</details>")
+    if not lines:
+        return ""
+    head = (f"The most influential parameter on {html.escape(metric)}: "
+            + html.escape("; ".join(lines)) + ".")
+    return ("<h2>Global sensitivity</h2>\n" f'<p class="lead">{head}</p>\n'
+            + _section_figures(list(figs)) + "\n" + "\n".join(details))
 
 
 def _provenance(attrs: Mapping[str, Any]) -> str:
@@ -583,6 +709,21 @@ def _headline(results) -> str:
     return "This file holds no comparison."
 
 
+#: figures drawn in their own section (headline, figure, details) rather than in the grid
+_SECTION_FIGURES = ("tuning_", "sensitivity_", "gsa_")
+
+
+def _sections(results, figures: list[tuple[FigureSpec, Path]], fmt: str) -> str:
+    """The tuning, sensitivity and gsa sections, each with its own figures."""
+    def figs(prefix: str) -> list[str]:
+        return [_figure_html(s, p, fmt) for s, p in figures if s.name.startswith(prefix)]
+
+    parts = [_tuning_table(results.extra.get("tuning"), figs("tuning_")),
+             _sensitivity_section(results.extra.get("sensitivity"), figs("sensitivity_")),
+             _gsa_section(results.extra.get("gsa"), figs("gsa_"))]
+    return "\n".join(p for p in parts if p)
+
+
 def render_html(results, figures: list[tuple[FigureSpec, Path]], fmt: str) -> str:
     """The report page, from the results and the figure files already written."""
     from importlib.resources import files
@@ -596,8 +737,9 @@ def render_html(results, figures: list[tuple[FigureSpec, Path]], fmt: str) -> st
         summary=_summary_table(results),
         paired=_paired_table(results),
         nominal=_nominal_table(results),
-        extra_tables=_tuning_table(results.extra.get("tuning")),
-        figures="\n".join(_figure_html(s, p, fmt) for s, p in figures) or
+        extra_tables=_sections(results, figures, fmt),
+        figures="\n".join(_figure_html(s, p, fmt) for s, p in figures
+                          if not s.name.startswith(_SECTION_FIGURES)) or
         '<p class="note">No figures: the file holds no runs.</p>',
         config=html.escape(str(results.attrs.get("config", ""))),
         provenance=_provenance(results.attrs),

@@ -234,3 +234,78 @@ def test_bad_files_exit_2_with_one_line(tmp_path):
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("ductjax: error:") and words in lines[0]
     assert not (tmp_path / "out").exists()
+
+
+PAPER = ROOT / "results" / "paper_mc" / "paper_mc.h5"
+
+
+@pytest.fixture(scope="module")
+def paper_report(tmp_path_factory):
+    if not PAPER.exists():
+        pytest.skip("no committed results/paper_mc/paper_mc.h5")
+    out = tmp_path_factory.mktemp("paper")
+    return write_report(PAPER, out).read_text(), out  # the committed file is only read
+
+
+def _rows(text: str, start: str, end: str = "</table>") -> list[list[str]]:
+    """The cells (tags stripped) of the first table after ``start``."""
+    import re
+
+    body = text[text.index(start):]
+    body = body[body.index("<table>"):body.index(end)]
+    return [[re.sub(r"<[^>]+>", "", c).strip() for c in re.findall(r"<t[dh][^>]*>(.*?)</t[dh]>", r)]
+            for r in re.findall(r"<tr[^>]*>(.*?)</tr>", body, re.S)]
+
+
+def test_paper_report_tuning_table_compares_paper_and_tuned_gains(paper_report):
+    text, _ = paper_report
+    with h5py.File(PAPER, "r") as f:
+        g = f["tuning"]["backstepping_ipd"]
+        a = dict(g.attrs)
+        names = [n.decode() if isinstance(n, bytes) else str(n) for n in g["gain_names"][...]]
+        initial, tuned = g["initial"][...], g["tuned"][...]
+
+    def ci(k):
+        return (f"{a[k]:.4g} [{a[k + '_ci95_lo']:.4g}, {a[k + '_ci95_hi']:.4g}]")
+
+    rows = _rows(text, "Robust gain tuning")
+    assert rows[0][1:-1] == names and "held-out mean pos_rms [m] [95% CI]" == rows[0][-1]
+    assert rows[1] == ["paper gains (the study's)", *(f"{v:.4g}" for v in initial),
+                       ci("heldout_J_initial")]
+    assert rows[2] == ["tuned gains", *(f"{v:.4g}" for v in tuned), ci("heldout_J_tuned")]
+    n_held = int(a["heldout_stop"] - a["heldout_start"])
+    assert rows[3][0].startswith("improvement (paired")
+    assert rows[3][1] == (f"tuned better on {100 * a['heldout_win_rate']:.0f} % of the "
+                          f"{n_held} held-out samples (win rate {a['heldout_win_rate']:.4g})")
+    assert rows[3][2] == ci("heldout_improvement")
+    # the raw attributes are still there, folded away
+    tuning = text[text.index("Robust gain tuning"):text.index("Gain sensitivity")]
+    assert "<details><summary>All tuning attributes</summary>" in tuning
+    assert tuning.index("heldout_J_initial_ci95_hi") > tuning.index("<details>")
+
+
+def test_paper_report_sensitivity_and_gsa_lead_with_the_most_influential(paper_report):
+    text, _ = paper_report
+    with h5py.File(PAPER, "r") as f:
+        s = f["sensitivity"]["backstepping"]
+        names = [n.decode() if isinstance(n, bytes) else str(n) for n in s["gain_names"][...]]
+        e = s["elasticity"][...]
+        top_gain = names[int(np.argmax(np.abs(e)))]
+        q = f["gsa"]["backstepping_ipd"]
+        params = [n.decode() if isinstance(n, bytes) else str(n) for n in q["names"][...]]
+        top_param = params[int(np.argmax(q["ST"][...]))]
+    sens = text[text.index("<h2>Gain sensitivity</h2>"):text.index("<h2>Global sensitivity</h2>")]
+    lead = sens[sens.index('<p class="lead">'):sens.index("</p>")]
+    from ductjax.plots import label_of
+
+    assert (f"{top_gain} for {label_of('backstepping')} (elasticity "
+            f"{e[np.argmax(np.abs(e))]:+.3g}") in lead
+    # headline, then the figures, then the details
+    assert sens.index("lead") < sens.index('id="sensitivity_elasticity_backstepping"') < \
+        sens.index("<details>")
+    gsa = text[text.index("<h2>Global sensitivity</h2>"):]
+    lead = gsa[gsa.index('<p class="lead">'):gsa.index("</p>")]
+    assert f"{top_param} for {label_of('backstepping_ipd')} (ST" in lead
+    assert gsa.index("lead") < gsa.index('id="gsa_sobol"') < gsa.index("<details>")
+    # the section figures are not repeated in the grid
+    assert text.count('id="gsa_sobol"') == 1
