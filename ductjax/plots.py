@@ -101,7 +101,8 @@ def _label(ax: Any, xlabel: str, ylabel: str, title: str, grid: str = "both", **
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
-    ax.legend(**legend)
+    # Translucent, so that a legend that must sit on the data does not hide it.
+    ax.legend(**({"framealpha": 0.6} | legend))
     ax.grid(axis=grid, alpha=0.3)
 
 
@@ -310,7 +311,10 @@ def plot_error_band(
         ax.fill_between(t, lo, hi, color=color_of(c), alpha=0.25, lw=0,
                         label=f"{label_of(c)} p5–p95")
         ax.plot(t, med, color=color_of(c), lw=1.5, label=f"{label_of(c)} median")
-    _label(ax, "t [s]", "e_pos [m]", "Position error across Monte Carlo samples")
+    # The bands fill the axes from end to end: the legend goes outside, right of the data
+    # (constrained layout makes room for it).
+    _label(ax, "t [s]", "e_pos [m]", "Position error across Monte Carlo samples",
+           loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize="small")
     return fig
 
 

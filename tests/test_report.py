@@ -309,3 +309,20 @@ def test_paper_report_sensitivity_and_gsa_lead_with_the_most_influential(paper_r
     assert gsa.index("lead") < gsa.index('id="gsa_sobol"') < gsa.index("<details>")
     # the section figures are not repeated in the grid
     assert text.count('id="gsa_sobol"') == 1
+
+
+def test_error_band_legend_sits_outside_the_data():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from ductjax import plots
+
+    t = np.linspace(0.0, 10.0, 50)
+    band = (np.zeros_like(t), 0.5 + 0 * t, 1.0 + 0 * t)
+    fig = plots.plot_error_band(t, {"backstepping": band, "backstepping_ipd": band})
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    legend = ax.get_legend().get_window_extent()
+    data = ax.get_window_extent()
+    assert legend.x0 >= data.x1  # right of the axes: it covers no band
+    assert legend.x1 <= fig.bbox.x1 + 1  # and still inside the figure
