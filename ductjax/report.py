@@ -578,6 +578,20 @@ def _tuning_table(tree: Mapping[str, Any] | None, figs: list[str] = ()) -> str:
             + _section_figures(list(figs)))
 
 
+def _folded_table(c: str, what: str, row_name: str, names: list[str], g: Mapping[str, Any],
+                  keys: tuple[str, ...], order: Any) -> str:
+    """One controller's per-row arrays ``keys`` of group ``g`` (rows ``names`` in ``order``)
+    and its attributes, in a collapsed ``<details>``."""
+    cols = [k for k in keys if k in g and np.size(g[k]) == len(names)]
+    rows = "".join(f'<tr><td class="name">{html.escape(str(names[j]))}</td>'
+                   + "".join(f"<td>{_f(np.asarray(g[k])[j])}</td>" for k in cols) + "</tr>"
+                   for j in order)
+    return (f"<details><summary>{_swatch(c)}: {what} and attributes</summary>\n<table>\n"
+            f'<tr><th class="name">{row_name}</th>' + "".join(f"<th>{k}</th>" for k in cols)
+            + f"</tr>\n{rows}\n</table>\n" + _attr_details("attributes", g.get("attrs", {}))
+            + "</details>")
+
+
 def _sensitivity_section(tree: Mapping[str, Any] | None, figs: list[str] = ()) -> str:
     """Headline (the most influential gain of each controller, by |elasticity|), the
     figures, then the elasticities and the attributes folded away."""
@@ -596,17 +610,8 @@ def _sensitivity_section(tree: Mapping[str, Any] | None, figs: list[str] = ()) -
         i = int(np.nanargmax(np.abs(e)))
         lines.append(f"{names[i]} for {label_of(c)} (elasticity {e[i]:+.3g}: 1 % more "
                      f"{names[i]} changes J by {e[i]:+.3g} %)")
-        rows = "".join(
-            f'<tr><td class="name">{html.escape(str(n))}</td><td>{_f(e[j])}</td>'
-            + "".join(f"<td>{_f(np.asarray(g[k])[j])}</td>" for k in ("grad", "fd_rel_err")
-                      if k in g and np.size(g[k]) == len(names)) + "</tr>"
-            for j, n in enumerate(names))
-        cols = [k for k in ("grad", "fd_rel_err") if k in g and np.size(g[k]) == len(names)]
-        details.append(
-            f"<details><summary>{_swatch(c)}: elasticities and attributes</summary>\n<table>\n"
-            '<tr><th class="name">gain</th><th>elasticity</th>'
-            + "".join(f"<th>{k}</th>" for k in cols) + f"</tr>\n{rows}\n</table>\n"
-            + _attr_details("attributes", a) + "</details>")
+        details.append(_folded_table(c, "elasticities", "gain", names, g,
+                                     ("elasticity", "grad", "fd_rel_err"), range(len(names))))
     if not lines:
         return ""
     head = (f"The most influential gain on the mean {html.escape(metric)} (J): "
@@ -634,17 +639,9 @@ def _gsa_section(tree: Mapping[str, Any] | None, figs: list[str] = ()) -> str:
         i = int(np.nanargmax(st))
         lines.append(f"{names[i]} for {label_of(c)} (ST {st[i]:.2g}: it explains "
                      f"{100 * min(st[i], 1.0):.0f} % of the variance, with its interactions)")
-        cols = [k for k in ("S1", "S1_conf", "ST", "ST_conf")
-                if k in g and np.size(g[k]) == len(names)]
-        order = np.argsort(-st, kind="stable")
-        rows = "".join(f'<tr><td class="name">{html.escape(names[j])}</td>'
-                       + "".join(f"<td>{_f(np.asarray(g[k])[j])}</td>" for k in cols) + "</tr>"
-                       for j in order)
-        details.append(
-            f"<details><summary>{_swatch(c)}: Sobol indices and attributes</summary>\n"
-            '<table>\n<tr><th class="name">parameter</th>'
-            + "".join(f"<th>{k}</th>" for k in cols) + f"</tr>\n{rows}\n</table>\n"
-            + _attr_details("attributes", a) + "</details>")
+        details.append(_folded_table(c, "Sobol indices", "parameter", names, g,
+                                     ("S1", "S1_conf", "ST", "ST_conf"),
+                                     np.argsort(-st, kind="stable")))
     if not lines:
         return ""
     head = (f"The most influential parameter on {html.escape(metric)}: "
