@@ -326,3 +326,45 @@ def test_error_band_legend_sits_outside_the_data():
     data = ax.get_window_extent()
     assert legend.x0 >= data.x1  # right of the axes: it covers no band
     assert legend.x1 <= fig.bbox.x1 + 1  # and still inside the figure
+
+
+_BROWSER_CHECK = """<script>
+window.addEventListener('load', () => {
+  const W = document.documentElement.clientWidth;
+  const imgs = [...document.images];
+  const out = {width: W, height: document.documentElement.scrollHeight, images: imgs.length,
+    unloaded: imgs.filter(i => !(i.complete && i.naturalWidth > 0)).length,
+    overflowing: [...document.querySelectorAll('table')]
+      .filter(t => t.getBoundingClientRect().right > W + 0.5).length,
+    scroll_width: document.documentElement.scrollWidth};
+  const p = document.createElement('pre'); p.id = 'browser-check';
+  p.textContent = JSON.stringify(out); document.body.appendChild(p);
+});
+</script>"""
+
+
+@pytest.mark.slow
+def test_paper_report_renders_in_headless_chromium(paper_report):
+    """The page as a browser lays it out at 1,300 px: every image decoded, no table wider
+    than the page; a full-page screenshot is left next to it for a look by eye."""
+    import json
+    import re
+
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("no chromium (Debian: apt-get install chromium)")
+    text, out = paper_report
+    page = out / "check.html"  # a copy with the check script: report.html stays as written
+    page.write_text(text.replace("</body>", _BROWSER_CHECK + "</body>"))
+    flags = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+             "--virtual-time-budget=10000"]
+    dom = subprocess.run([*flags, "--window-size=1300,2000", "--dump-dom", page.as_uri()],
+                         capture_output=True, text=True, timeout=120, check=True).stdout
+    check = json.loads(re.search(r'<pre id="browser-check">([^<]*)</pre>', dom).group(1))
+    assert check["width"] == 1300
+    assert check["images"] == text.count("<img ") > 0 and check["unloaded"] == 0
+    assert check["overflowing"] == 0 and check["scroll_width"] <= 1300
+    shot = out / "report_1300.png"
+    subprocess.run([*flags, f"--window-size=1300,{check['height']}", f"--screenshot={shot}",
+                    page.as_uri()], capture_output=True, timeout=120, check=True)
+    assert mpimg.imread(shot).shape[1] == 1300
