@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import sys
 import time
 from pathlib import Path
 from typing import Callable, Iterator, Mapping
@@ -23,6 +22,7 @@ from ductjax import montecarlo as mc
 from ductjax import store
 from ductjax.config import StudyConfig, StudyError, load_study
 from ductjax.metrics import METRIC_NAMES, STATUS_OK
+from ductjax.progress import Progress
 
 __all__ = ["simulate", "run_study", "summarize_metrics", "provenance", "todo_ranges",
            "verdict_groups", "stop_check"]
@@ -181,44 +181,6 @@ def _qmc_intervals(config: StudyConfig, metrics: Mapping, summary: dict) -> None
                               "ci_method": f"Student t over {R} Sobol scrambles"}
 
 
-class _Progress:
-    """A tqdm bar on a terminal; plain lines otherwise (a log file, CI)."""
-
-    def __init__(self, total: int, done: int, name: str, stream=None):
-        self.stream = stream or sys.stderr
-        self.total, self.done, self.name = total, done, name
-        self.t0, self.start_done = time.perf_counter(), done
-        self.bar = None
-        if self.stream.isatty():
-            from tqdm import tqdm
-
-            self.bar = tqdm(
-                total=total, initial=done, unit="sample", desc=name, file=self.stream,
-                dynamic_ncols=True,
-            )
-
-    def update(self, n: int, note: str = "") -> None:
-        self.done += n
-        if self.bar is not None:
-            if note:
-                self.bar.set_postfix_str(note, refresh=False)
-            self.bar.update(n)
-            return
-        elapsed = time.perf_counter() - self.t0
-        rate = (self.done - self.start_done) / elapsed if elapsed > 0 else float("nan")
-        eta = (self.total - self.done) / rate if rate > 0 else float("nan")
-        print(
-            f"[{self.name}] {self.done}/{self.total} samples ({100 * self.done / self.total:.1f}%)"
-            f", {rate:.1f} samples/s, ETA {eta:.0f} s" + (f"; {note}" if note else ""),
-            file=self.stream,
-            flush=True,
-        )
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-
-
 def run_study(
     config: StudyConfig | str | os.PathLike | Mapping,
     out: str | os.PathLike | None = None,
@@ -351,7 +313,11 @@ def _run_study(
         gaps = [] if stop_at is not None else gaps
 
     show = progress and lead
-    bar = _Progress(n, n - sum(b - a for a, b in gaps), config.name) if show else None
+    bar = None
+    if show:
+        # One phase of samples, resumed at what the partial file already holds.
+        bar = Progress(config.name)
+        bar.phase("samples", n, "sample", done=n - sum(b - a for a, b in gaps))
     try:
         for start, stop in iter_chunks(gaps, chunk):
             t0 = time.perf_counter()
@@ -370,7 +336,7 @@ def _run_study(
                 if crit is not None:
                     decided, note = _stop_after(config, partial, stop)
                 if bar is not None:
-                    bar.update(stop - start, note)
+                    bar.update(stop - start, **({"stop_when": note} if note else {}))
                 if on_chunk is not None:
                     on_chunk(start, stop)
             if crit is not None:
