@@ -36,14 +36,25 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from ductjax.progress import Progress, add_quiet_argument, silent
 
-__all__ = ["HELP", "add_arguments", "main", "bench_spec", "run_bench", "compare",
-           "format_report", "machine_info", "TOLERANCES", "SCHEMA"]
+__all__ = [
+    "HELP",
+    "add_arguments",
+    "main",
+    "bench_spec",
+    "run_bench",
+    "compare",
+    "format_report",
+    "machine_info",
+    "TOLERANCES",
+    "SCHEMA",
+]
 
 HELP = "benchmark the engine against NumPy, scipy and numba ports of the same closed loop"
 SCHEMA = "ductjax-bench/1"
@@ -61,8 +72,7 @@ DEFAULT_TOLERANCE = 1e-6
 #: position rounding undamped (13% and 10% above); vel_rms is a difference of nearly equal
 #: speeds (v_c1 - v) at the level of float32 rounding. All are reported, these are checked.
 F32_CHECKED = ("pos_rms", "pos_max", "heading_rms", "omega_rms", "effort", "tau_peak")
-TABLE_METRICS = (("pos_rms", "m"), ("pos_max", "m"), ("effort", "N^2 m^2 s"),
-                 ("tau_peak", "N m"))
+TABLE_METRICS = (("pos_rms", "m"), ("pos_max", "m"), ("effort", "N^2 m^2 s"), ("tau_peak", "N m"))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -71,30 +81,41 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=1024, help="trajectories per peer (default 1024)")
     p.add_argument("--horizon", type=float, default=10.0, help="seconds simulated (default 10)")
     p.add_argument("--substeps", type=int, default=10, help="RK4 steps per control period (10)")
-    p.add_argument("--peers", default=",".join(PEERS),
-                   help=f"comma-separated, from {', '.join(PEERS)} (default all; ductjax-f64, "
-                        "the reference, always runs; a peer whose package is missing is skipped)")
-    p.add_argument("--repeat", type=int, default=1,
-                   help="steady runs per peer; the best counts (default 1)")
-    p.add_argument("--scipy-trajectories", type=int, default=2,
-                   help="trajectories solve_ivp runs before scaling to the batch (default 2)")
+    p.add_argument(
+        "--peers",
+        default=",".join(PEERS),
+        help=f"comma-separated, from {', '.join(PEERS)} (default all; ductjax-f64, "
+        "the reference, always runs; a peer whose package is missing is skipped)",
+    )
+    p.add_argument(
+        "--repeat", type=int, default=1, help="steady runs per peer; the best counts (default 1)"
+    )
+    p.add_argument(
+        "--scipy-trajectories",
+        type=int,
+        default=2,
+        help="trajectories solve_ivp runs before scaling to the batch (default 2)",
+    )
     p.add_argument("--json", type=Path, metavar="FILE", help="write the report as JSON")
     add_quiet_argument(p)
 
 
-def bench_spec(batch: int, horizon: float, substeps: int = 10, repeat: int = 1,
-               scipy_trajectories: int = 2) -> dict[str, Any]:
+def bench_spec(
+    batch: int, horizon: float, substeps: int = 10, repeat: int = 1, scipy_trajectories: int = 2
+) -> dict[str, Any]:
     """The closed loop every peer runs, as plain values (the children get it as JSON)."""
     import dataclasses
 
     from ductjax.config import load_study
 
-    cfg = load_study({
-        "study": {"name": "bench"},
-        "time": {"horizon": horizon, "substeps": substeps},
-        "brush": {"disturbance_fraction": 0.0},
-        "uncertainty": {},
-    })
+    cfg = load_study(
+        {
+            "study": {"name": "bench"},
+            "time": {"horizon": horizon, "substeps": substeps},
+            "brush": {"disturbance_fraction": 0.0},
+            "uncertainty": {},
+        }
+    )
     return {
         "batch": batch,
         "n_steps": cfg.time.n_steps,
@@ -127,8 +148,12 @@ def _run_child(peer: str, spec_path: Path, out_path: Path) -> dict[str, Any]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
     boot = _BOOT.format(init=str(peers_dir / "__init__.py"), pkg=str(peers_dir))
-    proc = subprocess.run([sys.executable, "-c", boot, peer, str(spec_path), str(out_path)],
-                          env=env, capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-c", boot, peer, str(spec_path), str(out_path)],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     if out_path.exists():
         result = json.loads(out_path.read_text())
     else:
@@ -166,12 +191,19 @@ def compare(peer: str, result: dict[str, Any], reference: dict[str, Any]) -> dic
         diffs[m] = float(np.max(np.abs(a - b) / scale))
     checked = F32_CHECKED if peer == "ductjax-f32" else tuple(diffs)
     worst = max(checked, key=lambda m: diffs[m])
-    status_ok = np.array_equal(np.asarray(result["metrics"]["status"]),
-                               np.asarray(reference["metrics"]["status"])[rows])
+    status_ok = np.array_equal(
+        np.asarray(result["metrics"]["status"]), np.asarray(reference["metrics"]["status"])[rows]
+    )
     agrees = status_ok and all(np.isfinite(diffs[m]) and diffs[m] <= tol for m in checked)
-    return {"max_rel_diff": diffs, "checked": list(checked), "worst_metric": worst,
-            "max_rel_diff_checked": diffs[worst], "tolerance": tol, "status_equal": status_ok,
-            "agrees": bool(agrees)}
+    return {
+        "max_rel_diff": diffs,
+        "checked": list(checked),
+        "worst_metric": worst,
+        "max_rel_diff_checked": diffs[worst],
+        "tolerance": tol,
+        "status_equal": status_ok,
+        "agrees": bool(agrees),
+    }
 
 
 def machine_info() -> dict[str, Any]:
@@ -197,14 +229,23 @@ def machine_info() -> dict[str, Any]:
         "platform": platform.platform(),
         "python": platform.python_version(),
         "versions": versions,
-        "env": {k: os.environ[k] for k in ("XLA_FLAGS", "NUMBA_NUM_THREADS", "OMP_NUM_THREADS")
-                if k in os.environ},
+        "env": {
+            k: os.environ[k]
+            for k in ("XLA_FLAGS", "NUMBA_NUM_THREADS", "OMP_NUM_THREADS")
+            if k in os.environ
+        },
     }
 
 
-def run_bench(batch: int = 1024, horizon: float = 10.0, substeps: int = 10,
-              peers: Sequence[str] | None = None, repeat: int = 1, scipy_trajectories: int = 2,
-              progress: Progress | None = None) -> dict[str, Any]:
+def run_bench(
+    batch: int = 1024,
+    horizon: float = 10.0,
+    substeps: int = 10,
+    peers: Sequence[str] | None = None,
+    repeat: int = 1,
+    scipy_trajectories: int = 2,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
     """Run every peer in its own process and return the report (see the module docstring);
     ``progress`` (silent if None) shows the phase ``peers``, one step per peer run."""
     from ductjax._peers import PEERS, REFERENCE_PEER
@@ -227,23 +268,34 @@ def run_bench(batch: int = 1024, horizon: float = 10.0, substeps: int = 10,
             module, dtype, description = PEERS[peer]
             entry: dict[str, Any] = {"peer": peer, "description": description, "dtype": dtype}
             if not _available(peer):
-                results[peer] = entry | {"status": "skipped",
-                                         "reason": f"{PEERS[peer][0]} needs the bench extra"}
+                results[peer] = entry | {
+                    "status": "skipped",
+                    "reason": f"{PEERS[peer][0]} needs the bench extra",
+                }
                 prog.update(peer=peer, status="skipped")
                 continue
             t0 = time.perf_counter()
             res = _run_child(peer, spec_path, Path(tmp) / f"{peer}.json")
             entry["process_s"] = time.perf_counter() - t0
             if "error" in res:
-                results[peer] = entry | {"status": "error", "error": res["error"],
-                                         "stderr": res.get("stderr", "")}
+                results[peer] = entry | {
+                    "status": "error",
+                    "error": res["error"],
+                    "stderr": res.get("stderr", ""),
+                }
                 prog.update(peer=peer, status="error")
                 continue
-            entry |= {"status": "ok", "wall_s": res["wall_s"], "compile_s": res["compile_s"],
-                      "peak_rss_mb": res["peak_rss_mb"], "ru_maxrss_mb": res["ru_maxrss_mb"],
-                      "steps_per_s": steps / res["wall_s"],
-                      "indices": res["indices"], "extra": res.get("extra", {}),
-                      "all_metrics": res["metrics"]}
+            entry |= {
+                "status": "ok",
+                "wall_s": res["wall_s"],
+                "compile_s": res["compile_s"],
+                "peak_rss_mb": res["peak_rss_mb"],
+                "ru_maxrss_mb": res["ru_maxrss_mb"],
+                "steps_per_s": steps / res["wall_s"],
+                "indices": res["indices"],
+                "extra": res.get("extra", {}),
+                "all_metrics": res["metrics"],
+            }
             results[peer] = entry
             prog.update(peer=peer, status="ok", wall_s=float(res["wall_s"]))
         prog.end()
@@ -253,10 +305,11 @@ def run_bench(batch: int = 1024, horizon: float = 10.0, substeps: int = 10,
             continue
         if ref["status"] == "ok":
             entry["ratio"] = entry["steps_per_s"] / ref["steps_per_s"]
-            entry["agreement"] = compare(peer, {"indices": entry["indices"],
-                                                "metrics": entry["all_metrics"]},
-                                         {"indices": ref["indices"],
-                                          "metrics": ref["all_metrics"]})
+            entry["agreement"] = compare(
+                peer,
+                {"indices": entry["indices"], "metrics": entry["all_metrics"]},
+                {"indices": ref["indices"], "metrics": ref["all_metrics"]},
+            )
         row0 = entry["indices"].index(0)
         entry["metrics"] = {m: v[row0] for m, v in entry["all_metrics"].items()}
     for entry in results.values():
@@ -269,12 +322,27 @@ def run_bench(batch: int = 1024, horizon: float = 10.0, substeps: int = 10,
     return {
         "schema": SCHEMA,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "machine": machine_info() | {"loadavg_before": list(load_before),
-                                     "loadavg_after": list(os.getloadavg())},
-        "setup": {k: spec[k] for k in ("batch", "horizon", "n_steps", "dt", "substeps",
-                                       "repeat", "scipy_trajectories")}
-        | {"rk4_steps": steps, "controller": "backstepping", "plant": "nominal",
-           "disturbance_fraction": 0.0, "arm_phase": "2 pi i / batch"},
+        "machine": machine_info()
+        | {"loadavg_before": list(load_before), "loadavg_after": list(os.getloadavg())},
+        "setup": {
+            k: spec[k]
+            for k in (
+                "batch",
+                "horizon",
+                "n_steps",
+                "dt",
+                "substeps",
+                "repeat",
+                "scipy_trajectories",
+            )
+        }
+        | {
+            "rk4_steps": steps,
+            "controller": "backstepping",
+            "plant": "nominal",
+            "disturbance_fraction": 0.0,
+            "arm_phase": "2 pi i / batch",
+        },
         "reference_peer": REFERENCE_PEER,
         "peers": results,
         "ok": ok,
@@ -300,8 +368,9 @@ def format_report(report: dict[str, Any]) -> str:
     notes = []
     for name, e in report["peers"].items():
         if e["status"] != "ok":
-            lines.append(f"{name:13s} {e['dtype']:8s} {e['status']}: "
-                         f"{e.get('reason') or e.get('error')}")
+            lines.append(
+                f"{name:13s} {e['dtype']:8s} {e['status']}: {e.get('reason') or e.get('error')}"
+            )
             continue
         a = e.get("agreement", {})
         lines.append(
@@ -312,36 +381,51 @@ def format_report(report: dict[str, Any]) -> str:
         )
         x = e["extra"]
         if x.get("scaled_to_batch"):
-            notes.append(f"{name}: {x['timed_trajectories']} of {s['batch']} trajectories timed "
-                         f"({x['measured_wall_s']:.2f} s), scaled; {x['method']} rtol "
-                         f"{x['rtol']:g} atol {x['atol']:g}, "
-                         f"{x['nfev_per_control_step']:.0f} RHS evaluations per control step")
+            notes.append(
+                f"{name}: {x['timed_trajectories']} of {s['batch']} trajectories timed "
+                f"({x['measured_wall_s']:.2f} s), scaled; {x['method']} rtol "
+                f"{x['rtol']:g} atol {x['atol']:g}, "
+                f"{x['nfev_per_control_step']:.0f} RHS evaluations per control step"
+            )
         if "numba_threads" in x:
             notes.append(f"{name}: {x['numba_threads']} threads")
         if a and not a["agrees"]:
-            notes.append(f"{name}: DISAGREES with {report['reference_peer']}: "
-                         f"{a['worst_metric']} off by {a['max_rel_diff_checked']:.2e} "
-                         f"(tolerance {a['tolerance']:.0e}), status equal: {a['status_equal']}")
-    lines += ["", "metrics of trajectory 0 (arm_phase 0)",
-              f"{'peer':13s}" + "".join(f"{f'{m} [{u}]':>22s}" for m, u in TABLE_METRICS)]
+            notes.append(
+                f"{name}: DISAGREES with {report['reference_peer']}: "
+                f"{a['worst_metric']} off by {a['max_rel_diff_checked']:.2e} "
+                f"(tolerance {a['tolerance']:.0e}), status equal: {a['status_equal']}"
+            )
+    lines += [
+        "",
+        "metrics of trajectory 0 (arm_phase 0)",
+        f"{'peer':13s}" + "".join(f"{f'{m} [{u}]':>22s}" for m, u in TABLE_METRICS),
+    ]
     for name, e in report["peers"].items():
         if e["status"] == "ok":
-            lines.append(f"{name:13s}" + "".join(f"{e['metrics'][m]:22.10g}"
-                                                 for m, _ in TABLE_METRICS))
+            lines.append(
+                f"{name:13s}" + "".join(f"{e['metrics'][m]:22.10g}" for m, _ in TABLE_METRICS)
+            )
     lb, la = mach["loadavg_before"], mach["loadavg_after"]
-    lines += [""] + notes + [
-        f"machine: {mach['cpu_model']}, {mach['cores']} cores ({mach['usable_cores']} usable), "
-        f"load average {lb[0]:.2f} before, {la[0]:.2f} after",
-        "versions: " + ", ".join(f"{k} {v}" for k, v in mach["versions"].items() if v),
-    ]
+    lines += (
+        [""]
+        + notes
+        + [
+            f"machine: {mach['cpu_model']}, {mach['cores']} cores ({mach['usable_cores']} usable), "
+            f"load average {lb[0]:.2f} before, {la[0]:.2f} after",
+            "versions: " + ", ".join(f"{k} {v}" for k, v in mach["versions"].items() if v),
+        ]
+    )
     return "\n".join(lines)
 
 
 def main(args: argparse.Namespace) -> int:
     peers = [p.strip() for p in args.peers.split(",") if p.strip()]
-    for name, value in (("--batch", args.batch), ("--substeps", args.substeps),
-                        ("--repeat", args.repeat),
-                        ("--scipy-trajectories", args.scipy_trajectories)):
+    for name, value in (
+        ("--batch", args.batch),
+        ("--substeps", args.substeps),
+        ("--repeat", args.repeat),
+        ("--scipy-trajectories", args.scipy_trajectories),
+    ):
         if value < 1:
             print(f"ductjax bench: error: {name} must be >= 1, got {value}", file=sys.stderr)
             return 2
@@ -349,15 +433,23 @@ def main(args: argparse.Namespace) -> int:
         print(f"ductjax bench: error: --horizon must be > 0, got {args.horizon}", file=sys.stderr)
         return 2
     try:
-        report = run_bench(args.batch, args.horizon, args.substeps, peers, args.repeat,
-                           args.scipy_trajectories,
-                           progress=Progress("bench", quiet=args.quiet))
+        report = run_bench(
+            args.batch,
+            args.horizon,
+            args.substeps,
+            peers,
+            args.repeat,
+            args.scipy_trajectories,
+            progress=Progress("bench", quiet=args.quiet),
+        )
     except ValueError as exc:
         print(f"ductjax bench: error: {exc}", file=sys.stderr)
         return 2
-    report["command"] = (f"ductjax bench --batch {args.batch} --horizon {args.horizon:g} "
-                         f"--substeps {args.substeps} --peers {','.join(peers)} "
-                         f"--repeat {args.repeat} --scipy-trajectories {args.scipy_trajectories}")
+    report["command"] = (
+        f"ductjax bench --batch {args.batch} --horizon {args.horizon:g} "
+        f"--substeps {args.substeps} --peers {','.join(peers)} "
+        f"--repeat {args.repeat} --scipy-trajectories {args.scipy_trajectories}"
+    )
     print(format_report(report))
     for name, e in report["peers"].items():
         if e["status"] == "error":

@@ -164,8 +164,10 @@ def check(
     s, t = config.study, config.time
     how = "use --force (run_study(force=True)) to run it anyway"
     if est.seconds > MAX_SECONDS:
-        n = "1 (nominal)" if nominal_only else (
-            f"({s.n_samples} + {config.n_trace} traced + 1 nominal)"
+        n = (
+            "1 (nominal)"
+            if nominal_only
+            else (f"({s.n_samples} + {config.n_trace} traced + 1 nominal)")
         )
         raise StudyError(
             f"[study] n_samples x controllers x [time] horizon / control_dt x substeps = "

@@ -80,13 +80,22 @@ def key_of(*parts: str) -> str:
     h = hashlib.sha256()
     cpu = ""
     try:
-        cpu = next((ln for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                    if ln.startswith("flags")), "")
+        cpu = next(
+            (ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("flags")),
+            "",
+        )
     except OSError:
         pass
     dev = jax.devices()[0]
-    for p in (jax.__version__, jaxlib.__version__, os.environ.get("XLA_FLAGS", ""),
-              dev.platform, getattr(dev.client, "platform_version", ""), cpu, *parts):
+    for p in (
+        jax.__version__,
+        jaxlib.__version__,
+        os.environ.get("XLA_FLAGS", ""),
+        dev.platform,
+        getattr(dev.client, "platform_version", ""),
+        cpu,
+        *parts,
+    ):
         h.update(p.encode())
         h.update(b"\0")
     return h.hexdigest()

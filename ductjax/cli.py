@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 from ductjax.config import StudyError
 from ductjax.progress import add_quiet_argument
 
 __all__ = ["main", "format_metrics_table", "format_summary"]
+
 
 def _fmt(v: float) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
@@ -27,7 +28,13 @@ def format_metrics_table(columns: dict[str, dict[str, float]]) -> str:
     lines = ["metric".ljust(w0) + "".join(n.rjust(w) for n in names)]
     for m in METRIC_NAMES:
         label = f"{m} [{METRIC_UNITS[m]}]" if METRIC_UNITS[m] else m
-        lines.append(label.ljust(w0) + "".join(_fmt(float(columns[n][m]) if m != "status" else int(columns[n][m])).rjust(w) for n in names))
+        lines.append(
+            label.ljust(w0)
+            + "".join(
+                _fmt(float(columns[n][m]) if m != "status" else int(columns[n][m])).rjust(w)
+                for n in names
+            )
+        )
     if len(names) == 2 and "pos_rms" in columns[names[0]]:
         a, b = (float(columns[n]["pos_rms"]) for n in names)
         lines.append(f"pos_rms ratio {names[1]}/{names[0]}: {b / a:.3f}")
@@ -53,13 +60,10 @@ def format_summary(results) -> str:
         for m in SUMMARY_METRICS:
             s = ms[m]
             ci = f"[{s['ci95_lo']:.4g}, {s['ci95_hi']:.4g}]"
-            out.append(
-                f"  {m:12s} {s['mean']:11.4g} {ci:>25s} {s['p50']:11.4g} {s['p95']:11.4g}"
-            )
+            out.append(f"  {m:12s} {s['mean']:11.4g} {ci:>25s} {s['p50']:11.4g} {s['p95']:11.4g}")
     base = results.controllers[0] if results.controllers else ""
     for c in [c for c in results.controllers[1:] if c in results.paired]:
-        out.append(f"paired: {base} − {c} per sample (common random numbers); "
-                   f"wins: {c} lower")
+        out.append(f"paired: {base} − {c} per sample (common random numbers); wins: {c} lower")
         out.append(f"  {'metric':12s} {'mean diff':>11s} {'95% CI':>25s} {'wins':>9s}")
         for m in SUMMARY_METRICS:
             s = results.paired[c][m]
@@ -89,8 +93,10 @@ def _simulate(args) -> int:
     out, nominal = simulate(config, args.out, overwrite=args.overwrite, force=args.force)
     use_study(config)
     figs = nominal_figures({c: sig for c, (_, sig) in nominal.items()}, out.parent)
-    print(f"study {config.name}: nominal run, {config.time.horizon:g} s, "
-          f"dt = {config.time.control_dt:g} s, {config.time.substeps} RK4 substeps")
+    print(
+        f"study {config.name}: nominal run, {config.time.horizon:g} s, "
+        f"dt = {config.time.control_dt:g} s, {config.time.substeps} RK4 substeps"
+    )
     print(format_metrics_table({c: m for c, (m, _) in nominal.items()}))
     print(f"wrote {out}")
     for f in figs:
@@ -98,16 +104,24 @@ def _simulate(args) -> int:
     return 0
 
 
-_FORCE_HELP = ("run a study whose estimated memory, disk or run time is over the limits "
-               "(docs/model.md §9)")
+_FORCE_HELP = (
+    "run a study whose estimated memory, disk or run time is over the limits (docs/model.md §9)"
+)
 
 
 def _simulate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("study", help="study file (TOML)")
-    p.add_argument("--out", type=Path, help="results file (default results/<name>/<name>.h5); "
-                   "a results file of the same study keeps its groups and gets /nominal")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace a results file of a different study configuration")
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="results file (default results/<name>/<name>.h5); "
+        "a results file of the same study keeps its groups and gets /nominal",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a results file of a different study configuration",
+    )
     p.add_argument("--force", action="store_true", help=_FORCE_HELP)
 
 
@@ -119,8 +133,12 @@ def _run(args) -> int:
     config = load_study(args.study)  # a bad study exits 2 before any process connects
     budget.check(config, force=args.force, out=args.out or config.default_out())
     # Before any JAX computation: jax.distributed must see the backend start.
-    distributed.initialize(args.coordinator, args.num_processes, args.process_id,
-                           heartbeat_timeout_s=args.heartbeat_timeout)
+    distributed.initialize(
+        args.coordinator,
+        args.num_processes,
+        args.process_id,
+        heartbeat_timeout_s=args.heartbeat_timeout,
+    )
     import jax
 
     report = not args.no_report and _plugin("report") is not None
@@ -131,14 +149,22 @@ def _run(args) -> int:
 
         out = args.out if args.out is not None else config.default_out()
         done = existing_config(out)
-        if (done is not None and done.fingerprint() == config.fingerprint()
-                and has_metrics(out) and not report_is_current(out)):
+        if (
+            done is not None
+            and done.fingerprint() == config.fingerprint()
+            and has_metrics(out)
+            and not report_is_current(out)
+        ):
             return _summary_and_report(config, out, report)
-    out = run_study(config, args.out, overwrite=args.overwrite, force=args.force,
-                    progress=not args.quiet)
+    out = run_study(
+        config, args.out, overwrite=args.overwrite, force=args.force, progress=not args.quiet
+    )
     if jax.process_index() != 0:
-        print(f"ductjax: process {jax.process_index()} of {jax.process_count()}: share "
-              f"computed; process 0 wrote {out}", file=sys.stderr)
+        print(
+            f"ductjax: process {jax.process_index()} of {jax.process_count()}: share "
+            f"computed; process 0 wrote {out}",
+            file=sys.stderr,
+        )
         return 0
     return _summary_and_report(config, out, report)
 
@@ -148,9 +174,11 @@ def _summary_and_report(config, out: Path, report: bool) -> int:
     from ductjax.store import open_results
 
     results = open_results(out)
-    print(f"study {config.name}: {int(results.attrs['n_samples'])} samples × "
-          f"{len(config.study.controllers)} controllers, "
-          f"wall time {results.attrs['wall_time_s']:.1f} s")
+    print(
+        f"study {config.name}: {int(results.attrs['n_samples'])} samples × "
+        f"{len(config.study.controllers)} controllers, "
+        f"wall time {results.attrs['wall_time_s']:.1f} s"
+    )
     print(format_summary(results))
     print(f"wrote {out}")
     if report:
@@ -173,13 +201,21 @@ def _run_args(p: argparse.ArgumentParser) -> None:
         "give all three, or none: then a Slurm (srun) or Open MPI launch is detected, and "
         "otherwise the study runs in one process. See docs/scaling.md.",
     )
-    g.add_argument("--coordinator", metavar="HOST:PORT",
-                   help="address of process 0, which runs JAX's coordination service")
+    g.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        help="address of process 0, which runs JAX's coordination service",
+    )
     g.add_argument("--num-processes", type=int, metavar="N", help="how many processes in all")
     g.add_argument("--process-id", type=int, metavar="I", help="this process, 0 to N-1")
-    g.add_argument("--heartbeat-timeout", type=int, default=100, metavar="S",
-                   help="seconds without a heartbeat after which a process counts as dead "
-                        "and the study stops (default 100)")
+    g.add_argument(
+        "--heartbeat-timeout",
+        type=int,
+        default=100,
+        metavar="S",
+        help="seconds without a heartbeat after which a process counts as dead "
+        "and the study stops (default 100)",
+    )
 
 
 #: name -> (help, add_arguments(parser), run(args) -> exit status)
@@ -217,8 +253,14 @@ def _plugin(name: str):
 
 
 #: optional package -> the extra that installs it
-_EXTRA_OF = {"optax": "tuning", "SALib": "gsa", "numba": "bench", "scipy": "bench",
-             "pandas": "analysis", "xarray": "analysis"}
+_EXTRA_OF = {
+    "optax": "tuning",
+    "SALib": "gsa",
+    "numba": "bench",
+    "scipy": "bench",
+    "pandas": "analysis",
+    "xarray": "analysis",
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -261,8 +303,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         extra = _EXTRA_OF.get((exc.name or "").split(".")[0])
         if extra is None:
             raise
-        print(f"ductjax: error: {args.command} needs the optional package {exc.name}: "
-              f"pip install 'ductjax[{extra}]'", file=sys.stderr)
+        print(
+            f"ductjax: error: {args.command} needs the optional package {exc.name}: "
+            f"pip install 'ductjax[{extra}]'",
+            file=sys.stderr,
+        )
         return 2
     except KeyboardInterrupt:
         print("ductjax: interrupted; rerun the same command to resume", file=sys.stderr)

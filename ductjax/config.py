@@ -14,8 +14,9 @@ import json
 import math
 import os
 import tomllib
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from ductjax.controllers import Controller, ControllerNotFound, is_external, resolve
 from ductjax.metrics import METRIC_NAMES
@@ -323,8 +324,10 @@ class StudyConfig:
         for c in self.controllers():
             if c.name == name:
                 return c
-        raise StudyError(f"no controller {name!r} in [study] controllers "
-                         f"(names: {', '.join(self.controller_names)})")
+        raise StudyError(
+            f"no controller {name!r} in [study] controllers "
+            f"(names: {', '.join(self.controller_names)})"
+        )
 
     def gains_of(self, controller: str | Controller) -> GainSet:
         """The gains of one controller (Python floats, in the controller's order): a shared
@@ -428,9 +431,7 @@ def _parse_section(section: str, table: Any, cls: type, keys: tuple[str, ...] | 
     out = {}
     for key, value in table.items():
         if key not in allowed:
-            raise StudyError(
-                f"[{section}] {key}: unknown key (allowed: {', '.join(allowed)})"
-            )
+            raise StudyError(f"[{section}] {key}: unknown key (allowed: {', '.join(allowed)})")
         out[key] = _check_type(f"[{section}] {key}", value, types[key], key in _INF_OK)
     return out
 
@@ -462,7 +463,7 @@ def _parse_uncertainty(table: Any) -> tuple[Uncertain, ...]:
             raise StudyError(f"{where}: unknown parameter (allowed: {', '.join(UNCERTAIN_KEYS)})")
         if not isinstance(spec, dict) or len(spec) != 1:
             raise StudyError(f"{where}: expected {forms}")
-        (dist, numbers), = spec.items()
+        ((dist, numbers),) = spec.items()
         if dist not in _DIST_NUMBERS:
             raise StudyError(
                 f"{where}: unknown distribution {dist!r} (use {', '.join(_DIST_NUMBERS)})"
@@ -514,10 +515,7 @@ def _check_supports(uncertainty: tuple[Uncertain, ...], plant: PlantParams) -> N
         lo, hi = support[u.name]
         bound = _PLANT_BOUNDS[u.name]
         if not (lo > 0 if bound == _POSITIVE else lo >= 0 if bound == _NONNEG else True):
-            how = (
-                "draws values on the whole real line"
-                if math.isinf(lo) else f"can draw {lo!r}"
-            )
+            how = "draws values on the whole real line" if math.isinf(lo) else f"can draw {lo!r}"
             fix = " (use uniform or truncated_normal)" if u.dist == "normal" else ""
             raise StudyError(f"{where} {how}, but {u.name} must be {bound}{fix}")
     if "cm_offset" in support or "track" in support:
@@ -555,8 +553,21 @@ def _read_toml(path: Path) -> dict[str, Any]:
         raise StudyError(f"{path}: not valid TOML ({exc})") from None
 
 
-_SECTIONS = ("study", "time", "reference", "platform", "brush", "sensor", "gains",
-             "uncertainty", "sensitivity", "tuning", "requirements", "worst_case", "rare")
+_SECTIONS = (
+    "study",
+    "time",
+    "reference",
+    "platform",
+    "brush",
+    "sensor",
+    "gains",
+    "uncertainty",
+    "sensitivity",
+    "tuning",
+    "requirements",
+    "worst_case",
+    "rare",
+)
 
 
 def load_study(
@@ -676,8 +687,7 @@ def load_study(
     _validate_tuning(tuning, ctrls)
 
     requirements = (
-        _parse_requirements(raw["requirements"]) if "requirements" in raw
-        else RequirementsSection()
+        _parse_requirements(raw["requirements"]) if "requirements" in raw else RequirementsSection()
     )
 
     worst_case = WorstCaseSection(
@@ -762,17 +772,21 @@ def _parse_own_gains(
     for name, table in tables.items():
         where = f"[gains.{name}]"
         if by_name is not None and name not in by_name:
-            raise StudyError(f"{where}: no controller {name!r} in [study] controllers "
-                             f"(names: {', '.join(by_name)})")
-        own = () if by_name is None else tuple(k for k in by_name[name].gains
-                                               if k not in GAIN_NAMES)
+            raise StudyError(
+                f"{where}: no controller {name!r} in [study] controllers "
+                f"(names: {', '.join(by_name)})"
+            )
+        own = (
+            () if by_name is None else tuple(k for k in by_name[name].gains if k not in GAIN_NAMES)
+        )
         values[name] = {}
         for key, value in table.items():
             if by_name is not None and key not in own:
                 if key in GAIN_NAMES:
                     raise StudyError(f"{where} {key}: a shared gain; set it in [gains]")
-                raise StudyError(f"{where} {key}: unknown gain (own gains of {name}: "
-                                 f"{', '.join(own) or 'none'})")
+                raise StudyError(
+                    f"{where} {key}: unknown gain (own gains of {name}: {', '.join(own) or 'none'})"
+                )
             values[name][key] = _check_type(f"{where} {key}", value, float)
     if by_name is not None:
         for c in ctrls:
@@ -786,8 +800,10 @@ def _parse_own_gains(
 def _parse_stop_when(table: Any, req: RequirementsSection) -> StopWhen:
     """``{ metric = M, ci_halfwidth = H }`` or ``{ requirement = R, p_fail_upper = P }``."""
     where = "[study] stop_when"
-    forms = "{ metric = \"pos_rms\", ci_halfwidth = 0.001 } or " \
-            "{ requirement = \"pos_max\", p_fail_upper = 0.01 }"
+    forms = (
+        '{ metric = "pos_rms", ci_halfwidth = 0.001 } or '
+        '{ requirement = "pos_max", p_fail_upper = 0.01 }'
+    )
     if not isinstance(table, dict):
         raise StudyError(f"{where}: expected {forms}, got {_type_name(table)}")
     if set(table) == {"metric", "ci_halfwidth"}:
@@ -802,8 +818,10 @@ def _parse_stop_when(table: Any, req: RequirementsSection) -> StopWhen:
         if not req.limits:
             raise StudyError(f"{where}.requirement: the study has no [requirements] table")
         if name not in names:
-            raise StudyError(f"{where}.requirement: {name!r} is not in [requirements] "
-                             f"(allowed: {', '.join(names)})")
+            raise StudyError(
+                f"{where}.requirement: {name!r} is not in [requirements] "
+                f"(allowed: {', '.join(names)})"
+            )
         p = _check_type(f"{where}.p_fail_upper", table["p_fail_upper"], float)
         if not 0.0 < p < 1.0:
             raise StudyError(f"{where}.p_fail_upper: must be in (0, 1), got {p!r}")
@@ -856,11 +874,11 @@ def _validate_study(s: StudySection) -> None:
     if s.trace_every < 1:
         raise StudyError(f"[study] trace_every: must be >= 1, got {s.trace_every!r}")
     if s.sampling not in ("random", "sobol"):
-        raise StudyError(f"[study] sampling: must be \"random\" or \"sobol\", got {s.sampling!r}")
+        raise StudyError(f'[study] sampling: must be "random" or "sobol", got {s.sampling!r}')
     if s.qmc_replicates < 2:
         raise StudyError(f"[study] qmc_replicates: must be >= 2, got {s.qmc_replicates!r}")
     if s.dtype not in ("float64", "float32"):
-        raise StudyError(f"[study] dtype: must be \"float64\" or \"float32\", got {s.dtype!r}")
+        raise StudyError(f'[study] dtype: must be "float64" or "float32", got {s.dtype!r}')
 
 
 #: Fewest control periods N of a horizon: the steady-state window of pos_ss is k >= 2N/3.
@@ -942,19 +960,23 @@ def _validate_worst_case(w: WorstCaseSection) -> None:
 def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
     plant = dataclasses.asdict(cfg.plant)
     own = {c: dict(g) for c, g in cfg.controller_gains}
-    return {
-        "study": _study_dict(cfg.study),
-        "time": dataclasses.asdict(cfg.time),
-        "reference": {"kind": cfg.reference_kind} | _plain(dataclasses.asdict(cfg.reference)),
-        "platform": {k: plant[k] for k in PLATFORM_KEYS + PLATFORM_OPTION_KEYS},
-        "brush": {k: plant[k] for k in BRUSH_KEYS},
-        "sensor": dataclasses.asdict(cfg.sensor),
-        "gains": dataclasses.asdict(cfg.gains) | own,  # own gains: [gains.<controller>]
-        "uncertainty": {u.name: {u.dist: u.numbers()} for u in cfg.uncertainty},
-        "sensitivity": dataclasses.asdict(cfg.sensitivity),
-        "tuning": dataclasses.asdict(cfg.tuning),
-        "worst_case": dataclasses.asdict(cfg.worst_case),
-    } | _requirements_dict(cfg.requirements) | _rare_dict(cfg.rare)
+    return (
+        {
+            "study": _study_dict(cfg.study),
+            "time": dataclasses.asdict(cfg.time),
+            "reference": {"kind": cfg.reference_kind} | _plain(dataclasses.asdict(cfg.reference)),
+            "platform": {k: plant[k] for k in PLATFORM_KEYS + PLATFORM_OPTION_KEYS},
+            "brush": {k: plant[k] for k in BRUSH_KEYS},
+            "sensor": dataclasses.asdict(cfg.sensor),
+            "gains": dataclasses.asdict(cfg.gains) | own,  # own gains: [gains.<controller>]
+            "uncertainty": {u.name: {u.dist: u.numbers()} for u in cfg.uncertainty},
+            "sensitivity": dataclasses.asdict(cfg.sensitivity),
+            "tuning": dataclasses.asdict(cfg.tuning),
+            "worst_case": dataclasses.asdict(cfg.worst_case),
+        }
+        | _requirements_dict(cfg.requirements)
+        | _rare_dict(cfg.rare)
+    )
 
 
 def _study_dict(s: StudySection) -> dict[str, Any]:

@@ -26,8 +26,9 @@ Results go to ``/gsa/<controller>/`` (docs/results-format.md): ``names``, ``S1``
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -164,7 +165,7 @@ def evaluate_rows(
     _, key = mc.sample_keys(config.study.seed, np.array([mc.NOMINAL_INDEX], np.uint32))
     chunks = []
     for start in range(0, len(rows), size):
-        block = rows[start:start + size]
+        block = rows[start : start + size]
         draws = {k: block[:, j] for j, k in enumerate(names)}
         draws |= {k: np.full(len(block), v) for k, v in (fixed or {}).items()}
         keys = jax.numpy.repeat(key, len(block), axis=0)
@@ -174,8 +175,9 @@ def evaluate_rows(
     return {k: np.concatenate([c[i] for c in chunks]) for i, k in enumerate(METRIC_NAMES)}
 
 
-def run_gsa(config: Any, n_base: int, metric: str = "pos_rms",
-            progress: Progress | None = None) -> dict[str, dict[str, Any]]:
+def run_gsa(
+    config: Any, n_base: int, metric: str = "pos_rms", progress: Progress | None = None
+) -> dict[str, dict[str, Any]]:
     """Sobol indices of ``metric`` for every controller of the study; ``progress`` (silent if
     None) shows one phase ``<controller>: Saltelli design`` per controller, in samples.
 
@@ -284,8 +286,10 @@ def main(args: argparse.Namespace) -> int:
         if create:
             write_file(path, config, provenance(time.perf_counter() - t0), {})
         write_gsa(path, results)
-    print(f"study {config.name}: global sensitivity, {time.perf_counter() - t0:.1f} s "
-          f"(every run on the nominal disturbance sequence)")
+    print(
+        f"study {config.name}: global sensitivity, {time.perf_counter() - t0:.1f} s "
+        f"(every run on the nominal disturbance sequence)"
+    )
     print(format_gsa(results))
     print(f"wrote /gsa to {path}")
     return 0

@@ -19,8 +19,7 @@ import numpy as np
 from ductjax.config import StudyError
 from ductjax.progress import Progress, add_quiet_argument
 
-__all__ = ["HELP", "N_PER_PARAMETER", "requirements_of", "format_margins", "add_arguments",
-           "main"]
+__all__ = ["HELP", "N_PER_PARAMETER", "requirements_of", "format_margins", "add_arguments", "main"]
 
 HELP = "robustness margin: largest scaling of the uncertainty box that meets each requirement"
 
@@ -43,12 +42,12 @@ def requirements_of(args: Any, config: Any) -> dict[str, float]:
         return {metric: float(args.limit)}
     if args.metric is not None:
         if args.metric not in limits:
-            raise StudyError(f"--metric: no [requirements] limit for {args.metric!r}; "
-                             f"give --limit")
+            raise StudyError(f"--metric: no [requirements] limit for {args.metric!r}; give --limit")
         return {args.metric: limits[args.metric]}
     if not limits:
-        raise StudyError("[requirements]: the study has no requirement; give --limit "
-                         "(and --metric)")
+        raise StudyError(
+            "[requirements]: the study has no requirement; give --limit (and --metric)"
+        )
     return limits
 
 
@@ -58,13 +57,18 @@ def _fmt(m: Any) -> str:
     return f"[{m.alpha_lo:.3f}, {m.alpha_hi:.3f}]"
 
 
-def format_margins(rows: dict[str, dict[str, Any]], per: dict[str, dict[str, dict[str, Any]]],
-                   ranking: dict[str, str]) -> str:
+def format_margins(
+    rows: dict[str, dict[str, Any]],
+    per: dict[str, dict[str, dict[str, Any]]],
+    ranking: dict[str, str],
+) -> str:
     """One table: controller x requirement -> the bracket of alpha; then per parameter."""
     reqs = list(next(iter(rows.values())))
-    lines = ["margin alpha (scaling of the uncertainty box about the nominal plant)",
-             f"{'controller':18s}" + "".join(f"{f'{k} <= {rows[next(iter(rows))][k].limit:g}':>24s}"
-                                             for k in reqs)]
+    lines = [
+        "margin alpha (scaling of the uncertainty box about the nominal plant)",
+        f"{'controller':18s}"
+        + "".join(f"{f'{k} <= {rows[next(iter(rows))][k].limit:g}':>24s}" for k in reqs),
+    ]
     for c, ms in rows.items():
         lines.append(f"{c:18s}" + "".join(f"{_fmt(ms[k]):>24s}" for k in reqs))
     for c, by_req in per.items():
@@ -81,19 +85,28 @@ def add_arguments(p: Any) -> None:
     p.add_argument("study", help="study file (TOML)")
     p.add_argument("--controller", help="only this controller (default: every one)")
     p.add_argument("--metric", help="only this requirement's metric")
-    p.add_argument("--limit", type=float,
-                   help="the limit of --metric (default: its [requirements] value)")
-    p.add_argument("--parameters", type=int, default=N_PER_PARAMETER, metavar="N",
-                   help=f"per-parameter margins for the N most influential parameters "
-                        f"(default {N_PER_PARAMETER}; 0: none)")
-    p.add_argument("--out", type=Path,
-                   help="write to this file instead of the study's results file (made if absent)")
+    p.add_argument(
+        "--limit", type=float, help="the limit of --metric (default: its [requirements] value)"
+    )
+    p.add_argument(
+        "--parameters",
+        type=int,
+        default=N_PER_PARAMETER,
+        metavar="N",
+        help=f"per-parameter margins for the N most influential parameters "
+        f"(default {N_PER_PARAMETER}; 0: none)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="write to this file instead of the study's results file (made if absent)",
+    )
     add_quiet_argument(p)
 
 
 def main(args: Any) -> int:
-    from ductjax import store
     from ductjax import sensitivity as sens
+    from ductjax import store
     from ductjax import worstcase as W
 
     if args.parameters < 0:
@@ -117,19 +130,30 @@ def main(args: Any) -> int:
                 seeds = [np.array([old["params"]["attrs"][k] for k in box.names], float)]
             m = W.margin(config, c, metric, limit, box, mc_u, seeds, prog)
             rows[c][metric] = m
-            names, ranking[c] = W.influence_ranking(box, extra.get("gsa", {}).get(c),
-                                                    m.at_one.grad_u)
+            names, ranking[c] = W.influence_ranking(
+                box, extra.get("gsa", {}).get(c), m.at_one.grad_u
+            )
             per[c][metric] = {}
             for p in names[: args.parameters]:
-                per[c][metric][p] = W.margin(config, c, metric, limit, box.only(p), mc_u,
-                                             [m.at_one.x], prog, f"{c} {metric} {p} only")
+                per[c][metric][p] = W.margin(
+                    config,
+                    c,
+                    metric,
+                    limit,
+                    box.only(p),
+                    mc_u,
+                    [m.at_one.x],
+                    prog,
+                    f"{c} {metric} {p} only",
+                )
             tree = m.tree()
             tree["attrs"]["per_parameter_ranking"] = ranking[c]
             tree["per_parameter"] = {p: pm.tree() for p, pm in per[c][metric].items()}
             trees[c][metric] = tree
     prog.close()
-    store.write_group(sens.ensure_target(config, target), "margin",
-                      W.merged_group(extra, "margin", trees))
+    store.write_group(
+        sens.ensure_target(config, target), "margin", W.merged_group(extra, "margin", trees)
+    )
     print(format_margins(rows, per, ranking))
     print(f"wrote /margin to {target}")
     return 0

@@ -15,8 +15,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import threading
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -80,7 +81,7 @@ def _draw(plant_keys: Any, uncertainty: tuple) -> dict[str, Any]:
     out = {}
     for u in uncertainty:
         j = UNCERTAIN_KEYS.index(u.name)
-        ks = jax.vmap(lambda k: jax.random.fold_in(k, j))(plant_keys)
+        ks = jax.vmap(lambda k, j=j: jax.random.fold_in(k, j))(plant_keys)
         if u.dist == "uniform":
             x = jax.vmap(lambda k: jax.random.uniform(k, (), jnp.float64))(ks)
             out[u.name] = u.a + (u.b - u.a) * x
@@ -125,9 +126,13 @@ def _keys_and_draws(seed: int, indices: Any, uncertainty: tuple) -> tuple[Any, A
     size = max(_DRAW_BUCKET, 1 << max(n - 1, 0).bit_length())
     padded = np.concatenate([idx, np.zeros(size - n, np.uint32)])
     plant_keys, disturbance_keys, draws = _keys_and_draws_jit(
-        np.int64(seed), padded, uncertainty=uncertainty)
-    return (_take_keys(plant_keys, n), _take_keys(disturbance_keys, n),
-            {k: np.array(v[:n]) for k, v in draws.items()})
+        np.int64(seed), padded, uncertainty=uncertainty
+    )
+    return (
+        _take_keys(plant_keys, n),
+        _take_keys(disturbance_keys, n),
+        {k: np.array(v[:n]) for k, v in draws.items()},
+    )
 
 
 def _take_keys(keys: Any, n: int) -> Any:
@@ -264,13 +269,22 @@ def run_nominal_and_traces(
     disturbance_keys, draws = _study_draws(config, idx)
     for name, v in draws.items():  # the nominal row runs the nominal plant
         v[0] = getattr(config.plant, name)
-    outs = _evaluate_many(config, controllers, draws, disturbance_keys, pad_to=0,
-                          batch_like=batch_like, observe=_signals_and_e_pos)
+    outs = _evaluate_many(
+        config,
+        controllers,
+        draws,
+        disturbance_keys,
+        pad_to=0,
+        batch_like=batch_like,
+        observe=_signals_and_e_pos,
+    )
     nominal, traces = {}, {}
     for c, (m, (sig, _)) in zip(controllers, outs):
         c = config.controller(c).name
-        nominal[c] = ({k: v[0] for k, v in defined_metrics(m).items()},
-                      {k: v[0] for k, v in zip(SIGNAL_NAMES, sig)})
+        nominal[c] = (
+            {k: v[0] for k, v in defined_metrics(m).items()},
+            {k: v[0] for k, v in zip(SIGNAL_NAMES, sig)},
+        )
         if n_trace:
             traces[c] = {k: v[1:] for k, v in zip(SIGNAL_NAMES, sig)}
     return nominal, traces
@@ -311,15 +325,17 @@ def _load_for(data: bytes, in_tree: Any, out_tree: Any, device: Any) -> Any:
                 return device
             if pid[0] == "exec":
                 opts = compiler.get_compile_options(
-                    num_replicas=1, num_partitions=1, device_assignment=[device])
+                    num_replicas=1, num_partitions=1, device_assignment=[device]
+                )
                 return self.backend.deserialize_executable(
-                    pid[1], executable_devices=self.execution_devices, compile_options=opts)
+                    pid[1], executable_devices=self.execution_devices, compile_options=opts
+                )
             return super().persistent_load(pid)
 
-    unloaded, args_info, no_kwargs = _Unpickler(io.BytesIO(data), device.client,
-                                                [device]).load()
+    unloaded, args_info, no_kwargs = _Unpickler(io.BytesIO(data), device.client, [device]).load()
     return jax.stages.Compiled(
-        unloaded.load(), [], in_tree.unflatten(args_info), out_tree, no_kwargs=no_kwargs)
+        unloaded.load(), [], in_tree.unflatten(args_info), out_tree, no_kwargs=no_kwargs
+    )
 
 
 class _CacheHits:
@@ -349,8 +365,9 @@ def _compile_all(args: tuple, static: dict, devices: list) -> list[Any]:
     onto every device. XLA's CPU client cannot serialise again an executable that JAX's own
     persistent cache loaded; when that is what the compile returned, or when loading fails in
     any way (a private JAX API moved), each device gets its own compile, as without this."""
-    from ductjax import cache
     from jax.experimental import serialize_executable as se
+
+    from ductjax import cache
 
     _CacheHits.start()
     lowered = _batch_jit.lower(*jax.device_put(args, devices[0]), **static)
@@ -378,9 +395,12 @@ def _executables(args: tuple, static: dict, devices: list) -> list[Any]:
     """One executable of ``batch_rollout`` per device (:func:`_compile_all`), kept for the
     process."""
     leaves, treedef = jax.tree_util.tree_flatten(args)
-    sig = (tuple(sorted(static.items(), key=lambda kv: kv[0])), treedef,
-           tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves),
-           tuple(d.id for d in devices))
+    sig = (
+        tuple(sorted(static.items(), key=lambda kv: kv[0])),
+        treedef,
+        tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves),
+        tuple(d.id for d in devices),
+    )
     with _EXECUTABLES_LOCK:
         exes = _EXECUTABLES.pop(sig, None) or _compile_all(args, static, devices)
         _EXECUTABLES[sig] = exes  # most recently used last
@@ -421,13 +441,27 @@ def evaluate(
     Returns:
         (Metrics of [n] numpy arrays, observe(signals) with leading axes [n, K]).
     """
-    return _evaluate_many(config, [controller], draws, disturbance_keys, pad_to=pad_to,
-                          batch_like=batch_like, observe=observe)[0]
+    return _evaluate_many(
+        config,
+        [controller],
+        draws,
+        disturbance_keys,
+        pad_to=pad_to,
+        batch_like=batch_like,
+        observe=observe,
+    )[0]
 
 
-def _evaluate_many(config: StudyConfig, controllers: Any, draws: dict[str, Any],
-                   disturbance_keys: Any, *, pad_to: int, batch_like: int,
-                   observe: Callable) -> list[tuple[Any, Any]]:
+def _evaluate_many(
+    config: StudyConfig,
+    controllers: Any,
+    draws: dict[str, Any],
+    disturbance_keys: Any,
+    *,
+    pad_to: int,
+    batch_like: int,
+    observe: Callable,
+) -> list[tuple[Any, Any]]:
     """:func:`evaluate` of the same samples under each controller, every piece of every
     controller dispatched over the devices together."""
     controllers = [config.controller(c) for c in controllers]
@@ -442,8 +476,10 @@ def _evaluate_many(config: StudyConfig, controllers: Any, draws: dict[str, Any],
     plants = plant_batch(config, {k: np.asarray(v)[take] for k, v in draws.items()}, total)
     key_data = np.asarray(jax.random.key_data(disturbance_keys))[take]
     impl = jax.random.key_impl(disturbance_keys)
-    shared = {c: (controller_params(config, c), cast(config.reference, dtype), sensor_params(config))
-              for c in controllers}
+    shared = {
+        c: (controller_params(config, c), cast(config.reference, dtype), sensor_params(config))
+        for c in controllers
+    }
     grid = time_grid(config)
     jobs = [(c, j) for c in controllers for j in range(n_pieces)]
     used = devices[: min(len(devices), len(jobs))]
@@ -451,14 +487,17 @@ def _evaluate_many(config: StudyConfig, controllers: Any, draws: dict[str, Any],
     def piece_args(c: Controller, j: int, device: Any) -> tuple:
         part = slice(j * piece, (j + 1) * piece)
         plants_j, keys_j, (cparams_j, path_j, sensor_j) = jax.device_put(
-            (jax.tree_util.tree_map(lambda x: x[part], plants), key_data[part], shared[c]),
-            device)
+            (jax.tree_util.tree_map(lambda x: x[part], plants), key_data[part], shared[c]), device
+        )
         keys_j = jax.random.wrap_key_data(keys_j, impl=impl)
         return plants_j, cparams_j, path_j, keys_j, sensor_j
 
-    exes = {c: _executables(piece_args(c, 0, used[0]), dict(controller=c, grid=grid,
-                                                           observe=observe), used)
-            for c in controllers}
+    exes = {
+        c: _executables(
+            piece_args(c, 0, used[0]), dict(controller=c, grid=grid, observe=observe), used
+        )
+        for c in controllers
+    }
 
     def device_worker(d: int) -> list[tuple[int, Any]]:
         done = []
@@ -479,15 +518,30 @@ def _evaluate_many(config: StudyConfig, controllers: Any, draws: dict[str, Any],
     return results
 
 
-def _run(config: StudyConfig, controller: str | Controller, indices: np.ndarray, pad_to: int,
-         batch_like: int) -> tuple[Any, Any]:
+def _run(
+    config: StudyConfig,
+    controller: str | Controller,
+    indices: np.ndarray,
+    pad_to: int,
+    batch_like: int,
+) -> tuple[Any, Any]:
     disturbance_keys, draws = _study_draws(config, indices)
-    return evaluate(config, controller, draws, disturbance_keys, pad_to=pad_to,
-                    batch_like=batch_like, observe=_signals_and_e_pos)
+    return evaluate(
+        config,
+        controller,
+        draws,
+        disturbance_keys,
+        pad_to=pad_to,
+        batch_like=batch_like,
+        observe=_signals_and_e_pos,
+    )
 
 
 def run_samples(
-    config: StudyConfig, controller: str | Controller, indices: np.ndarray, pad_to: int = 0,
+    config: StudyConfig,
+    controller: str | Controller,
+    indices: np.ndarray,
+    pad_to: int = 0,
     batch_like: int = 0,
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Metrics (name -> [n]; NaN where status is not ok) and float32 e_pos [n, K] of Monte
@@ -514,8 +568,9 @@ def defined_metrics(m: Any) -> dict[str, np.ndarray]:
     return out
 
 
-def run_traces(config: StudyConfig, controller: str | Controller, indices: np.ndarray,
-               batch_like: int = 0) -> dict[str, np.ndarray]:
+def run_traces(
+    config: StudyConfig, controller: str | Controller, indices: np.ndarray, batch_like: int = 0
+) -> dict[str, np.ndarray]:
     """All signals (name -> [n, K]) of Monte Carlo samples ``indices`` (``/traces``)."""
     _, (sig, _) = _run(config, controller, indices, 0, batch_like)
     return dict(zip(SIGNAL_NAMES, sig))

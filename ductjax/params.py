@@ -209,7 +209,7 @@ class GainSet:
 
     __hash__ = None  # type: ignore[assignment]  # holds arrays
 
-    def replace(self, values: Any) -> "GainSet":
+    def replace(self, values: Any) -> GainSet:
         """The same names with new ``values`` (a sequence in :attr:`names` order)."""
         values = list(values)
         if len(values) != len(self._values):
@@ -220,7 +220,7 @@ class GainSet:
         return tuple(self._values.values()), tuple(self._values)
 
     @classmethod
-    def tree_unflatten(cls, names: tuple[str, ...], leaves: Any) -> "GainSet":
+    def tree_unflatten(cls, names: tuple[str, ...], leaves: Any) -> GainSet:
         return cls(zip(names, leaves))
 
 

@@ -190,10 +190,7 @@ def rk4_step(
     k3 = dynamics(p, _axpy(0.5 * h, k2, s), tau, d, dcm_half)
     k4 = dynamics(p, _axpy(h, k3, s), tau, d, dcm1)
     return PlantState(
-        *(
-            si + (h / 6.0) * (a + 2.0 * b + 2.0 * c + e)
-            for si, a, b, c, e in zip(s, k1, k2, k3, k4)
-        )
+        *(si + (h / 6.0) * (a + 2.0 * b + 2.0 * c + e) for si, a, b, c, e in zip(s, k1, k2, k3, k4))
     )
 
 

@@ -6,8 +6,9 @@ its position in the study's list of controllers, the same in every figure. Call
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import matplotlib
 
@@ -138,8 +139,9 @@ def _two_panels(runs, signals, ylabels, title, lw, axes):
 
 def plot_velocity_error(runs: Mapping[str, Signals], axes: Any = None):
     """Fig. 6b: velocity errors v_c1 - v [m/s] and v_c2 - omega [rad/s] over time."""
-    return _two_panels(runs, ("ev", "eomega"), ("v_c1 − v [m/s]", "v_c2 − ω [rad/s]"),
-                       "Velocity error", 1.0, axes)
+    return _two_panels(
+        runs, ("ev", "eomega"), ("v_c1 − v [m/s]", "v_c2 − ω [rad/s]"), "Velocity error", 1.0, axes
+    )
 
 
 def plot_posture_angle(runs: Mapping[str, Signals], ax: Any = None):
@@ -155,8 +157,9 @@ def plot_posture_angle(runs: Mapping[str, Signals], ax: Any = None):
 
 def plot_motor_torque(runs: Mapping[str, Signals], axes: Any = None):
     """Fig. 6d: right and left motor torques over time [N m]."""
-    return _two_panels(runs, ("tau_R", "tau_L"), ("τ_R [N m]", "τ_L [N m]"), "Motor torque",
-                       0.8, axes)
+    return _two_panels(
+        runs, ("tau_R", "tau_L"), ("τ_R [N m]", "τ_L [N m]"), "Motor torque", 0.8, axes
+    )
 
 
 def plot_position_error(runs: Mapping[str, Signals], ax: Any = None):
@@ -190,7 +193,9 @@ def nominal_figures(
 ) -> list[Path]:
     """Write Figs. 6a-d and 7 from the nominal signals {controller: signals}."""
     out_dir = Path(out_dir)
-    return [save_figure(fn(runs), out_dir / f"{name}.{fmt}") for name, fn in NOMINAL_FIGURES.items()]
+    return [
+        save_figure(fn(runs), out_dir / f"{name}.{fmt}") for name, fn in NOMINAL_FIGURES.items()
+    ]
 
 
 # ----------------------------------------------------------------------------------------
@@ -211,8 +216,9 @@ def _per(num: str, den: str) -> str:
 
 def _row_axes(n: int, axes: Any = None, width: float = 4.2, height: float = 3.6):
     if axes is None:
-        _, axes = plt.subplots(1, n, figsize=(width * n, height), constrained_layout=True,
-                               squeeze=False)
+        _, axes = plt.subplots(
+            1, n, figsize=(width * n, height), constrained_layout=True, squeeze=False
+        )
         axes = axes[0]
     return axes[0].figure, list(axes)
 
@@ -220,8 +226,13 @@ def _row_axes(n: int, axes: Any = None, width: float = 4.2, height: float = 3.6)
 def _grid_axes(n: int, ncols: int = 4, width: float = 3.4, height: float = 3.0):
     nrows = -(-n // ncols)
     ncols = min(n, ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(width * ncols, height * nrows),
-                             constrained_layout=True, squeeze=False)
+    fig, axes = plt.subplots(
+        nrows,
+        ncols,
+        figsize=(width * ncols, height * nrows),
+        constrained_layout=True,
+        squeeze=False,
+    )
     flat = list(axes.ravel())
     for a in flat[n:]:
         a.set_visible(False)
@@ -286,16 +297,19 @@ def plot_paired_differences(
         ax.hist(d, bins=max(5, min(40, len(d) // 4)), color="#BBBBBB", label="per sample")
         ax.plot(d, np.zeros_like(d), "|", color="#444444", ms=8)
         ax.axvline(0.0, color=REFERENCE_COLOR, ls="--", lw=1.0, label="no difference")
-        ax.axvspan(s["ci95_lo"], s["ci95_hi"], color=REFERENCE_COLOR, alpha=0.18,
-                   label="95% CI of mean")
+        ax.axvspan(
+            s["ci95_lo"], s["ci95_hi"], color=REFERENCE_COLOR, alpha=0.18, label="95% CI of mean"
+        )
         ax.axvline(s["mean"], color=REFERENCE_COLOR, lw=2.0, label=f"mean {s['mean']:.3g}")
         ax.set_xlabel(f"Δ{m}{_unit(units.get(m, ''))}")
         ax.set_ylabel("samples")
         ax.set_title(f"{m}: win rate {100 * s['win_rate']:.0f}%")
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize="small")
-    fig.suptitle(f"Paired difference per sample: {label_of(a)} − {label_of(b)} "
-                 f"(win rate: share of samples where {label_of(b)} is lower)")
+    fig.suptitle(
+        f"Paired difference per sample: {label_of(a)} − {label_of(b)} "
+        f"(win rate: share of samples where {label_of(b)} is lower)"
+    )
     return fig
 
 
@@ -310,13 +324,22 @@ def plot_error_band(
     """
     fig, ax = _fig_ax(ax)
     for c, (lo, med, hi) in bands.items():
-        ax.fill_between(t, lo, hi, color=color_of(c), alpha=0.25, lw=0,
-                        label=f"{label_of(c)} p5–p95")
+        ax.fill_between(
+            t, lo, hi, color=color_of(c), alpha=0.25, lw=0, label=f"{label_of(c)} p5–p95"
+        )
         ax.plot(t, med, color=color_of(c), lw=1.5, label=f"{label_of(c)} median")
     # The bands fill the axes from end to end: the legend goes outside, right of the data
     # (constrained layout makes room for it).
-    _label(ax, "t [s]", "e_pos [m]", "Position error across Monte Carlo samples",
-           loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize="small")
+    _label(
+        ax,
+        "t [s]",
+        "e_pos [m]",
+        "Position error across Monte Carlo samples",
+        loc="upper left",
+        bbox_to_anchor=(1.02, 1.0),
+        borderaxespad=0.0,
+        fontsize="small",
+    )
     return fig
 
 
@@ -337,8 +360,9 @@ def plot_metric_vs_parameters(
     for ax, (p, x) in zip(axes, samples.items()):
         for c, y in values.items():
             # rasterized: one image, not one vector path per point, in a PDF or SVG
-            ax.scatter(x, y, s=9, alpha=0.6, color=color_of(c), label=label_of(c), lw=0,
-                       rasterized=True)
+            ax.scatter(
+                x, y, s=9, alpha=0.6, color=color_of(c), label=label_of(c), lw=0, rasterized=True
+            )
         ax.set_xlabel(f"{p}{_unit(param_units.get(p, ''))}")
         ax.set_ylabel(f"{metric}{_unit(metric_unit)}")
         ax.grid(alpha=0.3)
@@ -374,13 +398,25 @@ def plot_p_fail_vs_limit(
         bottom = max(floor / 3.0, 1e-6)
         for c, d in runs.items():
             x = np.asarray(d["x"], float)
-            ax.fill_between(x, np.maximum(d["lo"], bottom), d["hi"], step="post",
-                            color=color_of(c), alpha=0.2, lw=0)
+            ax.fill_between(
+                x,
+                np.maximum(d["lo"], bottom),
+                d["hi"],
+                step="post",
+                color=color_of(c),
+                alpha=0.2,
+                lw=0,
+            )
             ax.step(x, d["p"], where="post", color=color_of(c), lw=1.4, label=label_of(c))
         ax.axvline(limit, color=REFERENCE_COLOR, ls="--", lw=1.0, label=f"limit {limit:g}")
         if target_p_fail is not None:
-            ax.axhline(target_p_fail, color=REFERENCE_COLOR, ls=":", lw=1.0,
-                       label=f"target {target_p_fail:g}")
+            ax.axhline(
+                target_p_fail,
+                color=REFERENCE_COLOR,
+                ls=":",
+                lw=1.0,
+                label=f"target {target_p_fail:g}",
+            )
         ax.set_yscale("log", nonpositive="mask")
         ax.set_ylim(bottom, 1.5)
         ax.set_xlabel(f"limit x on {m}{_unit(units.get(m, ''))}")
@@ -388,8 +424,9 @@ def plot_p_fail_vs_limit(
         ax.set_title(f"{m}: p_fail against the limit")
         ax.grid(alpha=0.3, which="both")
         ax.legend(loc="upper right", fontsize="small")
-    fig.suptitle(f"p_fail against the limit (shaded: exact {100 * confidence:g}% "
-                 "Clopper–Pearson band)")
+    fig.suptitle(
+        f"p_fail against the limit (shaded: exact {100 * confidence:g}% Clopper–Pearson band)"
+    )
     return fig
 
 
@@ -420,17 +457,45 @@ def plot_rare_p_fail_curve(
         x = np.asarray(d["x"], float)
         shown.append(x[(p >= floor / 3) & (p <= 0.15)])
         if "mc_x" in d:
-            ax.fill_between(d["mc_x"], np.maximum(d["mc_lo"], floor / 3), d["mc_hi"],
-                            step="post", color=col, alpha=0.15, lw=0)
-            ax.step(d["mc_x"], d["mc_p"], where="post", color=col, ls="--", lw=1.0,
-                    label=f"{label_of(c)}: plain Monte Carlo")
+            ax.fill_between(
+                d["mc_x"],
+                np.maximum(d["mc_lo"], floor / 3),
+                d["mc_hi"],
+                step="post",
+                color=col,
+                alpha=0.15,
+                lw=0,
+            )
+            ax.step(
+                d["mc_x"],
+                d["mc_p"],
+                where="post",
+                color=col,
+                ls="--",
+                lw=1.0,
+                label=f"{label_of(c)}: plain Monte Carlo",
+            )
         ax.plot(x, p, color=col, lw=1.8, label=f"{label_of(c)}: subset simulation")
         if not d.get("converged", True):  # unresolved: only the bound P(fail) <= hi
-            ax.plot([limit], [d["hi"]], marker="v", ms=8, color=col, ls="none",
-                    label=f"{label_of(c)}: P(fail) ≤ {d['hi']:.2g} at the limit")
+            ax.plot(
+                [limit],
+                [d["hi"]],
+                marker="v",
+                ms=8,
+                color=col,
+                ls="none",
+                label=f"{label_of(c)}: P(fail) ≤ {d['hi']:.2g} at the limit",
+            )
         elif d["p_fail"] > 0:
-            ax.errorbar([limit], [d["p_fail"]], yerr=[[d["p_fail"] - d["lo"]],
-                        [d["hi"] - d["p_fail"]]], fmt="o", color=col, capsize=4, ms=5)
+            ax.errorbar(
+                [limit],
+                [d["p_fail"]],
+                yerr=[[d["p_fail"] - d["lo"]], [d["hi"] - d["p_fail"]]],
+                fmt="o",
+                color=col,
+                capsize=4,
+                ms=5,
+            )
     ax.axvline(limit, color=REFERENCE_COLOR, ls=":", lw=1.0, label=f"study limit {limit:g}")
     ax.set_yscale("log")
     ax.set_ylim(floor / 3, 1e-1 * 1.5)
@@ -439,8 +504,9 @@ def plot_rare_p_fail_curve(
     ax.set_xlim(xs.min() - pad, xs.max() + pad)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("P(fail)")
-    ax.set_title(f"P(fail) against the limit (bars: {100 * confidence:g}% interval at the "
-                 "study's limit)")
+    ax.set_title(
+        f"P(fail) against the limit (bars: {100 * confidence:g}% interval at the study's limit)"
+    )
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize="small", loc="upper right")
     return fig
@@ -456,8 +522,14 @@ def plot_elasticity_tornado(
     ax.barh(np.arange(len(e)), e[order], color=color_of(controller), label=label_of(controller))
     ax.set_yticks(np.arange(len(e)), [str(gain_names[i]) for i in order])
     ax.axvline(0.0, color=REFERENCE_COLOR, lw=0.8)
-    _label(ax, f"elasticity g·∂J/∂g / J [1]  (J = mean {metric})", "gain",
-           f"Gain elasticities: {label_of(controller)}", grid="x", loc="lower right")
+    _label(
+        ax,
+        f"elasticity g·∂J/∂g / J [1]  (J = mean {metric})",
+        "gain",
+        f"Gain elasticities: {label_of(controller)}",
+        grid="x",
+        loc="lower right",
+    )
     return fig
 
 
@@ -475,16 +547,25 @@ def plot_param_grad_bars(
         mean_abs: controller -> parameter -> mean over samples of |∂metric/∂parameter|.
     """
     # largest on top, ranked by the largest value over controllers
-    params = sorted({p for v in mean_abs.values() for p in v},
-                    key=lambda p: max(v.get(p, 0.0) for v in mean_abs.values()))
+    params = sorted(
+        {p for v in mean_abs.values() for p in v},
+        key=lambda p: max(v.get(p, 0.0) for v in mean_abs.values()),
+    )
     fig, ax = _fig_ax(ax, figsize=(7.0, 0.5 * len(params) * max(1, len(mean_abs)) / 1.5 + 1.6))
     h = 0.8 / max(len(mean_abs), 1)
     y = np.arange(len(params))
     for i, (c, v) in enumerate(mean_abs.items()):
-        ax.barh(y + i * h, [v.get(p, np.nan) for p in params], height=h, color=color_of(c),
-                label=label_of(c))
-    ax.set_yticks(y + h * (len(mean_abs) - 1) / 2,
-                  [f"{p}{_unit(_per(metric_unit, param_units.get(p, '1')))}" for p in params])
+        ax.barh(
+            y + i * h,
+            [v.get(p, np.nan) for p in params],
+            height=h,
+            color=color_of(c),
+            label=label_of(c),
+        )
+    ax.set_yticks(
+        y + h * (len(mean_abs) - 1) / 2,
+        [f"{p}{_unit(_per(metric_unit, param_units.get(p, '1')))}" for p in params],
+    )
     ax.set_xscale("log")
     ax.set_xlabel(f"mean |∂{metric}/∂parameter| over samples (log scale)")
     ax.set_title("Local sensitivity to the uncertain parameters")
@@ -493,16 +574,24 @@ def plot_param_grad_bars(
     return fig
 
 
-def plot_tuning_history(histories: Mapping[str, np.ndarray], metric: str = "pos_rms",
-                        metric_unit: str = "m", ax: Any = None):
+def plot_tuning_history(
+    histories: Mapping[str, np.ndarray],
+    metric: str = "pos_rms",
+    metric_unit: str = "m",
+    ax: Any = None,
+):
     """The tuning objective (in the tuned metric's unit) per optimiser step, per tuned
     controller."""
     fig, ax = _fig_ax(ax)
     for c, h in histories.items():
         h = np.asarray(h, float)
         ax.plot(np.arange(len(h)), h, "-o", ms=3, color=color_of(c), label=label_of(c))
-    _label(ax, "optimiser step [1]", f"training objective J of {metric}{_unit(metric_unit)}",
-           "Robust gain tuning")
+    _label(
+        ax,
+        "optimiser step [1]",
+        f"training objective J of {metric}{_unit(metric_unit)}",
+        "Robust gain tuning",
+    )
     return fig
 
 
@@ -516,10 +605,26 @@ def plot_sobol_indices(indices: Mapping[str, Mapping[str, np.ndarray]], metric: 
     fig, axes = _row_axes(len(indices), width=5.5, height=3.8)
     for ax, (c, g) in zip(axes, indices.items()):
         x = np.arange(len(g["names"]))
-        ax.bar(x - 0.2, g["S1"], 0.4, yerr=g["S1_conf"], color=color_of(c), capsize=2,
-               label="first order S1")
-        ax.bar(x + 0.2, g["ST"], 0.4, yerr=g["ST_conf"], color=color_of(c), alpha=0.45,
-               hatch="//", capsize=2, label="total ST")
+        ax.bar(
+            x - 0.2,
+            g["S1"],
+            0.4,
+            yerr=g["S1_conf"],
+            color=color_of(c),
+            capsize=2,
+            label="first order S1",
+        )
+        ax.bar(
+            x + 0.2,
+            g["ST"],
+            0.4,
+            yerr=g["ST_conf"],
+            color=color_of(c),
+            alpha=0.45,
+            hatch="//",
+            capsize=2,
+            label="total ST",
+        )
         ax.set_xticks(x, [str(n) for n in g["names"]], rotation=35, ha="right")
         ax.set_ylabel("Sobol index [1]")
         ax.set_xlabel("uncertain parameter")

@@ -27,15 +27,20 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from typing import IO, Any, Callable
+from collections.abc import Callable
+from typing import IO, Any
 
 __all__ = ["Progress", "add_quiet_argument", "silent"]
 
 
 def add_quiet_argument(parser: argparse.ArgumentParser) -> None:
     """Add ``-q/--quiet`` (no progress display, for scripts) to a command's parser."""
-    parser.add_argument("-q", "--quiet", action="store_true",
-                        help="show no progress (for scripts); errors are still reported")
+    parser.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        help="show no progress (for scripts); errors are still reported",
+    )
 
 
 def silent(progress: Progress | None) -> Progress:
@@ -89,8 +94,14 @@ class Progress:
         if self.tty:
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total, initial=done, unit=unit, file=self.stream,
-                             desc=f"{self.command}: {name}", dynamic_ncols=True)
+            self._bar = tqdm(
+                total=total,
+                initial=done,
+                unit=unit,
+                file=self.stream,
+                desc=f"{self.command}: {name}",
+                dynamic_ncols=True,
+            )
 
     def update(self, n: int = 1, **info: Any) -> None:
         """``n`` more units of the current phase done; ``info`` (name -> value) is shown
@@ -120,8 +131,10 @@ class Progress:
             self._bar = None
         elif not self.quiet:
             took = self.clock() - self.t0
-            self._write(f"[{self.command}] {self.name} done: {self.done} {self._units(self.done)}"
-                        f" in {took:.0f} s")
+            self._write(
+                f"[{self.command}] {self.name} done: {self.done} {self._units(self.done)}"
+                f" in {took:.0f} s"
+            )
         self.name = None
 
     def close(self) -> None:

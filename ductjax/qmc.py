@@ -48,13 +48,15 @@ def sobol_draws(config: StudyConfig, indices: np.ndarray) -> dict[str, np.ndarra
     u = sobol_points(config.study.seed, config.study.qmc_replicates, max(len(unc), 1), indices)
     out = {}
     for j, p in enumerate(unc):
-        out[p.name] = p.a + (p.b - p.a) * u[:, j] if p.dist == "uniform" else \
-            p.a + p.b * _sp.ndtri(u[:, j])
+        out[p.name] = (
+            p.a + (p.b - p.a) * u[:, j] if p.dist == "uniform" else p.a + p.b * _sp.ndtri(u[:, j])
+        )
     return out
 
 
-def replicate_interval(values: np.ndarray, ok: np.ndarray, replicates: int, stat: Any,
-                       confidence: float = 0.95) -> tuple[float, float, float]:
+def replicate_interval(
+    values: np.ndarray, ok: np.ndarray, replicates: int, stat: Any, confidence: float = 0.95
+) -> tuple[float, float, float]:
     """(estimate, lo, hi) of a statistic from the R replicates: the mean of the replicates'
     ``stat`` (over their ok samples) ± t_{R−1} · sd / √R (Student t on R independent
     scrambles, each an unbiased estimate of the mean; for a percentile, a consistent one)."""

@@ -20,8 +20,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from scipy import special as _sp
@@ -238,8 +239,11 @@ def subset_simulation(
             n_sim += nc
             ok = cand_g > b
             acc += int(ok.sum())
-            cz, ck, cg = np.where(ok[:, None], cand, cz), np.where(ok, cand_k, ck), \
-                np.where(ok, cand_g, cg)
+            cz, ck, cg = (
+                np.where(ok[:, None], cand, cz),
+                np.where(ok, cand_k, ck),
+                np.where(ok, cand_g, cg),
+            )
             seen_z.append(cand), seen_k.append(cand_k), seen_g.append(cand_g)
             zs.append(cz.copy()), ks.append(ck.copy()), gs.append(cg.copy())
         acceptance.append(acc / (nc * (ns - 1)))
@@ -323,8 +327,10 @@ def to_physical(config: StudyConfig, z: np.ndarray) -> dict[str, np.ndarray]:
         elif u.dist == "normal":
             out[u.name] = u.a + u.b * z[:, j]
         else:
-            raise StudyError(f"[uncertainty] {u.name}: subset simulation has no map to "
-                             f"standard-normal space for {u.dist!r}")
+            raise StudyError(
+                f"[uncertainty] {u.name}: subset simulation has no map to "
+                f"standard-normal space for {u.dist!r}"
+            )
     return out
 
 
@@ -357,8 +363,9 @@ def study_limit_state(config: StudyConfig, controller: str) -> LimitState:
     def g(z: np.ndarray, keys: np.ndarray) -> np.ndarray:
         idx = (KEY_BASE + np.asarray(keys, np.int64)).astype(np.uint32)
         _, dist_keys = mc.sample_keys(config.study.seed, idx)
-        m, _ = mc.evaluate(config, controller, to_physical(config, z), dist_keys, pad_to=pad,
-                           observe=_nothing)
+        m, _ = mc.evaluate(
+            config, controller, to_physical(config, z), dist_keys, pad_to=pad, observe=_nothing
+        )
         return margins(dict(zip(METRIC_NAMES, m)), limits)[ALL]
 
     return g
@@ -368,45 +375,54 @@ def _nothing(signals: Any) -> tuple[()]:
     return ()
 
 
-def rare_tree(config: StudyConfig, results: dict[str, SubsetResult],
-              seconds: dict[str, float]) -> dict[str, Any]:
+def rare_tree(
+    config: StudyConfig, results: dict[str, SubsetResult], seconds: dict[str, float]
+) -> dict[str, Any]:
     """The ``/rare`` group for ``store.write_group`` (docs/results-format.md, "/rare")."""
     r = config.rare
     conf = config.requirements.confidence
     names = [u.name for u in config.uncertainty]
-    tree: dict[str, Any] = {"attrs": {
-        "method": "subset simulation (Au & Beck 2001), modified Metropolis",
-        "controllers": list(results),
-        "requirements": [k for k, _ in config.requirements.limits],
-        "limits": [v for _, v in config.requirements.limits],
-        "limit_state": "g = max over requirements of metric / limit - 1; fails where g > 0",
-        "confidence": float(conf),
-        "interval": "lognormal: log p_fail normal with variance ln(1 + cov^2)",
-        "p0": float(r.p0),
-        "n_per_level": int(r.n_per_level),
-        "max_levels": int(r.max_levels),
-        "seed": int(r.seed),
-        "spread": float(r.spread),
-        "key_redraw": float(r.key_redraw),
-        "parameters": names,
-    }}
+    tree: dict[str, Any] = {
+        "attrs": {
+            "method": "subset simulation (Au & Beck 2001), modified Metropolis",
+            "controllers": list(results),
+            "requirements": [k for k, _ in config.requirements.limits],
+            "limits": [v for _, v in config.requirements.limits],
+            "limit_state": "g = max over requirements of metric / limit - 1; fails where g > 0",
+            "confidence": float(conf),
+            "interval": "lognormal: log p_fail normal with variance ln(1 + cov^2)",
+            "p0": float(r.p0),
+            "n_per_level": int(r.n_per_level),
+            "max_levels": int(r.max_levels),
+            "seed": int(r.seed),
+            "spread": float(r.spread),
+            "key_redraw": float(r.key_redraw),
+            "parameters": names,
+        }
+    }
     for c, s in results.items():
         lo, hi = lognormal_interval(s.p_fail, s.cov, conf)
         if not s.converged and len(s.level_p) > 1:
             # Below the limit after max_levels: failing implies g > b_last, so P(fail) is at
             # most the last level's probability; its interval's top bounds it (lo stays 0)
             ev = float(np.prod(s.level_p[:-1]))
-            lo, hi = 0.0, lognormal_interval(ev, float(np.sqrt(np.sum(s.level_cov[:-1] ** 2))),
-                                             conf)[1]
+            lo, hi = (
+                0.0,
+                lognormal_interval(ev, float(np.sqrt(np.sum(s.level_cov[:-1] ** 2))), conf)[1],
+            )
         fz = s.fail_z.reshape(-1, len(names))
         tree[c] = {
             "attrs": {
-                "p_fail": float(s.p_fail), "cov": float(s.cov),
-                "p_fail_lo": float(lo), "p_fail_hi": float(hi),
+                "p_fail": float(s.p_fail),
+                "cov": float(s.cov),
+                "p_fail_lo": float(lo),
+                "p_fail_hi": float(hi),
                 "n_simulations": int(s.n_simulations),
                 "n_simulations_p_fail": int(s.n_simulations_p_fail),
-                "n_levels": int(s.n_levels), "converged": bool(s.converged),
-                "n_failing": int(len(s.fail_g)), "wall_time_s": float(seconds[c]),
+                "n_levels": int(s.n_levels),
+                "converged": bool(s.converged),
+                "n_failing": int(len(s.fail_g)),
+                "wall_time_s": float(seconds[c]),
             },
             "thresholds": s.thresholds,
             "level_p": s.level_p,
@@ -419,7 +435,8 @@ def rare_tree(config: StudyConfig, results: dict[str, SubsetResult],
             "failing_g": s.fail_g,
             "failing_keys": (KEY_BASE + s.fail_keys).astype(np.int64),
             "failing_params": {k: v for k, v in to_physical(config, fz).items()}
-            if len(fz) else {n: np.zeros(0) for n in names},
+            if len(fz)
+            else {n: np.zeros(0) for n in names},
         }
     return tree
 
@@ -428,21 +445,32 @@ def format_rare(tree: dict[str, Any]) -> str:
     """One line per controller: p_fail [interval], cov, simulations, levels."""
     a = tree["attrs"]
     conf = float(a["confidence"])
-    lines = [f"subset simulation, p0 = {a['p0']:g}, {int(a['n_per_level'])} samples per level; "
-             f"p_fail of all requirements [{100 * conf:g}% interval, lognormal on the c.o.v.]"]
+    lines = [
+        f"subset simulation, p0 = {a['p0']:g}, {int(a['n_per_level'])} samples per level; "
+        f"p_fail of all requirements [{100 * conf:g}% interval, lognormal on the c.o.v.]"
+    ]
     for c in a["controllers"]:
         s = tree[str(c)]["attrs"]
-        note = "" if s["converged"] else (
-            f"  (max_levels reached below the limit: P(fail) <= {s['p_fail_hi']:.3g}, the "
-            "last level's probability; raise [rare] max_levels to resolve it)")
-        lines.append(f"  {str(c):18s} p_fail = {s['p_fail']:.3g} [{s['p_fail_lo']:.3g}, "
-                     f"{s['p_fail_hi']:.3g}], cov {s['cov']:.2f}, {int(s['n_levels'])} levels, "
-                     f"{int(s['n_simulations'])} simulations, {int(s['n_failing'])} failing "
-                     f"samples found{note}")
+        note = (
+            ""
+            if s["converged"]
+            else (
+                f"  (max_levels reached below the limit: P(fail) <= {s['p_fail_hi']:.3g}, the "
+                "last level's probability; raise [rare] max_levels to resolve it)"
+            )
+        )
+        lines.append(
+            f"  {str(c):18s} p_fail = {s['p_fail']:.3g} [{s['p_fail_lo']:.3g}, "
+            f"{s['p_fail_hi']:.3g}], cov {s['cov']:.2f}, {int(s['n_levels'])} levels, "
+            f"{int(s['n_simulations'])} simulations, {int(s['n_failing'])} failing "
+            f"samples found{note}"
+        )
     return "\n".join(lines)
 
 
-def run_rare(config: StudyConfig, controller: str, progress: bool = True) -> tuple[SubsetResult, float]:
+def run_rare(
+    config: StudyConfig, controller: str, progress: bool = True
+) -> tuple[SubsetResult, float]:
     """Subset simulation of one controller of the study; (result, wall seconds)."""
     import sys
 
@@ -450,14 +478,24 @@ def run_rare(config: StudyConfig, controller: str, progress: bool = True) -> tup
 
     def show(level: int, b: float, n: int) -> None:
         if progress:
-            print(f"[rare {controller}] level {level}: threshold g = {b:.4g}, {n} simulations",
-                  file=sys.stderr, flush=True)
+            print(
+                f"[rare {controller}] level {level}: threshold g = {b:.4g}, {n} simulations",
+                file=sys.stderr,
+                flush=True,
+            )
 
     t0 = time.perf_counter()
     res = subset_simulation(
-        study_limit_state(config, controller), len(config.uncertainty), p0=r.p0,
-        n_per_level=r.n_per_level, max_levels=r.max_levels, seed=r.seed, spread=r.spread,
-        key_redraw=r.key_redraw, curve_down_to=r.curve_down_to, on_level=show,
+        study_limit_state(config, controller),
+        len(config.uncertainty),
+        p0=r.p0,
+        n_per_level=r.n_per_level,
+        max_levels=r.max_levels,
+        seed=r.seed,
+        spread=r.spread,
+        key_redraw=r.key_redraw,
+        curve_down_to=r.curve_down_to,
+        on_level=show,
     )
     return res, time.perf_counter() - t0
 
@@ -468,10 +506,14 @@ def run_rare(config: StudyConfig, controller: str, progress: bool = True) -> tup
 
 def add_arguments(p: Any) -> None:
     p.add_argument("study", help="study file (TOML) with a [requirements] table")
-    p.add_argument("--controller", action="append",
-                   help="only this controller (repeatable; default: every one of the study)")
     p.add_argument(
-        "--out", type=Path,
+        "--controller",
+        action="append",
+        help="only this controller (repeatable; default: every one of the study)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
         help="write to this file instead of the study's results file (made if absent)",
     )
 
@@ -483,13 +525,17 @@ def main(args: Any) -> int:
 
     config = load_study(args.study)
     if not config.requirements.limits:
-        raise StudyError(f"{args.study}: has no [requirements] table: subset simulation "
-                         "estimates the probability of failing them")
+        raise StudyError(
+            f"{args.study}: has no [requirements] table: subset simulation "
+            "estimates the probability of failing them"
+        )
     ctrls = args.controller or list(config.study.controllers)
     for c in ctrls:
         if c not in config.study.controllers:
-            raise StudyError(f"--controller: {c!r} is not a controller of the study "
-                             f"({', '.join(config.study.controllers)})")
+            raise StudyError(
+                f"--controller: {c!r} is not a controller of the study "
+                f"({', '.join(config.study.controllers)})"
+            )
     for u in config.uncertainty:  # before anything runs
         if u.dist not in ("uniform", "normal"):
             to_physical(config, np.zeros((1, len(config.uncertainty))))

@@ -19,7 +19,8 @@ values (a turn list, a turn direction) are static pytree metadata; the rest are 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -74,9 +75,7 @@ def _derivatives(position: Callable[[Any], Any], t: Any) -> tuple[Any, Any, Any,
 
 def sample_from_position(position: Callable[[Any], Any], t: Any) -> RefSample:
     """The full reference at t from a position function p_r(t) -> (x, y) (docs/model.md §3)."""
-    (x, y), (dx, dy), (ddx, ddy), (dddx, dddy) = _derivatives(
-        lambda s: jnp.stack(position(s)), t
-    )
+    (x, y), (dx, dy), (ddx, ddy), (dddx, dddy) = _derivatives(lambda s: jnp.stack(position(s)), t)
     speed2 = dx * dx + dy * dy
     speed = jnp.sqrt(speed2)
     cross = dx * ddy - dy * ddx
@@ -152,7 +151,7 @@ def _positive(**values: Any) -> None:
 
 def _turn_sign(key: str, turn: str) -> float:
     if turn not in ("left", "right"):
-        raise ValueError(f"{key}: must be \"left\" or \"right\", got {turn!r}")
+        raise ValueError(f'{key}: must be "left" or "right", got {turn!r}')
     return 1.0 if turn == "left" else -1.0
 
 
@@ -424,7 +423,7 @@ class PivotTurn:
         if not self.approach >= 0:
             raise ValueError(f"approach: must be >= 0, got {self.approach!r}")
         if self.angle == 0:
-            raise ValueError("angle: must be != 0 (use kind = \"line\" for no turn)")
+            raise ValueError('angle: must be != 0 (use kind = "line" for no turn)')
 
 
 #: ``[reference] kind`` -> path class. The other keys of ``[reference]`` are its fields.

@@ -14,16 +14,25 @@ import base64
 import dataclasses
 import html
 import os
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from string import Template
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 
 from ductjax.config import StudyError
 
-__all__ = ["HELP", "FORMATS", "add_arguments", "main", "write_report", "report_figures",
-           "headline", "report_is_current"]
+__all__ = [
+    "HELP",
+    "FORMATS",
+    "add_arguments",
+    "main",
+    "write_report",
+    "report_figures",
+    "headline",
+    "report_is_current",
+]
 
 HELP = "figures and a self-contained report.html from a results file"
 FORMATS = ("png", "pdf", "svg")
@@ -87,16 +96,20 @@ def _mc_figures(results) -> list[FigureSpec]:
     if not ctrls:
         return out
     values = {c: {m: results.metrics[c][m][ok[c]] for m in DISTRIBUTION_METRICS} for c in ctrls}
-    medians = {c: {m: results.summary.get(c, {}).get(m, {}).get("p50") for m in
-                   DISTRIBUTION_METRICS} for c in ctrls}
+    medians = {
+        c: {m: results.summary.get(c, {}).get(m, {}).get("p50") for m in DISTRIBUTION_METRICS}
+        for c in ctrls
+    }
     medians = {c: {m: v for m, v in ms.items() if v is not None} for c, ms in medians.items()}
-    out.append(FigureSpec(
-        "mc_distributions",
-        "Empirical CDFs of pos_rms, pos_ss and pos_max over the Monte Carlo samples that "
-        "finished ok; a curve further left is better, and the dotted lines mark the medians.",
-        lambda: plots.plot_metric_ecdfs(values, medians, METRIC_UNITS),
-        wide=True,
-    ))
+    out.append(
+        FigureSpec(
+            "mc_distributions",
+            "Empirical CDFs of pos_rms, pos_ss and pos_max over the Monte Carlo samples that "
+            "finished ok; a curve further left is better, and the dotted lines mark the medians.",
+            lambda: plots.plot_metric_ecdfs(values, medians, METRIC_UNITS),
+            wide=True,
+        )
+    )
 
     base = results.controllers[0] if results.controllers else None
     compared = [c for c in results.controllers[1:] if c in results.paired]
@@ -107,40 +120,48 @@ def _mc_figures(results) -> list[FigureSpec]:
         a, b, stats = results.metrics[base], results.metrics[c], results.paired[c]
         diffs = {m: (a[m] - b[m])[both] for m in DISTRIBUTION_METRICS if m in stats}
         if diffs:
-            out.append(FigureSpec(
-                # one comparison keeps the name it always had
-                "mc_paired_difference" if len(compared) == 1 else f"mc_paired_difference_{c}",
-                f"Per-sample difference {plots.label_of(base)} − {plots.label_of(c)} on the "
-                f"same plant and disturbance (common random numbers): positive means "
-                f"{plots.label_of(c)} is better; the band is the 95% bootstrap CI of the mean.",
-                lambda diffs=diffs, stats=stats, c=c: plots.plot_paired_differences(
-                    diffs, stats, METRIC_UNITS, (base, c)),
-                wide=True,
-            ))
+            out.append(
+                FigureSpec(
+                    # one comparison keeps the name it always had
+                    "mc_paired_difference" if len(compared) == 1 else f"mc_paired_difference_{c}",
+                    f"Per-sample difference {plots.label_of(base)} − {plots.label_of(c)} on the "
+                    f"same plant and disturbance (common random numbers): positive means "
+                    f"{plots.label_of(c)} is better; the band is the 95% bootstrap CI of the mean.",
+                    lambda diffs=diffs, stats=stats, c=c: plots.plot_paired_differences(
+                        diffs, stats, METRIC_UNITS, (base, c)
+                    ),
+                    wide=True,
+                )
+            )
 
     err = {c: results.errors[c][ok[c]] for c in ctrls if c in results.errors}
     err = {c: e for c, e in err.items() if len(e)}
     if err:
         bands = {c: tuple(np.nanpercentile(e, [5, 50, 95], axis=0)) for c, e in err.items()}
         t = _kept_times(results, next(iter(err.values())).shape[1])
-        out.append(FigureSpec(
-            "mc_error_band",
-            "Position error e_pos over time: the median (line) and the 5th–95th percentile "
-            "band (shaded) across all Monte Carlo samples that finished ok.",
-            lambda: plots.plot_error_band(t, bands),
-        ))
+        out.append(
+            FigureSpec(
+                "mc_error_band",
+                "Position error e_pos over time: the median (line) and the 5th–95th percentile "
+                "band (shaded) across all Monte Carlo samples that finished ok.",
+                lambda: plots.plot_error_band(t, bands),
+            )
+        )
 
     if results.samples:
         pos = {c: np.where(ok[c], results.metrics[c]["pos_rms"], np.nan) for c in ctrls}
         samples = dict(sorted(results.samples.items()))
-        out.append(FigureSpec(
-            "mc_pos_rms_vs_parameters",
-            "pos_rms of every sample against each uncertain plant parameter, every controller "
-            "on the same draws: a trend shows which uncertainty drives the tracking error.",
-            lambda: plots.plot_metric_vs_parameters(samples, pos, "pos_rms",
-                                                    METRIC_UNITS["pos_rms"], PLANT_UNITS),
-            wide=True,
-        ))
+        out.append(
+            FigureSpec(
+                "mc_pos_rms_vs_parameters",
+                "pos_rms of every sample against each uncertain plant parameter, every controller "
+                "on the same draws: a trend shows which uncertainty drives the tracking error.",
+                lambda: plots.plot_metric_vs_parameters(
+                    samples, pos, "pos_rms", METRIC_UNITS["pos_rms"], PLANT_UNITS
+                ),
+                wide=True,
+            )
+        )
     return out
 
 
@@ -169,15 +190,17 @@ def _requirements_figures(results) -> list[FigureSpec]:
     conf = float(req["attrs"]["confidence"])
     eps = float(req["attrs"]["target_p_fail"])
     curves = exceedance_curves({c: results.metrics[c] for c in ctrls}, limits, conf)
-    return [FigureSpec(
-        "requirements_p_fail",
-        "p_fail against the limit: for every limit x, the share of Monte Carlo samples whose "
-        f"metric exceeds x, with its exact {100 * conf:g}% Clopper–Pearson band; the dashed "
-        "line is the study's limit (the verdict table reads the curves there), the dotted one "
-        "the target p_fail.",
-        lambda: plots.plot_p_fail_vs_limit(curves, METRIC_UNITS, conf, eps),
-        wide=True,
-    )]
+    return [
+        FigureSpec(
+            "requirements_p_fail",
+            "p_fail against the limit: for every limit x, the share of Monte Carlo samples whose "
+            f"metric exceeds x, with its exact {100 * conf:g}% Clopper–Pearson band; the dashed "
+            "line is the study's limit (the verdict table reads the curves there), the dotted one "
+            "the target p_fail.",
+            lambda: plots.plot_p_fail_vs_limit(curves, METRIC_UNITS, conf, eps),
+            wide=True,
+        )
+    ]
 
 
 def _rare_figures(results) -> list[FigureSpec]:
@@ -206,33 +229,41 @@ def _rare_figures(results) -> list[FigureSpec]:
         if not g or "curve_g" not in g:
             continue
         ga = g["attrs"]
-        d = {"x": scale * (1 + np.asarray(g["curve_g"], float)),
-             "p": np.asarray(g["curve_p"], float), "p_fail": float(ga["p_fail"]),
-             "lo": float(ga["p_fail_lo"]), "hi": float(ga["p_fail_hi"]),
-             "converged": bool(ga.get("converged", True))}
+        d = {
+            "x": scale * (1 + np.asarray(g["curve_g"], float)),
+            "p": np.asarray(g["curve_p"], float),
+            "p_fail": float(ga["p_fail"]),
+            "lo": float(ga["p_fail_lo"]),
+            "hi": float(ga["p_fail_hi"]),
+            "converged": bool(ga.get("converged", True)),
+        }
         ms = results.metrics.get(c, {})
         if "status" in ms and all(r in ms for r in names):
             mg = np.sort(margins(ms, tuple(zip(names, lims)))[ALL])
-            x = np.linspace(min(d["x"].min() / scale - 1, mg[0]), max(mg[np.isfinite(mg)].max(),
-                            d["x"].max() / scale - 1), 300)
+            x = np.linspace(
+                min(d["x"].min() / scale - 1, mg[0]),
+                max(mg[np.isfinite(mg)].max(), d["x"].max() / scale - 1),
+                300,
+            )
             k = len(mg) - np.searchsorted(mg, x, side="right")
             lo, hi = clopper_pearson(k, len(mg), conf)
             d |= {"mc_x": scale * (1 + x), "mc_p": k / len(mg), "mc_lo": lo, "mc_hi": hi}
         curves[c] = d
     if not curves:
         return []
-    xlabel = (f"limit on {names[0]}" if one
-              else f"factor on every limit ({', '.join(names)})")
-    return [FigureSpec(
-        "rare_p_fail",
-        f"P(fail) against the requirement limit by subset simulation (p0 = {a.get('p0')}, "
-        f"{a.get('n_per_level')} samples per level; solid: the curve read from the levels' "
-        "samples; marker: p_fail at the study's limit with its lognormal "
-        f"{100 * conf:g}% interval) and plain Monte Carlo where the file has it (dashed, "
-        "shaded: its exact Clopper–Pearson band).",
-        lambda: plots.plot_rare_p_fail_curve(curves, xlabel, scale, conf),
-        wide=True,
-    )]
+    xlabel = f"limit on {names[0]}" if one else f"factor on every limit ({', '.join(names)})"
+    return [
+        FigureSpec(
+            "rare_p_fail",
+            f"P(fail) against the requirement limit by subset simulation (p0 = {a.get('p0')}, "
+            f"{a.get('n_per_level')} samples per level; solid: the curve read from the levels' "
+            "samples; marker: p_fail at the study's limit with its lognormal "
+            f"{100 * conf:g}% interval) and plain Monte Carlo where the file has it (dashed, "
+            "shaded: its exact Clopper–Pearson band).",
+            lambda: plots.plot_rare_p_fail_curve(curves, xlabel, scale, conf),
+            wide=True,
+        )
+    ]
 
 
 def _sensitivity_figures(tree: Mapping[str, Any] | None) -> list[FigureSpec]:
@@ -247,25 +278,33 @@ def _sensitivity_figures(tree: Mapping[str, Any] | None) -> list[FigureSpec]:
         metric = str(g.get("attrs", {}).get("metric", metric))
         if "gain_names" in g and "elasticity" in g:
             names, e = list(g["gain_names"]), np.asarray(g["elasticity"], float)
-            out.append(FigureSpec(
-                f"sensitivity_elasticity_{c}",
-                f"Gain elasticities g·∂J/∂g / J of {plots.label_of(c)} (J = mean {metric} over "
-                "the samples): a bar of 0.1 means a 1% larger gain changes J by 0.1%.",
-                lambda names=names, e=e, c=c, metric=metric: plots.plot_elasticity_tornado(
-                    names, e, c, metric),
-            ))
+            out.append(
+                FigureSpec(
+                    f"sensitivity_elasticity_{c}",
+                    f"Gain elasticities g·∂J/∂g / J of {plots.label_of(c)} (J = mean {metric} over "
+                    "the samples): a bar of 0.1 means a 1% larger gain changes J by 0.1%.",
+                    lambda names=names, e=e, c=c, metric=metric: plots.plot_elasticity_tornado(
+                        names, e, c, metric
+                    ),
+                )
+            )
         grads = g.get("param_grad")
         if isinstance(grads, Mapping):
-            mean_abs[c] = {p: float(np.nanmean(np.abs(v))) for p, v in grads.items()
-                           if p != "attrs" and np.size(v)}
+            mean_abs[c] = {
+                p: float(np.nanmean(np.abs(v)))
+                for p, v in grads.items()
+                if p != "attrs" and np.size(v)
+            }
     if mean_abs:
         unit = METRIC_UNITS.get(metric, "")
-        out.append(FigureSpec(
-            "sensitivity_param_grad",
-            f"Mean over samples of |∂{metric}/∂parameter| for each uncertain plant parameter "
-            "(log scale; each row has its own unit).",
-            lambda: plots.plot_param_grad_bars(mean_abs, metric, unit, PLANT_UNITS),
-        ))
+        out.append(
+            FigureSpec(
+                "sensitivity_param_grad",
+                f"Mean over samples of |∂{metric}/∂parameter| for each uncertain plant parameter "
+                "(log scale; each row has its own unit).",
+                lambda: plots.plot_param_grad_bars(mean_abs, metric, unit, PLANT_UNITS),
+            )
+        )
     return out
 
 
@@ -276,12 +315,14 @@ def _tuning_figures(tree: Mapping[str, Any] | None, metric: str) -> list[FigureS
     hist = {c: h for c, g in _groups(tree).items() if (h := _history(g)) is not None and len(h)}
     if not hist:
         return []
-    return [FigureSpec(
-        "tuning_history",
-        "The robust tuning objective (mean + λ·CVaR of the metric on the training samples) "
-        "at each optimiser step.",
-        lambda: plots.plot_tuning_history(hist, metric, METRIC_UNITS.get(metric, "")),
-    )]
+    return [
+        FigureSpec(
+            "tuning_history",
+            "The robust tuning objective (mean + λ·CVaR of the metric on the training samples) "
+            "at each optimiser step.",
+            lambda: plots.plot_tuning_history(hist, metric, METRIC_UNITS.get(metric, "")),
+        )
+    ]
 
 
 def _gsa_figures(tree: Mapping[str, Any] | None) -> list[FigureSpec]:
@@ -291,18 +332,22 @@ def _gsa_figures(tree: Mapping[str, Any] | None) -> list[FigureSpec]:
     for c, g in _groups(tree).items():
         if all(k in g for k in ("names", "S1", "ST")):
             n = len(g["names"])
-            idx[c] = {k: np.asarray(g.get(k, np.zeros(n)), float) for k in
-                      ("S1", "S1_conf", "ST", "ST_conf")} | {"names": list(g["names"])}
+            idx[c] = {
+                k: np.asarray(g.get(k, np.zeros(n)), float)
+                for k in ("S1", "S1_conf", "ST", "ST_conf")
+            } | {"names": list(g["names"])}
     if not idx:
         return []
     metric = str((tree or {}).get("attrs", {}).get("metric", "pos_rms"))
-    return [FigureSpec(
-        "gsa_sobol",
-        f"Sobol first-order (S1) and total (ST) indices of {metric} for each uncertain "
-        "parameter, with their confidence intervals: the share of the variance each explains.",
-        lambda: plots.plot_sobol_indices(idx, metric),
-        wide=True,
-    )]
+    return [
+        FigureSpec(
+            "gsa_sobol",
+            f"Sobol first-order (S1) and total (ST) indices of {metric} for each uncertain "
+            "parameter, with their confidence intervals: the share of the variance each explains.",
+            lambda: plots.plot_sobol_indices(idx, metric),
+            wide=True,
+        )
+    ]
 
 
 def group_figures(
@@ -315,8 +360,10 @@ def group_figures(
     if name == "sensitivity":
         specs = _sensitivity_figures(tree)
     elif name == "tuning":
-        metric = next((str(g.get("attrs", {}).get("metric", "pos_rms"))
-                       for g in _groups(tree).values()), "pos_rms")
+        metric = next(
+            (str(g.get("attrs", {}).get("metric", "pos_rms")) for g in _groups(tree).values()),
+            "pos_rms",
+        )
         specs = _tuning_figures(tree, metric)
     else:
         raise ValueError(name)
@@ -328,21 +375,29 @@ def _worst_case_figures(results) -> list[FigureSpec]:
     the nominal run; none when no controller's group stores its signals."""
     from ductjax import plots
 
-    worst = {c: g["signals"] for c, g in _groups(results.extra.get("worst_case")).items()
-             if isinstance(g.get("signals"), Mapping)}
+    worst = {
+        c: g["signals"]
+        for c, g in _groups(results.extra.get("worst_case")).items()
+        if isinstance(g.get("signals"), Mapping)
+    }
     if not worst:
         return []
     nominal = {c: results.nominal[c]["signals"] for c in worst if c in results.nominal}
-    metric = next(str(g["attrs"].get("metric", "")) for c, g in
-                  _groups(results.extra["worst_case"]).items() if c in worst)
-    return [FigureSpec(
-        "worst_case_trajectories",
-        f"Each controller at the worst plant of its {metric} search (dashed) against its "
-        "nominal run (solid): position error e_pos(t) and the path in the plane. The worst "
-        "plant's run uses the first of the search's shared disturbance draws.",
-        lambda: plots.plot_worst_case_runs(nominal, worst),
-        wide=True,
-    )]
+    metric = next(
+        str(g["attrs"].get("metric", ""))
+        for c, g in _groups(results.extra["worst_case"]).items()
+        if c in worst
+    )
+    return [
+        FigureSpec(
+            "worst_case_trajectories",
+            f"Each controller at the worst plant of its {metric} search (dashed) against its "
+            "nominal run (solid): position error e_pos(t) and the path in the plane. The worst "
+            "plant's run uses the first of the search's shared disturbance draws.",
+            lambda: plots.plot_worst_case_runs(nominal, worst),
+            wide=True,
+        )
+    ]
 
 
 def report_figures(results) -> list[FigureSpec]:
@@ -352,11 +407,11 @@ def report_figures(results) -> list[FigureSpec]:
     runs = {c: r["signals"] for c, r in results.nominal.items()}
     captions = {
         "fig6a_trajectory": "Fig. 6a: the reference path and each controller's path at nominal "
-                            "parameters.",
+        "parameters.",
         "fig6b_velocity_error": "Fig. 6b: velocity errors v_c1 − v and v_c2 − ω of the nominal "
-                                "run.",
+        "run.",
         "fig6c_posture_angle": "Fig. 6c: heading φ of each controller against the reference "
-                               "heading φ_r, nominal run.",
+        "heading φ_r, nominal run.",
         "fig6d_motor_torque": "Fig. 6d: right and left motor torques of the nominal run.",
         "fig7_position_error": "Fig. 7: position error e_pos of the nominal run.",
     }
@@ -369,8 +424,10 @@ def report_figures(results) -> list[FigureSpec]:
     out += _gsa_figures(results.extra.get("gsa"))
     out += _worst_case_figures(results)
     if runs:
-        out += [FigureSpec(name, captions[name], lambda fn=fn: fn(runs))
-                for name, fn in plots.NOMINAL_FIGURES.items()]
+        out += [
+            FigureSpec(name, captions[name], lambda fn=fn: fn(runs))
+            for name, fn in plots.NOMINAL_FIGURES.items()
+        ]
     return out
 
 
@@ -392,8 +449,13 @@ def _qty(v: float, unit: str) -> str:
     return f"{v:.3g} {unit}".rstrip()
 
 
-def headline(summary: Mapping, paired: Mapping, metric: str = "pos_rms", unit: str = "m",
-             baseline: str | None = None) -> str:
+def headline(
+    summary: Mapping,
+    paired: Mapping,
+    metric: str = "pos_rms",
+    unit: str = "m",
+    baseline: str | None = None,
+) -> str:
     """Which controller is more robust in ``metric`` than the baseline and by how much, one or
     two sentences per compared controller, from /summary and /summary/paired.
 
@@ -405,12 +467,12 @@ def headline(summary: Mapping, paired: Mapping, metric: str = "pos_rms", unit: s
     """
     if baseline is None:
         baseline = next((c for c in summary if c not in paired), "baseline")
-    return " ".join(_headline_pair(summary, paired[c], baseline, c, metric, unit)
-                    for c in paired)
+    return " ".join(_headline_pair(summary, paired[c], baseline, c, metric, unit) for c in paired)
 
 
-def _headline_pair(summary: Mapping, paired: Mapping, a: str, b: str, metric: str,
-                   unit: str) -> str:
+def _headline_pair(
+    summary: Mapping, paired: Mapping, a: str, b: str, metric: str, unit: str
+) -> str:
     from ductjax.plots import label_of
 
     p = paired.get(metric)
@@ -422,25 +484,32 @@ def _headline_pair(summary: Mapping, paired: Mapping, a: str, b: str, metric: st
         better, worse = (b, a) if lo > 0 else (a, b)
         base = summary.get(worse, {}).get(metric, {}).get("mean")
         rel = f"{100 * abs(d) / base:.0f}% less than {label_of(worse)}'s mean; " if base else ""
-        text = (f"{label_of(better)} is more robust: its {metric} is lower by "
-                f"{_qty(abs(d), unit)} on average ({rel}{ci}); {label_of(b)} is lower in "
-                f"{100 * win:.0f}% of the {n} paired samples.")
+        text = (
+            f"{label_of(better)} is more robust: its {metric} is lower by "
+            f"{_qty(abs(d), unit)} on average ({rel}{ci}); {label_of(b)} is lower in "
+            f"{100 * win:.0f}% of the {n} paired samples."
+        )
     else:
-        text = (f"No clear difference in {metric}: the mean paired difference {a} − {b} is "
-                f"{_qty(d, unit)} ({ci} contains 0); {label_of(b)} is lower in "
-                f"{100 * win:.0f}% of the {n} paired samples.")
+        text = (
+            f"No clear difference in {metric}: the mean paired difference {a} − {b} is "
+            f"{_qty(d, unit)} ({ci} contains 0); {label_of(b)} is lower in "
+            f"{100 * win:.0f}% of the {n} paired samples."
+        )
     p95 = [summary.get(c, {}).get(metric, {}).get("p95") for c in (a, b)]
     if None not in p95:
-        text += (f" The 95th percentile of {metric} is {_qty(p95[0], unit)} for {label_of(a)} "
-                 f"and {_qty(p95[1], unit)} for {label_of(b)}.")
+        text += (
+            f" The 95th percentile of {metric} is {_qty(p95[0], unit)} for {label_of(a)} "
+            f"and {_qty(p95[1], unit)} for {label_of(b)}."
+        )
     return text
 
 
 def _swatch(c: str) -> str:
     from ductjax.plots import color_of, label_of
 
-    return (f'<span class="swatch" style="background:{color_of(c)}"></span>'
-            f"{html.escape(label_of(c))}")
+    return (
+        f'<span class="swatch" style="background:{color_of(c)}"></span>{html.escape(label_of(c))}'
+    )
 
 
 def _verdict_table(results) -> str:
@@ -461,10 +530,17 @@ def _verdict_table(results) -> str:
         for c in ctrls:
             v = req[c][r]["attrs"]
             more = int(v["n_more"])
-            tag = ("<b>certified</b>" if v["certified"] else
-                   "not certifiable" if more == NOT_CERTIFIABLE else f"needs +{more} samples")
-            cells.append(f"<td>{_f(v['p_fail'])} [{_f(v['p_fail_lo'])}, {_f(v['p_fail_hi'])}]"
-                         f" ({int(v['n_fail'])} of {int(v['n'])}); {tag}</td>")
+            tag = (
+                "<b>certified</b>"
+                if v["certified"]
+                else "not certifiable"
+                if more == NOT_CERTIFIABLE
+                else f"needs +{more} samples"
+            )
+            cells.append(
+                f"<td>{_f(v['p_fail'])} [{_f(v['p_fail_lo'])}, {_f(v['p_fail_hi'])}]"
+                f" ({int(v['n_fail'])} of {int(v['n'])}); {tag}</td>"
+            )
         label = "any of them" if r == ALL else f"{r} ≤ {dict(limits)[r]:g}"
         rows.append(f'<tr><td class="name">{html.escape(label)}</td>{"".join(cells)}</tr>')
     n0 = int(req[ctrls[0]][ALL]["attrs"]["n_zero_fail"])
@@ -475,7 +551,9 @@ def _verdict_table(results) -> str:
         cells = "".join(
             f"<td>{int(reqs[r]['attrs']['n_only_baseline_fails'])} / "
             f"{int(reqs[r]['attrs']['n_only_controller_fails'])}, p = "
-            f"{_f(reqs[r]['attrs']['mcnemar_p'])}</td>" for r in names)
+            f"{_f(reqs[r]['attrs']['mcnemar_p'])}</td>"
+            for r in names
+        )
         paired.append(f'<tr><td class="name">{_swatch(c)}</td>{cells}</tr>')
     paired_html = ""
     if paired:
@@ -483,14 +561,17 @@ def _verdict_table(results) -> str:
         paired_html = (
             f'<p class="note">Paired against {_swatch(ctrls[0])} on the same samples: failed '
             f"only by {html.escape(ctrls[0])} / only by the controller, and the exact McNemar "
-            "p-value of that split.</p>\n<table>\n<tr><th class=\"name\">controller</th>"
-            f"{heads}</tr>\n" + "\n".join(paired) + "\n</table>")
-    return ("<h2>Requirement verdicts</h2>\n<p class=\"note\">p_fail [exact "
-            f"{100 * conf:g}% Clopper–Pearson interval]: the share of samples that exceed the "
-            "limit (a sample that did not finish ok fails all). <i>Certified</i>: the one-sided "
-            f"{100 * conf:g}% upper bound is below the target p_fail = {eps:g}; with no failure "
-            f"that takes {n0} samples.</p>\n<table>\n<tr><th class=\"name\">requirement</th>"
-            f"{head}</tr>\n" + "\n".join(rows) + "\n</table>\n" + paired_html)
+            'p-value of that split.</p>\n<table>\n<tr><th class="name">controller</th>'
+            f"{heads}</tr>\n" + "\n".join(paired) + "\n</table>"
+        )
+    return (
+        '<h2>Requirement verdicts</h2>\n<p class="note">p_fail [exact '
+        f"{100 * conf:g}% Clopper–Pearson interval]: the share of samples that exceed the "
+        "limit (a sample that did not finish ok fails all). <i>Certified</i>: the one-sided "
+        f"{100 * conf:g}% upper bound is below the target p_fail = {eps:g}; with no failure "
+        f'that takes {n0} samples.</p>\n<table>\n<tr><th class="name">requirement</th>'
+        f"{head}</tr>\n" + "\n".join(rows) + "\n</table>\n" + paired_html
+    )
 
 
 def _summary_table(results) -> str:
@@ -503,7 +584,8 @@ def _summary_table(results) -> str:
     n = results.attrs.get("n_samples", "?")
     head1 = "".join(
         f'<th colspan="3">{_swatch(c)} (n_ok = {_f(_n_ok(results.summary[c]))} of {n})</th>'
-        for c in ctrls)
+        for c in ctrls
+    )
     head2 = "<th>mean [95% CI]</th><th>p50</th><th>p95</th>" * len(ctrls)
     rows = []
     for m in SUMMARY_METRICS:
@@ -513,19 +595,27 @@ def _summary_table(results) -> str:
             if s is None:
                 cells.append("<td></td>" * 3)
                 continue
-            cells.append(f"<td>{_f(s['mean'])} [{_f(s['ci95_lo'])}, {_f(s['ci95_hi'])}]</td>"
-                         f"<td>{_f(s['p50'])}</td><td>{_f(s['p95'])}</td>")
+            cells.append(
+                f"<td>{_f(s['mean'])} [{_f(s['ci95_lo'])}, {_f(s['ci95_hi'])}]</td>"
+                f"<td>{_f(s['p50'])}</td><td>{_f(s['p95'])}</td>"
+            )
         cls = ' class="key"' if m in DISTRIBUTION_METRICS else ""
-        rows.append(f'<tr{cls}><td class="name">{m}</td><td class="name">'
-                    f'{html.escape(METRIC_UNITS[m])}</td>{"".join(cells)}</tr>')
+        rows.append(
+            f'<tr{cls}><td class="name">{m}</td><td class="name">'
+            f"{html.escape(METRIC_UNITS[m])}</td>{''.join(cells)}</tr>"
+        )
     note = ""
     if "ci_method" in results.attrs:  # Sobol sampling: intervals from the scrambles
-        note = (f'<p class="note">Sampling: {html.escape(str(results.attrs.get("sampling")))}'
-                f'; the CIs are {html.escape(str(results.attrs["ci_method"]))}, not '
-                "bootstraps (quasi-random samples are not independent).</p>\n")
-    return ("<h2>Monte Carlo summary</h2>\n" + note + "<table>\n"
-            f'<tr><th class="name" rowspan="2">metric</th><th class="name" rowspan="2">unit'
-            f"</th>{head1}</tr>\n<tr>{head2}</tr>\n" + "\n".join(rows) + "\n</table>")
+        note = (
+            f'<p class="note">Sampling: {html.escape(str(results.attrs.get("sampling")))}'
+            f"; the CIs are {html.escape(str(results.attrs['ci_method']))}, not "
+            "bootstraps (quasi-random samples are not independent).</p>\n"
+        )
+    return (
+        "<h2>Monte Carlo summary</h2>\n" + note + "<table>\n"
+        f'<tr><th class="name" rowspan="2">metric</th><th class="name" rowspan="2">unit'
+        f"</th>{head1}</tr>\n<tr>{head2}</tr>\n" + "\n".join(rows) + "\n</table>"
+    )
 
 
 def _n_ok(ms: Mapping[str, Mapping]) -> Any:
@@ -537,8 +627,11 @@ def _paired_table(results) -> str:
     if not results.paired:
         return ""
     a = results.controllers[0]
-    return "\n".join(_paired_table_of(a, b, results.paired[b])
-                     for b in results.controllers[1:] if b in results.paired)
+    return "\n".join(
+        _paired_table_of(a, b, results.paired[b])
+        for b in results.controllers[1:]
+        if b in results.paired
+    )
 
 
 def _paired_table_of(a: str, b: str, paired: Mapping[str, Mapping[str, float]]) -> str:
@@ -562,14 +655,17 @@ def _paired_table_of(a: str, b: str, paired: Mapping[str, Mapping[str, float]]) 
             f'<tr{cls}><td class="name">{m}</td><td class="name">{unit}</td>'
             f"<td>{_f(s['mean'])}</td><td>[{_f(s['ci95_lo'])}, {_f(s['ci95_hi'])}]</td>"
             f"<td>{100 * s['win_rate']:.1f}%</td><td>{_f(s.get('n_ok', ''))}</td>"
-            f'<td class="name">{verdict}</td></tr>')
-    return (f"<h2>Paired comparison: {html.escape(label_of(a))} − {html.escape(label_of(b))}"
-            "</h2>\n<p class=\"note\">Per sample, on the same plant parameters and disturbance "
-            f"(common random numbers); positive means {html.escape(label_of(b))} has the lower "
-            f"value. Win rate: the share of samples where {html.escape(label_of(b))} is lower."
-            "</p>\n<table>\n<tr><th class=\"name\">metric</th><th class=\"name\">unit</th>"
-            "<th>mean difference</th><th>95% CI</th><th>win rate</th><th>n_ok</th>"
-            "<th class=\"name\">verdict</th></tr>\n" + "\n".join(rows) + "\n</table>")
+            f'<td class="name">{verdict}</td></tr>'
+        )
+    return (
+        f"<h2>Paired comparison: {html.escape(label_of(a))} − {html.escape(label_of(b))}"
+        '</h2>\n<p class="note">Per sample, on the same plant parameters and disturbance '
+        f"(common random numbers); positive means {html.escape(label_of(b))} has the lower "
+        f"value. Win rate: the share of samples where {html.escape(label_of(b))} is lower."
+        '</p>\n<table>\n<tr><th class="name">metric</th><th class="name">unit</th>'
+        "<th>mean difference</th><th>95% CI</th><th>win rate</th><th>n_ok</th>"
+        '<th class="name">verdict</th></tr>\n' + "\n".join(rows) + "\n</table>"
+    )
 
 
 def _nominal_table(results) -> str:
@@ -585,9 +681,11 @@ def _nominal_table(results) -> str:
         + "</tr>"
         for m in METRIC_NAMES
     ]
-    return ("<h2>Nominal run</h2>\n<p class=\"note\">Every controller at the nominal plant "
-            "parameters, disturbance on.</p>\n<table>\n<tr><th class=\"name\">metric</th>"
-            f'<th class="name">unit</th>{head}</tr>\n' + "\n".join(rows) + "\n</table>")
+    return (
+        '<h2>Nominal run</h2>\n<p class="note">Every controller at the nominal plant '
+        'parameters, disturbance on.</p>\n<table>\n<tr><th class="name">metric</th>'
+        f'<th class="name">unit</th>{head}</tr>\n' + "\n".join(rows) + "\n</table>"
+    )
 
 
 def _ci(v: Any, lo: Any, hi: Any) -> str:
@@ -596,10 +694,16 @@ def _ci(v: Any, lo: Any, hi: Any) -> str:
 
 def _attr_details(title: str, attrs: Mapping[str, Any]) -> str:
     """The scalar attributes of a group, folded away (the numbers behind a section)."""
-    rows = "".join(f'<tr><td class="name">{html.escape(k)}</td><td>{_f(v)}</td></tr>'
-                   for k, v in sorted(attrs.items()) if np.ndim(v) == 0)
-    return (f"<details><summary>{html.escape(title)}</summary>\n<table>\n{rows}\n</table>\n"
-            "</details>") if rows else ""
+    rows = "".join(
+        f'<tr><td class="name">{html.escape(k)}</td><td>{_f(v)}</td></tr>'
+        for k, v in sorted(attrs.items())
+        if np.ndim(v) == 0
+    )
+    return (
+        (f"<details><summary>{html.escape(title)}</summary>\n<table>\n{rows}\n</table>\n</details>")
+        if rows
+        else ""
+    )
 
 
 def _section_figures(figs: list[str]) -> str:
@@ -620,16 +724,30 @@ def _tuning_table(tree: Mapping[str, Any] | None, figs: list[str] = ()) -> str:
         names = list(g["gain_names"])
         metric = str(a.get("metric", "pos_rms"))
         unit = METRIC_UNITS.get(metric, "")
-        gain = {k: np.asarray(g[k]) for k in ("initial", "tuned")
-                if k in g and np.size(g[k]) == len(names)}
-        held = {"initial": ("heldout_J_initial", "heldout_J_initial_ci95_lo",
-                            "heldout_J_initial_ci95_hi"),
-                "tuned": ("heldout_J_tuned", "heldout_J_tuned_ci95_lo", "heldout_J_tuned_ci95_hi")}
+        gain = {
+            k: np.asarray(g[k])
+            for k in ("initial", "tuned")
+            if k in g and np.size(g[k]) == len(names)
+        }
+        held = {
+            "initial": (
+                "heldout_J_initial",
+                "heldout_J_initial_ci95_lo",
+                "heldout_J_initial_ci95_hi",
+            ),
+            "tuned": ("heldout_J_tuned", "heldout_J_tuned_ci95_lo", "heldout_J_tuned_ci95_hi"),
+        }
         has_held = all(k in a for ks in held.values() for k in ks)
-        head = ('<tr><th class="name">gains</th>'
-                + "".join(f"<th>{html.escape(str(n))}</th>" for n in names)
-                + (f"<th>held-out mean {html.escape(metric)} [{html.escape(unit)}] [95% CI]</th>"
-                   if has_held else "") + "</tr>")
+        head = (
+            '<tr><th class="name">gains</th>'
+            + "".join(f"<th>{html.escape(str(n))}</th>" for n in names)
+            + (
+                f"<th>held-out mean {html.escape(metric)} [{html.escape(unit)}] [95% CI]</th>"
+                if has_held
+                else ""
+            )
+            + "</tr>"
+        )
         rows = []
         for k, label in (("initial", "paper gains (the study's)"), ("tuned", "tuned gains")):
             if k not in gain:
@@ -646,33 +764,54 @@ def _tuning_table(tree: Mapping[str, Any] | None, figs: list[str] = ()) -> str:
                 f'<td class="name" colspan="{len(names)}">tuned better on '
                 f"{100 * float(a['heldout_win_rate']):.0f} % of the {n_held} held-out samples "
                 f"(win rate {_f(a['heldout_win_rate'])})</td>"
-                + (f"<td>{_ci(*(a[x] for x in imp))}</td>" if has_held else "") + "</tr>")
+                + (f"<td>{_ci(*(a[x] for x in imp))}</td>" if has_held else "")
+                + "</tr>"
+            )
         note = ""
         if "heldout_start" in a and "train_stop" in a:
-            note = (f'<p class="note">Trained on samples {int(a.get("train_start", 0))}..'
-                    f'{int(a["train_stop"]) - 1}; held out (disjoint): {int(a["heldout_start"])}..'
-                    f'{int(a.get("heldout_stop", 0)) - 1}, the same samples for both gain sets.</p>')
+            note = (
+                f'<p class="note">Trained on samples {int(a.get("train_start", 0))}..'
+                f"{int(a['train_stop']) - 1}; held out (disjoint): {int(a['heldout_start'])}.."
+                f"{int(a.get('heldout_stop', 0)) - 1}, the same samples for both gain sets.</p>"
+            )
         parts.append(
-            f"<h3>{_swatch(c)}</h3>\n<table>\n{head}\n" + "\n".join(rows) + "\n</table>\n"
-            + note + _attr_details("All tuning attributes", a))
+            f"<h3>{_swatch(c)}</h3>\n<table>\n{head}\n"
+            + "\n".join(rows)
+            + "\n</table>\n"
+            + note
+            + _attr_details("All tuning attributes", a)
+        )
     if not parts:
         return ""
-    return ("<h2>Robust gain tuning</h2>\n" + "\n".join(parts) + "\n"
-            + _section_figures(list(figs)))
+    return "<h2>Robust gain tuning</h2>\n" + "\n".join(parts) + "\n" + _section_figures(list(figs))
 
 
-def _folded_table(c: str, what: str, row_name: str, names: list[str], g: Mapping[str, Any],
-                  keys: tuple[str, ...], order: Any) -> str:
+def _folded_table(
+    c: str,
+    what: str,
+    row_name: str,
+    names: list[str],
+    g: Mapping[str, Any],
+    keys: tuple[str, ...],
+    order: Any,
+) -> str:
     """One controller's per-row arrays ``keys`` of group ``g`` (rows ``names`` in ``order``)
     and its attributes, in a collapsed ``<details>``."""
     cols = [k for k in keys if k in g and np.size(g[k]) == len(names)]
-    rows = "".join(f'<tr><td class="name">{html.escape(str(names[j]))}</td>'
-                   + "".join(f"<td>{_f(np.asarray(g[k])[j])}</td>" for k in cols) + "</tr>"
-                   for j in order)
-    return (f"<details><summary>{_swatch(c)}: {what} and attributes</summary>\n<table>\n"
-            f'<tr><th class="name">{row_name}</th>' + "".join(f"<th>{k}</th>" for k in cols)
-            + f"</tr>\n{rows}\n</table>\n" + _attr_details("attributes", g.get("attrs", {}))
-            + "</details>")
+    rows = "".join(
+        f'<tr><td class="name">{html.escape(str(names[j]))}</td>'
+        + "".join(f"<td>{_f(np.asarray(g[k])[j])}</td>" for k in cols)
+        + "</tr>"
+        for j in order
+    )
+    return (
+        f"<details><summary>{_swatch(c)}: {what} and attributes</summary>\n<table>\n"
+        f'<tr><th class="name">{row_name}</th>'
+        + "".join(f"<th>{k}</th>" for k in cols)
+        + f"</tr>\n{rows}\n</table>\n"
+        + _attr_details("attributes", g.get("attrs", {}))
+        + "</details>"
+    )
 
 
 def _sensitivity_section(tree: Mapping[str, Any] | None, figs: list[str] = ()) -> str:
@@ -691,16 +830,32 @@ def _sensitivity_section(tree: Mapping[str, Any] | None, figs: list[str] = ()) -
         if not np.isfinite(e).any():
             continue
         i = int(np.nanargmax(np.abs(e)))
-        lines.append(f"{names[i]} for {label_of(c)} (elasticity {e[i]:+.3g}: 1 % more "
-                     f"{names[i]} changes J by {e[i]:+.3g} %)")
-        details.append(_folded_table(c, "elasticities", "gain", names, g,
-                                     ("elasticity", "grad", "fd_rel_err"), range(len(names))))
+        lines.append(
+            f"{names[i]} for {label_of(c)} (elasticity {e[i]:+.3g}: 1 % more "
+            f"{names[i]} changes J by {e[i]:+.3g} %)"
+        )
+        details.append(
+            _folded_table(
+                c,
+                "elasticities",
+                "gain",
+                names,
+                g,
+                ("elasticity", "grad", "fd_rel_err"),
+                range(len(names)),
+            )
+        )
     if not lines:
         return ""
-    head = (f"The most influential gain on the mean {html.escape(metric)} (J): "
-            + html.escape("; ".join(lines)) + ".")
-    return ("<h2>Gain sensitivity</h2>\n" f'<p class="lead">{head}</p>\n'
-            + _section_figures(list(figs)) + "\n" + "\n".join(details))
+    head = (
+        f"The most influential gain on the mean {html.escape(metric)} (J): "
+        + html.escape("; ".join(lines))
+        + "."
+    )
+    return (
+        "<h2>Gain sensitivity</h2>\n"
+        f'<p class="lead">{head}</p>\n' + _section_figures(list(figs)) + "\n" + "\n".join(details)
+    )
 
 
 def _gsa_section(tree: Mapping[str, Any] | None, figs: list[str] = ()) -> str:
@@ -720,22 +875,47 @@ def _gsa_section(tree: Mapping[str, Any] | None, figs: list[str] = ()) -> str:
         if not len(st) or not np.isfinite(st).any():
             continue
         i = int(np.nanargmax(st))
-        lines.append(f"{names[i]} for {label_of(c)} (ST {st[i]:.2g}: it explains "
-                     f"{100 * min(st[i], 1.0):.0f} % of the variance, with its interactions)")
-        details.append(_folded_table(c, "Sobol indices", "parameter", names, g,
-                                     ("S1", "S1_conf", "ST", "ST_conf"),
-                                     np.argsort(-st, kind="stable")))
+        lines.append(
+            f"{names[i]} for {label_of(c)} (ST {st[i]:.2g}: it explains "
+            f"{100 * min(st[i], 1.0):.0f} % of the variance, with its interactions)"
+        )
+        details.append(
+            _folded_table(
+                c,
+                "Sobol indices",
+                "parameter",
+                names,
+                g,
+                ("S1", "S1_conf", "ST", "ST_conf"),
+                np.argsort(-st, kind="stable"),
+            )
+        )
     if not lines:
         return ""
-    head = (f"The most influential parameter on {html.escape(metric)}: "
-            + html.escape("; ".join(lines)) + ".")
-    return ("<h2>Global sensitivity</h2>\n" f'<p class="lead">{head}</p>\n'
-            + _section_figures(list(figs)) + "\n" + "\n".join(details))
+    head = (
+        f"The most influential parameter on {html.escape(metric)}: "
+        + html.escape("; ".join(lines))
+        + "."
+    )
+    return (
+        "<h2>Global sensitivity</h2>\n"
+        f'<p class="lead">{head}</p>\n' + _section_figures(list(figs)) + "\n" + "\n".join(details)
+    )
 
 
 def _provenance(attrs: Mapping[str, Any]) -> str:
-    keys = ("ductjax_version", "jax_version", "seed", "n_samples", "dtype", "created",
-            "backend", "devices", "wall_time_s", "schema")
+    keys = (
+        "ductjax_version",
+        "jax_version",
+        "seed",
+        "n_samples",
+        "dtype",
+        "created",
+        "backend",
+        "devices",
+        "wall_time_s",
+        "schema",
+    )
     rows = []
     for k in keys:
         if k in attrs:
@@ -748,12 +928,12 @@ def _provenance(attrs: Mapping[str, Any]) -> str:
 def _worst_case_table(results) -> str:
     """``/worst_case``: controller x (metric, value, mc_max, n_simulations, faces, the worst
     plant), then the cross-evaluation (docs/model.md §13)."""
-    groups = {c: g for c, g in _groups(results.extra.get("worst_case")).items()
-              if "attrs" in g}
+    groups = {c: g for c, g in _groups(results.extra.get("worst_case")).items() if "attrs" in g}
     if not groups:
         return ""
-    params = list(dict.fromkeys(p for g in groups.values()
-                                for p in g.get("params", {}).get("attrs", {})))
+    params = list(
+        dict.fromkeys(p for g in groups.values() for p in g.get("params", {}).get("attrs", {}))
+    )
     cols = ("metric", "value", "mc_max", "n_simulations", "faces")
     head = "".join(f"<th>{html.escape(k)}</th>" for k in cols + tuple(params))
     rows = []
@@ -763,19 +943,29 @@ def _worst_case_table(results) -> str:
         cells += "".join(f"<td>{_f(x.get(p, ''))}</td>" for p in params)
         rows.append(f'<tr><td class="name">{_swatch(c)}</td>{cells}</tr>')
     ctrls = list(groups)
-    cross = [f'<tr><td class="name">{_swatch(c)}</td>'
-             + "".join(f"<td>{_f(groups[c].get('cross', {}).get('attrs', {}).get(w, ''))}</td>"
-                       for w in ctrls) + "</tr>" for c in ctrls]
-    return ("<h2>Worst case</h2>\n<p class=\"note\">The worst plant of each controller in the "
-            "uncertainty box, found by projected gradient ascent: <i>value</i> is the metric "
-            "there (forward engine, worst of the shared disturbance draws), <i>mc_max</i> the "
-            "largest among the Monte Carlo samples, <i>faces</i> the box faces it sits on."
-            "</p>\n<table id=\"worst_case\">\n<tr><th class=\"name\">controller</th>"
-            f"{head}</tr>\n" + "\n".join(rows) + "\n</table>\n<p class=\"note\">Each "
-            "controller (row) at every controller's worst plant (column).</p>\n"
-            "<table id=\"worst_case_cross\">\n<tr><th class=\"name\">controller \\ worst "
-            "plant of</th>" + "".join(f"<th>{_swatch(w)}</th>" for w in ctrls) + "</tr>\n"
-            + "\n".join(cross) + "\n</table>")
+    cross = [
+        f'<tr><td class="name">{_swatch(c)}</td>'
+        + "".join(
+            f"<td>{_f(groups[c].get('cross', {}).get('attrs', {}).get(w, ''))}</td>" for w in ctrls
+        )
+        + "</tr>"
+        for c in ctrls
+    ]
+    return (
+        '<h2>Worst case</h2>\n<p class="note">The worst plant of each controller in the '
+        "uncertainty box, found by projected gradient ascent: <i>value</i> is the metric "
+        "there (forward engine, worst of the shared disturbance draws), <i>mc_max</i> the "
+        "largest among the Monte Carlo samples, <i>faces</i> the box faces it sits on."
+        '</p>\n<table id="worst_case">\n<tr><th class="name">controller</th>'
+        f"{head}</tr>\n" + "\n".join(rows) + '\n</table>\n<p class="note">Each '
+        "controller (row) at every controller's worst plant (column).</p>\n"
+        '<table id="worst_case_cross">\n<tr><th class="name">controller \\ worst '
+        "plant of</th>"
+        + "".join(f"<th>{_swatch(w)}</th>" for w in ctrls)
+        + "</tr>\n"
+        + "\n".join(cross)
+        + "\n</table>"
+    )
 
 
 def _alpha(a: Mapping[str, Any]) -> str:
@@ -788,38 +978,51 @@ def _alpha(a: Mapping[str, Any]) -> str:
 def _margin_table(results) -> str:
     """``/margin``: controller x requirement -> alpha_lo … alpha_hi and value_hi, then the
     per-parameter margins where present (docs/model.md §13)."""
-    groups = {c: {k: v for k, v in _groups(g).items() if "attrs" in v}
-              for c, g in _groups(results.extra.get("margin")).items()}
+    groups = {
+        c: {k: v for k, v in _groups(g).items() if "attrs" in v}
+        for c, g in _groups(results.extra.get("margin")).items()
+    }
     groups = {c: g for c, g in groups.items() if g}
     if not groups:
         return ""
     reqs = list(dict.fromkeys(k for g in groups.values() for k in g))
-    limits = {k: next(g[k]["attrs"].get("limit") for g in groups.values() if k in g)
-              for k in reqs}
+    limits = {k: next(g[k]["attrs"].get("limit") for g in groups.values() if k in g) for k in reqs}
     head = "".join(f"<th>{html.escape(f'{k} ≤ {_f(limits[k])}')}</th>" for k in reqs)
     rows, per = [], []
     for c, g in groups.items():
         cells = "".join(
-            f"<td>{_alpha(g[k]['attrs'])}; value_hi {_f(g[k]['attrs'].get('value_hi', '–'))}"
-            "</td>" if k in g else "<td></td>" for k in reqs)
+            f"<td>{_alpha(g[k]['attrs'])}; value_hi {_f(g[k]['attrs'].get('value_hi', '–'))}</td>"
+            if k in g
+            else "<td></td>"
+            for k in reqs
+        )
         rows.append(f'<tr><td class="name">{_swatch(c)}</td>{cells}</tr>')
         for k in reqs:
             for p, m in _groups(g.get(k, {}).get("per_parameter")).items():
                 a = m.get("attrs", {})
-                per.append(f'<tr><td class="name">{_swatch(c)}</td><td class="name">'
-                           f"{html.escape(k)}</td><td class=\"name\">{html.escape(p)}</td>"
-                           f"<td>{_alpha(a)}</td><td>{_f(a.get('value_hi', '–'))}</td></tr>")
-    per_html = ("" if not per else
-                "<p class=\"note\">Only one parameter uncertain at a time.</p>\n"
-                "<table id=\"margin_per_parameter\">\n<tr><th class=\"name\">controller</th>"
-                "<th class=\"name\">requirement</th><th class=\"name\">parameter</th>"
-                "<th>α</th><th>value_hi</th></tr>\n" + "\n".join(per) + "\n</table>")
-    return ("<h2>Robustness margins</h2>\n<p class=\"note\">The largest scaling α of the "
-            "uncertainty box about the nominal plant (α = 1: the study's box) at which the "
-            "worst case still meets the requirement: it meets it at α_lo and breaks it at "
-            "α_hi, where the worst plant's metric is value_hi.</p>\n<table id=\"margin\">\n"
-            f"<tr><th class=\"name\">controller</th>{head}</tr>\n" + "\n".join(rows)
-            + "\n</table>\n" + per_html)
+                per.append(
+                    f'<tr><td class="name">{_swatch(c)}</td><td class="name">'
+                    f'{html.escape(k)}</td><td class="name">{html.escape(p)}</td>'
+                    f"<td>{_alpha(a)}</td><td>{_f(a.get('value_hi', '–'))}</td></tr>"
+                )
+    per_html = (
+        ""
+        if not per
+        else '<p class="note">Only one parameter uncertain at a time.</p>\n'
+        '<table id="margin_per_parameter">\n<tr><th class="name">controller</th>'
+        '<th class="name">requirement</th><th class="name">parameter</th>'
+        "<th>α</th><th>value_hi</th></tr>\n" + "\n".join(per) + "\n</table>"
+    )
+    return (
+        '<h2>Robustness margins</h2>\n<p class="note">The largest scaling α of the '
+        "uncertainty box about the nominal plant (α = 1: the study's box) at which the "
+        "worst case still meets the requirement: it meets it at α_lo and breaks it at "
+        'α_hi, where the worst plant\'s metric is value_hi.</p>\n<table id="margin">\n'
+        f'<tr><th class="name">controller</th>{head}</tr>\n'
+        + "\n".join(rows)
+        + "\n</table>\n"
+        + per_html
+    )
 
 
 def _figure_html(spec: FigureSpec, path: Path, fmt: str) -> str:
@@ -830,8 +1033,10 @@ def _figure_html(spec: FigureSpec, path: Path, fmt: str) -> str:
         body = f'<img src="data:{_MIME[fmt]};base64,{data}" alt="{cap}">'
     else:  # pdf: browsers cannot show it inline everywhere, so link the file next to the page
         body = f'<p><a href="{html.escape(path.name)}">{html.escape(path.name)}</a></p>'
-    return (f'<figure id="{spec.name}"{cls}>\n{body}\n<figcaption><b>{spec.name}.</b> {cap}'
-            "</figcaption>\n</figure>")
+    return (
+        f'<figure id="{spec.name}"{cls}>\n{body}\n<figcaption><b>{spec.name}.</b> {cap}'
+        "</figcaption>\n</figure>"
+    )
 
 
 def _compared(results) -> str:
@@ -840,11 +1045,15 @@ def _compared(results) -> str:
     cfg = results.config
     ctrls = ", ".join(label_of(c) for c in results.controllers) or "no controllers"
     n = int(results.attrs.get("n_samples", 0))
-    what = (f"{n} Monte Carlo samples of the uncertain plant "
-            f"({', '.join(u.name for u in cfg.uncertainty)}) on common random numbers"
-            if n else "the nominal run only (no Monte Carlo samples)")
-    return html.escape(f"{ctrls} tracking the {cfg.reference_kind} path for "
-                       f"{cfg.time.horizon:g} s: {what}.")
+    what = (
+        f"{n} Monte Carlo samples of the uncertain plant "
+        f"({', '.join(u.name for u in cfg.uncertainty)}) on common random numbers"
+        if n
+        else "the nominal run only (no Monte Carlo samples)"
+    )
+    return html.escape(
+        f"{ctrls} tracking the {cfg.reference_kind} path for {cfg.time.horizon:g} s: {what}."
+    )
 
 
 def _headline(results) -> str:
@@ -854,10 +1063,13 @@ def _headline(results) -> str:
         compared = {c: results.paired[c] for c in results.controllers[1:] if c in results.paired}
         return headline(results.summary, compared, baseline=results.controllers[0])
     if results.summary:  # a Monte Carlo study of one controller: nothing to compare
-        parts = [f"{label_of(c)}: mean pos_rms {_qty(ms['pos_rms']['mean'], 'm')} "
-                 f"(95% CI [{_qty(ms['pos_rms']['ci95_lo'], 'm')}, "
-                 f"{_qty(ms['pos_rms']['ci95_hi'], 'm')}]), p95 {_qty(ms['pos_rms']['p95'], 'm')}"
-                 for c, ms in results.summary.items() if "pos_rms" in ms]
+        parts = [
+            f"{label_of(c)}: mean pos_rms {_qty(ms['pos_rms']['mean'], 'm')} "
+            f"(95% CI [{_qty(ms['pos_rms']['ci95_lo'], 'm')}, "
+            f"{_qty(ms['pos_rms']['ci95_hi'], 'm')}]), p95 {_qty(ms['pos_rms']['p95'], 'm')}"
+            for c, ms in results.summary.items()
+            if "pos_rms" in ms
+        ]
         return "No paired comparison in this file. " + "; ".join(parts) + "."
     nom = {c: r["metrics"].get("pos_rms") for c, r in results.nominal.items()}
     if nom and None not in nom.values():
@@ -872,12 +1084,15 @@ _SECTION_FIGURES = ("tuning_", "sensitivity_", "gsa_")
 
 def _sections(results, figures: list[tuple[FigureSpec, Path]], fmt: str) -> str:
     """The tuning, sensitivity and gsa sections, each with its own figures."""
+
     def figs(prefix: str) -> list[str]:
         return [_figure_html(s, p, fmt) for s, p in figures if s.name.startswith(prefix)]
 
-    parts = [_tuning_table(results.extra.get("tuning"), figs("tuning_")),
-             _sensitivity_section(results.extra.get("sensitivity"), figs("sensitivity_")),
-             _gsa_section(results.extra.get("gsa"), figs("gsa_"))]
+    parts = [
+        _tuning_table(results.extra.get("tuning"), figs("tuning_")),
+        _sensitivity_section(results.extra.get("sensitivity"), figs("sensitivity_")),
+        _gsa_section(results.extra.get("gsa"), figs("gsa_")),
+    ]
     return "\n".join(p for p in parts if p)
 
 
@@ -896,9 +1111,10 @@ def render_html(results, figures: list[tuple[FigureSpec, Path]], fmt: str) -> st
         paired=_paired_table(results),
         nominal=_nominal_table(results),
         extra_tables=_sections(results, figures, fmt),
-        figures="\n".join(_figure_html(s, p, fmt) for s, p in figures
-                          if not s.name.startswith(_SECTION_FIGURES)) or
-        '<p class="note">No figures: the file holds no runs.</p>',
+        figures="\n".join(
+            _figure_html(s, p, fmt) for s, p in figures if not s.name.startswith(_SECTION_FIGURES)
+        )
+        or '<p class="note">No figures: the file holds no runs.</p>',
         config=html.escape(str(results.attrs.get("config", ""))),
         provenance=_provenance(results.attrs),
         source=f"<code>{html.escape(results.path.name)}</code>",
@@ -919,8 +1135,9 @@ def _write(results, out_dir: str | os.PathLike, fmt: str) -> tuple[Path, list[Pa
     out_dir = Path(out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
-        written = [(s, save_figure(s.draw(), out_dir / f"{s.name}.{fmt}"))
-                   for s in report_figures(results)]
+        written = [
+            (s, save_figure(s.draw(), out_dir / f"{s.name}.{fmt}")) for s in report_figures(results)
+        ]
         page = out_dir / "report.html"
         remove_stale_temporaries(page)  # of reports killed before they were renamed
         tmp = page.with_name(f"report.html.tmp-{os.getpid()}")
@@ -979,8 +1196,9 @@ def main(args) -> int:
     from ductjax.store import open_results
 
     results = open_results(args.file)
-    page, figs = _write(results, args.out if args.out is not None else args.file.parent,
-                        args.format)
+    page, figs = _write(
+        results, args.out if args.out is not None else args.file.parent, args.format
+    )
     for f in figs:
         print(f"wrote {f}")
     print(f"wrote {page}")

@@ -20,7 +20,8 @@ state is frozen from then on, so its metrics stay finite and the batch carries o
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -147,9 +148,7 @@ def rollout(
         tau = saturate(plant, tau_cmd)
         e_pos = M.safe_sqrt(e.ex * e.ex + e.ey * e.ey)
         ev, ew = info.vc1 - state.v, info.vc2 - state.omega
-        acc = M.accumulate(
-            carry.acc, k, e_pos, e.ephi, ev, ew, tau, n, at_limit(plant, tau_cmd)
-        )
+        acc = M.accumulate(carry.acc, k, e_pos, e.ephi, ev, ew, tau, n, at_limit(plant, tau_cmd))
 
         status = jnp.where(
             (acc.status == M.STATUS_OK) & (e_pos > M.DIVERGENCE_LIMIT),

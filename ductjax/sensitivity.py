@@ -26,9 +26,10 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -101,7 +102,7 @@ class Batch:
     weight: Any  # [size]
 
     @classmethod
-    def of(cls, config: StudyConfig, indices: np.ndarray, size: int | None = None) -> "Batch":
+    def of(cls, config: StudyConfig, indices: np.ndarray, size: int | None = None) -> Batch:
         indices = np.asarray(indices, np.int64)
         n = len(indices)
         size = max(size or n, n)
@@ -126,7 +127,14 @@ def _static(config: StudyConfig) -> tuple[Any, Any, Any, Any]:
 def _metrics(gains, plants, keys, model, dt, route, sensor, controller, grid, names, checkpoint):
     cparams = ControllerParams(gains=gains, model=model, dt=dt)
     m, _ = mc.batch_rollout(
-        plants, cparams, route, keys, sensor, controller=controller, grid=grid, observe=_nothing,
+        plants,
+        cparams,
+        route,
+        keys,
+        sensor,
+        controller=controller,
+        grid=grid,
+        observe=_nothing,
         checkpoint=checkpoint,
     )
     return jnp.stack([getattr(m, k) for k in names]), m.status
@@ -138,17 +146,18 @@ def _forward(gains, plants, keys, model, dt, route, sensor, *, controller, grid,
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "grid", "names", "reduce"))
-def _value_and_grads(gains, plants, keys, model, dt, route, sensor, weights, *, controller, grid,
-                     names, reduce):
+def _value_and_grads(
+    gains, plants, keys, model, dt, route, sensor, weights, *, controller, grid, names, reduce
+):
     def f(g, p):
         values, status = _metrics(
             g, p, keys, model, dt, route, sensor, controller, grid, names, True
         )
         return reduce(values, status, weights), (values, status)
 
-    (value, (values, status)), (g_bar, p_bar) = jax.value_and_grad(
-        f, argnums=(0, 1), has_aux=True
-    )(gains, plants)
+    (value, (values, status)), (g_bar, p_bar) = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(
+        gains, plants
+    )
     return value, values, status, g_bar, p_bar
 
 
@@ -158,8 +167,16 @@ def evaluate(
     """Forward only: (metric values [len(names), n], status [n]) of the batch's real samples."""
     model, dt, route, sensor = _static(config)
     values, status = _forward(
-        cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, route, sensor,
-        controller=config.controller(controller), grid=_grid(config), names=names,
+        cast(gains, mc.dtype_of(config)),
+        batch.plants,
+        batch.keys,
+        model,
+        dt,
+        route,
+        sensor,
+        controller=config.controller(controller),
+        grid=_grid(config),
+        names=names,
     )
     return np.asarray(values)[:, : batch.n], np.asarray(status)[: batch.n]
 
@@ -184,8 +201,17 @@ def value_and_grads(
     """
     model, dt, route, sensor = _static(config)
     value, values, status, g_bar, p_bar = _value_and_grads(
-        cast(gains, mc.dtype_of(config)), batch.plants, batch.keys, model, dt, route, sensor,
-        weights, controller=config.controller(controller), grid=_grid(config), names=names,
+        cast(gains, mc.dtype_of(config)),
+        batch.plants,
+        batch.keys,
+        model,
+        dt,
+        route,
+        sensor,
+        weights,
+        controller=config.controller(controller),
+        grid=_grid(config),
+        names=names,
         reduce=reduce,
     )
     n = batch.n
@@ -209,7 +235,11 @@ def chunk_ranges(n: int, size: int) -> list[tuple[int, int]]:
 
 
 def mean_and_grad(
-    config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str,
+    config: StudyConfig,
+    controller: str,
+    gains: GainSet,
+    n: int,
+    metric: str,
     progress: Progress | None = None,
 ) -> tuple[float, np.ndarray, int, dict[str, np.ndarray]]:
     """J over samples 0..n-1 (status 0 only) and its gradient, accumulated over chunks of
@@ -226,8 +256,7 @@ def mean_and_grad(
 
     def chunk(r: tuple[int, int]) -> tuple:
         b = Batch.of(config, np.arange(*r), size)
-        return value_and_grads(config, controller, gains, b, (metric,), _ok_weighted_sum,
-                               b.weight)
+        return value_and_grads(config, controller, gains, b, (metric,), _ok_weighted_sum, b.weight)
 
     # Accumulated in chunk order, whichever device ran a chunk: the same sums, bit for bit.
     ranges = chunk_ranges(n, size)
@@ -255,8 +284,7 @@ def on_every_device(fn: Callable[[Any], Any], items: list) -> list:
             return [(j, fn(items[j])) for j in range(d, len(items), len(devices))]
 
     with ThreadPoolExecutor(max_workers=len(devices)) as pool:
-        done = dict(r for rs in pool.map(worker, range(min(len(devices), len(items))))
-                    for r in rs)
+        done = dict(r for rs in pool.map(worker, range(min(len(devices), len(items)))) for r in rs)
     return [done[j] for j in range(len(items))]
 
 
@@ -264,16 +292,21 @@ def _devices() -> list:
     return jax.local_devices()
 
 
-def mean_metric(config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str,
-                progress: Progress | None = None) -> float:
+def mean_metric(
+    config: StudyConfig,
+    controller: str,
+    gains: GainSet,
+    n: int,
+    metric: str,
+    progress: Progress | None = None,
+) -> float:
     """J over samples 0..n-1 (status 0 only), forward only, in chunks (one ``progress``
     update per chunk)."""
     size = min(config.study.chunk_size, n)
     total, n_ok = 0.0, 0
 
     def chunk(r: tuple[int, int]) -> tuple:
-        return evaluate(config, controller, gains, Batch.of(config, np.arange(*r), size),
-                        (metric,))
+        return evaluate(config, controller, gains, Batch.of(config, np.arange(*r), size), (metric,))
 
     for values, status in on_every_device(chunk, chunk_ranges(n, size)):
         ok = status == STATUS_OK
@@ -283,7 +316,12 @@ def mean_metric(config: StudyConfig, controller: str, gains: GainSet, n: int, me
 
 
 def central_differences(
-    config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str, step: float,
+    config: StudyConfig,
+    controller: str,
+    gains: GainSet,
+    n: int,
+    metric: str,
+    step: float,
     progress: Progress | None = None,
 ) -> np.ndarray:
     """(J(g + h e_j) - J(g - h e_j)) / 2h for each of the controller's gains, with
@@ -358,14 +396,15 @@ class GainSensitivity:
                 "fd_samples": self.fd_samples,
                 "fd_step": self.fd_step,
                 "fd_max_rel_err": self.fd_max_rel_err,
-                "mode": "reverse, jax.checkpoint every %d control steps" % CHECKPOINT_EVERY,
+                "mode": f"reverse, jax.checkpoint every {CHECKPOINT_EVERY} control steps",
                 "seconds": self.seconds,
             },
         }
 
 
-def gain_sensitivity(config: StudyConfig, controller: str,
-                     progress: Progress | None = None) -> GainSensitivity:
+def gain_sensitivity(
+    config: StudyConfig, controller: str, progress: Progress | None = None
+) -> GainSensitivity:
     """J, its gain gradient and elasticities, the FD check and the per-sample parameter
     gradients of one controller at the study's gains (``[sensitivity]`` keys).
 
@@ -502,7 +541,8 @@ def format_table(r: GainSensitivity, config: StudyConfig) -> str:
 def add_arguments(p: Any) -> None:
     p.add_argument("study", help="study file (TOML)")
     p.add_argument(
-        "--out", type=Path,
+        "--out",
+        type=Path,
         help="write to this file instead of the study's results file (made if absent)",
     )
     add_quiet_argument(p)

@@ -22,14 +22,14 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime as _dt
-import errno
 import fcntl
 import glob
 import os
 import re
 import shutil
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Mapping
+from typing import TYPE_CHECKING, Any
 
 import h5py
 import numpy as np
@@ -88,7 +88,7 @@ class Provenance:
     devices: int
     wall_time_s: float
     created: str = dataclasses.field(
-        default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        default_factory=lambda: _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     )
 
 
@@ -347,7 +347,8 @@ class Results:
         """``names`` (controllers) in study order, any not of the study after them."""
         names = list(names)
         return [c for c in self.controllers if c in names] + [
-            c for c in names if c not in self.controllers]
+            c for c in names if c not in self.controllers
+        ]
 
     @property
     def labels(self) -> dict[str, str]:
@@ -359,6 +360,7 @@ class Results:
         if stored is not None and len(stored) == len(self.controllers):
             out.update(zip(self.controllers, (str(x) for x in stored)))
         return out
+
     def kept_times(self, k: int) -> np.ndarray:
         """[k] times [s] of the kept control steps (every ``trace_every``-th control period,
         docs/model.md §10): the nominal run's ``t``, or rebuilt from the config."""
@@ -418,16 +420,25 @@ class Results:
         data: dict[str, Any] = {}
         if self.errors:
             e = np.stack([self._checked(f"errors/{c}/e_pos", self.errors[c], n) for c in ctrls])
-            coords["time"] = ("time", self.kept_times(e.shape[2]),
-                              {"units": "s", "long_name": "time of the kept control samples"})
-            data["e_pos"] = (("controller", "sample", "time"), e,
-                             {"units": "m", "long_name": "position error"})
+            coords["time"] = (
+                "time",
+                self.kept_times(e.shape[2]),
+                {"units": "s", "long_name": "time of the kept control samples"},
+            )
+            data["e_pos"] = (
+                ("controller", "sample", "time"),
+                e,
+                {"units": "m", "long_name": "position error"},
+            )
         for m in names:
             arr = np.stack([self._metric(c, m, n) for c in ctrls]) if ctrls else np.empty((0, n))
             data[m] = (("controller", "sample"), arr, {"units": units["units"][m]})
         for p, v in self.samples.items():
-            data[p] = (("sample",), v, {"units": units["units"][p],
-                                        "distribution": units["distributions"].get(p, "")})
+            data[p] = (
+                ("sample",),
+                v,
+                {"units": units["units"][p], "distribution": units["distributions"].get(p, "")},
+            )
         keep = ("schema", "ductjax_version", "created", "seed", "dtype", "config")
         attrs = {k: self.attrs[k] for k in keep if k in self.attrs} | {"source": str(self.path)}
         return xr.Dataset(data, coords=coords, attrs=attrs)
@@ -523,8 +534,17 @@ def _tree(g: h5py.Group) -> dict[str, Any]:
 
 
 #: What a damaged file can make h5py or numpy raise while it is read.
-_READ_ERRORS = (OSError, KeyError, ValueError, TypeError, IndexError, AttributeError,
-                RuntimeError, ArithmeticError, MemoryError)
+_READ_ERRORS = (
+    OSError,
+    KeyError,
+    ValueError,
+    TypeError,
+    IndexError,
+    AttributeError,
+    RuntimeError,
+    ArithmeticError,
+    MemoryError,
+)
 _SUMMARY_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
 _SUMMARY_STATS = ("mean", "std", "p05", "p50", "p95", "ci95_lo", "ci95_hi", "n_ok")
 
@@ -559,16 +579,16 @@ def open_results(path: str | os.PathLike) -> Results:
         raise ResultsError(f"{path}: its config attribute is not a valid study: {exc}") from exc
     except _READ_ERRORS as exc:
         raise ResultsError(
-            f"{path}: damaged or truncated results file ({type(exc).__name__}: "
-            f"{_one_line(exc)})"
+            f"{path}: damaged or truncated results file ({type(exc).__name__}: {_one_line(exc)})"
         ) from exc
 
 
 def _read(path: Path, f: h5py.File) -> Results:
     schema = f.attrs.get("schema")
     if schema not in READABLE_SCHEMAS:
-        raise ResultsError(f"{path}: schema is {schema!r}, expected one of "
-                           f"{', '.join(READABLE_SCHEMAS)}")
+        raise ResultsError(
+            f"{path}: schema is {schema!r}, expected one of {', '.join(READABLE_SCHEMAS)}"
+        )
     attrs = _attrs(f)
     if not isinstance(attrs.get("config"), str):
         raise ResultsError(f"{path}: has no config attribute (the study it was computed from)")
@@ -641,8 +661,10 @@ def _check_shapes(r: Results) -> None:
     for c, e in r.errors.items():
         if np.ndim(e) != 2 or len(e) != n:
             raise bad(f"/errors/{c}/e_pos has shape {np.shape(e)}, expected ({n}, K)")
-    for group, per in (("nominal", {c: v["signals"] for c, v in r.nominal.items()}),
-                       ("traces", r.traces)):
+    for group, per in (
+        ("nominal", {c: v["signals"] for c, v in r.nominal.items()}),
+        ("traces", r.traces),
+    ):
         for c, sig in per.items():
             shapes = {np.shape(v) for v in sig.values()}
             missing = [k for k in SIGNAL_NAMES if k not in sig]
@@ -800,8 +822,9 @@ def read_config(path: str | os.PathLike) -> StudyConfig:
         with h5py.File(path, "r") as f:
             text = f.attrs.get("config")
             if not isinstance(text, str):
-                raise ResultsError(f"{path}: has no config attribute (the study it was "
-                                   f"computed from)")
+                raise ResultsError(
+                    f"{path}: has no config attribute (the study it was computed from)"
+                )
             return study_from_toml_text(text)
     except ResultsError:
         raise
@@ -954,8 +977,11 @@ class PartialStore:
         n_samples)."""
         n = config.study.n_samples if n_used is None else n_used
         ranges = self.completed()
-        if not ranges or ranges[0][0] != 0 or ranges[-1][1] != n or any(
-            a[1] != b[0] for a, b in zip(ranges, ranges[1:])
+        if (
+            not ranges
+            or ranges[0][0] != 0
+            or ranges[-1][1] != n
+            or any(a[1] != b[0] for a, b in zip(ranges, ranges[1:]))
         ):
             raise RuntimeError(f"{self.dir}: chunks do not cover samples [0, {n})")
         samples, metrics = self.load_metrics()
@@ -1003,8 +1029,7 @@ class PartialStore:
             if start >= n:
                 (self.dir / f"chunk_{start:010d}_{stop:010d}.h5").unlink()
 
-    def _copy_errors(self, f: h5py.File, config: StudyConfig, ranges: Iterable,
-                     n: int) -> None:
+    def _copy_errors(self, f: h5py.File, config: StudyConfig, ranges: Iterable, n: int) -> None:
         for c in config.controller_names:
             ds = None
             for start, stop in ranges:

@@ -10,22 +10,27 @@ from __future__ import annotations
 import contextlib
 import os
 import time
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import Callable, Iterator, Mapping
 
 import jax
 import numpy as np
 
-from ductjax import budget
-from ductjax import distributed
+from ductjax import budget, distributed, store
 from ductjax import montecarlo as mc
-from ductjax import store
 from ductjax.config import StudyConfig, StudyError, load_study
 from ductjax.metrics import METRIC_NAMES, STATUS_OK
 from ductjax.progress import Progress
 
-__all__ = ["simulate", "run_study", "summarize_metrics", "provenance", "todo_ranges",
-           "verdict_groups", "stop_check"]
+__all__ = [
+    "simulate",
+    "run_study",
+    "summarize_metrics",
+    "provenance",
+    "todo_ranges",
+    "verdict_groups",
+    "stop_check",
+]
 
 SUMMARY_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
 #: The bootstrap streams of /summary/paired: ``[seed, PAIRED_STREAM, metric index(, k)]``
@@ -148,7 +153,9 @@ def summarize_metrics(
         b = metrics[c]
         ok = (a["status"] == STATUS_OK) & (b["status"] == STATUS_OK)
         paired[c] = {
-            m: stats.paired_difference(a[m], b[m], ok, np.random.default_rng(_paired_seed(seed, mi, k)))
+            m: stats.paired_difference(
+                a[m], b[m], ok, np.random.default_rng(_paired_seed(seed, mi, k))
+            )
             for mi, m in enumerate(SUMMARY_METRICS)
         }
     return summary, paired
@@ -176,9 +183,13 @@ def _qmc_intervals(config: StudyConfig, metrics: Mapping, summary: dict) -> None
         for m in SUMMARY_METRICS:
             _, lo, hi = replicate_interval(ms[m], ok, R, np.mean)
             _, plo, phi = replicate_interval(ms[m], ok, R, lambda v: np.quantile(v, 0.95))
-            summary[c][m] |= {"ci95_lo": lo, "ci95_hi": hi, "p95_ci95_lo": plo,
-                              "p95_ci95_hi": phi,
-                              "ci_method": f"Student t over {R} Sobol scrambles"}
+            summary[c][m] |= {
+                "ci95_lo": lo,
+                "ci95_hi": hi,
+                "p95_ci95_lo": plo,
+                "p95_ci95_hi": phi,
+                "ci_method": f"Student t over {R} Sobol scrambles",
+            }
 
 
 def run_study(
@@ -293,7 +304,8 @@ def _run_study(
         # One batch per controller, on the chunks' compiled program (docs/performance.md).
         t0 = time.perf_counter()
         nominal, traces = mc.run_nominal_and_traces(
-            config, controllers, n_trace if need_traces else 0, batch_like=min(chunk, n))
+            config, controllers, n_trace if need_traces else 0, batch_like=min(chunk, n)
+        )
         seconds = time.perf_counter() - t0
         if need_nominal:
             partial.save_nominal(nominal, seconds=seconds)
@@ -329,8 +341,7 @@ def _run_study(
                     stop,
                     mc.draw_samples(config, np.arange(start, stop)),
                     {c: m for c, (m, _) in results.items()},
-                    {c: e for c, (_, e) in results.items()} if config.study.store_errors
-                    else None,
+                    {c: e for c, (_, e) in results.items()} if config.study.store_errors else None,
                     seconds=time.perf_counter() - t0,
                 )
                 if crit is not None:
@@ -353,16 +364,26 @@ def _run_study(
 
     root = {}
     if config.study.sampling == "sobol":
-        root = {"sampling": "sobol", "qmc_replicates": config.study.qmc_replicates,
-                "ci_method": "Student t over the replicates (independent scrambles)"}
+        root = {
+            "sampling": "sobol",
+            "qmc_replicates": config.study.qmc_replicates,
+            "ci_method": "Student t over the replicates (independent scrambles)",
+        }
     if stop_at is not None:
         partial.truncate(stop_at)
         root |= {"stop_reason": reason, "n_samples_cap": n, "stop_when": str(crit.as_table())}
     _, metrics = partial.load_metrics()
     summary, paired = summarize_metrics(config, metrics)
-    partial.assemble(config, provenance(partial.elapsed()), summary, paired,
-                     groups=verdict_groups(config, metrics), keep=keep, root_attrs=root,
-                     n_used=stop_at)
+    partial.assemble(
+        config,
+        provenance(partial.elapsed()),
+        summary,
+        paired,
+        groups=verdict_groups(config, metrics),
+        keep=keep,
+        root_attrs=root,
+        n_used=stop_at,
+    )
     partial.remove()
     return out
 
@@ -377,16 +398,19 @@ def _prefix(partial: store.PartialStore) -> list[int]:
     return ends
 
 
-def _stop_after(config: StudyConfig, partial: store.PartialStore, k: int
-                ) -> tuple[tuple[int, str] | None, str]:
+def _stop_after(
+    config: StudyConfig, partial: store.PartialStore, k: int
+) -> tuple[tuple[int, str] | None, str]:
     """((k, reason) if stop_when holds on samples [0, k), else None; the progress note)."""
     if k not in _prefix(partial):
         return None, ""
     _, metrics = partial.load_metrics()
-    holds, line = stop_check(config, {c: {m: v[:k] for m, v in ms.items()}
-                                      for c, ms in metrics.items()})
-    return ((k, f"stopped at {k} of {config.study.n_samples} samples: {line}") if holds
-            else None), line
+    holds, line = stop_check(
+        config, {c: {m: v[:k] for m, v in ms.items()} for c, ms in metrics.items()}
+    )
+    return (
+        (k, f"stopped at {k} of {config.study.n_samples} samples: {line}") if holds else None
+    ), line
 
 
 def _replay_stop(config: StudyConfig, partial: store.PartialStore) -> tuple[int | None, str]:
@@ -395,8 +419,9 @@ def _replay_stop(config: StudyConfig, partial: store.PartialStore) -> tuple[int 
         return None, ""
     _, metrics = partial.load_metrics()
     for k in ends:
-        holds, line = stop_check(config, {c: {m: v[:k] for m, v in ms.items()}
-                                          for c, ms in metrics.items()})
+        holds, line = stop_check(
+            config, {c: {m: v[:k] for m, v in ms.items()} for c, ms in metrics.items()}
+        )
         if holds:
             return k, f"stopped at {k} of {config.study.n_samples} samples: {line}"
     return None, ""
@@ -428,8 +453,7 @@ def stop_check(
             halves.append(0.5 * (s["ci95_hi"] - s["ci95_lo"]))
         worst = float(np.nanmax(halves)) if halves else float("inf")
         holds = bool(np.isfinite(worst) and worst <= crit.target)
-        return holds, (f"{crit.name} 95% CI half-width {worst:.4g} (target "
-                       f"{crit.target:g})")
+        return holds, (f"{crit.name} 95% CI half-width {worst:.4g} (target {crit.target:g})")
     req = config.requirements
     parts, decided = [], True
     for c, ms in metrics.items():
@@ -437,8 +461,13 @@ def stop_check(
         k, n = int(fail.sum()), len(fail)
         ub = upper_bound(k, n, req.confidence)
         lo, _ = clopper_pearson(k, n, req.confidence)
-        state = ("certified" if ub < crit.target else
-                 "shown above target" if lo > crit.target else "undecided")
+        state = (
+            "certified"
+            if ub < crit.target
+            else "shown above target"
+            if lo > crit.target
+            else "undecided"
+        )
         decided &= state != "undecided"
         parts.append(f"{c} p_fail {k}/{n}, upper bound {ub:.4g}, lower {lo:.4g}: {state}")
     return decided, (f"{crit.name} p_fail against {crit.target:g}: " + "; ".join(parts))
@@ -454,8 +483,9 @@ def verdict_groups(
         return {}
     from ductjax.verdicts import requirements_tree
 
-    tree = requirements_tree(metrics, config.controller_names, req.limits, req.confidence,
-                             req.target_p_fail)
+    tree = requirements_tree(
+        metrics, config.controller_names, req.limits, req.confidence, req.target_p_fail
+    )
     return {"requirements": tree}
 
 
@@ -469,9 +499,13 @@ def _chunk_results(
     chunk = min(config.study.chunk_size, config.study.n_samples)
     if jax.process_count() == 1:
         idx = np.arange(start, stop)
-        return {c.name: mc.run_samples(config, c, idx, pad_to=chunk, batch_like=chunk)
-                for c in config.controllers()}
+        return {
+            c.name: mc.run_samples(config, c, idx, pad_to=chunk, batch_like=chunk)
+            for c in config.controllers()
+        }
     idx, n_real, pad_to = distributed.share(start, stop, chunk)
-    mine = {c.name: mc.run_samples(config, c, idx, pad_to=pad_to, batch_like=pad_to)
-            for c in config.controllers()}
+    mine = {
+        c.name: mc.run_samples(config, c, idx, pad_to=pad_to, batch_like=pad_to)
+        for c in config.controllers()
+    }
     return distributed.gather_to_0(mine, n_real)

@@ -136,8 +136,9 @@ class TuningResult:
         }
 
 
-def _heldout_stats(config: StudyConfig, a: np.ndarray, sa: np.ndarray, b: np.ndarray,
-                   sb: np.ndarray) -> dict[str, float]:
+def _heldout_stats(
+    config: StudyConfig, a: np.ndarray, sa: np.ndarray, b: np.ndarray, sb: np.ndarray
+) -> dict[str, float]:
     """J with the initial (a) and tuned (b) gains on the held-out samples, their 95 % CIs and
     the paired improvement a - b over the samples where both are ok."""
     from ductjax import stats
@@ -163,13 +164,23 @@ def _heldout_stats(config: StudyConfig, a: np.ndarray, sa: np.ndarray, b: np.nda
     }
 
 
-def _heldout_metric(config: StudyConfig, controller: str, gains: GainSet, idx: np.ndarray,
-                    progress: Progress | None = None):
+def _heldout_metric(
+    config: StudyConfig,
+    controller: str,
+    gains: GainSet,
+    idx: np.ndarray,
+    progress: Progress | None = None,
+):
     size = min(config.study.chunk_size, len(idx))
     vals, status = [], []
     for a, b in sens.chunk_ranges(len(idx), size):
-        v, s = sens.evaluate(config, controller, gains,
-                             sens.Batch.of(config, idx[a:b], size), (config.tuning.metric,))
+        v, s = sens.evaluate(
+            config,
+            controller,
+            gains,
+            sens.Batch.of(config, idx[a:b], size),
+            (config.tuning.metric,),
+        )
         vals.append(v[0])
         status.append(s)
         silent(progress).update()

@@ -11,7 +11,8 @@ they are (:func:`requirements_tree`).
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from scipy import stats as _st
@@ -219,13 +220,15 @@ def requirements_tree(
     """
     limit_of = dict(limits) | {ALL: float("nan")}
     names = [name for name, _ in limits] + [ALL]
-    tree: dict[str, Any] = {"attrs": {
-        "baseline": controllers[0],
-        "controllers": list(controllers),
-        "requirements": names,
-        "confidence": float(confidence),
-        "target_p_fail": float(eps),
-    }}
+    tree: dict[str, Any] = {
+        "attrs": {
+            "baseline": controllers[0],
+            "controllers": list(controllers),
+            "requirements": names,
+            "confidence": float(confidence),
+            "target_p_fail": float(eps),
+        }
+    }
     fails = {}
     for c in controllers:
         mg = margins(metrics[c], limits)
@@ -294,12 +297,14 @@ def format_verdicts(requirements: Mapping[str, Any]) -> str:
     returns it or the store reads it back)."""
     attrs = requirements.get("attrs", {})
     ctrls = [str(c) for c in attrs.get("controllers", [])] or [
-        c for c in requirements if c not in ("attrs", "paired")]
+        c for c in requirements if c not in ("attrs", "paired")
+    ]
     if not ctrls:
         return ""
     first = requirements[ctrls[0]]
     names = [str(r) for r in attrs.get("requirements", [])] or (
-        [r for r in first if r not in ("attrs", ALL)] + [ALL])
+        [r for r in first if r not in ("attrs", ALL)] + [ALL]
+    )
     a0 = first[names[0]]["attrs"]
     conf, eps = float(a0["confidence"]), float(a0["target_p_fail"])
     lines = [
@@ -313,22 +318,32 @@ def format_verdicts(requirements: Mapping[str, Any]) -> str:
         for c in ctrls:
             a = requirements[c][r]["attrs"]
             more = int(a["n_more"])
-            tag = ("certified" if a["certified"] else
-                   "not certifiable" if more == NOT_CERTIFIABLE else f"needs +{more} samples")
+            tag = (
+                "certified"
+                if a["certified"]
+                else "not certifiable"
+                if more == NOT_CERTIFIABLE
+                else f"needs +{more} samples"
+            )
             cells[r, c] = f"{a['p_fail']:.4f} [{a['p_fail_lo']:.4f}, {a['p_fail_hi']:.4f}] {tag}"
     w0 = max(len("requirement"), *(len(v) for v in label.values())) + 2
     w = {c: max(len(c), *(len(cells[r, c]) for r in names)) + 3 for c in ctrls}
     lines.append(("  " + "requirement".ljust(w0) + "".join(c.ljust(w[c]) for c in ctrls)).rstrip())
     for r in names:
-        lines.append(("  " + label[r].ljust(w0) + "".join(cells[r, c].ljust(w[c]) for c in ctrls)).rstrip())
+        lines.append(
+            ("  " + label[r].ljust(w0) + "".join(cells[r, c].ljust(w[c]) for c in ctrls)).rstrip()
+        )
     paired = requirements.get("paired", {})
     for c in [c for c in ctrls if c in paired]:
         base = str(paired[c][names[0]]["attrs"]["baseline"])
-        lines.append(f"  paired, {c} against {base} (exact McNemar on the samples where exactly "
-                     "one fails):")
+        lines.append(
+            f"  paired, {c} against {base} (exact McNemar on the samples where exactly one fails):"
+        )
         for r in names:
             a = paired[c][r]["attrs"]
-            lines.append(f"    {label[r].ljust(w0)}only {base} fails: "
-                         f"{int(a['n_only_baseline_fails'])}, only {c} fails: "
-                         f"{int(a['n_only_controller_fails'])}, p = {a['mcnemar_p']:.3g}")
+            lines.append(
+                f"    {label[r].ljust(w0)}only {base} fails: "
+                f"{int(a['n_only_baseline_fails'])}, only {c} fails: "
+                f"{int(a['n_only_controller_fails'])}, p = {a['mcnemar_p']:.3g}"
+            )
     return "\n".join(lines)

@@ -53,7 +53,8 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict]:
 def add_arguments(p: Any) -> None:
     p.add_argument("study", help="study file (TOML) with a [requirements] table")
     p.add_argument(
-        "--out", type=Path,
+        "--out",
+        type=Path,
         help="the results file to verify and write to (default: the study's results file)",
     )
     # verify only reads the file (seconds): nothing to show, but every command takes -q

@@ -41,8 +41,9 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -113,16 +114,24 @@ class Box:
     hi: np.ndarray
     nominal: np.ndarray
 
-    def scaled(self, alpha: float) -> "Box":
+    def scaled(self, alpha: float) -> Box:
         """The box scaled about the nominal plant by ``alpha`` (1: this box, 0: the point)."""
-        return Box(self.names, self.nominal + alpha * (self.lo - self.nominal),
-                   self.nominal + alpha * (self.hi - self.nominal), self.nominal)
+        return Box(
+            self.names,
+            self.nominal + alpha * (self.lo - self.nominal),
+            self.nominal + alpha * (self.hi - self.nominal),
+            self.nominal,
+        )
 
-    def only(self, name: str) -> "Box":
+    def only(self, name: str) -> Box:
         """Only ``name`` uncertain: every other parameter pinned at its nominal value."""
         keep = np.array([n == name for n in self.names])
-        return Box(self.names, np.where(keep, self.lo, self.nominal),
-                   np.where(keep, self.hi, self.nominal), self.nominal)
+        return Box(
+            self.names,
+            np.where(keep, self.lo, self.nominal),
+            np.where(keep, self.hi, self.nominal),
+            self.nominal,
+        )
 
     def to_x(self, u: np.ndarray) -> np.ndarray:
         """Plant values [..., d] of box coordinates u [..., d] in [0, 1]."""
@@ -131,8 +140,9 @@ class Box:
     def to_u(self, x: np.ndarray) -> np.ndarray:
         """Box coordinates of plant values x [..., d], clipped into [0, 1] (0 on a flat axis)."""
         width = self.hi - self.lo
-        u = np.divide(x - self.lo, width, out=np.zeros(np.broadcast(x, width).shape),
-                      where=width > 0)
+        u = np.divide(
+            x - self.lo, width, out=np.zeros(np.broadcast(x, width).shape), where=width > 0
+        )
         return np.clip(u, 0.0, 1.0)
 
     def faces(self, x: np.ndarray, tol: float = 1e-6) -> dict[str, str]:
@@ -206,8 +216,12 @@ def requirement_limits(config: StudyConfig) -> dict[str, float]:
     if hasattr(limits, "items"):
         pairs = list(limits.items())
     else:  # a sequence of (metric, limit) pairs or of objects with .metric and .limit
-        pairs = [(getattr(x, "metric", None), getattr(x, "limit", None))
-                 if not isinstance(x, (tuple, list)) else tuple(x) for x in limits]
+        pairs = [
+            (getattr(x, "metric", None), getattr(x, "limit", None))
+            if not isinstance(x, (tuple, list))
+            else tuple(x)
+            for x in limits
+        ]
     return {k: float(v) for k, v in pairs if k in METRIC_NAMES and v is not None}
 
 
@@ -227,8 +241,13 @@ def forward_values(
     disturbance draws of the metric, float64 [S]. A non-finite run counts as +inf."""
     keys = disturbance_keys(config)
     r = len(keys)
-    m, _ = mc.evaluate(config, controller, _draws(box, x, r), jnp.tile(keys, len(x)),
-                       pad_to=config.worst_case.n_starts * r)  # one compiled shape
+    m, _ = mc.evaluate(
+        config,
+        controller,
+        _draws(box, x, r),
+        jnp.tile(keys, len(x)),
+        pad_to=config.worst_case.n_starts * r,
+    )  # one compiled shape
     values = np.asarray(getattr(m, metric), float).reshape(len(x), r)
     return np.where(np.isfinite(values), values, np.inf).max(axis=1)
 
@@ -260,11 +279,20 @@ def objective_and_grad(
     draws = _draws(box, x, r)
     n = size * r
     batch = sens.Batch(
-        indices=np.arange(n), n=n, draws=draws, plants=mc.plant_batch(config, draws, n),
-        keys=jnp.tile(keys, size), weight=jnp.ones(n, mc.dtype_of(config)),
+        indices=np.arange(n),
+        n=n,
+        draws=draws,
+        plants=mc.plant_batch(config, draws, n),
+        keys=jnp.tile(keys, size),
+        weight=jnp.ones(n, mc.dtype_of(config)),
     )
     _, values, _, _, p_bar = sens.value_and_grads(
-        config, controller, config.gains_of(controller), batch, (metric,), _max_over_draws,
+        config,
+        controller,
+        config.gains_of(controller),
+        batch,
+        (metric,),
+        _max_over_draws,
         jnp.zeros((size, r)),
     )
     v = values[0].reshape(size, r)[:s]
@@ -380,7 +408,11 @@ def _starts(config: StudyConfig, box: Box, mc_u: np.ndarray, n: int) -> np.ndarr
 
 
 def worst_case(
-    config: StudyConfig, controller: str, metric: str, mc_u: np.ndarray, box: Box | None = None,
+    config: StudyConfig,
+    controller: str,
+    metric: str,
+    mc_u: np.ndarray,
+    box: Box | None = None,
     progress: Progress | None = None,
 ) -> WorstCase:
     """The full search with the ``[worst_case]`` settings in ``box`` (default: the support
@@ -389,8 +421,17 @@ def worst_case(
     w = config.worst_case
     box = support_box(config) if box is None else box
     starts = _starts(config, box, mc_u, w.n_starts)
-    return search(config, controller, metric, box, starts, w.steps, w.learning_rate, progress,
-                  f"{controller}: ascent from {len(starts)} starts")
+    return search(
+        config,
+        controller,
+        metric,
+        box,
+        starts,
+        w.steps,
+        w.learning_rate,
+        progress,
+        f"{controller}: ascent from {len(starts)} starts",
+    )
 
 
 # ----------------------------------------------------------------------------------------
@@ -416,8 +457,11 @@ class Margin:
 
     def tree(self) -> dict[str, Any]:
         attrs: dict[str, Any] = {
-            "metric": self.metric, "limit": self.limit, "alpha_lo": self.alpha_lo,
-            "n_searches": self.n_searches, "n_simulations": self.n_simulations,
+            "metric": self.metric,
+            "limit": self.limit,
+            "alpha_lo": self.alpha_lo,
+            "n_searches": self.n_searches,
+            "n_simulations": self.n_simulations,
             "seconds": self.seconds,
         }
         out: dict[str, Any] = {"attrs": attrs}
@@ -466,23 +510,45 @@ def margin(
             rand = random_starts(config, w.margin_starts - len(starts), len(box.names))
             starts = np.concatenate([starts, rand])
         label = f"{what or controller + ' ' + metric}: bisection {n_search}, alpha {alpha:.4g}"
-        wc = search(config, controller, metric, b, starts, w.margin_steps, w.learning_rate,
-                    progress, label)
+        wc = search(
+            config, controller, metric, b, starts, w.margin_steps, w.learning_rate, progress, label
+        )
         n_sim, n_search = n_sim + wc.n_simulations, n_search + 1
         return wc
 
     at_one = hi_wc = run(1.0, list(seeds))
     if hi_wc.value <= limit:
-        return Margin(controller, metric, limit, 1.0, None, None, at_one, n_search, n_sim,
-                      time.perf_counter() - t0)
+        return Margin(
+            controller,
+            metric,
+            limit,
+            1.0,
+            None,
+            None,
+            at_one,
+            n_search,
+            n_sim,
+            time.perf_counter() - t0,
+        )
     nominal = forward_values(config, controller, box, box.nominal[None], metric)[0]
     n_sim += config.worst_case.n_disturbances
     lo, hi = 0.0, 1.0
     if nominal > limit:
-        point = dataclasses.replace(hi_wc, box=box.scaled(0.0), x=box.nominal.copy(),
-                                    value=float(nominal))
-        return Margin(controller, metric, limit, 0.0, 0.0, point, at_one, n_search, n_sim,
-                      time.perf_counter() - t0)
+        point = dataclasses.replace(
+            hi_wc, box=box.scaled(0.0), x=box.nominal.copy(), value=float(nominal)
+        )
+        return Margin(
+            controller,
+            metric,
+            limit,
+            0.0,
+            0.0,
+            point,
+            at_one,
+            n_search,
+            n_sim,
+            time.perf_counter() - t0,
+        )
     while hi - lo > ALPHA_TOL:
         mid = 0.5 * (lo + hi)
         wc = run(mid, [hi_wc.x])
@@ -490,8 +556,9 @@ def margin(
             hi, hi_wc = mid, wc
         else:
             lo = mid
-    return Margin(controller, metric, limit, lo, hi, hi_wc, at_one, n_search, n_sim,
-                  time.perf_counter() - t0)
+    return Margin(
+        controller, metric, limit, lo, hi, hi_wc, at_one, n_search, n_sim, time.perf_counter() - t0
+    )
 
 
 def influence_ranking(
@@ -527,14 +594,17 @@ def worst_case_signals(
     key = disturbance_keys(config)[:1]
     out = {}
     for c, wc in results.items():
-        _, sig = mc.evaluate(config, c, _draws(wc.box, wc.x[None], 1), key,
-                             observe=mc._signals)
+        _, sig = mc.evaluate(config, c, _draws(wc.box, wc.x[None], 1), key, observe=mc._signals)
         out[c] = {k: np.asarray(v[0]) for k, v in zip(mc.SIGNAL_NAMES, sig)}
     return out
 
 
-def worst_case_tree(wc: WorstCase, mc_max: float, cross: dict[str, float],
-                    signals: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+def worst_case_tree(
+    wc: WorstCase,
+    mc_max: float,
+    cross: dict[str, float],
+    signals: dict[str, np.ndarray] | None = None,
+) -> dict[str, Any]:
     """The ``/worst_case/<controller>/`` group for :func:`ductjax.store.write_group`;
     ``signals`` (name -> [K], :func:`worst_case_signals`) become its ``signals/`` subgroup."""
     faces = wc.box.faces(wc.x)
@@ -559,8 +629,9 @@ def worst_case_tree(wc: WorstCase, mc_max: float, cross: dict[str, float],
     }
 
 
-def _mc_data(path: Path) -> tuple[dict[str, np.ndarray], dict[str, dict[str, np.ndarray]],
-                                   dict[str, Any]]:
+def _mc_data(
+    path: Path,
+) -> tuple[dict[str, np.ndarray], dict[str, dict[str, np.ndarray]], dict[str, Any]]:
     """(samples, metrics, extra groups) of a results file (empty where absent)."""
     from ductjax import store
 
@@ -581,11 +652,15 @@ def _check_args(args: Any, config: StudyConfig) -> tuple[str, ...]:
 
     allowed = tuple(m for m in METRIC_NAMES if m != "status")
     if args.metric is not None and args.metric not in allowed:
-        raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {', '.join(allowed)})")
+        raise StudyError(
+            f"--metric: unknown metric {args.metric!r} (allowed: {', '.join(allowed)})"
+        )
     ctrls = config.controller_names
     if args.controller is not None and args.controller not in ctrls:
-        raise StudyError(f"--controller: {args.controller!r} is not a controller of the study "
-                         f"(study controllers: {', '.join(ctrls)})")
+        raise StudyError(
+            f"--controller: {args.controller!r} is not a controller of the study "
+            f"(study controllers: {', '.join(ctrls)})"
+        )
     limit = getattr(args, "limit", None)
     if limit is not None and (not np.isfinite(limit) or limit <= 0):
         raise StudyError(f"--limit: must be a finite number > 0, got {args.limit!r}")
@@ -606,8 +681,9 @@ def merged_group(extra: dict[str, Any], name: str, new: dict[str, Any]) -> dict[
     return old | new
 
 
-def format_worst_case(results: dict[str, WorstCase], cross: dict[str, dict[str, float]],
-                      mc_max: dict[str, float]) -> str:
+def format_worst_case(
+    results: dict[str, WorstCase], cross: dict[str, dict[str, float]], mc_max: dict[str, float]
+) -> str:
     """One block per controller: value, MC max, simulations, faces, the worst plant; then the
     cross table (row: controller evaluated, column: whose worst plant)."""
     lines = []
@@ -630,10 +706,15 @@ def format_worst_case(results: dict[str, WorstCase], cross: dict[str, dict[str, 
 def add_arguments(p: Any) -> None:
     p.add_argument("study", help="study file (TOML)")
     p.add_argument("--controller", help="search only this controller (default: every one)")
-    p.add_argument("--metric", help="metric to maximise (default: the first requirement's "
-                                    "metric, else pos_max)")
-    p.add_argument("--out", type=Path,
-                   help="write to this file instead of the study's results file (made if absent)")
+    p.add_argument(
+        "--metric",
+        help="metric to maximise (default: the first requirement's metric, else pos_max)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="write to this file instead of the study's results file (made if absent)",
+    )
     add_quiet_argument(p)
 
 
@@ -652,10 +733,14 @@ def command_inputs(args: Any) -> tuple[StudyConfig, Path, tuple[str, ...], Any, 
     return config, target, ctrls, samples, metrics, extra
 
 
-def run_worst_case(config: StudyConfig, ctrls: Sequence[str], metric: str,
-                   samples: Any, metrics: Any,
-                   progress: Progress | None = None) -> tuple[dict[str, WorstCase],
-                                                        dict[str, dict[str, float]]]:
+def run_worst_case(
+    config: StudyConfig,
+    ctrls: Sequence[str],
+    metric: str,
+    samples: Any,
+    metrics: Any,
+    progress: Progress | None = None,
+) -> tuple[dict[str, WorstCase], dict[str, dict[str, float]]]:
     """Search each controller of ``ctrls``, then evaluate every study controller at every
     worst plant found: cross[c][w] = f of controller c at w's worst plant (forward)."""
     box = support_box(config)
@@ -667,8 +752,8 @@ def run_worst_case(config: StudyConfig, ctrls: Sequence[str], metric: str,
     for c in ctrls:
         cross[c] = {}
         for w, wc in results.items():
-            cross[c][w] = wc.value if c == w else float(
-                forward_values(config, c, box, wc.x[None], metric)[0]
+            cross[c][w] = (
+                wc.value if c == w else float(forward_values(config, c, box, wc.x[None], metric)[0])
             )
     return results, cross
 
@@ -683,8 +768,9 @@ def main(args: Any) -> int:
     mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
     signals = worst_case_signals(config, results)
     trees = {c: worst_case_tree(results[c], mc_max[c], cross[c], signals[c]) for c in ctrls}
-    store.write_group(sens.ensure_target(config, target), "worst_case",
-                      merged_group(extra, "worst_case", trees))
+    store.write_group(
+        sens.ensure_target(config, target), "worst_case", merged_group(extra, "worst_case", trees)
+    )
     print(format_worst_case(results, cross, mc_max))
     print(f"wrote /worst_case to {target}")
     return 0

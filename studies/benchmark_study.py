@@ -44,8 +44,13 @@ def run_child(argv: list[str], cache_dir: Path) -> dict:
     env = os.environ | {"DUCTJAX_CACHE_DIR": str(cache_dir), "JAX_LOG_COMPILES": "1"}
     t0 = time.perf_counter()
     with tempfile.TemporaryFile("w+") as err:
-        proc = subprocess.Popen([sys.executable, "-m", "ductjax", *argv], env=env,
-                                stdout=subprocess.DEVNULL, stderr=err, text=True)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "ductjax", *argv],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            text=True,
+        )
         peak = 0.0
         while proc.poll() is None:
             peak = max(peak, _hwm_mb(proc.pid))
@@ -62,11 +67,14 @@ def run_child(argv: list[str], cache_dir: Path) -> dict:
         elif m := _COMPILED.search(line):
             (loaded if hit else compiled).append((m.group(1), float(m.group(2))))
             hit = False
-    return {"wall_s": wall, "peak_rss_mb": peak,
-            "compile_s": sum(t for _, t in compiled),
-            "xla_compiles": len(compiled),
-            "cache_hits": len(loaded),
-            "rollout_compiles": sum(1 for name, _ in compiled if name == "batch_rollout")}
+    return {
+        "wall_s": wall,
+        "peak_rss_mb": peak,
+        "compile_s": sum(t for _, t in compiled),
+        "xla_compiles": len(compiled),
+        "cache_hits": len(loaded),
+        "rollout_compiles": sum(1 for name, _ in compiled if name == "batch_rollout"),
+    }
 
 
 _COMPILED = re.compile(r"Finished XLA compilation of jit\(([^)]*)\) in ([0-9.eE+-]+) sec")
@@ -79,10 +87,14 @@ def main() -> None:
     ap.add_argument("--horizon", type=float)
     ap.add_argument("--json", type=Path)
     ap.add_argument("--no-report", action="store_true", help="run with --no-report")
-    ap.add_argument("--warm", action="store_true",
-                    help="run the study a second time on the now warm cache")
-    ap.add_argument("--commands", help="also time these commands on the study, e.g. "
-                                        "sensitivity,tune (each with a cold cache)")
+    ap.add_argument(
+        "--warm", action="store_true", help="run the study a second time on the now warm cache"
+    )
+    ap.add_argument(
+        "--commands",
+        help="also time these commands on the study, e.g. "
+        "sensitivity,tune (each with a cold cache)",
+    )
     args = ap.parse_args()
 
     import tomllib
@@ -105,18 +117,26 @@ def main() -> None:
         "controllers": n_ctrl,
         "horizon_s": config.time.horizon,
         "rk4_steps": steps,
-        "cpu": next((ln.split(":", 1)[1].strip() for ln in
-                     Path("/proc/cpuinfo").read_text().splitlines()
-                     if ln.startswith("model name")), "?"),
+        "cpu": next(
+            (
+                ln.split(":", 1)[1].strip()
+                for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                if ln.startswith("model name")
+            ),
+            "?",
+        ),
         "cores": os.cpu_count(),
     }
-    print(f"{args.study}: {config.study.n_samples} samples × {n_ctrl} controllers × "
-          f"{config.time.horizon:g} s = {steps:.3g} RK4 steps, {result['cores']} cores "
-          f"({result['cpu']})")
+    print(
+        f"{args.study}: {config.study.n_samples} samples × {n_ctrl} controllers × "
+        f"{config.time.horizon:g} s = {steps:.3g} RK4 steps, {result['cores']} cores "
+        f"({result['cpu']})"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         study = Path(tmp) / "study.toml"
-        study.write_text(to_toml(dataclasses.replace(
-            config, study=dataclasses.replace(config.study, out=""))))
+        study.write_text(
+            to_toml(dataclasses.replace(config, study=dataclasses.replace(config.study, out="")))
+        )
         cache = Path(tmp) / "cache"
         runs = ["cold", "warm"] if args.warm else ["cold"]
         for i, name in enumerate(runs):
@@ -124,18 +144,24 @@ def main() -> None:
             r = run_child(argv + (["--no-report"] if args.no_report else []), cache)
             r["rk4_steps_per_s"] = steps / r["wall_s"]
             result[name] = r
-            print(f"  run, {name} cache{'' if args.no_report else ', report included'}: "
-                  f"wall {r['wall_s']:.1f} s, {r['rk4_steps_per_s']:.3g} RK4 steps/s, "
-                  f"XLA compile {r['compile_s']:.1f} s in {r['xla_compiles']} compiles "
-                  f"({r['rollout_compiles']} of the rollout, "
-                  f"{r['cache_hits']} cache hits), peak RSS {r['peak_rss_mb']:.0f} MB")
+            print(
+                f"  run, {name} cache{'' if args.no_report else ', report included'}: "
+                f"wall {r['wall_s']:.1f} s, {r['rk4_steps_per_s']:.3g} RK4 steps/s, "
+                f"XLA compile {r['compile_s']:.1f} s in {r['xla_compiles']} compiles "
+                f"({r['rollout_compiles']} of the rollout, "
+                f"{r['cache_hits']} cache hits), peak RSS {r['peak_rss_mb']:.0f} MB"
+            )
         for cmd in filter(None, (args.commands or "").split(",")):
-            r = run_child([cmd, str(study), "--out", str(Path(tmp) / cmd / "out.h5")],
-                          Path(tmp) / f"cache-{cmd}")
+            r = run_child(
+                [cmd, str(study), "--out", str(Path(tmp) / cmd / "out.h5")],
+                Path(tmp) / f"cache-{cmd}",
+            )
             result[cmd] = r
-            print(f"  {cmd}, cold cache: wall {r['wall_s']:.1f} s, XLA compile "
-                  f"{r['compile_s']:.1f} s in {r['xla_compiles']} compiles, "
-                  f"peak RSS {r['peak_rss_mb']:.0f} MB")
+            print(
+                f"  {cmd}, cold cache: wall {r['wall_s']:.1f} s, XLA compile "
+                f"{r['compile_s']:.1f} s in {r['xla_compiles']} compiles, "
+                f"peak RSS {r['peak_rss_mb']:.0f} MB"
+            )
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
 

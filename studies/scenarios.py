@@ -36,25 +36,37 @@ def main() -> None:
         if not out.exists():
             ductjax.run_study(config, out=out)
         r = ductjax.open_results(out)
-        row = {"scenario": config.name.removeprefix("scenario_"), "path": config.reference_kind,
-               "n_samples": int(r.attrs["n_samples"]),
-               "win_rate": r.paired.get("pos_rms", {}).get("win_rate", float("nan"))}
+        row = {
+            "scenario": config.name.removeprefix("scenario_"),
+            "path": config.reference_kind,
+            "n_samples": int(r.attrs["n_samples"]),
+            "win_rate": r.paired.get("pos_rms", {}).get("win_rate", float("nan")),
+        }
         for c, ms in r.summary.items():
             s = ms["pos_rms"]
-            row[c] = {"p50": s["p50"], "p95": s["p95"], "mean": s["mean"],
-                      "ci95": [s["ci95_lo"], s["ci95_hi"]], "n_ok": s["n_ok"]}
+            row[c] = {
+                "p50": s["p50"],
+                "p95": s["p95"],
+                "mean": s["mean"],
+                "ci95": [s["ci95_lo"], s["ci95_hi"]],
+                "n_ok": s["n_ok"],
+            }
         rows.append(row)
 
-    lines = ["| scenario | path | n | backstepping p50 / p95 [mm] | "
-             "backstepping + I-PD p50 / p95 [mm] | I-PD lower |",
-             "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| scenario | path | n | backstepping p50 / p95 [mm] | "
+        "backstepping + I-PD p50 / p95 [mm] | I-PD lower |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for row in rows:
         cells = []
         for c in ("backstepping", "backstepping_ipd"):
             s = row.get(c)
             cells.append(f"{1e3 * s['p50']:.1f} / {1e3 * s['p95']:.1f}" if s else "–")
-        lines.append(f"| {row['scenario']} | {row['path']} | {row['n_samples']} | "
-                     f"{cells[0]} | {cells[1]} | {100 * row['win_rate']:.1f}% |")
+        lines.append(
+            f"| {row['scenario']} | {row['path']} | {row['n_samples']} | "
+            f"{cells[0]} | {cells[1]} | {100 * row['win_rate']:.1f}% |"
+        )
     table = "\n".join(lines)
     print(table)
     OUT.mkdir(parents=True, exist_ok=True)

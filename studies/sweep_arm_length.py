@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 import ductjax
-from ductjax.plots import plot_sweep, save_figure
 from ductjax.config import DEFAULT_UNCERTAINTY
+from ductjax.plots import plot_sweep, save_figure
 
 OUT = Path("results/sweep_arm_length")
 
@@ -28,33 +28,43 @@ def main() -> None:
     ap.add_argument("--values", type=float, nargs="+", default=[0.0, 0.1, 0.2, 0.3, 0.4])
     args = ap.parse_args()
 
-    uncertainty = {u.name: {u.dist: [u.a, u.b]} for u in DEFAULT_UNCERTAINTY
-                   if u.name != "arm_length"}
+    uncertainty = {
+        u.name: {u.dist: [u.a, u.b]} for u in DEFAULT_UNCERTAINTY if u.name != "arm_length"
+    }
     rows = {}
     for value in args.values:
         name = f"arm_length_{value:g}"
-        config = ductjax.load_study({
-            "study": {"name": name, "n_samples": args.n_samples, "store_errors": False},
-            "time": {"horizon": args.horizon},
-            "platform": {"arm_length": value},
-            "uncertainty": uncertainty,
-        })
+        config = ductjax.load_study(
+            {
+                "study": {"name": name, "n_samples": args.n_samples, "store_errors": False},
+                "time": {"horizon": args.horizon},
+                "platform": {"arm_length": value},
+                "uncertainty": uncertainty,
+            }
+        )
         out = OUT / f"{name}.h5"
         if not out.exists():  # finished points are kept; a killed sweep resumes
             ductjax.run_study(config, out=out)
         rows[value] = ductjax.open_results(out)
 
     controllers = next(iter(rows.values())).controllers
-    stats = {c: {q: np.array([r.summary[c]["pos_rms"][q] for r in rows.values()])
-                 for q in ("p50", "p95")} for c in controllers}
-    print(f"{'arm_length [m]':>15s} {'CM shift amp [mm]':>18s}" +
-          "".join(f"{c + ' p50':>24s}{c + ' p95':>24s}" for c in controllers) +
-          f"{'ipd wins':>10s}")
+    stats = {
+        c: {
+            q: np.array([r.summary[c]["pos_rms"][q] for r in rows.values()]) for q in ("p50", "p95")
+        }
+        for c in controllers
+    }
+    print(
+        f"{'arm_length [m]':>15s} {'CM shift amp [mm]':>18s}"
+        + "".join(f"{c + ' p50':>24s}{c + ' p95':>24s}" for c in controllers)
+        + f"{'ipd wins':>10s}"
+    )
     for i, (value, r) in enumerate(rows.items()):
         p = r.config.plant
         amp = 1e3 * p.tool_mass / p.mass * value
-        cells = "".join(f"{stats[c]['p50'][i]:24.4g}{stats[c]['p95'][i]:24.4g}"
-                        for c in controllers)
+        cells = "".join(
+            f"{stats[c]['p50'][i]:24.4g}{stats[c]['p95'][i]:24.4g}" for c in controllers
+        )
         win = r.paired.get("pos_rms", {}).get("win_rate", float("nan"))
         print(f"{value:15.3g} {amp:18.3g}{cells}{100 * win:9.1f}%")
     fig = plot_sweep(np.array(list(rows)), stats, "brush-arm length l_arm [m]")

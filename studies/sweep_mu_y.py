@@ -33,11 +33,13 @@ def main() -> None:
         name = f"mu_y_{value:g}"
         uncertainty = {u.name: {u.dist: [u.a, u.b]} for u in DEFAULT_UNCERTAINTY}
         uncertainty["mu_y"] = {"uniform": [value, value]}  # true plant; controller keeps 0.5
-        config = ductjax.load_study({
-            "study": {"name": name, "n_samples": args.n_samples, "store_errors": False},
-            "time": {"horizon": args.horizon},
-            "uncertainty": uncertainty,
-        })
+        config = ductjax.load_study(
+            {
+                "study": {"name": name, "n_samples": args.n_samples, "store_errors": False},
+                "time": {"horizon": args.horizon},
+                "uncertainty": uncertainty,
+            }
+        )
         out = OUT / f"{name}.h5"
         if not out.exists():  # finished points are kept; a killed sweep resumes
             ductjax.run_study(config, out=out)
@@ -45,19 +47,25 @@ def main() -> None:
 
     first = next(iter(rows.values()))
     controllers, nominal = first.controllers, first.config.plant.mu_y
-    stats = {c: {q: np.array([r.summary[c]["pos_rms"][q] for r in rows.values()])
-                 for q in ("p50", "p95")} for c in controllers}
+    stats = {
+        c: {
+            q: np.array([r.summary[c]["pos_rms"][q] for r in rows.values()]) for q in ("p50", "p95")
+        }
+        for c in controllers
+    }
     print(f"controller's nominal mu_y = {nominal:g}")
-    print(f"{'true mu_y':>10s}" +
-          "".join(f"{c + ' p50':>24s}{c + ' p95':>24s}" for c in controllers) +
-          f"{'ipd wins':>10s}")
+    print(
+        f"{'true mu_y':>10s}"
+        + "".join(f"{c + ' p50':>24s}{c + ' p95':>24s}" for c in controllers)
+        + f"{'ipd wins':>10s}"
+    )
     for i, (value, r) in enumerate(rows.items()):
-        cells = "".join(f"{stats[c]['p50'][i]:24.4g}{stats[c]['p95'][i]:24.4g}"
-                        for c in controllers)
+        cells = "".join(
+            f"{stats[c]['p50'][i]:24.4g}{stats[c]['p95'][i]:24.4g}" for c in controllers
+        )
         win = r.paired.get("pos_rms", {}).get("win_rate", float("nan"))
         print(f"{value:10.3g}{cells}{100 * win:9.1f}%")
-    fig = plot_sweep(np.array(list(rows)), stats, "true lateral friction μ_y [-]",
-                     nominal=nominal)
+    fig = plot_sweep(np.array(list(rows)), stats, "true lateral friction μ_y [-]", nominal=nominal)
     print(f"wrote {save_figure(fig, OUT / 'pos_rms.png')}")
 
 

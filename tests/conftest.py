@@ -12,8 +12,14 @@ def short_study():
 
     def make(**study):
         return {
-            "study": {"name": "short", "n_samples": 12, "chunk_size": 5, "trace_samples": 2,
-                      "trace_every": 10} | study,
+            "study": {
+                "name": "short",
+                "n_samples": 12,
+                "chunk_size": 5,
+                "trace_samples": 2,
+                "trace_every": 10,
+            }
+            | study,
             "time": {"horizon": 5.0},
         }
 
@@ -29,8 +35,9 @@ def assert_bitwise_equal():
     def datasets(path):
         out = {}
         with h5py.File(path) as f:
-            f.visititems(lambda k, v: out.__setitem__(k, v[()])
-                         if isinstance(v, h5py.Dataset) else None)
+            f.visititems(
+                lambda k, v: out.__setitem__(k, v[()]) if isinstance(v, h5py.Dataset) else None
+            )
         return out
 
     def check(a, b):

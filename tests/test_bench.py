@@ -68,8 +68,9 @@ def test_a_changed_model_is_caught(spec, reference):
 
 def test_report_has_its_fields(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    status = cli.main(["bench", "--batch", "4", "--horizon", "0.2", "--peers", "numpy",
-                       "--json", str(out)])
+    status = cli.main(
+        ["bench", "--batch", "4", "--horizon", "0.2", "--peers", "numpy", "--json", str(out)]
+    )
     cap = capsys.readouterr()
     printed = cap.out
     assert status == 0, printed
@@ -92,8 +93,15 @@ def test_report_has_its_fields(tmp_path, capsys):
     assert set(report["peers"]) == {"ductjax-f64", "numpy"}
     for name, e in report["peers"].items():
         assert e["status"] == "ok"
-        for key in ("steps_per_s", "ratio", "compile_s", "wall_s", "peak_rss_mb", "metrics",
-                    "agreement"):
+        for key in (
+            "steps_per_s",
+            "ratio",
+            "compile_s",
+            "wall_s",
+            "peak_rss_mb",
+            "metrics",
+            "agreement",
+        ):
             assert key in e, (name, key)
         assert e["steps_per_s"] > 0 and e["peak_rss_mb"] > 0
         assert set(HEADLINE) <= set(e["metrics"])

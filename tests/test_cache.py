@@ -30,9 +30,12 @@ def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
 def test_importing_the_library_leaves_the_cache_setting_alone(tmp_path):
     env = os.environ | {"DUCTJAX_CACHE_DIR": str(tmp_path / "c")}
     out = subprocess.run(
-        [sys.executable, "-c",
-         "import ductjax, jax; print(jax.config.jax_compilation_cache_dir)"],
-        env=env, capture_output=True, text=True, check=True).stdout
+        [sys.executable, "-c", "import ductjax, jax; print(jax.config.jax_compilation_cache_dir)"],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     assert out.strip() == "None"
     assert not (tmp_path / "c").exists()
 
@@ -41,14 +44,19 @@ def _run(study: Path, out: Path, cache_dir: Path) -> subprocess.CompletedProcess
     env = os.environ | {"DUCTJAX_CACHE_DIR": str(cache_dir)}
     return subprocess.run(
         [sys.executable, "-m", "ductjax", "run", str(study), "--out", str(out), "--no-report"],
-        env=env, capture_output=True, text=True)
+        env=env,
+        capture_output=True,
+        text=True,
+    )
 
 
 @pytest.mark.slow
 def test_warm_and_corrupt_cache_give_the_cold_results_bitwise(tmp_path, assert_bitwise_equal):
     study = tmp_path / "s.toml"
-    study.write_text('[study]\nname = "c"\nn_samples = 12\nchunk_size = 8\n'
-                     'trace_samples = 2\n[time]\nhorizon = 2.0\n')
+    study.write_text(
+        '[study]\nname = "c"\nn_samples = 12\nchunk_size = 8\n'
+        "trace_samples = 2\n[time]\nhorizon = 2.0\n"
+    )
     cdir = tmp_path / "cache"
     cold = _run(study, tmp_path / "cold.h5", cdir)
     assert cold.returncode == 0, cold.stderr

@@ -26,7 +26,7 @@ _ids = itertools.count()
 
 # A clone of the built-in backstepping, assembled from its public parts; and the same law
 # with an own gain, ``scale``, on the torque (scale = 1 gives the clone's numbers exactly).
-CLONE = '''
+CLONE = """
 from ductjax import Controller
 from ductjax.controllers.backstepping import backstepping_input, computed_torque
 
@@ -50,7 +50,7 @@ CLONE = Controller(name="my_bs", label="my clone", init=init, step=step, gains=G
 SCALED = Controller(name="scaled_bs", label="scaled", init=init, step=scaled_step,
                     gains=GAINS | {"scale": 1.0})
 NOT_A_CONTROLLER = 3
-'''
+"""
 
 
 def _module(tmp_path: Path) -> str:
@@ -63,7 +63,8 @@ def _module(tmp_path: Path) -> str:
 def _study(tmp_path: Path, controllers: list[str], extra: str = "", n: int = 8) -> Path:
     p = tmp_path / "study.toml"
     entries = ", ".join(f'"{c}"' for c in controllers)
-    p.write_text(textwrap.dedent(f"""\
+    p.write_text(
+        textwrap.dedent(f"""\
         [study]
         name = "api"
         n_samples = {n}
@@ -71,12 +72,14 @@ def _study(tmp_path: Path, controllers: list[str], extra: str = "", n: int = 8) 
         trace_samples = 1
         trace_every = 5
         controllers = [{entries}]
-        out = "{tmp_path / 'out' / 'api.h5'}"
+        out = "{tmp_path / "out" / "api.h5"}"
         [time]
         horizon = 1.0
         [gains]
         k1 = 7.0
-        """) + extra)
+        """)
+        + extra
+    )
     return p
 
 
@@ -89,8 +92,7 @@ def test_a_clone_loaded_as_module_attribute_gives_the_builtin_metrics_bitwise(tm
     assert cfg.gains_of("scaled_bs").names == ("k1", "k2", "k3", "k4", "scale")
     r = ductjax.open_results(run_study(cfg, progress=False))
     assert r.controllers == cfg.controller_names
-    assert r.labels == {"backstepping": "backstepping", "my_bs": "my clone",
-                        "scaled_bs": "scaled"}
+    assert r.labels == {"backstepping": "backstepping", "my_bs": "my clone", "scaled_bs": "scaled"}
     for m, v in r.metrics["backstepping"].items():
         np.testing.assert_array_equal(r.metrics["my_bs"][m], v, err_msg=m)
         # a traced factor of 1 changes XLA's fusion, so only the last bits may differ
@@ -104,10 +106,8 @@ def test_a_clone_loaded_as_module_attribute_gives_the_builtin_metrics_bitwise(tm
 
 def test_a_clone_has_the_builtin_gradient_bitwise_and_own_gains_get_one(tmp_path):
     mod = _module(tmp_path)
-    cfg = load_study(_study(tmp_path, ["backstepping", f"{mod}:CLONE", f"{mod}:SCALED"],
-                            n=3))
-    out = {c: S.mean_and_grad(cfg, c, cfg.gains_of(c), 3, "pos_rms") for c in
-           cfg.controller_names}
+    cfg = load_study(_study(tmp_path, ["backstepping", f"{mod}:CLONE", f"{mod}:SCALED"], n=3))
+    out = {c: S.mean_and_grad(cfg, c, cfg.gains_of(c), 3, "pos_rms") for c in cfg.controller_names}
     J, grad, n_ok, params = out["backstepping"]
     assert n_ok == 3 and np.all(grad != 0)
     J2, grad2, _, params2 = out["my_bs"]
@@ -121,15 +121,16 @@ def test_a_clone_has_the_builtin_gradient_bitwise_and_own_gains_get_one(tmp_path
     # grad reaches the own gain: compare with a central difference in scale
     h = 1e-5
     g = cfg.gains_of("scaled_bs")
-    jp, jm = (S.mean_metric(cfg, "scaled_bs", g.replace([*g.values()[:4], 1.0 + s]), 3,
-                            "pos_rms") for s in (h, -h))
+    jp, jm = (
+        S.mean_metric(cfg, "scaled_bs", g.replace([*g.values()[:4], 1.0 + s]), 3, "pos_rms")
+        for s in (h, -h)
+    )
     assert grad3[4] != 0 and abs((jp - jm) / (2 * h) - grad3[4]) < 1e-4 * abs(grad3[4])
 
 
 def test_own_gains_come_from_their_table_and_the_config_round_trips(tmp_path):
     mod = _module(tmp_path)
-    study = _study(tmp_path, ["backstepping", f"{mod}:SCALED"],
-                   "[gains.scaled_bs]\nscale = 0.5\n")
+    study = _study(tmp_path, ["backstepping", f"{mod}:SCALED"], "[gains.scaled_bs]\nscale = 0.5\n")
     cfg = load_study(study)
     assert cfg.gains_of("scaled_bs").scale == 0.5
     assert cfg.study.controller_path == str(tmp_path)
@@ -139,24 +140,29 @@ def test_own_gains_come_from_their_table_and_the_config_round_trips(tmp_path):
     assert back.gains_of("scaled_bs").scale == 0.5
 
 
-@pytest.mark.parametrize("entry, extra, named", [
-    ("no_such_module:CLONE", "", "no_such_module"),
-    ("{mod}:NO_SUCH", "", "NO_SUCH"),
-    ("{mod}:NOT_A_CONTROLLER", "", "not a ductjax.Controller"),
-    ("backstepingg", "", "backstepingg"),
-    ("{mod}:SCALED", "[gains.scaled_bs]\nscael = 2.0\n", "[gains.scaled_bs] scael"),
-    ("{mod}:SCALED", "[gains.scaled_bs]\nk1 = 2.0\n", "[gains.scaled_bs] k1"),
-    ("{mod}:SCALED", "[gains.nobody]\nscale = 2.0\n", "[gains.nobody]"),
-    ("{mod}:CLONE", "[gains]\nkq = 2.0\n", "kq"),
-    ("{mod}:CLONE", "[tuning]\ncontroller = \"my_bss\"\n", "my_bss"),
-])
-def test_a_misspelt_controller_or_gain_is_a_one_line_error(tmp_path, capsys, entry, extra,
-                                                             named):
+@pytest.mark.parametrize(
+    "entry, extra, named",
+    [
+        ("no_such_module:CLONE", "", "no_such_module"),
+        ("{mod}:NO_SUCH", "", "NO_SUCH"),
+        ("{mod}:NOT_A_CONTROLLER", "", "not a ductjax.Controller"),
+        ("backstepingg", "", "backstepingg"),
+        ("{mod}:SCALED", "[gains.scaled_bs]\nscael = 2.0\n", "[gains.scaled_bs] scael"),
+        ("{mod}:SCALED", "[gains.scaled_bs]\nk1 = 2.0\n", "[gains.scaled_bs] k1"),
+        ("{mod}:SCALED", "[gains.nobody]\nscale = 2.0\n", "[gains.nobody]"),
+        ("{mod}:CLONE", "[gains]\nkq = 2.0\n", "kq"),
+        ("{mod}:CLONE", '[tuning]\ncontroller = "my_bss"\n', "my_bss"),
+    ],
+)
+def test_a_misspelt_controller_or_gain_is_a_one_line_error(tmp_path, capsys, entry, extra, named):
     mod = _module(tmp_path)
     study = _study(tmp_path, ["backstepping", entry.format(mod=mod)], extra)
     if extra.startswith("[gains]"):  # a second [gains] table is not valid TOML: merge it
-        study.write_text(study.read_text().replace(extra, "").replace(
-            "k1 = 7.0\n", "k1 = 7.0\n" + extra.split("\n", 1)[1]))
+        study.write_text(
+            study.read_text()
+            .replace(extra, "")
+            .replace("k1 = 7.0\n", "k1 = 7.0\n" + extra.split("\n", 1)[1])
+        )
     with pytest.raises(StudyError, match=".*" + named.replace("[", r"\[").replace("]", r"\]")):
         load_study(study)
     assert cli_main(["run", str(study)]) == 2
@@ -171,16 +177,20 @@ def test_a_controller_may_not_take_a_reserved_or_duplicate_name(tmp_path):
     mod = _module(tmp_path)
     (tmp_path / f"{mod}_dup.py").write_text(
         f"from {mod} import CLONE\nimport dataclasses\n"
-        "BS = dataclasses.replace(CLONE, name='backstepping')\n")
+        "BS = dataclasses.replace(CLONE, name='backstepping')\n"
+    )
     with pytest.raises(StudyError, match="duplicate controller names"):
         load_study(_study(tmp_path, ["backstepping", f"{mod}_dup:BS"]))
 
 
-@pytest.mark.parametrize("controllers", [
-    ["backstepping_ipd"],
-    ["backstepping_ipd", "backstepping"],
-    ["backstepping", "backstepping_ipd", "{mod}:CLONE"],
-])
+@pytest.mark.parametrize(
+    "controllers",
+    [
+        ["backstepping_ipd"],
+        ["backstepping_ipd", "backstepping"],
+        ["backstepping", "backstepping_ipd", "{mod}:CLONE"],
+    ],
+)
 def test_one_two_or_three_controllers_run_summarise_and_report(tmp_path, controllers):
     mod = _module(tmp_path)
     controllers = [c.format(mod=mod) for c in controllers]
@@ -213,8 +223,9 @@ def test_one_two_or_three_controllers_run_summarise_and_report(tmp_path, control
 
 def test_a_file_opens_where_its_controller_module_is_gone(tmp_path):
     mod = _module(tmp_path)
-    out = run_study(load_study(_study(tmp_path, ["backstepping", f"{mod}:CLONE"], n=8)),
-                    progress=False)
+    out = run_study(
+        load_study(_study(tmp_path, ["backstepping", f"{mod}:CLONE"], n=8)), progress=False
+    )
     (tmp_path / f"{mod}.py").unlink()
     sys.modules.pop(mod, None)
     r = ductjax.open_results(out)  # the stored config is not imported to read the metrics
@@ -234,8 +245,10 @@ def test_a_schema_1_file_still_opens():
     r = ductjax.open_results(path)
     assert r.controllers == ("backstepping", "backstepping_ipd")
     assert list(r.paired) == ["backstepping_ipd"]  # /1 was backstepping − backstepping_ipd
-    assert r.paired["backstepping_ipd"] == {m: {k: (v.item() if hasattr(v, "item") else v)
-                                                for k, v in a.items()} for m, a in raw.items()}
+    assert r.paired["backstepping_ipd"] == {
+        m: {k: (v.item() if hasattr(v, "item") else v) for k, v in a.items()}
+        for m, a in raw.items()
+    }
     assert "paired: backstepping − backstepping_ipd" in format_summary(r)
 
 
@@ -248,11 +261,9 @@ def test_paired_win_rate_counts_ties_as_no_win():
 
 
 def test_every_controller_is_compared_with_the_first_on_the_old_streams():
-    cfg = load_study({"study": {"controllers": ["backstepping", "backstepping_ipd"],
-                                "seed": 5}})
+    cfg = load_study({"study": {"controllers": ["backstepping", "backstepping_ipd"], "seed": 5}})
     rng = np.random.default_rng(1)
-    metrics = {c: {m: rng.normal(size=20) for m in SUMMARY_METRICS} for c in
-               cfg.controller_names}
+    metrics = {c: {m: rng.normal(size=20) for m in SUMMARY_METRICS} for c in cfg.controller_names}
     for c in metrics:
         metrics[c]["status"] = np.zeros(20, np.int8)
     metrics["backstepping"]["status"][3] = 2  # a diverged baseline sample is not paired
@@ -264,7 +275,10 @@ def test_every_controller_is_compared_with_the_first_on_the_old_streams():
     assert p["n_ok"] == 19 and p["win_rate"] == 4 / 19  # 15 ties are not wins
     mi = SUMMARY_METRICS.index("pos_rms")
     ok = np.arange(20) != 3
-    want = stats.paired_difference(metrics["backstepping"]["pos_rms"],
-                                   metrics["backstepping_ipd"]["pos_rms"], ok,
-                                   np.random.default_rng([5, 99, mi]))
+    want = stats.paired_difference(
+        metrics["backstepping"]["pos_rms"],
+        metrics["backstepping_ipd"]["pos_rms"],
+        ok,
+        np.random.default_rng([5, 99, mi]),
+    )
     assert p == want

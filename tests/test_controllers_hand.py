@@ -96,8 +96,7 @@ def test_backstepping_ipd_two_steps_by_hand():
         u_pid = u_prev + g.kp * (de + DT / g.Ti * e + dd)
         e_prev, d_prev, u_prev = e, d_prev + dd, u_pid
         tau, cstate, info = _step("backstepping_ipd", cstate, s, r)
-        np.testing.assert_allclose(tau, _np_torque(MODEL, s[3], s[4], u_bs + u_pid),
-                                   rtol=1e-12)
+        np.testing.assert_allclose(tau, _np_torque(MODEL, s[3], s[4], u_bs + u_pid), rtol=1e-12)
         np.testing.assert_allclose([info.vc1, info.vc2], [vc1, vc2], rtol=1e-13)
         assert np.all(np.abs(u_pid) > 1e-3)
 

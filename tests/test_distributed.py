@@ -40,13 +40,13 @@ def _env(devices: int) -> dict:
 
 def _run_cmd(study: Path, out: Path, *extra: str, prelude: str = "") -> list[str]:
     code = f"{prelude}\nimport sys\nfrom ductjax.cli import main\nsys.exit(main(sys.argv[1:]))"
-    return [sys.executable, "-c", code, "run", str(study), "--out", str(out), "--no-report",
-            *extra]
+    return [sys.executable, "-c", code, "run", str(study), "--out", str(out), "--no-report", *extra]
 
 
 def _single(study: Path, out: Path, devices: int) -> subprocess.CompletedProcess:
-    return subprocess.run(_run_cmd(study, out), env=_env(devices), capture_output=True,
-                          text=True, timeout=600)
+    return subprocess.run(
+        _run_cmd(study, out), env=_env(devices), capture_output=True, text=True, timeout=600
+    )
 
 
 def _free_port() -> int:
@@ -64,12 +64,26 @@ def _processes(study: Path, out: Path, *extra: str, n: int = 2, preludes=None):
     try:
         for i, (o, e) in enumerate(logs):
             with open(o, "w") as fo, open(e, "w") as fe:
-                procs.append(subprocess.Popen(
-                    _run_cmd(study, out, "--coordinator", f"127.0.0.1:{port}",
-                             "--num-processes", str(n), "--process-id", str(i), *extra,
-                             prelude=(preludes or {}).get(i, "")),
-                    env=_env(1), stdout=fo, stderr=fe, text=True,
-                ))
+                procs.append(
+                    subprocess.Popen(
+                        _run_cmd(
+                            study,
+                            out,
+                            "--coordinator",
+                            f"127.0.0.1:{port}",
+                            "--num-processes",
+                            str(n),
+                            "--process-id",
+                            str(i),
+                            *extra,
+                            prelude=(preludes or {}).get(i, ""),
+                        ),
+                        env=_env(1),
+                        stdout=fo,
+                        stderr=fe,
+                        text=True,
+                    )
+                )
         for p in procs:
             p.wait(timeout=600)
     finally:
@@ -82,11 +96,17 @@ def _processes(study: Path, out: Path, *extra: str, n: int = 2, preludes=None):
 def _datasets(path: Path) -> dict[str, np.ndarray]:
     out = {}
     with h5py.File(path, "r") as f:
+
         def visit(name, obj):
             if isinstance(obj, h5py.Dataset) and name.split("/")[0] in (
-                "metrics", "samples", "errors", "traces", "nominal"
+                "metrics",
+                "samples",
+                "errors",
+                "traces",
+                "nominal",
             ):
                 out[name] = obj[()]
+
         f.visititems(visit)
     return out
 
@@ -157,8 +177,9 @@ def test_a_dead_process_stops_the_study_and_a_rerun_resumes(study, one_device):
         "    return _g(*a)\n"
         "d.gather_to_0 = _die"
     )
-    (rc0, _, err0), (rc1, _, _) = _processes(study, out, "--heartbeat-timeout", "3",
-                                             preludes={1: die})
+    (rc0, _, err0), (rc1, _, _) = _processes(
+        study, out, "--heartbeat-timeout", "3", preludes={1: die}
+    )
     assert rc1 == 9 and rc0 != 0
     assert "another task died" in err0 or "heartbeat" in err0, err0[-2000:]
     partial = Path(str(out) + ".partial")

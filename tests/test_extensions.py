@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ductjax import load_study, montecarlo as mc
+from ductjax import load_study
+from ductjax import montecarlo as mc
 from ductjax.config import StudyError
 from ductjax.controllers import CONTROLLERS
 from ductjax.controllers.backstepping import computed_torque
@@ -26,8 +27,7 @@ from ductjax.sensor import noise_sequence
 F64 = jnp.float64
 
 # A hand-friendly plant: m g = 80 N, W = 0.2 m, L = 0.3 m, smoothed sign saturated (tanh = 1).
-HAND = dict(mass=8.0, gravity=10.0, track=0.2, length=0.3, mu_x=0.1, mu_y=0.5,
-            friction_eps=1e-6)
+HAND = dict(mass=8.0, gravity=10.0, track=0.2, length=0.3, mu_x=0.1, mu_y=0.5, friction_eps=1e-6)
 
 
 # ----------------------------------------------------------------------------------------
@@ -38,8 +38,9 @@ def test_load_transfer_without_cm_shift_changes_nothing():
     """dCM = 0: N_R = N_L = m g / 2, so the resistances are those without load transfer."""
     p = cast(PlantParams(), F64)
     half_W = 0.5 * p.track
-    np.testing.assert_allclose(normal_loads(p, half_W, half_W), [0.5 * 7.823 * 9.81] * 2,
-                               rtol=1e-15)
+    np.testing.assert_allclose(
+        normal_loads(p, half_W, half_W), [0.5 * 7.823 * 9.81] * 2, rtol=1e-15
+    )
     for v, w in [(0.1, 0.0), (0.05, 0.3), (-0.02, -1.0), (0.0, 0.004)]:
         on = resistance(p, v, w, half_W, half_W, load_transfer=True)
         off = resistance(p, v, w, half_W, half_W)
@@ -48,8 +49,9 @@ def test_load_transfer_without_cm_shift_changes_nothing():
 
 def test_load_transfer_without_cm_shift_gives_the_same_trajectory():
     """No tool mass and no offset: dCM(t) = 0 exactly, and the closed loop is unchanged."""
-    cfg = load_study({"study": {"n_samples": 1}, "time": {"horizon": 2.0},
-                      "platform": {"tool_mass": 0.0}})
+    cfg = load_study(
+        {"study": {"n_samples": 1}, "time": {"horizon": 2.0}, "platform": {"tool_mass": 0.0}}
+    )
     on = dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, load_transfer=True))
     _, keys = mc.sample_keys(0, np.array([0]))
     for c in sorted(CONTROLLERS):
@@ -109,8 +111,17 @@ def _trace_run(plant, controller="backstepping_ipd", horizon=2.0, sensor=None, s
     cfg = load_study({})
     _, keys = mc.sample_keys(0, np.array([seed_index]))
     ctrl = controller if isinstance(controller, Controller) else CONTROLLERS[controller]
-    m, sig = jax.jit(lambda: rollout(plant, ctrl, mc.controller_params(cfg),
-                                     cast(cfg.reference, F64), keys[0], grid, sensor=sensor))()
+    m, sig = jax.jit(
+        lambda: rollout(
+            plant,
+            ctrl,
+            mc.controller_params(cfg),
+            cast(cfg.reference, F64),
+            keys[0],
+            grid,
+            sensor=sensor,
+        )
+    )()
     return m, sig, keys[0], grid
 
 
@@ -145,16 +156,18 @@ def test_plant_sees_the_applied_torque_the_true_state_and_the_same_brush_forces(
     recorded (true) state, with the recorded (clipped) torque and brush_force(key, k): so the
     plant is fed the saturated torque, and noise leaves the brush forces as they were."""
     plant = cast(PlantParams(tau_max=1.0, load_transfer=True, cm_offset=0.01), F64)
-    sensor = cast(SensorParams(sigma_xy=0.002, sigma_phi=0.01, sigma_v=0.005,
-                               sigma_omega=0.02), F64)
+    sensor = cast(
+        SensorParams(sigma_xy=0.002, sigma_phi=0.01, sigma_v=0.005, sigma_omega=0.02), F64
+    )
     m, sig, key, grid = _trace_run(plant, sensor=sensor)
     assert float(m.sat_fraction) > 0.0
     state = [np.asarray(getattr(sig, f)) for f in PlantState._fields]
     for k in (0, 1, 57, 120, 198):
         s_k = PlantState(*(x[k] for x in state))
         tau = jnp.array([sig.tau_R[k], sig.tau_L[k]])
-        nxt = integrate(plant, s_k, tau, brush_force(plant, key, k), sig.t[k], grid.dt,
-                        grid.substeps)
+        nxt = integrate(
+            plant, s_k, tau, brush_force(plant, key, k), sig.t[k], grid.dt, grid.substeps
+        )
         np.testing.assert_allclose(nxt, [x[k + 1] for x in state], rtol=1e-12, atol=1e-14)
 
 
@@ -199,8 +212,13 @@ def test_noise_has_the_stated_std_and_is_fresh_each_sample():
     n = 20000
     _, keys = mc.sample_keys(0, np.array([3]))
     seq = noise_sequence(sensor, keys[0], n)
-    sigmas = (SENSOR["sigma_xy"], SENSOR["sigma_xy"], SENSOR["sigma_phi"], SENSOR["sigma_v"],
-              SENSOR["sigma_omega"])
+    sigmas = (
+        SENSOR["sigma_xy"],
+        SENSOR["sigma_xy"],
+        SENSOR["sigma_phi"],
+        SENSOR["sigma_v"],
+        SENSOR["sigma_omega"],
+    )
     z = np.stack([np.asarray(x) / s for x, s in zip(seq, sigmas)])  # [5, n], N(0, 1) each
     np.testing.assert_array_less(np.abs(z.mean(axis=1)), 4.0 / np.sqrt(n))  # sd 0.007
     np.testing.assert_allclose(z.std(axis=1), 1.0, atol=0.03)  # sd of the sd: 0.005
@@ -246,8 +264,12 @@ def test_metrics_use_the_true_state():
 
 
 def test_extension_keys_round_trip():
-    cfg = load_study({"platform": {"load_transfer": True, "tau_max": 1.38},
-                      "sensor": {"sigma_xy": 0.001, "sigma_omega": 0.01}})
+    cfg = load_study(
+        {
+            "platform": {"load_transfer": True, "tau_max": 1.38},
+            "sensor": {"sigma_xy": 0.001, "sigma_omega": 0.01},
+        }
+    )
     assert cfg.plant.load_transfer is True and cfg.plant.tau_max == 1.38
     assert load_study(tomllib.loads(cfg.to_toml())) == cfg
     default = load_study({})

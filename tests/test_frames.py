@@ -28,6 +28,7 @@ committed = pytest.mark.parametrize("path", COMMITTED, ids=lambda p: p.name)
 def _h5(path: Path) -> dict:
     """The Monte Carlo part of a results file, read straight from HDF5."""
     with h5py.File(path, "r") as f:
+
         def read(name):
             return {k: (v[()], dict(v.attrs)) for k, v in f[name].items()} if name in f else {}
 
@@ -112,8 +113,9 @@ def test_to_xarray_equals_the_h5_arrays(path):
     for t in ref["t"].values():
         np.testing.assert_array_equal(ds["time"].values, t[0])
     cfg = res.config
-    np.testing.assert_allclose(np.diff(ds["time"].values),
-                               cfg.time.control_dt * cfg.study.trace_every, rtol=1e-12)
+    np.testing.assert_allclose(
+        np.diff(ds["time"].values), cfg.time.control_dt * cfg.study.trace_every, rtol=1e-12
+    )
 
 
 @needs_analysis
@@ -139,8 +141,9 @@ def test_time_coordinate_rebuilt_from_the_config_without_a_nominal_run(tmp_path)
     src = ROOT / "results/paper_mc/paper_mc.h5"
     path = _copy(src, tmp_path / "no_nominal.h5", lambda f: f.__delitem__("nominal"))
     ds = open_results(path).to_xarray()
-    np.testing.assert_allclose(ds["time"].values, _h5(src)["t"]["backstepping"][0],
-                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        ds["time"].values, _h5(src)["t"]["backstepping"][0], rtol=0, atol=1e-12
+    )
 
 
 @needs_analysis
@@ -172,8 +175,10 @@ def test_schema_2_file(tmp_path):
     ref = _h5(src)
     df = res.to_pandas()
     assert len(df) == ref["n"] * len(ref["metrics"])
-    np.testing.assert_array_equal(res.to_xarray()["e_pos"].sel(controller="backstepping").values,
-                                  ref["errors"]["backstepping"])
+    np.testing.assert_array_equal(
+        res.to_xarray()["e_pos"].sel(controller="backstepping").values,
+        ref["errors"]["backstepping"],
+    )
 
 
 @needs_analysis
@@ -184,11 +189,9 @@ def test_disagreeing_lengths_are_an_error(tmp_path):
         f["samples/mu_x"] = v
 
     path = _copy(ROOT / "results/paper_mc/paper_mc.h5", tmp_path / "cut.h5", cut)
-    res = open_results(path)
-    with pytest.raises(ResultsError, match="samples/mu_x has 10 samples, expected 1000"):
-        res.to_pandas()
-    with pytest.raises(ResultsError, match="samples/mu_x"):
-        res.to_xarray()
+    # open_results checks every per-sample array against n_samples before any table is made
+    with pytest.raises(ResultsError, match=r"samples/mu_x has shape \(10,\), expected \(1000,\)"):
+        open_results(path)
 
 
 @pytest.mark.parametrize("module, method", [("pandas", "to_pandas"), ("xarray", "to_xarray")])

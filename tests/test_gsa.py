@@ -49,24 +49,39 @@ def test_sobol_indices_match_ishigami():
 
 
 def test_sobol_problem_maps_distributions_and_holds_constants():
-    problem, fixed = sobol_problem([
-        Uncertain("mu_x", "uniform", 0.05, 0.15),
-        Uncertain("mass", "normal", 7.8, 0.2),
-        Uncertain("cm_offset", "uniform", 0.01, 0.01),
-        Uncertain("mu_y", "normal", 0.5, 0.0),
-    ])
-    assert problem == {"num_vars": 2, "names": ["mu_x", "mass"],
-                       "bounds": [[0.05, 0.15], [7.8, 0.2]], "dists": ["unif", "norm"]}
+    problem, fixed = sobol_problem(
+        [
+            Uncertain("mu_x", "uniform", 0.05, 0.15),
+            Uncertain("mass", "normal", 7.8, 0.2),
+            Uncertain("cm_offset", "uniform", 0.01, 0.01),
+            Uncertain("mu_y", "normal", 0.5, 0.0),
+        ]
+    )
+    assert problem == {
+        "num_vars": 2,
+        "names": ["mu_x", "mass"],
+        "bounds": [[0.05, 0.15], [7.8, 0.2]],
+        "dists": ["unif", "norm"],
+    }
     assert fixed == {"cm_offset": 0.01, "mu_y": 0.5}
 
 
 def _tiny_study(tmp_path, uncertainty):
-    body = "\n".join([
-        '[study]', 'name = "tiny"', 'chunk_size = 5', 'controllers = ["backstepping"]',
-        '[time]', 'horizon = 2.0', 'substeps = 2',
-        '[brush]', 'disturbance_fraction = 0.0',  # so pressing_force has no effect at all
-        '[uncertainty]', *uncertainty,
-    ])
+    body = "\n".join(
+        [
+            "[study]",
+            'name = "tiny"',
+            "chunk_size = 5",
+            'controllers = ["backstepping"]',
+            "[time]",
+            "horizon = 2.0",
+            "substeps = 2",
+            "[brush]",
+            "disturbance_fraction = 0.0",  # so pressing_force has no effect at all
+            "[uncertainty]",
+            *uncertainty,
+        ]
+    )
     study = tmp_path / "tiny.toml"
     study.write_text(body)
     return study
@@ -75,19 +90,26 @@ def _tiny_study(tmp_path, uncertainty):
 def test_tiny_robot_gsa_writes_the_group(tmp_path, capsys):
     from ductjax.cli import main
 
-    study = _tiny_study(tmp_path, [
-        "mu_x = { uniform = [0.05, 0.15] }",
-        "pressing_force = { uniform = [10.0, 30.0] }",
-        "cm_offset = { uniform = [0.01, 0.01] }",
-    ])
+    study = _tiny_study(
+        tmp_path,
+        [
+            "mu_x = { uniform = [0.05, 0.15] }",
+            "pressing_force = { uniform = [10.0, 30.0] }",
+            "cm_offset = { uniform = [0.01, 0.01] }",
+        ],
+    )
     out = tmp_path / "gsa.h5"
     assert main(["gsa", str(study), "--out", str(out), "--n-base", "4"]) == 0
     cap = capsys.readouterr()
     assert "mu_x" in cap.out
     # N (D + 2) = 4 (2 + 2) = 16 rows in chunks of 5: progress lines at 5, 10, 15 and 16
     err = [ln for ln in cap.err.splitlines() if ln.startswith("[gsa] backstepping: Saltelli")]
-    assert [ln.split(" samples")[0].split()[-1] for ln in err[:4]] == ["5/16", "10/16",
-                                                                      "15/16", "16/16"]
+    assert [ln.split(" samples")[0].split()[-1] for ln in err[:4]] == [
+        "5/16",
+        "10/16",
+        "15/16",
+        "16/16",
+    ]
     assert "ETA" in err[0] and err[-1].startswith("[gsa] backstepping: Saltelli design done")
     with h5py.File(out, "r") as f:
         assert f.attrs["schema"] == "ductjax-study/2" and "config" in f.attrs

@@ -42,8 +42,7 @@ def _trajectory(n: int) -> dict[str, np.ndarray]:
     tau_L = -0.2 * np.ones(n)
     tau_L[n // 2] = -1.9
     saturated = (k % 3) == 1
-    return dict(e_pos=e_pos, ephi=ephi, ev=ev, ew=ew, tau_R=tau_R, tau_L=tau_L,
-                saturated=saturated)
+    return dict(e_pos=e_pos, ephi=ephi, ev=ev, ew=ew, tau_R=tau_R, tau_L=tau_L, saturated=saturated)
 
 
 def _accumulate(tr: dict[str, np.ndarray], dt: float = DT) -> M.Metrics:
@@ -51,8 +50,14 @@ def _accumulate(tr: dict[str, np.ndarray], dt: float = DT) -> M.Metrics:
     acc = M.accumulator_init(F64)
     for k in range(n):
         acc = M.accumulate(
-            acc, jnp.int32(k), F64(tr["e_pos"][k]), F64(tr["ephi"][k]), F64(tr["ev"][k]),
-            F64(tr["ew"][k]), jnp.array([tr["tau_R"][k], tr["tau_L"][k]], F64), n,
+            acc,
+            jnp.int32(k),
+            F64(tr["e_pos"][k]),
+            F64(tr["ephi"][k]),
+            F64(tr["ev"][k]),
+            F64(tr["ew"][k]),
+            jnp.array([tr["tau_R"][k], tr["tau_L"][k]], F64),
+            n,
             jnp.bool_(tr["saturated"][k]),
         )
     return M.finalize(acc, n, F64(dt))
@@ -66,7 +71,7 @@ def _ss_first(n: int) -> int:
 def _by_hand(tr: dict[str, np.ndarray], dt: float = DT) -> dict[str, float]:
     e = tr["e_pos"]
     n = len(e)
-    ss = e[_ss_first(n):]
+    ss = e[_ss_first(n) :]
     return dict(
         pos_rms=np.sqrt(np.sum(e**2) / n),
         pos_max=np.max(e),
@@ -87,8 +92,7 @@ def test_every_metric_against_numpy(n):
     m = _accumulate(tr)
     want = _by_hand(tr)
     for name, value in want.items():
-        np.testing.assert_allclose(float(getattr(m, name)), value, rtol=1e-14, atol=0,
-                                   err_msg=name)
+        np.testing.assert_allclose(float(getattr(m, name)), value, rtol=1e-14, atol=0, err_msg=name)
     assert int(m.status) == M.STATUS_OK
     assert set(want) | {"status"} == set(M.METRIC_NAMES)  # no metric left unchecked
 
@@ -102,8 +106,10 @@ def test_steady_state_window_when_3k_equals_2n():
     assert float(_accumulate(tr).pos_ss) == pytest.approx((0.6 + 0.7 + 0.8) / 3, abs=1e-15)
 
 
-@pytest.mark.parametrize("n, first", [(3, 2), (6, 4), (9, 6), (10, 7), (11, 8), (12, 8),
-                                      (300, 200), (6000, 4000), (6001, 4001)])
+@pytest.mark.parametrize(
+    "n, first",
+    [(3, 2), (6, 4), (9, 6), (10, 7), (11, 8), (12, 8), (300, 200), (6000, 4000), (6001, 4001)],
+)
 def test_ss_start_is_the_first_sample_of_the_last_third(n, first):
     assert M.ss_start(n) == first == _ss_first(n)
 
@@ -123,16 +129,25 @@ def test_effort_uses_both_sides_and_dt():
     tr = _trajectory(6)
     tr["tau_R"][:] = [1.0, -2.0, 0.0, 0.0, 0.0, 0.0]
     tr["tau_L"][:] = [0.0, 0.0, -3.0, 0.0, 0.0, 0.5]
-    assert float(_accumulate(tr, dt=0.02).effort) == pytest.approx((1 + 4 + 9 + 0.25) * 0.02,
-                                                                  rel=1e-15)
+    assert float(_accumulate(tr, dt=0.02).effort) == pytest.approx(
+        (1 + 4 + 9 + 0.25) * 0.02, rel=1e-15
+    )
 
 
 def test_saturation_is_not_counted_unless_passed():
     """``saturated`` defaults to False: a caller without a torque limit counts none."""
     acc = M.accumulator_init(F64)
     for k in range(3):
-        acc = M.accumulate(acc, jnp.int32(k), F64(0.1), F64(0.0), F64(0.0), F64(0.0),
-                           jnp.array([9.0, -9.0], F64), 3)
+        acc = M.accumulate(
+            acc,
+            jnp.int32(k),
+            F64(0.1),
+            F64(0.0),
+            F64(0.0),
+            F64(0.0),
+            jnp.array([9.0, -9.0], F64),
+            3,
+        )
     assert float(M.finalize(acc, 3, F64(DT)).sat_fraction) == 0.0
 
 
@@ -188,8 +203,7 @@ def _roll(controller, plant: PlantParams, n: int):
     grid = TimeGrid(n_steps=n, dt=DT, substeps=2, trace_every=1)
     path = cast(PaperSine(period=4.0, amplitude=0.3), F64)
     p = cast(plant, F64)
-    return jax.jit(lambda: rollout(p, controller, _cparams(plant), path, jax.random.key(1),
-                                   grid))()
+    return jax.jit(lambda: rollout(p, controller, _cparams(plant), path, jax.random.key(1), grid))()
 
 
 @pytest.mark.parametrize("name", sorted(CONTROLLERS))
@@ -200,9 +214,15 @@ def test_rollout_metrics_are_those_of_its_own_signals(name):
     n = 90
     m, sig = _roll(CONTROLLERS[name], plant, n)
     tau = np.stack([sig.tau_R, sig.tau_L])
-    tr = dict(e_pos=np.hypot(sig.ex, sig.ey), ephi=np.asarray(sig.ephi), ev=np.asarray(sig.ev),
-              ew=np.asarray(sig.eomega), tau_R=tau[0], tau_L=tau[1],
-              saturated=np.any(np.abs(tau) >= plant.tau_max, axis=0))
+    tr = dict(
+        e_pos=np.hypot(sig.ex, sig.ey),
+        ephi=np.asarray(sig.ephi),
+        ev=np.asarray(sig.ev),
+        ew=np.asarray(sig.eomega),
+        tau_R=tau[0],
+        tau_L=tau[1],
+        saturated=np.any(np.abs(tau) >= plant.tau_max, axis=0),
+    )
     want = _by_hand(tr)
     assert 0 < want["sat_fraction"] < 1, "the loop should hit the limit at some samples only"
     assert np.min(tau) < 0 < np.max(tau)

@@ -19,7 +19,8 @@ from ductjax.tracking import wrap_angle
 F64 = jnp.float64
 
 
-def _cparams(plant, gains=Gains(), dt=0.01):
+def _cparams(plant, gains=None, dt=0.01):
+    gains = Gains() if gains is None else gains
     return ControllerParams(gains=cast(gains, F64), model=cast(plant, F64), dt=jnp.float64(dt))
 
 
@@ -31,8 +32,14 @@ def test_straight_line_balances_rolling_resistance(controller):
     path = PaperSine(speed=0.1, amplitude=0.0)
     grid = TimeGrid(n_steps=500, dt=0.01, substeps=10, trace_every=1)
     m, sig = jax.jit(
-        lambda: rollout(cast(plant, F64), CONTROLLERS[controller], _cparams(plant),
-                        cast(path, F64), jax.random.key(0), grid)
+        lambda: rollout(
+            cast(plant, F64),
+            CONTROLLERS[controller],
+            _cparams(plant),
+            cast(path, F64),
+            jax.random.key(0),
+            grid,
+        )
     )()
     R_x = 0.1 * 7.823 * 9.81 * math.tanh(0.1 / 0.01)
     expected = 0.5 * 0.05 * R_x
@@ -132,8 +139,15 @@ def test_closed_loop_against_solve_ivp(controller):
         t = k * dt
         states.append(y)
         tau, cstate, _ = step(cstate, PlantState(*map(jnp.float64, y)), jnp.float64(t))
-        sol = solve_ivp(_rhs_numpy, (t, t + dt), y, method="DOP853", rtol=1e-11, atol=1e-13,
-                        args=(plant, np.asarray(tau), forces[k]))
+        sol = solve_ivp(
+            _rhs_numpy,
+            (t, t + dt),
+            y,
+            method="DOP853",
+            rtol=1e-11,
+            atol=1e-13,
+            args=(plant, np.asarray(tau), forces[k]),
+        )
         y = sol.y[:, -1]
     states = np.array(states)
     rk4 = np.stack([sig.X, sig.Y, sig.phi, sig.v, sig.omega], axis=1)

@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ductjax import load_study, montecarlo as mc
+from ductjax import load_study
+from ductjax import montecarlo as mc
 from ductjax.controllers import CONTROLLERS
 from ductjax.metrics import METRIC_NAMES, STATUS_DIVERGED, STATUS_OK
 from ductjax.params import PlantParams, cast
@@ -17,8 +18,10 @@ def test_chunk_size_does_not_change_any_bit(short_study):
     idx = np.arange(20)
     ref, _ = mc.run_samples(cfg, "backstepping_ipd", idx, pad_to=64)
     for chunk in (3, 8):
-        parts = [mc.run_samples(cfg, "backstepping_ipd", idx[i : i + chunk], pad_to=chunk)[0]
-                 for i in range(0, 20, chunk)]
+        parts = [
+            mc.run_samples(cfg, "backstepping_ipd", idx[i : i + chunk], pad_to=chunk)[0]
+            for i in range(0, 20, chunk)
+        ]
         for m in METRIC_NAMES:
             got = np.concatenate([p[m] for p in parts])
             np.testing.assert_array_equal(got, ref[m], err_msg=f"{m}, chunk {chunk}")
@@ -35,9 +38,12 @@ def test_draws_depend_only_on_seed_and_index(short_study):
 
 
 def test_draws_follow_their_distributions():
-    cfg = load_study({"study": {"n_samples": 4000},
-                      "uncertainty": {"mu_x": {"uniform": [0.05, 0.15]},
-                                      "arm_phase": {"normal": [8.0, 0.5]}}})
+    cfg = load_study(
+        {
+            "study": {"n_samples": 4000},
+            "uncertainty": {"mu_x": {"uniform": [0.05, 0.15]}, "arm_phase": {"normal": [8.0, 0.5]}},
+        }
+    )
     d = mc.draw_samples(cfg, np.arange(4000))
     assert set(d) == {"mu_x", "arm_phase"}
     assert d["mu_x"].min() >= 0.05 and d["mu_x"].max() <= 0.15
@@ -55,8 +61,14 @@ def test_sample_equals_a_single_run(short_study, controller):
     plant = cast(PlantParams(**(dict(cfg.plant.__dict__) | draws)), jnp.float64)
     _, disturbance_keys = mc.sample_keys(cfg.study.seed, np.array([i]))
     m, sig = jax.jit(
-        lambda: rollout(plant, CONTROLLERS[controller], mc.controller_params(cfg),
-                        cast(cfg.reference, jnp.float64), disturbance_keys[0], mc.time_grid(cfg))
+        lambda: rollout(
+            plant,
+            CONTROLLERS[controller],
+            mc.controller_params(cfg),
+            cast(cfg.reference, jnp.float64),
+            disturbance_keys[0],
+            mc.time_grid(cfg),
+        )
     )()
     for name, value in zip(METRIC_NAMES, m):
         np.testing.assert_allclose(batch[name][i], value, rtol=1e-12, err_msg=name)
@@ -95,16 +107,24 @@ def test_one_compile_per_controller_and_device_count_free_bits(tmp_path, assert_
     import sys
 
     study = tmp_path / "s.toml"
-    study.write_text('[study]\nname = "d"\nn_samples = 20\nchunk_size = 16\n'
-                     'trace_samples = 3\n[time]\nhorizon = 2.0\n')
+    study.write_text(
+        '[study]\nname = "d"\nn_samples = 20\nchunk_size = 16\n'
+        "trace_samples = 3\n[time]\nhorizon = 2.0\n"
+    )
     runs = {}
     for n_dev in ("2", "1"):
-        env = os.environ | {"DUCTJAX_CACHE_DIR": "none", "JAX_LOG_COMPILES": "1",
-                            "JAX_NUM_CPU_DEVICES": n_dev}
+        env = os.environ | {
+            "DUCTJAX_CACHE_DIR": "none",
+            "JAX_LOG_COMPILES": "1",
+            "JAX_NUM_CPU_DEVICES": n_dev,
+        }
         out = tmp_path / f"dev{n_dev}.h5"
         runs[n_dev] = subprocess.run(
-            [sys.executable, "-m", "ductjax", "run", str(study), "--out", str(out),
-             "--no-report"], env=env, capture_output=True, text=True)
+            [sys.executable, "-m", "ductjax", "run", str(study), "--out", str(out), "--no-report"],
+            env=env,
+            capture_output=True,
+            text=True,
+        )
         assert runs[n_dev].returncode == 0, runs[n_dev].stderr
     compiles = runs["2"].stderr.count("Finished XLA compilation of jit(batch_rollout)")
     assert compiles == 2, runs["2"].stderr[-2000:]

@@ -33,10 +33,12 @@ def test_plain_lines_name_the_phase_count_rate_eta_and_info():
         p.update(2, objective=0.05, best=0.04498)
     lines = out.getvalue().splitlines()
     # 2 steps in 4 s: 0.5 steps/s, 8 steps left: ETA 16 s
-    assert lines[0] == ("[tune] descend 2/10 steps (20.0%), 0.50 steps/s, ETA 16 s, "
-                        "objective 0.04512, best 0.04498")
-    assert lines[1] == ("[tune] descend 4/10 steps (40.0%), 0.50 steps/s, ETA 12 s, "
-                        "objective 0.05, best 0.04498")
+    assert lines[0] == (
+        "[tune] descend 2/10 steps (20.0%), 0.50 steps/s, ETA 16 s, objective 0.04512, best 0.04498"
+    )
+    assert lines[1] == (
+        "[tune] descend 4/10 steps (40.0%), 0.50 steps/s, ETA 12 s, objective 0.05, best 0.04498"
+    )
     assert lines[2] == "[tune] descend done: 4 steps in 8 s"
     assert len(lines) == 3
 
@@ -125,6 +127,5 @@ def test_run_shows_sample_lines_on_stderr_and_quiet_silences_them(tmp_path, caps
     assert any(ln.startswith("[s] samples 2/4 samples (50.0%)") and "ETA" in ln for ln in err)
     assert any(ln.startswith("[s] samples 4/4 samples (100.0%)") for ln in err)
     assert any(ln.startswith("[s] samples done: 4 samples in") for ln in err)
-    assert cli_main(["run", str(study), "--out", str(out), "--no-report", "--overwrite",
-                     "-q"]) == 0
+    assert cli_main(["run", str(study), "--out", str(out), "--no-report", "--overwrite", "-q"]) == 0
     assert "[s]" not in capsys.readouterr().err

@@ -35,7 +35,10 @@ def test_random_sampling_is_unchanged_and_sobol_is_validated():
     assert a.fingerprint() == b.fingerprint() and a.to_toml() == b.to_toml()
     s = load_study({"study": {"sampling": "sobol"}})
     assert s.fingerprint() != a.fingerprint()
-    for bad, key in [({"sampling": "halton"}, "sampling"), ({"qmc_replicates": 1}, "qmc_replicates")]:
+    for bad, key in [
+        ({"sampling": "halton"}, "sampling"),
+        ({"qmc_replicates": 1}, "qmc_replicates"),
+    ]:
         with pytest.raises(StudyError, match=rf"\[study\] {key}"):
             load_study({"study": bad})
     d = mc.draw_samples(s, np.arange(4000))
@@ -52,10 +55,19 @@ def test_replicate_interval_is_student_t_over_replicates():
 
 
 def test_sobol_study_end_to_end(tmp_path):
-    d = {"study": {"name": "q", "n_samples": 32, "chunk_size": 12, "trace_samples": 0,
-                   "controllers": ["backstepping_ipd"], "sampling": "sobol",
-                   "qmc_replicates": 4, "out": str(tmp_path / "q.h5")},
-         "time": {"horizon": 0.5, "control_dt": 0.02, "substeps": 2}}
+    d = {
+        "study": {
+            "name": "q",
+            "n_samples": 32,
+            "chunk_size": 12,
+            "trace_samples": 0,
+            "controllers": ["backstepping_ipd"],
+            "sampling": "sobol",
+            "qmc_replicates": 4,
+            "out": str(tmp_path / "q.h5"),
+        },
+        "time": {"horizon": 0.5, "control_dt": 0.02, "substeps": 2},
+    }
     r = open_results(run_study(d, progress=False))
     assert r.attrs["sampling"] == "sobol" and r.attrs["qmc_replicates"] == 4
     cfg = load_study(d)
@@ -63,7 +75,11 @@ def test_sobol_study_end_to_end(tmp_path):
     for k, v in want.items():
         np.testing.assert_array_equal(r.samples[k], v)
     s = r.summary["backstepping_ipd"]["pos_rms"]
-    m, lo, hi = replicate_interval(r.metrics["backstepping_ipd"]["pos_rms"],
-                                   r.metrics["backstepping_ipd"]["status"] == 0, 4, np.mean)
+    m, lo, hi = replicate_interval(
+        r.metrics["backstepping_ipd"]["pos_rms"],
+        r.metrics["backstepping_ipd"]["status"] == 0,
+        4,
+        np.mean,
+    )
     assert (s["ci95_lo"], s["ci95_hi"]) == pytest.approx((lo, hi))
     assert "Sobol" in str(s["ci_method"]) and s["p95_ci95_lo"] < s["p95"] < s["p95_ci95_hi"]

@@ -62,7 +62,7 @@ def test_failing_samples_are_failures_and_the_curve_is_the_exact_ccdf():
     sel = r.curve_p > 1e-6
     x, p = r.curve_x[sel], r.curve_p[sel]
     exact = stats.norm.sf(BETA + x)
-    assert np.all(np.abs(np.log(p / exact)) < 3 * math.sqrt(np.sum(r.level_cov ** 2)) + 0.05)
+    assert np.all(np.abs(np.log(p / exact)) < 3 * math.sqrt(np.sum(r.level_cov**2)) + 0.05)
     # extra levels for the curve leave p_fail where the threshold crossed 0
     base = rare.subset_simulation(linear, D, p0=0.1, n_per_level=1000, seed=3)
     assert r.p_fail == base.p_fail and r.n_simulations > base.n_simulations
@@ -86,8 +86,7 @@ def test_disturbance_key_block_moves_cover_the_exact_answer():
     g = _with_disturbance(float(stats.norm.isf(1e-3)))
     covered = 0
     for rep in range(20):
-        r = rare.subset_simulation(g, 4, p0=0.1, n_per_level=2000, seed=100 + rep,
-                                   key_redraw=0.5)
+        r = rare.subset_simulation(g, 4, p0=0.1, n_per_level=2000, seed=100 + rep, key_redraw=0.5)
         lo, hi = rare.lognormal_interval(r.p_fail, r.cov, 0.95)
         covered += lo <= 1e-3 <= hi
     assert covered >= 18
@@ -99,8 +98,12 @@ def test_disturbance_key_redraw_is_unbiased():
     (measured: mean of 20 at N = 8000 is 0.999 ± 0.017 of P; at N = 500-2000 a +15% finite-N
     bias of subset simulation with slowly mixing chains, docs/model.md)."""
     g = _with_disturbance(float(stats.norm.isf(1e-3)))
-    est = np.array([rare.subset_simulation(g, 4, n_per_level=8000, seed=300 + rep,
-                                           key_redraw=0.5).p_fail for rep in range(20)])
+    est = np.array(
+        [
+            rare.subset_simulation(g, 4, n_per_level=8000, seed=300 + rep, key_redraw=0.5).p_fail
+            for rep in range(20)
+        ]
+    )
     assert abs(est.mean() / 1e-3 - 1) < 3 * est.std() / math.sqrt(20) / 1e-3
 
 
@@ -125,8 +128,9 @@ def test_agrees_with_openturns_subset_sampling():
     ot.RandomGenerator.SetSeed(5)
     xs = [f"x{i}" for i in range(D)]
     f = ot.SymbolicFunction(xs, [f"({'+'.join(xs)})/sqrt({D})-{BETA!r}"])
-    event = ot.ThresholdEvent(ot.CompositeRandomVector(f, ot.RandomVector(ot.Normal(D))),
-                              ot.Greater(), 0.0)
+    event = ot.ThresholdEvent(
+        ot.CompositeRandomVector(f, ot.RandomVector(ot.Normal(D))), ot.Greater(), 0.0
+    )
     theirs, ours = [], []
     for rep in range(8):
         algo = ot.SubsetSampling(event)
@@ -149,20 +153,26 @@ def test_agrees_with_openturns_subset_sampling():
 
 def test_rare_section_is_validated():
     assert load_study({"rare": {"p0": 0.2, "n_per_level": 50}}).rare.p0 == 0.2
-    for table, key in [({"p0": 0.3}, "p0"), ({"p0": 1.0}, "p0"), ({"n_per_level": 55}, "n_per_level"),
-                       ({"key_redraw": 2.0}, "key_redraw"), ({"spread": 0.0}, "spread"),
-                       ({"max_levels": 0}, "max_levels"), ({"levels": 3}, "levels"),
-                       ({"curve_down_to": 0.0}, "curve_down_to")]:
+    for table, key in [
+        ({"p0": 0.3}, "p0"),
+        ({"p0": 1.0}, "p0"),
+        ({"n_per_level": 55}, "n_per_level"),
+        ({"key_redraw": 2.0}, "key_redraw"),
+        ({"spread": 0.0}, "spread"),
+        ({"max_levels": 0}, "max_levels"),
+        ({"levels": 3}, "levels"),
+        ({"curve_down_to": 0.0}, "curve_down_to"),
+    ]:
         with pytest.raises(StudyError, match=rf"\[rare\] {key}"):
             load_study({"rare": table})
     # [rare] does not change the samples: the fingerprint, and so resuming, ignore it
-    assert (load_study({"rare": {"n_per_level": 50}}).fingerprint()
-            == load_study({}).fingerprint())
+    assert load_study({"rare": {"n_per_level": 50}}).fingerprint() == load_study({}).fingerprint()
 
 
 def test_isoprobabilistic_map_round_trip():
-    cfg = load_study({"uncertainty": {"mu_y": {"uniform": [0.3, 0.7]},
-                                      "mass": {"normal": [7.8, 0.2]}}})
+    cfg = load_study(
+        {"uncertainty": {"mu_y": {"uniform": [0.3, 0.7]}, "mass": {"normal": [7.8, 0.2]}}}
+    )
     z = np.random.default_rng(1).standard_normal((500, 2))
     x = rare.to_physical(cfg, z)
     assert np.all((x["mu_y"] > 0.3) & (x["mu_y"] < 0.7))
@@ -174,8 +184,9 @@ def test_isoprobabilistic_map_round_trip():
 
 def _cli(*args, cwd):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "ductjax", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True)
+    return subprocess.run(
+        [sys.executable, "-m", "ductjax", *args], cwd=cwd, env=env, capture_output=True, text=True
+    )
 
 
 def test_rare_without_requirements_is_a_one_line_error(tmp_path):
@@ -239,7 +250,8 @@ def test_rare_writes_its_group_into_the_study_file_and_the_report_draws_it(tmp_p
     """Layout end to end on a tiny study (0.5 s horizon): /rare next to the study's groups,
     and the report's P(fail) curve."""
     (tmp_path / "small.toml").write_text(
-        SMALL.format(n=40, limit=0.02, level=20).replace("horizon = 2.0", "horizon = 0.5"))
+        SMALL.format(n=40, limit=0.02, level=20).replace("horizon = 2.0", "horizon = 0.5")
+    )
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     out = _cli("rare", "small.toml", cwd=tmp_path)
     assert out.returncode == 2 and "run `ductjax run small.toml` first" in out.stderr
@@ -271,6 +283,13 @@ def _check_agreement(a, mc, fail, thr, fz):
     # exact Clopper-Pearson)
     assert a["p_fail_lo"] < mc["p_fail_hi"] and mc["p_fail_lo"] < a["p_fail_hi"]
     assert len(thr) == a["n_levels"] - 1
-    assert set(fail) == {"arm_length", "mu_x", "mu_y", "arm_frequency", "arm_phase",
-                         "cm_offset", "pressing_force"}
+    assert set(fail) == {
+        "arm_length",
+        "mu_x",
+        "mu_y",
+        "arm_frequency",
+        "arm_phase",
+        "cm_offset",
+        "pressing_force",
+    }
     assert np.all((fail["mu_y"] >= 0.3) & (fail["mu_y"] <= 0.7))

@@ -67,8 +67,9 @@ def _derivs(path, t):
 
 @pytest.mark.parametrize("radius", [0.05, 0.2])
 def test_duct_route_fillets_are_c2_at_the_joints(radius):
-    path = DuctRoute(segments=(1.5, 1.0, 1.2, 0.8), turns=("left", "right", "right"),
-                     radius=radius, speed=0.1)
+    path = DuctRoute(
+        segments=(1.5, 1.0, 1.2, 0.8), turns=("left", "right", "right"), radius=radius, speed=0.1
+    )
     joints = path.joint_times()
     assert len(joints) == 6
     v = path.speed
@@ -101,8 +102,9 @@ def test_duct_route_fillets_are_c2_at_the_joints(radius):
 
 
 def test_duct_route_follows_its_polyline():
-    path = DuctRoute(segments=(1.5, 1.0, 1.2, 0.8), turns=("left", "right", "right"),
-                     radius=0.1, speed=0.1)
+    path = DuctRoute(
+        segments=(1.5, 1.0, 1.2, 0.8), turns=("left", "right", "right"), radius=0.1, speed=0.1
+    )
     # Vertices (0,0) (1.5,0) (1.5,1) (2.7,1) (2.7,0.2); mid-straight points lie on each edge.
     vertices = np.array([[0, 0], [1.5, 0], [1.5, 1.0], [2.7, 1.0], [2.7, 0.2]])
     headings = [0.0, np.pi / 2, 0.0, -np.pi / 2]
@@ -110,7 +112,7 @@ def test_duct_route_follows_its_polyline():
     ends = np.concatenate([path.joint_times()[0::2], [starts[-1] + 10.0]])
     rs = jax.jit(jax.vmap(path.sample))(jnp.asarray(0.5 * (starts + ends)))
     for i in range(len(starts)):
-        r = jax.tree_util.tree_map(lambda x: x[i], rs)
+        r = jax.tree_util.tree_map(lambda x, i=i: x[i], rs)
         d = np.array([np.cos(headings[i]), np.sin(headings[i])])
         off = np.array([r.X, r.Y]) - vertices[i]
         assert abs(off[0] * d[1] - off[1] * d[0]) < 1e-12  # on the edge's line
@@ -131,20 +133,30 @@ def test_pivot_turn_stops_turns_and_drives_on():
     np.testing.assert_allclose(r.Y[-1], 0.1 * (20 - 8 + 0.5), rtol=1e-12)
 
 
-@pytest.mark.parametrize("kind,keys,message", [
-    ("line", {"speed": 0.0}, "speed: must be > 0"),
-    ("circle", {"radius": -1.0}, "radius: must be > 0"),
-    ("circle", {"turn": "up"}, "turn: must be"),
-    ("figure_eight", {"period": 0.0}, "period: must be > 0"),
-    ("duct_route", {"radius": 0.0}, "radius: must be > 0"),
-    ("duct_route", {"segments": [1.0, 1.0], "turns": []}, "turns: needs one entry per inner vertex \\(1 for 2"),
-    ("duct_route", {"segments": [1.0, 0.3, 1.0], "turns": ["left", "left"]},
-     "segments: segment 2 \\(0.3 m\\) is shorter"),
-    ("duct_route", {"segments": [1.0, "a"]}, "segments: expected a list of numbers"),
-    ("duct_route", {"turns": ["left", "back", "left"]}, "turns: must be"),
-    ("pivot_turn", {"angle": 0.0}, "angle: must be != 0"),
-    ("pivot_turn", {"approach": -1.0}, "approach: must be >= 0"),
-])
+@pytest.mark.parametrize(
+    "kind,keys,message",
+    [
+        ("line", {"speed": 0.0}, "speed: must be > 0"),
+        ("circle", {"radius": -1.0}, "radius: must be > 0"),
+        ("circle", {"turn": "up"}, "turn: must be"),
+        ("figure_eight", {"period": 0.0}, "period: must be > 0"),
+        ("duct_route", {"radius": 0.0}, "radius: must be > 0"),
+        (
+            "duct_route",
+            {"segments": [1.0, 1.0], "turns": []},
+            "turns: needs one entry per inner vertex \\(1 for 2",
+        ),
+        (
+            "duct_route",
+            {"segments": [1.0, 0.3, 1.0], "turns": ["left", "left"]},
+            "segments: segment 2 \\(0.3 m\\) is shorter",
+        ),
+        ("duct_route", {"segments": [1.0, "a"]}, "segments: expected a list of numbers"),
+        ("duct_route", {"turns": ["left", "back", "left"]}, "turns: must be"),
+        ("pivot_turn", {"angle": 0.0}, "angle: must be != 0"),
+        ("pivot_turn", {"approach": -1.0}, "approach: must be >= 0"),
+    ],
+)
 def test_non_physical_path_keys_are_rejected(kind, keys, message):
     with pytest.raises(StudyError, match=f"\\[reference\\] {message}"):
         load_study({"reference": {"kind": kind} | keys})
@@ -152,8 +164,10 @@ def test_non_physical_path_keys_are_rejected(kind, keys, message):
 
 @pytest.mark.parametrize("kind", sorted(PATHS))
 def test_path_keys_round_trip_through_toml(kind):
-    extra = {"duct_route": {"segments": [2, 1.5], "turns": ["right"]},
-             "circle": {"turn": "right"}}.get(kind, {})
+    extra = {
+        "duct_route": {"segments": [2, 1.5], "turns": ["right"]},
+        "circle": {"turn": "right"},
+    }.get(kind, {})
     cfg = load_study({"reference": {"kind": kind} | extra})
     assert load_study(tomllib.loads(cfg.to_toml())) == cfg
     assert load_study(tomllib.loads(cfg.to_toml())).fingerprint() == cfg.fingerprint()
@@ -174,9 +188,13 @@ SMOKE = {
 def test_every_path_runs_closed_loop_with_both_controllers(kind):
     from ductjax.montecarlo import run_nominal
 
-    cfg = load_study({"reference": {"kind": kind} | SMOKE[kind],
-                      "time": {"horizon": 8.0, "substeps": 2},
-                      "study": {"trace_every": 100}})
+    cfg = load_study(
+        {
+            "reference": {"kind": kind} | SMOKE[kind],
+            "time": {"horizon": 8.0, "substeps": 2},
+            "study": {"trace_every": 100},
+        }
+    )
     for controller in cfg.study.controllers:
         metrics, _ = run_nominal(cfg, controller)
         assert int(metrics["status"]) == 0, (kind, controller, metrics)

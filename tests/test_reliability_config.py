@@ -8,10 +8,12 @@ import warnings
 import numpy as np
 import pytest
 import scipy.stats
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import ductjax
-from ductjax import budget, cli, load_study, montecarlo as mc, stats, study
+from ductjax import budget, cli, load_study, stats, study
+from ductjax import montecarlo as mc
 from ductjax.config import _SECTIONS, MAX_SAMPLES, StudyConfig, StudyError
 from ductjax.metrics import METRIC_NAMES, STATUS_OK
 
@@ -35,8 +37,20 @@ def _one_line_error(code: int, err: str, *words: str) -> None:
 # The study file itself
 
 
-@pytest.mark.parametrize("case", ["directory", "binary", "latin-1", "tiny dt", "NUL name",
-                                  "long name", "period 0", "one period", "two periods"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "directory",
+        "binary",
+        "latin-1",
+        "tiny dt",
+        "NUL name",
+        "long name",
+        "period 0",
+        "one period",
+        "two periods",
+    ],
+)
 @pytest.mark.parametrize("command", ["run", "simulate"])
 def test_bad_study_files_are_one_line_and_exit_2(tmp_path, capsys, case, command):
     f = tmp_path / "s.toml"
@@ -92,13 +106,16 @@ def test_n_samples_stays_within_the_sample_indices():
     assert load_study({"study": {"n_samples": 2**32 - 1}}).study.n_samples == 2**32 - 1
 
 
-@pytest.mark.parametrize("section, key, value, words, commands", [
-    ("study", "n_samples", 2**32 - 1, "RK4 steps", ("run",)),
-    ("study", "n_samples", 10**9, "n_samples", ("run",)),
-    ("time", "control_dt", 1e-9, "control_dt", ("run", "simulate")),
-    ("time", "substeps", 10**8, "substeps", ("run",)),
-    ("time", "horizon", 1e6, "[time] horizon", ("run", "simulate")),
-])
+@pytest.mark.parametrize(
+    "section, key, value, words, commands",
+    [
+        ("study", "n_samples", 2**32 - 1, "RK4 steps", ("run",)),
+        ("study", "n_samples", 10**9, "n_samples", ("run",)),
+        ("time", "control_dt", 1e-9, "control_dt", ("run", "simulate")),
+        ("time", "substeps", 10**8, "substeps", ("run",)),
+        ("time", "horizon", 1e6, "[time] horizon", ("run", "simulate")),
+    ],
+)
 def test_studies_that_cannot_fit_are_refused_before_anything_runs(
     tmp_path, capsys, monkeypatch, section, key, value, words, commands
 ):
@@ -122,8 +139,12 @@ def _must_not_run(*args, **kwargs):
 
 
 def test_the_estimate_counts_steps_and_memory():
-    cfg = load_study({"study": {"n_samples": 1000, "chunk_size": 100, "trace_samples": 4,
-                                "trace_every": 10}, "time": {"horizon": 10.0}})
+    cfg = load_study(
+        {
+            "study": {"n_samples": 1000, "chunk_size": 100, "trace_samples": 4, "trace_every": 10},
+            "time": {"horizon": 10.0},
+        }
+    )
     e = budget.estimate(cfg)
     assert e.steps == (1000 + 4 + 1) * 2 * 1000 * 10
     k = 100  # kept steps
@@ -138,9 +159,17 @@ def test_the_estimate_counts_steps_and_memory():
 
 def test_force_runs_a_study_over_the_limits(monkeypatch, tmp_path):
     monkeypatch.setattr(budget, "MAX_SECONDS", 1e-9)
-    cfg = load_study({"study": {"n_samples": 8, "chunk_size": 8, "trace_samples": 0,
-                                "controllers": ["backstepping"]},
-                      "time": {"horizon": 0.05, "substeps": 1}})
+    cfg = load_study(
+        {
+            "study": {
+                "n_samples": 8,
+                "chunk_size": 8,
+                "trace_samples": 0,
+                "controllers": ["backstepping"],
+            },
+            "time": {"horizon": 0.05, "substeps": 1},
+        }
+    )
     with pytest.raises(StudyError, match="--force"):
         study.run_study(cfg, tmp_path / "a.h5", progress=False)
     assert not list(tmp_path.iterdir())
@@ -188,20 +217,25 @@ def test_padding_leaves_the_metrics_bitwise_unchanged():
 # Distributions: the bound holds on every value a distribution can draw
 
 
-@pytest.mark.parametrize("uncertainty, words", [
-    ({"mass": {"normal": [1.0, 5.0]}}, "mass: normal(1.0, 5.0) draws values on the whole"),
-    ({"mu_y": {"normal": [0.5, 0.1]}}, "mu_y must be >= 0"),
-    ({"mu_x": {"uniform": [-0.1, 0.1]}}, "can draw -0.1"),
-    ({"cm_offset": {"uniform": [-0.2, 0.2]}}, "half the smallest track"),
-    ({"cm_offset": {"normal": [0.0, 0.01]}}, "half the smallest track"),
-    ({"cm_offset": {"uniform": [0.0, 0.05]}, "track": {"uniform": [0.08, 0.3]}},
-     "half the smallest track (0.04 m)"),
-    ({"mass": {"truncated_normal": [8.0, 1.0, -1.0, 9.0]}}, "can draw -1.0"),
-    ({"mass": {"truncated_normal": [8.0, 0.0, 7.0, 9.0]}}, "std > 0"),
-    ({"mass": {"truncated_normal": [8.0, 1.0, 9.0, 7.0]}}, "lo < hi"),
-    ({"mass": {"truncated_normal": [0.0, 1.0, 50.0, 51.0]}}, "too far in the tail"),
-    ({"mass": {"truncated_normal": [8.0, 1.0, 7.0]}}, "[mean, std, lo, hi]"),
-])
+@pytest.mark.parametrize(
+    "uncertainty, words",
+    [
+        ({"mass": {"normal": [1.0, 5.0]}}, "mass: normal(1.0, 5.0) draws values on the whole"),
+        ({"mu_y": {"normal": [0.5, 0.1]}}, "mu_y must be >= 0"),
+        ({"mu_x": {"uniform": [-0.1, 0.1]}}, "can draw -0.1"),
+        ({"cm_offset": {"uniform": [-0.2, 0.2]}}, "half the smallest track"),
+        ({"cm_offset": {"normal": [0.0, 0.01]}}, "half the smallest track"),
+        (
+            {"cm_offset": {"uniform": [0.0, 0.05]}, "track": {"uniform": [0.08, 0.3]}},
+            "half the smallest track (0.04 m)",
+        ),
+        ({"mass": {"truncated_normal": [8.0, 1.0, -1.0, 9.0]}}, "can draw -1.0"),
+        ({"mass": {"truncated_normal": [8.0, 0.0, 7.0, 9.0]}}, "std > 0"),
+        ({"mass": {"truncated_normal": [8.0, 1.0, 9.0, 7.0]}}, "lo < hi"),
+        ({"mass": {"truncated_normal": [0.0, 1.0, 50.0, 51.0]}}, "too far in the tail"),
+        ({"mass": {"truncated_normal": [8.0, 1.0, 7.0]}}, "[mean, std, lo, hi]"),
+    ],
+)
 def test_distributions_that_can_break_a_bound_are_refused(uncertainty, words):
     with pytest.raises(StudyError) as info:
         load_study({"uncertainty": uncertainty})
@@ -210,16 +244,27 @@ def test_distributions_that_can_break_a_bound_are_refused(uncertainty, words):
 
 
 def test_distributions_within_their_bounds_are_accepted():
-    cfg = load_study({"uncertainty": {"arm_phase": {"normal": [0.0, 1.0]},
-                                      "mass": {"normal": [7.0, 0.0]},
-                                      "cm_offset": {"truncated_normal": [0.0, 0.05, -0.1, 0.1]}}})
+    cfg = load_study(
+        {
+            "uncertainty": {
+                "arm_phase": {"normal": [0.0, 1.0]},
+                "mass": {"normal": [7.0, 0.0]},
+                "cm_offset": {"truncated_normal": [0.0, 0.05, -0.1, 0.1]},
+            }
+        }
+    )
     assert {u.name: u.support() for u in cfg.uncertainty} == {
-        "mass": (7.0, 7.0), "arm_phase": (-math.inf, math.inf), "cm_offset": (-0.1, 0.1)}
+        "mass": (7.0, 7.0),
+        "arm_phase": (-math.inf, math.inf),
+        "cm_offset": (-0.1, 0.1),
+    }
     assert load_study(ductjax.config.tomllib.loads(cfg.to_toml())) == cfg
 
 
-@pytest.mark.parametrize("mean, sd, lo, hi", [
-    (8.0, 0.5, 7.0, 9.0), (1.0, 5.0, 0.1, 20.0), (0.0, 1.0, 3.0, 4.0), (0.0, 1.0, -6.0, -5.0)])
+@pytest.mark.parametrize(
+    "mean, sd, lo, hi",
+    [(8.0, 0.5, 7.0, 9.0), (1.0, 5.0, 0.1, 20.0), (0.0, 1.0, 3.0, 4.0), (0.0, 1.0, -6.0, -5.0)],
+)
 def test_truncated_normal_draws_follow_scipy_truncnorm(mean, sd, lo, hi):
     n = 4000
     tn = load_study({"uncertainty": {"arm_phase": {"truncated_normal": [mean, sd, lo, hi]}}})
@@ -239,8 +284,9 @@ def test_uniform_and_normal_draws_are_unchanged():
     with U and Z drawn by jax.random from fold_in(plant_key, j)."""
     import jax
 
-    cfg = load_study({"uncertainty": {"mu_x": {"uniform": [0.05, 0.15]},
-                                      "arm_phase": {"normal": [1.0, 2.0]}}})
+    cfg = load_study(
+        {"uncertainty": {"mu_x": {"uniform": [0.05, 0.15]}, "arm_phase": {"normal": [1.0, 2.0]}}}
+    )
     d = mc.draw_samples(cfg, np.arange(5))
     pk, _ = mc.sample_keys(0, np.arange(5))
     j_mu, j_phase = ductjax.config.UNCERTAIN_KEYS.index("mu_x"), 12
@@ -258,8 +304,9 @@ def test_uniform_and_normal_draws_are_unchanged():
 
 
 def test_a_failed_sample_has_no_metrics_and_no_warnings(recwarn):
-    cfg = load_study({"study": {"n_samples": 8}, "time": {"horizon": 0.1, "substeps": 2},
-                      "gains": {"k1": 1e300}})
+    cfg = load_study(
+        {"study": {"n_samples": 8}, "time": {"horizon": 0.1, "substeps": 2}, "gains": {"k1": 1e300}}
+    )
     metrics = {c: mc.run_samples(cfg, c, np.arange(8))[0] for c in cfg.study.controllers}
     for c, m in metrics.items():
         assert np.all(m["status"] != STATUS_OK), c
@@ -270,8 +317,9 @@ def test_a_failed_sample_has_no_metrics_and_no_warnings(recwarn):
         warnings.simplefilter("error")
         summary, paired = study.summarize_metrics(cfg, metrics)
         # even raw inf metrics, as an older file may hold, do not warn
-        stats.paired_difference(np.full(8, np.inf), np.full(8, np.inf), np.zeros(8, bool),
-                                np.random.default_rng(0))
+        stats.paired_difference(
+            np.full(8, np.inf), np.full(8, np.inf), np.zeros(8, bool), np.random.default_rng(0)
+        )
     assert summary["backstepping"]["pos_rms"]["n_ok"] == 0
     assert paired["pos_rms"]["n_ok"] == 0
 
@@ -280,15 +328,25 @@ def test_a_failed_sample_has_no_metrics_and_no_warnings(recwarn):
 # Fuzzing the parser: load_study returns a valid config or raises StudyError, nothing else
 
 _SPECIAL_FLOATS = st.sampled_from(
-    [math.nan, math.inf, -math.inf, 5e-324, -5e-324, 1e308, -1e308, -0.0, 0.0, 1e-9, 1e300])
+    [math.nan, math.inf, -math.inf, 5e-324, -5e-324, 1e308, -1e308, -0.0, 0.0, 1e-9, 1e300]
+)
 _SCALARS = st.one_of(
-    st.none(), st.booleans(), st.integers(), st.integers(min_value=-2**70, max_value=2**70),
-    st.floats(allow_nan=True, allow_infinity=True), _SPECIAL_FLOATS,
-    st.text(max_size=8), st.binary(max_size=4))
+    st.none(),
+    st.booleans(),
+    st.integers(),
+    st.integers(min_value=-(2**70), max_value=2**70),
+    st.floats(allow_nan=True, allow_infinity=True),
+    _SPECIAL_FLOATS,
+    st.text(max_size=8),
+    st.binary(max_size=4),
+)
 _JUNK = st.recursive(
-    _SCALARS, lambda inner: st.one_of(st.lists(inner, max_size=4),
-                                      st.dictionaries(st.text(max_size=6), inner, max_size=3)),
-    max_leaves=8)
+    _SCALARS,
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=6), inner, max_size=3)
+    ),
+    max_leaves=8,
+)
 
 
 def _plausible(default):
@@ -297,24 +355,29 @@ def _plausible(default):
     if isinstance(default, bool):
         return st.booleans()
     if isinstance(default, int):
-        return st.one_of(st.integers(-2, 2 * default + 2), st.sampled_from(
-            [0, 1, 2**32 - 1, 2**32, 10**9, 10**12, -1]))
+        return st.one_of(
+            st.integers(-2, 2 * default + 2),
+            st.sampled_from([0, 1, 2**32 - 1, 2**32, 10**9, 10**12, -1]),
+        )
     if isinstance(default, float):
         return st.one_of(st.floats(-2 * abs(default) - 1, 2 * abs(default) + 1), _SPECIAL_FLOATS)
     if isinstance(default, str):
-        return st.one_of(st.just(default), st.text(max_size=6),
-                         st.sampled_from(["a\0b", "n" * 300, ".x", "x/y", "backstepping"]))
+        return st.one_of(
+            st.just(default),
+            st.text(max_size=6),
+            st.sampled_from(["a\0b", "n" * 300, ".x", "x/y", "backstepping"]),
+        )
     if isinstance(default, list):
-        return st.lists(st.sampled_from(["backstepping", "backstepping_ipd", "nope"]),
-                        max_size=3)
+        return st.lists(st.sampled_from(["backstepping", "backstepping_ipd", "nope"]), max_size=3)
     return _JUNK
 
 
 def _section(section: str):
     if section == "uncertainty":
         dists = st.sampled_from(["uniform", "normal", "truncated_normal", "lognormal"])
-        numbers = st.lists(st.one_of(_SPECIAL_FLOATS, st.floats(-10, 10), st.integers(-3, 3)),
-                           max_size=5)
+        numbers = st.lists(
+            st.one_of(_SPECIAL_FLOATS, st.floats(-10, 10), st.integers(-3, 3)), max_size=5
+        )
         spec = st.one_of(st.dictionaries(dists, numbers, min_size=1, max_size=2), _JUNK)
         keys = st.sampled_from(list(ductjax.config.UNCERTAIN_KEYS) + ["bogus"])
         return st.dictionaries(keys, spec, max_size=4)

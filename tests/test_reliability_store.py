@@ -20,10 +20,21 @@ from ductjax.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 EVERY_GROUP = ROOT / "results" / "paper_mc" / "paper_mc.h5"  # holds /sensitivity, /tuning, /gsa
-STUDY = ("[study]\nname = \"tiny\"\nn_samples = 16\nchunk_size = 8\n[time]\nhorizon = 2.0\n"
-         "[sensitivity]\nfd_samples = 1\n[tuning]\nn_train = 2\nn_heldout = 3\nsteps = 1\n")
-GROUPS = ("errors", "gsa", "metrics", "nominal", "samples", "sensitivity", "summary", "traces",
-          "tuning")
+STUDY = (
+    '[study]\nname = "tiny"\nn_samples = 16\nchunk_size = 8\n[time]\nhorizon = 2.0\n'
+    "[sensitivity]\nfd_samples = 1\n[tuning]\nn_train = 2\nn_heldout = 3\nsteps = 1\n"
+)
+GROUPS = (
+    "errors",
+    "gsa",
+    "metrics",
+    "nominal",
+    "samples",
+    "sensitivity",
+    "summary",
+    "traces",
+    "tuning",
+)
 
 
 def _env() -> dict:
@@ -62,10 +73,12 @@ def _groups(path: Path) -> dict[str, bytes]:
     """Each top-level group of ``path`` but /nominal, as the bytes of its datasets."""
     out = {}
     with h5py.File(path, "r") as f:
+
         def visit(name, obj):
             if isinstance(obj, h5py.Dataset):
                 v = np.asarray(obj[()])
                 out[name] = repr(v.tolist()).encode() if v.dtype.kind == "O" else v.tobytes()
+
         f.visititems(visit)
     return out
 
@@ -139,11 +152,14 @@ def test_report_changes_no_results_file(full, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("cmd, extra, group", [
-    ("sensitivity", [], "sensitivity"),
-    ("tune", [], "tuning"),
-    ("gsa", ["--n-base", "2"], "gsa"),
-])
+@pytest.mark.parametrize(
+    "cmd, extra, group",
+    [
+        ("sensitivity", [], "sensitivity"),
+        ("tune", [], "tuning"),
+        ("gsa", ["--n-base", "2"], "gsa"),
+    ],
+)
 def test_group_commands_replace_only_their_group(full, cmd, extra, group):
     study, path = full
     before = _groups(path)
@@ -170,8 +186,12 @@ with store.writer_lock(sys.argv[1]):
 
 
 def _hold(out: Path, seconds: float) -> subprocess.Popen:
-    p = subprocess.Popen([sys.executable, "-c", _HOLDER, str(out), str(seconds)],
-                         stdout=subprocess.PIPE, text=True, env=_env())
+    p = subprocess.Popen(
+        [sys.executable, "-c", _HOLDER, str(out), str(seconds)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=_env(),
+    )
     assert p.stdout.readline().strip() == "locked"
     return p
 
@@ -182,9 +202,14 @@ def test_a_second_writer_is_refused_at_once(built, tmp_path, capsys):
     holder = _hold(out, 600)
     try:
         t0 = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "ductjax", "run", str(study), "--out",
-                            str(out), "--no-report"], capture_output=True, text=True,
-                           env=_env(), timeout=300, check=False)
+        r = subprocess.run(
+            [sys.executable, "-m", "ductjax", "run", str(study), "--out", str(out), "--no-report"],
+            capture_output=True,
+            text=True,
+            env=_env(),
+            timeout=300,
+            check=False,
+        )
         assert r.returncode == 2, r.stderr
         assert r.stderr.strip() == r.stderr.strip().splitlines()[0]
         assert f"in use by process {holder.pid}" in r.stderr
@@ -193,8 +218,13 @@ def test_a_second_writer_is_refused_at_once(built, tmp_path, capsys):
         # Every command that writes takes the same lock.
         shutil.copyfile(built[1], out)
         before = out.read_bytes()
-        for cmd in (["simulate"], ["run", "--overwrite"], ["sensitivity"], ["tune"],
-                    ["gsa", "--n-base", "2"]):
+        for cmd in (
+            ["simulate"],
+            ["run", "--overwrite"],
+            ["sensitivity"],
+            ["tune"],
+            ["gsa", "--n-base", "2"],
+        ):
             assert main([cmd[0], str(study), "--out", str(out), *cmd[1:]]) == 2, cmd
             assert f"in use by process {holder.pid}" in _one_line_error(capsys), cmd
         assert out.read_bytes() == before
@@ -241,8 +271,10 @@ def test_two_concurrent_runs_one_writes_the_other_is_refused(tmp_path):
     study.write_text(STUDY.replace("n_samples = 16", "n_samples = 64"))
     out = tmp_path / "tiny.h5"
     cmd = [sys.executable, "-m", "ductjax", "run", str(study), "--out", str(out), "--no-report"]
-    procs = [subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                              env=_env()) for _ in range(2)]
+    procs = [
+        subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=_env())
+        for _ in range(2)
+    ]
     res = [(p.wait(timeout=600), p.stderr.read()) for p in procs]
     codes = sorted(rc for rc, _ in res)
     assert codes == [0, 2], res
@@ -359,8 +391,9 @@ def test_a_folder_as_out_is_refused_before_computing(built, tmp_path, capsys, cm
     assert sorted(p.name for p in tmp_path.iterdir()) == ["folder.h5"]
 
 
-@pytest.mark.parametrize("cmd", [["run", "--overwrite", "--no-report"],
-                                 ["simulate", "--overwrite"]])
+@pytest.mark.parametrize(
+    "cmd", [["run", "--overwrite", "--no-report"], ["simulate", "--overwrite"]]
+)
 def test_overwrite_refuses_a_file_that_is_not_a_results_file(built, tmp_path, capsys, cmd):
     study, _, _ = built
     out = tmp_path / "notes.h5"
@@ -380,10 +413,8 @@ def _dead_pid() -> int:
 def test_stale_temporaries_of_dead_processes_are_removed(full):
     study, path = full
     dead, alive = _dead_pid(), os.getppid()
-    stale = [path.with_name(f"{path.name}.tmp-{dead}"),
-             path.with_name(f"report.html.tmp-{dead}")]
-    live = [path.with_name(f"{path.name}.tmp-{alive}"),
-            path.with_name(f"report.html.tmp-{alive}")]
+    stale = [path.with_name(f"{path.name}.tmp-{dead}"), path.with_name(f"report.html.tmp-{dead}")]
+    live = [path.with_name(f"{path.name}.tmp-{alive}"), path.with_name(f"report.html.tmp-{alive}")]
     for p in stale + live:
         p.write_text("half")
     assert main(["simulate", str(study), "--out", str(path)]) == 0
@@ -425,15 +456,18 @@ def test_an_interrupted_report_is_finished_by_the_rerun(built, tmp_path, capsys,
 # ----------------------------------------------------------------------------------------
 # open_results on mutated files: it reads them or raises ResultsError, nothing else
 
+
 def _objects(path: Path) -> tuple[list[str], list[tuple[str, str]], list[str]]:
     """(every group and dataset, every (object, attribute), every dataset) of a file."""
     names, attrs, datasets = [], [("/", a) for a in h5py.File(path, "r").attrs], []
     with h5py.File(path, "r") as f:
+
         def visit(name, obj):
             names.append(name)
             attrs.extend((name, a) for a in obj.attrs)
             if isinstance(obj, h5py.Dataset):
                 datasets.append(name)
+
         f.visititems(visit)
     return names, attrs, datasets
 
@@ -473,12 +507,14 @@ def _mutate(base: Path, data: bytes, objects, kind: str, draw, dst: Path) -> Non
                 f[name] = v
 
 
-@settings(max_examples=60, deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(kind=st.sampled_from(["flip", "truncate", "remove_object", "remove_attribute",
-                             "wrong_shape"]), data=st.data())
-def test_open_results_reads_a_mutated_file_or_raises_results_error(fuzz_base, tmp_path, kind,
-                                                                    data):
+@settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    kind=st.sampled_from(["flip", "truncate", "remove_object", "remove_attribute", "wrong_shape"]),
+    data=st.data(),
+)
+def test_open_results_reads_a_mutated_file_or_raises_results_error(fuzz_base, tmp_path, kind, data):
     base, raw, objects = fuzz_base
     dst = tmp_path / "mutated.h5"
     _mutate(base, raw, objects, kind, data.draw, dst)

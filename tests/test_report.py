@@ -18,19 +18,30 @@ from ductjax.report import headline, write_report
 from ductjax.store import write_group
 
 ROOT = Path(__file__).resolve().parents[1]
-NOMINAL = ["fig6a_trajectory", "fig6b_velocity_error", "fig6c_posture_angle",
-           "fig6d_motor_torque", "fig7_position_error"]
+NOMINAL = [
+    "fig6a_trajectory",
+    "fig6b_velocity_error",
+    "fig6c_posture_angle",
+    "fig6d_motor_torque",
+    "fig7_position_error",
+]
 MC = ["mc_distributions", "mc_paired_difference", "mc_error_band", "mc_pos_rms_vs_parameters"]
-OPTIONAL = ["sensitivity_elasticity_backstepping", "sensitivity_elasticity_backstepping_ipd",
-            "sensitivity_param_grad", "tuning_history", "gsa_sobol"]
-TINY = {"study": {"name": "tiny", "n_samples": 8, "chunk_size": 8, "trace_samples": 2},
-        "time": {"horizon": 3.0}}
+OPTIONAL = [
+    "sensitivity_elasticity_backstepping",
+    "sensitivity_elasticity_backstepping_ipd",
+    "sensitivity_param_grad",
+    "tuning_history",
+    "gsa_sobol",
+]
+TINY = {
+    "study": {"name": "tiny", "n_samples": 8, "chunk_size": 8, "trace_samples": 2},
+    "time": {"horizon": 3.0},
+}
 
 
 @pytest.fixture(scope="module")
 def study_file(tmp_path_factory):
-    return ductjax.run_study(TINY, out=tmp_path_factory.mktemp("study") / "tiny.h5",
-                             progress=False)
+    return ductjax.run_study(TINY, out=tmp_path_factory.mktemp("study") / "tiny.h5", progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -50,24 +61,50 @@ def extended_report(study_file, tmp_path_factory):
     n = int(res.attrs["n_samples"])
     params = sorted(res.samples)
     sens = {}
-    for c, gains in (("backstepping", ["k1", "k2", "k3", "k4"]),
-                     ("backstepping_ipd", ["k1", "k2", "k3", "k4", "kp", "Ti", "Td", "eta"])):
+    for c, gains in (
+        ("backstepping", ["k1", "k2", "k3", "k4"]),
+        ("backstepping_ipd", ["k1", "k2", "k3", "k4", "kp", "Ti", "Td", "eta"]),
+    ):
         g = np.linspace(-0.3, 0.5, len(gains))
-        sens[c] = {"attrs": {"metric": "pos_rms", "J": 0.01},
-                   "gain_names": np.array(gains), "grad": g, "elasticity": g,
-                   "fd_grad": g, "fd_rel_err": np.full(len(gains), 1e-6),
-                   "param_grad": {p: np.linspace(0.1, 1.0 + i, n) for i, p in enumerate(params)}}
+        sens[c] = {
+            "attrs": {"metric": "pos_rms", "J": 0.01},
+            "gain_names": np.array(gains),
+            "grad": g,
+            "elasticity": g,
+            "fd_grad": g,
+            "fd_rel_err": np.full(len(gains), 1e-6),
+            "param_grad": {p: np.linspace(0.1, 1.0 + i, n) for i, p in enumerate(params)},
+        }
     write_group(path, "sensitivity", sens)
     tune_gains = ["k1", "k2", "k3", "k4", "kp", "Ti", "Td", "eta"]
-    write_group(path, "tuning", {"backstepping_ipd": {
-        "attrs": {"heldout_J_initial": 0.03, "heldout_J_tuned": 0.02},
-        "gain_names": np.array(tune_gains), "initial": np.ones(8), "tuned": np.full(8, 1.5),
-        "history": np.exp(-np.arange(10) / 4.0)}})
+    write_group(
+        path,
+        "tuning",
+        {
+            "backstepping_ipd": {
+                "attrs": {"heldout_J_initial": 0.03, "heldout_J_tuned": 0.02},
+                "gain_names": np.array(tune_gains),
+                "initial": np.ones(8),
+                "tuned": np.full(8, 1.5),
+                "history": np.exp(-np.arange(10) / 4.0),
+            }
+        },
+    )
     k = len(params)
-    write_group(path, "gsa", {c: {"names": np.array(params), "S1": np.linspace(0.05, 0.4, k),
-                                  "S1_conf": np.full(k, 0.02), "ST": np.linspace(0.1, 0.5, k),
-                                  "ST_conf": np.full(k, 0.03)}
-                              for c in ("backstepping", "backstepping_ipd")})
+    write_group(
+        path,
+        "gsa",
+        {
+            c: {
+                "names": np.array(params),
+                "S1": np.linspace(0.05, 0.4, k),
+                "S1_conf": np.full(k, 0.02),
+                "ST": np.linspace(0.1, 0.5, k),
+                "ST_conf": np.full(k, 0.03),
+            }
+            for c in ("backstepping", "backstepping_ipd")
+        },
+    )
     write_report(path, d / "out")
     return d / "out"
 
@@ -138,9 +175,16 @@ def test_html_parses_and_embeds_every_figure(report_dir, study_file):
     # the headline is computed from /summary/paired pos_rms
     assert headline(res.summary, res.paired).replace("'", "&#x27;") in text
     # the resolved configuration, escaped, and the provenance
-    assert 'name = &quot;tiny&quot;' in text and "[uncertainty" in text
-    for key in ("ductjax_version", "jax_version", "seed", "created", "backend", "devices",
-                "wall_time_s"):
+    assert "name = &quot;tiny&quot;" in text and "[uncertainty" in text
+    for key in (
+        "ductjax_version",
+        "jax_version",
+        "seed",
+        "created",
+        "backend",
+        "devices",
+        "wall_time_s",
+    ):
         assert f">{key}<" in text
     # the summary table: mean with 95% CI, p50, p95, n_ok, for both controllers
     s = res.summary["backstepping_ipd"]["pos_rms"]
@@ -163,8 +207,9 @@ def test_report_with_sensitivity_tuning_and_gsa_groups(extended_report):
 
 
 def test_simulate_file_reports_nominal_figures_only(tmp_path):
-    path, _ = ductjax.simulate({"study": {"name": "nom"}, "time": {"horizon": 3.0}},
-                               tmp_path / "nom.h5")
+    path, _ = ductjax.simulate(
+        {"study": {"name": "nom"}, "time": {"horizon": 3.0}}, tmp_path / "nom.h5"
+    )
     page = write_report(path, tmp_path / "out", fmt="svg")
     assert _figures(tmp_path / "out", "svg") == set(NOMINAL)
     p = _parse(page)
@@ -188,7 +233,8 @@ def test_samples_that_all_failed_draw_no_empty_figures(study_file, tmp_path):
         res.metrics[c]["status"][:] = 2  # diverged
     for m in res.paired["backstepping_ipd"]:
         res.paired["backstepping_ipd"][m] = dict(
-            mean=np.nan, ci95_lo=np.nan, ci95_hi=np.nan, win_rate=np.nan, n_ok=0)
+            mean=np.nan, ci95_lo=np.nan, ci95_hi=np.nan, win_rate=np.nan, n_ok=0
+        )
     page = write_report(res, tmp_path)
     assert _figures(tmp_path) == set(NOMINAL)
     assert "No paired backstepping / backstepping_ipd samples finished ok" in page.read_text()
@@ -196,16 +242,23 @@ def test_samples_that_all_failed_draw_no_empty_figures(study_file, tmp_path):
 
 @pytest.mark.parametrize(
     "pos_rms_diff, winner",
-    [((0.012, 0.009, 0.015, 1.0), "backstepping + I-PD is more robust"),
-     ((-0.004, -0.006, -0.002, 0.1), "backstepping is more robust"),
-     ((0.001, -0.002, 0.004, 0.6), "No clear difference")],
+    [
+        ((0.012, 0.009, 0.015, 1.0), "backstepping + I-PD is more robust"),
+        ((-0.004, -0.006, -0.002, 0.1), "backstepping is more robust"),
+        ((0.001, -0.002, 0.004, 0.6), "No clear difference"),
+    ],
 )
 def test_headline_names_the_winner_and_the_margin(pos_rms_diff, winner):
     d, lo, hi, win = pos_rms_diff
-    summary = {c: {"pos_rms": {"mean": m, "p95": 2 * m}}
-               for c, m in (("backstepping", 0.04), ("backstepping_ipd", 0.04 - d))}
-    paired = {"backstepping_ipd": {
-        "pos_rms": {"mean": d, "ci95_lo": lo, "ci95_hi": hi, "win_rate": win, "n_ok": 40}}}
+    summary = {
+        c: {"pos_rms": {"mean": m, "p95": 2 * m}}
+        for c, m in (("backstepping", 0.04), ("backstepping_ipd", 0.04 - d))
+    }
+    paired = {
+        "backstepping_ipd": {
+            "pos_rms": {"mean": d, "ci95_lo": lo, "ci95_hi": hi, "win_rate": win, "n_ok": 40}
+        }
+    }
     text = headline(summary, paired)
     assert text.startswith(winner)
     assert f"{1000 * abs(d):.3g} mm" in text and f"{100 * win:.0f}%" in text
@@ -216,8 +269,13 @@ def test_headline_names_the_winner_and_the_margin(pos_rms_diff, winner):
 
 def _cli(*args):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "ductjax", "report", *map(str, args)],
-                          capture_output=True, text=True, env=env, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "ductjax", "report", *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
 
 
 def test_bad_files_exit_2_with_one_line(tmp_path):
@@ -227,8 +285,11 @@ def test_bad_files_exit_2_with_one_line(tmp_path):
     with h5py.File(other, "w") as f:
         f.attrs["schema"] = "someone-else/3"
         f.create_dataset("x", data=np.arange(3))
-    for path, words in ((text, "not an HDF5 file"), (other, "schema is 'someone-else/3'"),
-                        (tmp_path / "missing.h5", "no such results file")):
+    for path, words in (
+        (text, "not an HDF5 file"),
+        (other, "schema is 'someone-else/3'"),
+        (tmp_path / "missing.h5", "no such results file"),
+    ):
         r = _cli(path, "--out", tmp_path / "out")
         assert r.returncode == 2, r.stderr
         lines = r.stderr.strip().splitlines()
@@ -251,10 +312,12 @@ def _rows(text: str, start: str, end: str = "</table>") -> list[list[str]]:
     """The cells (tags stripped) of the first table after ``start``."""
     import re
 
-    body = text[text.index(start):]
-    body = body[body.index("<table>"):body.index(end)]
-    return [[re.sub(r"<[^>]+>", "", c).strip() for c in re.findall(r"<t[dh][^>]*>(.*?)</t[dh]>", r)]
-            for r in re.findall(r"<tr[^>]*>(.*?)</tr>", body, re.S)]
+    body = text[text.index(start) :]
+    body = body[body.index("<table>") : body.index(end)]
+    return [
+        [re.sub(r"<[^>]+>", "", c).strip() for c in re.findall(r"<t[dh][^>]*>(.*?)</t[dh]>", r)]
+        for r in re.findall(r"<tr[^>]*>(.*?)</tr>", body, re.S)
+    ]
 
 
 def test_paper_report_tuning_table_compares_paper_and_tuned_gains(paper_report):
@@ -266,20 +329,25 @@ def test_paper_report_tuning_table_compares_paper_and_tuned_gains(paper_report):
         initial, tuned = g["initial"][...], g["tuned"][...]
 
     def ci(k):
-        return (f"{a[k]:.4g} [{a[k + '_ci95_lo']:.4g}, {a[k + '_ci95_hi']:.4g}]")
+        return f"{a[k]:.4g} [{a[k + '_ci95_lo']:.4g}, {a[k + '_ci95_hi']:.4g}]"
 
     rows = _rows(text, "Robust gain tuning")
     assert rows[0][1:-1] == names and "held-out mean pos_rms [m] [95% CI]" == rows[0][-1]
-    assert rows[1] == ["paper gains (the study's)", *(f"{v:.4g}" for v in initial),
-                       ci("heldout_J_initial")]
+    assert rows[1] == [
+        "paper gains (the study's)",
+        *(f"{v:.4g}" for v in initial),
+        ci("heldout_J_initial"),
+    ]
     assert rows[2] == ["tuned gains", *(f"{v:.4g}" for v in tuned), ci("heldout_J_tuned")]
     n_held = int(a["heldout_stop"] - a["heldout_start"])
     assert rows[3][0].startswith("improvement (paired")
-    assert rows[3][1] == (f"tuned better on {100 * a['heldout_win_rate']:.0f} % of the "
-                          f"{n_held} held-out samples (win rate {a['heldout_win_rate']:.4g})")
+    assert rows[3][1] == (
+        f"tuned better on {100 * a['heldout_win_rate']:.0f} % of the "
+        f"{n_held} held-out samples (win rate {a['heldout_win_rate']:.4g})"
+    )
     assert rows[3][2] == ci("heldout_improvement")
     # the raw attributes are still there, folded away
-    tuning = text[text.index("Robust gain tuning"):text.index("Gain sensitivity")]
+    tuning = text[text.index("Robust gain tuning") : text.index("Gain sensitivity")]
     assert "<details><summary>All tuning attributes</summary>" in tuning
     assert tuning.index("heldout_J_initial_ci95_hi") > tuning.index("<details>")
 
@@ -294,17 +362,21 @@ def test_paper_report_sensitivity_and_gsa_lead_with_the_most_influential(paper_r
         q = f["gsa"]["backstepping_ipd"]
         params = [n.decode() if isinstance(n, bytes) else str(n) for n in q["names"][...]]
         top_param = params[int(np.argmax(q["ST"][...]))]
-    sens = text[text.index("<h2>Gain sensitivity</h2>"):text.index("<h2>Global sensitivity</h2>")]
-    lead = sens[sens.index('<p class="lead">'):sens.index("</p>")]
+    sens = text[text.index("<h2>Gain sensitivity</h2>") : text.index("<h2>Global sensitivity</h2>")]
+    lead = sens[sens.index('<p class="lead">') : sens.index("</p>")]
     from ductjax.plots import label_of
 
-    assert (f"{top_gain} for {label_of('backstepping')} (elasticity "
-            f"{e[np.argmax(np.abs(e))]:+.3g}") in lead
+    assert (
+        f"{top_gain} for {label_of('backstepping')} (elasticity {e[np.argmax(np.abs(e))]:+.3g}"
+    ) in lead
     # headline, then the figures, then the details
-    assert sens.index("lead") < sens.index('id="sensitivity_elasticity_backstepping"') < \
-        sens.index("<details>")
-    gsa = text[text.index("<h2>Global sensitivity</h2>"):]
-    lead = gsa[gsa.index('<p class="lead">'):gsa.index("</p>")]
+    assert (
+        sens.index("lead")
+        < sens.index('id="sensitivity_elasticity_backstepping"')
+        < sens.index("<details>")
+    )
+    gsa = text[text.index("<h2>Global sensitivity</h2>") :]
+    lead = gsa[gsa.index('<p class="lead">') : gsa.index("</p>")]
     assert f"{top_param} for {label_of('backstepping_ipd')} (ST" in lead
     assert gsa.index("lead") < gsa.index('id="gsa_sobol"') < gsa.index("<details>")
     # the section figures are not repeated in the grid
@@ -356,15 +428,30 @@ def test_paper_report_renders_in_headless_chromium(paper_report):
     text, out = paper_report
     page = out / "check.html"  # a copy with the check script: report.html stays as written
     page.write_text(text.replace("</body>", _BROWSER_CHECK + "</body>"))
-    flags = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
-             "--virtual-time-budget=10000"]
-    dom = subprocess.run([*flags, "--window-size=1300,2000", "--dump-dom", page.as_uri()],
-                         capture_output=True, text=True, timeout=120, check=True).stdout
+    flags = [
+        chromium,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--hide-scrollbars",
+        "--virtual-time-budget=10000",
+    ]
+    dom = subprocess.run(
+        [*flags, "--window-size=1300,2000", "--dump-dom", page.as_uri()],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    ).stdout
     check = json.loads(re.search(r'<pre id="browser-check">([^<]*)</pre>', dom).group(1))
     assert check["width"] == 1300
     assert check["images"] == text.count("<img ") > 0 and check["unloaded"] == 0
     assert check["overflowing"] == 0 and check["scroll_width"] <= 1300
     shot = out / "report_1300.png"
-    subprocess.run([*flags, f"--window-size=1300,{check['height']}", f"--screenshot={shot}",
-                    page.as_uri()], capture_output=True, timeout=120, check=True)
+    subprocess.run(
+        [*flags, f"--window-size=1300,{check['height']}", f"--screenshot={shot}", page.as_uri()],
+        capture_output=True,
+        timeout=120,
+        check=True,
+    )
     assert mpimg.imread(shot).shape[1] == 1300

@@ -86,8 +86,7 @@ def check_worst_case_table(page: Path, wc: dict) -> None:
         a = g["attrs"]
         assert r[1] == a["metric"] and r[5] == a["faces"]
         assert [r[2], r[3], r[4]] == [g4(a["value"]), g4(a["mc_max"]), g4(a["n_simulations"])]
-        assert [r[6 + j] for j in range(len(params))] == [g4(g["params"][p])
-                                                          for p in head[6:]]
+        assert [r[6 + j] for j in range(len(params))] == [g4(g["params"][p]) for p in head[6:]]
     cross = t["worst_case_cross"]
     whose = cross[0][1:]
     for r in cross[1:]:
@@ -99,11 +98,28 @@ def check_worst_case_table(page: Path, wc: dict) -> None:
 def read_groups(path: Path) -> tuple[dict, dict]:
     """(/worst_case, /margin) attributes of a results file, read with h5py directly."""
     with h5py.File(path, "r") as f:
-        wc = {c: {"attrs": dict(g.attrs), "params": dict(g["params"].attrs),
-                  "cross": dict(g["cross"].attrs)} for c, g in f["worst_case"].items()}
-        mg = {c: {k: {"attrs": dict(m.attrs),
-                      "per": {p: dict(q.attrs) for p, q in m.get("per_parameter", {}).items()}}
-                  for k, m in g.items()} for c, g in f["margin"].items()} if "margin" in f else {}
+        wc = {
+            c: {
+                "attrs": dict(g.attrs),
+                "params": dict(g["params"].attrs),
+                "cross": dict(g["cross"].attrs),
+            }
+            for c, g in f["worst_case"].items()
+        }
+        mg = (
+            {
+                c: {
+                    k: {
+                        "attrs": dict(m.attrs),
+                        "per": {p: dict(q.attrs) for p, q in m.get("per_parameter", {}).items()},
+                    }
+                    for k, m in g.items()
+                }
+                for c, g in f["margin"].items()
+            }
+            if "margin" in f
+            else {}
+        )
     return wc, mg
 
 
@@ -138,8 +154,11 @@ def check_margin_table(page: Path, mg: dict) -> None:
 @pytest.fixture(scope="module")
 def plain(tmp_path_factory):
     d = tmp_path_factory.mktemp("robust")
-    path = ductjax.run_study({"study": {"name": "tiny", "n_samples": 8}, "time": {"horizon": 2.0}},
-                             out=d / "tiny.h5", progress=False)
+    path = ductjax.run_study(
+        {"study": {"name": "tiny", "n_samples": 8}, "time": {"horizon": 2.0}},
+        out=d / "tiny.h5",
+        progress=False,
+    )
     return d, path
 
 
@@ -161,20 +180,47 @@ def test_synthetic_groups_tables_and_figure(plain, tmp_path):
     for i, c in enumerate(CTRLS):
         sig = dict(res.nominal[c]["signals"])
         sig["ex"] = sig["ex"] + 0.01 * (i + 1)  # a visibly different worst-case run
-        wc[c] = {"attrs": {"metric": "pos_max", "value": 0.0123 + i, "mc_max": 0.0111 + i,
-                           "n_simulations": 1234.0 + i, "faces": "mu_y hi" if i else "interior"},
-                 "params": {"attrs": {"mu_y": 0.61 + i, "mu_x": 0.071 + i}},
-                 "cross": {"attrs": {w: 0.5 + i + 0.01 * j for j, w in enumerate(CTRLS)}},
-                 "history": np.ones((2, 2)), "signals": sig}
+        wc[c] = {
+            "attrs": {
+                "metric": "pos_max",
+                "value": 0.0123 + i,
+                "mc_max": 0.0111 + i,
+                "n_simulations": 1234.0 + i,
+                "faces": "mu_y hi" if i else "interior",
+            },
+            "params": {"attrs": {"mu_y": 0.61 + i, "mu_x": 0.071 + i}},
+            "cross": {"attrs": {w: 0.5 + i + 0.01 * j for j, w in enumerate(CTRLS)}},
+            "history": np.ones((2, 2)),
+            "signals": sig,
+        }
     write_group(path, "worst_case", wc)
-    mg = {CTRLS[0]: {"pos_max": {"attrs": {"metric": "pos_max", "limit": 0.02, "alpha_lo": 0.375,
-                                           "alpha_hi": 0.3828, "value_hi": 0.0201,
-                                           "meets_at_study_box": False},
-                                 "per_parameter": {"mu_y": {"attrs": {
-                                     "limit": 0.02, "alpha_lo": 1.0,
-                                     "meets_at_study_box": True}}}}},
-          CTRLS[1]: {"pos_max": {"attrs": {"metric": "pos_max", "limit": 0.02, "alpha_lo": 1.0,
-                                           "meets_at_study_box": True}}}}
+    mg = {
+        CTRLS[0]: {
+            "pos_max": {
+                "attrs": {
+                    "metric": "pos_max",
+                    "limit": 0.02,
+                    "alpha_lo": 0.375,
+                    "alpha_hi": 0.3828,
+                    "value_hi": 0.0201,
+                    "meets_at_study_box": False,
+                },
+                "per_parameter": {
+                    "mu_y": {"attrs": {"limit": 0.02, "alpha_lo": 1.0, "meets_at_study_box": True}}
+                },
+            }
+        },
+        CTRLS[1]: {
+            "pos_max": {
+                "attrs": {
+                    "metric": "pos_max",
+                    "limit": 0.02,
+                    "alpha_lo": 1.0,
+                    "meets_at_study_box": True,
+                }
+            }
+        },
+    }
     write_group(path, "margin", mg)
     out = tmp_path / "rep"
     page = write_report(ductjax.open_results(path), out)
@@ -190,16 +236,37 @@ def test_cli_worst_case_margin_report(tmp_path):
     """The commands end to end: worst-case stores the signals, margin its bracket, and the
     report shows both with the file's numbers and draws the worst-case figure."""
     toml = tmp_path / "tiny.toml"
-    toml.write_text("\n".join([
-        "[study]", 'name = "tiny"', "n_samples = 16", f'out = "{tmp_path / "r.h5"}"',
-        "trace_every = 1", "[time]", "horizon = 2.0",
-        "[worst_case]", "n_starts = 2", "steps = 2", "n_disturbances = 1",
-        "margin_starts = 2", "margin_steps = 2"]) + "\n")
+    toml.write_text(
+        "\n".join(
+            [
+                "[study]",
+                'name = "tiny"',
+                "n_samples = 16",
+                f'out = "{tmp_path / "r.h5"}"',
+                "trace_every = 1",
+                "[time]",
+                "horizon = 2.0",
+                "[worst_case]",
+                "n_starts = 2",
+                "steps = 2",
+                "n_disturbances = 1",
+                "margin_starts = 2",
+                "margin_steps = 2",
+            ]
+        )
+        + "\n"
+    )
     env = dict(os.environ, PYTHONPATH=str(ROOT))
 
     def cli(*args):
-        subprocess.run([sys.executable, "-m", "ductjax", *args], cwd=tmp_path, env=env,
-                       check=True, capture_output=True, text=True)
+        subprocess.run(
+            [sys.executable, "-m", "ductjax", *args],
+            cwd=tmp_path,
+            env=env,
+            check=True,
+            capture_output=True,
+            text=True,
+        )
 
     cli("run", str(toml))
     path = tmp_path / "r.h5"
@@ -211,7 +278,8 @@ def test_cli_worst_case_margin_report(tmp_path):
             s = f["worst_case"][c]["signals"]  # max e_pos is the forward value itself
             assert s["ex"].shape == (k,)
             assert np.hypot(s["ex"][()], s["ey"][()]).max() == pytest.approx(
-                f["worst_case"][c].attrs["value"], rel=1e-9)
+                f["worst_case"][c].attrs["value"], rel=1e-9
+            )
         limit = 0.5 * float(g.attrs["value"])
     cli("margin", str(toml), "--metric", "pos_max", "--limit", repr(limit), "--parameters", "1")
     cli("report", str(path), "--out", str(tmp_path / "rep"))

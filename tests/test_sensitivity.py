@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ductjax import load_study, sensitivity as S
+from ductjax import load_study
+from ductjax import sensitivity as S
 from ductjax.cli import main as cli_main
 from ductjax.metrics import STATUS_OK
 from ductjax.store import open_results
@@ -18,10 +19,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _short(**study):
-    return load_study({
-        "study": {"name": "sens", "n_samples": 3, "chunk_size": 2} | study,
-        "time": {"horizon": 1.0},
-    })
+    return load_study(
+        {
+            "study": {"name": "sens", "n_samples": 3, "chunk_size": 2} | study,
+            "time": {"horizon": 1.0},
+        }
+    )
 
 
 def _paper_short(horizon=0.5, n=4):
@@ -58,7 +61,13 @@ def test_parameter_gradient_is_per_sample_and_matches_central_differences():
     cfg = _short()
     b = S.Batch.of(cfg, np.arange(3))
     _, values, _, _, p_bar = S.value_and_grads(
-        cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), b, ("pos_rms",), S._ok_weighted_sum, b.weight
+        cfg,
+        "backstepping_ipd",
+        cfg.gains_of("backstepping_ipd"),
+        b,
+        ("pos_rms",),
+        S._ok_weighted_sum,
+        b.weight,
     )
     h = 1e-5
     out = []
@@ -67,7 +76,11 @@ def test_parameter_gradient_is_per_sample_and_matches_central_differences():
         mu_y = np.asarray(bb.plants.mu_y).copy()
         mu_y[1] += sign * h
         bb = dataclasses.replace(bb, plants=dataclasses.replace(bb.plants, mu_y=jnp.asarray(mu_y)))
-        out.append(S.evaluate(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), bb, ("pos_rms",))[0][0])
+        out.append(
+            S.evaluate(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), bb, ("pos_rms",))[
+                0
+            ][0]
+        )
     fd = (out[0] - out[1]) / (2 * h)
     np.testing.assert_allclose(fd[[0, 2]], 0.0, atol=1e-14)  # other samples do not move
     np.testing.assert_allclose(p_bar["mu_y"][1], fd[1], rtol=1e-5)
@@ -99,18 +112,30 @@ def test_gradients_are_finite_on_the_paper_study(controller):
     g = S.gains_from(g0, jnp.asarray(S.gains_array(g0)))
     tangent = S.gains_from(g, jnp.ones(len(g)))
     _, jvp = jax.jvp(
-        lambda g: S._metrics(g, b.plants, b.keys, model, dt, path, sensor, cfg.controller(controller),
-                             S._grid(cfg), ("pos_rms",), False)[0],
-        (g,), (tangent,),
+        lambda g: S._metrics(
+            g,
+            b.plants,
+            b.keys,
+            model,
+            dt,
+            path,
+            sensor,
+            cfg.controller(controller),
+            S._grid(cfg),
+            ("pos_rms",),
+            False,
+        )[0],
+        (g,),
+        (tangent,),
     )
     assert np.all(np.isfinite(np.asarray(jvp)))
 
 
 def test_diverged_samples_keep_the_gradient_finite():
-    cfg = load_study({"study": {"n_samples": 2}, "time": {"horizon": 2.0},
-                      "gains": {"k4": -30.0}})
+    cfg = load_study({"study": {"n_samples": 2}, "time": {"horizon": 2.0}, "gains": {"k4": -30.0}})
     J, grad, n_ok, params = S.mean_and_grad(
-        cfg, "backstepping", cfg.gains_of("backstepping"), 2, "pos_rms")
+        cfg, "backstepping", cfg.gains_of("backstepping"), 2, "pos_rms"
+    )
     assert n_ok == 0
     assert np.all(np.isfinite(grad))
     assert np.all(np.isnan(params["mu_x"]))  # a diverged sample has no local sensitivity
@@ -119,8 +144,9 @@ def test_diverged_samples_keep_the_gradient_finite():
 def test_cli_needs_a_results_file_or_out(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     study = tmp_path / "s.toml"
-    study.write_text('[study]\nname = "s"\nn_samples = 2\n[time]\nhorizon = 0.2\n'
-                     '[sensitivity]\nfd_samples = 1\n')
+    study.write_text(
+        '[study]\nname = "s"\nn_samples = 2\n[time]\nhorizon = 0.2\n[sensitivity]\nfd_samples = 1\n'
+    )
     assert cli_main(["sensitivity", str(study)]) == 2
     assert "ductjax run" in capsys.readouterr().err
     assert not (tmp_path / "results").exists()
@@ -142,14 +168,21 @@ def test_cli_needs_a_results_file_or_out(tmp_path, monkeypatch, capsys):
     # The plain-line progress on stderr: per controller the gradient pass (one chunk of 2
     # samples) and the FD check (2 forward passes per gain, one chunk of 1 sample each).
     err = cap.err.splitlines()
-    assert any(ln.startswith("[sensitivity] backstepping: gradient 2/2 chunks (100.0%)")
-               and "ETA 0 s" in ln for ln in err)  # 2 samples, fd_samples 1: two passes
-    assert any(ln.startswith("[sensitivity] backstepping: fd check 8/8 chunks (100.0%)")
-               for ln in err)  # 4 gains
-    assert any(ln.startswith("[sensitivity] backstepping_ipd: fd check 16/16 chunks")
-               for ln in err)  # 8 gains
-    assert any(ln.startswith("[sensitivity] backstepping: fd check 1/8 chunks") and "ETA" in ln
-               for ln in err)
+    assert any(
+        ln.startswith("[sensitivity] backstepping: gradient 2/2 chunks (100.0%)")
+        and "ETA 0 s" in ln
+        for ln in err
+    )  # 2 samples, fd_samples 1: two passes
+    assert any(
+        ln.startswith("[sensitivity] backstepping: fd check 8/8 chunks (100.0%)") for ln in err
+    )  # 4 gains
+    assert any(
+        ln.startswith("[sensitivity] backstepping_ipd: fd check 16/16 chunks") for ln in err
+    )  # 8 gains
+    assert any(
+        ln.startswith("[sensitivity] backstepping: fd check 1/8 chunks") and "ETA" in ln
+        for ln in err
+    )
     assert cli_main(["sensitivity", str(study), "--out", str(out), "-q"]) == 0
     assert "[sensitivity]" not in capsys.readouterr().err
 
@@ -159,8 +192,10 @@ def test_cli_adds_the_group_to_the_study_results_file(tmp_path, monkeypatch):
 
     monkeypatch.chdir(tmp_path)
     study = tmp_path / "s.toml"
-    study.write_text('[study]\nname = "s"\nn_samples = 2\ntrace_samples = 1\n'
-                     '[time]\nhorizon = 0.2\n[sensitivity]\nfd_samples = 1\n')
+    study.write_text(
+        '[study]\nname = "s"\nn_samples = 2\ntrace_samples = 1\n'
+        "[time]\nhorizon = 0.2\n[sensitivity]\nfd_samples = 1\n"
+    )
     out = run_study(load_study(study), progress=False)
     assert cli_main(["sensitivity", str(study)]) == 0
     res = open_results(out)
@@ -177,8 +212,9 @@ def test_gradient_on_every_device_is_one_devices_bitwise(monkeypatch):
     import jax
 
     assert jax.local_device_count() > 1, "needs several CPU devices"
-    cfg = load_study({"study": {"name": "g", "n_samples": 24, "chunk_size": 8},
-                      "time": {"horizon": 1.0}})
+    cfg = load_study(
+        {"study": {"name": "g", "n_samples": 24, "chunk_size": 8}, "time": {"horizon": 1.0}}
+    )
     many = S.mean_and_grad(cfg, "backstepping_ipd", cfg.gains, 24, "pos_rms")
     j_many = S.mean_metric(cfg, "backstepping_ipd", cfg.gains, 24, "pos_rms")
     monkeypatch.setattr(S, "_devices", lambda: jax.local_devices()[:1])

@@ -22,17 +22,24 @@ def _rng(seed: int = 0) -> np.random.Generator:
 
 
 def _scipy_ci(x, seed, n_boot=stats.N_BOOT, level=0.95):
-    r = scipy_stats.bootstrap((np.asarray(x, np.float64),), np.mean, n_resamples=n_boot,
-                              method="percentile", confidence_level=level, rng=_rng(seed),
-                              vectorized=True)
+    r = scipy_stats.bootstrap(
+        (np.asarray(x, np.float64),),
+        np.mean,
+        n_resamples=n_boot,
+        method="percentile",
+        confidence_level=level,
+        rng=_rng(seed),
+        vectorized=True,
+    )
     return r.confidence_interval.low, r.confidence_interval.high
 
 
 # --- bootstrap_mean_ci ------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("n, seed, level", [(2, 0, 0.95), (7, 1, 0.95), (37, 2, 0.9),
-                                            (200, 3, 0.5)])
+@pytest.mark.parametrize(
+    "n, seed, level", [(2, 0, 0.95), (7, 1, 0.95), (37, 2, 0.9), (200, 3, 0.5)]
+)
 def test_bootstrap_ci_is_scipys_percentile_interval(n, seed, level):
     x = np.round(_rng(100 + n).lognormal(size=n), 2)  # rounded: many ties
     lo, hi = stats.bootstrap_mean_ci(x, _rng(seed), level=level)
@@ -70,8 +77,9 @@ def test_bootstrap_ci_level_and_n_boot_are_used():
     w95 = np.diff(stats.bootstrap_mean_ci(x, _rng(), level=0.95))[0]
     # the 95 % percentile interval of a mean is about 1.96 / 0.674 = 2.9 times the 50 % one
     assert 2.4 < w95 / w50 < 3.5
-    np.testing.assert_allclose(stats.bootstrap_mean_ci(x, _rng(2), n_boot=50),
-                               _scipy_ci(x, 2, n_boot=50), rtol=1e-13)
+    np.testing.assert_allclose(
+        stats.bootstrap_mean_ci(x, _rng(2), n_boot=50), _scipy_ci(x, 2, n_boot=50), rtol=1e-13
+    )
 
 
 def test_bootstrap_ci_covers_the_mean_at_about_its_level():
@@ -123,8 +131,7 @@ def test_summarize_accepts_an_integer_mask_and_plain_lists():
 
 def test_summarize_one_and_zero_ok_samples():
     s = stats.summarize(np.array([7.0, 2.0]), np.array([False, True]), _rng())
-    assert s == dict(mean=2.0, std=0.0, p05=2.0, p50=2.0, p95=2.0, ci95_lo=2.0, ci95_hi=2.0,
-                     n_ok=1)
+    assert s == dict(mean=2.0, std=0.0, p05=2.0, p50=2.0, p95=2.0, ci95_lo=2.0, ci95_hi=2.0, n_ok=1)
     e = stats.summarize(np.array([7.0, 2.0]), np.array([False, False]), _rng())
     assert set(e) == set(s) and e["n_ok"] == 0  # the same keys as a full summary
     assert all(math.isnan(e[k]) for k in e if k != "n_ok")

@@ -13,8 +13,14 @@ from ductjax.study import run_study
 
 def _study(tmp_path, stop_when=None, limit=None, name="s", n=40):
     d = {
-        "study": {"name": name, "n_samples": n, "chunk_size": 8, "trace_samples": 0,
-                  "controllers": ["backstepping_ipd"], "out": str(tmp_path / f"{name}.h5")},
+        "study": {
+            "name": name,
+            "n_samples": n,
+            "chunk_size": 8,
+            "trace_samples": 0,
+            "controllers": ["backstepping_ipd"],
+            "out": str(tmp_path / f"{name}.h5"),
+        },
         "time": {"horizon": 0.5, "control_dt": 0.02, "substeps": 2},
     }
     if stop_when is not None:
@@ -25,18 +31,28 @@ def _study(tmp_path, stop_when=None, limit=None, name="s", n=40):
 
 
 def test_stop_when_is_validated():
-    for bad, key in [({"metric": "nope", "ci_halfwidth": 1.0}, "stop_when.metric"),
-                     ({"metric": "pos_rms", "ci_halfwidth": -1.0}, "stop_when.ci_halfwidth"),
-                     ({"metric": "pos_rms"}, "stop_when"),
-                     ({"requirement": "pos_max", "p_fail_upper": 0.01}, "stop_when.requirement")]:
+    for bad, key in [
+        ({"metric": "nope", "ci_halfwidth": 1.0}, "stop_when.metric"),
+        ({"metric": "pos_rms", "ci_halfwidth": -1.0}, "stop_when.ci_halfwidth"),
+        ({"metric": "pos_rms"}, "stop_when"),
+        ({"requirement": "pos_max", "p_fail_upper": 0.01}, "stop_when.requirement"),
+    ]:
         with pytest.raises(StudyError, match=rf"\[study\] {key}"):
             load_study({"study": {"stop_when": bad}})
     with pytest.raises(StudyError, match="p_fail_upper"):
-        load_study({"study": {"stop_when": {"requirement": "all", "p_fail_upper": 1.5}},
-                    "requirements": {"pos_max": 0.05}})
+        load_study(
+            {
+                "study": {"stop_when": {"requirement": "all", "p_fail_upper": 1.5}},
+                "requirements": {"pos_max": 0.05},
+            }
+        )
     with pytest.raises(StudyError, match="'pos_ss' is not in"):
-        load_study({"study": {"stop_when": {"requirement": "pos_ss", "p_fail_upper": 0.1}},
-                    "requirements": {"pos_max": 0.05}})
+        load_study(
+            {
+                "study": {"stop_when": {"requirement": "pos_ss", "p_fail_upper": 0.1}},
+                "requirements": {"pos_max": 0.05},
+            }
+        )
     # the criterion is not part of the fingerprint: a study resumes whatever it says
     a = load_study({"study": {"stop_when": {"metric": "pos_rms", "ci_halfwidth": 1e-3}}})
     assert a.fingerprint() == load_study({}).fingerprint()
@@ -46,8 +62,10 @@ def test_certifying_stops_at_the_zero_failure_sample_size(tmp_path):
     # a limit no sample reaches: certified once the exact upper bound 1 - 0.05^(1/n) < 0.2,
     # i.e. at n_zero_fail = 14, so after the chunk that reaches 16
     assert vd.n_zero_fail(0.95, 0.2) == 14
-    out = run_study(_study(tmp_path, {"requirement": "pos_max", "p_fail_upper": 0.2},
-                           limit=10.0), progress=False)
+    out = run_study(
+        _study(tmp_path, {"requirement": "pos_max", "p_fail_upper": 0.2}, limit=10.0),
+        progress=False,
+    )
     r = open_results(out)
     assert r.attrs["n_samples"] == 16 and r.attrs["n_samples_cap"] == 40
     assert "stopped at 16 of 40 samples" in r.attrs["stop_reason"]
@@ -60,8 +78,10 @@ def test_certifying_stops_at_the_zero_failure_sample_size(tmp_path):
 
 
 def test_uncertifiable_stops_at_once_and_samples_equal_the_full_run(tmp_path):
-    out = run_study(_study(tmp_path, {"requirement": "all", "p_fail_upper": 0.2}, limit=1e-6,
-                           name="a"), progress=False)
+    out = run_study(
+        _study(tmp_path, {"requirement": "all", "p_fail_upper": 0.2}, limit=1e-6, name="a"),
+        progress=False,
+    )
     full = run_study(_study(tmp_path, limit=1e-6, name="b"), progress=False)
     a, b = open_results(out), open_results(full)
     assert a.attrs["n_samples"] == 8 and "shown above target" in a.attrs["stop_reason"]
@@ -79,8 +99,9 @@ def test_ci_halfwidth_stop_and_resume_make_the_same_decision(tmp_path, capsys):
     cfg = load_study(_study(tmp_path, {"metric": "pos_rms", "ci_halfwidth": 1.0}, name="f"))
     halves = []
     for k in (8, 16, 24, 32, 40):
-        _, line = stop_check(cfg, {c: {m: v[:k] for m, v in ms.items()}
-                                   for c, ms in full.metrics.items()})
+        _, line = stop_check(
+            cfg, {c: {m: v[:k] for m, v in ms.items()} for c, ms in full.metrics.items()}
+        )
         halves.append(float(line.split("half-width ")[1].split()[0]))
     assert halves[2] < halves[1] and halves[2] < halves[0]
     target = 0.5 * (halves[2] + min(halves[:2]))
@@ -100,8 +121,10 @@ def test_ci_halfwidth_stop_and_resume_make_the_same_decision(tmp_path, capsys):
     resumed = open_results(run_study(_study(tmp_path, crit, name="r"), progress=False))
     assert resumed.attrs["n_samples"] == 24
     assert resumed.attrs["stop_reason"] == once.attrs["stop_reason"]
-    np.testing.assert_array_equal(resumed.metrics["backstepping_ipd"]["pos_rms"],
-                                  once.metrics["backstepping_ipd"]["pos_rms"])
+    np.testing.assert_array_equal(
+        resumed.metrics["backstepping_ipd"]["pos_rms"], once.metrics["backstepping_ipd"]["pos_rms"]
+    )
+
     # a partial study that went further (no criterion, killed at 32) stops where the
     # criterion first held when resumed with it, and keeps only those samples
     def kill32(start, stop):
@@ -112,8 +135,11 @@ def test_ci_halfwidth_stop_and_resume_make_the_same_decision(tmp_path, capsys):
         run_study(_study(tmp_path, name="g"), progress=False, on_chunk=kill32)
     later = open_results(run_study(_study(tmp_path, crit, name="g"), progress=False))
     assert later.attrs["n_samples"] == 24
-    np.testing.assert_array_equal(later.metrics["backstepping_ipd"]["pos_rms"],
-                                  once.metrics["backstepping_ipd"]["pos_rms"])
+    np.testing.assert_array_equal(
+        later.metrics["backstepping_ipd"]["pos_rms"], once.metrics["backstepping_ipd"]["pos_rms"]
+    )
     # the summary's CI is the one that stopped it
     s = once.summary["backstepping_ipd"]["pos_rms"]
-    assert 0.5 * (s["ci95_hi"] - s["ci95_lo"]) == pytest.approx(halves[2], rel=1e-3)  # printed to 4 digits
+    assert 0.5 * (s["ci95_hi"] - s["ci95_lo"]) == pytest.approx(
+        halves[2], rel=1e-3
+    )  # printed to 4 digits

@@ -31,15 +31,28 @@ def _toml(d: dict) -> str:
 
 def _cli(*args, timeout=600):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "ductjax", *args], capture_output=True,
-                          text=True, env=env, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "ductjax", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=timeout,
+    )
 
 
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
     d = tmp_path_factory.mktemp("study")
-    cfg = {"study": {"name": "s", "n_samples": 10, "chunk_size": 4, "trace_samples": 3,
-                     "trace_every": 5}, "time": {"horizon": 2.0}}
+    cfg = {
+        "study": {
+            "name": "s",
+            "n_samples": 10,
+            "chunk_size": 4,
+            "trace_samples": 3,
+            "trace_every": 5,
+        },
+        "time": {"horizon": 2.0},
+    }
     out = ductjax.run_study(cfg, out=d / "s.h5", progress=False)
     return cfg, out
 
@@ -47,8 +60,19 @@ def finished(tmp_path_factory):
 def test_results_file_has_the_spec_layout(finished):
     cfg, out = finished
     with h5py.File(out, "r") as f:
-        for a in ("schema", "ductjax_version", "jax_version", "created", "config", "seed",
-                  "n_samples", "dtype", "backend", "devices", "wall_time_s"):
+        for a in (
+            "schema",
+            "ductjax_version",
+            "jax_version",
+            "created",
+            "config",
+            "seed",
+            "n_samples",
+            "dtype",
+            "backend",
+            "devices",
+            "wall_time_s",
+        ):
             assert a in f.attrs, a
         assert f.attrs["schema"] == "ductjax-study/2" and f.attrs["n_samples"] == 10
         K = 2.0 / 0.01 / 5
@@ -70,8 +94,15 @@ def test_results_file_has_the_spec_layout(finished):
         assert f["summary/paired"].attrs["baseline"] == "backstepping"
         assert f.attrs["schema"] == "ductjax-study/2"
         assert list(f.attrs["controllers"]) == ["backstepping", "backstepping_ipd"]
-        for p in ("cm_offset", "arm_length", "arm_frequency", "arm_phase", "mu_x", "mu_y",
-                  "pressing_force"):
+        for p in (
+            "cm_offset",
+            "arm_length",
+            "arm_frequency",
+            "arm_phase",
+            "mu_x",
+            "mu_y",
+            "pressing_force",
+        ):
             ds = f[f"samples/{p}"]
             assert ds.shape == (10,) and "units" in ds.attrs and "distribution" in ds.attrs
     assert not Path(str(out) + ".partial").exists()
@@ -93,8 +124,11 @@ def test_open_results_round_trip(finished):
         assert kept_max.shape == pos_max.shape == (10,)
         assert np.all(kept_max <= pos_max * (1 + 2.0**-24)), (c, kept_max - pos_max)
         assert np.all(kept_max > 0.5 * pos_max)  # the kept steps see most of the error
-    np.testing.assert_allclose(r.errors["backstepping"][:3], np.hypot(
-        r.traces["backstepping"]["ex"], r.traces["backstepping"]["ey"]), rtol=1e-6)
+    np.testing.assert_allclose(
+        r.errors["backstepping"][:3],
+        np.hypot(r.traces["backstepping"]["ex"], r.traces["backstepping"]["ey"]),
+        rtol=1e-6,
+    )
 
 
 def test_finished_file_is_not_overwritten(finished, tmp_path):
@@ -107,31 +141,38 @@ def test_finished_file_is_not_overwritten(finished, tmp_path):
 
 def test_partial_from_another_configuration_is_refused(tmp_path):
     a = ductjax.load_study({"study": {"n_samples": 4}, "time": {"horizon": 1.0}})
-    b = ductjax.load_study({"study": {"n_samples": 4}, "time": {"horizon": 1.0},
-                            "gains": {"k1": 5.0}})
+    b = ductjax.load_study(
+        {"study": {"n_samples": 4}, "time": {"horizon": 1.0}, "gains": {"k1": 5.0}}
+    )
     out = tmp_path / "x.h5"
     store.PartialStore(out).open(a)
     with pytest.raises(StudyError, match="different configuration"):
         ductjax.run_study(b, out=out, progress=False)
     study = tmp_path / "b.toml"
-    study.write_text(_toml({"study": {"n_samples": 4}, "time": {"horizon": 1.0},
-                            "gains": {"k1": 5.0}}))
+    study.write_text(
+        _toml({"study": {"n_samples": 4}, "time": {"horizon": 1.0}, "gains": {"k1": 5.0}})
+    )
     r = _cli("run", str(study), "--out", str(out), "--no-report")
     assert r.returncode == 2 and "different configuration" in r.stderr
     assert not out.exists()
 
 
 def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
-    cfg = {"study": {"name": "k", "n_samples": 48, "chunk_size": 8, "trace_samples": 2},
-           "time": {"horizon": 4.0}}
+    cfg = {
+        "study": {"name": "k", "n_samples": 48, "chunk_size": 8, "trace_samples": 2},
+        "time": {"horizon": 4.0},
+    }
     study = tmp_path / "k.toml"
     study.write_text(_toml(cfg))
     out = tmp_path / "k.h5"
     partial = Path(str(out) + ".partial")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, "-m", "ductjax", "run", str(study), "--out",
-                             str(out), "--no-report"], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ductjax", "run", str(study), "--out", str(out), "--no-report"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.time() + 300
     try:
         while time.time() < deadline:
@@ -155,8 +196,7 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
     r = _cli("run", str(study), "--out", str(out), "--no-report")
     assert r.returncode == 0, r.stderr
     resumed = ductjax.open_results(out)
-    clean = ductjax.open_results(ductjax.run_study(cfg, out=tmp_path / "clean.h5",
-                                                   progress=False))
+    clean = ductjax.open_results(ductjax.run_study(cfg, out=tmp_path / "clean.h5", progress=False))
     for c in clean.config.study.controllers:
         for m in METRIC_NAMES:
             np.testing.assert_array_equal(resumed.metrics[c][m], clean.metrics[c][m])
@@ -173,9 +213,22 @@ def test_killed_overwrite_leaves_the_old_file_intact(finished, tmp_path):
     study = tmp_path / "s.toml"
     study.write_text(_toml(longer))
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, "-m", "ductjax", "run", str(study), "--out",
-                             str(out), "--overwrite", "--no-report"], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "ductjax",
+            "run",
+            str(study),
+            "--out",
+            str(out),
+            "--overwrite",
+            "--no-report",
+        ],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     partial = Path(str(out) + ".partial")
     deadline = time.time() + 300
     while time.time() < deadline and not list(partial.glob("chunk_*.h5")):
@@ -186,14 +239,16 @@ def test_killed_overwrite_leaves_the_old_file_intact(finished, tmp_path):
 
 
 def test_bad_study_exits_2_and_writes_nothing(tmp_path):
-    for body, key in [("[platform]\nmass = -1\n", "mass"),
-                      ("[study]\nn_sample = 3\n", "n_sample"),
-                      ("[gains]\nk1 = \"nine\"\n", "k1"),
-                      ("[uncertainty]\nmu_y = { uniform = [0.7, 0.3] }\n", "mu_y"),
-                      ("[time]\ncontrol_dt = 0\n", "control_dt"),
-                      ("[study]\ncontrollers = [\"pid\"]\n", "controllers"),
-                      ("[reference]\nkind = \"spiral\"\n", "kind"),
-                      ("not toml ===\n", "TOML")]:
+    for body, key in [
+        ("[platform]\nmass = -1\n", "mass"),
+        ("[study]\nn_sample = 3\n", "n_sample"),
+        ('[gains]\nk1 = "nine"\n', "k1"),
+        ("[uncertainty]\nmu_y = { uniform = [0.7, 0.3] }\n", "mu_y"),
+        ("[time]\ncontrol_dt = 0\n", "control_dt"),
+        ('[study]\ncontrollers = ["pid"]\n', "controllers"),
+        ('[reference]\nkind = "spiral"\n', "kind"),
+        ("not toml ===\n", "TOML"),
+    ]:
         study = tmp_path / "bad.toml"
         study.write_text(body)
         for cmd in ("simulate", "run"):
@@ -253,17 +308,26 @@ def test_todo_ranges_resume_around_committed_chunks():
 def test_overwrite_resumes_a_partial_study_of_the_same_configuration(tmp_path):
     """Rerunning a killed ``run --overwrite`` (the README's main job) resumes: a committed
     chunk of the same configuration is kept, not recomputed."""
-    cfg = {"study": {"n_samples": 16, "chunk_size": 8, "trace_samples": 0},
-           "time": {"horizon": 1.0}}
+    cfg = {
+        "study": {"n_samples": 16, "chunk_size": 8, "trace_samples": 0},
+        "time": {"horizon": 1.0},
+    }
     out = tmp_path / "o.h5"
     ductjax.run_study(cfg, out=out, progress=False)
     partial = store.PartialStore(out)
     config = ductjax.load_study(cfg)
     partial.open(config)
-    fake = {c: {k: np.full(8, 7.0) if k != "status" else np.zeros(8, np.int8)
-                for k in METRIC_NAMES} for c in config.study.controllers}
-    partial.save_chunk(0, 8, ductjax.montecarlo.draw_samples(config, np.arange(8)), fake,
-                       {c: np.zeros((8, 10), np.float32) for c in config.study.controllers})
+    fake = {
+        c: {k: np.full(8, 7.0) if k != "status" else np.zeros(8, np.int8) for k in METRIC_NAMES}
+        for c in config.study.controllers
+    }
+    partial.save_chunk(
+        0,
+        8,
+        ductjax.montecarlo.draw_samples(config, np.arange(8)),
+        fake,
+        {c: np.zeros((8, 10), np.float32) for c in config.study.controllers},
+    )
     ductjax.run_study(cfg, out=out, overwrite=True, progress=False)
     r = ductjax.open_results(out)
     # the committed (marked) chunk was resumed, the rest computed
@@ -276,6 +340,9 @@ def test_a_partial_directory_without_its_stamp_is_started_afresh(tmp_path):
     d = store.PartialStore(out).dir
     d.mkdir()
     (d / "junk.h5.tmp-1").write_text("x")
-    ductjax.run_study({"study": {"n_samples": 8, "trace_samples": 0},
-                       "time": {"horizon": 1.0}}, out=out, progress=False)
+    ductjax.run_study(
+        {"study": {"n_samples": 8, "trace_samples": 0}, "time": {"horizon": 1.0}},
+        out=out,
+        progress=False,
+    )
     assert ductjax.open_results(out).attrs["n_samples"] == 8

@@ -6,7 +6,8 @@ import itertools
 import numpy as np
 import pytest
 
-from ductjax import load_study, tuning as T
+from ductjax import load_study
+from ductjax import tuning as T
 from ductjax.cli import main as cli_main
 from ductjax.montecarlo import run_samples
 from ductjax.params import Gains
@@ -24,11 +25,13 @@ def test_cvar_is_the_mean_of_the_worst_tail():
 
 
 def _tiny(**tuning):
-    return load_study({
-        "study": {"name": "tiny", "n_samples": 4, "chunk_size": 4},
-        "time": {"horizon": 1.0},
-        "tuning": {"n_train": 3, "n_heldout": 4, "steps": 4, "learning_rate": 0.05} | tuning,
-    })
+    return load_study(
+        {
+            "study": {"name": "tiny", "n_samples": 4, "chunk_size": 4},
+            "time": {"horizon": 1.0},
+            "tuning": {"n_train": 3, "n_heldout": 4, "steps": 4, "learning_rate": 0.05} | tuning,
+        }
+    )
 
 
 @pytest.fixture(scope="module")
@@ -57,8 +60,9 @@ def test_heldout_values_are_the_study_metrics_of_the_heldout_samples(tiny_result
     not the gradient engine), with the initial and with the tuned gains."""
     cfg, r = _tiny(), tiny_result
     c, m = cfg.tuning.controller, cfg.tuning.metric
-    tuned_cfg = dataclasses.replace(cfg, gains=Gains(**dict(zip(T.GAIN_NAMES, map(float,
-                                                                                 r.tuned)))))
+    tuned_cfg = dataclasses.replace(
+        cfg, gains=Gains(**dict(zip(T.GAIN_NAMES, map(float, r.tuned))))
+    )
     initial, _ = run_samples(cfg, c, r.heldout)
     tuned, _ = run_samples(tuned_cfg, c, r.heldout)
     np.testing.assert_allclose(r.heldout_initial, initial[m], rtol=1e-10)
@@ -85,8 +89,11 @@ def test_heldout_statistics_recomputed_from_the_arrays(tiny_result):
     assert s["heldout_J_tuned"] == pytest.approx(np.mean(b), rel=1e-14)
     assert s["heldout_improvement"] == pytest.approx(np.mean(a - b), rel=1e-12)
     assert s["heldout_win_rate"] == np.mean(a > b)
-    for key, x in (("heldout_J_initial", a), ("heldout_J_tuned", b),
-                   ("heldout_improvement", a - b)):
+    for key, x in (
+        ("heldout_J_initial", a),
+        ("heldout_J_tuned", b),
+        ("heldout_improvement", a - b),
+    ):
         q01, q05, q95, q99 = _exact_bootstrap_quantiles(x, [0.01, 0.05, 0.95, 0.99])
         assert q01 <= s[key + "_ci95_lo"] <= q05, key
         assert q95 <= s[key + "_ci95_hi"] <= q99, key
@@ -100,8 +107,10 @@ def test_backstepping_tunes_only_its_own_gains():
 
 def test_cli_writes_the_group_and_a_loadable_gains_snippet(tmp_path, capsys):
     study = tmp_path / "s.toml"
-    study.write_text('[study]\nname = "s"\nn_samples = 2\n[time]\nhorizon = 0.3\n'
-                     '[tuning]\nn_train = 2\nn_heldout = 3\nsteps = 1\n')
+    study.write_text(
+        '[study]\nname = "s"\nn_samples = 2\n[time]\nhorizon = 0.3\n'
+        "[tuning]\nn_train = 2\nn_heldout = 3\nsteps = 1\n"
+    )
     out = tmp_path / "x.h5"
     assert cli_main(["tune", str(study), "--out", str(out)]) == 0
     g = open_results(out).extra["tuning"]["backstepping_ipd"]

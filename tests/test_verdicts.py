@@ -20,8 +20,24 @@ from ductjax.metrics import METRIC_NAMES, STATUS_DIVERGED, STATUS_NONFINITE
 
 ROOT = Path(__file__).resolve().parents[1]
 
-KN = [(0, 1), (1, 1), (0, 5), (5, 5), (2, 5), (0, 16), (3, 16), (16, 16), (0, 299), (1, 299),
-      (7, 1000), (0, 1000), (999, 1000), (1000, 1000), (50, 10000), (0, 10000)]
+KN = [
+    (0, 1),
+    (1, 1),
+    (0, 5),
+    (5, 5),
+    (2, 5),
+    (0, 16),
+    (3, 16),
+    (16, 16),
+    (0, 299),
+    (1, 299),
+    (7, 1000),
+    (0, 1000),
+    (999, 1000),
+    (1000, 1000),
+    (50, 10000),
+    (0, 10000),
+]
 
 
 @pytest.mark.parametrize("confidence", [0.8, 0.95, 0.99])
@@ -44,7 +60,8 @@ def test_clopper_pearson_matches_scipy_exact_interval(k, n, confidence):
 @pytest.mark.parametrize("k,n", KN)
 def test_one_sided_upper_bound_matches_scipy(k, n, confidence):
     ref = stats.binomtest(k, n, alternative="less").proportion_ci(
-        confidence_level=confidence, method="exact")
+        confidence_level=confidence, method="exact"
+    )
     assert vd.upper_bound(k, n, confidence) == pytest.approx(ref.high, rel=1e-8, abs=1e-11)
 
 
@@ -55,15 +72,18 @@ def test_clopper_pearson_vectorised_equals_scalar():
         assert (lo[i], hi[i]) == vd.clopper_pearson(int(ki), 10, 0.95)
 
 
-@pytest.mark.parametrize("b,c", [(0, 0), (0, 1), (1, 0), (3, 3), (0, 7), (2, 9), (12, 4),
-                                 (40, 25), (100, 130), (0, 30)])
+@pytest.mark.parametrize(
+    "b,c", [(0, 0), (0, 1), (1, 0), (3, 3), (0, 7), (2, 9), (12, 4), (40, 25), (100, 130), (0, 30)]
+)
 def test_mcnemar_exact_matches_binomial_test(b, c):
     ref = 1.0 if b + c == 0 else stats.binomtest(b, b + c, 0.5).pvalue
     assert vd.mcnemar_exact(b, c) == pytest.approx(ref, rel=1e-12)
 
 
-@pytest.mark.parametrize("conf,eps,n", [(0.95, 0.01, 299), (0.99, 0.01, 459), (0.95, 0.05, 59),
-                                        (0.9, 0.1, 22), (0.5, 0.5, 1)])
+@pytest.mark.parametrize(
+    "conf,eps,n",
+    [(0.95, 0.01, 299), (0.99, 0.01, 459), (0.95, 0.05, 59), (0.9, 0.1, 22), (0.5, 0.5, 1)],
+)
 def test_zero_failure_sample_size(conf, eps, n):
     # by hand: ln(0.05)/ln(0.99) = 298.07, ln(0.01)/ln(0.99) = 458.2, ln(0.05)/ln(0.95) =
     # 58.4, ln(0.1)/ln(0.9) = 21.85, ln(0.5)/ln(0.5) = 1 exactly
@@ -135,11 +155,16 @@ def test_worst_samples_are_the_ten_largest_margins():
 def test_tree_is_generic_over_controllers_first_is_baseline():
     rng = np.random.default_rng(1)
     n = 40
-    metrics = {c: _metrics(rng.uniform(0, 0.1, n), rng.uniform(0, 0.04, n), np.zeros(n))
-               for c in ("a", "b", "c")}
+    metrics = {
+        c: _metrics(rng.uniform(0, 0.1, n), rng.uniform(0, 0.04, n), np.zeros(n))
+        for c in ("a", "b", "c")
+    }
     t = vd.requirements_tree(metrics, ("b", "a", "c"), LIMITS, 0.9, 0.05)
-    assert t["attrs"]["baseline"] == "b" and t["attrs"]["requirements"] == ["pos_max", "pos_ss",
-                                                                              "all"]
+    assert t["attrs"]["baseline"] == "b" and t["attrs"]["requirements"] == [
+        "pos_max",
+        "pos_ss",
+        "all",
+    ]
     assert set(t["paired"]) == {"a", "c"}
     for c in ("a", "c"):
         for r in ("pos_max", "pos_ss", "all"):
@@ -180,8 +205,12 @@ def test_exceedance_curve_at_the_limit_is_p_fail():
 
 def test_requirements_table_round_trips_and_leaves_other_studies_alone():
     base = load_study({"study": {"n_samples": 8}})
-    cfg = load_study({"study": {"n_samples": 8},
-                      "requirements": {"pos_max": 0.05, "pos_ss": 0.02, "confidence": 0.9}})
+    cfg = load_study(
+        {
+            "study": {"n_samples": 8},
+            "requirements": {"pos_max": 0.05, "pos_ss": 0.02, "confidence": 0.9},
+        }
+    )
     assert cfg.requirements.limits == (("pos_max", 0.05), ("pos_ss", 0.02))
     assert cfg.requirements.confidence == 0.9 and cfg.requirements.target_p_fail == 0.01
     assert study_from_toml_text(cfg.to_toml()) == cfg
@@ -196,17 +225,20 @@ def test_requirements_table_round_trips_and_leaves_other_studies_alone():
     assert set(verdict_groups(cfg, m)) == {"requirements"}
 
 
-@pytest.mark.parametrize("table,key", [
-    ({"pos_maxx": 0.05}, "pos_maxx"),
-    ({"status": 1.0}, "status"),
-    ({"pos_max": 0.0}, "pos_max"),
-    ({"pos_max": -1}, "pos_max"),
-    ({"pos_max": float("nan")}, "pos_max"),
-    ({"pos_max": "5 cm"}, "pos_max"),
-    ({"pos_max": 0.05, "confidence": 1.0}, "confidence"),
-    ({"pos_max": 0.05, "target_p_fail": 0}, "target_p_fail"),
-    ({"confidence": 0.9}, "[requirements]"),
-])
+@pytest.mark.parametrize(
+    "table,key",
+    [
+        ({"pos_maxx": 0.05}, "pos_maxx"),
+        ({"status": 1.0}, "status"),
+        ({"pos_max": 0.0}, "pos_max"),
+        ({"pos_max": -1}, "pos_max"),
+        ({"pos_max": float("nan")}, "pos_max"),
+        ({"pos_max": "5 cm"}, "pos_max"),
+        ({"pos_max": 0.05, "confidence": 1.0}, "confidence"),
+        ({"pos_max": 0.05, "target_p_fail": 0}, "target_p_fail"),
+        ({"confidence": 0.9}, "[requirements]"),
+    ],
+)
 def test_bad_requirements_name_the_key(table, key):
     with pytest.raises(StudyError, match=key.replace("[", r"\[").replace("]", r"\]")):
         load_study({"requirements": table})
@@ -233,8 +265,14 @@ target_p_fail = 0.05
 
 def _cli(*args, cwd):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "ductjax", *args], capture_output=True,
-                          text=True, env=env, cwd=cwd, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "ductjax", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=cwd,
+        timeout=600,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -255,11 +293,13 @@ def _attrs(path):
     """Every attribute and dataset under /requirements, as {path: bits}."""
     got = {}
     with h5py.File(path, "r") as f:
+
         def visit(name, obj):
             for k, v in obj.attrs.items():
                 got[f"{name}@{k}"] = _bits(v)
             if isinstance(obj, h5py.Dataset):
                 got[name] = _bits(obj[()])
+
         f["requirements"].visititems(visit)
         for k, v in f["requirements"].attrs.items():
             got[f"@{k}"] = _bits(v)
@@ -274,8 +314,19 @@ def test_run_writes_requirements_and_verify_writes_the_same(ran):
     for c in ("backstepping", "backstepping_ipd"):
         for name in ("pos_max", "pos_ss", "all"):
             a = req[c][name]["attrs"]
-            for key in ("limit", "n", "n_fail", "p_fail", "p_fail_lo", "p_fail_hi",
-                        "confidence", "target_p_fail", "n_zero_fail", "certified", "n_more"):
+            for key in (
+                "limit",
+                "n",
+                "n_fail",
+                "p_fail",
+                "p_fail_lo",
+                "p_fail_hi",
+                "confidence",
+                "target_p_fail",
+                "n_zero_fail",
+                "certified",
+                "n_more",
+            ):
                 assert key in a, key
             assert a["n"] == 16 and a["confidence"] == 0.9
             assert a["n_zero_fail"] == vd.n_zero_fail(0.9, 0.05) == 45
@@ -285,7 +336,8 @@ def test_run_writes_requirements_and_verify_writes_the_same(ran):
             assert len(req[c][name]["worst_samples"]) == 10
         a = req["backstepping_ipd"]["pos_max"]["attrs"]
         assert (a["p_fail_lo"], a["p_fail_hi"]) == pytest.approx(
-            tuple(stats.binomtest(a["n_fail"], 16).proportion_ci(0.9)))
+            tuple(stats.binomtest(a["n_fail"], 16).proportion_ci(0.9))
+        )
     p = req["paired"]["backstepping_ipd"]["all"]["attrs"]
     assert p["baseline"] == "backstepping"
     before = _attrs(out)

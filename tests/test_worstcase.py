@@ -22,8 +22,14 @@ from ductjax.config import StudyError, load_study
 pytest.importorskip("optax")
 
 CTRL, METRIC = "backstepping", "pos_max"
-SETTINGS = {"n_starts": 4, "steps": 12, "learning_rate": 0.2, "n_disturbances": 2,
-            "margin_starts": 4, "margin_steps": 6}
+SETTINGS = {
+    "n_starts": 4,
+    "steps": 12,
+    "learning_rate": 0.2,
+    "n_disturbances": 2,
+    "margin_starts": 4,
+    "margin_steps": 6,
+}
 
 
 def study(uncertainty: dict, **extra) -> dict:
@@ -42,7 +48,7 @@ def grid_values(config, box: W.Box, xs: np.ndarray) -> np.ndarray:
     r, s = len(keys), config.worst_case.n_starts
     out = []
     for a in range(0, len(xs), s):
-        x = xs[a:a + s]
+        x = xs[a : a + s]
         draws = {n: np.repeat(x[:, j], r) for j, n in enumerate(box.names)}
         m, _ = mc.evaluate(config, CTRL, draws, jnp.tile(keys, len(x)), pad_to=s * r)
         out.append(np.asarray(getattr(m, METRIC)).reshape(len(x), r).max(axis=1))
@@ -73,10 +79,14 @@ def test_one_parameter_monotone_worst_case_is_the_bound():
 
 
 def test_two_parameters_reach_the_grid_maximum():
-    config = load_study(study({
-        "mu_y": {"uniform": [0.3, 0.7]},
-        "arm_phase": {"uniform": [0.0, 6.283185307179586]},
-    }))
+    config = load_study(
+        study(
+            {
+                "mu_y": {"uniform": [0.3, 0.7]},
+                "arm_phase": {"uniform": [0.0, 6.283185307179586]},
+            }
+        )
+    )
     box = W.support_box(config)
     grid = box_grid(box, 7)
     g = grid_values(config, box, grid)
@@ -87,12 +97,16 @@ def test_two_parameters_reach_the_grid_maximum():
 
 
 def test_gradients_finite_at_faces_and_corners():
-    config = load_study(study({
-        "mu_x": {"uniform": [0.05, 0.15]},
-        "mu_y": {"uniform": [0.3, 0.7]},
-        "cm_offset": {"uniform": [-0.02, 0.02]},
-        "arm_length": {"normal": [0.2, 0.02]},
-    }))
+    config = load_study(
+        study(
+            {
+                "mu_x": {"uniform": [0.05, 0.15]},
+                "mu_y": {"uniform": [0.3, 0.7]},
+                "cm_offset": {"uniform": [-0.02, 0.02]},
+                "arm_length": {"normal": [0.2, 0.02]},
+            }
+        )
+    )
     box = W.support_box(config)
     assert box.lo[0] == pytest.approx(0.2 - 3 * 0.02)  # sigma_box = 3 by default
     corners = np.array(list(itertools.product([0.0, 1.0], repeat=4)), float)
@@ -105,8 +119,7 @@ def test_gradients_finite_at_faces_and_corners():
 
 
 def test_margin_bracket_against_forward_and_grid():
-    config = load_study(study({"mu_y": {"uniform": [0.3, 0.7]},
-                               "mu_x": {"uniform": [0.05, 0.15]}}))
+    config = load_study(study({"mu_y": {"uniform": [0.3, 0.7]}, "mu_x": {"uniform": [0.05, 0.15]}}))
     box = W.support_box(config)
     nominal = grid_values(config, box, box.nominal[None])[0]
     top = grid_values(config, box, box.hi[None])[0]
@@ -118,7 +131,9 @@ def test_margin_bracket_against_forward_and_grid():
     lo_box = box.scaled(m.alpha_lo)
     assert np.all(grid_values(config, box, box_grid(lo_box, 6)) <= limit)  # met at alpha_lo
     tree = m.tree()
-    assert tree["attrs"]["alpha_hi"] == m.alpha_hi and set(tree["params"]["attrs"]) == set(box.names)
+    assert tree["attrs"]["alpha_hi"] == m.alpha_hi and set(tree["params"]["attrs"]) == set(
+        box.names
+    )
 
 
 def test_margin_meets_at_study_box_has_no_alpha_hi():
@@ -129,8 +144,9 @@ def test_margin_meets_at_study_box_has_no_alpha_hi():
 
 
 def test_box_scaling_and_mc_starts():
-    config = load_study(study({"mu_y": {"uniform": [0.3, 0.7]},
-                               "cm_offset": {"normal": [0.001, 0.002]}}))
+    config = load_study(
+        study({"mu_y": {"uniform": [0.3, 0.7]}, "cm_offset": {"normal": [0.001, 0.002]}})
+    )
     box = W.support_box(config)
     np.testing.assert_allclose(box.lo, [0.3, 0.001 - 0.006])
     np.testing.assert_allclose(box.nominal, [0.5, 0.001])
@@ -147,9 +163,18 @@ def test_box_scaling_and_mc_starts():
 
 def write_study(tmp_path, **extra):
     p = tmp_path / "wc.toml"
-    lines = ['[study]', 'name = "wc"', 'n_samples = 8', f'controllers = ["{CTRL}"]',
-             '[time]', 'horizon = 2.0', '[uncertainty]', 'mu_y = { uniform = [0.3, 0.7] }',
-             'mu_x = { uniform = [0.05, 0.15] }', '[worst_case]']
+    lines = [
+        "[study]",
+        'name = "wc"',
+        "n_samples = 8",
+        f'controllers = ["{CTRL}"]',
+        "[time]",
+        "horizon = 2.0",
+        "[uncertainty]",
+        "mu_y = { uniform = [0.3, 0.7] }",
+        "mu_x = { uniform = [0.05, 0.15] }",
+        "[worst_case]",
+    ]
     lines += [f"{k} = {v}" for k, v in SETTINGS.items()]
     p.write_text("\n".join(lines) + "\n")
     return p
@@ -165,12 +190,16 @@ def test_cli_writes_worst_case_and_margin(tmp_path, capsys):
         # progress on stderr: the ascent steps of all starts, the best metric so far
         best = np.max(g["history"][...])
         n, s = SETTINGS["steps"], SETTINGS["n_starts"]
-        last = [ln for ln in err if ln.startswith(
-            f"[worst-case] {CTRL}: ascent from {s} starts {n}/{n} steps (100.0%)")]
+        last = [
+            ln
+            for ln in err
+            if ln.startswith(f"[worst-case] {CTRL}: ascent from {s} starts {n}/{n} steps (100.0%)")
+        ]
         assert last and "ETA 0 s" in last[0] and f"starts {s}, best {best:.4g}" in last[0]
         assert g.attrs["metric"] == METRIC and np.isnan(g.attrs["mc_max"])
         assert g.attrs["n_simulations"] == pytest.approx(
-            SETTINGS["steps"] * 4 * 2 * W.GRADIENT_COST + 4 * 2)
+            SETTINGS["steps"] * 4 * 2 * W.GRADIENT_COST + 4 * 2
+        )
         assert set(g["params"].attrs) == {"mu_x", "mu_y"}
         assert g["history"].shape == (SETTINGS["steps"], SETTINGS["n_starts"])
         assert g["cross"].attrs[CTRL] == g.attrs["value"]
@@ -192,13 +221,16 @@ def test_cli_writes_worst_case_and_margin(tmp_path, capsys):
     assert "[worst-case]" not in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("argv", [
-    ["worst-case", "{toml}", "--metric", "nope"],
-    ["worst-case", "{toml}", "--controller", "backstepping_ipd"],
-    ["margin", "{toml}", "--limit", "-1"],
-    ["margin", "{toml}", "--limit", "0.01", "--parameters", "-1"],
-    ["margin", "{toml}"],  # no [requirements] and no --limit
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["worst-case", "{toml}", "--metric", "nope"],
+        ["worst-case", "{toml}", "--controller", "backstepping_ipd"],
+        ["margin", "{toml}", "--limit", "-1"],
+        ["margin", "{toml}", "--limit", "0.01", "--parameters", "-1"],
+        ["margin", "{toml}"],  # no [requirements] and no --limit
+    ],
+)
 def test_bad_flags_exit_2_and_write_nothing(tmp_path, capsys, argv):
     toml = write_study(tmp_path)
     out = tmp_path / "r.h5"

@@ -20,16 +20,38 @@ into the named tuples these functions take.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import numpy as np
 
-__all__ = ["Plant", "Gains", "Sine", "Packed", "pack", "phases", "build", "finalize",
-           "METRIC_NAMES", "N_ACC"]
+__all__ = [
+    "Plant",
+    "Gains",
+    "Sine",
+    "Packed",
+    "pack",
+    "phases",
+    "build",
+    "finalize",
+    "METRIC_NAMES",
+    "N_ACC",
+]
 
 #: the metrics of docs/model.md §7, in the order of :class:`ductjax.metrics.Metrics`
-METRIC_NAMES = ("pos_rms", "pos_max", "pos_ss", "pos_final", "heading_rms", "vel_rms",
-                "omega_rms", "effort", "tau_peak", "sat_fraction", "status")
+METRIC_NAMES = (
+    "pos_rms",
+    "pos_max",
+    "pos_ss",
+    "pos_final",
+    "heading_rms",
+    "vel_rms",
+    "omega_rms",
+    "effort",
+    "tau_peak",
+    "sat_fraction",
+    "status",
+)
 #: running sums: sum e_pos^2, max e_pos, sum e_pos (t >= 2T/3), last e_pos, sum e_phi^2,
 #: sum (v_c1 - v)^2, sum (v_c2 - omega)^2, sum (tau_R^2 + tau_L^2), max |tau|
 N_ACC = 9
@@ -153,18 +175,35 @@ def build(jit: Callable[[Callable], Callable]) -> Model:
         dcm_half = cm_shift(p, psi, t + 0.5 * h)
         a = dynamics(p, s, tau_R, tau_L, cm_shift(p, psi, t))
         hh = 0.5 * h
-        b = dynamics(p, (X + hh * a[0], Y + hh * a[1], phi + hh * a[2], v + hh * a[3],
-                         omega + hh * a[4]), tau_R, tau_L, dcm_half)
-        c = dynamics(p, (X + hh * b[0], Y + hh * b[1], phi + hh * b[2], v + hh * b[3],
-                         omega + hh * b[4]), tau_R, tau_L, dcm_half)
-        d = dynamics(p, (X + h * c[0], Y + h * c[1], phi + h * c[2], v + h * c[3],
-                         omega + h * c[4]), tau_R, tau_L, cm_shift(p, psi, t + h))
+        b = dynamics(
+            p,
+            (X + hh * a[0], Y + hh * a[1], phi + hh * a[2], v + hh * a[3], omega + hh * a[4]),
+            tau_R,
+            tau_L,
+            dcm_half,
+        )
+        c = dynamics(
+            p,
+            (X + hh * b[0], Y + hh * b[1], phi + hh * b[2], v + hh * b[3], omega + hh * b[4]),
+            tau_R,
+            tau_L,
+            dcm_half,
+        )
+        d = dynamics(
+            p,
+            (X + h * c[0], Y + h * c[1], phi + h * c[2], v + h * c[3], omega + h * c[4]),
+            tau_R,
+            tau_L,
+            cm_shift(p, psi, t + h),
+        )
         w = h / 6.0
-        return (X + w * (a[0] + 2.0 * b[0] + 2.0 * c[0] + d[0]),
-                Y + w * (a[1] + 2.0 * b[1] + 2.0 * c[1] + d[1]),
-                phi + w * (a[2] + 2.0 * b[2] + 2.0 * c[2] + d[2]),
-                v + w * (a[3] + 2.0 * b[3] + 2.0 * c[3] + d[3]),
-                omega + w * (a[4] + 2.0 * b[4] + 2.0 * c[4] + d[4]))
+        return (
+            X + w * (a[0] + 2.0 * b[0] + 2.0 * c[0] + d[0]),
+            Y + w * (a[1] + 2.0 * b[1] + 2.0 * c[1] + d[1]),
+            phi + w * (a[2] + 2.0 * b[2] + 2.0 * c[2] + d[2]),
+            v + w * (a[3] + 2.0 * b[3] + 2.0 * c[3] + d[3]),
+            omega + w * (a[4] + 2.0 * b[4] + 2.0 * c[4] + d[4]),
+        )
 
     @jit
     def reference(r, t):
@@ -179,8 +218,15 @@ def build(jit: Callable[[Callable], Callable]) -> Model:
         speed = np.sqrt(speed2)
         cross = dx * ddy
         dot = dy * ddy
-        return (r.speed * t, r.amplitude * sn, np.arctan2(dy, dx), speed, cross / speed2,
-                dot / speed, dx * dddy / speed2 - 2.0 * cross * dot / (speed2 * speed2))
+        return (
+            r.speed * t,
+            r.amplitude * sn,
+            np.arctan2(dy, dx),
+            speed,
+            cross / speed2,
+            dot / speed,
+            dx * dddy / speed2 - 2.0 * cross * dot / (speed2 * speed2),
+        )
 
     @jit
     def initial_state(r):
@@ -220,18 +266,27 @@ def build(jit: Callable[[Callable], Callable]) -> Model:
     @jit
     def accumulate(acc, in_ss, e_pos, ephi, ev, ew, tau_R, tau_L):
         """Add one control step to the running sums; ``in_ss``: t_k >= 2T/3 (a bool)."""
-        return (acc[0] + e_pos * e_pos,
-                np.maximum(acc[1], e_pos),
-                acc[2] + (e_pos if in_ss else 0.0 * e_pos),
-                e_pos,
-                acc[4] + ephi * ephi,
-                acc[5] + ev * ev,
-                acc[6] + ew * ew,
-                acc[7] + tau_R * tau_R + tau_L * tau_L,
-                np.maximum(acc[8], np.maximum(np.abs(tau_R), np.abs(tau_L))))
+        return (
+            acc[0] + e_pos * e_pos,
+            np.maximum(acc[1], e_pos),
+            acc[2] + (e_pos if in_ss else 0.0 * e_pos),
+            e_pos,
+            acc[4] + ephi * ephi,
+            acc[5] + ev * ev,
+            acc[6] + ew * ew,
+            acc[7] + tau_R * tau_R + tau_L * tau_L,
+            np.maximum(acc[8], np.maximum(np.abs(tau_R), np.abs(tau_L))),
+        )
 
-    return Model(cm_shift=cm_shift, dynamics=dynamics, rk4_step=rk4_step, reference=reference,
-                 initial_state=initial_state, control=control, accumulate=accumulate)
+    return Model(
+        cm_shift=cm_shift,
+        dynamics=dynamics,
+        rk4_step=rk4_step,
+        reference=reference,
+        initial_state=initial_state,
+        control=control,
+        accumulate=accumulate,
+    )
 
 
 def finalize(acc: np.ndarray, status: np.ndarray, n_steps: int, dt: float) -> dict[str, np.ndarray]:

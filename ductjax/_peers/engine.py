@@ -46,8 +46,14 @@ def run(spec: dict[str, Any], repeat: int = 1, dtype: str = "float64") -> dict[s
         "wall_s": wall,
         "compile_s": max(first - wall, 0.0),
         "indices": list(range(batch)),
-        "metrics": {k: np.asarray(v, np.float64 if k != "status" else np.int8)
-                    for k, v in zip(METRIC_NAMES, metrics)},
-        "extra": {"jax_backend": jax.default_backend(), "devices": jax.local_device_count(),
-                  "device_batch": mc.DEVICE_BATCH, "trace_every": grid.trace_every},
+        "metrics": {
+            k: np.asarray(v, np.float64 if k != "status" else np.int8)
+            for k, v in zip(METRIC_NAMES, metrics)
+        },
+        "extra": {
+            "jax_backend": jax.default_backend(),
+            "devices": jax.local_device_count(),
+            "device_batch": mc.DEVICE_BATCH,
+            "trace_every": grid.trace_every,
+        },
     }

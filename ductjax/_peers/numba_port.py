@@ -18,7 +18,7 @@ from ._timing import best_of
 __all__ = ["kernel", "simulate", "run"]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def kernel():
     """The compiled batch kernel (built once per process; compiled on its first call)."""
     import numba
@@ -40,16 +40,21 @@ def kernel():
                 t = k * dt
                 tau_R, tau_L, ex, ey, ephi, vc1, vc2 = control(c, g, s, reference(r, t))
                 e_pos = np.sqrt(ex * ex + ey * ey)
-                acc = accumulate(acc, 3 * k >= 2 * n_steps, e_pos, ephi, vc1 - s[3],
-                                 vc2 - s[4], tau_R, tau_L)
+                acc = accumulate(
+                    acc, 3 * k >= 2 * n_steps, e_pos, ephi, vc1 - s[3], vc2 - s[4], tau_R, tau_L
+                )
                 if status == ok and e_pos > limit:
                     status = diverged
                 new = s
                 for j in range(substeps):
                     new = rk4_step(p, psi[i], new, tau_R, tau_L, t + j * h, h)
-                if status == ok and not (np.isfinite(new[0]) and np.isfinite(new[1])
-                                        and np.isfinite(new[2]) and np.isfinite(new[3])
-                                        and np.isfinite(new[4])):
+                if status == ok and not (
+                    np.isfinite(new[0])
+                    and np.isfinite(new[1])
+                    and np.isfinite(new[2])
+                    and np.isfinite(new[3])
+                    and np.isfinite(new[4])
+                ):
                     status = nonfinite
                 if status == ok:  # a failed trajectory is frozen, as in ductjax.rollout
                     s = new
@@ -64,8 +69,9 @@ def simulate(pk: _model.Packed, psi: np.ndarray) -> dict[str, np.ndarray]:
     """Metrics of the trajectories with arm phases ``psi`` [batch] (float64)."""
     acc = np.empty((psi.shape[0], _model.N_ACC))
     status = np.empty(psi.shape[0], np.int64)
-    kernel()(pk.plant, pk.model, pk.gains, pk.sine, psi, pk.dt, pk.substeps, pk.n_steps,
-             acc, status)
+    kernel()(
+        pk.plant, pk.model, pk.gains, pk.sine, psi, pk.dt, pk.substeps, pk.n_steps, acc, status
+    )
     return _model.finalize(acc, status, pk.n_steps, pk.dt)
 
 
@@ -80,5 +86,10 @@ def run(spec: dict[str, Any], repeat: int = 1) -> dict[str, Any]:
     simulate(pk._replace(n_steps=1), psi[:1])
     compile_s = time.perf_counter() - t0
     wall, metrics = best_of(lambda: simulate(pk, psi), repeat)
-    return {"wall_s": wall, "compile_s": compile_s, "indices": list(range(pk.batch)),
-            "metrics": metrics, "extra": {"numba_threads": numba.get_num_threads()}}
+    return {
+        "wall_s": wall,
+        "compile_s": compile_s,
+        "indices": list(range(pk.batch)),
+        "metrics": metrics,
+        "extra": {"numba_threads": numba.get_num_threads()},
+    }

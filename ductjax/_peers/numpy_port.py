@@ -28,8 +28,7 @@ def simulate(pk: _model.Packed, psi: np.ndarray) -> dict[str, np.ndarray]:
         ref = _M.reference(pk.sine, t)
         tau_R, tau_L, ex, ey, ephi, vc1, vc2 = _M.control(pk.model, pk.gains, s, ref)
         e_pos = np.sqrt(ex * ex + ey * ey)
-        acc = _M.accumulate(acc, 3 * k >= 2 * n, e_pos, ephi, vc1 - s[3], vc2 - s[4], tau_R,
-                            tau_L)
+        acc = _M.accumulate(acc, 3 * k >= 2 * n, e_pos, ephi, vc1 - s[3], vc2 - s[4], tau_R, tau_L)
         status[(status == STATUS_OK) & (e_pos > _model.DIVERGENCE_LIMIT)] = STATUS_DIVERGED
         new = s
         for j in range(pk.substeps):
@@ -47,5 +46,4 @@ def run(spec: dict[str, Any], repeat: int = 1) -> dict[str, Any]:
     psi = _model.phases(pk.batch)
     simulate(pk._replace(n_steps=2), psi)
     wall, metrics = best_of(lambda: simulate(pk, psi), repeat)
-    return {"wall_s": wall, "compile_s": None, "indices": list(range(pk.batch)),
-            "metrics": metrics}
+    return {"wall_s": wall, "compile_s": None, "indices": list(range(pk.batch)), "metrics": metrics}

@@ -42,17 +42,18 @@ def trajectory(pk: _model.Packed, psi: float, solve_ivp: Any) -> tuple[np.ndarra
     status, nfev = _model.STATUS_OK, 0
     for k in range(n):
         t = k * dt
-        tau_R, tau_L, ex, ey, ephi, vc1, vc2 = _M.control(pk.model, pk.gains, s,
-                                                          _M.reference(pk.sine, t))
+        tau_R, tau_L, ex, ey, ephi, vc1, vc2 = _M.control(
+            pk.model, pk.gains, s, _M.reference(pk.sine, t)
+        )
         e_pos = float(np.sqrt(ex * ex + ey * ey))
-        acc = _M.accumulate(acc, 3 * k >= 2 * n, e_pos, ephi, vc1 - s[3], vc2 - s[4], tau_R,
-                            tau_L)
+        acc = _M.accumulate(acc, 3 * k >= 2 * n, e_pos, ephi, vc1 - s[3], vc2 - s[4], tau_R, tau_L)
         if status == _model.STATUS_OK and e_pos > _model.DIVERGENCE_LIMIT:
             status = _model.STATUS_DIVERGED
         if status != _model.STATUS_OK:  # frozen, as in ductjax.rollout
             continue
-        sol = solve_ivp(rhs, (t, t + dt), s, method="RK45", rtol=RTOL, atol=ATOL,
-                        args=(tau_R, tau_L))
+        sol = solve_ivp(
+            rhs, (t, t + dt), s, method="RK45", rtol=RTOL, atol=ATOL, args=(tau_R, tau_L)
+        )
         nfev += sol.nfev
         new = sol.y[:, -1]
         if sol.status != 0 or not np.all(np.isfinite(new)):
@@ -90,7 +91,13 @@ def run(spec: dict[str, Any], repeat: int = 1, trajectories: int = 2) -> dict[st
         "compile_s": None,
         "indices": idx,
         "metrics": _model.finalize(acc, status, pk.n_steps, pk.dt),
-        "extra": {"timed_trajectories": len(idx), "measured_wall_s": measured,
-                  "scaled_to_batch": True, "method": "RK45", "rtol": RTOL, "atol": ATOL,
-                  "nfev_per_control_step": nfev / (len(idx) * pk.n_steps)},
+        "extra": {
+            "timed_trajectories": len(idx),
+            "measured_wall_s": measured,
+            "scaled_to_batch": True,
+            "method": "RK45",
+            "rtol": RTOL,
+            "atol": ATOL,
+            "nfev_per_control_step": nfev / (len(idx) * pk.n_steps),
+        },
     }

@@ -51,12 +51,12 @@ def resolve(entry: str, folder: str | os.PathLike | None = None) -> Controller:
         if entry not in CONTROLLERS:
             raise ControllerNotFound(
                 f"unknown controller {entry!r} (built-in: {', '.join(CONTROLLERS)}; "
-                f"or \"module:attribute\")"
+                f'or "module:attribute")'
             )
         return CONTROLLERS[entry]
     module, _, attr = entry.partition(":")
     if not module or not attr:
-        raise ControllerNotFound(f"{entry!r}: expected \"module:attribute\"")
+        raise ControllerNotFound(f'{entry!r}: expected "module:attribute"')
     where = os.fspath(folder) if folder is not None else None
     added = where is not None and where not in sys.path
     if added:
@@ -66,10 +66,12 @@ def resolve(entry: str, folder: str | os.PathLike | None = None) -> Controller:
     except ModuleNotFoundError as exc:
         if exc.name is not None and module.startswith(exc.name):
             raise ControllerNotFound(
-                f"{entry!r}: no module {module!r}" + (f" in {where} or on sys.path" if where else "")
+                f"{entry!r}: no module {module!r}"
+                + (f" in {where} or on sys.path" if where else "")
             ) from None
         raise ControllerNotFound(
-            f"{entry!r}: importing {module!r} failed: {_first_line(exc)}") from None
+            f"{entry!r}: importing {module!r} failed: {_first_line(exc)}"
+        ) from None
     except Exception as exc:  # the user's module raised: say so on one line
         raise ControllerNotFound(
             f"{entry!r}: importing {module!r} failed: {type(exc).__name__}: {_first_line(exc)}"

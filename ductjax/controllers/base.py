@@ -18,7 +18,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-from typing import Any, Callable, Mapping, NamedTuple
+from collections.abc import Callable, Mapping
+from typing import Any, NamedTuple
 
 __all__ = ["Controller", "ControlInfo"]
 
@@ -71,8 +72,9 @@ class Controller:
             if not isinstance(k, str) or not _NAME.match(k):
                 raise ValueError(f"controller {self.name}: gain name {k!r} is not an identifier")
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"controller {self.name}: gain {k} default must be a finite "
-                                 f"number, got {v!r}")
+                raise ValueError(
+                    f"controller {self.name}: gain {k} default must be a finite number, got {v!r}"
+                )
         object.__setattr__(self, "gains", {k: float(v) for k, v in gains.items()})
         object.__setattr__(self, "label", str(self.label or self.name))
 
