@@ -183,7 +183,7 @@ def _spy(inner: Controller) -> Controller:
         tau, cstate, _ = inner.step(cstate, obs, ref, params)
         return tau, cstate, ControlInfo(vc1=obs.X, vc2=obs.phi)
 
-    return Controller(init=inner.init, step=step)
+    return dataclasses.replace(inner, step=step)
 
 
 SENSOR = dict(sigma_xy=0.003, sigma_phi=0.02, sigma_v=0.01, sigma_omega=0.05)
