@@ -171,7 +171,7 @@ def test_rare_section_is_validated():
 
 def test_isoprobabilistic_map_round_trip():
     cfg = load_study(
-        {"uncertainty": {"mu_y": {"uniform": [0.3, 0.7]}, "mass": {"normal": [7.8, 0.2]}}}
+        {"uncertainty": {"mu_y": {"uniform": [0.3, 0.7]}, "arm_phase": {"normal": [1.0, 0.2]}}}
     )
     z = np.random.default_rng(1).standard_normal((500, 2))
     x = rare.to_physical(cfg, z)
