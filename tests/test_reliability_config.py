@@ -181,8 +181,8 @@ def test_a_chunk_is_never_padded_past_the_study(monkeypatch):
     """chunk_size = 1e9 with 16 samples: the device batch is the 16 samples, not 1e9."""
     seen = []
 
-    def record(config, controller, indices, pad_to=0):
-        seen.append((len(indices), pad_to))
+    def record(config, controller, indices, pad_to=0, batch_like=0):
+        seen.append((len(indices), max(pad_to, batch_like)))
         return {}, None
 
     monkeypatch.setattr(mc, "run_samples", record)
@@ -321,7 +321,7 @@ def test_a_failed_sample_has_no_metrics_and_no_warnings(recwarn):
             np.full(8, np.inf), np.full(8, np.inf), np.zeros(8, bool), np.random.default_rng(0)
         )
     assert summary["backstepping"]["pos_rms"]["n_ok"] == 0
-    assert paired["pos_rms"]["n_ok"] == 0
+    assert paired["backstepping_ipd"]["pos_rms"]["n_ok"] == 0
 
 
 # ----------------------------------------------------------------------------------------
