@@ -107,6 +107,8 @@ class Progress:
         """``n`` more units of the current phase done; ``info`` (name -> value) is shown
         after the counts, e.g. ``objective=0.045, best=0.044``."""
         if self.name is None:
+            if self.quiet:  # the silent display of an analysis function called on its own
+                return
             raise RuntimeError("Progress.update before Progress.phase")
         self.done += n
         self.info = info

@@ -215,11 +215,11 @@ def test_gradient_on_every_device_is_one_devices_bitwise(monkeypatch):
     cfg = load_study(
         {"study": {"name": "g", "n_samples": 24, "chunk_size": 8}, "time": {"horizon": 1.0}}
     )
-    many = S.mean_and_grad(cfg, "backstepping_ipd", cfg.gains, 24, "pos_rms")
-    j_many = S.mean_metric(cfg, "backstepping_ipd", cfg.gains, 24, "pos_rms")
+    many = S.mean_and_grad(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 24, "pos_rms")
+    j_many = S.mean_metric(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 24, "pos_rms")
     monkeypatch.setattr(S, "_devices", lambda: jax.local_devices()[:1])
-    one = S.mean_and_grad(cfg, "backstepping_ipd", cfg.gains, 24, "pos_rms")
-    j_one = S.mean_metric(cfg, "backstepping_ipd", cfg.gains, 24, "pos_rms")
+    one = S.mean_and_grad(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 24, "pos_rms")
+    j_one = S.mean_metric(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 24, "pos_rms")
     assert many[0] == one[0] and many[2] == one[2] and j_many == j_one
     assert np.array_equal(many[1], one[1])
     for k in one[3]:
