@@ -103,12 +103,12 @@ def test_gradients_finite_at_faces_and_corners():
                 "mu_x": {"uniform": [0.05, 0.15]},
                 "mu_y": {"uniform": [0.3, 0.7]},
                 "cm_offset": {"uniform": [-0.02, 0.02]},
-                "arm_length": {"normal": [0.2, 0.02]},
+                "arm_phase": {"normal": [0.2, 0.02]},  # a normal where no bound is in reach
             }
         )
     )
     box = W.support_box(config)
-    assert box.lo[0] == pytest.approx(0.2 - 3 * 0.02)  # sigma_box = 3 by default
+    assert box.lo[2] == pytest.approx(0.2 - 3 * 0.02)  # sigma_box = 3 by default
     corners = np.array(list(itertools.product([0.0, 1.0], repeat=4)), float)
     faces = np.full((4, 4), 0.5)
     faces[np.arange(4), np.arange(4)] = [0.0, 1.0, 0.0, 1.0]
@@ -145,7 +145,7 @@ def test_margin_meets_at_study_box_has_no_alpha_hi():
 
 def test_box_scaling_and_mc_starts():
     config = load_study(
-        study({"mu_y": {"uniform": [0.3, 0.7]}, "cm_offset": {"normal": [0.001, 0.002]}})
+        study({"mu_y": {"uniform": [0.3, 0.7]}, "arm_phase": {"normal": [0.001, 0.002]}})
     )
     box = W.support_box(config)
     np.testing.assert_allclose(box.lo, [0.3, 0.001 - 0.006])
@@ -156,7 +156,7 @@ def test_box_scaling_and_mc_starts():
     only = box.only("mu_y")
     np.testing.assert_allclose(only.lo, [0.3, 0.001])
     np.testing.assert_allclose(only.hi, [0.7, 0.001])
-    samples = {"mu_y": np.array([0.31, 0.69, 0.5]), "cm_offset": np.array([0.0, 0.5, 0.0])}
+    samples = {"mu_y": np.array([0.31, 0.69, 0.5]), "arm_phase": np.array([0.0, 0.5, 0.0])}
     u = W.mc_starts(samples, np.array([1.0, 3.0, np.nan]), box, 2)
     np.testing.assert_allclose(u, [[0.9750, 1.0], [0.025, (0.0 - box.lo[1]) / 0.012]])
 
