@@ -237,10 +237,11 @@ def test_a_file_opens_where_its_controller_module_is_gone(tmp_path):
 
 
 def test_a_schema_1_file_still_opens():
-    path = ROOT / "results" / "paper_mc" / "paper_mc.h5"
+    # results/paper_nominal_mc/paper_nominal_mc.h5 as version 0.1 wrote it (schema 1), less
+    # its /traces to keep the file small
+    path = ROOT / "tests" / "data" / "schema1_paper_nominal_mc.h5"
     with h5py.File(path, "r") as f:
-        if f.attrs["schema"] != "ductjax-study/1":
-            pytest.skip("the committed results are no longer of schema 1")
+        assert f.attrs["schema"] == "ductjax-study/1"
         raw = {m: dict(f[f"summary/paired/{m}"].attrs) for m in f["summary/paired"]}
     r = ductjax.open_results(path)
     assert r.controllers == ("backstepping", "backstepping_ipd")

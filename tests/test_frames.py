@@ -17,7 +17,10 @@ from ductjax.cli import _EXTRA_OF
 from ductjax.store import ResultsError, open_results
 
 ROOT = Path(__file__).resolve().parents[1]
-COMMITTED = sorted((ROOT / "results").glob("*/*.h5"))
+# every committed results file, and a schema-1 file as version 0.1 wrote it
+COMMITTED = sorted((ROOT / "results").glob("*/*.h5")) + [
+    ROOT / "tests/data/schema1_paper_nominal_mc.h5"
+]
 HAVE_ANALYSIS = all(importlib.util.find_spec(m) for m in ("pandas", "xarray"))
 needs_analysis = pytest.mark.skipif(
     not HAVE_ANALYSIS, reason="the 'analysis' extra (pandas, xarray) is not installed"
