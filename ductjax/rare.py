@@ -28,6 +28,7 @@ import numpy as np
 from scipy import special as _sp
 
 from ductjax.config import StudyConfig, StudyError
+from ductjax.progress import Progress, add_quiet_argument, silent
 
 __all__ = [
     "HELP",
@@ -469,20 +470,18 @@ def format_rare(tree: dict[str, Any]) -> str:
 
 
 def run_rare(
-    config: StudyConfig, controller: str, progress: bool = True
+    config: StudyConfig, controller: str, progress: Progress | None = None
 ) -> tuple[SubsetResult, float]:
-    """Subset simulation of one controller of the study; (result, wall seconds)."""
-    import sys
+    """Subset simulation of one controller of the study; (result, wall seconds).
 
+    ``progress`` (silent if None) shows the phase ``<controller>: levels``, one step per
+    level, with its threshold and the simulations so far."""
     r = config.rare
+    p = silent(progress)
+    p.phase(f"{controller}: levels", r.max_levels, "level")
 
     def show(level: int, b: float, n: int) -> None:
-        if progress:
-            print(
-                f"[rare {controller}] level {level}: threshold g = {b:.4g}, {n} simulations",
-                file=sys.stderr,
-                flush=True,
-            )
+        p.update(threshold_g=b, simulations=n)
 
     t0 = time.perf_counter()
     res = subset_simulation(
@@ -497,6 +496,7 @@ def run_rare(
         curve_down_to=r.curve_down_to,
         on_level=show,
     )
+    p.end()
     return res, time.perf_counter() - t0
 
 
@@ -516,6 +516,7 @@ def add_arguments(p: Any) -> None:
         type=Path,
         help="write to this file instead of the study's results file (made if absent)",
     )
+    add_quiet_argument(p)
 
 
 def main(args: Any) -> int:
@@ -529,12 +530,12 @@ def main(args: Any) -> int:
             f"{args.study}: has no [requirements] table: subset simulation "
             "estimates the probability of failing them"
         )
-    ctrls = args.controller or list(config.study.controllers)
+    names = config.controller_names
+    ctrls = args.controller or list(names)
     for c in ctrls:
-        if c not in config.study.controllers:
+        if c not in names:
             raise StudyError(
-                f"--controller: {c!r} is not a controller of the study "
-                f"({', '.join(config.study.controllers)})"
+                f"--controller: {c!r} is not a controller of the study ({', '.join(names)})"
             )
     for u in config.uncertainty:  # before anything runs
         if u.dist not in ("uniform", "normal"):
@@ -543,8 +544,9 @@ def main(args: Any) -> int:
         raise StudyError("[uncertainty]: is empty; nothing is random to estimate over")
     target = check_target(config, args.out, args.study)
     results, secs = {}, {}
-    for c in ctrls:
-        results[c], secs[c] = run_rare(config, c)
+    with Progress("rare", quiet=args.quiet) as shown:
+        for c in ctrls:
+            results[c], secs[c] = run_rare(config, c, shown)
     tree = rare_tree(config, results, secs)
     store.write_group(ensure_target(config, target), "rare", tree)
     print(format_rare(tree))

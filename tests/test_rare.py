@@ -259,6 +259,10 @@ def test_rare_writes_its_group_into_the_study_file_and_the_report_draws_it(tmp_p
     out = _cli("rare", "small.toml", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert "p_fail =" in out.stdout
+    # progress in plain lines (stderr is no terminal): the phase, levels so far, threshold
+    assert "[rare] backstepping_ipd: levels 1/" in out.stderr and "threshold_g" in out.stderr
+    quiet = _cli("rare", "small.toml", "-q", cwd=tmp_path)
+    assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr
     path = tmp_path / "results/small/small.h5"
     with h5py.File(path) as f:
         assert {"metrics", "requirements", "rare"} <= set(f)
