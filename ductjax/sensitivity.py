@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -258,30 +259,47 @@ def mean_and_grad(
         b = Batch.of(config, np.arange(*r), size)
         return value_and_grads(config, controller, gains, b, (metric,), _ok_weighted_sum, b.weight)
 
+    shown = silent(progress)
+    done = [0]
+
+    def finished(r: tuple[int, int]) -> None:
+        done[0] += r[1] - r[0]
+        shown.update(samples=done[0])
+
     # Accumulated in chunk order, whichever device ran a chunk: the same sums, bit for bit.
-    ranges = chunk_ranges(n, size)
-    for (_, stop), (value, _, status, g_bar, p_bar) in zip(ranges, on_every_device(chunk, ranges)):
+    for value, _, status, g_bar, p_bar in on_every_device(chunk, chunk_ranges(n, size), finished):
         ok = status == STATUS_OK
         total, g_sum, n_ok = total + value, g_sum + g_bar, n_ok + int(ok.sum())
-        silent(progress).update(samples=stop)
         for k, v in p_bar.items():
             params.setdefault(k, []).append(np.where(ok, v, np.nan))
     denom = max(n_ok, 1)
     return total / denom, g_sum / denom, n_ok, {k: np.concatenate(v) for k, v in params.items()}
 
 
-def on_every_device(fn: Callable[[Any], Any], items: list) -> list:
+def on_every_device(
+    fn: Callable[[Any], Any], items: list, on_done: Callable[[Any], None] | None = None
+) -> list:
     """[fn(item) for item in items], item j computed on local device j mod D, one thread
     per device (a CPU device computes in the thread that waits for it; see
     ``montecarlo.evaluate``). Each call is the same program on the same inputs wherever it
-    runs, so the results are bitwise those of one device; they come back in item order."""
+    runs, so the results are bitwise those of one device; they come back in item order.
+    ``on_done(item)`` is called as each item finishes (one at a time: a progress display)."""
     devices = _devices()
+    lock = threading.Lock()
+
+    def run(item: Any) -> Any:
+        out = fn(item)
+        if on_done is not None:
+            with lock:
+                on_done(item)
+        return out
+
     if len(devices) == 1 or len(items) == 1:
-        return [fn(it) for it in items]
+        return [run(it) for it in items]
 
     def worker(d: int) -> list[tuple[int, Any]]:
         with jax.default_device(devices[d]):
-            return [(j, fn(items[j])) for j in range(d, len(items), len(devices))]
+            return [(j, run(items[j])) for j in range(d, len(items), len(devices))]
 
     with ThreadPoolExecutor(max_workers=len(devices)) as pool:
         done = dict(r for rs in pool.map(worker, range(min(len(devices), len(items)))) for r in rs)
@@ -308,10 +326,10 @@ def mean_metric(
     def chunk(r: tuple[int, int]) -> tuple:
         return evaluate(config, controller, gains, Batch.of(config, np.arange(*r), size), (metric,))
 
-    for values, status in on_every_device(chunk, chunk_ranges(n, size)):
+    shown = silent(progress)
+    for values, status in on_every_device(chunk, chunk_ranges(n, size), lambda _: shown.update()):
         ok = status == STATUS_OK
         total, n_ok = total + float(values[0][ok].sum()), n_ok + int(ok.sum())
-        silent(progress).update()
     return total / max(n_ok, 1)
 
 
