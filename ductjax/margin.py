@@ -11,13 +11,12 @@ layout for the box where only that parameter is uncertain.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ductjax.config import StudyError
-from ductjax.progress import Progress, add_quiet_argument
+from ductjax.progress import Progress
 
 __all__ = ["HELP", "N_PER_PARAMETER", "requirements_of", "format_margins", "add_arguments", "main"]
 
@@ -96,12 +95,9 @@ def add_arguments(p: Any) -> None:
         help=f"per-parameter margins for the N most influential parameters "
         f"(default {N_PER_PARAMETER}; 0: none)",
     )
-    p.add_argument(
-        "--out",
-        type=Path,
-        help="write to this file instead of the study's results file (made if absent)",
-    )
-    add_quiet_argument(p)
+    from ductjax.sensitivity import add_target_arguments
+
+    add_target_arguments(p)
 
 
 def main(args: Any) -> int:

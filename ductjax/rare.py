@@ -21,14 +21,13 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from scipy import special as _sp
 
 from ductjax.config import StudyConfig, StudyError
-from ductjax.progress import Progress, add_quiet_argument, silent
+from ductjax.progress import Progress, silent
 
 __all__ = [
     "HELP",
@@ -511,12 +510,9 @@ def add_arguments(p: Any) -> None:
         action="append",
         help="only this controller (repeatable; default: every one of the study)",
     )
-    p.add_argument(
-        "--out",
-        type=Path,
-        help="write to this file instead of the study's results file (made if absent)",
-    )
-    add_quiet_argument(p)
+    from ductjax.sensitivity import add_target_arguments
+
+    add_target_arguments(p)
 
 
 def main(args: Any) -> int:

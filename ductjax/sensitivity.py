@@ -556,14 +556,20 @@ def format_table(r: GainSensitivity, config: StudyConfig) -> str:
     return "\n".join(lines)
 
 
-def add_arguments(p: Any) -> None:
-    p.add_argument("study", help="study file (TOML)")
+def add_target_arguments(p: Any) -> None:
+    """``--out`` and ``--quiet`` of every command that adds its group to a study's results
+    file by :func:`check_target` (sensitivity, worst-case, margin, rare)."""
     p.add_argument(
         "--out",
         type=Path,
         help="write to this file instead of the study's results file (made if absent)",
     )
     add_quiet_argument(p)
+
+
+def add_arguments(p: Any) -> None:
+    p.add_argument("study", help="study file (TOML)")
+    add_target_arguments(p)
 
 
 def main(args: Any) -> int:

@@ -52,7 +52,7 @@ import numpy as np
 from ductjax import montecarlo as mc
 from ductjax import sensitivity as sens
 from ductjax.config import StudyConfig, StudyError
-from ductjax.progress import Progress, add_quiet_argument, silent
+from ductjax.progress import Progress, silent
 
 __all__ = [
     "HELP",
@@ -710,12 +710,9 @@ def add_arguments(p: Any) -> None:
         "--metric",
         help="metric to maximise (default: the first requirement's metric, else pos_max)",
     )
-    p.add_argument(
-        "--out",
-        type=Path,
-        help="write to this file instead of the study's results file (made if absent)",
-    )
-    add_quiet_argument(p)
+    from ductjax.sensitivity import add_target_arguments
+
+    add_target_arguments(p)
 
 
 def command_inputs(args: Any) -> tuple[StudyConfig, Path, tuple[str, ...], Any, Any, Any]:
