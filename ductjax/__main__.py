@@ -1,5 +1,5 @@
 import sys
 
-from ductjax.cli import main
+from ductjax.commands import main
 
 sys.exit(main())

@@ -28,7 +28,6 @@ the command prints why and exits with status 1.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -41,12 +40,9 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from ductjax.progress import Progress, add_quiet_argument, silent
+from ductjax.progress import Progress, silent
 
 __all__ = [
-    "HELP",
-    "add_arguments",
-    "main",
     "bench_spec",
     "run_bench",
     "compare",
@@ -56,7 +52,6 @@ __all__ = [
     "SCHEMA",
 ]
 
-HELP = "benchmark the engine against NumPy, scipy and numba ports of the same closed loop"
 SCHEMA = "ductjax-bench/1"
 
 #: largest relative difference from ductjax-f64 that a peer may show, per metric. The RK4
@@ -73,31 +68,6 @@ DEFAULT_TOLERANCE = 1e-6
 #: speeds (v_c1 - v) at the level of float32 rounding. All are reported, these are checked.
 F32_CHECKED = ("pos_rms", "pos_max", "heading_rms", "omega_rms", "effort", "tau_peak")
 TABLE_METRICS = (("pos_rms", "m"), ("pos_max", "m"), ("effort", "N^2 m^2 s"), ("tau_peak", "N m"))
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    from ductjax._peers import PEERS
-
-    p.add_argument("--batch", type=int, default=1024, help="trajectories per peer (default 1024)")
-    p.add_argument("--horizon", type=float, default=10.0, help="seconds simulated (default 10)")
-    p.add_argument("--substeps", type=int, default=10, help="RK4 steps per control period (10)")
-    p.add_argument(
-        "--peers",
-        default=",".join(PEERS),
-        help=f"comma-separated, from {', '.join(PEERS)} (default all; ductjax-f64, "
-        "the reference, always runs; a peer whose package is missing is skipped)",
-    )
-    p.add_argument(
-        "--repeat", type=int, default=1, help="steady runs per peer; the best counts (default 1)"
-    )
-    p.add_argument(
-        "--scipy-trajectories",
-        type=int,
-        default=2,
-        help="trajectories solve_ivp runs before scaling to the batch (default 2)",
-    )
-    p.add_argument("--json", type=Path, metavar="FILE", help="write the report as JSON")
-    add_quiet_argument(p)
 
 
 def bench_spec(
@@ -416,49 +386,3 @@ def format_report(report: dict[str, Any]) -> str:
         ]
     )
     return "\n".join(lines)
-
-
-def main(args: argparse.Namespace) -> int:
-    peers = [p.strip() for p in args.peers.split(",") if p.strip()]
-    for name, value in (
-        ("--batch", args.batch),
-        ("--substeps", args.substeps),
-        ("--repeat", args.repeat),
-        ("--scipy-trajectories", args.scipy_trajectories),
-    ):
-        if value < 1:
-            print(f"ductjax bench: error: {name} must be >= 1, got {value}", file=sys.stderr)
-            return 2
-    if not args.horizon > 0:
-        print(f"ductjax bench: error: --horizon must be > 0, got {args.horizon}", file=sys.stderr)
-        return 2
-    try:
-        report = run_bench(
-            args.batch,
-            args.horizon,
-            args.substeps,
-            peers,
-            args.repeat,
-            args.scipy_trajectories,
-            progress=Progress("bench", quiet=args.quiet),
-        )
-    except ValueError as exc:
-        print(f"ductjax bench: error: {exc}", file=sys.stderr)
-        return 2
-    report["command"] = (
-        f"ductjax bench --batch {args.batch} --horizon {args.horizon:g} "
-        f"--substeps {args.substeps} --peers {','.join(peers)} "
-        f"--repeat {args.repeat} --scipy-trajectories {args.scipy_trajectories}"
-    )
-    print(format_report(report))
-    for name, e in report["peers"].items():
-        if e["status"] == "error":
-            print(f"\n{name} failed: {e['error']}\n{e['stderr']}", file=sys.stderr)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=1))
-        print(f"wrote {args.json}")
-    if not report["ok"]:
-        print("ductjax bench: a peer failed or disagrees with the engine", file=sys.stderr)
-        return 1
-    return 0

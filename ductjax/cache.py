@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
+import threading
 from pathlib import Path
 
 __all__ = ["ENV", "cache_dir", "enable", "load_bytes", "save_bytes", "key_of"]
@@ -123,10 +123,11 @@ def save_bytes(name: str, payload: bytes) -> None:
     if folder is None:
         return
     try:
+        from ductjax.store import replacing
+
         folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-")
-        with os.fdopen(fd, "wb") as f:
-            f.write(hashlib.sha256(payload).digest() + payload)
-        os.replace(tmp, folder / name)
+        # One temporary per thread: the devices' threads may save the same program at once.
+        with replacing(folder / name, f"-{threading.get_ident()}") as tmp:
+            tmp.write_bytes(hashlib.sha256(payload).digest() + payload)
     except OSError:
         pass

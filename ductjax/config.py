@@ -359,8 +359,10 @@ class StudyConfig:
         # resumes, and ``verify`` accepts its file, whatever its [requirements] say.
         data.pop("requirements", None)
         data["study"].pop("controller_path", None)  # where the code is, not what it computes
-        data.pop("worst_case")  # only steers the searches; the samples and runs stay the same
-        data.pop("rare", None)  # ``ductjax rare`` settings: no sample of the study changes
+        # The sections that only steer one analysis command (each records its settings in its
+        # own group): no sample of the study changes, so every command accepts the file.
+        for section in ("sensitivity", "tuning", "worst_case", "rare"):
+            data.pop(section, None)
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 

@@ -18,57 +18,29 @@ of the parameters and the indices apportion the parameters' effect, not disturba
 A parameter with zero spread (uniform lo = hi, normal std = 0) is held at its value and left
 out of the analysis. The Sobol design and the bootstrap are seeded with the study seed.
 
-Results go to ``/gsa/<controller>/`` (docs/results-format.md): ``names``, ``S1``,
+The command (``ductjax.commands.gsa``) writes them to ``/gsa/<controller>/`` (docs/results-format.md): ``names``, ``S1``,
 ``S1_conf``, ``ST``, ``ST_conf`` [D] and ``values`` [n_evaluations] (Y of each row), with attrs
 ``metric``, ``n_base``, ``n_evaluations``, ``n_not_ok``.
 """
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Callable, Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ductjax.progress import Progress, add_quiet_argument, silent
+from ductjax.progress import Progress, silent
 
 __all__ = [
-    "HELP",
-    "add_arguments",
-    "main",
     "sobol_problem",
     "sobol_indices",
     "evaluate_rows",
     "run_gsa",
-    "write_gsa",
-    "format_gsa",
 ]
-
-HELP = "Sobol first-order and total indices of pos_rms w.r.t. the uncertain parameters (SALib)"
 
 CONF_LEVEL = 0.95
 NUM_RESAMPLES = 200
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("study", help="study file (TOML)")
-    p.add_argument(
-        "--out",
-        type=Path,
-        help="results file to add /gsa to; created (root attributes only) if absent "
-        "(default: the study's results file, which must exist)",
-    )
-    p.add_argument(
-        "--n-base",
-        type=int,
-        default=64,
-        help="Saltelli base sample N, a power of 2; each controller runs N (D + 2) "
-        "trajectories for D uncertain parameters (default 64)",
-    )
-    p.add_argument("--metric", default="pos_rms", help="metric to analyse (default pos_rms)")
-    add_quiet_argument(p)
 
 
 # ----------------------------------------------------------------------------------------
@@ -214,82 +186,3 @@ def run_gsa(
         }
         out[c] = res
     return out
-
-
-def write_gsa(path: Path, results: Mapping[str, Mapping[str, Any]]) -> None:
-    """``/gsa/<controller>/`` of an existing results file (replaced if there)."""
-    from ductjax import store
-
-    store.write_group(path, "gsa", {c: dict(r) for c, r in results.items()})
-
-
-def format_gsa(results: Mapping[str, Mapping[str, Any]]) -> str:
-    """One table per controller: S1 and ST with their 95% half-widths."""
-    lines = []
-    for c, r in results.items():
-        a = r["attrs"]
-        lines.append(
-            f"{c}: Sobol indices of {a['metric']} (n_base = {a['n_base']}, "
-            f"{a['n_evaluations']} runs, {a['n_not_ok']} not ok)"
-        )
-        w = max(9, *(len(n) for n in r["names"]))
-        lines.append(f"  {'parameter':{w}s} {'S1':>8s} {'±95%':>7s} {'ST':>8s} {'±95%':>7s}")
-        for i in np.argsort(-r["ST"], kind="stable"):
-            lines.append(
-                f"  {r['names'][i]:{w}s} {r['S1'][i]:8.3f} {r['S1_conf'][i]:7.3f} "
-                f"{r['ST'][i]:8.3f} {r['ST_conf'][i]:7.3f}"
-            )
-        if a["fixed"]:
-            lines.append(f"  held fixed (no spread): {a['fixed']}")
-    return "\n".join(lines)
-
-
-def _target(config: Any, out: Path | None) -> tuple[Path, bool]:
-    """The file to write /gsa to and whether it must be created; checked before any run."""
-    from ductjax.config import StudyError
-    from ductjax.store import existing_config
-
-    path = Path(out) if out is not None else config.default_out()
-    if not path.exists():
-        if out is None:
-            raise StudyError(
-                f"{path}: no results file for this study; run `ductjax run` first or give --out"
-            )
-        return path, True
-    if existing_config(path).fingerprint() != config.fingerprint():
-        raise StudyError(f"{path}: holds results of a different study configuration")
-    return path, False
-
-
-def main(args: argparse.Namespace) -> int:
-    import time
-
-    from ductjax.config import StudyError, load_study
-    from ductjax.metrics import METRIC_NAMES
-
-    config = load_study(args.study)
-    n = args.n_base
-    if n < 2 or n & (n - 1):
-        raise StudyError(f"--n-base: must be a power of 2 (>= 2), got {n}")
-    if args.metric not in METRIC_NAMES or args.metric == "status":
-        allowed = ", ".join(m for m in METRIC_NAMES if m != "status")
-        raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {allowed})")
-    from ductjax.store import write_file, writer_lock
-    from ductjax.study import provenance
-
-    # Checked before the lock (which makes the folder), and again under it.
-    with writer_lock(_target(config, args.out)[0]):
-        path, create = _target(config, args.out)
-        t0 = time.perf_counter()
-        with Progress("gsa", quiet=args.quiet) as p:
-            results = run_gsa(config, n, args.metric, p)
-        if create:
-            write_file(path, config, provenance(time.perf_counter() - t0), {})
-        write_gsa(path, results)
-    print(
-        f"study {config.name}: global sensitivity, {time.perf_counter() - t0:.1f} s "
-        f"(every run on the nominal disturbance sequence)"
-    )
-    print(format_gsa(results))
-    print(f"wrote /gsa to {path}")
-    return 0

@@ -1,4 +1,4 @@
-"""``ductjax rare STUDY.toml``: the probability that a sample fails the study's
+"""The probability that a sample fails the study's
 ``[requirements]``, estimated by subset simulation (Au & Beck 2001), for probabilities far
 below what plain Monte Carlo resolves (docs/model.md, "Rare failures").
 
@@ -10,9 +10,9 @@ g = max over the requirements of metric / limit − 1 (+inf where the status is 
 relative margin of :func:`ductjax.verdicts.margins`. Every step of a level's Markov chains is
 one batched call of the forward engine (:func:`ductjax.montecarlo.evaluate`).
 
-This module computes and returns plain data; ``main`` writes ``/rare`` through
-:func:`ductjax.store.write_group` into the file :func:`ductjax.sensitivity.check_target`
-chooses (docs/results-format.md, "/rare").
+This module computes and returns plain data; the command (``ductjax.commands.rare``) writes
+``/rare`` into the file :func:`ductjax.store.target_file` chooses (docs/results-format.md,
+"/rare").
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ from ductjax.config import StudyConfig, StudyError
 from ductjax.progress import Progress, silent
 
 __all__ = [
-    "HELP",
     "KEY_BASE",
     "SubsetResult",
     "subset_simulation",
@@ -40,11 +39,7 @@ __all__ = [
     "study_limit_state",
     "rare_tree",
     "format_rare",
-    "add_arguments",
-    "main",
 ]
-
-HELP = "P(fail) of the requirements by subset simulation, for rare failures (down to 1e-5)"
 
 #: Disturbance keys of the chains are those of Monte Carlo sample indices KEY_BASE + c, c a
 #: counter: disjoint from any study's own samples (n_samples < 2^31), so the subset
@@ -497,54 +492,3 @@ def run_rare(
     )
     p.end()
     return res, time.perf_counter() - t0
-
-
-# ----------------------------------------------------------------------------------------
-# Command line
-
-
-def add_arguments(p: Any) -> None:
-    p.add_argument("study", help="study file (TOML) with a [requirements] table")
-    p.add_argument(
-        "--controller",
-        action="append",
-        help="only this controller (repeatable; default: every one of the study)",
-    )
-    from ductjax.sensitivity import add_target_arguments
-
-    add_target_arguments(p)
-
-
-def main(args: Any) -> int:
-    from ductjax import store
-    from ductjax.config import load_study
-    from ductjax.sensitivity import check_target, ensure_target
-
-    config = load_study(args.study)
-    if not config.requirements.limits:
-        raise StudyError(
-            f"{args.study}: has no [requirements] table: subset simulation "
-            "estimates the probability of failing them"
-        )
-    names = config.controller_names
-    ctrls = args.controller or list(names)
-    for c in ctrls:
-        if c not in names:
-            raise StudyError(
-                f"--controller: {c!r} is not a controller of the study ({', '.join(names)})"
-            )
-    for u in config.uncertainty:  # before anything runs
-        if u.dist not in ("uniform", "normal"):
-            to_physical(config, np.zeros((1, len(config.uncertainty))))
-    if not config.uncertainty:
-        raise StudyError("[uncertainty]: is empty; nothing is random to estimate over")
-    target = check_target(config, args.out, args.study)
-    results, secs = {}, {}
-    with Progress("rare", quiet=args.quiet) as shown:
-        for c in ctrls:
-            results[c], secs[c] = run_rare(config, c, shown)
-    tree = rare_tree(config, results, secs)
-    store.write_group(ensure_target(config, target), "rare", tree)
-    print(format_rare(tree))
-    print(f"wrote /rare to {target}")
-    return 0

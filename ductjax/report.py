@@ -1,4 +1,4 @@
-"""``ductjax report FILE.h5``: figures and one self-contained HTML page from a results file.
+"""The figures and the one self-contained HTML page of a results file (``ductjax report``).
 
 The report reads the results file only (docs/results-format.md); nothing is re-simulated. This module turns
 the stored arrays into the data each figure needs (ok-sample masks, percentile bands, paired
@@ -9,7 +9,6 @@ differences, means of |gradient|), hands it to :mod:`ductjax.plots`, and fills
 
 from __future__ import annotations
 
-import argparse
 import base64
 import dataclasses
 import html
@@ -24,17 +23,14 @@ import numpy as np
 from ductjax.config import StudyError
 
 __all__ = [
-    "HELP",
     "FORMATS",
-    "add_arguments",
-    "main",
     "write_report",
+    "write_figures_and_page",
     "report_figures",
     "headline",
     "report_is_current",
 ]
 
-HELP = "figures and a self-contained report.html from a results file"
 FORMATS = ("png", "pdf", "svg")
 #: the metrics whose distributions and paired differences are drawn
 DISTRIBUTION_METRICS = ("pos_rms", "pos_ss", "pos_max")
@@ -1121,9 +1117,13 @@ def render_html(results, figures: list[tuple[FigureSpec, Path]], fmt: str) -> st
     )
 
 
-def _write(results, out_dir: str | os.PathLike, fmt: str) -> tuple[Path, list[Path]]:
+def write_figures_and_page(
+    results, out_dir: str | os.PathLike, fmt: str = "png"
+) -> tuple[Path, list[Path]]:
+    """Draw every figure of ``results`` (a :class:`~ductjax.store.Results` or a file path)
+    into ``out_dir`` as ``fmt`` and write ``report.html`` there; returns (page, figures)."""
     from ductjax.plots import save_figure
-    from ductjax.store import open_results, remove_stale_temporaries
+    from ductjax.store import open_results, remove_stale_temporaries, replacing
 
     if fmt not in FORMATS:
         raise StudyError(f"--format: must be one of {', '.join(FORMATS)}, got {fmt!r}")
@@ -1140,12 +1140,8 @@ def _write(results, out_dir: str | os.PathLike, fmt: str) -> tuple[Path, list[Pa
         ]
         page = out_dir / "report.html"
         remove_stale_temporaries(page)  # of reports killed before they were renamed
-        tmp = page.with_name(f"report.html.tmp-{os.getpid()}")
-        try:
+        with replacing(page) as tmp:
             tmp.write_text(render_html(results, written, fmt), encoding="utf-8")
-            os.replace(tmp, page)
-        finally:
-            tmp.unlink(missing_ok=True)
     except OSError as exc:
         raise StudyError(f"{out_dir}: cannot write the report: {exc.strerror or exc}") from exc
     return page, [p for _, p in written]
@@ -1179,27 +1175,4 @@ def write_report(results, out_dir: str | os.PathLike, fmt: str = "png") -> Path:
         StudyError: a bad format, an unreadable results file (:class:`ResultsError`) or an
             output directory that cannot be written.
     """
-    return _write(results, out_dir, fmt)[0]
-
-
-# ----------------------------------------------------------------------------------------
-# CLI plugin
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", type=Path, help="results file (HDF5, schema ductjax-study/2 or /1)")
-    p.add_argument("--out", type=Path, help="output directory (default: the file's directory)")
-    p.add_argument("--format", choices=FORMATS, default="png", help="figure format (default png)")
-
-
-def main(args) -> int:
-    from ductjax.store import open_results
-
-    results = open_results(args.file)
-    page, figs = _write(
-        results, args.out if args.out is not None else args.file.parent, args.format
-    )
-    for f in figs:
-        print(f"wrote {f}")
-    print(f"wrote {page}")
-    return 0
+    return write_figures_and_page(results, out_dir, fmt)[0]

@@ -2,7 +2,7 @@
 "ductjax-study/1" are still read). The only module that imports h5py.
 
 Crash safety. A results file is only ever created by writing ``<out>.tmp-<pid>`` and then
-``os.replace``-ing it onto ``<out>``, so ``<out>`` is at every moment either absent, the old
+renaming it onto ``<out>`` (:func:`replacing`, the one atomic-replace helper), so ``<out>`` is at every moment either absent, the old
 file, or a complete new one. A Monte Carlo study in progress lives in ``<out>.partial/``:
 
     study.toml                        the resolved config (with its fingerprint) of the study
@@ -58,6 +58,11 @@ __all__ = [
     "write_group",
     "copy_study_core",
     "write_study_core",
+    "write_results",
+    "provenance",
+    "target_file",
+    "ensure_study_file",
+    "replacing",
     "read_config",
     "writer_lock",
     "existing_config",
@@ -92,39 +97,32 @@ class Provenance:
     )
 
 
-def _atomic_h5(path: Path):
-    """Context manager: an h5py.File at a temp name, fsync'ed and os.replace'd on success."""
-
-    class _Ctx:
-        def __enter__(self):
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self.tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-            try:
-                self.f = h5py.File(self.tmp, "w")
-            except BaseException:
-                self.tmp.unlink(missing_ok=True)
-                raise
-            return self.f
-
-        def __exit__(self, exc_type, exc, tb):
-            # Whatever fails (a full disk in close, fsync or replace), no temporary is left.
-            try:
-                self.f.close()
-                if exc_type is None:
-                    _commit(self.tmp, path)
-            finally:
-                self.tmp.unlink(missing_ok=True)
-            return False
-
-    return _Ctx()
+@contextlib.contextmanager
+def replacing(path: str | os.PathLike, tag: str = "") -> Iterator[Path]:
+    """The one way a file of the project is replaced: write the yielded temporary
+    ``<path>.tmp-<pid>[<tag>]``; on success it is fsync'ed and renamed onto ``path``, and the
+    folder is fsync'ed, so that ``path`` is at every moment (and after a power cut) the old
+    file or the new one. Whatever fails, no temporary is left. ``tag`` tells apart the
+    temporaries of threads of one process that replace the same file."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}{tag}")
+    try:
+        yield tmp
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
-def _commit(tmp: Path, path: Path) -> None:
-    """fsync ``tmp`` and rename it onto ``path`` (and fsync the folder)."""
-    with open(tmp, "rb") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+@contextlib.contextmanager
+def _atomic_h5(path: Path) -> Iterator[h5py.File]:
+    """An h5py.File written at a temporary name and put in place by :func:`replacing`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with replacing(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            yield f
 
 
 def _fsync_dir(d: Path) -> None:
@@ -280,6 +278,51 @@ def _write_signals(g: h5py.Group, signals: Mapping[str, np.ndarray]) -> None:
         ds.attrs["units"] = SIGNAL_UNITS[name]
 
 
+def write_results(
+    f: h5py.File,
+    config: StudyConfig,
+    prov: Provenance,
+    n_samples: int,
+    *,
+    nominal: Mapping[str, tuple[dict, dict]] | None = None,
+    samples: Mapping[str, np.ndarray] | None = None,
+    metrics: Mapping[str, Mapping[str, np.ndarray]] | None = None,
+    summary: Mapping[str, Mapping[str, Mapping[str, float]]] | None = None,
+    paired: Mapping[str, Mapping[str, Mapping[str, float]]] | None = None,
+    groups: Mapping[str, Mapping[str, Any]] | None = None,
+) -> None:
+    """The one writer of the schema (docs/results-format.md): the root attributes and each
+    group that is given, with its units, into the new file ``f``.
+
+    ``nominal``: ``/nominal``; ``samples``: ``/samples``; ``metrics``: ``/metrics/<controller>``
+    (every metric of :data:`~ductjax.metrics.METRIC_NAMES`); ``summary`` and ``paired``: the
+    attributes of ``/summary/<controller>/<metric>`` and ``/summary/paired/<controller>/<metric>``;
+    ``groups``: further top-level groups as :func:`write_group` takes them."""
+    write_root(f, config, prov, n_samples)
+    if nominal is not None:
+        write_nominal(f, nominal)
+    if samples is not None:
+        write_samples(f, config, samples)
+    for c, ms in (metrics or {}).items():
+        for k in METRIC_NAMES:
+            ds = f.create_dataset(f"metrics/{c}/{k}", data=ms[k], **_COMPRESSION)
+            ds.attrs["units"] = METRIC_UNITS[k]
+    for c, ms in (summary or {}).items():
+        for k, stats in ms.items():
+            g = f.require_group(f"summary/{c}/{k}")
+            for sk, sv in stats.items():
+                g.attrs[sk] = sv
+    if paired:
+        f.require_group("summary/paired").attrs["baseline"] = config.controller_names[0]
+    for c, ms in (paired or {}).items():
+        for k, stats in ms.items():
+            g = f.require_group(f"summary/paired/{c}/{k}")
+            for sk, sv in stats.items():
+                g.attrs[sk] = sv
+    for name, tree in (groups or {}).items():
+        _write_tree(f.create_group(name), tree)
+
+
 def write_file(
     path: str | os.PathLike,
     config: StudyConfig,
@@ -290,9 +333,23 @@ def write_file(
     """Write a results file with the root attributes and ``/nominal`` only (``simulate``)."""
     path = Path(path)
     with _atomic_h5(path) as f:
-        write_root(f, config, prov, n_samples)
-        write_nominal(f, nominal)
+        write_results(f, config, prov, n_samples, nominal=nominal)
     return path
+
+
+def provenance(wall_time_s: float) -> Provenance:
+    """This process's :class:`Provenance` for results computed in ``wall_time_s`` seconds."""
+    import jax
+
+    from ductjax import __version__, distributed
+
+    return Provenance(
+        ductjax_version=__version__,
+        jax_version=jax.__version__,
+        backend=jax.default_backend(),
+        devices=distributed.device_count(),
+        wall_time_s=wall_time_s,
+    )
 
 
 # ----------------------------------------------------------------------------------------
@@ -716,17 +773,13 @@ def existing_config(path: str | os.PathLike) -> StudyConfig | None:
 
 
 def _rewrite(path: Path, edit: Callable[[h5py.File], None]) -> None:
-    """Apply ``edit`` to a copy of the finished file ``path`` and rename the copy onto it, so
-    that ``path`` is at every moment the old file or the new one. The copy is inside the
-    ``try``: a full disk half-way through the copy leaves no temporary behind."""
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    try:
+    """Apply ``edit`` to a copy of the finished file ``path`` and put the copy in its place
+    (:func:`replacing`). The copy is made inside it: a full disk half-way through the copy
+    leaves no temporary behind."""
+    with replacing(path) as tmp:
         shutil.copyfile(path, tmp)
         with h5py.File(tmp, "a") as f:
             edit(f)
-        _commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def write_group(path: str | os.PathLike, name: str, tree: Mapping[str, Any]) -> None:
@@ -795,8 +848,58 @@ def write_study_core(
     a finished study (``sensitivity --out`` before ``run``)."""
     path = Path(path)
     with _atomic_h5(path) as f:
-        write_root(f, config, prov, config.study.n_samples)
-        write_samples(f, config, samples)
+        write_results(f, config, prov, config.study.n_samples, samples=samples)
+    return path
+
+
+# ----------------------------------------------------------------------------------------
+# Which file a command writes into
+
+
+def target_file(config: StudyConfig, out: str | os.PathLike | None, study_arg: str) -> Path:
+    """The results file a command that adds its group writes to (sensitivity, tune, gsa,
+    verify, worst-case, margin, rare), checked before anything runs: the one rule.
+
+    Without ``out`` it is the study's own results file, which must exist. With ``out`` it is
+    that file: an existing results file must come from the same study (the same
+    :meth:`~ductjax.config.StudyConfig.fingerprint`: samples, model and engine; the
+    sections that only steer one command do not count), and a missing one is made by
+    :func:`ensure_study_file`.
+
+    Raises:
+        ResultsError: no results file without ``out``, a file of another study, a folder or
+            a file that is not a ductjax results file.
+    """
+    path = config.default_out() if out is None else Path(out)
+    existing = existing_config(path)
+    if existing is None and out is None:
+        raise ResultsError(
+            f"{path}: no results file for study {config.name!r}; run `ductjax run {study_arg}` "
+            f"first, or give --out FILE.h5 for a new file"
+        )
+    if existing is not None and existing.fingerprint() != config.fingerprint():
+        raise ResultsError(
+            f"{path}: was computed from a different study (samples or model differ); "
+            f"give another --out"
+        )
+    return path
+
+
+def ensure_study_file(config: StudyConfig, path: str | os.PathLike) -> Path:
+    """Make ``path`` (chosen by :func:`target_file`) if it does not exist: the root attributes
+    and ``/samples``, copied from the study's own results file when that is of this study,
+    else drawn here (so that a group written to it reads alone)."""
+    path = Path(path)
+    if path.exists():
+        return path
+    src = config.default_out()
+    if is_finished(src) and read_config(src).fingerprint() == config.fingerprint():
+        copy_study_core(src, path)
+    else:
+        from ductjax.montecarlo import draw_samples
+
+        draws = draw_samples(config, np.arange(config.study.n_samples))
+        write_study_core(path, config, provenance(0.0), draws)
     return path
 
 
@@ -875,9 +978,8 @@ class PartialStore:
                 shutil.rmtree(self.dir)
         if not stamp.exists():
             self.dir.mkdir(parents=True, exist_ok=True)
-            tmp = stamp.with_name(f"study.toml.tmp-{os.getpid()}")
-            tmp.write_text(f"{mine}\n{config.to_toml()}")
-            os.replace(tmp, stamp)
+            with replacing(stamp) as tmp:
+                tmp.write_text(f"{mine}\n{config.to_toml()}")
         for stale in self.dir.glob("*.tmp-*"):  # left by a killed writer
             stale.unlink(missing_ok=True)
 
@@ -986,33 +1088,26 @@ class PartialStore:
             raise RuntimeError(f"{self.dir}: chunks do not cover samples [0, {n})")
         samples, metrics = self.load_metrics()
         with _atomic_h5(self.out) as f:
-            write_root(f, config, prov, n)
+            write_results(
+                f,
+                config,
+                prov,
+                n,
+                samples=samples,
+                metrics=metrics,
+                summary=summary,
+                paired=paired,
+                groups=groups,
+            )
+            # The pieces already written in the schema's layout by write_nominal and
+            # _write_signals are copied as they are.
             with h5py.File(self.dir / "nominal.h5", "r") as src:
                 src.copy("nominal", f)
-            write_samples(f, config, samples)
-            for c, ms in metrics.items():
-                for k in METRIC_NAMES:
-                    ds = f.create_dataset(f"metrics/{c}/{k}", data=ms[k], **_COMPRESSION)
-                    ds.attrs["units"] = METRIC_UNITS[k]
             if self.has("traces"):
                 with h5py.File(self.dir / "traces.h5", "r") as src:
                     src.copy("traces", f)
             if config.study.store_errors:
                 self._copy_errors(f, config, ranges, n)
-            for c, ms in summary.items():
-                for k, stats in ms.items():
-                    g = f.require_group(f"summary/{c}/{k}")
-                    for sk, sv in stats.items():
-                        g.attrs[sk] = sv
-            if paired:
-                f.require_group("summary/paired").attrs["baseline"] = config.controller_names[0]
-            for c, ms in paired.items():
-                for k, stats in ms.items():
-                    g = f.require_group(f"summary/paired/{c}/{k}")
-                    for sk, sv in stats.items():
-                        g.attrs[sk] = sv
-            for name, tree in (groups or {}).items():
-                _write_tree(f.create_group(name), tree)
             if keep is not None:
                 with h5py.File(keep, "r") as src:
                     for k in src:

@@ -26,7 +26,6 @@ __all__ = [
     "simulate",
     "run_study",
     "summarize_metrics",
-    "provenance",
     "todo_ranges",
     "verdict_groups",
     "stop_check",
@@ -36,18 +35,6 @@ SUMMARY_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
 #: The bootstrap streams of /summary/paired: ``[seed, PAIRED_STREAM, metric index(, k)]``
 #: (docs/model.md §8); /summary/<controller> uses ``[seed, controller index, metric index]``.
 PAIRED_STREAM = 99
-
-
-def provenance(wall_time_s: float) -> store.Provenance:
-    from ductjax import __version__
-
-    return store.Provenance(
-        ductjax_version=__version__,
-        jax_version=jax.__version__,
-        backend=jax.default_backend(),
-        devices=distributed.device_count(),
-        wall_time_s=wall_time_s,
-    )
 
 
 def _config(config: StudyConfig | str | os.PathLike | Mapping) -> StudyConfig:
@@ -94,7 +81,7 @@ def simulate(
         if same:
             store.replace_nominal(out, nominal)
         else:
-            store.write_file(out, config, provenance(time.perf_counter() - t0), nominal)
+            store.write_file(out, config, store.provenance(time.perf_counter() - t0), nominal)
     return out, nominal
 
 
@@ -376,7 +363,7 @@ def _run_study(
     summary, paired = summarize_metrics(config, metrics)
     partial.assemble(
         config,
-        provenance(partial.elapsed()),
+        store.provenance(partial.elapsed()),
         summary,
         paired,
         groups=verdict_groups(config, metrics),

@@ -24,20 +24,18 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from pathlib import Path
 from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
 
-from ductjax import sensitivity as sens
+from ductjax import autodiff as ad
 from ductjax.config import StudyConfig
 from ductjax.metrics import STATUS_OK
 from ductjax.params import GAIN_NAMES, GainSet
 from ductjax.progress import Progress, silent
 
 __all__ = [
-    "HELP",
     "ALPHA",
     "cvar",
     "objective",
@@ -46,11 +44,7 @@ __all__ = [
     "TuningResult",
     "tune",
     "gains_toml",
-    "add_arguments",
-    "main",
 ]
-
-HELP = "robust gradient-based tuning of one controller's gains, judged on held-out samples"
 
 ALPHA = 0.9  # CVaR level
 #: The bootstrap streams of the held-out statistics: ``[seed, HELDOUT_STREAM, 0 | 1 | 2]``
@@ -173,16 +167,12 @@ def _heldout_metric(
 ):
     size = min(config.study.chunk_size, len(idx))
     vals, status = [], []
-    for a, b in sens.chunk_ranges(len(idx), size):
-        v, s = sens.evaluate(
-            config,
-            controller,
-            gains,
-            sens.Batch.of(config, idx[a:b], size),
-            (config.tuning.metric,),
-        )
-        vals.append(v[0])
-        status.append(s)
+    cparams = ad.controller_params(config, controller, gains)
+    for a, b in ad.chunk_ranges(len(idx), size):
+        batch = ad.Batch.of(config, controller, idx[a:b], size)
+        out = ad.batch_metrics(cparams, batch, (config.tuning.metric,))
+        vals.append(out.values[0])
+        status.append(out.status)
         silent(progress).update()
     return np.concatenate(vals), np.concatenate(status)
 
@@ -204,12 +194,12 @@ def tune(config: StudyConfig, *, log: Any = None, progress: Progress | None = No
     t = config.tuning
     controller, names = t.controller, (t.metric, "effort")
     start = config.gains_of(controller)
-    g0 = sens.gains_array(start)
+    g0 = ad.gains_array(start)
     logm = _log_mask(start.names, g0)
     theta = np.where(logm, np.log(np.where(logm, g0, 1.0)), g0)
     # The training samples are one batch: CVaR couples them. With checkpointing the reverse
     # pass costs ~2 MB per 60 s sample: n_train = 1000 needs about 2 GB (docs/performance.md).
-    batch = sens.Batch.of(config, train_indices(config))
+    batch = ad.Batch.of(config, controller, train_indices(config))
     weights = (jnp.asarray(t.cvar_weight), jnp.asarray(t.effort_weight))
     opt = optax.adam(t.learning_rate)
     state = opt.init(jnp.asarray(theta))
@@ -218,9 +208,9 @@ def tune(config: StudyConfig, *, log: Any = None, progress: Progress | None = No
     p.phase("descend", t.steps + 1, "step")
     for step in range(t.steps + 1):
         g = np.where(logm, np.exp(theta), theta)
-        value, _, _, g_bar, _ = sens.value_and_grads(
-            config, controller, sens.gains_from(start, g), batch, names, objective, weights
-        )
+        cparams = ad.controller_params(config, controller, ad.gains_from(start, g))
+        step_out = ad.batch_metrics(cparams, batch, names, objective, weights)
+        value, g_bar = step_out.value, step_out.grad_gains
         history.append(value)
         gain_history.append(g)
         if log is not None:
@@ -235,9 +225,9 @@ def tune(config: StudyConfig, *, log: Any = None, progress: Progress | None = No
     best = int(np.argmin(history))
     tuned = gain_history[best]
     held = heldout_indices(config)
-    p.phase("held-out", 2 * len(sens.chunk_ranges(len(held), config.study.chunk_size)), "chunk")
+    p.phase("held-out", 2 * len(ad.chunk_ranges(len(held), config.study.chunk_size)), "chunk")
     a, sa = _heldout_metric(config, controller, start, held, p)
-    b, sb = _heldout_metric(config, controller, sens.gains_from(start, tuned), held, p)
+    b, sb = _heldout_metric(config, controller, ad.gains_from(start, tuned), held, p)
     p.end()
     return TuningResult(
         controller=controller,
@@ -277,63 +267,3 @@ def gains_toml(r: TuningResult) -> str:
     if own:
         lines += [f"[gains.{r.controller}]"] + [f"{k} = {float(tuned[k])!r}" for k in own]
     return "\n".join(lines) + "\n"
-
-
-def format_result(r: TuningResult) -> str:
-    s = r.heldout_stats
-    unit = r.metric
-    lines = [
-        f"{r.controller}: training objective {r.history[0]:.6g} -> {r.history[r.tuned_step]:.6g} "
-        f"(step {r.tuned_step} of {len(r.history) - 1}, {r.seconds:.0f} s)",
-        f"  {'gain':5s} {'initial':>10s} {'tuned':>10s}",
-    ]
-    for k, a, b in zip(r.gain_names, r.initial, r.tuned):
-        lines.append(f"  {k:5s} {a:10.4g} {b:10.4g}")
-    lines += [
-        f"  held-out {unit} ({len(r.heldout)} samples {r.heldout[0]}..{r.heldout[-1]}, "
-        f"disjoint from training 0..{r.train[-1]}):",
-        f"    initial {s['heldout_J_initial']:.6g} [{s['heldout_J_initial_ci95_lo']:.6g}, "
-        f"{s['heldout_J_initial_ci95_hi']:.6g}]",
-        f"    tuned   {s['heldout_J_tuned']:.6g} [{s['heldout_J_tuned_ci95_lo']:.6g}, "
-        f"{s['heldout_J_tuned_ci95_hi']:.6g}]",
-        f"    improvement (paired) {s['heldout_improvement']:.4g} "
-        f"[{s['heldout_improvement_ci95_lo']:.4g}, {s['heldout_improvement_ci95_hi']:.4g}] "
-        f"= {100 * s['heldout_improvement'] / s['heldout_J_initial']:.1f} %, tuned better on "
-        f"{100 * s['heldout_win_rate']:.0f} % of samples; CI excludes 0: "
-        f"{'yes' if s['heldout_improvement_ci95_lo'] > 0 else 'no'}",
-    ]
-    return "\n".join(lines)
-
-
-def add_arguments(p: Any) -> None:
-    sens.add_arguments(p)
-
-
-def main(args: Any) -> int:
-    from ductjax import store
-    from ductjax.config import load_study
-
-    config = load_study(args.study)
-
-    # Checked before the lock (which makes the folder), and again under it.
-    with store.writer_lock(sens.check_target(config, args.out, args.study)):
-        target = sens.check_target(config, args.out, args.study)
-        with Progress("tune", quiet=args.quiet) as p:
-            r = tune(config, progress=p)
-        sens.ensure_target(config, target)
-        # Keep the other controllers' /tuning/<controller> groups.
-        tree = dict(store.open_results(target).extra.get("tuning", {}))
-        tree[r.controller] = r.tree(config)
-        store.write_group(target, "tuning", tree)
-    snippet = Path(target).with_name(f"{Path(target).stem}_tuned_{r.controller}.toml")
-    snippet.write_text(gains_toml(r))
-    print(format_result(r))
-    print(f"wrote /tuning/{r.controller} to {target}")
-    print(f"wrote {snippet}")
-    from ductjax.plots import use_study
-    from ductjax.report import group_figures
-
-    use_study(config)
-    for f in group_figures("tuning", tree, Path(target).parent):
-        print(f"wrote {f}")
-    return 0

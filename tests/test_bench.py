@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from ductjax import bench, cli
+from ductjax import bench, commands
 from ductjax._peers import PEERS, _model, engine, numpy_port
 from ductjax.metrics import METRIC_NAMES
 
@@ -68,7 +68,7 @@ def test_a_changed_model_is_caught(spec, reference):
 
 def test_report_has_its_fields(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    status = cli.main(
+    status = commands.main(
         ["bench", "--batch", "4", "--horizon", "0.2", "--peers", "numpy", "--json", str(out)]
     )
     cap = capsys.readouterr()

@@ -15,8 +15,8 @@ import pytest
 import ductjax
 from ductjax import sensitivity as S
 from ductjax import stats
-from ductjax.cli import format_summary
-from ductjax.cli import main as cli_main
+from ductjax.commands import main as cli_main
+from ductjax.commands.run import format_summary
 from ductjax.config import StudyError, load_study, study_from_toml_text
 from ductjax.report import write_report
 from ductjax.study import SUMMARY_METRICS, run_study, summarize_metrics

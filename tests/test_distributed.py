@@ -39,7 +39,7 @@ def _env(devices: int) -> dict:
 
 
 def _run_cmd(study: Path, out: Path, *extra: str, prelude: str = "") -> list[str]:
-    code = f"{prelude}\nimport sys\nfrom ductjax.cli import main\nsys.exit(main(sys.argv[1:]))"
+    code = f"{prelude}\nimport sys\nfrom ductjax.commands import main\nsys.exit(main(sys.argv[1:]))"
     return [sys.executable, "-c", code, "run", str(study), "--out", str(out), "--no-report", *extra]
 
 

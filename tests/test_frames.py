@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 import pytest
 
-from ductjax.cli import _EXTRA_OF
+from ductjax.commands import _EXTRA_OF
 from ductjax.store import ResultsError, open_results
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -88,7 +88,7 @@ def _tiny_study(tmp_path, uncertainty):
 
 
 def test_tiny_robot_gsa_writes_the_group(tmp_path, capsys):
-    from ductjax.cli import main
+    from ductjax.commands import main
 
     study = _tiny_study(
         tmp_path,
@@ -134,11 +134,11 @@ def test_tiny_robot_gsa_writes_the_group(tmp_path, capsys):
     # It will not mix in the indices of another study.
     study.write_text(study.read_text().replace("horizon = 2.0", "horizon = 3.0"))
     assert main(["gsa", str(study), "--out", str(out), "--n-base", "4"]) == 2
-    assert "different study configuration" in capsys.readouterr().err
+    assert "different study" in capsys.readouterr().err
 
 
 def test_gsa_refuses_bad_input_before_running(tmp_path, capsys, monkeypatch):
-    from ductjax.cli import main
+    from ductjax.commands import main
 
     monkeypatch.chdir(tmp_path)  # the default results file is relative to the cwd
 

@@ -117,7 +117,7 @@ def test_quiet_argument():
 
 
 def test_run_shows_sample_lines_on_stderr_and_quiet_silences_them(tmp_path, capsys):
-    from ductjax.cli import main as cli_main
+    from ductjax.commands import main as cli_main
 
     study = tmp_path / "s.toml"
     study.write_text('[study]\nname = "s"\nn_samples = 4\nchunk_size = 2\n[time]\nhorizon = 0.2\n')

@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import ductjax
-from ductjax import budget, cli, load_study, stats, study
+from ductjax import budget, commands, load_study, stats, study
 from ductjax import montecarlo as mc
 from ductjax.config import _SECTIONS, MAX_SAMPLES, StudyConfig, StudyError
 from ductjax.metrics import METRIC_NAMES, STATUS_OK
@@ -21,7 +21,7 @@ from ductjax.metrics import METRIC_NAMES, STATUS_OK
 def _main(capsys, *argv) -> tuple[int, str]:
     """``ductjax *argv`` in this process: (exit status, stderr). An exception that is not a
     one-line error propagates and fails the test."""
-    code = cli.main([str(a) for a in argv])
+    code = commands.main([str(a) for a in argv])
     return code, capsys.readouterr().err
 
 

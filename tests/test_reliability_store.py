@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ductjax import store
-from ductjax.cli import main
+from ductjax.commands import main
 
 ROOT = Path(__file__).resolve().parents[1]
 EVERY_GROUP = ROOT / "results" / "paper_mc" / "paper_mc.h5"  # holds /sensitivity, /tuning, /gsa

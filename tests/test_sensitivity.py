@@ -9,9 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from ductjax import autodiff as AD
 from ductjax import load_study
+from ductjax import montecarlo as mc
 from ductjax import sensitivity as S
-from ductjax.cli import main as cli_main
+from ductjax.commands import main as cli_main
 from ductjax.metrics import STATUS_OK
 from ductjax.store import open_results
 
@@ -59,28 +61,17 @@ def test_backstepping_reads_only_its_own_gains():
 def test_parameter_gradient_is_per_sample_and_matches_central_differences():
     """One reverse pass gives dm_i/dp_i for every sample i; check sample 1's mu_y."""
     cfg = _short()
-    b = S.Batch.of(cfg, np.arange(3))
-    _, values, _, _, p_bar = S.value_and_grads(
-        cfg,
-        "backstepping_ipd",
-        cfg.gains_of("backstepping_ipd"),
-        b,
-        ("pos_rms",),
-        S._ok_weighted_sum,
-        b.weight,
-    )
+    c = "backstepping_ipd"
+    cp = AD.controller_params(cfg, c)
+    b = AD.Batch.of(cfg, c, np.arange(3))
+    p_bar = AD.batch_metrics(cp, b, ("pos_rms",), _sum_all).grad_params
     h = 1e-5
     out = []
     for sign in (1.0, -1.0):
-        bb = S.Batch.of(cfg, np.arange(3))
-        mu_y = np.asarray(bb.plants.mu_y).copy()
+        mu_y = np.asarray(b.plants.mu_y).copy()
         mu_y[1] += sign * h
-        bb = dataclasses.replace(bb, plants=dataclasses.replace(bb.plants, mu_y=jnp.asarray(mu_y)))
-        out.append(
-            S.evaluate(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), bb, ("pos_rms",))[
-                0
-            ][0]
-        )
+        bb = dataclasses.replace(b, plants=dataclasses.replace(b.plants, mu_y=jnp.asarray(mu_y)))
+        out.append(AD.batch_metrics(cp, bb, ("pos_rms",)).values[0])
     fd = (out[0] - out[1]) / (2 * h)
     np.testing.assert_allclose(fd[[0, 2]], 0.0, atol=1e-14)  # other samples do not move
     np.testing.assert_allclose(p_bar["mu_y"][1], fd[1], rtol=1e-5)
@@ -98,36 +89,30 @@ def test_gradients_are_finite_on_the_paper_study(controller):
     """Reverse and forward mode, through e_pos = 0 at t = 0 (sqrt), the e_phi wrap and the
     I-PD ``where``; forward mode was NaN there before e_pos used safe_sqrt."""
     cfg = _paper_short()
-    b = S.Batch.of(cfg, np.arange(4))
+    b = AD.Batch.of(cfg, controller, np.arange(4))
+    cp = AD.controller_params(cfg, controller)
     # A non-finite entry cannot cancel in a sum, so one pass checks all five metrics.
-    value, values, status, grad, params = S.value_and_grads(
-        cfg, controller, cfg.gains_of(controller), b, METRICS, _sum_all, b.weight
-    )
-    assert np.all(status == STATUS_OK) and np.all(np.isfinite(values)) and np.isfinite(value)
-    assert np.all(np.isfinite(grad)), grad
-    for k, v in params.items():
+    r = AD.batch_metrics(cp, b, METRICS, _sum_all)
+    assert np.all(r.status == STATUS_OK) and np.all(np.isfinite(r.values))
+    assert np.isfinite(r.value) and np.all(np.isfinite(r.grad_gains)), r.grad_gains
+    for k, v in r.grad_params.items():
         assert np.all(np.isfinite(v)), k
-    model, dt, path, sensor = S._static(cfg)
-    g0 = cfg.gains_of(controller)
-    g = S.gains_from(g0, jnp.asarray(S.gains_array(g0)))
-    tangent = S.gains_from(g, jnp.ones(len(g)))
-    _, jvp = jax.jvp(
-        lambda g: S._metrics(
-            g,
+
+    def pos_rms(gains):
+        m, _ = mc.batch_rollout(
             b.plants,
+            dataclasses.replace(cp, gains=gains),
+            b.route,
             b.keys,
-            model,
-            dt,
-            path,
-            sensor,
-            cfg.controller(controller),
-            S._grid(cfg),
-            ("pos_rms",),
-            False,
-        )[0],
-        (g,),
-        (tangent,),
-    )
+            b.sensor,
+            controller=b.controller,
+            grid=b.grid,
+            observe=lambda s: (),
+        )
+        return m.pos_rms
+
+    tangent = AD.gains_from(cp.gains, jnp.ones(len(cp.gains)))
+    _, jvp = jax.jvp(pos_rms, (cp.gains,), (tangent,))
     assert np.all(np.isfinite(np.asarray(jvp)))
 
 
@@ -217,7 +202,7 @@ def test_gradient_on_every_device_is_one_devices_bitwise(monkeypatch):
     )
     many = S.mean_and_grad(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 24, "pos_rms")
     j_many = S.mean_metric(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 24, "pos_rms")
-    monkeypatch.setattr(S, "_devices", lambda: jax.local_devices()[:1])
+    monkeypatch.setattr(AD, "_devices", lambda: jax.local_devices()[:1])
     one = S.mean_and_grad(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 24, "pos_rms")
     j_one = S.mean_metric(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 24, "pos_rms")
     assert many[0] == one[0] and many[2] == one[2] and j_many == j_one

@@ -8,7 +8,7 @@ import pytest
 
 from ductjax import load_study
 from ductjax import tuning as T
-from ductjax.cli import main as cli_main
+from ductjax.commands import main as cli_main
 from ductjax.montecarlo import run_samples
 from ductjax.params import Gains
 from ductjax.store import open_results

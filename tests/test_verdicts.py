@@ -354,7 +354,7 @@ def test_run_writes_requirements_and_verify_writes_the_same(ran):
 
 
 def test_summary_and_report_open_with_the_verdicts(ran, tmp_path):
-    from ductjax.cli import format_summary
+    from ductjax.commands.run import format_summary
     from ductjax.report import write_report
 
     _, out = ran

@@ -16,7 +16,7 @@ import pytest
 
 from ductjax import montecarlo as mc
 from ductjax import worstcase as W
-from ductjax.cli import main as cli_main
+from ductjax.commands import main as cli_main
 from ductjax.config import StudyError, load_study
 
 pytest.importorskip("optax")

@@ -19,7 +19,7 @@ HELP = "requirement verdicts (p_fail with exact bounds) of a results file, witho
 def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict]:
     """Compute the study's verdicts on its results file (``out`` or its own) and write them.
 
-    The file is chosen and checked as for ``ductjax sensitivity`` (same samples and model),
+    The file is chosen by :func:`ductjax.store.target_file` (same samples and model),
     but it must already hold the Monte Carlo metrics of every controller of the study.
 
     Returns:
@@ -30,12 +30,11 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict]:
             without the metrics.
     """
     from ductjax import store
-    from ductjax.sensitivity import check_target
     from ductjax.study import verdict_groups
 
     if not config.requirements.limits:
         raise StudyError(f"{study_arg}: has no [requirements] table to verify")
-    target = check_target(config, out, study_arg)
+    target = store.target_file(config, out, study_arg)
     if not target.exists():
         raise StudyError(f"{target}: no such results file; run `ductjax run {study_arg}` first")
     results = store.open_results(target)

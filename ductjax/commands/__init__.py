@@ -1,0 +1,98 @@
+"""The ``ductjax`` command line: one module per command in this package.
+
+Each command module defines ``HELP``, ``add_arguments(parser)`` and ``main(args) -> int``. It
+parses its arguments, loads and validates the study (a bad study exits with status 2 before
+anything is written), chooses the results file (:func:`ductjax.store.target_file`), calls the
+analysis modules, which compute and return data, and writes what they return: the group, the
+printed table, the figures. Heavy imports stay inside ``main``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from ductjax.config import StudyError
+
+__all__ = ["COMMANDS", "build_parser", "main"]
+
+#: command name -> its module in this package, in the order ``ductjax --help`` lists them
+COMMANDS: dict[str, str] = {
+    "simulate": "simulate",
+    "run": "run",
+    "report": "report",
+    "verify": "verify",
+    "sensitivity": "sensitivity",
+    "tune": "tune",
+    "gsa": "gsa",
+    "worst-case": "worst_case",
+    "margin": "margin",
+    "rare": "rare",
+    "bench": "bench",
+}
+
+
+def _module(name: str):
+    return importlib.import_module(f"ductjax.commands.{COMMANDS[name]}")
+
+
+#: optional package -> the extra that installs it
+_EXTRA_OF = {
+    "optax": "tuning",
+    "SALib": "gsa",
+    "numba": "bench",
+    "scipy": "bench",
+    "pandas": "analysis",
+    "xarray": "analysis",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ductjax",
+        description="Monte Carlo robustness studies of skid-steer trajectory tracking.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMANDS:
+        mod = _module(name)
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
+        mod.add_arguments(p)
+        p.set_defaults(_fn=mod.main)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from ductjax import cache
+
+    cache.enable()  # a command's programs are compiled once per machine, not once per run
+    try:
+        return args._fn(args)
+    except StudyError as exc:
+        print(f"ductjax: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        # The machine's state (a full disk, a read-only file system, a file where a folder
+        # should be), not a bug: one line, like a bad study.
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"ductjax: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        extra = _EXTRA_OF.get((exc.name or "").split(".")[0])
+        if extra is None:
+            raise
+        print(
+            f"ductjax: error: {args.command} needs the optional package {exc.name}: "
+            f"pip install 'ductjax[{extra}]'",
+            file=sys.stderr,
+        )
+        return 2
+    except KeyboardInterrupt:
+        print("ductjax: interrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,47 @@
+"""What several commands share: the ``--out``/``--quiet`` of a command that adds a group to
+a study's results file, and the figures of such a group."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from ductjax.progress import add_quiet_argument
+
+__all__ = ["add_study_arguments", "add_target_arguments", "merged_group", "write_group_figures"]
+
+
+def add_target_arguments(p: argparse.ArgumentParser) -> None:
+    """``--out`` and ``--quiet`` of every command that adds its group to a study's results
+    file chosen by :func:`ductjax.store.target_file`."""
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="write to this file instead of the study's results file (made if absent)",
+    )
+    add_quiet_argument(p)
+
+
+def add_study_arguments(p: argparse.ArgumentParser, what: str = "study file (TOML)") -> None:
+    """The study file, then :func:`add_target_arguments`."""
+    p.add_argument("study", help=what)
+    add_target_arguments(p)
+
+
+def write_group_figures(config: Any, group: str, tree: dict[str, Any], out_dir: Path) -> None:
+    """Draw the figures of ``/<group>`` (drawn by the report module, so that they look the
+    same in the report), in the study's controller colours, and print their paths."""
+    from ductjax.plots import use_study
+    from ductjax.report import group_figures
+
+    use_study(config)
+    for f in group_figures(group, tree, out_dir):
+        print(f"wrote {f}")
+
+
+def merged_group(extra: dict[str, Any], name: str, new: dict[str, Any]) -> dict[str, Any]:
+    """The existing ``/name`` group with ``new``'s subgroups replacing their namesakes, so that
+    ``--controller`` keeps the other controllers' results."""
+    old = {k: v for k, v in extra.get(name, {}).items() if k != "attrs"}
+    return old | new

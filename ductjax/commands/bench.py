@@ -1,0 +1,89 @@
+"""``ductjax bench``: the engine against NumPy, scipy and numba ports of the same closed loop
+(:mod:`ductjax.bench`), with the machine it ran on."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ductjax.progress import add_quiet_argument
+
+__all__ = ["HELP", "add_arguments", "main"]
+
+HELP = "benchmark the engine against NumPy, scipy and numba ports of the same closed loop"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from ductjax._peers import PEERS
+
+    p.add_argument("--batch", type=int, default=1024, help="trajectories per peer (default 1024)")
+    p.add_argument("--horizon", type=float, default=10.0, help="seconds simulated (default 10)")
+    p.add_argument("--substeps", type=int, default=10, help="RK4 steps per control period (10)")
+    p.add_argument(
+        "--peers",
+        default=",".join(PEERS),
+        help=f"comma-separated, from {', '.join(PEERS)} (default all; ductjax-f64, "
+        "the reference, always runs; a peer whose package is missing is skipped)",
+    )
+    p.add_argument(
+        "--repeat", type=int, default=1, help="steady runs per peer; the best counts (default 1)"
+    )
+    p.add_argument(
+        "--scipy-trajectories",
+        type=int,
+        default=2,
+        help="trajectories solve_ivp runs before scaling to the batch (default 2)",
+    )
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the report as JSON")
+    add_quiet_argument(p)
+
+
+def main(args: argparse.Namespace) -> int:
+    peers = [p.strip() for p in args.peers.split(",") if p.strip()]
+    for name, value in (
+        ("--batch", args.batch),
+        ("--substeps", args.substeps),
+        ("--repeat", args.repeat),
+        ("--scipy-trajectories", args.scipy_trajectories),
+    ):
+        if value < 1:
+            print(f"ductjax bench: error: {name} must be >= 1, got {value}", file=sys.stderr)
+            return 2
+    if not args.horizon > 0:
+        print(f"ductjax bench: error: --horizon must be > 0, got {args.horizon}", file=sys.stderr)
+        return 2
+    from ductjax.bench import format_report, run_bench
+    from ductjax.progress import Progress
+
+    try:
+        report = run_bench(
+            args.batch,
+            args.horizon,
+            args.substeps,
+            peers,
+            args.repeat,
+            args.scipy_trajectories,
+            progress=Progress("bench", quiet=args.quiet),
+        )
+    except ValueError as exc:
+        print(f"ductjax bench: error: {exc}", file=sys.stderr)
+        return 2
+    report["command"] = (
+        f"ductjax bench --batch {args.batch} --horizon {args.horizon:g} "
+        f"--substeps {args.substeps} --peers {','.join(peers)} "
+        f"--repeat {args.repeat} --scipy-trajectories {args.scipy_trajectories}"
+    )
+    print(format_report(report))
+    for name, e in report["peers"].items():
+        if e["status"] == "error":
+            print(f"\n{name} failed: {e['error']}\n{e['stderr']}", file=sys.stderr)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=1))
+        print(f"wrote {args.json}")
+    if not report["ok"]:
+        print("ductjax bench: a peer failed or disagrees with the engine", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,90 @@
+"""``ductjax gsa STUDY.toml``: Sobol indices of a metric w.r.t. the uncertain parameters for
+each controller (:mod:`ductjax.gsa`), written to ``/gsa/<controller>/``."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ductjax.progress import add_quiet_argument
+
+__all__ = ["HELP", "add_arguments", "main", "format_gsa"]
+
+HELP = "Sobol first-order and total indices of pos_rms w.r.t. the uncertain parameters (SALib)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("study", help="study file (TOML)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="results file to add /gsa to; made (root attributes and /samples) if absent "
+        "(default: the study's results file, which must exist)",
+    )
+    p.add_argument(
+        "--n-base",
+        type=int,
+        default=64,
+        help="Saltelli base sample N, a power of 2; each controller runs N (D + 2) "
+        "trajectories for D uncertain parameters (default 64)",
+    )
+    p.add_argument("--metric", default="pos_rms", help="metric to analyse (default pos_rms)")
+    add_quiet_argument(p)
+
+
+def format_gsa(results: Mapping[str, Mapping[str, Any]]) -> str:
+    """One table per controller: S1 and ST with their 95% half-widths."""
+    lines = []
+    for c, r in results.items():
+        a = r["attrs"]
+        lines.append(
+            f"{c}: Sobol indices of {a['metric']} (n_base = {a['n_base']}, "
+            f"{a['n_evaluations']} runs, {a['n_not_ok']} not ok)"
+        )
+        w = max(9, *(len(n) for n in r["names"]))
+        lines.append(f"  {'parameter':{w}s} {'S1':>8s} {'±95%':>7s} {'ST':>8s} {'±95%':>7s}")
+        for i in np.argsort(-r["ST"], kind="stable"):
+            lines.append(
+                f"  {r['names'][i]:{w}s} {r['S1'][i]:8.3f} {r['S1_conf'][i]:7.3f} "
+                f"{r['ST'][i]:8.3f} {r['ST_conf'][i]:7.3f}"
+            )
+        if a["fixed"]:
+            lines.append(f"  held fixed (no spread): {a['fixed']}")
+    return "\n".join(lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    import time
+
+    from ductjax import store
+    from ductjax.config import StudyError, load_study
+    from ductjax.gsa import run_gsa
+    from ductjax.metrics import METRIC_NAMES
+    from ductjax.progress import Progress
+
+    config = load_study(args.study)
+    n = args.n_base
+    if n < 2 or n & (n - 1):
+        raise StudyError(f"--n-base: must be a power of 2 (>= 2), got {n}")
+    if args.metric not in METRIC_NAMES or args.metric == "status":
+        allowed = ", ".join(m for m in METRIC_NAMES if m != "status")
+        raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {allowed})")
+    # Checked before the lock (which makes the folder), and again under it.
+    with store.writer_lock(store.target_file(config, args.out, args.study)):
+        path = store.target_file(config, args.out, args.study)
+        t0 = time.perf_counter()
+        with Progress("gsa", quiet=args.quiet) as p:
+            results = run_gsa(config, n, args.metric, p)
+        store.ensure_study_file(config, path)
+        store.write_group(path, "gsa", {c: dict(r) for c, r in results.items()})
+    print(
+        f"study {config.name}: global sensitivity, {time.perf_counter() - t0:.1f} s "
+        f"(every run on the nominal disturbance sequence)"
+    )
+    print(format_gsa(results))
+    print(f"wrote /gsa to {path}")
+    return 0

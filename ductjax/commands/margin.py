@@ -1,0 +1,111 @@
+"""``ductjax margin STUDY.toml``: the largest scaling of the uncertainty box at which each
+controller's worst case still meets each requirement (:mod:`ductjax.margin`), written to
+``/margin/<controller>/<metric>/``."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from ductjax.commands._shared import add_target_arguments, merged_group
+from ductjax.config import StudyError
+from ductjax.margin import N_PER_PARAMETER
+
+__all__ = ["HELP", "requirements_of", "format_margins", "add_arguments", "main"]
+
+HELP = "robustness margin: largest scaling of the uncertainty box that meets each requirement"
+
+
+def requirements_of(args: Any, config: Any) -> dict[str, float]:
+    """metric -> limit to bracket: ``--metric``/``--limit`` when given, else every
+    ``[requirements]`` entry.
+
+    Raises:
+        StudyError: no limit to use.
+    """
+    from ductjax.worstcase import requirement_limits
+
+    limits = requirement_limits(config)
+    if args.limit is not None:
+        metric = args.metric or (next(iter(limits)) if limits else "pos_max")
+        return {metric: float(args.limit)}
+    if args.metric is not None:
+        if args.metric not in limits:
+            raise StudyError(f"--metric: no [requirements] limit for {args.metric!r}; give --limit")
+        return {args.metric: limits[args.metric]}
+    if not limits:
+        raise StudyError(
+            "[requirements]: the study has no requirement; give --limit (and --metric)"
+        )
+    return limits
+
+
+def _fmt(m: Any) -> str:
+    if m.alpha_hi is None:
+        return "meets at 1 (>= 1)"
+    return f"[{m.alpha_lo:.3f}, {m.alpha_hi:.3f}]"
+
+
+def format_margins(
+    rows: dict[str, dict[str, Any]],
+    per: dict[str, dict[str, dict[str, Any]]],
+    ranking: dict[str, str],
+) -> str:
+    """One table: controller x requirement -> the bracket of alpha; then per parameter."""
+    reqs = list(next(iter(rows.values())))
+    lines = [
+        "margin alpha (scaling of the uncertainty box about the nominal plant)",
+        f"{'controller':18s}"
+        + "".join(f"{f'{k} <= {rows[next(iter(rows))][k].limit:g}':>24s}" for k in reqs),
+    ]
+    for c, ms in rows.items():
+        lines.append(f"{c:18s}" + "".join(f"{_fmt(ms[k]):>24s}" for k in reqs))
+    for c, by_req in per.items():
+        for k, by_p in by_req.items():
+            if not by_p:
+                continue
+            lines.append(f"{c}, {k}, one parameter uncertain at a time (ranked by {ranking[c]}):")
+            for p, m in by_p.items():
+                lines.append(f"  {p:15s} {_fmt(m):>24s}")
+    return "\n".join(lines)
+
+
+def add_arguments(p: Any) -> None:
+    p.add_argument("study", help="study file (TOML)")
+    p.add_argument("--controller", help="only this controller (default: every one)")
+    p.add_argument("--metric", help="only this requirement's metric")
+    p.add_argument(
+        "--limit", type=float, help="the limit of --metric (default: its [requirements] value)"
+    )
+    p.add_argument(
+        "--parameters",
+        type=int,
+        default=N_PER_PARAMETER,
+        metavar="N",
+        help=f"per-parameter margins for the N most influential parameters "
+        f"(default {N_PER_PARAMETER}; 0: none)",
+    )
+    add_target_arguments(p)
+
+
+def main(args: argparse.Namespace) -> int:
+    from ductjax import store
+    from ductjax.commands.worst_case import command_inputs
+    from ductjax.margin import run_margins
+    from ductjax.progress import Progress
+
+    if args.parameters < 0:
+        raise StudyError(f"--parameters: must be >= 0, got {args.parameters!r}")
+    config, target, ctrls, samples, metrics, extra = command_inputs(args)
+    reqs = requirements_of(args, config)
+    prog = Progress("margin", quiet=args.quiet)
+    rows, per, ranking, trees = run_margins(
+        config, ctrls, reqs, samples, metrics, extra, args.parameters, prog
+    )
+    prog.close()
+    store.write_group(
+        store.ensure_study_file(config, target), "margin", merged_group(extra, "margin", trees)
+    )
+    print(format_margins(rows, per, ranking))
+    print(f"wrote /margin to {target}")
+    return 0

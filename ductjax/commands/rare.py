@@ -1,0 +1,63 @@
+"""``ductjax rare STUDY.toml``: the probability of failing the study's requirements by subset
+simulation, for failures too rare for plain Monte Carlo (:mod:`ductjax.rare`); written to
+``/rare``."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+import numpy as np
+
+from ductjax.commands._shared import add_target_arguments
+from ductjax.config import StudyError
+
+__all__ = ["HELP", "add_arguments", "main"]
+
+HELP = "P(fail) of the requirements by subset simulation, for rare failures (down to 1e-5)"
+
+
+def add_arguments(p: Any) -> None:
+    p.add_argument("study", help="study file (TOML) with a [requirements] table")
+    p.add_argument(
+        "--controller",
+        action="append",
+        help="only this controller (repeatable; default: every one of the study)",
+    )
+    add_target_arguments(p)
+
+
+def main(args: argparse.Namespace) -> int:
+    from ductjax import store
+    from ductjax.config import load_study
+    from ductjax.progress import Progress
+    from ductjax.rare import format_rare, rare_tree, run_rare, to_physical
+
+    config = load_study(args.study)
+    if not config.requirements.limits:
+        raise StudyError(
+            f"{args.study}: has no [requirements] table: subset simulation "
+            "estimates the probability of failing them"
+        )
+    names = config.controller_names
+    ctrls = args.controller or list(names)
+    for c in ctrls:
+        if c not in names:
+            raise StudyError(
+                f"--controller: {c!r} is not a controller of the study ({', '.join(names)})"
+            )
+    for u in config.uncertainty:  # before anything runs
+        if u.dist not in ("uniform", "normal"):
+            to_physical(config, np.zeros((1, len(config.uncertainty))))
+    if not config.uncertainty:
+        raise StudyError("[uncertainty]: is empty; nothing is random to estimate over")
+    target = store.target_file(config, args.out, args.study)
+    results, secs = {}, {}
+    with Progress("rare", quiet=args.quiet) as shown:
+        for c in ctrls:
+            results[c], secs[c] = run_rare(config, c, shown)
+    tree = rare_tree(config, results, secs)
+    store.write_group(store.ensure_study_file(config, target), "rare", tree)
+    print(format_rare(tree))
+    print(f"wrote /rare to {target}")
+    return 0

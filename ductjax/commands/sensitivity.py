@@ -1,0 +1,72 @@
+"""``ductjax sensitivity STUDY.toml``: the gradient of each controller's mean metric w.r.t.
+its gains, the elasticities, the finite-difference check and the per-sample parameter
+gradients (:mod:`ductjax.sensitivity`), written to ``/sensitivity/<controller>/``."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from ductjax.commands._shared import add_study_arguments, write_group_figures
+from ductjax.config import StudyConfig
+from ductjax.sensitivity import GainSensitivity
+
+__all__ = ["HELP", "add_arguments", "main", "format_table"]
+
+HELP = "gradient of the mean metric w.r.t. the gains, elasticities, FD check, parameter gradients"
+
+
+def format_table(r: GainSensitivity, config: StudyConfig) -> str:
+    """Gains ranked by |elasticity|, then the uncertain parameters ranked by
+    mean |dm/dp| x sd(p) / J (the relative change of m per one standard deviation of p)."""
+    from ductjax.metrics import METRIC_UNITS
+
+    unit = METRIC_UNITS[r.metric]
+    lines = [
+        f"{r.controller}: J = mean {r.metric} = {r.J:.6g} {unit} over {r.n_ok} of "
+        f"{r.n_samples} samples; FD check on {r.fd_samples} samples, "
+        f"max rel err {r.fd_max_rel_err:.2e}",
+        f"  {'gain':5s} {'value':>9s} {'dJ/dg':>12s} {'elasticity':>11s} | FD set: "
+        f"{'AD dJ/dg':>12s} {'FD dJ/dg':>12s} {'rel err':>9s}",
+    ]
+    for j in sorted(range(len(r.gain_names)), key=lambda j: -abs(r.elasticity[j])):
+        lines.append(
+            f"  {r.gain_names[j]:5s} {r.gains[j]:9.4g} {r.grad[j]:12.4e} {r.elasticity[j]:11.4f} |"
+            f"         {r.fd_grad_ad[j]:12.4e} {r.fd_grad[j]:12.4e} {r.fd_rel_err[j]:9.1e}"
+        )
+    from ductjax.montecarlo import draw_samples
+
+    samples = draw_samples(config, np.arange(r.n_samples))
+    rows = []
+    for k, g in r.param_grad.items():
+        mean_abs = float(np.nanmean(np.abs(g)))
+        rows.append((k, mean_abs, mean_abs * float(np.std(samples[k])) / r.J))
+    lines.append(f"  {'parameter':15s} {'mean |dm/dp|':>13s} {'x sd(p) / J':>12s}")
+    for k, mean_abs, rel in sorted(rows, key=lambda x: -x[2]):
+        lines.append(f"  {k:15s} {mean_abs:13.4e} {rel:12.4f}")
+    return "\n".join(lines)
+
+
+add_arguments = add_study_arguments
+
+
+def main(args: argparse.Namespace) -> int:
+    from ductjax import store
+    from ductjax.config import load_study
+    from ductjax.progress import Progress
+    from ductjax.sensitivity import gain_sensitivity
+
+    config = load_study(args.study)
+    # Checked before the lock (which makes the folder), and again under it.
+    with store.writer_lock(store.target_file(config, args.out, args.study)):
+        target = store.target_file(config, args.out, args.study)
+        with Progress("sensitivity", quiet=args.quiet) as p:
+            results = {c: gain_sensitivity(config, c, p) for c in config.controller_names}
+        trees = {c: r.tree() for c, r in results.items()}
+        store.write_group(store.ensure_study_file(config, target), "sensitivity", trees)
+    for r in results.values():
+        print(format_table(r, config))
+    print(f"wrote /sensitivity to {target}")
+    write_group_figures(config, "sensitivity", trees, target.parent)
+    return 0

@@ -1,0 +1,70 @@
+"""``ductjax tune STUDY.toml``: robust gain tuning of ``[tuning] controller`` on training
+samples, checked on held-out ones (:mod:`ductjax.tuning`); writes
+``/tuning/<controller>/``, the tuned gains as a study-file snippet and the figures."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ductjax.commands._shared import add_study_arguments, write_group_figures
+from ductjax.tuning import TuningResult
+
+__all__ = ["HELP", "add_arguments", "main", "format_result"]
+
+HELP = "robust gradient-based tuning of one controller's gains, judged on held-out samples"
+
+
+def format_result(r: TuningResult) -> str:
+    s = r.heldout_stats
+    unit = r.metric
+    lines = [
+        f"{r.controller}: training objective {r.history[0]:.6g} -> {r.history[r.tuned_step]:.6g} "
+        f"(step {r.tuned_step} of {len(r.history) - 1}, {r.seconds:.0f} s)",
+        f"  {'gain':5s} {'initial':>10s} {'tuned':>10s}",
+    ]
+    for k, a, b in zip(r.gain_names, r.initial, r.tuned):
+        lines.append(f"  {k:5s} {a:10.4g} {b:10.4g}")
+    lines += [
+        f"  held-out {unit} ({len(r.heldout)} samples {r.heldout[0]}..{r.heldout[-1]}, "
+        f"disjoint from training 0..{r.train[-1]}):",
+        f"    initial {s['heldout_J_initial']:.6g} [{s['heldout_J_initial_ci95_lo']:.6g}, "
+        f"{s['heldout_J_initial_ci95_hi']:.6g}]",
+        f"    tuned   {s['heldout_J_tuned']:.6g} [{s['heldout_J_tuned_ci95_lo']:.6g}, "
+        f"{s['heldout_J_tuned_ci95_hi']:.6g}]",
+        f"    improvement (paired) {s['heldout_improvement']:.4g} "
+        f"[{s['heldout_improvement_ci95_lo']:.4g}, {s['heldout_improvement_ci95_hi']:.4g}] "
+        f"= {100 * s['heldout_improvement'] / s['heldout_J_initial']:.1f} %, tuned better on "
+        f"{100 * s['heldout_win_rate']:.0f} % of samples; CI excludes 0: "
+        f"{'yes' if s['heldout_improvement_ci95_lo'] > 0 else 'no'}",
+    ]
+    return "\n".join(lines)
+
+
+add_arguments = add_study_arguments
+
+
+def main(args: argparse.Namespace) -> int:
+    from ductjax import store
+    from ductjax.config import load_study
+    from ductjax.progress import Progress
+    from ductjax.tuning import gains_toml, tune
+
+    config = load_study(args.study)
+    # Checked before the lock (which makes the folder), and again under it.
+    with store.writer_lock(store.target_file(config, args.out, args.study)):
+        target = store.target_file(config, args.out, args.study)
+        with Progress("tune", quiet=args.quiet) as p:
+            r = tune(config, progress=p)
+        store.ensure_study_file(config, target)
+        # Keep the other controllers' /tuning/<controller> groups.
+        tree = dict(store.open_results(target).extra.get("tuning", {}))
+        tree[r.controller] = r.tree(config)
+        store.write_group(target, "tuning", tree)
+    snippet = Path(target).with_name(f"{Path(target).stem}_tuned_{r.controller}.toml")
+    snippet.write_text(gains_toml(r))
+    print(format_result(r))
+    print(f"wrote /tuning/{r.controller} to {target}")
+    print(f"wrote {snippet}")
+    write_group_figures(config, "tuning", tree, Path(target).parent)
+    return 0
