@@ -20,7 +20,19 @@ from typing import Any
 
 from ductjax.controllers import Controller, ControllerNotFound, is_external, resolve
 from ductjax.metrics import METRIC_NAMES
-from ductjax.params import GAIN_NAMES, Gains, GainSet, PlantParams, SensorParams
+from ductjax.params import (
+    GAIN_NAMES,
+    NONNEG,
+    PARAMETERS,
+    POSITIVE,
+    STREAM_ORDER,
+    Gains,
+    GainSet,
+    PlantParams,
+    SensorParams,
+    satisfies,
+    section_keys,
+)
 from ductjax.reference import PATHS
 
 __all__ = [
@@ -37,10 +49,6 @@ __all__ = [
     "StudyConfig",
     "load_study",
     "to_toml",
-    "PLATFORM_KEYS",
-    "PLATFORM_OPTION_KEYS",
-    "BRUSH_KEYS",
-    "SENSOR_KEYS",
     "DEFAULT_UNCERTAINTY",
 ]
 
@@ -53,57 +61,9 @@ class StudyError(ValueError):
         super().__init__("".join(c if c.isprintable() else repr(c)[1:-1] for c in message))
 
 
-PLATFORM_KEYS = (
-    "length",
-    "track",
-    "wheel_radius",
-    "mass",
-    "inertia",
-    "tool_mass",
-    "arm_length",
-    "mu_x",
-    "mu_y",
-    "gravity",
-    "friction_eps",
-)
-BRUSH_KEYS = ("arm_frequency", "arm_phase", "cm_offset", "pressing_force", "disturbance_fraction")
-UNCERTAIN_KEYS = PLATFORM_KEYS + BRUSH_KEYS  # canonical order: fixes each parameter's key
-# [platform] keys of the model extensions. They are not in UNCERTAIN_KEYS: a parameter's index
-# there is its random stream, so inserting keys would change every study's draws.
-PLATFORM_OPTION_KEYS = ("load_transfer", "tau_max")
-SENSOR_KEYS = ("sigma_xy", "sigma_phi", "sigma_v", "sigma_omega")
-_INF_OK = frozenset({"tau_max"})  # float keys where +inf (off) is a valid value
-
-_POSITIVE, _NONNEG, _ANY = "> 0", ">= 0", "finite"
-_PLANT_BOUNDS = {
-    "length": _POSITIVE,
-    "track": _POSITIVE,
-    "wheel_radius": _POSITIVE,
-    "mass": _POSITIVE,
-    "inertia": _POSITIVE,
-    "tool_mass": _NONNEG,
-    "arm_length": _NONNEG,
-    "mu_x": _NONNEG,
-    "mu_y": _NONNEG,
-    "gravity": _POSITIVE,
-    "friction_eps": _POSITIVE,
-    "tau_max": _POSITIVE,
-    "arm_frequency": _NONNEG,
-    "arm_phase": _ANY,
-    "cm_offset": _ANY,
-    "pressing_force": _NONNEG,
-    "disturbance_fraction": _NONNEG,
-}
-_GAIN_BOUNDS = {
-    "k1": _ANY,
-    "k2": _ANY,
-    "k3": _ANY,
-    "k4": _ANY,
-    "kp": _ANY,
-    "Ti": _POSITIVE,
-    "Td": _NONNEG,
-    "eta": _NONNEG,
-}
+# The [platform], [brush], [sensor] and [gains] keys, their bounds and units are declared
+# once, in ductjax.params.PARAMETERS; the uncertain ones, in random-stream order, are
+# ductjax.params.STREAM_ORDER (docs/model.md §8, §9).
 
 
 @dataclasses.dataclass(frozen=True)
@@ -422,8 +382,16 @@ def _field_types(cls: type) -> dict[str, Any]:
     return out
 
 
-def _parse_section(section: str, table: Any, cls: type, keys: tuple[str, ...] | None = None):
-    """Validated keyword arguments for ``cls`` from one TOML table."""
+def _parse_section(
+    section: str,
+    table: Any,
+    cls: type,
+    keys: tuple[str, ...] | None = None,
+    inf_ok: frozenset[str] = frozenset(),
+):
+    """Validated keyword arguments for ``cls`` from one TOML table: the keys and types
+    (``inf_ok``: the float keys where +inf is valid); a study parameter's bound is
+    :func:`_parse_params`'s."""
     if not isinstance(table, dict):
         raise StudyError(f"[{section}]: expected a table, got {_type_name(table)}")
     types = _field_types(cls)
@@ -432,15 +400,28 @@ def _parse_section(section: str, table: Any, cls: type, keys: tuple[str, ...] | 
     for key, value in table.items():
         if key not in allowed:
             raise StudyError(f"[{section}] {key}: unknown key (allowed: {', '.join(allowed)})")
-        out[key] = _check_type(f"[{section}] {key}", value, types[key], key in _INF_OK)
+        out[key] = _check_type(f"[{section}] {key}", value, types[key], key in inf_ok)
+    return out
+
+
+def _parse_params(cls: type, **tables: Any) -> dict[str, Any]:
+    """Validated keyword arguments for ``cls`` (PlantParams, SensorParams, Gains) from the
+    TOML tables of its sections, every key's type first, then its bound (PARAMETERS)."""
+    out = {}
+    for section, table in tables.items():
+        keys = section_keys(section)
+        inf_ok = frozenset(k for k in keys if PARAMETERS[k].inf_ok)
+        out.update(_parse_section(section, table, cls, keys, inf_ok))
+    for key, value in out.items():
+        p = PARAMETERS[key]
+        if p.bound is not None:  # every number; load_transfer is a bool
+            _check_bound(f"[{p.section}] {key}", value, p.bound)
     return out
 
 
 def _check_bound(where: str, value: float, bound: str) -> None:
-    if bound == _POSITIVE and not value > 0:
-        raise StudyError(f"{where}: must be > 0, got {value!r}")
-    if bound == _NONNEG and not value >= 0:
-        raise StudyError(f"{where}: must be >= 0, got {value!r}")
+    if not satisfies(value, bound):
+        raise StudyError(f"{where}: must be {bound}, got {value!r}")
 
 
 _DIST_NUMBERS = {
@@ -459,8 +440,8 @@ def _parse_uncertainty(table: Any) -> tuple[Uncertain, ...]:
     out = []
     for key, spec in table.items():
         where = f"[uncertainty] {key}"
-        if key not in UNCERTAIN_KEYS:
-            raise StudyError(f"{where}: unknown parameter (allowed: {', '.join(UNCERTAIN_KEYS)})")
+        if key not in STREAM_ORDER:
+            raise StudyError(f"{where}: unknown parameter (allowed: {', '.join(STREAM_ORDER)})")
         if not isinstance(spec, dict) or len(spec) != 1:
             raise StudyError(f"{where}: expected {forms}")
         ((dist, numbers),) = spec.items()
@@ -493,7 +474,7 @@ def _parse_uncertainty(table: Any) -> tuple[Uncertain, ...]:
                 f"tail of normal({mean!r}, {std!r}) to draw from in float64"
             )
         out.append(Uncertain(key, dist, mean, std, lo, hi))
-    return tuple(sorted(out, key=lambda u: UNCERTAIN_KEYS.index(u.name)))
+    return tuple(sorted(out, key=lambda u: STREAM_ORDER.index(u.name)))
 
 
 def _normal_mass(mean: float, std: float, lo: float, hi: float) -> float:
@@ -513,8 +494,8 @@ def _check_supports(uncertainty: tuple[Uncertain, ...], plant: PlantParams) -> N
     for u in uncertainty:
         where = f"[uncertainty] {u.name}: {u.describe()}"
         lo, hi = support[u.name]
-        bound = _PLANT_BOUNDS[u.name]
-        if not (lo > 0 if bound == _POSITIVE else lo >= 0 if bound == _NONNEG else True):
+        bound = PARAMETERS[u.name].bound
+        if not satisfies(lo, bound):
             how = "draws values on the whole real line" if math.isinf(lo) else f"can draw {lo!r}"
             fix = " (use uniform or truncated_normal)" if u.dist == "normal" else ""
             raise StudyError(f"{where} {how}, but {u.name} must be {bound}{fix}")
@@ -636,35 +617,23 @@ def load_study(
         except ValueError as exc:
             raise StudyError(f"[reference] {exc}") from None
 
-    plant_kw = _parse_section(
-        "platform", raw.get("platform", {}), PlantParams, PLATFORM_KEYS + PLATFORM_OPTION_KEYS
+    plant = PlantParams(
+        **_parse_params(PlantParams, platform=raw.get("platform", {}), brush=raw.get("brush", {}))
     )
-    plant_kw.update(_parse_section("brush", raw.get("brush", {}), PlantParams, BRUSH_KEYS))
-    for key, value in plant_kw.items():
-        if key in _PLANT_BOUNDS:  # every number; load_transfer is a bool
-            section = "brush" if key in BRUSH_KEYS else "platform"
-            _check_bound(f"[{section}] {key}", value, _PLANT_BOUNDS[key])
-    plant = PlantParams(**plant_kw)
     if abs(plant.cm_offset) >= 0.5 * plant.track:
         raise StudyError(
             f"[brush] cm_offset: |{plant.cm_offset!r}| must be below half the track "
             f"({0.5 * plant.track!r} m)"
         )
 
-    sensor_kw = _parse_section("sensor", raw.get("sensor", {}), SensorParams)
-    for key, value in sensor_kw.items():
-        _check_bound(f"[sensor] {key}", value, _NONNEG)
-    sensor = SensorParams(**sensor_kw)
+    sensor = SensorParams(**_parse_params(SensorParams, sensor=raw.get("sensor", {})))
 
     gains_table = raw.get("gains", {})
     own_tables = {}
     if isinstance(gains_table, dict):
         own_tables = {k: v for k, v in gains_table.items() if isinstance(v, dict)}
         gains_table = {k: v for k, v in gains_table.items() if k not in own_tables}
-    gains_kw = _parse_section("gains", gains_table, Gains)
-    for key, value in gains_kw.items():
-        _check_bound(f"[gains] {key}", value, _GAIN_BOUNDS[key])
-    gains = Gains(**gains_kw)
+    gains = Gains(**_parse_params(Gains, gains=gains_table))
 
     uncertainty = (
         _parse_uncertainty(raw["uncertainty"]) if "uncertainty" in raw else DEFAULT_UNCERTAINTY
@@ -675,7 +644,7 @@ def load_study(
         **_parse_section("sensitivity", raw.get("sensitivity", {}), SensitivitySection)
     )
     _check_metric("[sensitivity] metric", sens.metric)
-    _check_bound("[sensitivity] fd_step", sens.fd_step, _POSITIVE)
+    _check_bound("[sensitivity] fd_step", sens.fd_step, POSITIVE)
     if sens.fd_samples < 0:
         raise StudyError(f"[sensitivity] fd_samples: must be >= 0, got {sens.fd_samples!r}")
 
@@ -736,7 +705,7 @@ def _parse_requirements(table: Any) -> RequirementsSection:
             kw[key] = v
         elif key in _REQUIREMENT_METRICS:
             v = _check_type(where, value, float)
-            _check_bound(where, v, _POSITIVE)
+            _check_bound(where, v, POSITIVE)
             limits.append((key, v))
         else:
             raise StudyError(
@@ -810,7 +779,7 @@ def _parse_stop_when(table: Any, req: RequirementsSection) -> StopWhen:
         name = _check_type(f"{where}.metric", table["metric"], str)
         _check_metric(f"{where}.metric", name)
         h = _check_type(f"{where}.ci_halfwidth", table["ci_halfwidth"], float)
-        _check_bound(f"{where}.ci_halfwidth", h, _POSITIVE)
+        _check_bound(f"{where}.ci_halfwidth", h, POSITIVE)
         return StopWhen("ci_halfwidth", name, h)
     if set(table) == {"requirement", "p_fail_upper"}:
         name = _check_type(f"{where}.requirement", table["requirement"], str)
@@ -886,8 +855,8 @@ MIN_STEPS = 3
 
 
 def _validate_time(t: TimeSection) -> None:
-    _check_bound("[time] horizon", t.horizon, _POSITIVE)
-    _check_bound("[time] control_dt", t.control_dt, _POSITIVE)
+    _check_bound("[time] horizon", t.horizon, POSITIVE)
+    _check_bound("[time] control_dt", t.control_dt, POSITIVE)
     if t.substeps < 1:
         raise StudyError(f"[time] substeps: must be >= 1, got {t.substeps!r}")
     ratio = t.horizon / t.control_dt
@@ -922,7 +891,7 @@ def _validate_rare(r: RareSection) -> None:
         raise StudyError(f"[rare] max_levels: must be >= 1, got {r.max_levels!r}")
     if not 0 <= r.seed < 2**32:
         raise StudyError(f"[rare] seed: must be in [0, 2^32), got {r.seed!r}")
-    _check_bound("[rare] spread", r.spread, _POSITIVE)
+    _check_bound("[rare] spread", r.spread, POSITIVE)
     if not 0.0 <= r.key_redraw <= 1.0:
         raise StudyError(f"[rare] key_redraw: must be in [0, 1], got {r.key_redraw!r}")
     if not 0.0 < r.curve_down_to <= 1.0:
@@ -940,14 +909,14 @@ def _validate_tuning(t: TuningSection, ctrls: tuple[Controller, ...] | None) -> 
     for key in ("steps", "n_train", "n_heldout"):
         if getattr(t, key) < 1:
             raise StudyError(f"[tuning] {key}: must be >= 1, got {getattr(t, key)!r}")
-    _check_bound("[tuning] learning_rate", t.learning_rate, _POSITIVE)
-    _check_bound("[tuning] cvar_weight", t.cvar_weight, _NONNEG)
-    _check_bound("[tuning] effort_weight", t.effort_weight, _NONNEG)
+    _check_bound("[tuning] learning_rate", t.learning_rate, POSITIVE)
+    _check_bound("[tuning] cvar_weight", t.cvar_weight, NONNEG)
+    _check_bound("[tuning] effort_weight", t.effort_weight, NONNEG)
 
 
 def _validate_worst_case(w: WorstCaseSection) -> None:
-    _check_bound("[worst_case] sigma_box", w.sigma_box, _POSITIVE)
-    _check_bound("[worst_case] learning_rate", w.learning_rate, _POSITIVE)
+    _check_bound("[worst_case] sigma_box", w.sigma_box, POSITIVE)
+    _check_bound("[worst_case] learning_rate", w.learning_rate, POSITIVE)
     for key in ("n_starts", "steps", "n_disturbances", "margin_starts", "margin_steps"):
         if getattr(w, key) < 1:
             raise StudyError(f"[worst_case] {key}: must be >= 1, got {getattr(w, key)!r}")
@@ -965,8 +934,8 @@ def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
             "study": _study_dict(cfg.study),
             "time": dataclasses.asdict(cfg.time),
             "reference": {"kind": cfg.reference_kind} | _plain(dataclasses.asdict(cfg.reference)),
-            "platform": {k: plant[k] for k in PLATFORM_KEYS + PLATFORM_OPTION_KEYS},
-            "brush": {k: plant[k] for k in BRUSH_KEYS},
+            "platform": {k: plant[k] for k in section_keys("platform")},
+            "brush": {k: plant[k] for k in section_keys("brush")},
             "sensor": dataclasses.asdict(cfg.sensor),
             "gains": dataclasses.asdict(cfg.gains) | own,  # own gains: [gains.<controller>]
             "uncertainty": {u.name: {u.dist: u.numbers()} for u in cfg.uncertainty},

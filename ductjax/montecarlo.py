@@ -24,10 +24,18 @@ import jax.numpy as jnp
 import jax.scipy.special
 import numpy as np
 
-from ductjax.config import UNCERTAIN_KEYS, StudyConfig
+from ductjax.config import StudyConfig
 from ductjax.controllers import Controller
 from ductjax.metrics import METRIC_NAMES, STATUS_OK
-from ductjax.params import ControllerParams, PlantParams, SensorParams, TimeGrid, cast, is_static
+from ductjax.params import (
+    STREAM_ORDER,
+    ControllerParams,
+    PlantParams,
+    SensorParams,
+    TimeGrid,
+    cast,
+    is_static,
+)
 from ductjax.rollout import SIGNAL_NAMES, e_pos_only, rollout
 
 __all__ = [
@@ -80,7 +88,7 @@ def _split_keys(seed: Any, indices: Any) -> tuple[Any, Any]:
 def _draw(plant_keys: Any, uncertainty: tuple) -> dict[str, Any]:
     out = {}
     for u in uncertainty:
-        j = UNCERTAIN_KEYS.index(u.name)
+        j = STREAM_ORDER.index(u.name)  # its random stream (docs/model.md §8)
         ks = jax.vmap(lambda k, j=j: jax.random.fold_in(k, j))(plant_keys)
         if u.dist == "uniform":
             x = jax.vmap(lambda k: jax.random.uniform(k, (), jnp.float64))(ks)

@@ -7,12 +7,20 @@ a model (``PlantParams.load_transfer``) is a static (meta) field: it is part of 
 structure, not a leaf, so ``jit`` traces one branch and ``vmap``/``grad`` never see it.
 
 Symbols follow the paper (see ``docs/model.md``); defaults are the table of docs/model.md §6.
+
+Every study parameter (a ``[platform]``, ``[brush]``, ``[sensor]`` or ``[gains]`` key) is
+declared once, as its dataclass field: :func:`param` gives the field its default and the
+parameter's :class:`Param` (section, unit, bound, doc). :data:`PARAMETERS` collects them;
+the study file parser, the results file and the report read them from there
+(docs/model.md §9).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from collections.abc import Mapping
+from types import MappingProxyType
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -25,26 +33,73 @@ __all__ = [
     "GainSet",
     "TimeGrid",
     "ControllerParams",
-    "PLANT_UNITS",
-    "SENSOR_UNITS",
+    "Param",
+    "param",
+    "PARAMETERS",
+    "STREAM_ORDER",
+    "POSITIVE",
+    "NONNEG",
+    "FINITE",
+    "satisfies",
+    "section_keys",
+    "units",
     "cast",
-    "static",
     "is_static",
 ]
-
-
-def static(default: Any) -> Any:
-    """A dataclass field that is pytree metadata (static under ``jit``), not a leaf."""
-    return dataclasses.field(default=default, metadata={"static": True})
 
 
 def is_static(f: dataclasses.Field) -> bool:
     return bool(f.metadata.get("static", False))
 
 
+# The bounds of a parameter's values (docs/model.md §9); the strings are those of the study
+# file's error messages ("must be > 0").
+POSITIVE, NONNEG, FINITE = "> 0", ">= 0", "finite"
+
+
+def satisfies(value: float, bound: str) -> bool:
+    """Whether ``value`` keeps ``bound``: > 0, >= 0, or any value for "finite" (finiteness
+    itself is the study file's type check)."""
+    return value > 0 if bound == POSITIVE else value >= 0 if bound == NONNEG else True
+
+
+@dataclasses.dataclass(frozen=True)
+class Param:
+    """One study parameter: a key of the study file and a field of its dataclass.
+
+    ``bound`` is :data:`POSITIVE`, :data:`NONNEG` or :data:`FINITE` for a number and None
+    for a switch (a bool); ``inf_ok``: +inf is a valid value (it turns the option off).
+    """
+
+    name: str
+    section: Literal["platform", "brush", "sensor", "gains"]
+    unit: str
+    bound: str | None
+    default: Any
+    doc: str
+    inf_ok: bool = False
+
+
+def param(
+    default: Any,
+    section: str,
+    unit: str,
+    bound: str | None,
+    doc: str,
+    *,
+    inf_ok: bool = False,
+    static: bool = False,
+) -> Any:
+    """A dataclass field that declares a study parameter: its :class:`Param` goes in the
+    field's metadata, its name and default are the field's. ``static``: the field is pytree
+    metadata (static under ``jit``), not a leaf."""
+    declared = {"section": section, "unit": unit, "bound": bound, "doc": doc, "inf_ok": inf_ok}
+    return dataclasses.field(default=default, metadata={"static": static, "param": declared})
+
+
 def _pytree(cls: type) -> type:
-    """Freeze a dataclass and register its fields as pytree leaves, except :func:`static`
-    ones, which go to the tree structure."""
+    """Freeze a dataclass and register its fields as pytree leaves, except the static ones
+    (``param(..., static=True)``), which go to the tree structure."""
     cls = dataclasses.dataclass(frozen=True)(cls)
     fields = dataclasses.fields(cls)
     return jax.tree_util.register_dataclass(
@@ -58,56 +113,53 @@ def _pytree(cls: type) -> type:
 class PlantParams:
     """The true robot, its brush arm and the brush disturbance (docs/model.md §2, §6).
 
-    The field names are the study-file keys of ``[platform]`` and ``[brush]``.
+    The field names are the study-file keys of ``[platform]`` and ``[brush]``; each field
+    declares its parameter (:func:`param`).
     """
 
     # [platform]
-    length: Any = 0.30  # L [m], front axle at +L/2, rear at -L/2
-    track: Any = 0.23  # W [m]
-    wheel_radius: Any = 0.05  # r [m]
-    mass: Any = 7.823  # m [kg], total
-    inertia: Any = 0.19  # I [kg m^2]
-    tool_mass: Any = 1.777  # m_b [kg]
-    arm_length: Any = 0.20  # l_arm [m]
-    mu_x: Any = 0.10  # longitudinal rolling-resistance coefficient [-]
-    mu_y: Any = 0.50  # lateral scrubbing coefficient [-]
-    gravity: Any = 9.81  # g [m/s^2]
-    friction_eps: Any = 0.01  # eps of the smoothed sign tanh(x/eps) [m/s]
+    length: Any = param(0.30, "platform", "m", POSITIVE, "L, front axle at +L/2, rear at -L/2")
+    track: Any = param(0.23, "platform", "m", POSITIVE, "W")
+    wheel_radius: Any = param(0.05, "platform", "m", POSITIVE, "r")
+    mass: Any = param(7.823, "platform", "kg", POSITIVE, "m, total")
+    inertia: Any = param(0.19, "platform", "kg m^2", POSITIVE, "I")
+    tool_mass: Any = param(1.777, "platform", "kg", NONNEG, "m_b")
+    arm_length: Any = param(0.20, "platform", "m", NONNEG, "l_arm")
+    mu_x: Any = param(0.10, "platform", "1", NONNEG, "longitudinal rolling-resistance coefficient")
+    mu_y: Any = param(0.50, "platform", "1", NONNEG, "lateral scrubbing coefficient")
+    gravity: Any = param(9.81, "platform", "m/s^2", POSITIVE, "g")
+    friction_eps: Any = param(
+        0.01, "platform", "m/s", POSITIVE, "eps of the smoothed sign tanh(x/eps)"
+    )
     # The extensions (docs/model.md, "Extensions"). Both are static (pytree metadata, not
     # leaves): each picks a model, so jit traces only the branch in use and with the defaults
     # the compiled program is the one without extensions, bit for bit. (A traced clip at
     # +-inf returns tau exactly, but it changes XLA's fusion and so the last bits of every
     # result, ~1e-15.) The price: no vmap over tau_max (a sweep recompiles per value) and no
     # grad with respect to it (d/d tau_max of a clip is 0 or 1 anyway).
-    load_transfer: bool = static(False)  # per-side normal loads from the moment balance
-    tau_max: float = static(float("inf"))  # motor torque limit per side [N m]; inf = off
+    load_transfer: bool = param(
+        False,
+        "platform",
+        "",
+        None,
+        "per-side normal loads from the moment balance",
+        static=True,
+    )
+    tau_max: float = param(
+        float("inf"),
+        "platform",
+        "N m",
+        POSITIVE,
+        "motor torque limit per side; inf = off",
+        inf_ok=True,
+        static=True,
+    )
     # [brush]
-    arm_frequency: Any = 0.25  # f_arm [Hz]
-    arm_phase: Any = 0.0  # psi_arm [rad]
-    cm_offset: Any = 0.0  # delta_0 [m], static lateral CM offset (+ = left)
-    pressing_force: Any = 20.0  # F_p [N]
-    disturbance_fraction: Any = 0.2  # delta [-], d ~ U(-delta, delta) * F_p
-
-
-PLANT_UNITS: dict[str, str] = {
-    "length": "m",
-    "track": "m",
-    "wheel_radius": "m",
-    "mass": "kg",
-    "inertia": "kg m^2",
-    "tool_mass": "kg",
-    "arm_length": "m",
-    "mu_x": "1",
-    "mu_y": "1",
-    "gravity": "m/s^2",
-    "friction_eps": "m/s",
-    "tau_max": "N m",
-    "arm_frequency": "Hz",
-    "arm_phase": "rad",
-    "cm_offset": "m",
-    "pressing_force": "N",
-    "disturbance_fraction": "1",
-}
+    arm_frequency: Any = param(0.25, "brush", "Hz", NONNEG, "f_arm")
+    arm_phase: Any = param(0.0, "brush", "rad", FINITE, "psi_arm")
+    cm_offset: Any = param(0.0, "brush", "m", FINITE, "delta_0, static lateral CM offset, + left")
+    pressing_force: Any = param(20.0, "brush", "N", NONNEG, "F_p")
+    disturbance_fraction: Any = param(0.2, "brush", "1", NONNEG, "delta, d ~ U(-delta, delta) F_p")
 
 
 @_pytree
@@ -118,22 +170,14 @@ class SensorParams:
     the rollout draws no noise at all.
     """
 
-    sigma_xy: Any = 0.0  # on X and Y, each [m]
-    sigma_phi: Any = 0.0  # on phi [rad]
-    sigma_v: Any = 0.0  # on v [m/s]
-    sigma_omega: Any = 0.0  # on omega [rad/s]
+    sigma_xy: Any = param(0.0, "sensor", "m", NONNEG, "on X and Y, each")
+    sigma_phi: Any = param(0.0, "sensor", "rad", NONNEG, "on phi")
+    sigma_v: Any = param(0.0, "sensor", "m/s", NONNEG, "on v")
+    sigma_omega: Any = param(0.0, "sensor", "rad/s", NONNEG, "on omega")
 
     def is_off(self) -> bool:
         """True if every std is exactly 0 (concrete values only: decide it at the edge)."""
         return all(float(getattr(self, f.name)) == 0.0 for f in dataclasses.fields(self))
-
-
-SENSOR_UNITS: dict[str, str] = {
-    "sigma_xy": "m",
-    "sigma_phi": "rad",
-    "sigma_v": "m/s",
-    "sigma_omega": "rad/s",
-}
 
 
 @_pytree
@@ -144,19 +188,72 @@ class Gains:
     I-PD entries of a backstepping gradient are exactly zero.
     """
 
-    k1: Any = 9.0  # [1/s]
-    k2: Any = 40.0  # [1/m^2]
-    k3: Any = 0.0  # [1/m]
-    k4: Any = 20.0  # [1/s]
-    kp: Any = 12.0  # I-PD proportional gain [1/s^2]
-    Ti: Any = 2.3  # integral time [s]
-    Td: Any = 3.0  # derivative time [s]
-    eta: Any = 0.1  # derivative filter ratio [-]
+    k1: Any = param(9.0, "gains", "1/s", FINITE, "backstepping")
+    k2: Any = param(40.0, "gains", "1/m^2", FINITE, "backstepping")
+    k3: Any = param(0.0, "gains", "1/m", FINITE, "backstepping")
+    k4: Any = param(20.0, "gains", "1/s", FINITE, "backstepping")
+    kp: Any = param(12.0, "gains", "1/s^2", FINITE, "I-PD proportional gain")
+    Ti: Any = param(2.3, "gains", "s", POSITIVE, "I-PD integral time")
+    Td: Any = param(3.0, "gains", "s", NONNEG, "I-PD derivative time")
+    eta: Any = param(0.1, "gains", "1", NONNEG, "I-PD derivative filter ratio")
 
 
 #: The gains shared by name between controllers: a controller that reads one of these names
 #: takes its value from the study's ``[gains]`` table (docs/model.md, "Controllers").
 GAIN_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Gains))
+
+
+def _declared(*classes: type) -> dict[str, Param]:
+    """The :class:`Param` of every field of ``classes``, by name; a field without one, or a
+    name declared twice, is an error."""
+    out: dict[str, Param] = {}
+    for cls in classes:
+        for f in dataclasses.fields(cls):
+            if "param" not in f.metadata:
+                raise TypeError(f"{cls.__name__}.{f.name}: declare it with params.param()")
+            if f.name in out:
+                raise TypeError(f"{cls.__name__}.{f.name}: a parameter of that name exists")
+            out[f.name] = Param(name=f.name, default=f.default, **f.metadata["param"])
+    return out
+
+
+#: Every study parameter, name -> :class:`Param`, in the order of the dataclass fields
+#: (PlantParams, SensorParams, Gains): the order of each section's keys in a study file.
+PARAMETERS: Mapping[str, Param] = MappingProxyType(_declared(PlantParams, SensorParams, Gains))
+
+#: The parameters that a study can draw ([uncertainty] keys), in random-stream order:
+#: parameter j of this tuple is drawn from fold_in(plant_key, j) (docs/model.md §8), so its
+#: position fixes every study's draws. It is an engine invariant: never reorder it or insert
+#: into it; a new uncertain parameter goes at the end. (load_transfer and tau_max are static
+#: options, not uncertain.)
+STREAM_ORDER: tuple[str, ...] = (
+    "length",
+    "track",
+    "wheel_radius",
+    "mass",
+    "inertia",
+    "tool_mass",
+    "arm_length",
+    "mu_x",
+    "mu_y",
+    "gravity",
+    "friction_eps",
+    "arm_frequency",
+    "arm_phase",
+    "cm_offset",
+    "pressing_force",
+    "disturbance_fraction",
+)
+
+
+def section_keys(section: str) -> tuple[str, ...]:
+    """The keys of study-file section ``section`` ("platform", "brush", "sensor", "gains")."""
+    return tuple(p.name for p in PARAMETERS.values() if p.section == section)
+
+
+def units() -> dict[str, str]:
+    """Parameter name -> unit ("1" for a dimensionless number, "" for a switch)."""
+    return {p.name: p.unit for p in PARAMETERS.values()}
 
 
 @jax.tree_util.register_pytree_node_class

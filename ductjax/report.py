@@ -85,7 +85,7 @@ def _history(g: Mapping[str, Any]) -> np.ndarray | None:
 def _mc_figures(results) -> list[FigureSpec]:
     from ductjax import plots
     from ductjax.metrics import METRIC_UNITS
-    from ductjax.params import PLANT_UNITS
+    from ductjax.params import units
 
     out: list[FigureSpec] = []
     ctrls = [c for c in results.controllers if c in results.metrics]
@@ -157,7 +157,7 @@ def _mc_figures(results) -> list[FigureSpec]:
                 "pos_rms of every sample against each uncertain plant parameter, every controller "
                 "on the same draws: a trend shows which uncertainty drives the tracking error.",
                 lambda: plots.plot_metric_vs_parameters(
-                    samples, pos, "pos_rms", METRIC_UNITS["pos_rms"], PLANT_UNITS
+                    samples, pos, "pos_rms", METRIC_UNITS["pos_rms"], units()
                 ),
                 wide=True,
             )
@@ -269,7 +269,7 @@ def _rare_figures(results) -> list[FigureSpec]:
 def _sensitivity_figures(tree: Mapping[str, Any] | None) -> list[FigureSpec]:
     from ductjax import plots
     from ductjax.metrics import METRIC_UNITS
-    from ductjax.params import PLANT_UNITS
+    from ductjax.params import units
 
     out: list[FigureSpec] = []
     mean_abs: dict[str, dict[str, float]] = {}
@@ -302,7 +302,7 @@ def _sensitivity_figures(tree: Mapping[str, Any] | None) -> list[FigureSpec]:
                 "sensitivity_param_grad",
                 f"Mean over samples of |∂{metric}/∂parameter| for each uncertain plant parameter "
                 "(log scale; each row has its own unit).",
-                lambda: plots.plot_param_grad_bars(mean_abs, metric, unit, PLANT_UNITS),
+                lambda: plots.plot_param_grad_bars(mean_abs, metric, unit, units()),
             )
         )
     return out

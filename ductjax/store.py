@@ -36,7 +36,7 @@ import numpy as np
 
 from ductjax.config import StudyConfig, StudyError, study_from_toml_text
 from ductjax.metrics import METRIC_NAMES, METRIC_UNITS
-from ductjax.params import PLANT_UNITS
+from ductjax.params import PARAMETERS
 from ductjax.rollout import SIGNAL_NAMES, SIGNAL_UNITS
 
 if TYPE_CHECKING:  # the "analysis" extra, imported only by the methods that need it
@@ -479,7 +479,7 @@ class Results:
         """The ``units`` of every parameter and metric and the ``distributions`` of the
         parameters (docs/model.md §7, §10)."""
         dists = {u.name: u.describe() for u in self.config.uncertainty}
-        units = {p: PLANT_UNITS.get(p, "") for p in self.samples}
+        units = {p: PARAMETERS[p].unit if p in PARAMETERS else "" for p in self.samples}
         units |= {m: METRIC_UNITS.get(m, "") for m in names}
         return {"units": units, "distributions": {p: dists.get(p, "") for p in self.samples}}
 
@@ -805,7 +805,7 @@ def write_samples(f: h5py.File, config: StudyConfig, samples: Mapping[str, np.nd
     units = {u.name: u for u in config.uncertainty}
     for k, v in samples.items():
         ds = f.create_dataset(f"samples/{k}", data=np.asarray(v))
-        ds.attrs["units"] = PLANT_UNITS[k]
+        ds.attrs["units"] = PARAMETERS[k].unit
         ds.attrs["distribution"] = units[k].describe()
 
 

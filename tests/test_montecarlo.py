@@ -9,7 +9,7 @@ from ductjax import load_study
 from ductjax import montecarlo as mc
 from ductjax.controllers import CONTROLLERS
 from ductjax.metrics import METRIC_NAMES, STATUS_DIVERGED, STATUS_OK
-from ductjax.params import PlantParams, cast
+from ductjax.params import STREAM_ORDER, PlantParams, cast
 from ductjax.rollout import rollout
 
 
@@ -166,3 +166,48 @@ def test_draws_and_keys_do_not_depend_on_the_batch(short_study):
     root = jax.random.key(cfg.study.seed)
     ref = jax.random.split(jax.random.fold_in(root, 2))
     assert np.array_equal(jax.random.key_data(dk_a[2]), jax.random.key_data(ref[1]))
+
+
+# The random-stream order (docs/model.md §8), written out: parameter j of this list is drawn
+# from fold_in(plant_key, j). Reordering it changes every study's draws, so it must fail here.
+_STREAM_ORDER = (
+    "length",
+    "track",
+    "wheel_radius",
+    "mass",
+    "inertia",
+    "tool_mass",
+    "arm_length",
+    "mu_x",
+    "mu_y",
+    "gravity",
+    "friction_eps",
+    "arm_frequency",
+    "arm_phase",
+    "cm_offset",
+    "pressing_force",
+    "disturbance_fraction",
+)
+
+
+def test_stream_order_is_pinned():
+    assert STREAM_ORDER == _STREAM_ORDER
+    assert "load_transfer" not in STREAM_ORDER and "tau_max" not in STREAM_ORDER
+
+
+def test_each_uncertain_parameter_draws_from_its_stream(short_study):
+    """Every uncertain parameter, all drawn at once, is lo + (hi - lo) U with U from
+    fold_in(plant_key, j), j its index in the pinned order (lo, hi chosen so that the
+    arithmetic is exact)."""
+    uncertainty = {k: {"uniform": [1.0, 2.0]} for k in _STREAM_ORDER}
+    uncertainty["cm_offset"] = {"uniform": [0.0, 0.25]}  # below half of the smallest track
+    cfg = load_study(short_study() | {"uncertainty": uncertainty})
+    idx = np.arange(4)
+    d = mc.draw_samples(cfg, idx)
+    pk, _ = mc.sample_keys(cfg.study.seed, idx)
+    for j, k in enumerate(_STREAM_ORDER):
+        u = np.array(
+            [jax.random.uniform(jax.random.fold_in(pk[i], j), (), jnp.float64) for i in idx]
+        )
+        lo, hi = uncertainty[k]["uniform"]
+        np.testing.assert_array_equal(np.asarray(d[k]), lo + (hi - lo) * u, err_msg=k)

@@ -16,6 +16,7 @@ from ductjax import budget, cli, load_study, stats, study
 from ductjax import montecarlo as mc
 from ductjax.config import _SECTIONS, MAX_SAMPLES, StudyConfig, StudyError
 from ductjax.metrics import METRIC_NAMES, STATUS_OK
+from ductjax.params import STREAM_ORDER
 
 
 def _main(capsys, *argv) -> tuple[int, str]:
@@ -289,8 +290,8 @@ def test_uniform_and_normal_draws_are_unchanged():
     )
     d = mc.draw_samples(cfg, np.arange(5))
     pk, _ = mc.sample_keys(0, np.arange(5))
-    j_mu, j_phase = ductjax.config.UNCERTAIN_KEYS.index("mu_x"), 12
-    assert ductjax.config.UNCERTAIN_KEYS[j_phase] == "arm_phase"
+    j_mu, j_phase = STREAM_ORDER.index("mu_x"), 12
+    assert STREAM_ORDER[j_phase] == "arm_phase"
     for i in range(5):
         u = jax.random.uniform(jax.random.fold_in(pk[i], j_mu), (), np.float64)
         z = jax.random.normal(jax.random.fold_in(pk[i], j_phase), (), np.float64)
@@ -379,7 +380,7 @@ def _section(section: str):
             st.one_of(_SPECIAL_FLOATS, st.floats(-10, 10), st.integers(-3, 3)), max_size=5
         )
         spec = st.one_of(st.dictionaries(dists, numbers, min_size=1, max_size=2), _JUNK)
-        keys = st.sampled_from(list(ductjax.config.UNCERTAIN_KEYS) + ["bogus"])
+        keys = st.sampled_from(list(STREAM_ORDER) + ["bogus"])
         return st.dictionaries(keys, spec, max_size=4)
     table = ductjax.config._as_dict(StudyConfig()).get(section, {})
     if section == "reference":
@@ -407,3 +408,81 @@ def test_fuzzed_study_dicts_load_or_raise_study_error(raw):
     # a config that loads is one that round-trips and can be estimated
     assert load_study(ductjax.config.tomllib.loads(cfg.to_toml())) == cfg
     budget.estimate(cfg)
+
+
+def test_every_parameter_is_declared_once_with_a_unit_and_a_bound():
+    """PARAMETERS holds each field of PlantParams, SensorParams and Gains exactly once, with
+    its default, a section, a unit and a bound; the study file's sections list its keys."""
+    import dataclasses
+
+    from ductjax.params import (
+        FINITE,
+        NONNEG,
+        PARAMETERS,
+        POSITIVE,
+        Gains,
+        PlantParams,
+        SensorParams,
+        section_keys,
+    )
+
+    sections = {PlantParams: {"platform", "brush"}, SensorParams: {"sensor"}, Gains: {"gains"}}
+    names = [f.name for cls in sections for f in dataclasses.fields(cls)]
+    assert sorted(PARAMETERS) == sorted(names) and len(set(names)) == len(names)
+    for cls, allowed in sections.items():
+        for f in dataclasses.fields(cls):
+            p = PARAMETERS[f.name]
+            assert p.name == f.name and p.default == f.default and p.section in allowed, p
+            if isinstance(f.default, bool):
+                assert p.bound is None and not p.inf_ok, p
+            else:
+                assert isinstance(f.default, float) and p.unit and p.doc, p
+                assert p.bound in (POSITIVE, NONNEG, FINITE), p
+    assert [k for k, p in PARAMETERS.items() if p.inf_ok] == ["tau_max"]
+    table = ductjax.config._as_dict(StudyConfig())
+    for s in ("platform", "brush", "sensor", "gains"):
+        assert tuple(table[s]) == section_keys(s)
+    for k in STREAM_ORDER:  # uncertain: a leaf of the plant, drawn as a float
+        assert PARAMETERS[k].section in ("platform", "brush") and not PARAMETERS[k].inf_ok
+    assert len(set(STREAM_ORDER)) == len(STREAM_ORDER)
+
+
+def test_every_parameter_bound_is_checked_from_its_declaration():
+    from ductjax.params import FINITE, PARAMETERS, POSITIVE
+
+    for k, p in PARAMETERS.items():
+        if p.bound is None:
+            continue
+        where = f"[{p.section}] {k}"
+        bad = [-1.0] + ([0.0] if p.bound == POSITIVE else [])
+        for v in bad if p.bound != FINITE else []:
+            with pytest.raises(StudyError) as e:
+                load_study({p.section: {k: v}})
+            assert str(e.value) == f"{where}: must be {p.bound}, got {v!r}"
+        if p.inf_ok:
+            assert getattr(load_study({p.section: {k: math.inf}}).plant, k) == math.inf
+        else:
+            with pytest.raises(
+                StudyError, match=rf"^\[{p.section}\] {k}: must be finite, got inf$"
+            ):
+                load_study({p.section: {k: math.inf}})
+
+
+def test_a_field_without_a_declaration_or_declared_twice_is_refused():
+    import dataclasses
+
+    from ductjax.params import _declared, param
+
+    @dataclasses.dataclass(frozen=True)
+    class Declared:
+        a: float = param(1.0, "platform", "m", "> 0", "declared")
+
+    @dataclasses.dataclass(frozen=True)
+    class Undeclared:
+        b: float = 2.0
+
+    assert list(_declared(Declared)) == ["a"]
+    with pytest.raises(TypeError, match="Undeclared.b"):
+        _declared(Undeclared)
+    with pytest.raises(TypeError, match="Declared.a"):
+        _declared(Declared, Declared)
