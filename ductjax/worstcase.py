@@ -22,8 +22,8 @@ step, from ``n_starts`` starts (the file's worst Monte Carlo samples of that con
 random points of the box). f is a max over time (pos_max) and over r: it is differentiable
 almost everywhere and its gradient is that of the active run at its active time step, which
 is the ascent direction of f itself; Adam's normalised steps do not need a smooth surrogate.
-The gradient is the reverse pass of :mod:`ductjax.sensitivity` (the same engine as
-``ductjax sensitivity``). The reported ``value`` is the metric of the best plant re-evaluated
+The gradient is the reverse pass of the gradient engine
+(:func:`ductjax.autodiff.batch_metrics`, the one ``sensitivity`` and ``tuning`` use). The reported ``value`` is the metric of the best plant re-evaluated
 with the forward Monte Carlo engine (:func:`ductjax.montecarlo.evaluate`), not the gradient
 code.
 
@@ -81,7 +81,7 @@ WORST_CASE_STREAM = 2**32 - 2
 
 #: Forward runs one gradient trajectory costs: the checkpointed reverse pass against the
 #: forward pass of the same batch, 4.3x at the paper's 60 s horizon on one pinned core (the
-#: measurements in :mod:`ductjax.sensitivity`; 3.5x at 10 s). Process CPU time on a 2-core
+#: measurements in docs/performance.md; 3.5x at 10 s). Process CPU time on a 2-core
 #: machine loaded ~10 deep gave 6.3x (backstepping) and 5.8x (I-PD) at 10 s, 32 runs: a
 #: loaded box penalises the memory-heavy reverse pass more (docs/model.md, "Worst case and
 #: margins").

@@ -146,7 +146,7 @@ def test_gsa_refuses_bad_input_before_running(tmp_path, capsys, monkeypatch):
     assert main(["gsa", str(study), "--n-base", "6"]) == 2
     assert "--n-base: must be a power of 2" in capsys.readouterr().err
     assert main(["gsa", str(study), "--n-base", "4"]) == 2  # no results file yet
-    assert "run `ductjax run` first" in capsys.readouterr().err
+    assert "no results file for study" in capsys.readouterr().err
     bogus = tmp_path / "x.h5"
     bogus.write_text("not hdf5")
     assert main(["gsa", str(study), "--out", str(bogus)]) == 2
