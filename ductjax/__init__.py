@@ -1,42 +1,23 @@
 """ductjax: Monte Carlo robustness studies of trajectory-tracking control for a skid-steered
 duct-cleaning robot, in JAX.
 
+Importing it changes no JAX configuration. Its computations need float64, so a script or
+notebook calls ``ductjax.configure()`` first (x64 on, one CPU device per core; the command
+line does it itself), or gets a :class:`PrecisionError` (docs/model.md §5).
+
 Public API::
 
+    ductjax.configure()                                     # before any JAX operation
     config = ductjax.load_study("studies/paper_mc.toml")   # or a dict
     path = ductjax.run_study(config, out="results/x/x.h5")
     res = ductjax.open_results(path)                        # numpy arrays + the config
 """
 
-import os
-
-import jax
-
-# Float64 is the default on CPU (docs/model.md §5); float32 studies cast their arrays explicitly.
-jax.config.update("jax_enable_x64", True)
-
-
-def _use_every_core() -> None:
-    """Expose one XLA CPU device per core, unless the user chose a count.
-
-    One CPU device runs one computation on one thread, so the engine splits each chunk over
-    the local devices (see montecarlo._run). This must happen before JAX starts its backend;
-    if it already has, the setting is left as it is.
-    """
-    if "JAX_NUM_CPU_DEVICES" in os.environ or "device_count" in os.environ.get("XLA_FLAGS", ""):
-        return
-    try:
-        jax.config.update("jax_num_cpu_devices", len(os.sched_getaffinity(0)))
-    except (RuntimeError, AttributeError, ValueError):  # backend already up, or no affinity API
-        pass
-
-
-_use_every_core()
-
 __version__ = "0.1.0"
 
 from ductjax.config import StudyConfig, StudyError, load_study  # noqa: E402
 from ductjax.controllers import CONTROLLERS, ControlInfo, Controller  # noqa: E402
+from ductjax.jaxsetup import PrecisionError, configure, require_x64  # noqa: E402
 from ductjax.metrics import METRIC_NAMES, Metrics  # noqa: E402
 from ductjax.params import ControllerParams, Gains, GainSet, PlantParams, SensorParams, TimeGrid  # noqa: E402,E501
 from ductjax.plant import PlantState  # noqa: E402
@@ -55,6 +36,7 @@ __all__ = [
     "METRIC_NAMES",
     "Metrics",
     "PATHS",
+    "PrecisionError",
     "PlantParams",
     "PlantState",
     "RefSample",
@@ -66,8 +48,10 @@ __all__ = [
     "StudyConfig",
     "StudyError",
     "TimeGrid",
+    "configure",
     "load_study",
     "open_results",
+    "require_x64",
     "rollout",
     "run_study",
     "simulate",

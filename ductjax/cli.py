@@ -284,6 +284,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from ductjax import jaxsetup
+
+    # The command owns its process: float64 and one CPU device per core, set before the
+    # parser imports the plugin modules (they import JAX but start no backend).
+    jaxsetup.configure()
     args = build_parser().parse_args(argv)
     from ductjax import cache
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from ductjax.config import UNCERTAIN_KEYS, StudyConfig
 from ductjax.controllers import Controller
+from ductjax.jaxsetup import require_x64
 from ductjax.metrics import METRIC_NAMES, STATUS_OK
 from ductjax.params import ControllerParams, PlantParams, SensorParams, TimeGrid, cast, is_static
 from ductjax.rollout import SIGNAL_NAMES, e_pos_only, rollout
@@ -121,6 +122,7 @@ _DRAW_BUCKET = 256
 
 def _keys_and_draws(seed: int, indices: Any, uncertainty: tuple) -> tuple[Any, Any, dict]:
     """(plant keys [n], disturbance keys [n], drawn values: name -> float64 numpy [n])."""
+    require_x64()  # the draws are float64 computations too
     idx = np.asarray(indices, np.uint32).reshape(-1)
     n = len(idx)
     size = max(_DRAW_BUCKET, 1 << max(n - 1, 0).bit_length())
@@ -463,7 +465,8 @@ def _evaluate_many(
     observe: Callable,
 ) -> list[tuple[Any, Any]]:
     """:func:`evaluate` of the same samples under each controller, every piece of every
-    controller dispatched over the devices together."""
+    controller dispatched over the devices together. Every engine call goes through here."""
+    require_x64()
     controllers = [config.controller(c) for c in controllers]
     devices = jax.local_devices()
     n = len(disturbance_keys)
@@ -549,6 +552,7 @@ def run_samples(
 
     It runs the same program as :func:`run_traces` (:func:`_signals_and_e_pos`), so a study
     compiles one rollout per controller (docs/performance.md)."""
+    require_x64()
     m, (_, e_pos) = _run(config, controller, indices, pad_to, batch_like)
     return defined_metrics(m), e_pos
 

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 from ductjax import metrics as M
 from ductjax.controllers.base import Controller
 from ductjax.disturbance import brush_force
+from ductjax.jaxsetup import require_x64
 from ductjax.params import ControllerParams, PlantParams, SensorParams, TimeGrid
 from ductjax.plant import PlantState, at_limit, cm_shift, integrate, saturate
 from ductjax.sensor import measure, noise_key
@@ -130,7 +131,12 @@ def rollout(
     Returns:
         The :class:`~ductjax.metrics.Metrics` and ``observe(signals)`` stacked over the
         K = ceil(N / trace_every) kept steps (leading axis K).
+
+    Raises:
+        PrecisionError: ``jax_enable_x64`` is off (a Python check at trace time: free per
+            step).
     """
+    require_x64()
     n, every = grid.n_steps, grid.trace_every
     n_blocks = grid.n_kept
     padded = n_blocks * every != n

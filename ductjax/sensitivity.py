@@ -38,6 +38,7 @@ import numpy as np
 
 from ductjax import montecarlo as mc
 from ductjax.config import SensitivitySection, StudyConfig, StudyError, TuningSection
+from ductjax.jaxsetup import require_x64
 from ductjax.metrics import STATUS_OK
 from ductjax.params import ControllerParams, GainSet, TimeGrid, cast
 from ductjax.progress import Progress, add_quiet_argument, silent
@@ -166,6 +167,7 @@ def evaluate(
     config: StudyConfig, controller: str, gains: GainSet, batch: Batch, names: tuple[str, ...]
 ) -> tuple[np.ndarray, np.ndarray]:
     """Forward only: (metric values [len(names), n], status [n]) of the batch's real samples."""
+    require_x64()
     model, dt, route, sensor = _static(config)
     values, status = _forward(
         cast(gains, mc.dtype_of(config)),
@@ -200,6 +202,7 @@ def value_and_grads(
         controller's order,
         d value/d p [n] for each uncertain parameter p).
     """
+    require_x64()
     model, dt, route, sensor = _static(config)
     value, values, status, g_bar, p_bar = _value_and_grads(
         cast(gains, mc.dtype_of(config)),

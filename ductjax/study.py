@@ -19,6 +19,7 @@ import numpy as np
 from ductjax import budget, distributed, store
 from ductjax import montecarlo as mc
 from ductjax.config import StudyConfig, StudyError, load_study
+from ductjax.jaxsetup import require_x64
 from ductjax.metrics import METRIC_NAMES, STATUS_OK
 from ductjax.progress import Progress
 
@@ -77,7 +78,9 @@ def simulate(
 
     Raises:
         StudyError: ``out`` is refused (see above) or in use by another process.
+        PrecisionError: ``jax_enable_x64`` is off (call :func:`ductjax.configure` first).
     """
+    require_x64()
     config = _config(config)
     budget.check(config, force=force, nominal_only=True)
     out = Path(out) if out is not None else config.default_out()
@@ -225,7 +228,9 @@ def run_study(
             from another configuration is in the way, ``out`` is not a results file (never
             replaced), or another process is writing this study (its writer lock), or the study is
             too large to run (:func:`ductjax.budget.check`) and ``force`` is false.
+        PrecisionError: ``jax_enable_x64`` is off (call :func:`ductjax.configure` first).
     """
+    require_x64()
     config = _config(config)
     out = Path(out) if out is not None else config.default_out()
     # Several processes (ductjax.distributed): process 0 alone reads and writes the partial

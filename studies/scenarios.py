@@ -24,6 +24,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n-samples", type=int, help="override each study's n_samples")
     args = ap.parse_args()
+    ductjax.configure()  # float64 and one CPU device per core, before any JAX operation
 
     rows = []
     for study in sorted(Path(__file__).parent.glob("scenario_*.toml")):

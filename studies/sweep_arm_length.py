@@ -27,6 +27,7 @@ def main() -> None:
     ap.add_argument("--horizon", type=float, default=60.0)
     ap.add_argument("--values", type=float, nargs="+", default=[0.0, 0.1, 0.2, 0.3, 0.4])
     args = ap.parse_args()
+    ductjax.configure()  # float64 and one CPU device per core, before any JAX operation
 
     uncertainty = {
         u.name: {u.dist: [u.a, u.b]} for u in DEFAULT_UNCERTAINTY if u.name != "arm_length"

@@ -27,6 +27,7 @@ def main() -> None:
     ap.add_argument("--horizon", type=float, default=60.0)
     ap.add_argument("--values", type=float, nargs="+", default=[0.2, 0.35, 0.5, 0.65, 0.8, 1.0])
     args = ap.parse_args()
+    ductjax.configure()  # float64 and one CPU device per core, before any JAX operation
 
     rows = {}
     for value in args.values:

@@ -1,9 +1,10 @@
-import jax
 import pytest
 
-import ductjax  # noqa: F401  (turns on float64)
+import ductjax
 
-jax.config.update("jax_enable_x64", True)
+# Importing ductjax configures nothing; the tests run as the command line does: float64 and
+# one CPU device per core (several tests need 2 devices), set before any JAX operation.
+ductjax.configure()
 
 
 @pytest.fixture

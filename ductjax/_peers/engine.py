@@ -23,11 +23,13 @@ def run(spec: dict[str, Any], repeat: int = 1, dtype: str = "float64") -> dict[s
     """Compile time is the first call (trace, compile, run) minus the best steady call."""
     import jax
 
+    import ductjax
     from ductjax import montecarlo as mc
     from ductjax.config import study_from_toml_text
     from ductjax.metrics import METRIC_NAMES
     from ductjax.rollout import e_pos_only
 
+    ductjax.configure()  # this child process is ours: float64, one CPU device per core
     cfg = study_from_toml_text(spec["study_toml"])
     cfg = dataclasses.replace(cfg, study=dataclasses.replace(cfg.study, dtype=dtype))
     batch = int(spec["batch"])

@@ -1,0 +1,241 @@
+"""No surprises on import (docs/model.md §5, "Configuring JAX"): ``import ductjax`` changes no
+JAX setting, every computation refuses to run without float64, ``ductjax.configure()`` is the
+opt-in and gives the command line's bits. Every check runs in a fresh process, since the
+conftest has already configured this one."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+
+ROOT = Path(__file__).resolve().parents[1]
+CORES = len(os.sched_getaffinity(0))
+
+STUDY = """\
+[study]
+name = "imp"
+n_samples = 10
+chunk_size = 8
+trace_samples = 1
+trace_every = 10
+[time]
+horizon = 1.0
+"""
+
+
+def _env(**extra: str) -> dict:
+    """This environment without any of the user's own JAX choices."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
+    return env | {"PYTHONPATH": str(ROOT)} | extra
+
+
+def _python(code: str, *args: str, **env: str) -> subprocess.CompletedProcess:
+    r = subprocess.run(
+        [sys.executable, "-c", code, *map(str, args)],
+        env=_env(**env),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r
+
+
+def test_import_changes_no_jax_setting():
+    """Neither the package nor any of its modules (the command line's plugins included)
+    changes a JAX setting, and JAX keeps its own default device count."""
+    r = _python(
+        """
+import importlib, pkgutil
+import jax
+before = dict(jax.config.values)
+import ductjax
+for m in pkgutil.walk_packages(ductjax.__path__, "ductjax."):
+    if m.name.startswith(("ductjax._peers", "ductjax.__main__")):
+        continue
+    try:
+        importlib.import_module(m.name)
+    except ModuleNotFoundError as exc:  # an optional extra that is not installed
+        print("skipped", m.name, exc.name)
+from ductjax.cli import build_parser
+build_parser()
+after = dict(jax.config.values)
+changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
+print("changed", changed)
+print("x64", jax.config.jax_enable_x64)
+print("devices", len(jax.local_devices()))
+"""
+    )
+    out = r.stdout.splitlines()
+    assert "changed []" in out, r.stdout
+    assert "x64 False" in out, r.stdout
+    assert "devices 1" in out, r.stdout  # JAX's default on CPU without flags
+
+
+def test_without_x64_every_entry_point_raises_precision_error(tmp_path):
+    """With x64 off, each computing entry point raises PrecisionError (a RuntimeError) naming
+    ductjax.configure, before anything is written."""
+    (tmp_path / "s.toml").write_text(STUDY)
+    r = _python(
+        """
+import sys
+from pathlib import Path
+import numpy as np
+import jax
+import ductjax
+from ductjax import montecarlo as mc, sensitivity
+from ductjax.params import ControllerParams, Gains, PlantParams, TimeGrid
+from ductjax.reference import PaperSine
+
+tmp = Path(sys.argv[1])
+cfg = ductjax.load_study(tmp / "s.toml")
+assert issubclass(ductjax.PrecisionError, RuntimeError)
+calls = {
+    "simulate": lambda: ductjax.simulate(cfg, tmp / "a.h5"),
+    "run_study": lambda: ductjax.run_study(cfg, tmp / "b.h5", progress=False),
+    "run_samples": lambda: mc.run_samples(cfg, "backstepping", np.arange(3)),
+    "evaluate": lambda: mc.evaluate(cfg, "backstepping", {}, None),
+    "draw_samples": lambda: mc.draw_samples(cfg, np.arange(3)),
+    "rollout": lambda: ductjax.rollout(
+        PlantParams(), ductjax.CONTROLLERS["backstepping"],
+        ControllerParams(gains=Gains(), model=PlantParams(), dt=0.01), PaperSine(), None,
+        TimeGrid(n_steps=3, dt=0.01, substeps=1, trace_every=1)),
+    "jit rollout": lambda: jax.jit(lambda k: ductjax.rollout(
+        PlantParams(), ductjax.CONTROLLERS["backstepping"],
+        ControllerParams(gains=Gains(), model=PlantParams(), dt=0.01), PaperSine(), k,
+        TimeGrid(n_steps=3, dt=0.01, substeps=1, trace_every=1)))(jax.random.key(0)),
+    "sensitivity.evaluate": lambda: sensitivity.evaluate(cfg, "backstepping", None, None, ()),
+    "sensitivity.value_and_grads": lambda: sensitivity.value_and_grads(
+        cfg, "backstepping", None, None, (), None, None),
+}
+for name, call in calls.items():
+    try:
+        call()
+    except ductjax.PrecisionError as exc:
+        assert "ductjax.configure()" in str(exc) and "float64" in str(exc), str(exc)
+        print("raised", name)
+    else:
+        print("ran", name)
+print("written", sorted(p.name for p in tmp.iterdir()))
+""",
+        tmp_path,
+    )
+    out = r.stdout.splitlines()
+    for name in (
+        "simulate",
+        "run_study",
+        "run_samples",
+        "evaluate",
+        "draw_samples",
+        "rollout",
+        "jit rollout",
+        "sensitivity.evaluate",
+        "sensitivity.value_and_grads",
+    ):
+        assert f"raised {name}" in out, r.stdout
+    assert "written ['s.toml']" in out, r.stdout
+
+
+def test_float32_studies_need_x64_too(tmp_path):
+    """One rule: a float32 study is refused as well (the engine casts explicitly)."""
+    r = _python(
+        """
+import ductjax
+cfg = ductjax.load_study({"study": {"name": "f", "dtype": "float32"}, "time": {"horizon": 1.0}})
+try:
+    ductjax.simulate(cfg, __import__("sys").argv[1])
+except ductjax.PrecisionError:
+    print("refused")
+""",
+        tmp_path / "f.h5",
+    )
+    assert r.stdout.split() == ["refused"], r.stdout
+
+
+def test_configure_gives_float64_and_the_command_lines_bits(tmp_path, assert_bitwise_equal):
+    """After ductjax.configure() a study in Python is float64 on one device per core and
+    bitwise the command line's, which configures itself the same way."""
+    study = tmp_path / "s.toml"
+    study.write_text(STUDY)
+    env = {"DUCTJAX_CACHE_DIR": str(tmp_path / "cache")}
+    r = _python(
+        """
+import sys
+import jax
+import ductjax
+ductjax.configure()
+ductjax.run_study(sys.argv[1], out=sys.argv[2], progress=False)
+print("devices", len(jax.local_devices()))
+res = ductjax.open_results(sys.argv[2])
+print("dtypes", sorted({str(v.dtype) for k, v in res.metrics["backstepping"].items() if k != "status"}))
+""",
+        study,
+        tmp_path / "lib.h5",
+        **env,
+    )
+    out = r.stdout.splitlines()
+    assert f"devices {CORES}" in out, r.stdout
+    assert "dtypes ['float64']" in out, r.stdout
+    cli = subprocess.run(
+        [sys.executable, "-m", "ductjax", "run", str(study), "--out", str(tmp_path / "cli.h5")]
+        + ["--no-report", "--quiet"],
+        env=_env(**env),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert cli.returncode == 0, cli.stderr[-3000:]
+    with h5py.File(tmp_path / "cli.h5") as f:
+        assert int(f.attrs["devices"]) == CORES  # the command line's own device count
+        assert f["metrics/backstepping/pos_rms"].dtype == "float64"
+    assert_bitwise_equal(tmp_path / "lib.h5", tmp_path / "cli.h5")
+
+
+def test_configure_after_the_backend_started_warns_once():
+    """Too late for the device count: a warning, once, and the count stays; x64 still on."""
+    r = _python(
+        """
+import warnings
+import jax, jax.numpy as jnp
+jnp.zeros(1).block_until_ready()  # the backend is up
+import ductjax
+want = len(jax.devices("cpu")) + 1
+with warnings.catch_warnings(record=True) as w:
+    warnings.simplefilter("always")
+    ductjax.configure(cpu_devices=want)
+    ductjax.configure(cpu_devices=want)
+msgs = [str(x.message) for x in w]
+print("warnings", len(msgs))
+print("names the count", "device" in msgs[0] and "stay" in msgs[0])
+print("x64", jax.config.jax_enable_x64)
+print("devices", len(jax.local_devices()), want - 1)
+"""
+    )
+    out = r.stdout.splitlines()
+    assert "warnings 1" in out, r.stdout
+    assert "names the count True" in out, r.stdout
+    assert "x64 True" in out, r.stdout
+    n = out[-1].split()
+    assert n[1] == n[2], r.stdout
+
+
+def test_configure_keeps_the_users_device_count():
+    """JAX_NUM_CPU_DEVICES (or XLA_FLAGS) chosen by the user wins over one per core; a
+    second configure() once the backend is up, with the count it has, says nothing."""
+    r = _python(
+        """
+import warnings
+import jax
+import ductjax
+ductjax.configure()
+print("devices", len(jax.local_devices()))
+with warnings.catch_warnings():
+    warnings.simplefilter("error")
+    ductjax.configure()
+print("again ok")
+""",
+        JAX_NUM_CPU_DEVICES="3",
+    )
+    assert r.stdout.split() == ["devices", "3", "again", "ok"], r.stdout
