@@ -30,6 +30,7 @@ import numpy as np
 from ductjax import montecarlo as mc
 from ductjax.config import StudyConfig
 from ductjax.controllers.base import Controller
+from ductjax.jaxsetup import require_x64
 from ductjax.params import ControllerParams, GainSet, TimeGrid, cast
 
 __all__ = [
@@ -200,6 +201,7 @@ def batch_metrics(
     ``reduce`` must be a module-level function (it is a static argument of ``jit``);
     ``weights`` is any pytree it needs (default: the batch's weights, 0 on padding).
     """
+    require_x64()
     statics = {"controller": batch.controller, "grid": batch.grid, "names": names}
     args = (cparams, batch.plants, batch.keys, batch.route, batch.sensor)
     n = batch.n

@@ -25,6 +25,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "stats",
         "progress",
         "cache",
+        "jaxsetup",
     ),
     "study file": ("config",),
     "engine": ("montecarlo", "autodiff", "qmc", "distributed", "budget", "verdicts", "_peers"),
