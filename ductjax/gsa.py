@@ -41,6 +41,8 @@ __all__ = [
 
 CONF_LEVEL = 0.95
 NUM_RESAMPLES = 200
+#: the stream of the study seed that seeds the bootstrap (:func:`bootstrap_seed`)
+BOOTSTRAP_STREAM = 11
 
 
 # ----------------------------------------------------------------------------------------
@@ -73,6 +75,13 @@ def sobol_problem(uncertainty: Sequence[Any]) -> tuple[dict[str, Any], dict[str,
     return problem, fixed
 
 
+def bootstrap_seed(seed: int) -> int:
+    """The seed of SALib's bootstrap of the confidence half-widths, from the study seed: never
+    0, since SALib's ``analyze`` treats a seed of 0 as none and draws unseeded resamples (the
+    study seed is 0 by default, and its intervals then changed from run to run)."""
+    return int(np.random.SeedSequence([seed, BOOTSTRAP_STREAM]).generate_state(1)[0]) or 1
+
+
 def sobol_indices(
     problem: Mapping[str, Any],
     evaluate: Callable[[np.ndarray], np.ndarray],
@@ -102,7 +111,7 @@ def sobol_indices(
         calc_second_order=False,
         num_resamples=num_resamples,
         conf_level=CONF_LEVEL,
-        seed=seed,
+        seed=bootstrap_seed(seed),
     )
     out = {k: np.asarray(si[k], dtype=np.float64) for k in ("S1", "S1_conf", "ST", "ST_conf")}
     out["values"] = values

@@ -153,3 +153,18 @@ def test_gsa_refuses_bad_input_before_running(tmp_path, capsys, monkeypatch):
     assert "not a ductjax results file" in capsys.readouterr().err
     assert bogus.read_text() == "not hdf5"
     assert not (tmp_path / "results").exists()
+
+
+def test_the_bootstrap_half_widths_repeat_with_the_default_seed_0():
+    """SALib reads seed 0 as "no seed"; the half-widths must still be the same every time."""
+    from ductjax.gsa import bootstrap_seed, sobol_indices
+
+    problem = {"num_vars": 2, "names": ["a", "b"], "bounds": [[0.0, 1.0], [0.0, 1.0]]}
+
+    def f(x):
+        return x[:, 0] + 0.3 * x[:, 1] ** 2
+
+    runs = [sobol_indices(problem, f, 16, 0) for _ in range(2)]
+    for k in ("S1_conf", "ST_conf"):
+        assert np.array_equal(runs[0][k], runs[1][k]), k
+    assert bootstrap_seed(0) != 0 and bootstrap_seed(0) != bootstrap_seed(1)
