@@ -1,15 +1,23 @@
 """Interval widths of mean and p95 pos_rms (backstepping + I-PD), random against Sobol
-sampling, at n = 256, 512, ~1000: random from `ductjax run studies/paper_mc.toml`, Sobol from
-`ductjax run studies/paper_mc_sobol.toml` (docs/model.md, "Quasi-Monte Carlo"). Random: the
+sampling, at n = 256, 512, ~1000 and ~8000: random from `ductjax run
+studies/paper_mc_10k.toml` (its first 1000 samples are paper_mc's, sample i's draws depending
+only on the seed and i; `results/paper_mc/paper_mc.h5` stands in below n = 1000 when the 10k
+file is absent), Sobol from `ductjax run studies/paper_mc_sobol.toml` (docs/model.md,
+"Quasi-Monte Carlo"). Random: the
 bootstrap CI the summary reports, and the same Student-t over 8 groups (i mod 8) that Sobol
 uses; Sobol: Student-t over its 8 scrambles. Run from the repository root."""
+
+from pathlib import Path
 
 import numpy as np
 
 from ductjax.qmc import replicate_interval
 from ductjax.store import open_results
 
-rnd = open_results("results/paper_mc/paper_mc.h5").metrics["backstepping_ipd"]
+_10K = Path("results/paper_mc_10k/paper_mc_10k.h5")
+rnd = open_results(_10K if _10K.exists() else "results/paper_mc/paper_mc.h5").metrics[
+    "backstepping_ipd"
+]
 sob = open_results("results/paper_mc_sobol/paper_mc_sobol.h5").metrics["backstepping_ipd"]
 
 
@@ -29,7 +37,8 @@ def boot(v, stat, B=2000):
 print(
     "n | random mean: bootstrap / 8-group t | sobol mean (8 scrambles) | ratio (t/t) | random p95: bootstrap / 8-group t | sobol p95 | ratio"
 )
-for n_r, n_s in [(256, 256), (512, 512), (1000, 1024)]:
+sizes = [(256, 256), (512, 512), (1000, 1024), (8000, 8192)]
+for n_r, n_s in [(a, b) for a, b in sizes if a <= len(rnd["pos_rms"]) and b <= len(sob["pos_rms"])]:
     vr, vs = rnd["pos_rms"][:n_r], sob["pos_rms"][:n_s]
     okr, oks = rnd["status"][:n_r] == 0, sob["status"][:n_s] == 0
     wr = [boot(vr[okr], np.mean), np.ptp(replicate_interval(vr, okr, 8, np.mean)[1:])]
