@@ -41,7 +41,10 @@ def main() -> None:
             "scenario": config.name.removeprefix("scenario_"),
             "path": config.reference_kind,
             "n_samples": int(r.attrs["n_samples"]),
-            "win_rate": r.paired.get("pos_rms", {}).get("win_rate", float("nan")),
+            # the second controller (the I-PD) against the baseline, the first
+            "win_rate": r.paired.get(r.controllers[1], {})
+            .get("pos_rms", {})
+            .get("win_rate", float("nan")),
         }
         for c, ms in r.summary.items():
             s = ms["pos_rms"]
