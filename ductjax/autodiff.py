@@ -60,12 +60,9 @@ def gains_from(like: GainSet, values: Any) -> GainSet:
     return like.replace(values[i] for i in range(len(like)))
 
 
-def controller_params(
-    config: StudyConfig, controller: str | Controller, gains: GainSet | None = None
-) -> ControllerParams:
-    """The parameters :func:`batch_metrics` differentiates: ``gains`` (default: the study's
-    gains of ``controller``), the nominal model and the control period, in the study dtype."""
-    return mc.controller_params(config, controller, gains)
+#: The parameters :func:`batch_metrics` differentiates: the gains (default: the study's gains
+#: of the controller), the nominal model and the control period, in the study dtype.
+controller_params = mc.controller_params
 
 
 @dataclasses.dataclass(frozen=True)

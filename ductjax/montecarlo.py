@@ -559,8 +559,8 @@ def run_samples(
     Carlo samples ``indices``.
 
     It runs the same program as :func:`run_traces` (:func:`_signals_and_e_pos`), so a study
-    compiles one rollout per controller (docs/performance.md)."""
-    require_x64()
+    compiles one rollout per controller (docs/performance.md). The draws and the engine
+    call each check for float64 (:func:`ductjax.jaxsetup.require_x64`)."""
     m, (_, e_pos) = _run(config, controller, indices, pad_to, batch_like)
     return defined_metrics(m), e_pos
 

@@ -510,7 +510,7 @@ def _swatch(c: str) -> str:
 
 def _verdict_table(results) -> str:
     """The requirement verdicts, controller × requirement (docs/results-format.md)."""
-    from ductjax.verdicts import ALL, NOT_CERTIFIABLE
+    from ductjax.verdicts import ALL, certification
 
     req = results.requirements
     ctrls, limits = _stored_limits(req)
@@ -525,14 +525,8 @@ def _verdict_table(results) -> str:
         cells = []
         for c in ctrls:
             v = req[c][r]["attrs"]
-            more = int(v["n_more"])
-            tag = (
-                "<b>certified</b>"
-                if v["certified"]
-                else "not certifiable"
-                if more == NOT_CERTIFIABLE
-                else f"needs +{more} samples"
-            )
+            tag = certification(v)
+            tag = f"<b>{tag}</b>" if v["certified"] else tag
             cells.append(
                 f"<td>{_f(v['p_fail'])} [{_f(v['p_fail_lo'])}, {_f(v['p_fail_hi'])}]"
                 f" ({int(v['n_fail'])} of {int(v['n'])}); {tag}</td>"
@@ -702,6 +696,15 @@ def _attr_details(title: str, attrs: Mapping[str, Any]) -> str:
     )
 
 
+def _lead_section(title: str, lead: str, figs: Any, details: list[str]) -> str:
+    """A report section: its heading, the one-sentence lead, its figures, then the folded
+    details."""
+    return (
+        f"<h2>{title}</h2>\n"
+        f'<p class="lead">{lead}</p>\n' + _section_figures(list(figs)) + "\n" + "\n".join(details)
+    )
+
+
 def _section_figures(figs: list[str]) -> str:
     return f'<div class="figures">\n{chr(10).join(figs)}\n</div>' if figs else ""
 
@@ -848,10 +851,7 @@ def _sensitivity_section(tree: Mapping[str, Any] | None, figs: list[str] = ()) -
         + html.escape("; ".join(lines))
         + "."
     )
-    return (
-        "<h2>Gain sensitivity</h2>\n"
-        f'<p class="lead">{head}</p>\n' + _section_figures(list(figs)) + "\n" + "\n".join(details)
-    )
+    return _lead_section("Gain sensitivity", head, figs, details)
 
 
 def _gsa_section(tree: Mapping[str, Any] | None, figs: list[str] = ()) -> str:
@@ -893,10 +893,7 @@ def _gsa_section(tree: Mapping[str, Any] | None, figs: list[str] = ()) -> str:
         + html.escape("; ".join(lines))
         + "."
     )
-    return (
-        "<h2>Global sensitivity</h2>\n"
-        f'<p class="lead">{head}</p>\n' + _section_figures(list(figs)) + "\n" + "\n".join(details)
-    )
+    return _lead_section("Global sensitivity", head, figs, details)
 
 
 def _provenance(attrs: Mapping[str, Any]) -> str:

@@ -61,6 +61,7 @@ __all__ = [
     "write_results",
     "provenance",
     "target_file",
+    "locked_target",
     "ensure_study_file",
     "replacing",
     "read_config",
@@ -883,6 +884,17 @@ def target_file(config: StudyConfig, out: str | os.PathLike | None, study_arg: s
             f"give another --out"
         )
     return path
+
+
+@contextlib.contextmanager
+def locked_target(
+    config: StudyConfig, out: str | os.PathLike | None, study_arg: str
+) -> Iterator[Path]:
+    """:func:`target_file` under its writer lock, for a command that holds the lock while it
+    computes: checked before the lock is taken (taking it makes the folder, which a refused
+    target must not get) and again under it (another writer may have changed the file)."""
+    with writer_lock(target_file(config, out, study_arg)):
+        yield target_file(config, out, study_arg)
 
 
 def ensure_study_file(config: StudyConfig, path: str | os.PathLike) -> Path:

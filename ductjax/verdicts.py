@@ -23,6 +23,7 @@ __all__ = [
     "ALL",
     "N_WORST",
     "NOT_CERTIFIABLE",
+    "certification",
     "fail_masks",
     "margins",
     "clopper_pearson",
@@ -291,6 +292,15 @@ def exceedance_curves(
     return out
 
 
+def certification(attrs: Any) -> str:
+    """The verdict of one requirement's attributes in words: "certified", "not certifiable"
+    (the observed rate is not below the target) or "needs +N samples"."""
+    more = int(attrs["n_more"])
+    if attrs["certified"]:
+        return "certified"
+    return "not certifiable" if more == NOT_CERTIFIABLE else f"needs +{more} samples"
+
+
 def format_verdicts(requirements: Mapping[str, Any]) -> str:
     """The verdict table, controller × requirement: p_fail [interval] and whether p_fail <
     target_p_fail is certified, from the /requirements tree (as :func:`requirements_tree`
@@ -317,14 +327,7 @@ def format_verdicts(requirements: Mapping[str, Any]) -> str:
     for r in names:
         for c in ctrls:
             a = requirements[c][r]["attrs"]
-            more = int(a["n_more"])
-            tag = (
-                "certified"
-                if a["certified"]
-                else "not certifiable"
-                if more == NOT_CERTIFIABLE
-                else f"needs +{more} samples"
-            )
+            tag = certification(a)
             cells[r, c] = f"{a['p_fail']:.4f} [{a['p_fail_lo']:.4f}, {a['p_fail_hi']:.4f}] {tag}"
     w0 = max(len("requirement"), *(len(v) for v in label.values())) + 2
     w = {c: max(len(c), *(len(cells[r, c]) for r in names)) + 3 for c in ctrls}

@@ -73,9 +73,7 @@ def main(args: argparse.Namespace) -> int:
     if args.metric not in METRIC_NAMES or args.metric == "status":
         allowed = ", ".join(m for m in METRIC_NAMES if m != "status")
         raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {allowed})")
-    # Checked before the lock (which makes the folder), and again under it.
-    with store.writer_lock(store.target_file(config, args.out, args.study)):
-        path = store.target_file(config, args.out, args.study)
+    with store.locked_target(config, args.out, args.study) as path:
         t0 = time.perf_counter()
         with Progress("gsa", quiet=args.quiet) as p:
             results = run_gsa(config, n, args.metric, p)

@@ -58,9 +58,7 @@ def main(args: argparse.Namespace) -> int:
     from ductjax.sensitivity import gain_sensitivity
 
     config = load_study(args.study)
-    # Checked before the lock (which makes the folder), and again under it.
-    with store.writer_lock(store.target_file(config, args.out, args.study)):
-        target = store.target_file(config, args.out, args.study)
+    with store.locked_target(config, args.out, args.study) as target:
         with Progress("sensitivity", quiet=args.quiet) as p:
             results = {c: gain_sensitivity(config, c, p) for c in config.controller_names}
         trees = {c: r.tree() for c, r in results.items()}

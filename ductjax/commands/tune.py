@@ -51,9 +51,7 @@ def main(args: argparse.Namespace) -> int:
     from ductjax.tuning import gains_toml, tune
 
     config = load_study(args.study)
-    # Checked before the lock (which makes the folder), and again under it.
-    with store.writer_lock(store.target_file(config, args.out, args.study)):
-        target = store.target_file(config, args.out, args.study)
+    with store.locked_target(config, args.out, args.study) as target:
         with Progress("tune", quiet=args.quiet) as p:
             r = tune(config, progress=p)
         store.ensure_study_file(config, target)
