@@ -37,7 +37,7 @@ from ductjax.params import (
     cast,
     is_static,
 )
-from ductjax.rollout import SIGNAL_NAMES, e_pos_only, rollout
+from ductjax.rollout import SIGNAL_NAMES, SUBSTEP_UNROLL, e_pos_only, rollout
 
 __all__ = [
     "NOMINAL_INDEX",
@@ -226,7 +226,7 @@ def batch_rollout(
     controller: Controller,
     grid: TimeGrid,
     observe: Callable = e_pos_only,
-    unroll: int | bool = 1,
+    unroll: int | bool = SUBSTEP_UNROLL,
     checkpoint: bool = False,
 ) -> tuple[Any, Any]:
     """``vmap`` of :func:`~ductjax.rollout.rollout` over samples (leading axis of ``plants``

@@ -27,7 +27,8 @@ Extensions (off by default; docs/model.md "Extensions"):
     I omega' = (W_R tau_R - W_L tau_L)/r - M_r + W_R d_R - W_L d_L
 
 Integration is classical RK4 with the torques and the disturbance held (zero-order hold) and
-dCM evaluated at every stage time (docs/model.md §5).
+dCM evaluated at every stage time (docs/model.md §5). The float64 sines and cosines come from
+:mod:`ductjax.trig` (within 1 ulp of libm's, and vectorised: docs/model.md §5).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ductjax import trig
 from ductjax.params import PlantParams
 
 __all__ = [
@@ -53,6 +55,7 @@ __all__ = [
     "dynamics",
     "rk4_step",
     "integrate",
+    "SUBSTEP_UNROLL",
 ]
 
 
@@ -82,12 +85,12 @@ def smooth_sign(x: Any, eps: Any) -> Any:
 
 def arm_angle(p: PlantParams, t: Any) -> Any:
     """Brush-arm angle theta(t) in [0, pi] [rad] (eq. 10, docs/model.md §2)."""
-    return 0.5 * jnp.pi * (1.0 - jnp.cos(2.0 * jnp.pi * p.arm_frequency * t + p.arm_phase))
+    return 0.5 * jnp.pi * (1.0 - trig.cos(2.0 * jnp.pi * p.arm_frequency * t + p.arm_phase))
 
 
 def cm_shift(p: PlantParams, t: Any) -> Any:
     """Lateral CM shift dCM(t) [m], positive towards the left wheels (eq. 10)."""
-    return p.cm_offset + (p.tool_mass / p.mass) * p.arm_length * jnp.cos(arm_angle(p, t))
+    return p.cm_offset + (p.tool_mass / p.mass) * p.arm_length * trig.cos(arm_angle(p, t))
 
 
 def normal_loads(p: PlantParams, W_R: Any, W_L: Any) -> tuple[Any, Any]:
@@ -145,9 +148,10 @@ def dynamics(p: PlantParams, s: PlantState, tau: Any, d: Any, dcm: Any) -> Plant
     inv_r = 1.0 / p.wheel_radius
     force = (tau_R + tau_L) * inv_r - res.R_x + d_R + d_L
     moment = (W_R * tau_R - W_L * tau_L) * inv_r - res.M_r + W_R * d_R - W_L * d_L
+    sin_phi, cos_phi = trig.sincos(s.phi)
     return PlantState(
-        X=s.v * jnp.cos(s.phi),
-        Y=s.v * jnp.sin(s.phi),
+        X=s.v * cos_phi,
+        Y=s.v * sin_phi,
         phi=s.omega,
         v=force / p.mass,
         omega=moment / p.inertia,
@@ -194,6 +198,12 @@ def rk4_step(
     )
 
 
+#: ``unroll`` of the RK4 substep scan: two substeps per loop iteration ran the paper study
+#: 1.15x faster with libm's sin and cos and, with :mod:`ductjax.trig`, 1.6x faster than one
+#: (docs/performance.md); 1 and 2 give the same bits for an even number of substeps.
+SUBSTEP_UNROLL = 2
+
+
 def integrate(
     p: PlantParams,
     s: PlantState,
@@ -202,7 +212,7 @@ def integrate(
     t0: Any,
     dt: Any,
     substeps: int,
-    unroll: int | bool = 1,
+    unroll: int | bool = SUBSTEP_UNROLL,
 ) -> PlantState:
     """Advance the state over one control period [t0, t0 + dt) with ``substeps`` RK4 steps."""
     h = dt / substeps

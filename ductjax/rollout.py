@@ -31,7 +31,7 @@ from ductjax.controllers.base import Controller
 from ductjax.disturbance import brush_force
 from ductjax.jaxsetup import require_x64
 from ductjax.params import ControllerParams, PlantParams, SensorParams, TimeGrid
-from ductjax.plant import PlantState, at_limit, cm_shift, integrate, saturate
+from ductjax.plant import SUBSTEP_UNROLL, PlantState, at_limit, cm_shift, integrate, saturate
 from ductjax.sensor import measure, noise_key
 from ductjax.tracking import tracking_error
 
@@ -107,7 +107,7 @@ def rollout(
     key: Any,
     grid: TimeGrid,
     observe: Callable[[Signals], Any] = lambda s: s,
-    unroll: int | bool = 1,
+    unroll: int | bool = SUBSTEP_UNROLL,
     sensor: SensorParams | None = None,
     *,
     checkpoint: bool = False,
@@ -122,7 +122,7 @@ def rollout(
         key: the trajectory's disturbance key (the sensor noise key is derived from it).
         grid: static time grid (N, dt, substeps, trace_every).
         observe: maps the :class:`Signals` of a kept step to what is recorded.
-        unroll: ``unroll`` of the RK4 substep scan.
+        unroll: ``unroll`` of the RK4 substep scan (``plant.SUBSTEP_UNROLL``).
         sensor: the sensor noise std devs, or None for exact measurements (static choice).
         checkpoint: wrap each outer block (``trace_every`` control steps) in
             ``jax.checkpoint``, so that reverse mode stores one carry per block and recomputes
