@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Every committed result under results/, regenerated from the committed code with the commands
-# the README quotes (run from the repository root; about 45 min on the project's 2-core
+# the README quotes (run from the repository root; about 23 min on the project's 2-core
 # machine). `python studies/compare_results.py OLD.h5 NEW.h5` then shows what changed.
 set -euo pipefail
 T="/usr/bin/time -f %e_s_%MkB"
