@@ -104,6 +104,9 @@ def test_a_clone_loaded_as_module_attribute_gives_the_builtin_metrics_bitwise(tm
     assert set(r.paired) == {"my_bs", "scaled_bs"}  # the baseline is compared with no one
 
 
+# slow: the default run must stay under 10 min with a cold compilation cache (README); the
+# clone's forward bits are checked in the default run
+@pytest.mark.slow
 def test_a_clone_has_the_builtin_gradient_bitwise_and_own_gains_get_one(tmp_path):
     mod = _module(tmp_path)
     cfg = load_study(_study(tmp_path, ["backstepping", f"{mod}:CLONE", f"{mod}:SCALED"], n=3))

@@ -184,7 +184,15 @@ SMOKE = {
 }
 
 
-@pytest.mark.parametrize("kind", sorted(PATHS))
+# slow: the default run must stay under 10 min with a cold compilation cache (README): three of
+# the single shapes run with -m slow, the other paths in the default run
+SLOW_PATHS = {"circle", "figure_eight", "pivot_turn"}
+
+
+@pytest.mark.parametrize(
+    "kind",
+    [pytest.param(k, marks=pytest.mark.slow) if k in SLOW_PATHS else k for k in sorted(PATHS)],
+)
 def test_every_path_runs_closed_loop_with_both_controllers(kind):
     from ductjax.montecarlo import run_nominal
 

@@ -36,7 +36,12 @@ def _paper_short(horizon=0.5, n=4):
     return load_study(raw)
 
 
-@pytest.mark.parametrize("controller", ["backstepping", "backstepping_ipd"])
+# slow: the default run must stay under 10 min with a cold compilation cache (README): one
+# controller in it, both with -m slow
+BOTH = [pytest.param("backstepping", marks=pytest.mark.slow), "backstepping_ipd"]
+
+
+@pytest.mark.parametrize("controller", BOTH)
 def test_gain_gradient_matches_central_differences(controller):
     cfg = _short()
     gains = cfg.gains_of(controller)
@@ -84,7 +89,7 @@ def _sum_all(values, status, weight):
     return jnp.sum(weight * values)
 
 
-@pytest.mark.parametrize("controller", ["backstepping", "backstepping_ipd"])
+@pytest.mark.parametrize("controller", BOTH)
 def test_gradients_are_finite_on_the_paper_study(controller):
     """Reverse and forward mode, through e_pos = 0 at t = 0 (sqrt), the e_phi wrap and the
     I-PD ``where``; forward mode was NaN there before e_pos used safe_sqrt."""
@@ -191,6 +196,9 @@ def test_cli_adds_the_group_to_the_study_results_file(tmp_path, monkeypatch):
     assert cli_main(["sensitivity", str(other), "--out", str(out)]) == 2  # another study
 
 
+# slow: the default run must stay under 10 min with a cold compilation cache (README), like the
+# forward engine's device-count test
+@pytest.mark.slow
 def test_gradient_on_every_device_is_one_devices_bitwise(monkeypatch):
     """mean_and_grad and mean_metric split their chunks over the devices; the sums are
     bitwise those of one device."""

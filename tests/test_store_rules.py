@@ -58,6 +58,9 @@ def test_a_sample_changing_edit_is_another_study(finished, edit):
         store.target_file(other, out, str(toml))
 
 
+# slow: the default run must stay under 10 min with a cold compilation cache (README); the
+# fingerprint rule itself is in the default run (test_an_analysis_section_edit_...)
+@pytest.mark.slow
 def test_gsa_and_sensitivity_accept_the_same_file_after_a_tuning_edit(finished, capsys):
     """They once disagreed: gsa compared every section, sensitivity left [tuning] out."""
     toml, out = finished

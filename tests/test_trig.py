@@ -77,21 +77,27 @@ def test_paper_study_metrics_within_1e_9_of_libm_trig(monkeypatch: pytest.Monkey
     raw["study"] |= {"n_samples": 16, "chunk_size": 16}
     raw["time"] = raw.get("time", {}) | {"horizon": 10.0}
     cfg = load_study(raw)
+    c = cfg.controller("backstepping_ipd")
+    keys, draws = mc._study_draws(cfg, np.arange(16))
+    args = (
+        mc.plant_batch(cfg, draws, 16),
+        mc.controller_params(cfg, c),
+        mc.cast(cfg.reference, mc.dtype_of(cfg)),
+        keys,
+        mc.sensor_params(cfg),
+    )
 
     def run() -> dict[str, np.ndarray]:
-        metrics, _ = mc.run_samples(cfg, "backstepping_ipd", np.arange(16))
-        return metrics
+        # a new function each time, so that jit traces it again (with whichever sincos)
+        def program(*xs):
+            return mc.batch_rollout(*xs, controller=c, grid=mc.time_grid(cfg))[0]
+
+        return mc.defined_metrics(jax.jit(program)(*args))
 
     fast = run()
-    monkeypatch.setattr(trig, "sincos", lambda x: (jnp.sin(x), jnp.cos(x)))
-    # the engine keeps its traced and compiled programs for the process: start afresh
-    monkeypatch.setattr(mc, "_EXECUTABLES", type(mc._EXECUTABLES)())
-    jax.clear_caches()
-    try:
+    with monkeypatch.context() as m:
+        m.setattr(trig, "sincos", lambda x: (jnp.sin(x), jnp.cos(x)))
         libm = run()
-    finally:  # and leave no libm program behind for the tests after this one
-        jax.clear_caches()
-    assert set(fast) >= set(METRIC_NAMES) - {"status"}
     np.testing.assert_array_equal(fast["status"], libm["status"])
     differs = False
     for k in METRIC_NAMES:

@@ -99,6 +99,9 @@ def test_heldout_statistics_recomputed_from_the_arrays(tiny_result):
         assert q95 <= s[key + "_ci95_hi"] <= q99, key
 
 
+# slow: the default run must stay under 10 min with a cold compilation cache (README); the I-PD
+# tuning tests stay in it
+@pytest.mark.slow
 def test_backstepping_tunes_only_its_own_gains():
     r = T.tune(_tiny(controller="backstepping", steps=1))
     assert r.gain_names == ("k1", "k2", "k3", "k4") and r.gain_history.shape == (2, 4)
