@@ -28,7 +28,7 @@ Extensions (off by default; docs/model.md "Extensions"):
 
 Integration is classical RK4 with the torques and the disturbance held (zero-order hold) and
 dCM evaluated at every stage time (docs/model.md §5). The float64 sines and cosines come from
-:mod:`ductjax.trig` (within 1 ulp of libm's, and vectorised: docs/model.md §5).
+:mod:`ductjax.trig` (within 1-2 ulp of libm's, and vectorised: docs/model.md §5).
 """
 
 from __future__ import annotations
@@ -200,7 +200,8 @@ def rk4_step(
 
 #: ``unroll`` of the RK4 substep scan: two substeps per loop iteration ran the paper study
 #: 1.15x faster with libm's sin and cos and, with :mod:`ductjax.trig`, 1.6x faster than one
-#: (docs/performance.md); 1 and 2 give the same bits for an even number of substeps.
+#: (docs/performance.md); 1 and 2 give the same forward bits for an even number of
+#: substeps (the reverse pass of a gradient differs in the last bit, ~7e-16 relative).
 SUBSTEP_UNROLL = 2
 
 
