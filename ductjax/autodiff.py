@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ductjax import montecarlo as mc
+from ductjax import programs
 from ductjax.config import StudyConfig
 from ductjax.controllers.base import Controller
 from ductjax.jaxsetup import require_x64
@@ -37,7 +38,10 @@ __all__ = [
     "CHECKPOINT_EVERY",
     "Batch",
     "BatchMetrics",
+    "Pullback",
+    "batch_pullback",
     "batch_metrics",
+    "compile_ahead",
     "controller_params",
     "gains_array",
     "gains_from",
@@ -184,6 +188,37 @@ def _value_and_grads(
     return value, values, status, g_bar, p_bar
 
 
+@functools.partial(jax.jit, static_argnames=("controller", "grid", "names"))
+def _values_and_pullback(cparams, plants, keys, route, sensor, *, controller, grid, names):
+    def f(g, p):
+        cp = dataclasses.replace(cparams, gains=g)
+        return _metrics(cp, p, keys, route, sensor, controller, grid, names, True)
+
+    values, pullback, status = jax.vjp(f, cparams.gains, plants, has_aux=True)
+    return values, status, pullback
+
+
+@jax.jit
+def _pull(pullback, cotangent):
+    return pullback(cotangent)
+
+
+def _call(
+    cparams: ControllerParams,
+    batch: Batch,
+    names: tuple[str, ...],
+    reduce: Callable | None,
+    weights: Any,
+) -> tuple[Any, str, tuple, dict]:
+    """The program of :func:`batch_metrics` as (jitted, tag, args, static)."""
+    statics = {"controller": batch.controller, "grid": batch.grid, "names": names}
+    args = (cparams, batch.plants, batch.keys, batch.route, batch.sensor)
+    if reduce is None:
+        return _forward, "forward", args, statics
+    weights = batch.weight if weights is None else weights
+    return _value_and_grads, "gradient", (*args, weights), {**statics, "reduce": reduce}
+
+
 def batch_metrics(
     cparams: ControllerParams,
     batch: Batch,
@@ -196,17 +231,20 @@ def batch_metrics(
     w.r.t. the gains and every sample's uncertain parameters.
 
     ``reduce`` must be a module-level function (it is a static argument of ``jit``);
-    ``weights`` is any pytree it needs (default: the batch's weights, 0 on padding).
+    ``weights`` is any pytree it needs (default: the batch's weights, 0 on padding). The
+    program runs on the current default device (``jax.default_device``, the first local
+    device otherwise), compiled once per process for every device (:mod:`ductjax.programs`).
     """
     require_x64()
-    statics = {"controller": batch.controller, "grid": batch.grid, "names": names}
-    args = (cparams, batch.plants, batch.keys, batch.route, batch.sensor)
+    jitted, tag, args, static = _call(cparams, batch, names, reduce, weights)
+    device = _current_device()
+    exe = programs.executable(jitted, tag, args, static, device)
+    out = exe(*jax.device_put(args, device))
     n = batch.n
     if reduce is None:
-        values, status = _forward(*args, **statics)
+        values, status = out
         return BatchMetrics(np.asarray(values)[:, :n], np.asarray(status)[:n])
-    weights = batch.weight if weights is None else weights
-    value, values, status, g_bar, p_bar = _value_and_grads(*args, weights, reduce=reduce, **statics)
+    value, values, status, g_bar, p_bar = out
     return BatchMetrics(
         values=np.asarray(values)[:, :n],
         status=np.asarray(status)[:n],
@@ -214,6 +252,61 @@ def batch_metrics(
         grad_gains=gains_array(g_bar),
         grad_params={k: np.asarray(getattr(p_bar, k))[:n] for k in batch.draws},
     )
+
+
+def compile_ahead(
+    calls: list[tuple[ControllerParams, Batch, tuple[str, ...], Callable | None, Any]],
+) -> None:
+    """Compile the programs of the :func:`batch_metrics` calls ``calls`` [(cparams, batch,
+    names, reduce, weights)] at once, one per device thread, before they are made."""
+    requests, seen = [], set()
+    for c in calls:
+        r = _call(*c)
+        sig = programs._signature(r[0], r[2], r[3])
+        if sig not in seen:
+            seen.add(sig)
+            requests.append(r)
+    programs.compile_ahead(requests)
+
+
+@dataclasses.dataclass(frozen=True)
+class Pullback:
+    """The forward pass of :func:`batch_pullback`: the metrics, and the reverse pass kept
+    for any cotangent (its residuals: one carry per checkpointed block per sample, on the
+    device that ran it)."""
+
+    values: np.ndarray  # [len(names), n]
+    status: np.ndarray  # [n]
+    batch: Batch
+    vjp: Any
+    device: Any
+
+    def __call__(self, cotangent: Any) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """d/d(gains, uncertain parameters) of sum(cotangent * values), with ``cotangent``
+        [len(names), n]: (grad_gains [n_gains], uncertain parameter -> [n])."""
+        size, n = len(self.batch.keys), self.batch.n
+        ct = np.zeros((self.values.shape[0], size))
+        ct[:, :n] = cotangent  # the padding's metrics count for nothing
+        args = (self.vjp, jnp.asarray(ct, self.values.dtype))
+        exe = programs.executable(_pull, "pullback", args, {}, self.device)
+        g_bar, p_bar = exe(*jax.device_put(args, self.device))
+        grads = {k: np.asarray(getattr(p_bar, k))[:n] for k in self.batch.draws}
+        return gains_array(g_bar), grads
+
+
+def batch_pullback(cparams: ControllerParams, batch: Batch, names: tuple[str, ...]) -> Pullback:
+    """The metrics ``names`` of ``batch`` under ``cparams`` and their reverse pass, to be
+    pulled back later with any cotangent: two programs where :func:`batch_metrics` is one,
+    for an objective that needs every sample's metrics before its cotangent is known (the
+    tuner's CVaR), with the samples split over the devices."""
+    require_x64()
+    statics = {"controller": batch.controller, "grid": batch.grid, "names": names}
+    args = (cparams, batch.plants, batch.keys, batch.route, batch.sensor)
+    device = _current_device()
+    exe = programs.executable(_values_and_pullback, "values-pullback", args, statics, device)
+    values, status, vjp = exe(*jax.device_put(args, device))
+    n = batch.n
+    return Pullback(np.asarray(values)[:, :n], np.asarray(status)[:n], batch, vjp, device)
 
 
 def chunk_ranges(n: int, size: int) -> list[tuple[int, int]]:
@@ -224,10 +317,11 @@ def chunk_ranges(n: int, size: int) -> list[tuple[int, int]]:
 def on_every_device(
     fn: Callable[[Any], Any], items: list, on_done: Callable[[Any], None] | None = None
 ) -> list:
-    """[fn(item) for item in items], item j computed on local device j mod D, one thread
-    per device (a CPU device computes in the thread that waits for it; see
-    ``montecarlo.evaluate``). Each call is the same program on the same inputs wherever it
-    runs, so the results are bitwise those of one device; they come back in item order.
+    """[fn(item) for item in items] over the local devices, one thread per device, each
+    taking the next item as it becomes free (a CPU device computes in the thread that waits
+    for it; see ``montecarlo.evaluate``). Each call is the same program on the same inputs
+    wherever it runs, so the results are bitwise those of one device; they come back in
+    item order.
     ``on_done(item)`` is called as each item finishes (one at a time: a progress display)."""
     devices = _devices()
     lock = threading.Lock()
@@ -242,13 +336,30 @@ def on_every_device(
     if len(devices) == 1 or len(items) == 1:
         return [run(it) for it in items]
 
+    queue = iter(range(len(items)))  # each thread takes the next item as it is free
+
     def worker(d: int) -> list[tuple[int, Any]]:
+        done = []
         with jax.default_device(devices[d]):
-            return [(j, run(items[j])) for j in range(d, len(items), len(devices))]
+            while (j := next_item()) is not None:
+                done.append((j, run(items[j])))
+        return done
+
+    def next_item() -> int | None:
+        with lock:
+            return next(queue, None)
 
     with ThreadPoolExecutor(max_workers=len(devices)) as pool:
         done = dict(r for rs in pool.map(worker, range(min(len(devices), len(items)))) for r in rs)
     return [done[j] for j in range(len(items))]
+
+
+def _current_device() -> Any:
+    """The device ``jax.default_device`` names in this thread, else the first local one."""
+    device = jax.config.jax_default_device or jax.local_devices()[0]
+    if isinstance(device, str):  # a platform name: its first device
+        device = jax.local_devices(backend=device)[0]
+    return device
 
 
 def _devices() -> list:

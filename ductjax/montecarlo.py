@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -24,6 +23,7 @@ import jax.numpy as jnp
 import jax.scipy.special
 import numpy as np
 
+from ductjax import programs
 from ductjax.config import StudyConfig
 from ductjax.controllers import Controller
 from ductjax.jaxsetup import require_x64
@@ -307,10 +307,6 @@ _LANES = 8
 #: Largest batch of one device call. CPU time per sample grows with the batch once the
 #: working set leaves the core's cache (docs/performance.md).
 DEVICE_BATCH = 128
-#: Compiled programs kept in this process: (signature) -> [executable per device].
-_EXECUTABLES: dict[Any, list[Any]] = {}
-_EXECUTABLES_MAX = 16
-_EXECUTABLES_LOCK = threading.Lock()
 
 
 def piece_size(n: int, n_devices: int) -> int:
@@ -318,105 +314,6 @@ def piece_size(n: int, n_devices: int) -> int:
     of 8, and small enough that every device gets a piece."""
     piece = min(DEVICE_BATCH, -(-max(n, 1) // n_devices))
     return _LANES * -(-piece // _LANES)
-
-
-def _load_for(data: bytes, in_tree: Any, out_tree: Any, device: Any) -> Any:
-    """A serialised single-device executable (``jax.experimental.serialize_executable``)
-    loaded for ``device``, with its device assignment replaced: the same machine code, so
-    the same bits, without compiling again."""
-    import io
-
-    from jax._src import compiler
-    from jax.experimental import serialize_executable as se
-
-    class _Unpickler(se._JaxPjrtUnpickler):
-        def persistent_load(self, pid: Any) -> Any:
-            if pid[0] == "device":
-                return device
-            if pid[0] == "exec":
-                opts = compiler.get_compile_options(
-                    num_replicas=1, num_partitions=1, device_assignment=[device]
-                )
-                return self.backend.deserialize_executable(
-                    pid[1], executable_devices=self.execution_devices, compile_options=opts
-                )
-            return super().persistent_load(pid)
-
-    unloaded, args_info, no_kwargs = _Unpickler(io.BytesIO(data), device.client, [device]).load()
-    return jax.stages.Compiled(
-        unloaded.load(), [], in_tree.unflatten(args_info), out_tree, no_kwargs=no_kwargs
-    )
-
-
-class _CacheHits:
-    """Counts JAX persistent-cache hits (``jax.monitoring`` events), from the first compile
-    on (registered then, not on import)."""
-
-    count = 0
-    listening = False
-
-    @classmethod
-    def listen(cls, event: str, **_: Any) -> None:
-        if event == "/jax/compilation_cache/cache_hits":
-            cls.count += 1
-
-    @classmethod
-    def start(cls) -> None:
-        if not cls.listening:
-            jax.monitoring.register_event_listener(cls.listen)
-            cls.listening = True
-
-
-def _compile_all(args: tuple, static: dict, devices: list) -> list[Any]:
-    """``batch_rollout`` for each device from one compilation.
-
-    The first device's program is compiled (or found in the executable store of
-    :mod:`ductjax.cache`, keyed by its lowered text) and its serialised machine code loaded
-    onto every device. XLA's CPU client cannot serialise again an executable that JAX's own
-    persistent cache loaded; when that is what the compile returned, or when loading fails in
-    any way (a private JAX API moved), each device gets its own compile, as without this."""
-    from jax.experimental import serialize_executable as se
-
-    from ductjax import cache
-
-    _CacheHits.start()
-    lowered = _batch_jit.lower(*jax.device_put(args, devices[0]), **static)
-    in_tree = jax.tree_util.tree_flatten(lowered.args_info)[1]
-    name = f"ductjax-rollout-{cache.key_of(lowered.as_text())}.bin"
-    data = cache.load_bytes(name)
-    if data is None:
-        hits = _CacheHits.count
-        first = lowered.compile()
-        if _CacheHits.count == hits:  # compiled here: its serialisation is whole
-            try:
-                data = se.serialize(first)[0]
-                cache.save_bytes(name, data)
-            except Exception:  # noqa: BLE001 - not serialisable here: compile per device
-                data = None
-    try:
-        if data is None:
-            raise ValueError("no serialised executable")
-        return [_load_for(data, in_tree, lowered.out_tree, d) for d in devices]
-    except Exception:  # noqa: BLE001
-        return [_batch_jit.lower(*jax.device_put(args, d), **static).compile() for d in devices]
-
-
-def _executables(args: tuple, static: dict, devices: list) -> list[Any]:
-    """One executable of ``batch_rollout`` per device (:func:`_compile_all`), kept for the
-    process."""
-    leaves, treedef = jax.tree_util.tree_flatten(args)
-    sig = (
-        tuple(sorted(static.items(), key=lambda kv: kv[0])),
-        treedef,
-        tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves),
-        tuple(d.id for d in devices),
-    )
-    with _EXECUTABLES_LOCK:
-        exes = _EXECUTABLES.pop(sig, None) or _compile_all(args, static, devices)
-        _EXECUTABLES[sig] = exes  # most recently used last
-        while len(_EXECUTABLES) > _EXECUTABLES_MAX:
-            _EXECUTABLES.pop(next(iter(_EXECUTABLES)))
-        return exes
 
 
 def evaluate(
@@ -504,8 +401,12 @@ def _evaluate_many(
         return plants_j, cparams_j, path_j, keys_j, sensor_j
 
     exes = {
-        c: _executables(
-            piece_args(c, 0, used[0]), dict(controller=c, grid=grid, observe=observe), used
+        c: programs.executables(
+            _batch_jit,
+            "rollout",
+            piece_args(c, 0, used[0]),
+            dict(controller=c, grid=grid, observe=observe),
+            used,
         )
         for c in controllers
     }

@@ -18,7 +18,9 @@ result to ``/sensitivity/<controller>/``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
+from collections.abc import Callable
 from typing import Any
 
 import jax.numpy as jnp
@@ -34,6 +36,7 @@ from ductjax.autodiff import (
     gains_from,
     on_every_device,
 )
+from ductjax.autodiff import compile_ahead as _compile_calls
 from ductjax.config import StudyConfig
 from ductjax.metrics import STATUS_OK
 from ductjax.params import GainSet
@@ -43,6 +46,7 @@ __all__ = [
     "mean_and_grad",
     "mean_metric",
     "central_differences",
+    "compile_ahead",
     "relative_error",
     "GainSensitivity",
     "gain_sensitivity",
@@ -52,6 +56,70 @@ __all__ = [
 def _ok_weighted_sum(values: Any, status: Any, weight: Any) -> Any:
     """sum_i weight_i m_i over the samples with status 0 (``values`` has one row)."""
     return jnp.sum(weight * jnp.where(status == STATUS_OK, values[0], 0.0))
+
+
+Task = Callable[[], Any]
+
+
+def _grad_tasks(
+    config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str
+) -> tuple[list[Task], Callable[[list], tuple]]:
+    """The chunks of :func:`mean_and_grad` as tasks, and the function that sums their
+    results in chunk order (so the sums do not depend on which device ran a chunk)."""
+    size = min(config.study.chunk_size, n)
+    cparams = controller_params(config, controller, gains)
+
+    def chunk(r: tuple[int, int]) -> tuple:
+        b = Batch.of(config, controller, np.arange(*r), size)
+        out = batch_metrics(cparams, b, (metric,), _ok_weighted_sum)
+        return out.value, out.status, out.grad_gains, out.grad_params
+
+    def combine(results: list) -> tuple:
+        total, g_sum, n_ok = 0.0, np.zeros(len(gains)), 0
+        params: dict[str, list[np.ndarray]] = {}
+        for value, status, g_bar, p_bar in results:
+            ok = status == STATUS_OK
+            total, g_sum, n_ok = total + value, g_sum + g_bar, n_ok + int(ok.sum())
+            for k, v in p_bar.items():
+                params.setdefault(k, []).append(np.where(ok, v, np.nan))
+        denom = max(n_ok, 1)
+        return total / denom, g_sum / denom, n_ok, {k: np.concatenate(v) for k, v in params.items()}
+
+    return [functools.partial(chunk, r) for r in chunk_ranges(n, size)], combine
+
+
+def _metric_tasks(
+    config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str
+) -> tuple[list[Task], Callable[[list], float]]:
+    """The forward chunks of :func:`mean_metric` as tasks, and their sum in chunk order."""
+    size = min(config.study.chunk_size, n)
+    cparams = controller_params(config, controller, gains)
+
+    def chunk(r: tuple[int, int]) -> tuple:
+        out = batch_metrics(cparams, Batch.of(config, controller, np.arange(*r), size), (metric,))
+        return out.values, out.status
+
+    def combine(results: list) -> float:
+        total, n_ok = 0.0, 0
+        for values, status in results:
+            ok = status == STATUS_OK
+            total, n_ok = total + float(values[0][ok].sum()), n_ok + int(ok.sum())
+        return total / max(n_ok, 1)
+
+    return [functools.partial(chunk, r) for r in chunk_ranges(n, size)], combine
+
+
+def _run_tasks(parts: list[tuple[list[Task], Callable]], progress: Progress | None) -> list:
+    """Every task of ``parts`` [(tasks, combine)] over every device together (one progress
+    update per task), then each part's ``combine`` of its own results, in order."""
+    shown = silent(progress)
+    tasks = [t for ts, _ in parts for t in ts]
+    results = on_every_device(lambda t: t(), tasks, lambda _: shown.update())
+    out, at = [], 0
+    for ts, combine in parts:
+        out.append(combine(results[at : at + len(ts)]))
+        at += len(ts)
+    return out
 
 
 def mean_and_grad(
@@ -70,32 +138,7 @@ def mean_and_grad(
         (J, dJ/dg [n_gains] in the controller's order, n_ok, dm_i/dp_i [n] per uncertain parameter; NaN
         where sample i is not ok).
     """
-    size = min(config.study.chunk_size, n)
-    total, g_sum, n_ok = 0.0, np.zeros(len(gains)), 0
-    params: dict[str, list[np.ndarray]] = {}
-
-    cparams = controller_params(config, controller, gains)
-
-    def chunk(r: tuple[int, int]) -> tuple:
-        b = Batch.of(config, controller, np.arange(*r), size)
-        out = batch_metrics(cparams, b, (metric,), _ok_weighted_sum)
-        return out.value, out.status, out.grad_gains, out.grad_params
-
-    shown = silent(progress)
-    done = [0]
-
-    def finished(r: tuple[int, int]) -> None:
-        done[0] += r[1] - r[0]
-        shown.update(samples=done[0])
-
-    # Accumulated in chunk order, whichever device ran a chunk: the same sums, bit for bit.
-    for value, status, g_bar, p_bar in on_every_device(chunk, chunk_ranges(n, size), finished):
-        ok = status == STATUS_OK
-        total, g_sum, n_ok = total + value, g_sum + g_bar, n_ok + int(ok.sum())
-        for k, v in p_bar.items():
-            params.setdefault(k, []).append(np.where(ok, v, np.nan))
-    denom = max(n_ok, 1)
-    return total / denom, g_sum / denom, n_ok, {k: np.concatenate(v) for k, v in params.items()}
+    return _run_tasks([_grad_tasks(config, controller, gains, n, metric)], progress)[0]
 
 
 def mean_metric(
@@ -108,20 +151,27 @@ def mean_metric(
 ) -> float:
     """J over samples 0..n-1 (status 0 only), forward only, in chunks (one ``progress``
     update per chunk)."""
-    size = min(config.study.chunk_size, n)
-    total, n_ok = 0.0, 0
+    return _run_tasks([_metric_tasks(config, controller, gains, n, metric)], progress)[0]
 
-    cparams = controller_params(config, controller, gains)
 
-    def chunk(r: tuple[int, int]) -> tuple:
-        out = batch_metrics(cparams, Batch.of(config, controller, np.arange(*r), size), (metric,))
-        return out.values, out.status
+def _fd_points(gains: GainSet, step: float) -> tuple[list[GainSet], np.ndarray]:
+    """The gains g + h e_j and g - h e_j of each gain j (in that order), and the h [n_gains]."""
+    g0 = gains_array(gains)
+    points, hs = [], np.zeros(len(g0))
+    for j in range(len(g0)):
+        hs[j] = step * (abs(g0[j]) or 1.0)
+        plus, minus = g0.copy(), g0.copy()
+        plus[j] += hs[j]
+        minus[j] -= hs[j]
+        points += [gains_from(gains, plus), gains_from(gains, minus)]
+    return points, hs
 
-    shown = silent(progress)
-    for values, status in on_every_device(chunk, chunk_ranges(n, size), lambda _: shown.update()):
-        ok = status == STATUS_OK
-        total, n_ok = total + float(values[0][ok].sum()), n_ok + int(ok.sum())
-    return total / max(n_ok, 1)
+
+def _fd_quotients(js: list[float], hs: np.ndarray) -> np.ndarray:
+    out = np.full(len(hs), np.nan)
+    for j in range(len(hs)):
+        out[j] = (js[2 * j] - js[2 * j + 1]) / (2.0 * hs[j])
+    return out
 
 
 def central_differences(
@@ -135,18 +185,29 @@ def central_differences(
 ) -> np.ndarray:
     """(J(g + h e_j) - J(g - h e_j)) / 2h for each of the controller's gains, with
     h = step |g_j| (step itself where g_j = 0); ``progress`` gets one update per forward
-    chunk (2 n_gains ceil(n / chunk_size) of them)."""
-    g0 = gains_array(gains)
-    out = np.full(len(g0), np.nan)
-    for j in range(len(g0)):
-        h = step * (abs(g0[j]) or 1.0)
-        plus, minus = g0.copy(), g0.copy()
-        plus[j] += h
-        minus[j] -= h
-        jp = mean_metric(config, controller, gains_from(gains, plus), n, metric, progress)
-        jm = mean_metric(config, controller, gains_from(gains, minus), n, metric, progress)
-        out[j] = (jp - jm) / (2.0 * h)
-    return out
+    chunk (2 n_gains ceil(n / chunk_size) of them), every chunk of every J over every
+    device together."""
+    points, hs = _fd_points(gains, step)
+    parts = [_metric_tasks(config, controller, g, n, metric) for g in points]
+    return _fd_quotients(_run_tasks(parts, progress), hs)
+
+
+def compile_ahead(config: StudyConfig, controllers: list[str] | tuple[str, ...]) -> None:
+    """Compile the gradient and forward programs :func:`gain_sensitivity` runs for
+    ``controllers``, all at once over the device threads (each once per process)."""
+    s = config.sensitivity
+    n = config.study.n_samples
+    m = n if s.fd_samples == 0 else min(s.fd_samples, n)
+    size = config.study.chunk_size
+    calls = []
+    for c in controllers:
+        cparams = controller_params(config, c, config.gains_of(c))
+        for k in sorted({n, m}, reverse=True):
+            b = Batch.of(config, c, np.arange(min(size, k)), min(size, k))
+            calls.append((cparams, b, (s.metric,), _ok_weighted_sum, None))
+        b = Batch.of(config, c, np.arange(min(size, m)), min(size, m))
+        calls.append((cparams, b, (s.metric,), None, None))
+    _compile_calls(calls)
 
 
 def relative_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -218,8 +279,9 @@ def gain_sensitivity(
     gradients of one controller at the study's gains (``[sensitivity]`` keys).
 
     ``progress`` (silent if None) shows the phases ``<controller>: gradient`` (forward and
-    reverse pass, one step per chunk) and ``<controller>: fd check`` (the forward passes of
-    the central differences, one step per chunk)."""
+    reverse pass, one step per chunk) and ``<controller>: fd check`` (the gradient over the
+    FD samples, when fewer, and the forward passes of the central differences, one step per
+    chunk, all of them over every device together)."""
     t0 = time.perf_counter()
     p = silent(progress)
     s = config.sensitivity
@@ -227,12 +289,19 @@ def gain_sensitivity(
     gains = config.gains_of(controller)
     size = config.study.chunk_size
     m = n if s.fd_samples == 0 else min(s.fd_samples, n)
-    chunks_n, chunks_m = len(chunk_ranges(n, min(size, n))), len(chunk_ranges(m, min(size, m)))
-    p.phase(f"{controller}: gradient", chunks_n + (chunks_m if m != n else 0), "chunk")
+    chunks_n = len(chunk_ranges(n, min(size, n)))
+    compile_ahead(config, [controller])  # nothing to do when the command did it
+    p.phase(f"{controller}: gradient", chunks_n, "chunk")
     J, grad, n_ok, params = mean_and_grad(config, controller, gains, n, s.metric, p)
-    grad_m = grad if m == n else mean_and_grad(config, controller, gains, m, s.metric, p)[1]
-    p.phase(f"{controller}: fd check", 2 * len(gains) * chunks_m, "chunk")
-    fd = central_differences(config, controller, gains, m, s.metric, s.fd_step, p)
+    # The FD check's gradient (when on fewer samples) and its forward passes run together.
+    points, hs = _fd_points(gains, s.fd_step)
+    parts = [_metric_tasks(config, controller, g, m, s.metric) for g in points]
+    if m != n:
+        parts.insert(0, _grad_tasks(config, controller, gains, m, s.metric))
+    p.phase(f"{controller}: fd check", sum(len(ts) for ts, _ in parts), "chunk")
+    done = _run_tasks(parts, p)
+    grad_m = grad if m == n else done.pop(0)[1]
+    fd = _fd_quotients(done, hs)
     p.end()
     g0 = gains_array(gains)
     with np.errstate(invalid="ignore", divide="ignore"):

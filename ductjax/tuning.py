@@ -13,7 +13,8 @@ rather than dropped.
 
 Parameters: theta_j = log g_j for the gains that must stay positive (every gain but k3, when
 its initial value is > 0), theta_j = g_j otherwise. Every gain of the controller is tuned.
-Adam (optax) on theta. The gradient is one reverse pass (see :mod:`ductjax.sensitivity`).
+Adam (optax) on theta. The gradient is one reverse pass per piece of :data:`TRAIN_PIECE`
+training samples (:func:`ductjax.autodiff.batch_pullback`), the pieces over every device.
 
 The tuned gains (the iterate with the lowest training objective) are judged on held-out
 samples n_train..n_train+n_heldout-1, disjoint from the training ones, against the initial
@@ -23,9 +24,12 @@ gains on the same samples (a paired comparison on common random numbers).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
+from collections.abc import Callable
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -47,6 +51,9 @@ __all__ = [
 ]
 
 ALPHA = 0.9  # CVaR level
+#: Training samples per forward and reverse pass: a fixed split (not the chunk size nor the
+#: device count), so the gradient, summed piece by piece in order, depends on neither.
+TRAIN_PIECE = 32
 #: The bootstrap streams of the held-out statistics: ``[seed, HELDOUT_STREAM, 0 | 1 | 2]``
 #: for the initial gains, the tuned gains and their paired difference (docs/model.md §8).
 HELDOUT_STREAM = 7
@@ -158,23 +165,47 @@ def _heldout_stats(
     }
 
 
-def _heldout_metric(
-    config: StudyConfig,
-    controller: str,
-    gains: GainSet,
-    idx: np.ndarray,
-    progress: Progress | None = None,
-):
+def _heldout_tasks(
+    config: StudyConfig, controller: str, gains: GainSet, idx: np.ndarray
+) -> list[Callable[[], tuple]]:
+    """The held-out evaluation of ``gains`` on samples ``idx``, one task per chunk."""
     size = min(config.study.chunk_size, len(idx))
-    vals, status = [], []
     cparams = ad.controller_params(config, controller, gains)
-    for a, b in ad.chunk_ranges(len(idx), size):
-        batch = ad.Batch.of(config, controller, idx[a:b], size)
+
+    def chunk(r: tuple[int, int]) -> tuple:
+        batch = ad.Batch.of(config, controller, idx[r[0] : r[1]], size)
         out = ad.batch_metrics(cparams, batch, (config.tuning.metric,))
-        vals.append(out.values[0])
-        status.append(out.status)
-        silent(progress).update()
-    return np.concatenate(vals), np.concatenate(status)
+        return out.values[0], out.status
+
+    return [functools.partial(chunk, r) for r in ad.chunk_ranges(len(idx), size)]
+
+
+@jax.jit
+def _objective_and_cotangent(values: Any, weights: Any) -> tuple[Any, Any]:
+    """F (:func:`objective`) of values [2, n] and dF/dvalues [2, n]."""
+    return jax.value_and_grad(objective)(values, None, weights)
+
+
+def _objective_and_grad(
+    cparams: Any, pieces: list[ad.Batch], names: tuple[str, str], weights: Any
+) -> tuple[float, np.ndarray]:
+    """F and dF/dgains [n_gains] over the training pieces: their forward passes over every
+    device, F and its cotangent from all their metrics, then their reverse passes over every
+    device, the gain gradients summed piece by piece in order (so neither depends on the
+    device count)."""
+    passes = ad.on_every_device(lambda b: ad.batch_pullback(cparams, b, names), pieces)
+    value, ct = _objective_and_cotangent(
+        jnp.asarray(np.concatenate([pb.values for pb in passes], axis=1)), weights
+    )
+    ct = np.asarray(ct)
+    bounds = np.cumsum([0] + [b.n for b in pieces])
+    grads = ad.on_every_device(
+        lambda j: passes[j](ct[:, bounds[j] : bounds[j + 1]])[0], list(range(len(pieces)))
+    )
+    g_bar = np.zeros_like(grads[0])
+    for g in grads:
+        g_bar = g_bar + g
+    return float(value), g_bar
 
 
 def tune(config: StudyConfig, *, log: Any = None, progress: Progress | None = None) -> TuningResult:
@@ -197,9 +228,14 @@ def tune(config: StudyConfig, *, log: Any = None, progress: Progress | None = No
     g0 = ad.gains_array(start)
     logm = _log_mask(start.names, g0)
     theta = np.where(logm, np.log(np.where(logm, g0, 1.0)), g0)
-    # The training samples are one batch: CVaR couples them. With checkpointing the reverse
-    # pass costs ~2 MB per 60 s sample: n_train = 1000 needs about 2 GB (docs/performance.md).
-    batch = ad.Batch.of(config, controller, train_indices(config))
+    # CVaR couples the training samples, so each step runs every piece's forward pass, then
+    # every reverse pass. With checkpointing the reverse pass costs ~2 MB per 60 s sample:
+    # n_train = 1000 needs about 2 GB (docs/performance.md).
+    train = train_indices(config)
+    pieces = [
+        ad.Batch.of(config, controller, train[a:b], TRAIN_PIECE)
+        for a, b in ad.chunk_ranges(len(train), TRAIN_PIECE)
+    ]
     weights = (jnp.asarray(t.cvar_weight), jnp.asarray(t.effort_weight))
     opt = optax.adam(t.learning_rate)
     state = opt.init(jnp.asarray(theta))
@@ -209,8 +245,7 @@ def tune(config: StudyConfig, *, log: Any = None, progress: Progress | None = No
     for step in range(t.steps + 1):
         g = np.where(logm, np.exp(theta), theta)
         cparams = ad.controller_params(config, controller, ad.gains_from(start, g))
-        step_out = ad.batch_metrics(cparams, batch, names, objective, weights)
-        value, g_bar = step_out.value, step_out.grad_gains
+        value, g_bar = _objective_and_grad(cparams, pieces, names, weights)
         history.append(value)
         gain_history.append(g)
         if log is not None:
@@ -226,8 +261,12 @@ def tune(config: StudyConfig, *, log: Any = None, progress: Progress | None = No
     tuned = gain_history[best]
     held = heldout_indices(config)
     p.phase("held-out", 2 * len(ad.chunk_ranges(len(held), config.study.chunk_size)), "chunk")
-    a, sa = _heldout_metric(config, controller, start, held, p)
-    b, sb = _heldout_metric(config, controller, ad.gains_from(start, tuned), held, p)
+    tasks = _heldout_tasks(config, controller, start, held)
+    tasks += _heldout_tasks(config, controller, ad.gains_from(start, tuned), held)
+    done = ad.on_every_device(lambda f: f(), tasks, lambda _: p.update())
+    half = len(tasks) // 2
+    a, sa = (np.concatenate(x) for x in zip(*done[:half]))
+    b, sb = (np.concatenate(x) for x in zip(*done[half:]))
     p.end()
     return TuningResult(
         controller=controller,

@@ -156,21 +156,21 @@ def test_cli_needs_a_results_file_or_out(tmp_path, monkeypatch, capsys):
     cap = capsys.readouterr()
     assert "elasticity" in cap.out and "mu_y" in cap.out
     # The plain-line progress on stderr: per controller the gradient pass (one chunk of 2
-    # samples) and the FD check (2 forward passes per gain, one chunk of 1 sample each).
+    # samples), then the FD check: the gradient over its 1 sample and 2 forward passes per
+    # gain (one chunk of 1 sample each), run together.
     err = cap.err.splitlines()
     assert any(
-        ln.startswith("[sensitivity] backstepping: gradient 2/2 chunks (100.0%)")
-        and "ETA 0 s" in ln
+        ln.startswith("[sensitivity] backstepping: gradient 1/1 chunk (100.0%)") and "ETA 0 s" in ln
         for ln in err
-    )  # 2 samples, fd_samples 1: two passes
+    )
     assert any(
-        ln.startswith("[sensitivity] backstepping: fd check 8/8 chunks (100.0%)") for ln in err
+        ln.startswith("[sensitivity] backstepping: fd check 9/9 chunks (100.0%)") for ln in err
     )  # 4 gains
     assert any(
-        ln.startswith("[sensitivity] backstepping_ipd: fd check 16/16 chunks") for ln in err
+        ln.startswith("[sensitivity] backstepping_ipd: fd check 17/17 chunks") for ln in err
     )  # 8 gains
     assert any(
-        ln.startswith("[sensitivity] backstepping: fd check 1/8 chunks") and "ETA" in ln
+        ln.startswith("[sensitivity] backstepping: fd check 1/9 chunks") and "ETA" in ln
         for ln in err
     )
     assert cli_main(["sensitivity", str(study), "--out", str(out), "-q"]) == 0

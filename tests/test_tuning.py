@@ -70,6 +70,36 @@ def test_heldout_values_are_the_study_metrics_of_the_heldout_samples(tiny_result
     assert not np.allclose(r.heldout_initial, r.heldout_tuned)  # the tuning changed something
 
 
+def test_piecewise_gradient_is_one_reverse_pass_and_device_count_free(monkeypatch):
+    """The tuner's F and dF/dg, from pieces of TRAIN_PIECE samples (forward passes, then the
+    reverse passes with F's cotangent), agree with one reverse pass of F over the whole batch
+    (an independent program), and are bitwise the same on one device as on several."""
+    import jax
+    import jax.numpy as jnp
+
+    from ductjax import autodiff as AD
+
+    cfg = _tiny(n_train=T.TRAIN_PIECE + 8)  # two pieces, the second padded
+    c, names = cfg.tuning.controller, (cfg.tuning.metric, "effort")
+    cp = AD.controller_params(cfg, c, cfg.gains_of(c))
+    weights = (jnp.asarray(0.5), jnp.asarray(0.01))
+    idx = T.train_indices(cfg)
+    pieces = [
+        AD.Batch.of(cfg, c, idx[a:b], T.TRAIN_PIECE)
+        for a, b in AD.chunk_ranges(len(idx), T.TRAIN_PIECE)
+    ]
+    value, grad = T._objective_and_grad(cp, pieces, names, weights)
+    one = AD.batch_metrics(cp, AD.Batch.of(cfg, c, idx), names, T.objective, weights)
+    assert value == pytest.approx(one.value, rel=1e-13)
+    np.testing.assert_allclose(grad, one.grad_gains, rtol=1e-11, atol=1e-13 * np.abs(grad).max())
+    assert np.all(grad != 0)
+
+    assert jax.local_device_count() > 1, "needs several CPU devices"
+    monkeypatch.setattr(AD, "_devices", lambda: jax.local_devices()[:1])
+    value_1, grad_1 = T._objective_and_grad(cp, pieces, names, weights)
+    assert value_1 == value and np.array_equal(grad_1, grad)
+
+
 def _exact_bootstrap_quantiles(x, qs):
     """Quantiles of the exact bootstrap distribution of the mean of a small sample: all n^n
     equally likely resamples, enumerated."""

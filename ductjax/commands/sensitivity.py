@@ -55,11 +55,12 @@ def main(args: argparse.Namespace) -> int:
     from ductjax import store
     from ductjax.config import load_study
     from ductjax.progress import Progress
-    from ductjax.sensitivity import gain_sensitivity
+    from ductjax.sensitivity import compile_ahead, gain_sensitivity
 
     config = load_study(args.study)
     with store.locked_target(config, args.out, args.study) as target:
         with Progress("sensitivity", quiet=args.quiet) as p:
+            compile_ahead(config, config.controller_names)
             results = {c: gain_sensitivity(config, c, p) for c in config.controller_names}
         trees = {c: r.tree() for c, r in results.items()}
         store.write_group(store.ensure_study_file(config, target), "sensitivity", trees)
