@@ -43,6 +43,8 @@ from ductjax.params import GainSet
 from ductjax.progress import Progress, silent
 
 __all__ = [
+    "PIECE",
+    "piece_size",
     "mean_and_grad",
     "mean_metric",
     "central_differences",
@@ -60,13 +62,25 @@ def _ok_weighted_sum(values: Any, status: Any, weight: Any) -> Any:
 
 Task = Callable[[], Any]
 
+#: Samples per gradient and forward pass at most: a fixed split of the study's samples (not
+#: the chunk size nor the device count), so J and dJ/dg, summed piece by piece in order,
+#: depend on neither; 64 costs the least per sample of the sizes measured
+#: (docs/performance.md).
+PIECE = 64
+
+
+def piece_size(config: StudyConfig) -> int:
+    """Samples per pass of the study's gradient: :data:`PIECE`, or the study's sample count
+    rounded up to a multiple of 8 when that is smaller."""
+    return min(PIECE, 8 * -(-config.study.n_samples // 8))
+
 
 def _grad_tasks(
     config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str
 ) -> tuple[list[Task], Callable[[list], tuple]]:
-    """The chunks of :func:`mean_and_grad` as tasks, and the function that sums their
-    results in chunk order (so the sums do not depend on which device ran a chunk)."""
-    size = min(config.study.chunk_size, n)
+    """The pieces of :func:`mean_and_grad` as tasks, and the function that sums their
+    results in piece order (so the sums do not depend on which device ran a piece)."""
+    size = piece_size(config)
     cparams = controller_params(config, controller, gains)
 
     def chunk(r: tuple[int, int]) -> tuple:
@@ -91,8 +105,8 @@ def _grad_tasks(
 def _metric_tasks(
     config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str
 ) -> tuple[list[Task], Callable[[list], float]]:
-    """The forward chunks of :func:`mean_metric` as tasks, and their sum in chunk order."""
-    size = min(config.study.chunk_size, n)
+    """The forward pieces of :func:`mean_metric` as tasks, and their sum in piece order."""
+    size = piece_size(config)
     cparams = controller_params(config, controller, gains)
 
     def chunk(r: tuple[int, int]) -> tuple:
@@ -130,9 +144,9 @@ def mean_and_grad(
     metric: str,
     progress: Progress | None = None,
 ) -> tuple[float, np.ndarray, int, dict[str, np.ndarray]]:
-    """J over samples 0..n-1 (status 0 only) and its gradient, accumulated over chunks of
-    ``[study] chunk_size`` samples so that memory does not grow with n. ``progress`` (if
-    given, in a phase the caller started) gets one update per chunk.
+    """J over samples 0..n-1 (status 0 only) and its gradient, accumulated over pieces of
+    :func:`piece_size` samples so that memory does not grow with n. ``progress`` (if
+    given, in a phase the caller started) gets one update per piece.
 
     Returns:
         (J, dJ/dg [n_gains] in the controller's order, n_ok, dm_i/dp_i [n] per uncertain parameter; NaN
@@ -149,8 +163,8 @@ def mean_metric(
     metric: str,
     progress: Progress | None = None,
 ) -> float:
-    """J over samples 0..n-1 (status 0 only), forward only, in chunks (one ``progress``
-    update per chunk)."""
+    """J over samples 0..n-1 (status 0 only), forward only, in pieces of :func:`piece_size`
+    samples (one ``progress`` update per piece)."""
     return _run_tasks([_metric_tasks(config, controller, gains, n, metric)], progress)[0]
 
 
@@ -185,7 +199,7 @@ def central_differences(
 ) -> np.ndarray:
     """(J(g + h e_j) - J(g - h e_j)) / 2h for each of the controller's gains, with
     h = step |g_j| (step itself where g_j = 0); ``progress`` gets one update per forward
-    chunk (2 n_gains ceil(n / chunk_size) of them), every chunk of every J over every
+    piece (2 n_gains ceil(n / piece_size) of them), every piece of every J over every
     device together."""
     points, hs = _fd_points(gains, step)
     parts = [_metric_tasks(config, controller, g, n, metric) for g in points]
@@ -194,19 +208,17 @@ def central_differences(
 
 def compile_ahead(config: StudyConfig, controllers: list[str] | tuple[str, ...]) -> None:
     """Compile the gradient and forward programs :func:`gain_sensitivity` runs for
-    ``controllers``, all at once over the device threads (each once per process)."""
-    s = config.sensitivity
-    n = config.study.n_samples
-    m = n if s.fd_samples == 0 else min(s.fd_samples, n)
-    size = config.study.chunk_size
+    ``controllers`` (one of each per controller: every pass is one piece), all at once over
+    the device threads (each once per process)."""
+    metric, size = config.sensitivity.metric, piece_size(config)
     calls = []
     for c in controllers:
         cparams = controller_params(config, c, config.gains_of(c))
-        for k in sorted({n, m}, reverse=True):
-            b = Batch.of(config, c, np.arange(min(size, k)), min(size, k))
-            calls.append((cparams, b, (s.metric,), _ok_weighted_sum, None))
-        b = Batch.of(config, c, np.arange(min(size, m)), min(size, m))
-        calls.append((cparams, b, (s.metric,), None, None))
+        b = Batch.of(config, c, np.arange(min(size, config.study.n_samples)), size)
+        calls += [
+            (cparams, b, (metric,), _ok_weighted_sum, None),
+            (cparams, b, (metric,), None, None),
+        ]
     _compile_calls(calls)
 
 
@@ -279,28 +291,34 @@ def gain_sensitivity(
     gradients of one controller at the study's gains (``[sensitivity]`` keys).
 
     ``progress`` (silent if None) shows the phases ``<controller>: gradient`` (forward and
-    reverse pass, one step per chunk) and ``<controller>: fd check`` (the gradient over the
-    FD samples, when fewer, and the forward passes of the central differences, one step per
-    chunk, all of them over every device together)."""
+    reverse pass, one step per piece of :func:`piece_size` samples) and ``<controller>: fd
+    check`` (the gradient of a partial last piece of the FD samples, if any, and the forward
+    passes of the central differences, one step per piece, all over every device
+    together)."""
     t0 = time.perf_counter()
     p = silent(progress)
     s = config.sensitivity
     n = config.study.n_samples
     gains = config.gains_of(controller)
-    size = config.study.chunk_size
     m = n if s.fd_samples == 0 else min(s.fd_samples, n)
-    chunks_n = len(chunk_ranges(n, min(size, n)))
     compile_ahead(config, [controller])  # nothing to do when the command did it
-    p.phase(f"{controller}: gradient", chunks_n, "chunk")
-    J, grad, n_ok, params = mean_and_grad(config, controller, gains, n, s.metric, p)
-    # The FD check's gradient (when on fewer samples) and its forward passes run together.
+    tasks, combine = _grad_tasks(config, controller, gains, n, s.metric)
+    p.phase(f"{controller}: gradient", len(tasks), "piece")
+    done_n = on_every_device(lambda t: t(), tasks, lambda _: p.update())
+    J, grad, n_ok, params = combine(done_n)
+    # The FD check's gradient over its m samples reuses every piece the two share (all but a
+    # partial last one); its forward passes run together with that piece, if any.
     points, hs = _fd_points(gains, s.fd_step)
     parts = [_metric_tasks(config, controller, g, m, s.metric) for g in points]
-    if m != n:
-        parts.insert(0, _grad_tasks(config, controller, gains, m, s.metric))
-    p.phase(f"{controller}: fd check", sum(len(ts) for ts, _ in parts), "chunk")
+    size = piece_size(config)
+    pieces_n = chunk_ranges(n, size)
+    tasks_m, combine_m = _grad_tasks(config, controller, gains, m, s.metric)
+    shared = [r == pieces_n[j] for j, r in enumerate(chunk_ranges(m, size))]
+    parts.insert(0, ([t for t, sh in zip(tasks_m, shared) if not sh], list))
+    p.phase(f"{controller}: fd check", sum(len(ts) for ts, _ in parts), "piece")
     done = _run_tasks(parts, p)
-    grad_m = grad if m == n else done.pop(0)[1]
+    own = iter(done.pop(0))
+    grad_m = combine_m([done_n[j] if sh else next(own) for j, sh in enumerate(shared)])[1]
     fd = _fd_quotients(done, hs)
     p.end()
     g0 = gains_array(gains)

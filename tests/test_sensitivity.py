@@ -155,22 +155,22 @@ def test_cli_needs_a_results_file_or_out(tmp_path, monkeypatch, capsys):
         assert all(g["param_grad"][k].shape == (2,) for k in res.samples)
     cap = capsys.readouterr()
     assert "elasticity" in cap.out and "mu_y" in cap.out
-    # The plain-line progress on stderr: per controller the gradient pass (one chunk of 2
+    # The plain-line progress on stderr: per controller the gradient pass (one piece of 2
     # samples), then the FD check: the gradient over its 1 sample and 2 forward passes per
-    # gain (one chunk of 1 sample each), run together.
+    # gain (one piece of 1 sample each), run together.
     err = cap.err.splitlines()
     assert any(
-        ln.startswith("[sensitivity] backstepping: gradient 1/1 chunk (100.0%)") and "ETA 0 s" in ln
+        ln.startswith("[sensitivity] backstepping: gradient 1/1 piece (100.0%)") and "ETA 0 s" in ln
         for ln in err
     )
     assert any(
-        ln.startswith("[sensitivity] backstepping: fd check 9/9 chunks (100.0%)") for ln in err
+        ln.startswith("[sensitivity] backstepping: fd check 9/9 pieces (100.0%)") for ln in err
     )  # 4 gains
     assert any(
-        ln.startswith("[sensitivity] backstepping_ipd: fd check 17/17 chunks") for ln in err
+        ln.startswith("[sensitivity] backstepping_ipd: fd check 17/17 pieces") for ln in err
     )  # 8 gains
     assert any(
-        ln.startswith("[sensitivity] backstepping: fd check 1/9 chunks") and "ETA" in ln
+        ln.startswith("[sensitivity] backstepping: fd check 1/9 pieces") and "ETA" in ln
         for ln in err
     )
     assert cli_main(["sensitivity", str(study), "--out", str(out), "-q"]) == 0
@@ -200,20 +200,46 @@ def test_cli_adds_the_group_to_the_study_results_file(tmp_path, monkeypatch):
 # forward engine's device-count test
 @pytest.mark.slow
 def test_gradient_on_every_device_is_one_devices_bitwise(monkeypatch):
-    """mean_and_grad and mean_metric split their chunks over the devices; the sums are
+    """mean_and_grad and mean_metric split their pieces over the devices; the sums are
     bitwise those of one device."""
     import jax
 
     assert jax.local_device_count() > 1, "needs several CPU devices"
     cfg = load_study(
-        {"study": {"name": "g", "n_samples": 24, "chunk_size": 8}, "time": {"horizon": 1.0}}
+        {"study": {"name": "g", "n_samples": 72, "chunk_size": 8}, "time": {"horizon": 1.0}}
     )
-    many = S.mean_and_grad(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 24, "pos_rms")
-    j_many = S.mean_metric(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 24, "pos_rms")
+    assert S.piece_size(cfg) == 64  # two pieces, the second padded
+    many = S.mean_and_grad(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 72, "pos_rms")
+    j_many = S.mean_metric(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 72, "pos_rms")
     monkeypatch.setattr(AD, "_devices", lambda: jax.local_devices()[:1])
-    one = S.mean_and_grad(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 24, "pos_rms")
-    j_one = S.mean_metric(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 24, "pos_rms")
+    one = S.mean_and_grad(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 72, "pos_rms")
+    j_one = S.mean_metric(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 72, "pos_rms")
     assert many[0] == one[0] and many[2] == one[2] and j_many == j_one
     assert np.array_equal(many[1], one[1])
     for k in one[3]:
         assert np.array_equal(many[3][k], one[3][k], equal_nan=True), k
+
+
+def test_sensitivity_is_chunk_size_free_and_reuses_the_shared_pieces(monkeypatch):
+    """The gradient passes are fixed pieces of the study's samples, not chunks: the whole
+    result is bitwise the same at another ``chunk_size``. The FD set's gradient (over fewer
+    samples) is the gradient over its own samples, and reuses the pieces it shares with the
+    study's: it is bitwise ``mean_and_grad`` over those samples."""
+    raw = {
+        "study": {"name": "g", "n_samples": 72, "chunk_size": 8},
+        "time": {"horizon": 0.3},
+        "sensitivity": {"fd_samples": 66},
+    }
+    cfg = load_study(raw)
+    assert S.piece_size(cfg) == 64  # the FD set shares the first piece, not the second
+    a = S.gain_sensitivity(cfg, "backstepping_ipd")
+    raw["study"]["chunk_size"] = 256
+    b = S.gain_sensitivity(load_study(raw), "backstepping_ipd")
+    for k in ("J", "grad", "fd_grad", "fd_grad_ad", "n_ok"):
+        assert np.array_equal(getattr(a, k), getattr(b, k)), k
+    for k in a.param_grad:
+        assert np.array_equal(a.param_grad[k], b.param_grad[k], equal_nan=True), k
+    gains = cfg.gains_of("backstepping_ipd")
+    ref = S.mean_and_grad(cfg, "backstepping_ipd", gains, 66, "pos_rms")[1]
+    assert np.array_equal(a.fd_grad_ad, ref)
+    assert not np.array_equal(a.fd_grad_ad, a.grad)
