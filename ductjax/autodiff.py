@@ -256,17 +256,24 @@ def batch_metrics(
 
 def compile_ahead(
     calls: list[tuple[ControllerParams, Batch, tuple[str, ...], Callable | None, Any]],
+    pullbacks: list[tuple[ControllerParams, Batch, tuple[str, ...]]] = (),
 ) -> None:
     """Compile the programs of the :func:`batch_metrics` calls ``calls`` [(cparams, batch,
-    names, reduce, weights)] at once, one per device thread, before they are made."""
-    requests, seen = [], set()
-    for c in calls:
-        r = _call(*c)
-        sig = programs._signature(r[0], r[2], r[3])
-        if sig not in seen:
-            seen.add(sig)
-            requests.append(r)
-    programs.compile_ahead(requests)
+    names, reduce, weights)] and of the :func:`batch_pullback` calls ``pullbacks`` [(cparams,
+    batch, names)] (its two programs: the reverse pass from the forward pass's abstract
+    output) at once, one per device thread, before they are made."""
+    requests = [_call(*c) for c in calls]
+    for cparams, batch, names in pullbacks:
+        statics = {"controller": batch.controller, "grid": batch.grid, "names": names}
+        args = (cparams, batch.plants, batch.keys, batch.route, batch.sensor)
+        values, _, vjp = _values_and_pullback.eval_shape(*args, **statics)
+        cotangent = jax.ShapeDtypeStruct((values.shape[0], len(batch.keys)), values.dtype)
+        requests += [
+            (_values_and_pullback, "values-pullback", args, statics),
+            (_pull, "pullback", (vjp, cotangent), {}),
+        ]
+    distinct = {programs._signature(r[0], r[2], r[3]): r for r in requests}
+    programs.compile_ahead(list(distinct.values()))
 
 
 @dataclasses.dataclass(frozen=True)

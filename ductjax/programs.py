@@ -113,6 +113,20 @@ def _program(sig: tuple) -> _Program:
         return prog
 
 
+def _placed(args: tuple, device: Any) -> tuple:
+    """``args`` on ``device``: arrays put there, abstract values (``jax.ShapeDtypeStruct``,
+    e.g. from ``eval_shape``) given that device's sharding, so that a program can be
+    compiled before its inputs exist; either way the same lowering."""
+    sharding = jax.sharding.SingleDeviceSharding(device)
+
+    def place(x: Any) -> Any:
+        if isinstance(x, jax.ShapeDtypeStruct):
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding, weak_type=x.weak_type)
+        return jax.device_put(x, device)
+
+    return jax.tree_util.tree_map(place, args)
+
+
 def _compile_first(prog: _Program, jitted: Any, tag: str, args: tuple, static: dict, device):
     """Compile the program for ``device`` (or find its code in the executable store) and keep
     its serialised code for the other devices. XLA's CPU client cannot serialise again an
@@ -123,7 +137,7 @@ def _compile_first(prog: _Program, jitted: Any, tag: str, args: tuple, static: d
     from ductjax import cache
 
     _CacheHits.start()
-    lowered = jitted.lower(*jax.device_put(args, device), **static)
+    lowered = jitted.lower(*_placed(args, device), **static)
     prog.trees = (jax.tree_util.tree_flatten(lowered.args_info)[1], lowered.out_tree)
     name = f"ductjax-{tag}-{cache.key_of(lowered.as_text())}.bin"
     data = cache.load_bytes(name)
@@ -147,7 +161,8 @@ def _compile_first(prog: _Program, jitted: Any, tag: str, args: tuple, static: d
 
 def executable(jitted: Any, tag: str, args: tuple, static: dict, device: Any) -> Any:
     """The compiled ``jitted(*args, **static)`` for ``device`` (a ``jax.stages.Compiled``;
-    call it with ``args`` placed on that device).
+    call it with ``args`` placed on that device). ``args`` may hold abstract values
+    (``jax.ShapeDtypeStruct``) in place of arrays, to compile ahead.
 
     The program is compiled once per process, whichever device asks first, and its machine
     code is loaded onto each other device. ``tag`` names it in the executable store
@@ -165,7 +180,7 @@ def executable(jitted: Any, tag: str, args: tuple, static: dict, device: Any) ->
             except Exception:  # noqa: BLE001 - a private JAX API moved: compile here
                 prog.loadable = False
         if exe is None:
-            exe = jitted.lower(*jax.device_put(args, device), **static).compile()
+            exe = jitted.lower(*_placed(args, device), **static).compile()
         prog.per_device[device.id] = exe
         return exe
 

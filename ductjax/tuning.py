@@ -237,6 +237,14 @@ def tune(config: StudyConfig, *, log: Any = None, progress: Progress | None = No
         for a, b in ad.chunk_ranges(len(train), TRAIN_PIECE)
     ]
     weights = (jnp.asarray(t.cvar_weight), jnp.asarray(t.effort_weight))
+    # The descent's two programs and the held-out one compile at once, one per device.
+    held = heldout_indices(config)
+    size = min(config.study.chunk_size, len(held))
+    cparams0 = ad.controller_params(config, controller, start)
+    ad.compile_ahead(
+        [(cparams0, ad.Batch.of(config, controller, held[:size], size), (t.metric,), None, None)],
+        [(cparams0, pieces[0], names)],
+    )
     opt = optax.adam(t.learning_rate)
     state = opt.init(jnp.asarray(theta))
 
@@ -259,7 +267,6 @@ def tune(config: StudyConfig, *, log: Any = None, progress: Progress | None = No
 
     best = int(np.argmin(history))
     tuned = gain_history[best]
-    held = heldout_indices(config)
     p.phase("held-out", 2 * len(ad.chunk_ranges(len(held), config.study.chunk_size)), "chunk")
     tasks = _heldout_tasks(config, controller, start, held)
     tasks += _heldout_tasks(config, controller, ad.gains_from(start, tuned), held)
