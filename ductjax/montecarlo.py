@@ -400,16 +400,17 @@ def _evaluate_many(
         keys_j = jax.random.wrap_key_data(keys_j, impl=impl)
         return plants_j, cparams_j, path_j, keys_j, sensor_j
 
-    exes = {
-        c: programs.executables(
+    requests = {
+        c: (
             _batch_jit,
             "rollout",
             piece_args(c, 0, used[0]),
             dict(controller=c, grid=grid, observe=observe),
-            used,
         )
         for c in controllers
     }
+    programs.compile_ahead(list(requests.values()))  # the controllers' programs at once
+    exes = {c: programs.executables(*requests[c], used) for c in controllers}
 
     def device_worker(d: int) -> list[tuple[int, Any]]:
         done = []
