@@ -107,6 +107,7 @@ calls = {
         ControllerParams(gains=Gains(), model=PlantParams(), dt=0.01), PaperSine(), k,
         TimeGrid(n_steps=3, dt=0.01, substeps=1, trace_every=1)))(jax.random.key(0)),
     "autodiff.batch_metrics": lambda: autodiff.batch_metrics(None, None, ()),
+    "autodiff.batch_pullback": lambda: autodiff.batch_pullback(None, None, ()),
 }
 for name, call in calls.items():
     try:
@@ -130,6 +131,7 @@ print("written", sorted(p.name for p in tmp.iterdir()))
         "rollout",
         "jit rollout",
         "autodiff.batch_metrics",
+        "autodiff.batch_pullback",
     ):
         assert f"raised {name}" in out, r.stdout
     assert "written ['s.toml']" in out, r.stdout
