@@ -26,6 +26,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "stats",
         "progress",
         "cache",
+        "programs",
         "jaxsetup",
     ),
     "study file": ("config",),

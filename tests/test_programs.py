@@ -1,5 +1,7 @@
 """The program store: one compile per program, its machine code loaded onto every device."""
 
+import uuid
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,10 +11,14 @@ from ductjax import programs
 
 
 def _fresh_function():
-    # A new function object per test: the store is keyed by it, so no test sees another's entry.
+    # A new function object, and a program no cache holds (another test may have turned the
+    # executable store and JAX's persistent cache on in this process): the constant makes the
+    # lowered text, which keys both, new.
+    salt = float(uuid.uuid4().int % 10**9) * 1e-12
+
     @jax.jit
     def f(x, y):
-        return jnp.sin(x) * y + jnp.cumsum(x), jnp.sum(x * y)
+        return jnp.sin(x) * y + jnp.cumsum(x) + salt, jnp.sum(x * y)
 
     return f
 
@@ -42,7 +48,7 @@ def test_one_compile_serves_every_device_with_the_same_bits(compiles):
     f = _fresh_function()
     exes = programs.executables(f, "test", _args(), {}, devices)
     assert compiles[0] == 1
-    expected = jax.tree_util.tree_map(np.asarray, f(*_args()))
+    expected = jax.tree_util.tree_map(np.asarray, f(*_args()))  # jit's own compile, not counted
     for d, exe in zip(devices, exes):
         out = exe(*jax.device_put(_args(), d))
         assert all(o.devices() == {d} for o in out)

@@ -224,22 +224,25 @@ def test_sensitivity_is_chunk_size_free_and_reuses_the_shared_pieces(monkeypatch
     """The gradient passes are fixed pieces of the study's samples, not chunks: the whole
     result is bitwise the same at another ``chunk_size``. The FD set's gradient (over fewer
     samples) is the gradient over its own samples, and reuses the pieces it shares with the
-    study's: it is bitwise ``mean_and_grad`` over those samples."""
-    raw = {
-        "study": {"name": "g", "n_samples": 72, "chunk_size": 8},
-        "time": {"horizon": 0.3},
-        "sensitivity": {"fd_samples": 66},
-    }
-    cfg = load_study(raw)
-    assert S.piece_size(cfg) == 64  # the FD set shares the first piece, not the second
+    study's: it is bitwise ``mean_and_grad`` over those samples. (Pieces of 8 here, so that
+    the programs are those of the other tests of this file.)"""
+    monkeypatch.setattr(S, "PIECE", 8)
+
+    def study(chunk_size):
+        cfg = _short(n_samples=12, chunk_size=chunk_size)
+        return dataclasses.replace(
+            cfg, sensitivity=dataclasses.replace(cfg.sensitivity, fd_samples=10)
+        )
+
+    cfg = study(3)
+    assert S.piece_size(cfg) == 8  # the FD set shares the first piece, not the second
     a = S.gain_sensitivity(cfg, "backstepping_ipd")
-    raw["study"]["chunk_size"] = 256
-    b = S.gain_sensitivity(load_study(raw), "backstepping_ipd")
+    b = S.gain_sensitivity(study(256), "backstepping_ipd")
     for k in ("J", "grad", "fd_grad", "fd_grad_ad", "n_ok"):
         assert np.array_equal(getattr(a, k), getattr(b, k)), k
     for k in a.param_grad:
         assert np.array_equal(a.param_grad[k], b.param_grad[k], equal_nan=True), k
     gains = cfg.gains_of("backstepping_ipd")
-    ref = S.mean_and_grad(cfg, "backstepping_ipd", gains, 66, "pos_rms")[1]
+    ref = S.mean_and_grad(cfg, "backstepping_ipd", gains, 10, "pos_rms")[1]
     assert np.array_equal(a.fd_grad_ad, ref)
     assert not np.array_equal(a.fd_grad_ad, a.grad)
