@@ -26,8 +26,10 @@ import numpy as np
 
 __all__ = ["executable", "executables", "compile_ahead", "PROGRAMS_MAX"]
 
-#: Programs kept in this process (least recently used dropped first).
-PROGRAMS_MAX = 16
+#: Programs kept in this process (least recently used dropped first). The gradient commands
+#: cycle through a few per controller (forward, reverse, pieces), so well over 16; a dropped
+#: one costs a trace and a load from the executable store, or a compile without it.
+PROGRAMS_MAX = 64
 
 
 def _load_for(data: bytes, in_tree: Any, out_tree: Any, device: Any) -> Any:
