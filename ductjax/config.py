@@ -911,6 +911,11 @@ def _validate_tuning(t: TuningSection, ctrls: tuple[Controller, ...] | None) -> 
     for key in ("steps", "n_train", "n_heldout"):
         if getattr(t, key) < 1:
             raise StudyError(f"[tuning] {key}: must be >= 1, got {getattr(t, key)!r}")
+    if t.n_train + t.n_heldout > MAX_SAMPLES:  # samples 0 .. n_train + n_heldout - 1
+        raise StudyError(
+            f"[tuning] n_train + n_heldout: at most 2^32 - 1 = {MAX_SAMPLES} (sample indices "
+            f"are 32-bit and 2^32 - 1 is the nominal run's), got {t.n_train + t.n_heldout!r}"
+        )
     _check_bound("[tuning] learning_rate", t.learning_rate, POSITIVE)
     _check_bound("[tuning] cvar_weight", t.cvar_weight, NONNEG)
     _check_bound("[tuning] effort_weight", t.effort_weight, NONNEG)

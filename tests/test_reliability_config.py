@@ -3,6 +3,8 @@ values and distributions whose draws break a parameter's bound. Each is refused 
 runs, with one line naming the key, and exit status 2; none runs into NaN or a traceback."""
 
 import math
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -105,6 +107,25 @@ def test_n_samples_stays_within_the_sample_indices():
         with pytest.raises(StudyError, match="n_samples"):
             study.run_study({"study": {"n_samples": n}})
     assert load_study({"study": {"n_samples": 2**32 - 1}}).study.n_samples == 2**32 - 1
+
+
+def test_tuning_samples_stay_within_the_sample_indices(tmp_path):
+    """tune uses samples 0 .. n_train + n_heldout - 1: past 2^32 - 1 they would repeat
+    samples, and a huge count crashed allocating its indices; now one line and exit 2."""
+    for t in ({"n_train": 99999999999}, {"n_heldout": 2**32 - 1}):
+        with pytest.raises(StudyError, match=r"n_train \+ n_heldout: at most 2\^32 - 1"):
+            load_study({"tuning": t})
+    ok = {"n_train": 2**32 - 3, "n_heldout": 2}
+    assert load_study({"tuning": ok}).tuning.n_train == 2**32 - 3
+    f = tmp_path / "s.toml"
+    f.write_text("[study]\nn_samples = 7\n[tuning]\nn_train = 99999999999\n")
+    r = subprocess.run(
+        [sys.executable, "-m", "ductjax", "tune", str(f), "--out", str(tmp_path / "x.h5")],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.count("\n") == 1 and "n_train + n_heldout" in r.stderr, r.stderr
 
 
 @pytest.mark.parametrize(
