@@ -203,6 +203,14 @@ def _pull(pullback, cotangent):
     return pullback(cotangent)
 
 
+def _rollout_args(
+    cparams: ControllerParams, batch: Batch, names: tuple[str, ...]
+) -> tuple[tuple, dict]:
+    """(args, static) of the gradient engine's programs for ``batch``."""
+    statics = {"controller": batch.controller, "grid": batch.grid, "names": names}
+    return (cparams, batch.plants, batch.keys, batch.route, batch.sensor), statics
+
+
 def _call(
     cparams: ControllerParams,
     batch: Batch,
@@ -211,8 +219,7 @@ def _call(
     weights: Any,
 ) -> tuple[Any, str, tuple, dict]:
     """The program of :func:`batch_metrics` as (jitted, tag, args, static)."""
-    statics = {"controller": batch.controller, "grid": batch.grid, "names": names}
-    args = (cparams, batch.plants, batch.keys, batch.route, batch.sensor)
+    args, statics = _rollout_args(cparams, batch, names)
     if reduce is None:
         return _forward, "forward", args, statics
     weights = batch.weight if weights is None else weights
@@ -236,10 +243,7 @@ def batch_metrics(
     device otherwise), compiled once per process for every device (:mod:`ductjax.programs`).
     """
     require_x64()
-    jitted, tag, args, static = _call(cparams, batch, names, reduce, weights)
-    device = _current_device()
-    exe = programs.executable(jitted, tag, args, static, device)
-    out = exe(*jax.device_put(args, device))
+    out = programs.run(*_call(cparams, batch, names, reduce, weights), _current_device())
     n = batch.n
     if reduce is None:
         values, status = out
@@ -264,16 +268,14 @@ def compile_ahead(
     output) at once, one per device thread, before they are made."""
     requests = [_call(*c) for c in calls]
     for cparams, batch, names in pullbacks:
-        statics = {"controller": batch.controller, "grid": batch.grid, "names": names}
-        args = (cparams, batch.plants, batch.keys, batch.route, batch.sensor)
+        args, statics = _rollout_args(cparams, batch, names)
         values, _, vjp = _values_and_pullback.eval_shape(*args, **statics)
         cotangent = jax.ShapeDtypeStruct((values.shape[0], len(batch.keys)), values.dtype)
         requests += [
             (_values_and_pullback, "values-pullback", args, statics),
             (_pull, "pullback", (vjp, cotangent), {}),
         ]
-    distinct = {programs._signature(r[0], r[2], r[3]): r for r in requests}
-    programs.compile_ahead(list(distinct.values()))
+    programs.compile_ahead(requests)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -295,8 +297,7 @@ class Pullback:
         ct = np.zeros((self.values.shape[0], size))
         ct[:, :n] = cotangent  # the padding's metrics count for nothing
         args = (self.vjp, jnp.asarray(ct, self.values.dtype))
-        exe = programs.executable(_pull, "pullback", args, {}, self.device)
-        g_bar, p_bar = exe(*jax.device_put(args, self.device))
+        g_bar, p_bar = programs.run(_pull, "pullback", args, {}, self.device)
         grads = {k: np.asarray(getattr(p_bar, k))[:n] for k in self.batch.draws}
         return gains_array(g_bar), grads
 
@@ -307,11 +308,11 @@ def batch_pullback(cparams: ControllerParams, batch: Batch, names: tuple[str, ..
     for an objective that needs every sample's metrics before its cotangent is known (the
     tuner's CVaR), with the samples split over the devices."""
     require_x64()
-    statics = {"controller": batch.controller, "grid": batch.grid, "names": names}
-    args = (cparams, batch.plants, batch.keys, batch.route, batch.sensor)
+    args, statics = _rollout_args(cparams, batch, names)
     device = _current_device()
-    exe = programs.executable(_values_and_pullback, "values-pullback", args, statics, device)
-    values, status, vjp = exe(*jax.device_put(args, device))
+    values, status, vjp = programs.run(
+        _values_and_pullback, "values-pullback", args, statics, device
+    )
     n = batch.n
     return Pullback(np.asarray(values)[:, :n], np.asarray(status)[:n], batch, vjp, device)
 

@@ -8,8 +8,9 @@ assignment replaced: the same code, so the same bits, without compiling again
 the executable store of :mod:`ductjax.cache`, keyed by the program's lowered text, so a warm
 process compiles nothing.
 
-:func:`executable` is the one entry point; :func:`compile_ahead` compiles several distinct
-programs at once, one thread per device, before a command needs them.
+:func:`executable` is the one entry point (:func:`run` calls it); :func:`compile_ahead`
+compiles several distinct programs at once, one thread per device, before a command needs
+them.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import Any
 import jax
 import numpy as np
 
-__all__ = ["executable", "executables", "compile_ahead", "PROGRAMS_MAX"]
+__all__ = ["executable", "executables", "run", "compile_ahead", "PROGRAMS_MAX"]
 
 #: Programs kept in this process (least recently used dropped first). The gradient commands
 #: cycle through a few per controller (forward, reverse, pieces), so well over 16; a dropped
@@ -82,7 +83,6 @@ class _Program:
     and its executable per device id."""
 
     lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)
-    lowered: Any = None  # (jitted, static): to compile per device when loading fails
     data: bytes | None = None
     trees: tuple[Any, Any] | None = None  # (in_tree, out_tree)
     loadable: bool = True
@@ -192,19 +192,32 @@ def executables(jitted: Any, tag: str, args: tuple, static: dict, devices: Seque
     return [executable(jitted, tag, args, static, d) for d in devices]
 
 
+def run(jitted: Any, tag: str, args: tuple, static: dict, device: Any) -> Any:
+    """``jitted(*args, **static)`` computed on ``device`` by its :func:`executable`."""
+    return executable(jitted, tag, args, static, device)(*jax.device_put(args, device))
+
+
 def compile_ahead(requests: Sequence[tuple[Any, str, tuple, dict]]) -> None:
-    """Compile the distinct programs ``requests`` [(jitted, tag, args, static)] at once, one
-    thread per local device (XLA compiles a program on one core), so that the calls that
-    follow find them compiled."""
+    """Compile the distinct programs of ``requests`` [(jitted, tag, args, static)] that this
+    process has not compiled yet, at once, one thread per local device (XLA compiles a
+    program on one core), so that the calls that follow find them compiled."""
+    todo: dict[tuple, tuple] = {}
+    for r in requests:
+        sig = _signature(r[0], r[2], r[3])
+        with _PROGRAMS_LOCK:
+            done = sig in _PROGRAMS and _PROGRAMS[sig].trees is not None
+        if not done:
+            todo.setdefault(sig, r)
+    pending = list(todo.values())
     devices = jax.local_devices()
-    if len(requests) <= 1 or len(devices) == 1:
-        for r in requests:
+    if len(pending) <= 1 or len(devices) == 1:
+        for r in pending:
             executable(*r, devices[0])
         return
 
     def work(i: int) -> None:
-        for r in requests[i :: len(devices)]:
+        for r in pending[i :: len(devices)]:
             executable(*r, devices[i])
 
     with ThreadPoolExecutor(max_workers=len(devices)) as pool:
-        list(pool.map(work, range(min(len(devices), len(requests)))))
+        list(pool.map(work, range(min(len(devices), len(pending)))))
