@@ -29,6 +29,7 @@ __all__ = [
     "report_figures",
     "headline",
     "report_is_current",
+    "draw_in_processes",
 ]
 
 FORMATS = ("png", "pdf", "svg")
@@ -1115,10 +1116,13 @@ def render_html(results, figures: list[tuple[FigureSpec, Path]], fmt: str) -> st
 
 
 def write_figures_and_page(
-    results, out_dir: str | os.PathLike, fmt: str = "png"
+    results, out_dir: str | os.PathLike, fmt: str = "png", processes: int | None = None
 ) -> tuple[Path, list[Path]]:
     """Draw every figure of ``results`` (a :class:`~ductjax.store.Results` or a file path)
-    into ``out_dir`` as ``fmt`` and write ``report.html`` there; returns (page, figures)."""
+    into ``out_dir`` as ``fmt`` and write ``report.html`` there; returns (page, figures).
+
+    ``processes``: how many processes draw the figures (see :func:`draw_in_processes`);
+    None: one per core this process may run on."""
     from ductjax.plots import save_figure
     from ductjax.store import open_results, remove_stale_temporaries, replacing
 
@@ -1132,9 +1136,10 @@ def write_figures_and_page(
     out_dir = Path(out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
-        written = [
-            (s, save_figure(s.draw(), out_dir / f"{s.name}.{fmt}")) for s in report_figures(results)
-        ]
+        specs = report_figures(results)
+        paths = [out_dir / f"{s.name}.{fmt}" for s in specs]
+        draw_in_processes(lambda i: save_figure(specs[i].draw(), paths[i]), len(specs), processes)
+        written = list(zip(specs, paths))
         page = out_dir / "report.html"
         remove_stale_temporaries(page)  # of reports killed before they were renamed
         with replacing(page) as tmp:
@@ -1142,6 +1147,98 @@ def write_figures_and_page(
     except OSError as exc:
         raise StudyError(f"{out_dir}: cannot write the report: {exc.strerror or exc}") from exc
     return page, [p for _, p in written]
+
+
+def _usable_cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+
+
+def draw_in_processes(draw: Callable[[int], Any], n: int, processes: int | None = None) -> None:
+    """Call ``draw(i)`` once for each i in 0 .. n-1, over up to ``processes`` processes.
+
+    Drawing is single-threaded Python (matplotlib's layout and Agg rendering take most of a
+    report's time), so on Linux with several cores the figures are shared with forked
+    copies of this process: each takes the next undrawn figure from a shared counter, and
+    says through a pipe which ones it finished. The children inherit the figures' data
+    (nothing is pickled) and touch neither JAX nor the results file; they leave with
+    ``os._exit``. Whatever a child did not report finished (it failed or was killed) is
+    drawn here, in this process, afterwards, so an error surfaces as it would without the
+    children and no figure is ever missing. With ``processes`` 1, on another platform or
+    without ``os.fork``, everything is drawn here, in order.
+
+    Args:
+        draw: draws figure i and writes its file.
+        n: the number of figures.
+        processes: at most this many processes in all, this one included; None: one per
+            core this process may run on.
+    """
+    import sys
+    import warnings
+
+    want = _usable_cores() if processes is None else processes
+    workers = min(want, n) - 1
+    if workers < 1 or sys.platform != "linux" or not hasattr(os, "fork"):
+        for i in range(n):
+            draw(i)
+        return
+    import multiprocessing
+    import signal
+    import struct
+
+    ctx = multiprocessing.get_context("fork")
+    counter = ctx.RawValue("i", 0)
+    lock = ctx.Lock()
+
+    def take() -> int:
+        with lock:
+            i = counter.value
+            counter.value = i + 1
+        return i
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    children: list[tuple[int, int]] = []  # (pid, read end of its pipe)
+    mine: set[int] = set()
+    done: set[int] = set()
+    try:
+        for _ in range(workers):
+            r, w = os.pipe()
+            with warnings.catch_warnings():
+                # JAX warns at every fork of a process that started its backend; the child
+                # never calls JAX.
+                warnings.simplefilter("ignore", RuntimeWarning)
+                warnings.simplefilter("ignore", DeprecationWarning)
+                pid = os.fork()
+            if pid == 0:  # the child: draw, report each finished figure, never return
+                status = 0
+                try:
+                    os.close(r)
+                    while (i := take()) < n:
+                        draw(i)
+                        os.write(w, struct.pack("i", i))
+                except BaseException:  # the parent draws what is left, and raises there
+                    status = 1
+                os._exit(status)
+            os.close(w)
+            children.append((pid, r))
+        while (i := take()) < n:
+            draw(i)
+            mine.add(i)
+    except BaseException:
+        for pid, _ in children:
+            try:
+                os.kill(pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        raise
+    finally:
+        for pid, r in children:
+            with os.fdopen(r, "rb") as fh:
+                data = fh.read()
+            done.update(struct.unpack(f"{len(data) // 4}i", data[: len(data) // 4 * 4]))
+            os.waitpid(pid, 0)
+    for i in sorted(set(range(n)) - done - mine):  # a child's that it did not finish
+        draw(i)
 
 
 def report_is_current(path: str | os.PathLike, out_dir: str | os.PathLike | None = None) -> bool:
@@ -1156,7 +1253,9 @@ def report_is_current(path: str | os.PathLike, out_dir: str | os.PathLike | None
         return False
 
 
-def write_report(results, out_dir: str | os.PathLike, fmt: str = "png") -> Path:
+def write_report(
+    results, out_dir: str | os.PathLike, fmt: str = "png", processes: int | None = None
+) -> Path:
     """Write every figure the results support and ``report.html`` into ``out_dir``.
 
     Args:
@@ -1164,6 +1263,7 @@ def write_report(results, out_dir: str | os.PathLike, fmt: str = "png") -> Path:
         out_dir: where the figures and the page go (created if needed).
         fmt: the figure format, one of ``png``, ``pdf``, ``svg``. PNG and SVG are embedded in
             the page; PDF files are linked from it.
+        processes: how many processes draw the figures; None: one per usable core.
 
     Returns:
         The path of ``report.html``.
@@ -1172,4 +1272,4 @@ def write_report(results, out_dir: str | os.PathLike, fmt: str = "png") -> Path:
         StudyError: a bad format, an unreadable results file (:class:`ResultsError`) or an
             output directory that cannot be written.
     """
-    return write_figures_and_page(results, out_dir, fmt)[0]
+    return write_figures_and_page(results, out_dir, fmt, processes)[0]

@@ -5,6 +5,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -14,7 +15,7 @@ import numpy as np
 import pytest
 
 import ductjax
-from ductjax.report import headline, write_report
+from ductjax.report import draw_in_processes, headline, write_report
 from ductjax.store import write_group
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -151,6 +152,67 @@ def _figures(d: Path, ext="png") -> set[str]:
 def test_report_writes_every_expected_file(report_dir):
     assert _figures(report_dir) == set(NOMINAL + MC)
     assert (report_dir / "report.html").stat().st_size > 10_000
+
+
+def test_figures_drawn_over_processes_are_the_bytes_one_process_draws(study_file, tmp_path):
+    # The report's figures are shared among forked processes; the files, figures and page
+    # alike, must be exactly those one process writes in order.
+    res = ductjax.open_results(study_file)
+    write_report(res, tmp_path / "one", processes=1)
+    write_report(res, tmp_path / "three", processes=3)
+    names = sorted(f.name for f in (tmp_path / "one").iterdir())
+    assert names == sorted(f.name for f in (tmp_path / "three").iterdir())
+    assert len(names) == len(NOMINAL + MC) + 1
+    for name in names:
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "three" / name).read_bytes()
+
+
+def _pid_drawer(folder: Path, fail_in_child=lambda i: False):
+    parent = os.getpid()
+
+    def draw(i: int) -> None:
+        if os.getpid() != parent and fail_in_child(i):
+            raise RuntimeError(f"child failed on figure {i}")
+        time.sleep(0.05)  # long enough for the children to start and take their share
+        with open(folder / str(i), "a") as fh:
+            fh.write(f"{os.getpid()}\n")
+
+    return draw, parent
+
+
+def test_each_figure_is_drawn_once_over_the_processes(tmp_path):
+    draw, parent = _pid_drawer(tmp_path)
+    draw_in_processes(draw, 12, processes=2)
+    lines = {int(f.name): f.read_text().split() for f in tmp_path.iterdir()}
+    assert sorted(lines) == list(range(12))
+    assert all(len(v) == 1 for v in lines.values()), lines  # none drawn twice
+    assert {int(v[0]) for v in lines.values()} - {parent}, "no figure was drawn in a child"
+
+
+@pytest.mark.parametrize("how", ["raises", "dies"])
+def test_figures_a_child_did_not_finish_are_drawn_here(tmp_path, how):
+    def fail(i):
+        if how == "dies":
+            os._exit(9)  # killed mid-figure: nothing reported, nothing cleaned up
+        return True
+
+    draw, parent = _pid_drawer(tmp_path, fail)
+    draw_in_processes(draw, 8, processes=3)
+    lines = {int(f.name): f.read_text().split() for f in tmp_path.iterdir()}
+    assert sorted(lines) == list(range(8))
+    assert all(v == [str(parent)] for v in lines.values()), lines
+
+
+def test_a_figure_that_cannot_be_drawn_raises_here(tmp_path):
+    def draw(i):
+        if i == 3:
+            raise ValueError("figure 3 cannot be drawn")
+        (tmp_path / str(i)).write_text("ok")
+
+    with pytest.raises(ValueError, match="figure 3"):
+        draw_in_processes(draw, 6, processes=2)
+    with pytest.raises(ChildProcessError):
+        os.waitpid(-1, os.WNOHANG)  # every child was waited for
 
 
 def test_images_are_readable_and_not_blank(report_dir, extended_report):
