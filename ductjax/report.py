@@ -364,7 +364,9 @@ def group_figures(
         specs = _tuning_figures(tree, metric)
     else:
         raise ValueError(name)
-    return [save_figure(s.draw(), Path(out_dir) / f"{s.name}.{fmt}") for s in specs]
+    paths = [Path(out_dir) / f"{s.name}.{fmt}" for s in specs]
+    draw_in_processes(lambda i: save_figure(specs[i].draw(), paths[i]), len(specs))
+    return paths
 
 
 def _worst_case_figures(results) -> list[FigureSpec]:

@@ -10,16 +10,25 @@ A variant is ``base`` (the engine as committed) or ``+``-joined parts:
     libm            XLA's sin and cos in place of ductjax.trig (the engine before it)
     unroll=N        N RK4 substeps per iteration of the substep loop (committed: 2)
     opt:FLAG=VALUE  an XLA compiler option for this program only
+    threefry        the brush force's fold_in and uniform draw as unrolled threefry2x32
+                    arithmetic (the same bits: JAX's CPU lowering runs the 5 rounds as a
+                    while loop, two per control step)
+    xy-complex      X and Y carried as one complex number through the substep loop, so that
+                    one fused kernel computes both from one sin/cos evaluation per stage
+                    (XLA's CPU fusion otherwise recomputes sincos in the X and the Y kernel)
+    batch=N         N samples in this variant's call (default ``--batch``)
 
 It runs ``montecarlo.batch_rollout`` on the study's first ``batch`` samples on one device
 and prints RK4 steps/s per core, the speed-up over the first variant and whether the
-metrics are bitwise those of the first variant (else their largest relative difference).
+metrics are bitwise those of the first variant (else their largest relative difference;
+variants of another batch size are compared on the samples they share).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 import time
 from typing import Any
 
@@ -31,17 +40,73 @@ import ductjax
 from ductjax import montecarlo as mc
 from ductjax import trig
 from ductjax.config import load_study
-from ductjax.plant import SUBSTEP_UNROLL
+from ductjax.plant import SUBSTEP_UNROLL, PlantState, cm_shift, rk4_step
 from ductjax.rollout import e_pos_only
 
+_rollout = importlib.import_module("ductjax.rollout")  # the module, not the function
+_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
 
-def _parse(variant: str) -> tuple[bool, int, dict[str, Any]]:
-    libm, unroll, opts = False, SUBSTEP_UNROLL, {}
+
+def _threefry2x32(k1: Any, k2: Any, x1: Any, x2: Any) -> tuple[Any, Any]:
+    """JAX's threefry2x32 hash (jax._src.random.threefry2x32, unrolled form) on uint32."""
+
+    def rotl(x: Any, d: int) -> Any:
+        return jax.lax.shift_left(x, jnp.uint32(d)) | jax.lax.shift_right_logical(
+            x, jnp.uint32(32 - d)
+        )
+
+    ks = (k1, k2, k1 ^ k2 ^ jnp.uint32(0x1BD11BDA))
+    x1, x2 = x1 + ks[0], x2 + ks[1]
+    for i in range(5):
+        for r in _ROTATIONS[i % 2]:
+            x1 = x1 + x2
+            x2 = x1 ^ rotl(x2, r)
+        x1 = x1 + ks[(i + 1) % 3]
+        x2 = x2 + ks[(i + 2) % 3] + jnp.uint32(i + 1)
+    return x1, x2
+
+
+def _brush_force_threefry(p: Any, key: Any, k: Any) -> Any:
+    """``disturbance.brush_force`` with fold_in and uniform written out (the same bits)."""
+    kd = jax.random.key_data(key)
+    a, b = _threefry2x32(kd[0], kd[1], jnp.uint32(0), jnp.asarray(k).astype(jnp.uint32))
+    b1, b2 = _threefry2x32(a, b, jnp.zeros(2, jnp.uint32), jnp.arange(2, dtype=jnp.uint32))
+    bits = jax.lax.shift_right_logical(b1 ^ b2, jnp.uint32(9)) | jnp.uint32(0x3F800000)
+    unit = jax.lax.bitcast_convert_type(bits, jnp.float32) - jnp.float32(1.0)
+    unit = jax.lax.max(jnp.float32(-1.0), unit * jnp.float32(2.0) + jnp.float32(-1.0))
+    dtype = jnp.result_type(p.pressing_force)
+    return unit.astype(dtype) * (p.disturbance_fraction * p.pressing_force)
+
+
+def _integrate_xy_complex(p, s, tau, d, t0, dt, substeps, unroll=SUBSTEP_UNROLL):
+    """``plant.integrate`` with X + iY as one carried number (the same arithmetic)."""
+    h = dt / substeps
+    times = t0 + (0.5 * h) * jnp.arange(2 * substeps + 1, dtype=jnp.result_type(dt))
+    dcm = cm_shift(p, times)
+    stages = (dcm[0:-1:2], dcm[1::2], dcm[2::2])
+
+    def body(carry, dcm_j):
+        z, phi, v, omega = carry
+        state = PlantState(X=jnp.real(z), Y=jnp.imag(z), phi=phi, v=v, omega=omega)
+        new = rk4_step(p, state, tau, d, h, dcm_j)
+        return (jax.lax.complex(new.X, new.Y), new.phi, new.v, new.omega), None
+
+    carry = (jax.lax.complex(s.X, s.Y), s.phi, s.v, s.omega)
+    (z, phi, v, omega), _ = jax.lax.scan(body, carry, stages, unroll=unroll)
+    return PlantState(X=jnp.real(z), Y=jnp.imag(z), phi=phi, v=v, omega=omega)
+
+
+def _parse(variant: str, batch: int) -> tuple[bool, int, dict[str, Any], set[str], int]:
+    libm, unroll, opts, flags = False, SUBSTEP_UNROLL, {}, set()
     for part in variant.split("+"):
         if part == "base":
             continue
         if part == "libm":
             libm = True
+        elif part in ("threefry", "xy-complex"):
+            flags.add(part)
+        elif part.startswith("batch="):
+            batch = int(part.split("=", 1)[1])
         elif part.startswith("unroll="):
             unroll = int(part.split("=", 1)[1])
         elif part.startswith("opt:"):
@@ -51,7 +116,7 @@ def _parse(variant: str) -> tuple[bool, int, dict[str, Any]]:
                 opts[key] = int(value)
         else:
             raise SystemExit(f"unknown variant part {part!r}")
-    return libm, unroll, opts
+    return libm, unroll, opts, flags, batch
 
 
 def main() -> None:
@@ -67,19 +132,26 @@ def main() -> None:
     cfg = load_study(a.study)
     cfg = dataclasses.replace(cfg, time=dataclasses.replace(cfg.time, horizon=a.horizon))
     grid, c, dtype = mc.time_grid(cfg), cfg.controller(a.controller), mc.dtype_of(cfg)
-    keys, draws = mc._study_draws(cfg, np.arange(a.batch))
-    args = (
-        mc.plant_batch(cfg, draws, a.batch),
-        mc.controller_params(cfg, c),
-        mc.cast(cfg.reference, dtype),
-        keys,
-        mc.sensor_params(cfg),
-    )
+
+    def batch_args(n: int) -> tuple:
+        keys, draws = mc._study_draws(cfg, np.arange(n))
+        return (
+            mc.plant_batch(cfg, draws, n),
+            mc.controller_params(cfg, c),
+            mc.cast(cfg.reference, dtype),
+            keys,
+            mc.sensor_params(cfg),
+        )
+
     fast_sincos = trig.sincos
-    exes, outs = {}, {}
+    brush_force, integrate = _rollout.brush_force, _rollout.integrate
+    exes, outs, args_of, size = {}, {}, {}, {}
     for v in a.variants:
-        libm, unroll, opts = _parse(v)
+        libm, unroll, opts, flags, size[v] = _parse(v, a.batch)
+        args = args_of[v] = batch_args(size[v])
         trig.sincos = (lambda x: (jnp.sin(x), jnp.cos(x))) if libm else fast_sincos
+        _rollout.brush_force = _brush_force_threefry if "threefry" in flags else brush_force
+        _rollout.integrate = _integrate_xy_complex if "xy-complex" in flags else integrate
         jax.clear_caches()
 
         def program(*xs: Any, unroll: int = unroll) -> Any:
@@ -90,16 +162,18 @@ def main() -> None:
         print(f"{v}: compiled in {time.perf_counter() - t0:.2f} s", flush=True)
         outs[v] = jax.block_until_ready(exes[v](*args))[0]
     trig.sincos = fast_sincos
+    _rollout.brush_force, _rollout.integrate = brush_force, integrate
     best = dict.fromkeys(a.variants, float("inf"))
     for _ in range(a.repeat):
         for v in a.variants:
             t0 = time.perf_counter()
-            jax.block_until_ready(exes[v](*args))
+            jax.block_until_ready(exes[v](*args_of[v]))
             best[v] = min(best[v], time.perf_counter() - t0)
-    steps = a.batch * grid.n_steps * grid.substeps
     first = a.variants[0]
     for v in a.variants:
-        pairs = [(np.asarray(x), np.asarray(y)) for x, y in zip(outs[v], outs[first])]
+        steps = size[v] * grid.n_steps * grid.substeps
+        n = min(size[v], size[first])
+        pairs = [(np.asarray(x)[:n], np.asarray(y)[:n]) for x, y in zip(outs[v], outs[first])]
         same = all(np.array_equal(x, y) for x, y in pairs)
         rel = max(
             float(np.nanmax(np.abs(x - y) / np.maximum(np.abs(y), 1e-300)))
@@ -109,7 +183,8 @@ def main() -> None:
         bits = "bitwise equal" if same else f"largest relative difference {rel:.1e}"
         print(
             f"{v:40s} {best[v]:.4f} s  {steps / best[v]:.3e} RK4 steps/s  "
-            f"{best[first] / best[v]:.2f}x  {bits}"
+            f"{steps / best[v] / (size[first] * grid.n_steps * grid.substeps / best[first]):.2f}x"
+            f"  {bits}"
         )
 
 
