@@ -55,6 +55,7 @@ __all__ = [
     "run_traces",
     "defined_metrics",
     "run_nominal_and_traces",
+    "run_chunk",
     "piece_size",
 ]
 
@@ -275,29 +276,63 @@ def run_nominal_and_traces(
         ({controller: (metrics: name -> scalar, signals: name -> [K])},
          {controller: signals: name -> [n_trace, K]}; empty when n_trace is 0).
     """
-    idx = np.concatenate([[NOMINAL_INDEX], np.arange(n_trace)]).astype(np.uint32)
-    disturbance_keys, draws = _study_draws(config, idx)
-    for name, v in draws.items():  # the nominal row runs the nominal plant
-        v[0] = getattr(config.plant, name)
+    _, side = run_chunk(
+        config, controllers, np.zeros(0, np.int64), n_trace=n_trace, batch_like=batch_like
+    )
+    return side
+
+
+def run_chunk(
+    config: StudyConfig,
+    controllers: Any,
+    indices: np.ndarray,
+    *,
+    pad_to: int = 0,
+    batch_like: int = 0,
+    n_trace: int | None = None,
+) -> tuple[dict[str, tuple[dict[str, np.ndarray], np.ndarray]], tuple[dict, dict] | None]:
+    """:func:`run_samples` of every controller on samples ``indices``, all their pieces
+    dispatched over the devices together; with ``n_trace`` given, the nominal run and the
+    traces of samples 0..n_trace-1 (:func:`run_nominal_and_traces`) ride in the same batch.
+
+    A sample's result does not depend on the batch it runs in (docs/performance.md), so the
+    extra rows change no bit of the samples' results, nor theirs; a study puts them in its
+    last chunk's padding, where they cost no engine time.
+
+    Returns:
+        ({controller: (metrics: name -> [n], float32 e_pos [n, K])},
+         run_nominal_and_traces's pair, or None without ``n_trace``).
+    """
+    indices = np.asarray(indices, np.int64).reshape(-1)
+    m = len(indices)
+    extra = [] if n_trace is None else [NOMINAL_INDEX, *range(n_trace)]
+    disturbance_keys, draws = _study_draws(config, np.concatenate([indices, extra]))
+    if n_trace is not None:
+        for name, v in draws.items():  # the nominal row runs the nominal plant
+            v[m] = getattr(config.plant, name)
     outs = _evaluate_many(
         config,
         controllers,
         draws,
         disturbance_keys,
-        pad_to=0,
+        pad_to=pad_to,
         batch_like=batch_like,
         observe=_signals_and_e_pos,
     )
-    nominal, traces = {}, {}
-    for c, (m, (sig, _)) in zip(controllers, outs):
-        c = config.controller(c).name
+    samples, nominal, traces = {}, {}, {}
+    for c, (met, (sig, e_pos)) in zip(controllers, outs):
+        c, metrics = config.controller(c).name, defined_metrics(met)
+        if m:
+            samples[c] = ({k: v[:m] for k, v in metrics.items()}, e_pos[:m])
+        if n_trace is None:
+            continue
         nominal[c] = (
-            {k: v[0] for k, v in defined_metrics(m).items()},
-            {k: v[0] for k, v in zip(SIGNAL_NAMES, sig)},
+            {k: v[m] for k, v in metrics.items()},
+            {k: v[m] for k, v in zip(SIGNAL_NAMES, sig)},
         )
         if n_trace:
-            traces[c] = {k: v[1:] for k, v in zip(SIGNAL_NAMES, sig)}
-    return nominal, traces
+            traces[c] = {k: v[m + 1 :] for k, v in zip(SIGNAL_NAMES, sig)}
+    return samples, (None if n_trace is None else (nominal, traces))
 
 
 # Each device call's batch is a multiple of this. XLA's CPU kernels for a batch of 1 or 4

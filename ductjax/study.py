@@ -292,17 +292,27 @@ def _run_study(
     n_trace = config.n_trace
     need_nominal = lead and not partial.has("nominal")
     need_traces = lead and bool(n_trace) and not partial.has("traces")
-    if need_nominal or need_traces:
-        # One batch per controller, on the chunks' compiled program (docs/performance.md).
-        t0 = time.perf_counter()
-        nominal, traces = mc.run_nominal_and_traces(
-            config, controllers, n_trace if need_traces else 0, batch_like=min(chunk, n)
-        )
-        seconds = time.perf_counter() - t0
+    n_side = (n_trace if need_traces else 0) if need_nominal or need_traces else None
+
+    def save_side(nominal: dict, traces: dict, seconds: float) -> None:
         if need_nominal:
             partial.save_nominal(nominal, seconds=seconds)
         if need_traces:
             partial.save_traces(traces, seconds=0.0 if need_nominal else seconds)
+
+    # The nominal run and the traces ride in the padding of this session's last chunk when
+    # they fit there (one process only), and otherwise run first in a batch of their own; on
+    # the chunks' compiled program either way (docs/performance.md).
+    last = _last_chunk(gaps, chunk) if n_side is not None and not several else None
+    if last is not None and last[1] - last[0] + 1 + n_side > min(chunk, n):
+        last = None
+    if n_side is not None and last is None:
+        t0 = time.perf_counter()
+        save_side(
+            *mc.run_nominal_and_traces(config, controllers, n_side, batch_like=min(chunk, n)),
+            seconds=time.perf_counter() - t0,
+        )
+        n_side = None
 
     crit = config.study.stop_when
     stop_at, reason = None, ""
@@ -325,7 +335,8 @@ def _run_study(
     try:
         for start, stop in iter_chunks(gaps, chunk):
             t0 = time.perf_counter()
-            results = _chunk_results(config, start, stop)
+            side_here = n_side if (start, stop) == last else None
+            results, side = _chunk_results(config, start, stop, side_here)
             note, decided = "", None
             if lead:
                 partial.save_chunk(
@@ -336,6 +347,9 @@ def _run_study(
                     {c: e for c, (_, e) in results.items()} if config.study.store_errors else None,
                     seconds=time.perf_counter() - t0,
                 )
+                if side is not None:
+                    save_side(*side, seconds=0.0)
+                    n_side = None
                 if crit is not None:
                     decided, note = _stop_after(config, partial, stop)
                 if bar is not None:
@@ -353,6 +367,12 @@ def _run_study(
             bar.close()
     if not lead:
         return out
+    if n_side is not None:  # stopped (stop_when) before the chunk that was to carry them
+        t0 = time.perf_counter()
+        save_side(
+            *mc.run_nominal_and_traces(config, controllers, n_side, batch_like=min(chunk, n)),
+            seconds=time.perf_counter() - t0,
+        )
 
     root = {}
     if config.study.sampling == "sobol":
@@ -481,23 +501,33 @@ def verdict_groups(
     return {"requirements": tree}
 
 
+def _last_chunk(gaps: list[tuple[int, int]], chunk: int) -> tuple[int, int] | None:
+    """The last (start, stop) :func:`iter_chunks` gives, or None when it gives none."""
+    if not gaps:
+        return None
+    start, stop = gaps[-1]
+    first = start + (stop - start - 1) // chunk * chunk
+    return first, min(first + chunk, stop)
+
+
 def _chunk_results(
-    config: StudyConfig, start: int, stop: int
-) -> dict[str, tuple[dict[str, np.ndarray], np.ndarray]] | None:
-    """controller -> (metrics, e_pos) of samples [start, stop); ``None`` on processes other
-    than 0, which compute their share and hand it to process 0."""
+    config: StudyConfig, start: int, stop: int, n_trace: int | None = None
+) -> tuple[dict[str, tuple[dict[str, np.ndarray], np.ndarray]] | None, tuple | None]:
+    """(controller -> (metrics, e_pos) of samples [start, stop), the nominal run and traces
+    when ``n_trace`` is given (one process only: see :func:`ductjax.montecarlo.run_chunk`));
+    the first is ``None`` on processes other than 0, which compute their share and hand it to
+    process 0."""
     # Pad a short last chunk to the full chunk's shape (one compiled program), but never past
     # the study: a chunk_size above n_samples would only be padding.
     chunk = min(config.study.chunk_size, config.study.n_samples)
     if jax.process_count() == 1:
         idx = np.arange(start, stop)
-        return {
-            c.name: mc.run_samples(config, c, idx, pad_to=chunk, batch_like=chunk)
-            for c in config.controllers()
-        }
+        return mc.run_chunk(
+            config, config.controllers(), idx, pad_to=chunk, batch_like=chunk, n_trace=n_trace
+        )
     idx, n_real, pad_to = distributed.share(start, stop, chunk)
     mine = {
         c.name: mc.run_samples(config, c, idx, pad_to=pad_to, batch_like=pad_to)
         for c in config.controllers()
     }
-    return distributed.gather_to_0(mine, n_real)
+    return distributed.gather_to_0(mine, n_real), None

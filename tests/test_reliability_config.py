@@ -203,11 +203,11 @@ def test_a_chunk_is_never_padded_past_the_study(monkeypatch):
     """chunk_size = 1e9 with 16 samples: the device batch is the 16 samples, not 1e9."""
     seen = []
 
-    def record(config, controller, indices, pad_to=0, batch_like=0):
+    def record(config, controllers, indices, pad_to=0, batch_like=0, n_trace=None):
         seen.append((len(indices), max(pad_to, batch_like)))
         return {}, None
 
-    monkeypatch.setattr(mc, "run_samples", record)
+    monkeypatch.setattr(mc, "run_chunk", record)
     cfg = load_study({"study": {"n_samples": 16, "chunk_size": 10**9}})
     study._chunk_results(cfg, 0, 16)
     assert seen and all(pad_to <= 16 for _, pad_to in seen), seen
@@ -227,7 +227,7 @@ def test_padding_leaves_the_metrics_bitwise_unchanged():
     """The chunk that is no longer padded to chunk_size gives the same bits as the padded one
     (the results of existing studies do not change)."""
     cfg = load_study({"study": {"n_samples": 16, "chunk_size": 10**9}, "time": {"horizon": 0.5}})
-    small = study._chunk_results(cfg, 0, 16)
+    small, _ = study._chunk_results(cfg, 0, 16)
     for c in cfg.study.controllers:
         ref, e = mc.run_samples(cfg, c, np.arange(16), pad_to=256)
         for m in METRIC_NAMES:

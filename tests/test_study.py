@@ -346,3 +346,81 @@ def test_a_partial_directory_without_its_stamp_is_started_afresh(tmp_path):
         progress=False,
     )
     assert ductjax.open_results(out).attrs["n_samples"] == 8
+
+
+@pytest.mark.parametrize(
+    "n, chunk, stop_when, own_batch",
+    [
+        (10, 8, None, False),  # 2 samples + nominal + 3 traces fit the last chunk's padding
+        (16, 8, None, True),  # the last chunk is full: they run first, in a batch of their own
+        # they would fit the last chunk, but the study stops after its first: they run after
+        (36, 8, {"metric": "pos_rms", "ci_halfwidth": 10.0}, True),
+    ],
+)
+def test_nominal_and_traces_are_the_same_wherever_they_run(
+    tmp_path, monkeypatch, n, chunk, stop_when, own_batch
+):
+    from ductjax import montecarlo as mc
+
+    study = {
+        "study": {"name": "s", "n_samples": n, "chunk_size": chunk, "trace_samples": 3},
+        "time": {"horizon": 0.5, "control_dt": 0.02, "substeps": 2},
+    }
+    if stop_when is not None:
+        study["study"]["stop_when"] = stop_when
+    batches, own = [], mc.run_nominal_and_traces
+    monkeypatch.setattr(
+        mc, "run_nominal_and_traces", lambda *a, **k: batches.append(1) or own(*a, **k)
+    )
+    res = ductjax.open_results(ductjax.run_study(study, out=tmp_path / "s.h5", progress=False))
+    assert len(batches) == int(own_batch)
+    assert (res.attrs.get("stop_reason") is not None) == (stop_when is not None)
+    # References that share no code with the study's batches: the nominal run built by hand
+    # (the nominal plant, the reserved key), the traces and samples through run_samples.
+    config = ductjax.load_study(study)
+    key = mc.sample_keys(config.study.seed, np.array([mc.NOMINAL_INDEX], np.uint32))[1]
+    plant = {u.name: np.array([getattr(config.plant, u.name)]) for u in config.uncertainty}
+    n_used = len(res.metrics["backstepping"]["status"])
+    assert n_used == (8 if stop_when else n)
+    for c in config.controller_names:
+        m, (signals, _) = mc.evaluate(
+            config, c, plant, key, batch_like=chunk, observe=mc._signals_and_e_pos
+        )
+        traces = mc.run_traces(config, c, np.arange(3), batch_like=chunk)
+        for k, v in zip(SIGNAL_NAMES, signals):
+            np.testing.assert_array_equal(res.nominal[c]["signals"][k], v[0], err_msg=k)
+            np.testing.assert_array_equal(res.traces[c][k], traces[k], err_msg=k)
+        for k, v in zip(METRIC_NAMES, m):
+            np.testing.assert_array_equal(res.nominal[c]["metrics"][k], v[0], err_msg=k)
+        ref, _ = mc.run_samples(config, c, np.arange(n_used), batch_like=chunk)
+        for k in METRIC_NAMES:
+            np.testing.assert_array_equal(res.metrics[c][k], ref[k], err_msg=k)
+
+
+def test_a_kill_before_the_carried_nominal_is_saved_resumes_to_the_same_file(tmp_path):
+    """The last chunk is committed, then the process dies before /nominal and /traces are:
+    the resumed run computes them in a batch of their own, and the file is bitwise the one
+    an uninterrupted run writes."""
+    study = {
+        "study": {"name": "s", "n_samples": 10, "chunk_size": 8, "trace_samples": 3},
+        "time": {"horizon": 0.5, "control_dt": 0.02, "substeps": 2},
+    }
+    whole = ductjax.run_study(study, out=tmp_path / "whole.h5", progress=False)
+
+    def die(self, *a, **k):
+        raise KeyboardInterrupt  # as a kill would, after save_chunk and before the save
+
+    out = tmp_path / "resumed.h5"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(store.PartialStore, "save_nominal", die)
+        with pytest.raises(KeyboardInterrupt):
+            ductjax.run_study(study, out=out, progress=False)
+    assert not out.exists()
+    ductjax.run_study(study, out=out, progress=False)
+    a, b = ductjax.open_results(whole), ductjax.open_results(out)
+    for c in a.controllers:
+        for k in SIGNAL_NAMES:
+            np.testing.assert_array_equal(a.nominal[c]["signals"][k], b.nominal[c]["signals"][k])
+            np.testing.assert_array_equal(a.traces[c][k], b.traces[c][k])
+        for k in METRIC_NAMES:
+            np.testing.assert_array_equal(a.metrics[c][k], b.metrics[c][k])
