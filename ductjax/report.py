@@ -1160,43 +1160,52 @@ def draw_in_processes(draw: Callable[[int], Any], n: int, processes: int | None 
 
     Drawing is single-threaded Python (matplotlib's layout and Agg rendering take most of a
     report's time), so on Linux with several cores the figures are shared with forked
-    copies of this process: each takes the next undrawn figure from a shared counter, and
-    says through a pipe which ones it finished. The children inherit the figures' data
-    (nothing is pickled) and touch neither JAX nor the results file; they leave with
-    ``os._exit``. Whatever a child did not report finished (it failed or was killed) is
-    drawn here, in this process, afterwards, so an error surfaces as it would without the
-    children and no figure is ever missing. With ``processes`` 1, on another platform or
-    without ``os.fork``, everything is drawn here, in order.
+    copies of this process. The figure numbers wait in a pipe, each process reads the next
+    one (a 4-byte read from a pipe is atomic, so no lock is held that a dying child could
+    keep), and each child says through a pipe of its own which figures it finished. The
+    children inherit the figures' data (nothing is pickled), touch neither JAX nor the
+    results file, run with SIGINT and SIGTERM blocked (an interrupt is this process's to
+    handle: it then kills them) and leave with ``os._exit``. Whatever a child did not
+    report finished (it failed or was killed) is drawn here, afterwards, so an error
+    surfaces as it would without the children and no figure is ever missing. With
+    ``processes`` 1, on another platform or without ``os.fork``, everything is drawn here,
+    in order.
 
     Args:
         draw: draws figure i and writes its file.
-        n: the number of figures.
+        n: the number of figures (at most 16384, what the pipe holds).
         processes: at most this many processes in all, this one included; None: one per
             core this process may run on.
+
+    Raises:
+        ValueError: ``processes`` is not a positive int.
     """
     import sys
     import warnings
 
+    if processes is not None and (
+        not isinstance(processes, int) or isinstance(processes, bool) or processes < 1
+    ):
+        raise ValueError(f"processes: must be a positive int or None, got {processes!r}")
     want = _usable_cores() if processes is None else processes
     workers = min(want, n) - 1
-    if workers < 1 or sys.platform != "linux" or not hasattr(os, "fork"):
+    if workers < 1 or sys.platform != "linux" or not hasattr(os, "fork") or n > 16384:
         for i in range(n):
             draw(i)
         return
-    import multiprocessing
+    import contextlib
     import signal
     import struct
 
-    ctx = multiprocessing.get_context("fork")
-    counter = ctx.RawValue("i", 0)
-    lock = ctx.Lock()
+    queue, fill = os.pipe()
+    os.write(fill, struct.pack(f"{n}i", *range(n)))
+    os.close(fill)  # before any fork: a read past the last figure then returns b""
 
-    def take() -> int:
-        with lock:
-            i = counter.value
-            counter.value = i + 1
-        return i
+    def take() -> int | None:
+        data = os.read(queue, 4)
+        return struct.unpack("i", data)[0] if data else None
 
+    quiet = {signal.SIGINT, signal.SIGTERM}
     sys.stdout.flush()
     sys.stderr.flush()
     children: list[tuple[int, int]] = []  # (pid, read end of its pipe)
@@ -1205,40 +1214,59 @@ def draw_in_processes(draw: Callable[[int], Any], n: int, processes: int | None 
     try:
         for _ in range(workers):
             r, w = os.pipe()
-            with warnings.catch_warnings():
-                # JAX warns at every fork of a process that started its backend; the child
-                # never calls JAX.
-                warnings.simplefilter("ignore", RuntimeWarning)
-                warnings.simplefilter("ignore", DeprecationWarning)
-                pid = os.fork()
-            if pid == 0:  # the child: draw, report each finished figure, never return
-                status = 0
-                try:
+            pid = -1
+            mask = signal.pthread_sigmask(signal.SIG_BLOCK, quiet)
+            try:
+                with warnings.catch_warnings():
+                    # JAX warns at every fork of a process that started its backend; the
+                    # child never calls JAX.
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    warnings.simplefilter("ignore", DeprecationWarning)
+                    pid = os.fork()
+                if pid == 0:  # the child: draw, report each finished figure, never return
+                    status = 0
+                    try:
+                        os.close(r)
+                        while (i := take()) is not None:
+                            draw(i)
+                            os.write(w, struct.pack("i", i))
+                    except BaseException:  # the parent draws what is left, and raises there
+                        status = 1
+                    os._exit(status)
+            finally:  # in this process only (the child left with os._exit), and also when
+                # an interrupt lands between the fork and here: the child is recorded
+                signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+                os.close(w)
+                if pid > 0:
+                    children.append((pid, r))
+                else:  # the fork failed
                     os.close(r)
-                    while (i := take()) < n:
-                        draw(i)
-                        os.write(w, struct.pack("i", i))
-                except BaseException:  # the parent draws what is left, and raises there
-                    status = 1
-                os._exit(status)
-            os.close(w)
-            children.append((pid, r))
-        while (i := take()) < n:
+        while (i := take()) is not None:
             draw(i)
             mine.add(i)
     except BaseException:
         for pid, _ in children:
-            try:
-                os.kill(pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
         raise
     finally:
-        for pid, r in children:
+        os.close(queue)
+        interrupted = None
+        for pid, r in children:  # every child is waited for, even if interrupted meanwhile
             with os.fdopen(r, "rb") as fh:
-                data = fh.read()
+                data = b""
+                while True:
+                    try:
+                        data += fh.read()
+                        os.waitpid(pid, 0)
+                        break
+                    except KeyboardInterrupt as exc:
+                        interrupted = exc
+                        with contextlib.suppress(ProcessLookupError):
+                            os.kill(pid, signal.SIGKILL)
             done.update(struct.unpack(f"{len(data) // 4}i", data[: len(data) // 4 * 4]))
-            os.waitpid(pid, 0)
+        if interrupted is not None:
+            raise interrupted
     for i in sorted(set(range(n)) - done - mine):  # a child's that it did not finish
         draw(i)
 

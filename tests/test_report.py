@@ -3,6 +3,7 @@
 import base64
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -201,6 +202,61 @@ def test_figures_a_child_did_not_finish_are_drawn_here(tmp_path, how):
     lines = {int(f.name): f.read_text().split() for f in tmp_path.iterdir()}
     assert sorted(lines) == list(range(8))
     assert all(v == [str(parent)] for v in lines.values()), lines
+
+
+def test_a_child_that_dies_holding_the_next_figure_leaves_it_to_this_process(tmp_path):
+    # A child killed right after taking its figure (with no lock to leave held) must not
+    # hang the others: the figure is drawn here.
+    draw, parent = _pid_drawer(tmp_path, lambda i: os.kill(os.getpid(), signal.SIGKILL))
+    draw_in_processes(draw, 6, processes=2)
+    assert sorted(int(f.name) for f in tmp_path.iterdir()) == list(range(6))
+
+
+_CTRL_C = """
+import os, signal, sys, time
+import jax
+from ductjax.report import draw_in_processes
+
+jax.numpy.ones(3).block_until_ready()  # as in ductjax run: JAX's threads are up
+
+def draw(i):
+    if i == 2:
+        os.killpg(os.getpgrp(), signal.SIGINT)  # a Ctrl-C: the whole process group
+    time.sleep(0.2)
+
+try:
+    draw_in_processes(draw, 20, processes=3)
+except KeyboardInterrupt:
+    try:
+        os.waitpid(-1, os.WNOHANG)
+    except ChildProcessError:
+        sys.exit(0)  # interrupted, and every child was waited for
+    sys.exit("a child was left behind")
+sys.exit("no KeyboardInterrupt")
+"""
+
+
+@pytest.mark.parametrize("attempt", range(3))
+def test_an_interrupt_reaches_this_process_and_ends_the_children(attempt):
+    # SIGINT to the whole process group (in a session of its own, so that the signal stays
+    # there): the children ignore it, the parent raises KeyboardInterrupt and waits for
+    # every child first.
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run(
+        [sys.executable, "-c", _CTRL_C],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        start_new_session=True,
+    )
+    assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.parametrize("bad", [0, -1, 2.0, True, "2"])
+def test_processes_must_be_a_positive_int(bad):
+    with pytest.raises(ValueError, match="processes"):
+        draw_in_processes(lambda i: None, 3, processes=bad)
 
 
 def test_a_figure_that_cannot_be_drawn_raises_here(tmp_path):
