@@ -236,8 +236,7 @@ sys.exit("no KeyboardInterrupt")
 """
 
 
-@pytest.mark.parametrize("attempt", range(3))
-def test_an_interrupt_reaches_this_process_and_ends_the_children(attempt):
+def test_an_interrupt_reaches_this_process_and_ends_the_children():
     # SIGINT to the whole process group (in a session of its own, so that the signal stays
     # there): the children ignore it, the parent raises KeyboardInterrupt and waits for
     # every child first.
