@@ -300,6 +300,11 @@ def _run_study(
         if need_traces:
             partial.save_traces(traces, seconds=0.0 if need_nominal else seconds)
 
+    def run_side_alone() -> None:  # in a batch of their own
+        t0 = time.perf_counter()
+        side = mc.run_nominal_and_traces(config, controllers, n_side, batch_like=min(chunk, n))
+        save_side(*side, seconds=time.perf_counter() - t0)
+
     # The nominal run and the traces ride in the padding of this session's last chunk when
     # they fit there (one process only), and otherwise run first in a batch of their own; on
     # the chunks' compiled program either way (docs/performance.md).
@@ -307,11 +312,7 @@ def _run_study(
     if last is not None and last[1] - last[0] + 1 + n_side > min(chunk, n):
         last = None
     if n_side is not None and last is None:
-        t0 = time.perf_counter()
-        save_side(
-            *mc.run_nominal_and_traces(config, controllers, n_side, batch_like=min(chunk, n)),
-            seconds=time.perf_counter() - t0,
-        )
+        run_side_alone()
         n_side = None
 
     crit = config.study.stop_when
@@ -368,11 +369,7 @@ def _run_study(
     if not lead:
         return out
     if n_side is not None:  # stopped (stop_when) before the chunk that was to carry them
-        t0 = time.perf_counter()
-        save_side(
-            *mc.run_nominal_and_traces(config, controllers, n_side, batch_like=min(chunk, n)),
-            seconds=time.perf_counter() - t0,
-        )
+        run_side_alone()
 
     root = {}
     if config.study.sampling == "sobol":
