@@ -352,7 +352,6 @@ def group_figures(
 ) -> list[Path]:
     """Write the figures of one optional group ("sensitivity" or "tuning") on their own, for
     the commands that compute that group; the report draws the same ones."""
-    from ductjax.plots import save_figure
 
     if name == "sensitivity":
         specs = _sensitivity_figures(tree)
@@ -364,9 +363,7 @@ def group_figures(
         specs = _tuning_figures(tree, metric)
     else:
         raise ValueError(name)
-    paths = [Path(out_dir) / f"{s.name}.{fmt}" for s in specs]
-    draw_in_processes(lambda i: save_figure(specs[i].draw(), paths[i]), len(specs))
-    return paths
+    return _save_figures(specs, Path(out_dir), fmt)
 
 
 def _worst_case_figures(results) -> list[FigureSpec]:
@@ -1125,7 +1122,6 @@ def write_figures_and_page(
 
     ``processes``: how many processes draw the figures (see :func:`draw_in_processes`);
     None: one per core this process may run on."""
-    from ductjax.plots import save_figure
     from ductjax.store import open_results, remove_stale_temporaries, replacing
 
     if fmt not in FORMATS:
@@ -1139,9 +1135,7 @@ def write_figures_and_page(
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         specs = report_figures(results)
-        paths = [out_dir / f"{s.name}.{fmt}" for s in specs]
-        draw_in_processes(lambda i: save_figure(specs[i].draw(), paths[i]), len(specs), processes)
-        written = list(zip(specs, paths))
+        written = list(zip(specs, _save_figures(specs, out_dir, fmt, processes)))
         page = out_dir / "report.html"
         remove_stale_temporaries(page)  # of reports killed before they were renamed
         with replacing(page) as tmp:
@@ -1149,6 +1143,17 @@ def write_figures_and_page(
     except OSError as exc:
         raise StudyError(f"{out_dir}: cannot write the report: {exc.strerror or exc}") from exc
     return page, [p for _, p in written]
+
+
+def _save_figures(
+    specs: list[FigureSpec], out_dir: Path, fmt: str, processes: int | None = None
+) -> list[Path]:
+    """Draw each figure into ``out_dir/<name>.<fmt>`` (:func:`draw_in_processes`); their paths."""
+    from ductjax.plots import save_figure
+
+    paths = [out_dir / f"{s.name}.{fmt}" for s in specs]
+    draw_in_processes(lambda i: save_figure(specs[i].draw(), paths[i]), len(specs), processes)
+    return paths
 
 
 def _usable_cores() -> int:
