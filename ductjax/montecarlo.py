@@ -305,7 +305,7 @@ def run_chunk(
     """
     indices = np.asarray(indices, np.int64).reshape(-1)
     m = len(indices)
-    extra = [] if n_trace is None else [NOMINAL_INDEX, *range(n_trace)]
+    extra = np.array([] if n_trace is None else [NOMINAL_INDEX, *range(n_trace)], np.int64)
     disturbance_keys, draws = _study_draws(config, np.concatenate([indices, extra]))
     if n_trace is not None:
         for name, v in draws.items():  # the nominal row runs the nominal plant
@@ -322,8 +322,7 @@ def run_chunk(
     samples, nominal, traces = {}, {}, {}
     for c, (met, (sig, e_pos)) in zip(controllers, outs):
         c, metrics = config.controller(c).name, defined_metrics(met)
-        if m:
-            samples[c] = ({k: v[:m] for k, v in metrics.items()}, e_pos[:m])
+        samples[c] = ({k: v[:m] for k, v in metrics.items()}, e_pos[:m])
         if n_trace is None:
             continue
         nominal[c] = (
@@ -498,8 +497,8 @@ def run_samples(
     It runs the same program as :func:`run_traces` (:func:`_signals_and_e_pos`), so a study
     compiles one rollout per controller (docs/performance.md). The draws and the engine
     call each check for float64 (:func:`ductjax.jaxsetup.require_x64`)."""
-    m, (_, e_pos) = _run(config, controller, indices, pad_to, batch_like)
-    return defined_metrics(m), e_pos
+    samples, _ = run_chunk(config, [controller], indices, pad_to=pad_to, batch_like=batch_like)
+    return samples[config.controller(controller).name]
 
 
 def defined_metrics(m: Any) -> dict[str, np.ndarray]:
