@@ -38,7 +38,7 @@ STEPS_PER_SECOND = 1.0e7
 #: i.e. 6.048e12 RK4 steps.
 MAX_SECONDS = 7 * 24 * 3600.0
 
-_LANES, _DEVICE_BATCH = 8, 128  # as in ductjax.montecarlo (padding of a device call)
+_LANES, _DEVICE_BATCH = 8, 512  # as in ductjax.montecarlo (padding of a device call)
 
 
 def _lanes(n: int) -> int:

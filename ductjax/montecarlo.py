@@ -338,16 +338,32 @@ def run_chunk(
 # differ from the general vectorised loop in the last bits (docs/performance.md); from 8 on,
 # every size tried gives the same bits, so chunking never shows.
 _LANES = 8
-#: Largest batch of one device call. CPU time per sample grows with the batch once the
-#: working set leaves the core's cache (docs/performance.md).
-DEVICE_BATCH = 128
+#: Largest batch of one device call. Per sample, a device call of 512 samples ran 1.15x
+#: faster than one of 128, and one of 1024 no faster than 512 (docs/performance.md, "Pieces").
+DEVICE_BATCH = 512
+#: A device call's fixed cost, in samples' worth of engine time: the speed per sample of a
+#: call of b samples went as b / (b + 28) from b = 8 to 512 (docs/performance.md, "Pieces").
+_CALL_COST = 28
 
 
-def piece_size(n: int, n_devices: int) -> int:
-    """Samples per device call for a batch of n: at most :data:`DEVICE_BATCH`, a multiple
-    of 8, and small enough that every device gets a piece."""
-    piece = min(DEVICE_BATCH, -(-max(n, 1) // n_devices))
-    return _LANES * -(-piece // _LANES)
+def piece_size(n: int, n_devices: int, n_programs: int = 1) -> int:
+    """Samples per device call when ``n_programs`` programs (a study's controllers) each run
+    a batch of n samples over ``n_devices`` devices: a multiple of 8, at most
+    :data:`DEVICE_BATCH`.
+
+    With p pieces per program, the n_programs p calls go to the devices in turn, so the
+    busiest device makes ceil(n_programs p / n_devices) of them, each costing its samples
+    plus a fixed cost (:data:`_CALL_COST`). The piece kept makes that shortest (of equals,
+    the largest). It depends on these three numbers only, so calls that give the same ones
+    run one compiled program."""
+    n = max(n, 1)
+
+    def cost(piece: int) -> int:
+        calls = -(-(n_programs * -(-n // piece)) // n_devices)
+        return calls * (piece + _CALL_COST)
+
+    largest = min(DEVICE_BATCH, _LANES * -(-n // _LANES))
+    return min(range(largest, 0, -_LANES), key=cost)  # the first of equals: the largest
 
 
 def evaluate(
@@ -410,7 +426,7 @@ def _evaluate_many(
     devices = jax.local_devices()
     n = len(disturbance_keys)
     size = max(pad_to, n)
-    piece = piece_size(max(size, batch_like), len(devices))
+    piece = piece_size(max(size, batch_like), len(devices), len(controllers))
     n_pieces = -(-size // piece)
     total = piece * n_pieces
     take = np.minimum(np.arange(total), n - 1)  # pad by repeating the last sample

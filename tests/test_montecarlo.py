@@ -1,9 +1,13 @@
 """The batched engine: chunking, common random numbers, single-run equivalence, failures."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ductjax import load_study
 from ductjax import montecarlo as mc
@@ -17,6 +21,11 @@ def test_chunk_size_does_not_change_any_bit(short_study):
     cfg = load_study(short_study(n_samples=20))
     idx = np.arange(20)
     ref, _ = mc.run_samples(cfg, "backstepping_ipd", idx, pad_to=64)
+    # The largest device call: 1024 samples cut into pieces of DEVICE_BATCH (512).
+    assert mc.piece_size(1024, jax.local_device_count()) == mc.DEVICE_BATCH
+    big, _ = mc.run_samples(cfg, "backstepping_ipd", idx, pad_to=1024)
+    for m in METRIC_NAMES:
+        np.testing.assert_array_equal(big[m], ref[m], err_msg=f"{m}, pieces of 512")
     for chunk in (3, 8):
         parts = [
             mc.run_samples(cfg, "backstepping_ipd", idx[i : i + chunk], pad_to=chunk)[0]
@@ -25,6 +34,40 @@ def test_chunk_size_does_not_change_any_bit(short_study):
         for m in METRIC_NAMES:
             got = np.concatenate([p[m] for p in parts])
             np.testing.assert_array_equal(got, ref[m], err_msg=f"{m}, chunk {chunk}")
+
+
+@settings(max_examples=300, deadline=None)
+@given(n=st.integers(1, 5000), n_devices=st.integers(1, 8), n_programs=st.integers(1, 4))
+def test_piece_size_is_the_cheapest_multiple_of_8(n, n_devices, n_programs):
+    """Against every candidate: the busiest device's calls, each its samples plus the fixed
+    cost, made as short as any multiple of 8 up to DEVICE_BATCH makes it; the largest such."""
+    piece = mc.piece_size(n, n_devices, n_programs)
+
+    def span(b):
+        calls = math.ceil(n_programs * math.ceil(n / b) / n_devices)
+        return calls * (b + mc._CALL_COST)
+
+    candidates = range(8, mc.DEVICE_BATCH + 1, 8)
+    best = min(span(b) for b in candidates)
+    assert piece % 8 == 0 and 8 <= piece <= mc.DEVICE_BATCH
+    assert piece <= 8 * math.ceil(n / 8)  # never a call of padding only
+    assert span(piece) == best
+    assert piece == max(b for b in candidates if span(b) == best and b <= 8 * math.ceil(n / 8))
+
+
+def test_a_chunk_of_every_controller_fills_the_devices_in_one_call_each():
+    """paper_mc's chunk: 2 controllers x 256 samples on 2 devices is one call of 256 per
+    device; one controller alone is cut in two; three controllers take pieces of 128."""
+    assert mc.piece_size(256, 2, 2) == 256
+    assert mc.piece_size(256, 2, 1) == 128
+    assert mc.piece_size(256, 2, 3) == 128
+    assert mc.piece_size(4096, 2) == 512
+
+
+def test_the_budget_pads_as_the_engine_does():
+    from ductjax import budget
+
+    assert (budget._LANES, budget._DEVICE_BATCH) == (mc._LANES, mc.DEVICE_BATCH)
 
 
 def test_draws_depend_only_on_seed_and_index(short_study):
