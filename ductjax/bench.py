@@ -40,6 +40,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from ductjax.jaxsetup import usable_cores
 from ductjax.progress import Progress, silent
 
 __all__ = [
@@ -195,7 +196,7 @@ def machine_info() -> dict[str, Any]:
     return {
         "cpu_model": cpu,
         "cores": os.cpu_count(),
-        "usable_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "usable_cores": usable_cores(),
         "platform": platform.platform(),
         "python": platform.python_version(),
         "versions": versions,

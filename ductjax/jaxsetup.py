@@ -40,6 +40,13 @@ def require_x64() -> None:
         raise PrecisionError(_PRECISION_MESSAGE)
 
 
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
 def _user_chose_device_count() -> bool:
     return "JAX_NUM_CPU_DEVICES" in os.environ or "device_count" in os.environ.get("XLA_FLAGS", "")
 
@@ -68,7 +75,7 @@ def configure(*, x64: bool = True, cpu_devices: int | str | None = "all") -> Non
     if cpu_devices == "all":
         if _user_chose_device_count() or not hasattr(os, "sched_getaffinity"):
             return
-        n = len(os.sched_getaffinity(0))
+        n = usable_cores()
     elif isinstance(cpu_devices, int) and not isinstance(cpu_devices, bool) and cpu_devices > 0:
         n = cpu_devices
     else:

@@ -1156,10 +1156,6 @@ def _save_figures(
     return paths
 
 
-def _usable_cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
-
-
 def draw_in_processes(draw: Callable[[int], Any], n: int, processes: int | None = None) -> None:
     """Call ``draw(i)`` once for each i in 0 .. n-1, over up to ``processes`` processes.
 
@@ -1192,7 +1188,9 @@ def draw_in_processes(draw: Callable[[int], Any], n: int, processes: int | None 
         not isinstance(processes, int) or isinstance(processes, bool) or processes < 1
     ):
         raise ValueError(f"processes: must be a positive int or None, got {processes!r}")
-    want = _usable_cores() if processes is None else processes
+    from ductjax.jaxsetup import usable_cores
+
+    want = usable_cores() if processes is None else processes
     workers = min(want, n) - 1
     if workers < 1 or sys.platform != "linux" or not hasattr(os, "fork") or n > 16384:
         for i in range(n):

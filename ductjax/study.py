@@ -11,6 +11,8 @@ import contextlib
 import os
 import time
 from collections.abc import Callable, Iterator, Mapping
+from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -19,7 +21,7 @@ import numpy as np
 from ductjax import budget, distributed, store
 from ductjax import montecarlo as mc
 from ductjax.config import StudyConfig, StudyError, load_study
-from ductjax.jaxsetup import require_x64
+from ductjax.jaxsetup import require_x64, usable_cores
 from ductjax.metrics import METRIC_NAMES, STATUS_OK
 from ductjax.progress import Progress
 
@@ -125,29 +127,28 @@ def summarize_metrics(
     from ductjax import stats
 
     seed = config.study.seed
-    summary: dict[str, dict[str, dict]] = {}
+    names = [c for c in config.controller_names if c in metrics]
+    jobs: dict[tuple, Callable[[], dict]] = {}
     for ci, c in enumerate(metrics):
         ok = metrics[c]["status"] == STATUS_OK
-        summary[c] = {
-            m: stats.summarize(metrics[c][m], ok, np.random.default_rng([seed, ci, mi]))
-            for mi, m in enumerate(SUMMARY_METRICS)
-        }
+        for mi, m in enumerate(SUMMARY_METRICS):
+            rng = np.random.default_rng([seed, ci, mi])
+            jobs["summary", c, m] = partial(stats.summarize, metrics[c][m], ok, rng)
+    for k, c in enumerate(names[1:]):
+        a, b = metrics[names[0]], metrics[c]
+        ok = (a["status"] == STATUS_OK) & (b["status"] == STATUS_OK)
+        for mi, m in enumerate(SUMMARY_METRICS):
+            rng = np.random.default_rng(_paired_seed(seed, mi, k))
+            jobs["paired", c, m] = partial(stats.paired_difference, a[m], b[m], ok, rng)
+    # Each statistic draws from a generator of its own, so computing them side by side gives
+    # the same bits; numpy drops the GIL in the resampling, the bulk of the work (a
+    # 10,000-sample study: 4.6 s in one thread, 2.4 s in two).
+    with ThreadPoolExecutor(max_workers=usable_cores()) as pool:
+        done = dict(zip(jobs, pool.map(lambda job: job(), jobs.values())))
+    summary = {c: {m: done["summary", c, m] for m in SUMMARY_METRICS} for c in metrics}
     if config.study.sampling == "sobol":
         _qmc_intervals(config, metrics, summary)
-    paired: dict[str, dict[str, dict]] = {}
-    names = [c for c in config.controller_names if c in metrics]
-    if not names:
-        return summary, paired
-    a = metrics[names[0]]
-    for k, c in enumerate(names[1:]):
-        b = metrics[c]
-        ok = (a["status"] == STATUS_OK) & (b["status"] == STATUS_OK)
-        paired[c] = {
-            m: stats.paired_difference(
-                a[m], b[m], ok, np.random.default_rng(_paired_seed(seed, mi, k))
-            )
-            for mi, m in enumerate(SUMMARY_METRICS)
-        }
+    paired = {c: {m: done["paired", c, m] for m in SUMMARY_METRICS} for c in names[1:]}
     return summary, paired
 
 

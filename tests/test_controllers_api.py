@@ -286,3 +286,39 @@ def test_every_controller_is_compared_with_the_first_on_the_old_streams():
         np.random.default_rng([5, 99, mi]),
     )
     assert p == want
+
+
+def test_every_summary_cell_is_its_own_stream_whatever_the_threads(monkeypatch):
+    """/summary and /summary/paired are computed side by side in threads: each cell must
+    still be the statistic of its own metric on its own stream, [seed, controller index,
+    metric index] (paired: [seed, 99, metric index]), in one thread or two."""
+    from ductjax import study
+
+    names = ["backstepping", "backstepping_ipd"]
+    cfg = load_study({"study": {"controllers": names, "seed": 7}})
+    rng = np.random.default_rng(3)
+    metrics = {c: {m: rng.normal(size=50) for m in SUMMARY_METRICS} for c in names}
+    for c in names:
+        metrics[c]["status"] = np.zeros(50, np.int8)
+    metrics["backstepping_ipd"]["status"][:4] = 2
+    got = {}
+    for cores in (1, 2):
+        monkeypatch.setattr(study, "usable_cores", lambda cores=cores: cores)
+        got[cores] = summarize_metrics(cfg, metrics)
+    assert got[1] == got[2]
+    summary, paired = got[2]
+    for ci, c in enumerate(names):
+        ok = metrics[c]["status"] == 0
+        for mi, m in enumerate(SUMMARY_METRICS):
+            want = stats.summarize(metrics[c][m], ok, np.random.default_rng([7, ci, mi]))
+            assert summary[c][m] == want, (c, m)
+    assert list(paired) == names[1:]
+    ok = metrics["backstepping_ipd"]["status"] == 0
+    for mi, m in enumerate(SUMMARY_METRICS):
+        want = stats.paired_difference(
+            metrics["backstepping"][m],
+            metrics["backstepping_ipd"][m],
+            ok,
+            np.random.default_rng([7, 99, mi]),
+        )
+        assert paired["backstepping_ipd"][m] == want, m
