@@ -99,6 +99,19 @@ class _Carry(NamedTuple):
     acc: M.Accumulator
 
 
+def _varying(tree: Any, like: Any, floats_only: bool = False) -> Any:
+    """``tree`` with the same values, but varying wherever ``like`` does (under vmap: batched
+    like it); with ``floats_only``, its floating-point leaves only."""
+    same = like == like  # True but for NaN, and where(p, x, x) is x either way
+
+    def vary(x: Any) -> Any:
+        if floats_only and not jnp.issubdtype(jnp.result_type(x), jnp.inexact):
+            return x
+        return jnp.where(same, x, x)
+
+    return jax.tree_util.tree_map(vary, tree)
+
+
 def rollout(
     plant: PlantParams,
     controller: Controller,
@@ -202,6 +215,16 @@ def rollout(
         state=initial_state(path, dtype),
         cstate=controller.init(cparams),
         acc=M.accumulator_init(dtype),
+    )
+    # Under vmap a scan finds which carry leaves vary over the batch by batching its body
+    # until that set stops growing: twice when the carry starts as constants, and so on
+    # down the nested scans. The state, the metrics and the controller's floats vary in any
+    # case, so they vary from the start, and the body is batched once: half the tracing
+    # time, the same program (docs/performance.md). The values are untouched.
+    carry0 = carry0._replace(
+        state=_varying(carry0.state, plant.mass),
+        acc=_varying(carry0.acc, plant.mass),
+        cstate=_varying(carry0.cstate, plant.mass, floats_only=True),
     )
     ks = jnp.arange(n_blocks * every, dtype=jnp.int32).reshape(n_blocks, every)
     # prevent_cse=False is safe inside scan (jax.checkpoint docs) and lets XLA fuse the block.
