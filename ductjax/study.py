@@ -259,7 +259,10 @@ def _check_out(config: StudyConfig, out: Path, overwrite: bool) -> Path | None:
         return None
     if store.has_metrics(out):
         if not overwrite:
-            raise StudyError(f"{out}: already exists; use --overwrite to replace it")
+            left = store.PartialStore(out).dir
+            # A kill after the file was written but before its partial folder was removed.
+            extra = f" (and clear the leftover {left.name}/)" if left.exists() else ""
+            raise StudyError(f"{out}: already exists; use --overwrite to replace it{extra}")
         return None
     return out
 

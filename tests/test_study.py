@@ -424,3 +424,33 @@ def test_a_kill_before_the_carried_nominal_is_saved_resumes_to_the_same_file(tmp
             np.testing.assert_array_equal(a.traces[c][k], b.traces[c][k])
         for k in METRIC_NAMES:
             np.testing.assert_array_equal(a.metrics[c][k], b.metrics[c][k])
+
+
+def test_a_kill_after_the_file_is_written_names_the_leftover_partial(tmp_path):
+    """The results file is complete, then the process dies before the partial folder is
+    removed: a plain rerun refuses in one line that names the leftover folder, and
+    --overwrite writes the same metrics and clears it."""
+    study = {
+        "study": {"name": "s", "n_samples": 8, "chunk_size": 8, "trace_samples": 1},
+        "time": {"horizon": 0.5, "control_dt": 0.02, "substeps": 2},
+    }
+    out = tmp_path / "s.h5"
+
+    def die(self, *a, **k):
+        raise KeyboardInterrupt
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(store.PartialStore, "remove", die)
+        with pytest.raises(KeyboardInterrupt):
+            ductjax.run_study(study, out=out, progress=False)
+    left = tmp_path / "s.h5.partial"
+    assert out.exists() and left.exists()
+    first = ductjax.open_results(out)
+    with pytest.raises(StudyError, match=r"already exists; use --overwrite .*s\.h5\.partial/"):
+        ductjax.run_study(study, out=out, progress=False)
+    ductjax.run_study(study, out=out, overwrite=True, progress=False)
+    assert not left.exists()
+    again = ductjax.open_results(out)
+    for c in first.controllers:
+        for k in METRIC_NAMES:
+            np.testing.assert_array_equal(again.metrics[c][k], first.metrics[c][k])
