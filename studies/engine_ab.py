@@ -17,6 +17,13 @@ A variant is ``base`` (the engine as committed) or ``+``-joined parts:
                     one fused kernel computes both from one sin/cos evaluation per stage
                     (XLA's CPU fusion otherwise recomputes sincos in the X and the Y kernel)
     batch=N         N samples in this variant's call (default ``--batch``)
+    recip-eps       1/friction_eps taken once per control period, before the substep loop,
+                    and multiplied in the smoothed signs (other bits)
+    recip           the same, and 1/mass and 1/inertia too (other bits)
+    barrier         with recip or recip-eps: an optimization_barrier on each tanh
+    tanh-exp        tanh(u) as 1 - 2 / (exp(2u) + 1) (other bits)
+    fakesincos      sin x ~ x, cos x ~ 1 - x^2/2: wrong numbers, sizes what the stage
+                    angles' sin and cos cost
 
 It runs ``montecarlo.batch_rollout`` on the study's first ``batch`` samples on one device
 and prints RK4 steps/s per core, the speed-up over the first variant and whether the
@@ -28,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import importlib
 import time
 from typing import Any
@@ -96,6 +104,69 @@ def _integrate_xy_complex(p, s, tau, d, t0, dt, substeps, unroll=SUBSTEP_UNROLL)
     return PlantState(X=jnp.real(z), Y=jnp.imag(z), phi=phi, v=v, omega=omega)
 
 
+def _tanh_exp(u: Any) -> Any:
+    """tanh(u) as 1 - 2 / (exp(2u) + 1), one exp and one division (other bits)."""
+    return 1.0 - 2.0 / (jnp.exp(2.0 * u) + 1.0)
+
+
+def _integrate_recip(p, s, tau, d, t0, dt, substeps, unroll=SUBSTEP_UNROLL, *, which, barrier):
+    """``plant.integrate`` with divisors of the RK4 stage inverted once per control period,
+    before the substep loop, and multiplied in each stage (other bits): ``which`` is "eps"
+    (the smoothed signs' 1/friction_eps) or "all" (also 1/mass and 1/inertia). ``barrier``
+    puts ``jax.lax.optimization_barrier`` on each tanh, to hold XLA's kernels where the
+    divisions held them. Written for the paper's model (no load transfer)."""
+    h = dt / substeps
+    times = t0 + (0.5 * h) * jnp.arange(2 * substeps + 1, dtype=jnp.result_type(dt))
+    dcm = cm_shift(p, times)
+    stages = (dcm[0:-1:2], dcm[1::2], dcm[2::2])
+    inv_eps = 1.0 / p.friction_eps
+
+    def per_mass(x: Any, m: Any) -> Any:
+        return x * (1.0 / m) if which == "all" else x / m
+
+    def sign(x: Any) -> Any:
+        y = jnp.tanh(x * inv_eps)
+        return jax.lax.optimization_barrier(y) if barrier else y
+
+    def f(s: PlantState, dcm_t: Any) -> PlantState:  # plant.dynamics, term by term
+        half_W = 0.5 * p.track
+        W_R, W_L = half_W + dcm_t, half_W - dcm_t
+        side_load = 0.5 * p.mu_x * p.mass * p.gravity
+        R_R = side_load * sign(s.v + s.omega * W_R)
+        R_L = side_load * sign(s.v - s.omega * W_L)
+        half_L = 0.5 * p.length
+        M_lat = p.mu_y * p.mass * p.gravity * half_L * sign(s.omega * half_L)
+        inv_r = 1.0 / p.wheel_radius
+        force = (tau[0] + tau[1]) * inv_r - (R_R + R_L) + d[0] + d[1]
+        M_r = M_lat + W_R * R_R - W_L * R_L
+        moment = (W_R * tau[0] - W_L * tau[1]) * inv_r - M_r + W_R * d[0] - W_L * d[1]
+        sin_phi, cos_phi = trig.sincos(s.phi)
+        return PlantState(
+            s.v * cos_phi, s.v * sin_phi, s.omega, per_mass(force, p.mass),
+            per_mass(moment, p.inertia),
+        )  # fmt: skip
+
+    def ax(a: Any, x: PlantState, y: PlantState) -> PlantState:
+        return PlantState(*(yi + a * xi for xi, yi in zip(x, y)))
+
+    def body(s: PlantState, dcm_j: Any) -> tuple[PlantState, None]:
+        d0, dh, d1 = dcm_j
+        k1 = f(s, d0)
+        k2 = f(ax(0.5 * h, k1, s), dh)
+        k3 = f(ax(0.5 * h, k2, s), dh)
+        k4 = f(ax(h, k3, s), d1)
+        ks = zip(s, k1, k2, k3, k4)
+        return PlantState(
+            *(x + (h / 6.0) * (a + 2.0 * b + 2.0 * c + e) for x, a, b, c, e in ks)
+        ), None
+
+    s, _ = jax.lax.scan(body, s, stages, unroll=unroll)
+    return s
+
+
+_FLAGS = ("threefry", "xy-complex", "recip", "recip-eps", "barrier", "tanh-exp", "fakesincos")
+
+
 def _parse(variant: str, batch: int) -> tuple[bool, int, dict[str, Any], set[str], int]:
     libm, unroll, opts, flags = False, SUBSTEP_UNROLL, {}, set()
     for part in variant.split("+"):
@@ -103,7 +174,7 @@ def _parse(variant: str, batch: int) -> tuple[bool, int, dict[str, Any], set[str
             continue
         if part == "libm":
             libm = True
-        elif part in ("threefry", "xy-complex"):
+        elif part in _FLAGS:
             flags.add(part)
         elif part.startswith("batch="):
             batch = int(part.split("=", 1)[1])
@@ -143,15 +214,24 @@ def main() -> None:
             mc.sensor_params(cfg),
         )
 
-    fast_sincos = trig.sincos
+    fast_sincos, tanh = trig.sincos, jnp.tanh
     brush_force, integrate = _rollout.brush_force, _rollout.integrate
     exes, outs, args_of, size = {}, {}, {}, {}
     for v in a.variants:
         libm, unroll, opts, flags, size[v] = _parse(v, a.batch)
         args = args_of[v] = batch_args(size[v])
         trig.sincos = (lambda x: (jnp.sin(x), jnp.cos(x))) if libm else fast_sincos
+        if "fakesincos" in flags:
+            trig.sincos = lambda x: (x, 1.0 - 0.5 * x * x)
         _rollout.brush_force = _brush_force_threefry if "threefry" in flags else brush_force
         _rollout.integrate = _integrate_xy_complex if "xy-complex" in flags else integrate
+        if {"recip", "recip-eps"} & flags:
+            _rollout.integrate = functools.partial(
+                _integrate_recip,
+                which="all" if "recip" in flags else "eps",
+                barrier="barrier" in flags,
+            )
+        jnp.tanh = _tanh_exp if "tanh-exp" in flags else tanh
         jax.clear_caches()
 
         def program(*xs: Any, unroll: int = unroll) -> Any:
@@ -163,6 +243,7 @@ def main() -> None:
         outs[v] = jax.block_until_ready(exes[v](*args))[0]
     trig.sincos = fast_sincos
     _rollout.brush_force, _rollout.integrate = brush_force, integrate
+    jnp.tanh = tanh
     best = dict.fromkeys(a.variants, float("inf"))
     for _ in range(a.repeat):
         for v in a.variants:
