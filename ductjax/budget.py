@@ -97,8 +97,10 @@ def estimate(config: StudyConfig, *, nominal_only: bool = False) -> Estimate:
     memory = {
         # the metrics, the drawn values and the sample index, then a copy for the summary
         "stored metrics": 2 * n * (n_ctrl * row + 8 * (len(config.uncertainty) + 1)),
-        "one chunk": 2 * n_ctrl * _lanes(chunk) * (4 * k + row),
-        "one device batch": piece * (4 * k + row),
+        # Every row of a chunk returns its signals, since one program serves the samples, the
+        # nominal run and the traces; they are concatenated over the device calls (a copy).
+        "one chunk": 2 * n_ctrl * _lanes(chunk) * (signals + 4 * k + row),
+        "one device batch": piece * (signals + 4 * k + row),
         "traces": traces,
     }
     errors = n * n_ctrl * 4 * k if s.store_errors else 0

@@ -19,6 +19,7 @@ from ductjax import montecarlo as mc
 from ductjax.config import _SECTIONS, MAX_SAMPLES, StudyConfig, StudyError
 from ductjax.metrics import METRIC_NAMES, STATUS_OK
 from ductjax.params import STREAM_ORDER
+from ductjax.rollout import SIGNAL_NAMES
 
 
 def _main(capsys, *argv) -> tuple[int, str]:
@@ -172,7 +173,8 @@ def test_the_estimate_counts_steps_and_memory():
     k = 100  # kept steps
     # metrics + drawn values + index, and a copy
     assert e.memory["stored metrics"] == 2 * 1000 * (2 * 11 * 8 + 8 * (7 + 1))
-    assert e.memory["one chunk"] == 2 * 2 * 104 * (4 * k + 11 * 8)
+    signals = len(SIGNAL_NAMES) * k * 8  # every row's recorded signals, float64
+    assert e.memory["one chunk"] == 2 * 2 * 104 * (signals + 4 * k + 11 * 8)
     assert e.disk >= 2 * 1000 * 2 * 4 * k  # errors, twice while assembling
     assert 0 < budget.total_memory() < 2**50
     huge = load_study({"time": {"substeps": 10**8}})
