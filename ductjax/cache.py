@@ -46,7 +46,8 @@ def enable() -> Path | None:
     """Point JAX's persistent compilation cache at :func:`cache_dir` and cache every program,
     however small or quick to compile (the default thresholds would skip the small ones,
     which together cost about a second per study). Returns the folder, or None when off or
-    when the folder cannot be made (then every program is compiled, as without a cache)."""
+    when the folder cannot be made (then a warning says so, and every program is compiled,
+    as without a cache)."""
     import jax
 
     path = cache_dir()
@@ -54,7 +55,17 @@ def enable() -> Path | None:
         return None
     try:
         path.mkdir(parents=True, exist_ok=True)
-    except OSError:
+    except OSError as exc:
+        # Said once, so that a mistyped DUCTJAX_CACHE_DIR is not a silent minute per run.
+        import warnings
+
+        reason = exc.strerror or type(exc).__name__
+        warnings.warn(
+            f"compilation cache off: cannot use {path} as its folder ({reason}); set "
+            f"DUCTJAX_CACHE_DIR to a folder, or to none",
+            RuntimeWarning,
+            stacklevel=2,
+        )
         return None
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

@@ -92,3 +92,19 @@ def test_warm_and_corrupt_cache_give_the_cold_results_bitwise(tmp_path, assert_b
 def test_cache_off(tmp_path, monkeypatch):
     monkeypatch.setenv("DUCTJAX_CACHE_DIR", "none")
     assert cache.enable() is None
+
+
+def test_a_cache_folder_that_cannot_be_made_is_said_once(tmp_path, monkeypatch):
+    """DUCTJAX_CACHE_DIR naming a file: the cache is off, and a warning names the path."""
+    (tmp_path / "a_file").write_text("")
+    monkeypatch.setenv("DUCTJAX_CACHE_DIR", str(tmp_path / "a_file"))
+    with pytest.warns(RuntimeWarning, match=r"compilation cache off: cannot use .*a_file"):
+        assert cache.enable() is None
+    env = os.environ | {"DUCTJAX_CACHE_DIR": str(tmp_path / "a_file")}
+    missing = str(tmp_path / "missing.toml")
+    run = subprocess.run(
+        [sys.executable, "-m", "ductjax", "run", missing], env=env, capture_output=True, text=True
+    )
+    warning, error = run.stderr.splitlines()  # one line each
+    assert warning.startswith("ductjax: warning: compilation cache off: cannot use "), warning
+    assert run.returncode == 2 and error.startswith("ductjax: error: "), error

@@ -70,9 +70,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     # parser imports the command modules (they import JAX but start no backend).
     jaxsetup.configure()
     args = build_parser().parse_args(argv)
+    import warnings
+
     from ductjax import cache
 
-    cache.enable()  # a command's programs are compiled once per machine, not once per run
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always", RuntimeWarning)
+        cache.enable()  # a command's programs are compiled once per machine, not once per run
+    for w in said:  # one plain line, not a warning with its source line
+        print(f"ductjax: warning: {w.message}", file=sys.stderr)
     try:
         return args._fn(args)
     except StudyError as exc:
