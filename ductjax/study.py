@@ -447,9 +447,9 @@ def stop_check(
     -> [k]), and a one-line account: the current value against the target, worst
     controller first.
 
-    "ci_halfwidth": the 95% bootstrap CI of the mean, computed exactly as ``/summary`` does
-    (same resamples), so the summary of a stopped study shows the half-width that stopped
-    it. "p_fail_upper": every controller is certified (exact one-sided upper bound at
+    "ci_halfwidth": the 95% CI of the mean computed exactly as ``/summary`` does (the
+    bootstrap with the same resamples; under Sobol sampling the Student t over the
+    scrambles), so the summary of a stopped study shows the half-width that stopped it. "p_fail_upper": every controller is certified (exact one-sided upper bound at
     ``[requirements] confidence`` below the target) or shown above it (exact two-sided
     lower bound above it)."""
     from ductjax import stats
@@ -462,8 +462,15 @@ def stop_check(
         halves = []
         for ci, c in enumerate(metrics):
             ok = metrics[c]["status"] == STATUS_OK
-            s = stats.summarize(metrics[c][crit.name], ok, np.random.default_rng([seed, ci, mi]))
-            halves.append(0.5 * (s["ci95_hi"] - s["ci95_lo"]))
+            values = metrics[c][crit.name]
+            if config.study.sampling == "sobol":  # /summary's interval: over the scrambles
+                from ductjax.qmc import replicate_interval
+
+                _, lo, hi = replicate_interval(values, ok, config.study.qmc_replicates, np.mean)
+            else:
+                s = stats.summarize(values, ok, np.random.default_rng([seed, ci, mi]))
+                lo, hi = s["ci95_lo"], s["ci95_hi"]
+            halves.append(0.5 * (hi - lo))
         worst = float(np.nanmax(halves)) if halves else float("inf")
         holds = bool(np.isfinite(worst) and worst <= crit.target)
         return holds, (f"{crit.name} 95% CI half-width {worst:.4g} (target {crit.target:g})")

@@ -7,6 +7,7 @@ import pytest
 
 from ductjax import verdicts as vd
 from ductjax.config import StudyError, load_study
+from ductjax.metrics import METRIC_NAMES
 from ductjax.store import open_results
 from ductjax.study import run_study
 
@@ -143,3 +144,31 @@ def test_ci_halfwidth_stop_and_resume_make_the_same_decision(tmp_path, capsys):
     assert 0.5 * (s["ci95_hi"] - s["ci95_lo"]) == pytest.approx(
         halves[2], rel=1e-3
     )  # printed to 4 digits
+
+
+def test_under_sobol_sampling_the_stop_uses_the_summarys_interval():
+    """Sobol sampling: /summary's CI of the mean is the Student t over the scrambles, and the
+    ci_halfwidth stop must judge that interval, not a bootstrap one (which, on 2 samples of
+    8 replicates, is far narrower and stopped a study at once)."""
+    from ductjax.study import stop_check, summarize_metrics
+
+    cfg = load_study(
+        {
+            "study": {
+                "n_samples": 64,
+                "sampling": "sobol",
+                "controllers": ["backstepping"],
+                "stop_when": {"metric": "pos_rms", "ci_halfwidth": 0.004},
+            }
+        }
+    )
+    rng = np.random.default_rng(0)
+    for k in (2, 3, 8, 24):
+        metrics = {"backstepping": {m: rng.normal(0.05, 0.005, k) for m in METRIC_NAMES}}
+        metrics["backstepping"]["status"] = np.zeros(k, np.int8)
+        summary, _ = summarize_metrics(cfg, metrics)
+        s = summary["backstepping"]["pos_rms"]
+        half = 0.5 * (s["ci95_hi"] - s["ci95_lo"])
+        holds, line = stop_check(cfg, metrics)
+        assert holds == (half <= 0.004), (k, half, line)
+        assert f"half-width {half:.4g}" in line, (k, half, line)
