@@ -449,7 +449,8 @@ def stop_check(
 
     "ci_halfwidth": the 95% CI of the mean computed exactly as ``/summary`` does (the
     bootstrap with the same resamples; under Sobol sampling the Student t over the
-    scrambles), so the summary of a stopped study shows the half-width that stopped it. "p_fail_upper": every controller is certified (exact one-sided upper bound at
+    scrambles), so the summary of a stopped study shows the half-width that stopped it.
+    "p_fail_upper": every controller is certified (exact one-sided upper bound at
     ``[requirements] confidence`` below the target) or shown above it (exact two-sided
     lower bound above it)."""
     from ductjax import stats
@@ -534,8 +535,5 @@ def _chunk_results(
             config, config.controllers(), idx, pad_to=chunk, batch_like=chunk, n_trace=n_trace
         )
     idx, n_real, pad_to = distributed.share(start, stop, chunk)
-    mine = {
-        c.name: mc.run_samples(config, c, idx, pad_to=pad_to, batch_like=pad_to)
-        for c in config.controllers()
-    }
+    mine, _ = mc.run_chunk(config, config.controllers(), idx, pad_to=pad_to, batch_like=pad_to)
     return distributed.gather_to_0(mine, n_real), None
