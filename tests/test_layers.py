@@ -31,7 +31,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
     ),
     "study file": ("config",),
     "engine": ("montecarlo", "autodiff", "qmc", "distributed", "budget", "verdicts", "_peers"),
-    "results file": ("store",),
+    "results file": ("store", "journal"),
     "analysis": ("sensitivity", "tuning", "gsa", "worstcase", "margin", "rare", "bench"),
     "study": ("study",),
     "figures": ("plots", "report"),
