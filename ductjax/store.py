@@ -435,7 +435,7 @@ class Results:
         Columns: ``sample`` (the Monte Carlo index i of docs/model.md §8), ``controller``,
         every drawn parameter of ``/samples`` (the same value on both rows of a sample), then
         every metric of ``/metrics`` with ``status`` (int8). Rows are grouped by controller,
-        each in sample order. ``df.attrs["units"]`` maps each parameter and metric column to
+        in study order (the baseline first), each in sample order. ``df.attrs["units"]`` maps each parameter and metric column to
         its unit, ``df.attrs["distributions"]`` each parameter to the distribution it was
         drawn from. A file without Monte Carlo samples (``ductjax simulate``) gives a table
         with the columns and no rows.
@@ -463,8 +463,8 @@ class Results:
 
         Data variables: ``e_pos`` [controller, sample, time] float32 in m (only if the file
         has ``/errors``, i.e. ``store_errors = true``); every metric [controller, sample]
-        (``status`` int8); every drawn parameter [sample]. Coordinates: ``controller``,
-        ``sample`` (the Monte Carlo index), ``time`` [s] of the kept control steps (see
+        (``status`` int8); every drawn parameter [sample]. Coordinates: ``controller`` (in
+        study order, the baseline first), ``sample`` (the Monte Carlo index), ``time`` [s] of the kept control steps (see
         :meth:`kept_times`). Each variable's ``units`` attribute holds its unit; parameters
         also carry ``distribution``. A file without Monte Carlo samples gives sample length 0.
 
@@ -504,8 +504,9 @@ class Results:
     # -- the shared layout of to_pandas and to_xarray -----------------------------------------
 
     def _mc_layout(self) -> tuple[tuple[str, ...], int, list[str]]:
-        """(controllers, n_samples, metric names) of the Monte Carlo part of the file."""
-        ctrls = tuple(self.metrics) or self.controllers
+        """(controllers in study order, n_samples, metric names) of the Monte Carlo part of
+        the file (HDF5 lists /metrics by name, not in study order)."""
+        ctrls = tuple(self.in_order(self.metrics)) or self.controllers
         first = next(iter(self.metrics.values()), None) or self.samples
         n = len(next(iter(first.values()))) if first else 0
         names = [m for m in METRIC_NAMES if not self.metrics or m in self.metrics[ctrls[0]]]

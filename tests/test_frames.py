@@ -205,3 +205,31 @@ def test_a_missing_package_names_the_extra(monkeypatch, module, method):
         getattr(res, method)()
     assert exc.value.name == module
     assert _EXTRA_OF[module] == "analysis"  # what the CLI prints for it
+
+
+@needs_analysis
+def test_controllers_come_in_study_order_not_by_name(tmp_path):
+    # HDF5 lists /metrics by name; a study whose baseline sorts last must still come first.
+    src = ROOT / "results/paper_mc/paper_mc.h5"
+    order = ["backstepping_ipd", "backstepping"]
+
+    def reverse(f):
+        f.attrs["controllers"] = np.array(order, dtype=h5py.string_dtype())
+        f.attrs["controller_labels"] = np.array(order, dtype=h5py.string_dtype())
+        f.attrs["config"] = f.attrs["config"].replace(
+            'controllers = ["backstepping", "backstepping_ipd"]',
+            'controllers = ["backstepping_ipd", "backstepping"]',
+        )
+
+    path = _copy(src, tmp_path / "reversed.h5", reverse)
+    res = open_results(path)
+    assert list(res.controllers) == order and sorted(res.metrics) == sorted(order)
+    df = res.to_pandas()
+    assert list(dict.fromkeys(df["controller"])) == order
+    n = int(res.attrs["n_samples"])
+    np.testing.assert_array_equal(
+        df["pos_rms"].to_numpy()[:n], _h5(src)["metrics"]["backstepping_ipd"]["pos_rms"][0]
+    )
+    ds = res.to_xarray()
+    assert list(ds["controller"].values) == order
+    np.testing.assert_array_equal(ds["e_pos"].values[0], res.errors["backstepping_ipd"])
