@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import os
 import time
+import warnings
 from collections.abc import Callable, Iterator, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from functools import partial
@@ -191,6 +192,7 @@ def run_study(
     progress: bool = True,
     on_chunk: Callable[[int, int], None] | None = None,
     force: bool = False,
+    on_drop: Callable[[str], None] | None = None,
 ) -> Path:
     """Run (or resume) a Monte Carlo study and write its results file (docs/results-format.md).
 
@@ -203,6 +205,13 @@ def run_study(
         on_chunk: called with (start, stop) after each chunk is committed.
         force: run a study whose estimated memory or run time is over the limits of
             :func:`ductjax.budget.check`.
+        on_drop: called with one line when ``overwrite`` replaces a file whose analysis
+            groups (``/sensitivity``, ``/gsa``, ``/worst_case``, ...) the new file cannot keep
+            (see below); default :func:`warnings.warn`.
+
+    ``overwrite`` keeps every analysis group of the file it replaces when their inputs are
+    bit for bit unchanged: the same fingerprint, and ``/samples`` and ``/metrics`` bitwise
+    those of the old file. Otherwise they are dropped, and ``on_drop`` names them.
 
     With several processes (:func:`ductjax.distributed.initialize` first), every process
     calls this: each computes its share of every chunk, and process 0 alone commits the
@@ -235,12 +244,14 @@ def run_study(
             if several:
                 distributed.broadcast_from_0({"error": str(exc)})
             raise
-        return _run_study(config, out, overwrite, progress, on_chunk)
+        return _run_study(config, out, overwrite, progress, on_chunk, on_drop)
 
 
-def _check_out(config: StudyConfig, out: Path, overwrite: bool) -> Path | None:
-    """Whether ``run`` may write ``out``, checked before anything is computed; returns the
-    file whose other groups the new one keeps (or None).
+def _check_out(config: StudyConfig, out: Path, overwrite: bool) -> tuple[Path | None, bool]:
+    """Whether ``run`` may write ``out``, checked before anything is computed; returns (the
+    file whose other groups the new one keeps, or None; whether ``out`` is a file that
+    ``overwrite`` replaces, whose analysis groups are kept only if their inputs are
+    unchanged).
 
     A finished study is replaced only with ``overwrite``; a file of the same configuration
     without ``/metrics`` (written by ``simulate``, ``sensitivity --out``, ...) is completed,
@@ -249,22 +260,52 @@ def _check_out(config: StudyConfig, out: Path, overwrite: bool) -> Path | None:
     """
     existing = store.existing_config(out)
     if existing is None:
-        return None
+        return None, False
     if existing.fingerprint() != config.fingerprint():
         if not overwrite:
             raise StudyError(
                 f"{out}: already exists, from a different study configuration; use "
                 f"--overwrite to replace it"
             )
-        return None
+        return None, True
     if store.has_metrics(out):
         if not overwrite:
             left = store.PartialStore(out).dir
             # A kill after the file was written but before its partial folder was removed.
             extra = f" (and clear the leftover {left.name}/)" if left.exists() else ""
             raise StudyError(f"{out}: already exists; use --overwrite to replace it{extra}")
-        return None
-    return out
+        return None, True
+    return out, False
+
+
+#: The command that writes each analysis group, for the line that says a group was dropped.
+_GROUP_COMMANDS = {
+    "sensitivity": "sensitivity",
+    "tuning": "tune",
+    "gsa": "gsa",
+    "worst_case": "worst-case",
+    "margin": "margin",
+    "rare": "rare",
+}
+
+
+def _carried(
+    config: StudyConfig, out: Path, samples: Mapping, metrics: Mapping
+) -> tuple[Path | None, str]:
+    """(the file to keep groups from, the line that names what is dropped) when
+    ``--overwrite`` replaces ``out``: its analysis groups are kept when their inputs, the
+    fingerprint, ``/samples`` and ``/metrics``, are bit for bit unchanged; otherwise dropped."""
+    if store.inputs_unchanged(out, config, samples, metrics):
+        return out, ""
+    dropped = store.analysis_groups(out)
+    if not dropped:
+        return None, ""
+    rerun = [f"`ductjax {_GROUP_COMMANDS[g]}`" for g in dropped if g in _GROUP_COMMANDS]
+    return None, (
+        f"{out}: --overwrite dropped {', '.join('/' + g for g in dropped)}: computed from "
+        f"other samples, metrics or model than the new file's"
+        + (f"; rerun {', '.join(rerun)} to add them back" if rerun else "")
+    )
 
 
 def _run_study(
@@ -273,6 +314,7 @@ def _run_study(
     overwrite: bool,
     progress: bool,
     on_chunk: Callable[[int, int], None] | None,
+    on_drop: Callable[[str], None] | None = None,
 ) -> Path:
     """:func:`run_study` once process 0 holds the study's writer lock."""
     n, chunk = config.study.n_samples, config.study.chunk_size
@@ -280,10 +322,10 @@ def _run_study(
     lead, several = jax.process_index() == 0, jax.process_count() > 1
 
     partial = store.PartialStore(out)
-    gaps, keep = None, None
+    gaps, keep, replaces = None, None, False
     if lead:
         try:
-            keep = _check_out(config, out, overwrite)
+            keep, replaces = _check_out(config, out, overwrite)
             partial.open(config, discard=overwrite)
             gaps = missing_ranges(partial.completed(), n)
         except StudyError as exc:
@@ -385,7 +427,10 @@ def _run_study(
     if stop_at is not None:
         partial.truncate(stop_at)
         root |= {"stop_reason": reason, "n_samples_cap": n, "stop_when": str(crit.as_table())}
-    _, metrics = partial.load_metrics()
+    samples, metrics = partial.load_metrics()
+    dropped = ""
+    if replaces:
+        keep, dropped = _carried(config, out, samples, metrics)
     summary, paired = summarize_metrics(config, metrics)
     partial.assemble(
         config,
@@ -398,6 +443,11 @@ def _run_study(
         n_used=stop_at,
     )
     partial.remove()
+    if dropped:
+        if on_drop is None:
+            warnings.warn(dropped, stacklevel=3)
+        else:
+            on_drop(dropped)
     return out
 
 

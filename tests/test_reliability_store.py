@@ -327,11 +327,15 @@ def test_full_disk_while_adding_a_group_leaves_no_temporary(built, tmp_path, mon
     shutil.copyfile(plain, path)
     before = path.read_bytes()
 
-    def copyfile(src, dst):  # half the file fits
-        Path(dst).write_bytes(Path(src).read_bytes()[: len(before) // 2])
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(dst))
+    real, copied = h5py.Group.copy, []
 
-    monkeypatch.setattr(shutil, "copyfile", copyfile)
+    def copy(self, *args, **kw):  # the disk fills up half-way through the fresh file
+        copied.append(args)
+        if len(copied) > 2:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(self, *args, **kw)
+
+    monkeypatch.setattr(h5py.Group, "copy", copy)
     with pytest.raises(OSError):
         store.write_group(path, "gsa", {"x": np.arange(3)})
     assert path.read_bytes() == before

@@ -9,7 +9,7 @@ from typing import Any
 
 from ductjax.progress import add_quiet_argument
 
-__all__ = ["add_study_arguments", "add_target_arguments", "merged_group", "write_group_figures"]
+__all__ = ["add_study_arguments", "add_target_arguments", "write_group_figures"]
 
 
 def add_target_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,10 +38,3 @@ def write_group_figures(config: Any, group: str, tree: dict[str, Any], out_dir: 
     use_study(config)
     for f in group_figures(group, tree, out_dir):
         print(f"wrote {f}")
-
-
-def merged_group(extra: dict[str, Any], name: str, new: dict[str, Any]) -> dict[str, Any]:
-    """The existing ``/name`` group with ``new``'s subgroups replacing their namesakes, so that
-    ``--controller`` keeps the other controllers' results."""
-    old = {k: v for k, v in extra.get(name, {}).items() if k != "attrs"}
-    return old | new

@@ -73,16 +73,15 @@ def main(args: argparse.Namespace) -> int:
     if args.metric not in METRIC_NAMES or args.metric == "status":
         allowed = ", ".join(m for m in METRIC_NAMES if m != "status")
         raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {allowed})")
-    with store.locked_target(config, args.out, args.study) as path:
+    with store.analysis(config, args.out, args.study, group="gsa") as job:
         t0 = time.perf_counter()
         with Progress("gsa", quiet=args.quiet) as p:
             results = run_gsa(config, n, args.metric, p)
-        store.ensure_study_file(config, path)
-        store.write_group(path, "gsa", {c: dict(r) for c, r in results.items()})
+        job.write({c: dict(r) for c, r in results.items()})
     print(
         f"study {config.name}: global sensitivity, {time.perf_counter() - t0:.1f} s "
         f"(every run on the nominal disturbance sequence)"
     )
     print(format_gsa(results))
-    print(f"wrote /gsa to {path}")
+    print(f"wrote /gsa to {job.target}")
     return 0

@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from ductjax.commands._shared import add_target_arguments, merged_group
+from ductjax.commands._shared import add_target_arguments
 from ductjax.config import StudyError
 from ductjax.margin import N_PER_PARAMETER
 
@@ -90,22 +90,22 @@ def add_arguments(p: Any) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from ductjax import store
-    from ductjax.commands.worst_case import command_inputs
+    from ductjax.commands.worst_case import check_args, command_inputs
+    from ductjax.config import load_study
     from ductjax.margin import run_margins
     from ductjax.progress import Progress
 
     if args.parameters < 0:
         raise StudyError(f"--parameters: must be >= 0, got {args.parameters!r}")
-    config, target, ctrls, samples, metrics, extra = command_inputs(args)
-    reqs = requirements_of(args, config)
-    prog = Progress("margin", quiet=args.quiet)
-    rows, per, ranking, trees = run_margins(
-        config, ctrls, reqs, samples, metrics, extra, args.parameters, prog
-    )
-    prog.close()
-    store.write_group(
-        store.ensure_study_file(config, target), "margin", merged_group(extra, "margin", trees)
-    )
+    config = load_study(args.study)
+    ctrls, reqs = check_args(args, config), requirements_of(args, config)
+    with store.analysis(config, args.out, args.study, group="margin") as job:
+        samples, metrics, extra = command_inputs(job)
+        with Progress("margin", quiet=args.quiet) as prog:
+            rows, per, ranking, trees = run_margins(
+                config, ctrls, reqs, samples, metrics, extra, args.parameters, prog
+            )
+        job.write(trees)
     print(format_margins(rows, per, ranking))
-    print(f"wrote /margin to {target}")
+    print(f"wrote /margin to {job.target}")
     return 0

@@ -51,13 +51,12 @@ def main(args: argparse.Namespace) -> int:
             to_physical(config, np.zeros((1, len(config.uncertainty))))
     if not config.uncertainty:
         raise StudyError("[uncertainty]: is empty; nothing is random to estimate over")
-    target = store.target_file(config, args.out, args.study)
-    results, secs = {}, {}
-    with Progress("rare", quiet=args.quiet) as shown:
-        for c in ctrls:
-            results[c], secs[c] = run_rare(config, c, shown)
-    tree = rare_tree(config, results, secs)
-    store.write_group(store.ensure_study_file(config, target), "rare", tree)
+    with store.analysis(config, args.out, args.study, group="rare") as job:
+        results, secs = {}, {}
+        with Progress("rare", quiet=args.quiet) as shown:
+            for c in ctrls:
+                results[c], secs[c] = run_rare(config, c, shown)
+        tree = job.write(rare_tree(config, results, secs))
     print(format_rare(tree))
-    print(f"wrote /rare to {target}")
+    print(f"wrote /rare to {job.target}")
     return 0

@@ -87,7 +87,12 @@ def main(args: argparse.Namespace) -> int:
         ):
             return _summary_and_report(config, out, report)
     out = run_study(
-        config, args.out, overwrite=args.overwrite, force=args.force, progress=not args.quiet
+        config,
+        args.out,
+        overwrite=args.overwrite,
+        force=True,  # budget.check ran above, before any process connected
+        progress=not args.quiet,
+        on_drop=lambda line: print(f"ductjax: warning: {line}", file=sys.stderr),
     )
     if jax.process_index() != 0:
         print(
@@ -122,7 +127,12 @@ def _summary_and_report(config, out: Path, report: bool) -> int:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("study", help="study file (TOML)")
     p.add_argument("--out", type=Path, help="results file (default results/<name>/<name>.h5)")
-    p.add_argument("--overwrite", action="store_true", help="replace a finished results file")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a finished results file (its analysis groups are kept when its samples "
+        "and metrics come out bit for bit the same, and otherwise dropped, said in one line)",
+    )
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")
     p.add_argument("--force", action="store_true", help=FORCE_HELP)
     add_quiet_argument(p)

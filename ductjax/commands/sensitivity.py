@@ -58,14 +58,13 @@ def main(args: argparse.Namespace) -> int:
     from ductjax.sensitivity import compile_ahead, gain_sensitivity
 
     config = load_study(args.study)
-    with store.locked_target(config, args.out, args.study) as target:
+    with store.analysis(config, args.out, args.study, group="sensitivity") as job:
         with Progress("sensitivity", quiet=args.quiet) as p:
             compile_ahead(config, config.controller_names)
             results = {c: gain_sensitivity(config, c, p) for c in config.controller_names}
-        trees = {c: r.tree() for c, r in results.items()}
-        store.write_group(store.ensure_study_file(config, target), "sensitivity", trees)
+        tree = job.write({c: r.tree() for c, r in results.items()})
     for r in results.values():
         print(format_table(r, config))
-    print(f"wrote /sensitivity to {target}")
-    write_group_figures(config, "sensitivity", trees, target.parent)
+    print(f"wrote /sensitivity to {job.target}")
+    write_group_figures(config, "sensitivity", tree, job.target.parent)
     return 0

@@ -5,7 +5,6 @@ samples, checked on held-out ones (:mod:`ductjax.tuning`); writes
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 from ductjax.commands._shared import add_study_arguments, write_group_figures
 from ductjax.tuning import TuningResult
@@ -51,18 +50,15 @@ def main(args: argparse.Namespace) -> int:
     from ductjax.tuning import gains_toml, tune
 
     config = load_study(args.study)
-    with store.locked_target(config, args.out, args.study) as target:
+    with store.analysis(config, args.out, args.study, group="tuning") as job:
         with Progress("tune", quiet=args.quiet) as p:
             r = tune(config, progress=p)
-        store.ensure_study_file(config, target)
-        # Keep the other controllers' /tuning/<controller> groups.
-        tree = dict(store.open_results(target).extra.get("tuning", {}))
-        tree[r.controller] = r.tree(config)
-        store.write_group(target, "tuning", tree)
-    snippet = Path(target).with_name(f"{Path(target).stem}_tuned_{r.controller}.toml")
+        tree = job.write({r.controller: r.tree(config)})
+    target = job.target
+    snippet = target.with_name(f"{target.stem}_tuned_{r.controller}.toml")
     snippet.write_text(gains_toml(r))
     print(format_result(r))
     print(f"wrote /tuning/{r.controller} to {target}")
     print(f"wrote {snippet}")
-    write_group_figures(config, "tuning", tree, Path(target).parent)
+    write_group_figures(config, "tuning", tree, target.parent)
     return 0

@@ -20,7 +20,9 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict]:
     """Compute the study's verdicts on its results file (``out`` or its own) and write them.
 
     The file is chosen by :func:`ductjax.store.target_file` (same samples and model),
-    but it must already hold the Monte Carlo metrics of every controller of the study.
+    but it must already hold the Monte Carlo metrics of every controller of the study. It is
+    written by :func:`ductjax.store.analysis`; verdicts that the file holds already leave
+    it as it is, byte for byte.
 
     Returns:
         The file written and the ``/requirements`` tree.
@@ -34,19 +36,17 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict]:
 
     if not config.requirements.limits:
         raise StudyError(f"{study_arg}: has no [requirements] table to verify")
-    target = store.target_file(config, out, study_arg)
-    if not target.exists():
-        raise StudyError(f"{target}: no such results file; run `ductjax run {study_arg}` first")
-    results = store.open_results(target)
-    missing = [c for c in config.controller_names if "status" not in results.metrics.get(c, {})]
-    if missing:
-        raise StudyError(
-            f"{target}: holds no Monte Carlo metrics of {', '.join(missing)}; run "
-            f"`ductjax run {study_arg}` first"
-        )
-    groups = verdict_groups(config, results.metrics)
-    store.write_group(target, "requirements", groups["requirements"])
-    return target, groups["requirements"]
+    with store.analysis(config, out, study_arg, group="requirements", need_file=True) as job:
+        results = job.results()
+        missing = [c for c in config.controller_names if "status" not in results.metrics.get(c, {})]
+        if missing:
+            raise StudyError(
+                f"{job.target}: holds no Monte Carlo metrics of {', '.join(missing)}; run "
+                f"`ductjax run {study_arg}` first"
+            )
+        tree = verdict_groups(config, results.metrics)["requirements"]
+        job.write(tree)  # verdicts that are current leave the file byte for byte
+    return job.target, tree
 
 
 def add_arguments(p: Any) -> None:

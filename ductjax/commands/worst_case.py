@@ -4,16 +4,15 @@ the uncertainty box (:mod:`ductjax.worstcase`), written to ``/worst_case/<contro
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ductjax.commands._shared import add_target_arguments, merged_group
+from ductjax.commands._shared import add_target_arguments
 from ductjax.config import StudyConfig, StudyError
 from ductjax.worstcase import WorstCase, requirement_limits
 
-__all__ = ["HELP", "add_arguments", "main", "command_inputs", "format_worst_case"]
+__all__ = ["HELP", "add_arguments", "main", "check_args", "command_inputs", "format_worst_case"]
 
 HELP = "gradient worst-case plant of each controller in the uncertainty box (/worst_case)"
 
@@ -28,16 +27,6 @@ def add_arguments(p: Any) -> None:
     add_target_arguments(p)
 
 
-def _mc_data(
-    path: Path,
-) -> tuple[dict[str, np.ndarray], dict[str, dict[str, np.ndarray]], dict[str, Any]]:
-    """(samples, metrics, extra groups) of a results file (empty where absent)."""
-    from ductjax import store
-
-    r = store.open_results(path)
-    return r.samples, r.metrics, r.extra
-
-
 def _metric_of(args: Any, config: StudyConfig) -> str:
     if args.metric is not None:
         return args.metric
@@ -45,7 +34,7 @@ def _metric_of(args: Any, config: StudyConfig) -> str:
     return next(iter(limits)) if limits else "pos_max"
 
 
-def _check_args(args: Any, config: StudyConfig) -> tuple[str, ...]:
+def check_args(args: Any, config: StudyConfig) -> tuple[str, ...]:
     """The controllers to search; bad flags raise StudyError before anything runs."""
     from ductjax.metrics import METRIC_NAMES
 
@@ -95,39 +84,28 @@ def format_worst_case(
     return "\n".join(lines)
 
 
-def command_inputs(args: Any) -> tuple[StudyConfig, Path, tuple[str, ...], Any, Any, Any]:
-    """(config, target file, controllers, samples, metrics, extra groups of the target) of a
-    worst-case or margin command; bad flags or a bad target raise StudyError first."""
-    from ductjax import store
-    from ductjax.config import load_study
-
-    config = load_study(args.study)
-    ctrls = _check_args(args, config)
-    target = store.target_file(config, args.out, args.study)
-    if target.exists():
-        samples, metrics, extra = _mc_data(target)
-    else:
-        samples, metrics, extra = {}, {}, {}
-    return config, target, ctrls, samples, metrics, extra
+def command_inputs(job: Any) -> tuple[dict, dict, dict]:
+    """(samples, metrics, extra groups) of the target of a worst-case or margin job
+    (:func:`ductjax.store.analysis`), read under its lock; empty where the file has none."""
+    r = job.results()
+    return ({}, {}, {}) if r is None else (r.samples, r.metrics, r.extra)
 
 
 def main(args: argparse.Namespace) -> int:
     from ductjax import store
+    from ductjax.config import load_study
     from ductjax.progress import Progress
     from ductjax.worstcase import run_worst_case, worst_case_signals, worst_case_tree
 
-    config, target, ctrls, samples, metrics, extra = command_inputs(args)
-    metric = _metric_of(args, config)
-    with Progress("worst-case", quiet=args.quiet) as p:
-        results, cross = run_worst_case(config, ctrls, metric, samples, metrics, p)
-    mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
-    signals = worst_case_signals(config, results)
-    trees = {c: worst_case_tree(results[c], mc_max[c], cross[c], signals[c]) for c in ctrls}
-    store.write_group(
-        store.ensure_study_file(config, target),
-        "worst_case",
-        merged_group(extra, "worst_case", trees),
-    )
+    config = load_study(args.study)
+    ctrls, metric = check_args(args, config), _metric_of(args, config)
+    with store.analysis(config, args.out, args.study, group="worst_case") as job:
+        samples, metrics, _ = command_inputs(job)
+        with Progress("worst-case", quiet=args.quiet) as p:
+            results, cross = run_worst_case(config, ctrls, metric, samples, metrics, p)
+        mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
+        signals = worst_case_signals(config, results)
+        job.write({c: worst_case_tree(results[c], mc_max[c], cross[c], signals[c]) for c in ctrls})
     print(format_worst_case(results, cross, mc_max))
-    print(f"wrote /worst_case to {target}")
+    print(f"wrote /worst_case to {job.target}")
     return 0

@@ -1,0 +1,300 @@
+"""Commands that must not destroy or mix work (docs/results-format.md, "Who writes a group"):
+``run --overwrite`` keeps the analysis groups whose inputs are bitwise unchanged and names
+those it drops; a group that comes out as the file holds it leaves the file's bytes, and a
+rewrite leaves the file no larger than a fresh copy; every analysis command writes through
+one writer that holds the study's lock while it computes, and merges per controller."""
+
+import hashlib
+import importlib
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from ductjax import store
+from ductjax.commands import main
+
+ROOT = Path(__file__).resolve().parents[1]
+# The shapes of tests/test_reliability_store.py's study (one compiled program for both).
+STUDY = (
+    '[study]\nname = "tiny"\nn_samples = 16\nchunk_size = 8\n[time]\nhorizon = 2.0\n'
+    "[requirements]\npos_max = 0.05\n"
+)
+
+
+def _env() -> dict:
+    return dict(os.environ, PYTHONPATH=str(ROOT))
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """A finished tiny study (16 samples, 2 s, with /requirements) and its study file."""
+    d = tmp_path_factory.mktemp("finished")
+    study = d / "tiny.toml"
+    study.write_text(STUDY)
+    out = d / "tiny.h5"
+    assert main(["run", str(study), "--out", str(out), "--no-report"]) == 0
+    return study, out
+
+
+@pytest.fixture
+def copy(finished, tmp_path):
+    """(study file, a fresh copy of the finished file, a study file of another seed)."""
+    study, src = finished
+    out = tmp_path / "tiny.h5"
+    shutil.copyfile(src, out)
+    other = tmp_path / "seed7.toml"
+    other.write_text(STUDY.replace('name = "tiny"\n', 'name = "tiny"\nseed = 7\n'))
+    return study, out, other
+
+
+def _objects(path: Path, groups) -> dict:
+    """Every object under ``groups`` of ``path``: its attributes (stored type and value) and,
+    for a dataset, its dtype, shape and bytes."""
+    out = {}
+    with h5py.File(path, "r") as f:
+
+        def visit(name, obj):
+            attrs = {
+                k: (str(obj.attrs.get_id(k).dtype), repr(np.asarray(obj.attrs[k]).tolist()))
+                for k in obj.attrs
+            }
+            data = None
+            if isinstance(obj, h5py.Dataset):
+                v = obj[()]
+                raw = repr(v.tolist()) if v.dtype.kind == "O" else v.tobytes()
+                data = (str(v.dtype), v.shape, raw)
+            out[name] = (attrs, data)
+
+        for g in groups:
+            visit(g, f[g])
+            f[g].visititems(lambda n, o, g=g: visit(f"{g}/{n}", o))
+    return out
+
+
+def _md5(path: Path) -> str:
+    return hashlib.md5(path.read_bytes()).hexdigest()
+
+
+# ----------------------------------------------------------------------------------------
+# run --overwrite
+
+
+def test_overwrite_keeps_analysis_groups_whose_inputs_are_unchanged(copy, capsys):
+    study, out, other = copy
+    store.write_group(
+        out, "gsa", {"attrs": {"metric": "pos_rms"}, "backstepping": {"ST": np.array([0.5, 0.25])}}
+    )
+    store.write_group(out, "notes", {"attrs": {"by": "hand"}, "x": np.arange(3)})
+    before = _objects(out, ("gsa", "notes", "samples", "metrics"))
+    capsys.readouterr()
+    assert main(["run", str(study), "--out", str(out), "--no-report", "--overwrite"]) == 0
+    assert "dropped" not in capsys.readouterr().err
+    # carried over bit for bit, and the study rebuilt the same samples and metrics
+    assert _objects(out, ("gsa", "notes", "samples", "metrics")) == before
+
+    # another seed: other samples, so the groups computed on the old ones go, and it is said
+    assert main(["run", str(other), "--out", str(out), "--no-report", "--overwrite"]) == 0
+    said = [ln for ln in capsys.readouterr().err.splitlines() if "dropped" in ln]
+    assert len(said) == 1 and said[0].startswith("ductjax: warning: "), said
+    assert "/gsa" in said[0] and "/notes" in said[0] and "`ductjax gsa`" in said[0]
+    with h5py.File(out, "r") as f:
+        assert "gsa" not in f and "notes" not in f and "requirements" in f
+        assert f.attrs["seed"] == 7
+
+
+def test_overwrite_with_other_metrics_drops_the_groups_in_the_library_too(copy):
+    _, out, other = copy
+    store.write_group(out, "worst_case", {"backstepping": {"attrs": {"value": 1.0}}})
+    from ductjax import load_study, run_study
+
+    with pytest.warns(UserWarning, match=r"dropped /worst_case.*`ductjax worst-case`"):
+        run_study(load_study(other), out, overwrite=True, progress=False)
+    assert "worst_case" not in store.open_results(out).extra
+
+
+# ----------------------------------------------------------------------------------------
+# Rewrites: nothing when nothing changes, never larger than a fresh copy
+
+
+def test_verify_with_current_verdicts_leaves_the_file_byte_for_byte(copy, capsys):
+    study, out, _ = copy
+    before = _md5(out)
+    for _ in range(2):
+        assert main(["verify", str(study), "--out", str(out)]) == 0
+    assert "wrote /requirements" in capsys.readouterr().out
+    assert _md5(out) == before
+
+
+def test_a_rewrite_leaves_the_file_no_larger_than_a_fresh_copy(copy, tmp_path):
+    study, out, _ = copy
+    stricter = tmp_path / "stricter.toml"
+    stricter.write_text(STUDY.replace("pos_max = 0.05", "pos_max = 0.04"))
+    kept = _objects(out, ("samples", "metrics", "errors", "nominal", "traces", "summary"))
+    for s in (stricter, study, stricter):  # each rewrites /requirements
+        before = _md5(out)
+        assert main(["verify", str(s), "--out", str(out)]) == 0
+        assert _md5(out) != before
+    with h5py.File(out, "r") as f:
+        assert f["requirements/backstepping/pos_max"].attrs["limit"] == 0.04
+    # The reference: the same content copied object by object into a new file (h5repack's way)
+    fresh = tmp_path / "fresh.h5"
+    with h5py.File(out, "r") as f, h5py.File(fresh, "w") as g:
+        for k in f.attrs:
+            g.attrs.create(k, f.attrs[k], dtype=f.attrs.get_id(k).dtype)
+        for k in f:
+            f.copy(k, g)
+    assert out.stat().st_size <= fresh.stat().st_size
+    everything = ("samples", "metrics", "errors", "nominal", "traces", "summary", "requirements")
+    assert _objects(out, everything) == _objects(fresh, everything)
+    assert _objects(out, kept) == kept  # every other group bit for bit as it was
+    assert store.open_results(out).attrs == store.open_results(fresh).attrs
+
+
+# ----------------------------------------------------------------------------------------
+# One writer: the lock held while computing, one merge policy
+
+
+@pytest.mark.parametrize(
+    "cmd, module, fn, extra",
+    [
+        ("worst-case", "ductjax.worstcase", "run_worst_case", []),
+        ("margin", "ductjax.margin", "run_margins", []),
+        ("rare", "ductjax.rare", "run_rare", []),
+        ("verify", "ductjax.study", "verdict_groups", []),
+        ("sensitivity", "ductjax.sensitivity", "compile_ahead", []),
+        ("tune", "ductjax.tuning", "tune", []),
+        ("gsa", "ductjax.gsa", "run_gsa", ["--n-base", "2"]),
+    ],
+)
+def test_every_analysis_command_computes_under_the_writer_lock(
+    copy, monkeypatch, cmd, module, fn, extra
+):
+    study, out, _ = copy
+    before = _md5(out)
+    lock = Path(f"{out}.lock")
+    seen = []
+
+    class Computed(Exception):
+        pass
+
+    def compute(*args, **kw):  # the command's computation: who holds the lock now?
+        seen.append(lock.read_text().strip() if lock.exists() else None)
+        raise Computed
+
+    monkeypatch.setattr(importlib.import_module(module), fn, compute)
+    with pytest.raises(Computed):
+        main([cmd, str(study), "--out", str(out), "-q", *extra])
+    assert seen == [str(os.getpid())]
+    assert not lock.exists() and _md5(out) == before
+
+
+# verify, held in its computation until a line comes on stdin
+_HELD_VERIFY = """
+import sys
+from ductjax import study
+from ductjax.commands import main
+real = study.verdict_groups
+def held(*args, **kw):
+    print("computing", flush=True)
+    sys.stdin.readline()
+    return real(*args, **kw)
+study.verdict_groups = held
+sys.exit(main(["verify", sys.argv[1], "--out", sys.argv[2], "-q"]))
+"""
+
+
+def test_no_analysis_group_lands_in_another_studys_file(copy, tmp_path, capsys):
+    study, out, other = copy
+    stricter = tmp_path / "stricter.toml"  # so that verify writes its group
+    stricter.write_text(STUDY.replace("pos_max = 0.05", "pos_max = 0.04"))
+    samples = _objects(out, ("samples", "metrics"))
+    child = subprocess.Popen(
+        [sys.executable, "-c", _HELD_VERIFY, str(stricter), str(out)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_env(),
+    )
+    try:
+        assert child.stdout.readline().strip() == "computing"
+        # another study's run on the same file while the analysis computes: refused at once
+        assert main(["run", str(other), "--out", str(out), "--no-report", "--overwrite"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("ductjax: error: ") and "\n" not in err
+        assert f"in use by process {child.pid}" in err
+        child.stdin.write("go\n")
+        child.stdin.flush()
+        assert child.wait(timeout=300) == 0, child.stderr.read()
+    finally:
+        child.kill()
+        child.wait()
+    with h5py.File(out, "r") as f:
+        assert f.attrs["seed"] == 0
+        assert f["requirements/backstepping/pos_max"].attrs["limit"] == 0.04
+    assert _objects(out, ("samples", "metrics")) == samples
+
+
+def test_the_writer_merges_with_the_group_as_it_is_at_the_write(copy):
+    study, out, _ = copy
+    from ductjax import load_study
+
+    config = load_study(study)
+    store.write_group(out, "rare", {"attrs": {"controllers": ["backstepping"], "p0": 0.1}})
+    with store.analysis(config, out, str(study), group="rare") as job:
+        journal = job.journal({"n_per_level": 20})
+        journal.save("level_0", {"x": np.arange(2)})
+        assert journal.dir.is_dir()
+        # meanwhile (this process holds the lock: it is re-entrant) another controller's
+        # subgroup is written: the merge starts from the file as it is now, not at start-up
+        with store.analysis(config, out, str(study), group="rare") as inner:
+            inner.write({"backstepping": {"attrs": {"p_fail": 0.5}}})
+        tree = job.write(
+            {"backstepping_ipd": {"attrs": {"p_fail": 0.25}}},
+            attrs={"controllers": ["backstepping_ipd"], "p0": 0.2},
+        )
+        assert not journal.dir.exists()
+    r = store.open_results(out).extra["rare"]
+    assert r["backstepping"]["attrs"]["p_fail"] == 0.5
+    assert r["backstepping_ipd"]["attrs"]["p_fail"] == 0.25
+    # the attributes are the last writer's, `controllers` those the group holds, study order
+    assert r["attrs"]["p0"] == 0.2
+    assert list(r["attrs"]["controllers"]) == ["backstepping", "backstepping_ipd"]
+    assert list(tree["attrs"]["controllers"]) == list(r["attrs"]["controllers"])
+
+
+RARE = """
+[study]
+name = "rare2"
+n_samples = 4
+controllers = ["backstepping", "backstepping_ipd"]
+trace_samples = 0
+store_errors = false
+[time]
+horizon = 0.5
+[requirements]
+pos_max = 0.02
+[rare]
+n_per_level = 20
+max_levels = 2
+"""
+
+
+def test_two_controller_runs_of_rare_keep_both(tmp_path):
+    study = tmp_path / "rare2.toml"
+    study.write_text(RARE)
+    out = tmp_path / "rare2.h5"
+    a = ["rare", str(study), "--out", str(out), "-q"]
+    assert main([*a, "--controller", "backstepping_ipd"]) == 0
+    first = _objects(out, ("rare/backstepping_ipd",))
+    assert main([*a, "--controller", "backstepping"]) == 0
+    with h5py.File(out, "r") as f:
+        assert sorted(f["rare"]) == ["backstepping", "backstepping_ipd"]
+        assert list(f["rare"].attrs["controllers"]) == ["backstepping", "backstepping_ipd"]
+    assert _objects(out, ("rare/backstepping_ipd",)) == first  # kept bit for bit
