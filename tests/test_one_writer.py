@@ -54,7 +54,7 @@ def copy(finished, tmp_path):
 
 
 def _objects(path: Path, groups) -> dict:
-    """Every object under ``groups`` of ``path``: its attributes (stored type and value) and,
+    """Every object under ``groups`` of ``path`` ("/": the root alone): its attributes (stored type and value) and,
     for a dataset, its dtype, shape and bytes."""
     out = {}
     with h5py.File(path, "r") as f:
@@ -73,7 +73,8 @@ def _objects(path: Path, groups) -> dict:
 
         for g in groups:
             visit(g, f[g])
-            f[g].visititems(lambda n, o, g=g: visit(f"{g}/{n}", o))
+            if g != "/":  # "/": the root attributes alone
+                f[g].visititems(lambda n, o, g=g: visit(f"{g}/{n}", o))
     return out
 
 
@@ -131,29 +132,22 @@ def test_verify_with_current_verdicts_leaves_the_file_byte_for_byte(copy, capsys
     assert _md5(out) == before
 
 
-def test_a_rewrite_leaves_the_file_no_larger_than_a_fresh_copy(copy, tmp_path):
+def test_a_rewrite_leaves_the_file_no_larger_than_a_fresh_write(finished, copy, tmp_path):
     study, out, _ = copy
+    fresh = finished[1]  # the file as `run` wrote it, fresh
     stricter = tmp_path / "stricter.toml"
     stricter.write_text(STUDY.replace("pos_max = 0.05", "pos_max = 0.04"))
-    kept = _objects(out, ("samples", "metrics", "errors", "nominal", "traces", "summary"))
-    for s in (stricter, study, stricter):  # each rewrites /requirements
+    everything = ("samples", "metrics", "errors", "nominal", "traces", "summary", "requirements")
+    sizes = []
+    for s in (stricter, study, stricter, study):  # each rewrites /requirements
         before = _md5(out)
         assert main(["verify", str(s), "--out", str(out)]) == 0
         assert _md5(out) != before
-    with h5py.File(out, "r") as f:
-        assert f["requirements/backstepping/pos_max"].attrs["limit"] == 0.04
-    # The reference: the same content copied object by object into a new file (h5repack's way)
-    fresh = tmp_path / "fresh.h5"
-    with h5py.File(out, "r") as f, h5py.File(fresh, "w") as g:
-        for k in f.attrs:
-            g.attrs.create(k, f.attrs[k], dtype=f.attrs.get_id(k).dtype)
-        for k in f:
-            f.copy(k, g)
-    assert out.stat().st_size <= fresh.stat().st_size
-    everything = ("samples", "metrics", "errors", "nominal", "traces", "summary", "requirements")
-    assert _objects(out, everything) == _objects(fresh, everything)
-    assert _objects(out, kept) == kept  # every other group bit for bit as it was
-    assert store.open_results(out).attrs == store.open_results(fresh).attrs
+        sizes.append(out.stat().st_size)
+    # back to the study's own limits: the content of the fresh file, and no larger than it
+    assert _objects(out, ("/", *everything)) == _objects(fresh, ("/", *everything))
+    assert sizes[1] <= fresh.stat().st_size
+    assert sizes[2:] == sizes[:2]  # the same content, the same size: nothing accumulates
 
 
 # ----------------------------------------------------------------------------------------
