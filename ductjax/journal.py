@@ -13,8 +13,9 @@ bitwise that of an uninterrupted run.
 its controllers): units of a run with another key are discarded, never mixed in. The folder is
 removed once the command has written its group.
 
-The command holds the study's writer lock (:func:`ductjax.store.writer_lock`) throughout, so
-one process at a time writes a journal.
+A command opens its journal with ``job.journal(settings)`` inside
+:func:`ductjax.store.analysis`, which holds the study's writer lock throughout (so one process
+at a time writes a journal) and removes the folder once ``job.write`` has written the group.
 """
 
 from __future__ import annotations

@@ -14,7 +14,9 @@ computed. Rerunning the same study resumes from what is there; assembling writes
 atomically and then removes the directory.
 
 One writer per study: every command that writes ``<out>`` or ``<out>.partial/`` holds
-:func:`writer_lock` for the whole time (docs/model.md §10, "Who may replace what").
+:func:`writer_lock` for the whole time (docs/model.md §10, "Who may replace what"); every
+analysis command writes its group through :func:`analysis`, the one writer and merge policy
+(docs/results-format.md, "Who writes a group").
 """
 
 from __future__ import annotations
@@ -191,9 +193,9 @@ def writer_lock(out: str | os.PathLike) -> Iterator[Path]:
     """Hold the exclusive writer's lock of the study whose results file is ``out``.
 
     One lock covers ``out`` and ``<out>.partial/``: every command that writes a results file
-    holds it: run, simulate, sensitivity, tune and gsa from before they compute until the file
-    is written, and every group written with :func:`write_group` (verify, worst-case, margin,
-    rare) while it is written. The lock is an ``fcntl.flock`` on ``<out>.lock``, which holds the owner's pid; the
+    holds it from before it computes until the file is written (run, simulate, and the
+    analysis commands through :func:`analysis`), and :func:`write_group` takes it while it
+    writes. The lock is an ``fcntl.flock`` on ``<out>.lock``, which holds the owner's pid; the
     kernel drops it when its process dies however it dies, so a lock file left by a killed
     process is simply taken over. Taking the lock also proves ``out``'s folder writable, and
     clears the temporaries of dead writers. The lock file is removed on release.

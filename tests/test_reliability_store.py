@@ -246,8 +246,8 @@ def test_the_lock_of_a_killed_process_is_taken_over(tmp_path):
 
 
 def test_a_group_is_written_under_the_lock_and_the_lock_is_reentrant(built, tmp_path):
-    # verify, worst-case, margin and rare add their groups with write_group: it takes the
-    # study's lock, so it waits for no one silently and never interleaves with another writer.
+    # write_group takes the study's lock, so it waits for no one silently and never
+    # interleaves with another writer.
     out = tmp_path / "s.h5"
     shutil.copyfile(built[1], out)
     before = out.read_bytes()

@@ -2,9 +2,11 @@
 
 Each command module defines ``HELP``, ``add_arguments(parser)`` and ``main(args) -> int``. It
 parses its arguments, loads and validates the study (a bad study exits with status 2 before
-anything is written), chooses the results file (:func:`ductjax.store.target_file`), calls the
-analysis modules, which compute and return data, and writes what they return: the group, the
-printed table, the figures. Heavy imports stay inside ``main``.
+anything is written), calls the analysis modules, which compute and return data, and writes
+what they return: the group, the printed table, the figures. An analysis command computes and
+writes its group inside :func:`ductjax.store.analysis`, the one writer (the study's lock held
+throughout, the file chosen by :func:`ductjax.store.target_file`). Heavy imports stay inside
+``main``.
 """
 
 from __future__ import annotations
