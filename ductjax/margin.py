@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from ductjax.config import StudyConfig
+from ductjax.journal import Journal
 from ductjax.progress import Progress
 
 __all__ = ["N_PER_PARAMETER", "run_margins"]
@@ -33,6 +34,8 @@ def run_margins(
     extra: dict[str, Any],
     n_parameters: int = N_PER_PARAMETER,
     progress: Progress | None = None,
+    *,
+    journal: Journal | None = None,
 ) -> tuple[dict, dict, dict, dict]:
     """The margin of each controller of ``ctrls`` for each requirement ``reqs`` (metric ->
     limit), for the whole box and for each of the ``n_parameters`` most influential
@@ -41,6 +44,10 @@ def run_margins(
     ``samples``, ``metrics`` and ``extra`` are those of the study's results file (empty where
     it has none): the Monte Carlo samples seed the search, a stored ``/worst_case`` of the
     same metric is a start, and ``/gsa`` ranks the parameters (else the gradient at alpha = 1).
+
+    With a ``journal``, every bisection step commits its search (:func:`ductjax.worstcase.margin`,
+    units ``<controller>.<metric>.box.*`` and ``<controller>.<metric>.only.<parameter>.*``),
+    and a rerun continues from the last one, bitwise.
 
     Returns:
         (rows: controller -> metric -> Margin, per: controller -> metric -> parameter ->
@@ -63,7 +70,18 @@ def run_margins(
             seeds = []
             if old is not None and old.get("attrs", {}).get("metric") == metric:
                 seeds = [np.array([old["params"]["attrs"][k] for k in box.names], float)]
-            m = W.margin(config, c, metric, limit, box, mc_u, seeds, progress)
+            m = W.margin(
+                config,
+                c,
+                metric,
+                limit,
+                box,
+                mc_u,
+                seeds,
+                progress,
+                journal=journal,
+                unit=W.unit_name(c, metric, "box"),
+            )
             rows[c][metric] = m
             names, ranking[c] = W.influence_ranking(
                 box, extra.get("gsa", {}).get(c), m.at_one.grad_u
@@ -80,6 +98,8 @@ def run_margins(
                     [m.at_one.x],
                     progress,
                     f"{c} {metric} {p} only",
+                    journal=journal,
+                    unit=W.unit_name(c, metric, "only", p),
                 )
             tree = m.tree()
             tree["attrs"]["per_parameter_ranking"] = ranking[c]

@@ -40,6 +40,7 @@ alpha_hi - alpha_lo <= :data:`ALPHA_TOL`.
 from __future__ import annotations
 
 import dataclasses
+import re
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -51,6 +52,7 @@ import numpy as np
 from ductjax import autodiff as ad
 from ductjax import montecarlo as mc
 from ductjax.config import StudyConfig
+from ductjax.journal import Journal
 from ductjax.progress import Progress, silent
 
 __all__ = [
@@ -73,6 +75,7 @@ __all__ = [
     "worst_case_signals",
     "worst_case_tree",
     "run_worst_case",
+    "unit_name",
 ]
 
 #: fold_in index of the study seed reserved for the worst-case disturbance keys and random
@@ -309,6 +312,41 @@ class WorstCase:
         return {n: float(v) for n, v in zip(self.box.names, self.x)}
 
 
+def unit_name(*parts: str) -> str:
+    """The journal unit name of ``parts`` (controller, metric, ...), joined with ".": a
+    character a unit name cannot hold (anything but letters, digits and "_") is written as
+    ``-<hex code>-``, so that two different parts never share a name."""
+    return ".".join(re.sub(r"[^A-Za-z0-9_]", lambda m: f"-{ord(m[0]):x}-", p) for p in parts)
+
+
+def _result_unit(wc: WorstCase) -> dict[str, Any]:
+    """The journal unit of a finished search: every field :func:`_from_unit` reads back."""
+    return {
+        "x": wc.x,
+        "history": wc.history,
+        "best_per_start": wc.best_per_start,
+        "grad_u": wc.grad_u,
+        "attrs": {"value": wc.value, "n_simulations": wc.n_simulations, "seconds": wc.seconds},
+    }
+
+
+def _from_unit(unit: dict[str, Any], controller: str, metric: str, box: Box, r: int) -> WorstCase:
+    a = unit["attrs"]
+    return WorstCase(
+        controller=controller,
+        metric=metric,
+        box=box,
+        x=unit["x"],
+        value=float(a["value"]),
+        history=unit["history"],
+        best_per_start=unit["best_per_start"],
+        grad_u=unit["grad_u"],
+        n_disturbances=r,
+        n_simulations=float(a["n_simulations"]),
+        seconds=float(a["seconds"]),
+    )
+
+
 def search(
     config: StudyConfig,
     controller: str,
@@ -319,6 +357,9 @@ def search(
     learning_rate: float,
     progress: Progress | None = None,
     label: str = "ascent",
+    *,
+    journal: Journal | None = None,
+    unit: str = "search",
 ) -> WorstCase:
     """Projected Adam ascent of f on u in [0, 1]^d from ``starts`` [S, d] (box coordinates).
 
@@ -326,6 +367,11 @@ def search(
     re-evaluated with the forward engine and the largest is the worst case. ``progress``
     (silent if None) shows phase ``label``, one step per ascent step of all S starts at
     once, with the best metric so far over the starts.
+
+    With a ``journal``, each ascent step of all starts commits its state (u, the Adam state,
+    the history and the best points so far) as unit ``<unit>.ascent``, and the finished
+    search its result as unit ``unit``; a search found there resumes from its last step, or
+    is read back whole, bitwise as if it had run uninterrupted (``seconds`` accumulates).
     """
     import optax  # the "tuning" extra
 
@@ -337,9 +383,24 @@ def search(
     history = np.empty((steps, s))
     best_u, best_f = u.copy(), np.full(s, -np.inf)
     best_g = np.zeros_like(u)
+    k0, spent = 0, 0.0  # steps and seconds of an earlier, killed run of this search
+    if journal is not None:
+        done = journal.load(unit)
+        if done is not None:
+            return _from_unit(done, controller, metric, box, r)
+        saved = journal.load(f"{unit}.ascent")
+        if saved is not None:
+            k0, spent = int(saved["attrs"]["step"]), float(saved["attrs"]["seconds"])
+            u, best_u, best_f, best_g = (saved[k] for k in ("u", "best_u", "best_f", "best_g"))
+            history[:k0] = saved["history"]
+            leaves, tree = jax.tree_util.tree_flatten(state)
+            adam = saved["adam"]
+            state = jax.tree_util.tree_unflatten(
+                tree, [jnp.asarray(adam[f"leaf_{i}"]) for i in range(len(leaves))]
+            )
     p = silent(progress)
-    p.phase(label, steps, "step")
-    for k in range(steps):
+    p.phase(label, steps, "step", done=k0)
+    for k in range(k0, steps):
         f, g = objective_and_grad(config, controller, box, u, metric)
         history[k] = f
         better = f > best_f
@@ -350,11 +411,25 @@ def search(
         g = np.where(np.isfinite(g), g, 0.0)
         updates, state = opt.update(jnp.asarray(-g), state, jnp.asarray(u))
         u = np.clip(np.asarray(optax.apply_updates(jnp.asarray(u), updates)), 0.0, 1.0)
+        if journal is not None:
+            leaves = jax.tree_util.tree_leaves(state)
+            journal.save(
+                f"{unit}.ascent",
+                {
+                    "u": u,
+                    "best_u": best_u,
+                    "best_f": best_f,
+                    "best_g": best_g,
+                    "history": history[: k + 1],
+                    "adam": {f"leaf_{i}": np.asarray(v) for i, v in enumerate(leaves)},
+                    "attrs": {"step": k + 1, "seconds": spent + time.perf_counter() - t0},
+                },
+            )
     p.end()
     xs = box.to_x(best_u)
     fwd = forward_values(config, controller, box, xs, metric)
     i = int(np.argmax(fwd))
-    return WorstCase(
+    wc = WorstCase(
         controller=controller,
         metric=metric,
         box=box,
@@ -365,8 +440,11 @@ def search(
         grad_u=best_g[i],
         n_disturbances=r,
         n_simulations=float(steps * s * r * GRADIENT_COST + s * r),
-        seconds=time.perf_counter() - t0,
+        seconds=spent + time.perf_counter() - t0,
     )
+    if journal is not None:
+        journal.save(unit, _result_unit(wc))
+    return wc
 
 
 def mc_starts(
@@ -396,10 +474,13 @@ def worst_case(
     mc_u: np.ndarray,
     box: Box | None = None,
     progress: Progress | None = None,
+    *,
+    journal: Journal | None = None,
 ) -> WorstCase:
     """The full search with the ``[worst_case]`` settings in ``box`` (default: the support
     box), started from ``mc_u`` [m, d] (the file's worst samples, box coordinates) and
-    random points; ``progress`` as in :func:`search`."""
+    random points; ``progress`` and ``journal`` (units ``<controller>.<metric>``) as in
+    :func:`search`."""
     w = config.worst_case
     box = support_box(config) if box is None else box
     starts = _starts(config, box, mc_u, w.n_starts)
@@ -413,6 +494,8 @@ def worst_case(
         w.learning_rate,
         progress,
         f"{controller}: ascent from {len(starts)} starts",
+        journal=journal,
+        unit=unit_name(controller, metric),
     )
 
 
@@ -467,6 +550,9 @@ def margin(
     seeds: Sequence[np.ndarray] = (),
     progress: Progress | None = None,
     what: str = "",
+    *,
+    journal: Journal | None = None,
+    unit: str = "",
 ) -> Margin:
     """Largest alpha in [0, 1] at which the worst case of ``box.scaled(alpha)`` meets
     ``metric <= limit``, bracketed to :data:`ALPHA_TOL` by bisection.
@@ -477,13 +563,24 @@ def margin(
     of ``box``), mapped into the scaled box, then random points. alpha = 0 is the nominal plant alone: if it fails,
     alpha_lo = alpha_hi = 0. ``progress`` (silent if None) shows each search as a phase
     named ``what`` (default: controller and metric), the bisection step and its alpha.
+
+    With a ``journal``, each bisection step's search is a :func:`search` of units
+    ``<unit>.search_<step>`` (``unit`` defaults to ``<controller>.<metric>``) and the nominal
+    plant's value is unit ``<unit>.nominal``: a rerun reads the finished steps back and
+    replays the bracket from their values, bitwise; ``seconds`` adds those of the steps read
+    back.
     """
     t0 = time.perf_counter()
     w = config.worst_case
     n_sim, n_search = 0.0, 0
+    unit = unit or unit_name(controller, metric)
+    resumed_s = 0.0  # the seconds of the steps read back from the journal
+
+    def elapsed() -> float:
+        return resumed_s + time.perf_counter() - t0
 
     def run(alpha: float, seed_x: list[np.ndarray]) -> WorstCase:
-        nonlocal n_sim, n_search
+        nonlocal n_sim, n_search, resumed_s
         b = box.scaled(alpha)
         mc_x = box.to_x(mc_u) if len(mc_u) else np.zeros((0, len(box.names)))
         guided = [b.to_u(x[None]) for x in seed_x] + [b.to_u(mc_x)]
@@ -492,9 +589,22 @@ def margin(
             rand = random_starts(config, w.margin_starts - len(starts), len(box.names))
             starts = np.concatenate([starts, rand])
         label = f"{what or controller + ' ' + metric}: bisection {n_search}, alpha {alpha:.4g}"
+        step = f"{unit}.search_{n_search:02d}"
+        t = time.perf_counter()
         wc = search(
-            config, controller, metric, b, starts, w.margin_steps, w.learning_rate, progress, label
+            config,
+            controller,
+            metric,
+            b,
+            starts,
+            w.margin_steps,
+            w.learning_rate,
+            progress,
+            label,
+            journal=journal,
+            unit=step,
         )
+        resumed_s += max(wc.seconds - (time.perf_counter() - t), 0.0)
         n_sim, n_search = n_sim + wc.n_simulations, n_search + 1
         return wc
 
@@ -510,9 +620,15 @@ def margin(
             at_one,
             n_search,
             n_sim,
-            time.perf_counter() - t0,
+            elapsed(),
         )
-    nominal = forward_values(config, controller, box, box.nominal[None], metric)[0]
+    saved = None if journal is None else journal.load(f"{unit}.nominal")
+    if saved is not None:
+        nominal = saved["value"]
+    else:
+        nominal = forward_values(config, controller, box, box.nominal[None], metric)[0]
+        if journal is not None:
+            journal.save(f"{unit}.nominal", {"value": nominal})
     n_sim += config.worst_case.n_disturbances
     lo, hi = 0.0, 1.0
     if nominal > limit:
@@ -529,7 +645,7 @@ def margin(
             at_one,
             n_search,
             n_sim,
-            time.perf_counter() - t0,
+            elapsed(),
         )
     while hi - lo > ALPHA_TOL:
         mid = 0.5 * (lo + hi)
@@ -538,9 +654,7 @@ def margin(
             hi, hi_wc = mid, wc
         else:
             lo = mid
-    return Margin(
-        controller, metric, limit, lo, hi, hi_wc, at_one, n_search, n_sim, time.perf_counter() - t0
-    )
+    return Margin(controller, metric, limit, lo, hi, hi_wc, at_one, n_search, n_sim, elapsed())
 
 
 def influence_ranking(
@@ -618,19 +732,32 @@ def run_worst_case(
     samples: Any,
     metrics: Any,
     progress: Progress | None = None,
+    *,
+    journal: Journal | None = None,
 ) -> tuple[dict[str, WorstCase], dict[str, dict[str, float]]]:
     """Search each controller of ``ctrls``, then evaluate every study controller at every
-    worst plant found: cross[c][w] = f of controller c at w's worst plant (forward)."""
+    worst plant found: cross[c][w] = f of controller c at w's worst plant (forward).
+
+    With a ``journal``, each controller's search commits its units as in :func:`worst_case`
+    and each row of the cross table is unit ``cross.<controller>.<metric>`` (values [ctrls]),
+    so that a rerun computes only what is missing."""
     box = support_box(config)
     results = {}
     for c in ctrls:
         mc_u = mc_starts(samples, metrics.get(c, {}).get(metric), box, config.worst_case.n_starts)
-        results[c] = worst_case(config, c, metric, mc_u, box, progress)
+        results[c] = worst_case(config, c, metric, mc_u, box, progress, journal=journal)
     cross: dict[str, dict[str, float]] = {}
     for c in ctrls:
+        row = unit_name("cross", c, metric)
+        saved = None if journal is None else journal.load(row)
+        if saved is not None:
+            cross[c] = dict(zip(results, (float(v) for v in saved["values"])))
+            continue
         cross[c] = {}
         for w, wc in results.items():
             cross[c][w] = (
                 wc.value if c == w else float(forward_values(config, c, box, wc.x[None], metric)[0])
             )
+        if journal is not None:
+            journal.save(row, {"values": np.array([cross[c][w] for w in results])})
     return results, cross

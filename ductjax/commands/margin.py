@@ -90,7 +90,7 @@ def add_arguments(p: Any) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from ductjax import store
-    from ductjax.commands.worst_case import command_inputs
+    from ductjax.commands.worst_case import command_inputs, open_journal
     from ductjax.margin import run_margins
     from ductjax.progress import Progress
 
@@ -98,14 +98,27 @@ def main(args: argparse.Namespace) -> int:
         raise StudyError(f"--parameters: must be >= 0, got {args.parameters!r}")
     config, target, ctrls, samples, metrics, extra = command_inputs(args)
     reqs = requirements_of(args, config)
-    prog = Progress("margin", quiet=args.quiet)
-    rows, per, ranking, trees = run_margins(
-        config, ctrls, reqs, samples, metrics, extra, args.parameters, prog
-    )
-    prog.close()
-    store.write_group(
-        store.ensure_study_file(config, target), "margin", merged_group(extra, "margin", trees)
-    )
+    with store.writer_lock(target):
+        journal = open_journal(
+            target,
+            "margin",
+            config,
+            {"controllers": ctrls, "requirements": reqs, "parameters": args.parameters},
+            {
+                "samples": samples,
+                "metrics": metrics,
+                "seeds": {g: extra.get(g, {}) for g in ("worst_case", "gsa")},
+            },
+        )
+        prog = Progress("margin", quiet=args.quiet)
+        rows, per, ranking, trees = run_margins(
+            config, ctrls, reqs, samples, metrics, extra, args.parameters, prog, journal=journal
+        )
+        prog.close()
+        store.write_group(
+            store.ensure_study_file(config, target), "margin", merged_group(extra, "margin", trees)
+        )
+        journal.remove()
     print(format_margins(rows, per, ranking))
     print(f"wrote /margin to {target}")
     return 0

@@ -13,7 +13,14 @@ from ductjax.commands._shared import add_target_arguments, merged_group
 from ductjax.config import StudyConfig, StudyError
 from ductjax.worstcase import WorstCase, requirement_limits
 
-__all__ = ["HELP", "add_arguments", "main", "command_inputs", "format_worst_case"]
+__all__ = [
+    "HELP",
+    "add_arguments",
+    "main",
+    "command_inputs",
+    "format_worst_case",
+    "open_journal",
+]
 
 HELP = "gradient worst-case plant of each controller in the uncertainty box (/worst_case)"
 
@@ -111,6 +118,66 @@ def command_inputs(args: Any) -> tuple[StudyConfig, Path, tuple[str, ...], Any, 
     return config, target, ctrls, samples, metrics, extra
 
 
+# -- the journal of a worst-case or margin run (to move into the group writer) ------------
+
+
+def _digest(tree: Any) -> str:
+    """sha256 of a tree of arrays and attributes (the results-file inputs a search reads)."""
+    import hashlib
+
+    h = hashlib.sha256()
+
+    def walk(t: Any) -> None:
+        if isinstance(t, dict):
+            for k in sorted(t):
+                h.update(repr(k).encode())
+                walk(t[k])
+        else:
+            a = np.asarray(t)
+            h.update(f"{a.dtype.str}{a.shape}".encode())
+            h.update(a.tobytes() if a.dtype.kind not in "OU" else repr(a.tolist()).encode())
+
+    walk(tree)
+    return h.hexdigest()
+
+
+def open_journal(
+    target: Path, name: str, config: StudyConfig, settings: dict[str, Any], inputs: Any
+) -> Any:
+    """The opened :class:`ductjax.journal.Journal` of analysis ``name`` of ``target``, keyed
+    by the study's fingerprint, the ``[worst_case]`` settings, the command's ``settings``
+    (flags, controllers) and a digest of the results-file ``inputs`` it reads; one stderr
+    line when it resumes finished units."""
+    import dataclasses
+    import sys
+
+    from ductjax.journal import Journal
+
+    journal = Journal(
+        target,
+        name,
+        {
+            "fingerprint": config.fingerprint(),
+            "worst_case": dataclasses.asdict(config.worst_case),
+            "inputs": _digest(inputs),
+        }
+        | settings,
+    )
+    if journal.open():
+        units = journal.units()
+        ascents = sum(u.endswith(".ascent") for u in units)
+        searches = sum(  # the other units: cross-table rows, the nominal plant's value
+            not u.endswith((".ascent", ".nominal")) and not u.startswith("cross.") for u in units
+        )
+        what = "bisection steps" if name == "margin" else "searches"
+        print(
+            f"resuming {name.replace('_', '-')}: {searches} finished {what}"
+            + (f", {ascents} ascent(s) in progress" if ascents else ""),
+            file=sys.stderr,
+        )
+    return journal
+
+
 def main(args: argparse.Namespace) -> int:
     from ductjax import store
     from ductjax.progress import Progress
@@ -118,16 +185,27 @@ def main(args: argparse.Namespace) -> int:
 
     config, target, ctrls, samples, metrics, extra = command_inputs(args)
     metric = _metric_of(args, config)
-    with Progress("worst-case", quiet=args.quiet) as p:
-        results, cross = run_worst_case(config, ctrls, metric, samples, metrics, p)
-    mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
-    signals = worst_case_signals(config, results)
-    trees = {c: worst_case_tree(results[c], mc_max[c], cross[c], signals[c]) for c in ctrls}
-    store.write_group(
-        store.ensure_study_file(config, target),
-        "worst_case",
-        merged_group(extra, "worst_case", trees),
-    )
+    with store.writer_lock(target):
+        journal = open_journal(
+            target,
+            "worst_case",
+            config,
+            {"controllers": ctrls, "metric": metric},
+            {"samples": samples, "metrics": metrics},
+        )
+        with Progress("worst-case", quiet=args.quiet) as p:
+            results, cross = run_worst_case(
+                config, ctrls, metric, samples, metrics, p, journal=journal
+            )
+        mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
+        signals = worst_case_signals(config, results)
+        trees = {c: worst_case_tree(results[c], mc_max[c], cross[c], signals[c]) for c in ctrls}
+        store.write_group(
+            store.ensure_study_file(config, target),
+            "worst_case",
+            merged_group(extra, "worst_case", trees),
+        )
+        journal.remove()
     print(format_worst_case(results, cross, mc_max))
     print(f"wrote /worst_case to {target}")
     return 0

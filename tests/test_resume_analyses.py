@@ -1,0 +1,168 @@
+"""``worst-case`` and ``margin`` killed (SIGKILL) after their first, a middle and their last
+journal unit, then run again: the rerun computes only the missing units and writes the group
+bitwise as an uninterrupted run (docs/results-format.md, "Analyses in progress").
+
+The kill is deterministic: a child process runs the command with ``Journal.save`` wrapped so
+that the k-th commit is followed by SIGKILL. The reference run and the reruns are in this
+process; the children share its compilation cache, so only the first program of each shape
+compiles.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+import ductjax
+from ductjax import journal as J
+from ductjax.commands import main as cli_main
+
+pytest.importorskip("optax")
+
+CTRL = "backstepping"
+
+#: The child: the command, killed right after the k-th journal commit.
+KILLER = textwrap.dedent(
+    """
+    import os, signal, sys
+    from ductjax import journal
+    k, n, save = int(sys.argv[1]), [0], journal.Journal.save
+    def killing_save(self, unit, tree):
+        save(self, unit, tree)
+        n[0] += 1
+        if n[0] == k:
+            os.kill(os.getpid(), signal.SIGKILL)
+    journal.Journal.save = killing_save
+    from ductjax.commands import main
+    sys.exit(main(sys.argv[2:]))
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    """A 2-second study with two uncertain parameters, the tiny search settings, and the
+    compilation cache its processes share."""
+    root = tmp_path_factory.mktemp("resume")
+    p = root / "wc.toml"
+    p.write_text(
+        textwrap.dedent(
+            f"""
+            [study]
+            name = "wc"
+            n_samples = 8
+            controllers = ["{CTRL}"]
+            [time]
+            horizon = 2.0
+            [uncertainty]
+            mu_y = {{ uniform = [0.3, 0.7] }}
+            mu_x = {{ uniform = [0.05, 0.15] }}
+            [requirements]
+            pos_max = 0.05
+            [worst_case]
+            n_starts = 2
+            steps = 2
+            learning_rate = 1.0
+            n_disturbances = 1
+            margin_starts = 1
+            margin_steps = 2
+            """
+        )
+    )
+    cache = root / "cache"
+    old = os.environ.get("DUCTJAX_CACHE_DIR")
+    os.environ["DUCTJAX_CACHE_DIR"] = str(cache)
+    yield p
+    if old is None:
+        os.environ.pop("DUCTJAX_CACHE_DIR")
+    else:
+        os.environ["DUCTJAX_CACHE_DIR"] = old
+
+
+def counted_run(monkeypatch, argv: list[str]) -> int:
+    """Run ``argv`` here; the number of journal commits it made."""
+    n = [0]
+    save = J.Journal.save
+
+    def counting(self, unit, tree):
+        save(self, unit, tree)
+        n[0] += 1
+
+    monkeypatch.setattr(J.Journal, "save", counting)
+    assert cli_main(argv) == 0
+    monkeypatch.setattr(J.Journal, "save", save)
+    return n[0]
+
+
+def group(path, name: str) -> tuple[dict, dict]:
+    """(datasets, attrs without the wall-clock ``seconds``) of ``/name``, by path."""
+    data, attrs = {}, {}
+    with h5py.File(path, "r") as f:
+
+        def visit(k, v):
+            if isinstance(v, h5py.Dataset):
+                data[k] = v[()]
+            attrs[k] = {a: x for a, x in v.attrs.items() if a != "seconds"}
+
+        f[name].visititems(visit)
+        attrs[""] = {a: x for a, x in f[name].attrs.items() if a != "seconds"}
+    return data, attrs
+
+
+def assert_same_group(a, b, name: str) -> None:
+    (da, aa), (db, ab) = group(a, name), group(b, name)
+    assert sorted(da) == sorted(db) and sorted(aa) == sorted(ab)
+    for k in da:
+        assert da[k].dtype == db[k].dtype and da[k].tobytes() == db[k].tobytes(), k
+    for k in aa:
+        assert sorted(aa[k]) == sorted(ab[k]), k
+        for a in aa[k]:
+            x, y = np.asarray(aa[k][a]), np.asarray(ab[k][a])
+            assert x.dtype == y.dtype and x.tobytes() == y.tobytes(), (k, a, x, y)
+
+
+@pytest.mark.parametrize(
+    ("command", "name", "flags", "what"),
+    [
+        ("worst-case", "worst_case", [], "searches"),
+        ("margin", "margin", ["--parameters", "1"], "bisection steps"),
+    ],
+)
+def test_killed_after_a_unit_resumes_bitwise(
+    study, tmp_path, monkeypatch, capsys, command, name, flags, what
+):
+    ref = tmp_path / "ref.h5"
+    n = counted_run(monkeypatch, [command, str(study), "--out", str(ref), *flags, "--quiet"])
+    assert n >= 4
+    if name == "margin":  # the premise: a bisection ran, in the box and per parameter
+        with h5py.File(ref, "r") as f:
+            g = f["margin"][CTRL]["pos_max"]
+            assert "alpha_hi" in g.attrs and "alpha_hi" in g["per_parameter"]["mu_y"].attrs
+    assert not J.Journal(ref, name, {}).dir.exists()  # removed with the group written
+    capsys.readouterr()
+    for k in (1, n // 2, n):
+        out = tmp_path / f"k{k}.h5"
+        argv = [command, str(study), "--out", str(out), *flags, "--quiet"]
+        child = subprocess.run(
+            [sys.executable, "-c", KILLER, str(k), *argv],
+            env=os.environ | {"PYTHONPATH": str(Path(ductjax.__file__).parents[1])},
+            capture_output=True,
+            text=True,
+        )
+        assert child.returncode == -signal.SIGKILL, child.stderr
+        journal = J.Journal(out, name, {})
+        assert journal.dir.is_dir() and len(journal.units()) >= 1
+        # the rerun makes exactly the commits the killed run had not made: nothing twice
+        assert counted_run(monkeypatch, argv) == n - k
+        err = capsys.readouterr().err
+        assert f"resuming {command}: " in err and f" finished {what}" in err, err
+        assert_same_group(ref, out, name)
+        assert not journal.dir.exists()
