@@ -49,7 +49,8 @@ KILLER = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
-    """A 2-second study with two uncertain parameters, the tiny search settings, and the
+    """A 2-second study with two uncertain parameters, the tiny search settings (margin_starts
+    = n_starts: the margin's searches run the worst-case search's programs), and the
     compilation cache its processes share."""
     root = tmp_path_factory.mktemp("resume")
     p = root / "wc.toml"
@@ -72,7 +73,7 @@ def study(tmp_path_factory):
             steps = 2
             learning_rate = 1.0
             n_disturbances = 1
-            margin_starts = 1
+            margin_starts = 2
             margin_steps = 2
             """
         )
