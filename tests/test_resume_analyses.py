@@ -167,3 +167,23 @@ def test_killed_after_a_unit_resumes_bitwise(
         assert f"resuming {command}: " in err and f" finished {what}" in err, err
         assert_same_group(ref, out, name)
         assert not journal.dir.exists()
+
+
+def test_a_journal_changes_no_bit_and_its_units_name_their_controller(study, tmp_path):
+    from ductjax import worstcase as W
+    from ductjax.config import load_study
+    from ductjax.margin import run_margins
+
+    config = load_study(study)
+    journal = J.Journal(tmp_path / "r.h5", "margin", {"k": 1})
+    journal.open()
+    args = (config, (CTRL,), {"pos_max": 0.05}, {}, {}, {}, 0)
+    plain = run_margins(*args)[0][CTRL]["pos_max"]
+    kept = run_margins(*args, journal=journal)[0][CTRL]["pos_max"]
+    for a, b in ((plain.at_one, kept.at_one), (plain.at_hi, kept.at_hi)):
+        for f in ("x", "value", "history", "best_per_start", "grad_u", "n_simulations"):
+            assert np.asarray(getattr(a, f)).tobytes() == np.asarray(getattr(b, f)).tobytes()
+    assert (plain.alpha_lo, plain.alpha_hi) == (kept.alpha_lo, kept.alpha_hi)
+    steps = [u for u in journal.units() if ".search_" in u and not u.endswith(".ascent")]
+    assert len(steps) == plain.n_searches and steps[0] == f"{CTRL}.pos_max.box.search_00"
+    assert W.unit_name("my.ctrl-1", "pos_max") == "my-2e-ctrl-2d-1.pos_max"
