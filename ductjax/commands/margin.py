@@ -90,7 +90,7 @@ def add_arguments(p: Any) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from ductjax import store
-    from ductjax.commands.worst_case import check_args, command_inputs
+    from ductjax.commands.worst_case import check_args, command_inputs, open_journal
     from ductjax.config import load_study
     from ductjax.margin import run_margins
     from ductjax.progress import Progress
@@ -101,9 +101,26 @@ def main(args: argparse.Namespace) -> int:
     ctrls, reqs = check_args(args, config), requirements_of(args, config)
     with store.analysis(config, args.out, args.study, group="margin") as job:
         samples, metrics, extra = command_inputs(job)
+        journal = open_journal(
+            job,
+            {"controllers": ctrls, "requirements": reqs, "parameters": args.parameters},
+            {
+                "samples": samples,
+                "metrics": metrics,
+                "seeds": {g: extra.get(g, {}) for g in ("worst_case", "gsa")},
+            },
+        )
         with Progress("margin", quiet=args.quiet) as prog:
             rows, per, ranking, trees = run_margins(
-                config, ctrls, reqs, samples, metrics, extra, args.parameters, prog
+                config,
+                ctrls,
+                reqs,
+                samples,
+                metrics,
+                extra,
+                args.parameters,
+                prog,
+                journal=journal,
             )
         job.write(trees)
     print(format_margins(rows, per, ranking))

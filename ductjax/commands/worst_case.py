@@ -12,7 +12,15 @@ from ductjax.commands._shared import add_target_arguments
 from ductjax.config import StudyConfig, StudyError
 from ductjax.worstcase import WorstCase, requirement_limits
 
-__all__ = ["HELP", "add_arguments", "main", "check_args", "command_inputs", "format_worst_case"]
+__all__ = [
+    "HELP",
+    "add_arguments",
+    "main",
+    "check_args",
+    "command_inputs",
+    "format_worst_case",
+    "open_journal",
+]
 
 HELP = "gradient worst-case plant of each controller in the uncertainty box (/worst_case)"
 
@@ -91,6 +99,58 @@ def command_inputs(job: Any) -> tuple[dict, dict, dict]:
     return ({}, {}, {}) if r is None else (r.samples, r.metrics, r.extra)
 
 
+# -- the journal of a worst-case or margin run ---------------------------------------------
+
+
+def _digest(tree: Any) -> str:
+    """sha256 of a tree of arrays and attributes (the results-file inputs a search reads)."""
+    import hashlib
+
+    h = hashlib.sha256()
+
+    def walk(t: Any) -> None:
+        if isinstance(t, dict):
+            for k in sorted(t):
+                h.update(repr(k).encode())
+                walk(t[k])
+        else:
+            a = np.asarray(t)
+            h.update(f"{a.dtype.str}{a.shape}".encode())
+            h.update(a.tobytes() if a.dtype.kind not in "OU" else repr(a.tolist()).encode())
+
+    walk(tree)
+    return h.hexdigest()
+
+
+def open_journal(job: Any, settings: dict[str, Any], inputs: Any) -> Any:
+    """The opened :class:`ductjax.journal.Journal` of a worst-case or margin ``job``
+    (:func:`ductjax.store.analysis`), keyed by the study's fingerprint, the ``[worst_case]``
+    settings, the command's ``settings`` (flags, controllers) and a digest of the
+    results-file ``inputs`` it reads; one stderr line when it resumes finished units. The
+    job's write removes it."""
+    import dataclasses
+    import sys
+
+    name = job.group
+    journal = job.journal(
+        {"worst_case": dataclasses.asdict(job.config.worst_case), "inputs": _digest(inputs)}
+        | settings
+    )
+    if journal.units():
+        units = journal.units()
+        ascents = sum(u.endswith(".ascent") for u in units)
+        searches = sum(  # the other units: cross-table rows, the nominal plant's value
+            not u.endswith((".ascent", ".nominal")) and not u.startswith("cross.") for u in units
+        )
+        what = "bisection steps" if name == "margin" else "searches"
+        print(
+            f"resuming {name.replace('_', '-')}: {searches} finished {what}"
+            + (f", {ascents} ascent(s) in progress" if ascents else ""),
+            file=sys.stderr,
+        )
+    return journal
+
+
 def main(args: argparse.Namespace) -> int:
     from ductjax import store
     from ductjax.config import load_study
@@ -101,8 +161,13 @@ def main(args: argparse.Namespace) -> int:
     ctrls, metric = check_args(args, config), _metric_of(args, config)
     with store.analysis(config, args.out, args.study, group="worst_case") as job:
         samples, metrics, _ = command_inputs(job)
+        journal = open_journal(
+            job, {"controllers": ctrls, "metric": metric}, {"samples": samples, "metrics": metrics}
+        )
         with Progress("worst-case", quiet=args.quiet) as p:
-            results, cross = run_worst_case(config, ctrls, metric, samples, metrics, p)
+            results, cross = run_worst_case(
+                config, ctrls, metric, samples, metrics, p, journal=journal
+            )
         mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
         signals = worst_case_signals(config, results)
         job.write({c: worst_case_tree(results[c], mc_max[c], cross[c], signals[c]) for c in ctrls})
