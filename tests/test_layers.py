@@ -28,6 +28,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "cache",
         "programs",
         "jaxsetup",
+        "stl",
     ),
     "study file": ("config",),
     "engine": ("montecarlo", "autodiff", "qmc", "distributed", "budget", "verdicts", "_peers"),
