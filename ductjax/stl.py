@@ -398,13 +398,19 @@ def _smooth(temperature: float) -> _Lattice:
 def _shift(x: jax.Array, k: int, pad: float) -> jax.Array:
     """[N] ``x`` shifted left by ``k`` >= 0 samples: out[i] = x[i + k], ``pad`` past the end.
 
-    A slice of x padded to 2N, so that every shift has the same shapes (eager evaluation
-    then compiles each primitive once, not once per shift)."""
+    Traced (under jit or vmap): static slices; a dynamic_slice becomes a gather under vmap,
+    1.5x slower on the CPU. Eager: one dynamic_slice of x padded to 2N, the same shapes for
+    every k, so that each primitive compiles once rather than once per shift. The values are
+    the same: both only move data."""
     n = x.shape[0]
     if k == 0:
         return x
+    if k >= n:
+        return jnp.full_like(x, pad)
+    if isinstance(x, jax.core.Tracer):
+        return jnp.concatenate([x[k:], jnp.full((k,), pad, x.dtype)])
     padded = jnp.concatenate([x, jnp.full((n,), pad, x.dtype)])
-    return jax.lax.dynamic_slice(padded, (min(k, n),), (n,))
+    return jax.lax.dynamic_slice(padded, (k,), (n,))
 
 
 def _window(combine: Callable, xs: tuple, width: int, pads: tuple) -> tuple:
