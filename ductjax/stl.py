@@ -93,7 +93,7 @@ _GRAMMAR = r"""
      | NAME CMP SIGNED_NUMBER                   -> compare
      | ABS LPAR NAME RPAR CMP SIGNED_NUMBER     -> abs_compare
 interval: LSQB bound COMMA bound RSQB
-bound: NUMBER | HORIZON
+bound: NUMBER | HORIZON | HORIZON MINUS NUMBER
 
 IMPLIES: "->"
 OR: "or"
@@ -104,6 +104,7 @@ ALWAYS: "always"
 EVENTUALLY: "eventually"
 ABS: "abs"
 HORIZON: "T"
+MINUS: "-"
 CMP: "<=" | ">=" | "<" | ">"
 LPAR: "("
 RPAR: ")"
@@ -128,6 +129,7 @@ _TERMINAL_WORDS = {
     "EVENTUALLY": "'eventually'",
     "ABS": "'abs'",
     "HORIZON": "'T'",
+    "MINUS": "'-'",
     "CMP": "a comparison (<=, >=, <, >)",
     "LPAR": "'('",
     "RPAR": "')'",
@@ -295,9 +297,7 @@ def _signal(ctx: _Context, tok: lark.Token, want: str) -> str:
 
 
 def _steps(ctx: _Context, tok: lark.Token) -> int:
-    """A bound (seconds, or T) as a whole number of control steps."""
-    if tok.type == "HORIZON":
-        return ctx.n_steps
+    """A bound in seconds as a whole number of control steps."""
     seconds = float(tok)
     k = round(seconds / ctx.dt)
     if abs(seconds / ctx.dt - k) > BOUND_TOLERANCE:
@@ -309,19 +309,35 @@ def _steps(ctx: _Context, tok: lark.Token) -> int:
     return k
 
 
+def _bound(ctx: _Context, tree: lark.Tree) -> tuple[int, int]:
+    """A bound (seconds, T or T - seconds) in control steps, and its column."""
+    first = tree.children[0]
+    if first.type != "HORIZON":
+        return _steps(ctx, first), first.column
+    if len(tree.children) == 1:
+        return ctx.n_steps, first.column
+    k = ctx.n_steps - _steps(ctx, tree.children[2])
+    if k < 0:
+        raise ctx.fail(
+            first.column,
+            f"expected a bound >= 0, found {str(tree.children[2])} s before the start "
+            f"(T = {ctx.n_steps * ctx.dt:g} s)",
+        )
+    return k, first.column
+
+
 def _interval(ctx: _Context, tree: lark.Tree) -> tuple[int, int]:
-    lsqb, lo_tree, _, hi_tree, _ = tree.children
-    lo_tok, hi_tok = lo_tree.children[0], hi_tree.children[0]
-    lo, hi = _steps(ctx, lo_tok), _steps(ctx, hi_tok)
+    _, lo_tree, _, hi_tree, _ = tree.children
+    (lo, lo_col), (hi, hi_col) = _bound(ctx, lo_tree), _bound(ctx, hi_tree)
     if hi > ctx.n_steps:
         raise ctx.fail(
-            hi_tok.column,
+            hi_col,
             f"expected an upper bound within the horizon T = {ctx.n_steps * ctx.dt:g} s, "
             f"found {hi * ctx.dt:g} s",
         )
     if lo > hi:
         raise ctx.fail(
-            lo_tok.column,
+            lo_col,
             f"expected a lower bound <= the upper bound {hi * ctx.dt:g} s, found {lo * ctx.dt:g} s",
         )
     return lo, hi

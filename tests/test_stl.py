@@ -91,6 +91,10 @@ FIXED = (
     ("eventually[2.3, T] (x >= 0)", "eventually[2300ms:2400ms]((x >= 0))"),
     ("always[0, 0] (abs(x) <= 2)", "always[0ms:0ms]((abs(x) <= 2))"),
     (
+        "always[0, T - 0.3] eventually[0, 0.3] (x >= 0)",
+        "always[0ms:2100ms](eventually[0ms:300ms]((x >= 0)))",
+    ),
+    (
         "always[0, T] (p -> eventually[0, 0.3] always[0, 0.1] (y <= 0.5))",
         "always[0ms:2400ms]((p -> eventually[0ms:300ms](always[0ms:100ms]((y <= 0.5)))))",
     ),
@@ -227,6 +231,9 @@ def test_bounds_in_control_steps():
     assert float(stl.compile("always[0, T] (x >= 0)", DT, N, KINDS).rho(sig)) == x[-1]
     trace = stl.compile("always[0, 0.5] (x >= 0)", DT, N, KINDS).robustness(sig)
     np.testing.assert_array_equal(trace, [x[min(k + 50, N - 1)] for k in range(N)])
+    # T - a is N - a/dt steps
+    tail = stl.compile("always[T - 0.5, T] (x >= 0)", DT, N, KINDS).tree
+    assert (tail.lo, tail.hi) == (N - 50, N)
     # a window wholly past the end: always is +inf, eventually -inf
     late = stl.compile("always[0, T] (eventually[2, 2] (x >= 0))", DT, N, KINDS)
     assert float(late.robustness(sig)[N - 1]) == -math.inf
@@ -315,6 +322,8 @@ def test_smooth_surrogate(formula):
         ("e_pos # 1", 7, ["a comparison"]),
         ("saturated until[0, 1] in_corner until[0, 1] corner_exit", 33, ["found 'until'"]),
         ("always[0, -1] saturated", 11, ["expected 'T' or a number"]),
+        ("always[T - 3, T] saturated", 8, ["expected a bound >= 0", "3 s before the start"]),
+        ("always[0, T - 0.015] saturated", 15, ["whole number of control periods"]),
     ],
 )
 def test_bad_formulas_are_refused_in_one_line(formula, column, words):
