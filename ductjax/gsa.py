@@ -26,11 +26,14 @@ The command (``ductjax.commands.gsa``) writes them to ``/gsa/<controller>/`` (do
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ductjax.progress import Progress, silent
+
+if TYPE_CHECKING:
+    from ductjax.journal import Journal
 
 __all__ = [
     "sobol_problem",
@@ -126,6 +129,19 @@ def _no_signals(s: Any) -> tuple[()]:
     return ()
 
 
+def _block_unit(unit: str, k: int) -> str:
+    """The journal unit of batch k (rows k chunk_size.. of the Saltelli design)."""
+    return f"{unit}_{k:05d}"
+
+
+def _committed_rows(journal: Journal | None, unit: str, n: int, size: int) -> int:
+    """How many of n rows, in batches of ``size``, ``journal`` holds already."""
+    if journal is None:
+        return 0
+    have = set(journal.units())
+    return sum(min(size, n - s) for s in range(0, n, size) if _block_unit(unit, s // size) in have)
+
+
 def evaluate_rows(
     config: Any,
     controller: str,
@@ -133,10 +149,15 @@ def evaluate_rows(
     rows: np.ndarray,
     fixed: Mapping[str, float] | None = None,
     progress: Progress | None = None,
+    *,
+    journal: Journal | None = None,
+    unit: str = "block",
 ) -> dict[str, np.ndarray]:
     """Every metric (name -> [n]) of the plants whose ``names`` parameters are ``rows`` [n, D],
     run in batches of ``chunk_size`` (the last one padded) on the nominal disturbance;
-    ``progress`` (if given, in a phase of the caller) counts the rows done."""
+    ``progress`` (if given, in a phase of the caller) counts the rows run. With ``journal``
+    each batch's metrics are committed as ``<unit>_<k>`` (:func:`_block_unit`), and a batch
+    committed already is read back instead of run."""
     import jax
 
     from ductjax import montecarlo as mc
@@ -146,21 +167,34 @@ def evaluate_rows(
     _, key = mc.sample_keys(config.study.seed, np.array([mc.NOMINAL_INDEX], np.uint32))
     chunks = []
     for start in range(0, len(rows), size):
+        done = None if journal is None else journal.load(_block_unit(unit, start // size))
+        if done is not None:
+            chunks.append([done[k] for k in METRIC_NAMES])
+            continue
         block = rows[start : start + size]
         draws = {k: block[:, j] for j, k in enumerate(names)}
         draws |= {k: np.full(len(block), v) for k, v in (fixed or {}).items()}
         keys = jax.numpy.repeat(key, len(block), axis=0)
         m, _ = mc.evaluate(config, controller, draws, keys, pad_to=size, observe=_no_signals)
         chunks.append(m)
+        if journal is not None:
+            journal.save(_block_unit(unit, start // size), dict(zip(METRIC_NAMES, m)))
         silent(progress).update(len(block))
     return {k: np.concatenate([c[i] for c in chunks]) for i, k in enumerate(METRIC_NAMES)}
 
 
 def run_gsa(
-    config: Any, n_base: int, metric: str = "pos_rms", progress: Progress | None = None
+    config: Any,
+    n_base: int,
+    metric: str = "pos_rms",
+    progress: Progress | None = None,
+    *,
+    journal: Journal | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Sobol indices of ``metric`` for every controller of the study; ``progress`` (silent if
-    None) shows one phase ``<controller>: Saltelli design`` per controller, in samples.
+    None) shows one phase ``<controller>: Saltelli design`` per controller, in samples. With
+    ``journal`` each batch of the design's evaluations is committed to it
+    (``<controller>_block_<k>``) and read back by a rerun: the result is bitwise the same.
 
     Returns:
         controller -> {names, S1, S1_conf, ST, ST_conf, values, attrs}.
@@ -176,9 +210,12 @@ def run_gsa(
         status: list[np.ndarray] = []
 
         def evaluate(rows, c=c, status=status):
-            p = silent(progress)
-            p.phase(f"{c}: Saltelli design", len(rows), "sample")
-            m = evaluate_rows(config, c, problem["names"], rows, fixed, p)
+            p, unit, size = silent(progress), f"{c}_block", config.study.chunk_size
+            done = _committed_rows(journal, unit, len(rows), size)
+            p.phase(f"{c}: Saltelli design", len(rows), "sample", done=done)
+            m = evaluate_rows(
+                config, c, problem["names"], rows, fixed, p, journal=journal, unit=unit
+            )
             p.end()
             status.append(m["status"])
             return m[metric]

@@ -18,16 +18,20 @@ This module computes and returns plain data; the command (``ductjax.commands.rar
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy import special as _sp
 
 from ductjax.config import StudyConfig, StudyError
 from ductjax.progress import Progress, silent
+
+if TYPE_CHECKING:
+    from ductjax.journal import Journal
 
 __all__ = [
     "KEY_BASE",
@@ -133,6 +137,8 @@ def subset_simulation(
     key_redraw: float = 0.5,
     curve_down_to: float = 1.0,
     on_level: Callable[[int, float, int], None] | None = None,
+    journal: Journal | None = None,
+    journal_unit: str = "level",
 ) -> SubsetResult:
     """Estimate P(g(Z, K) > 0) for Z ~ N(0, I_dim) and an independent disturbance key K.
 
@@ -166,6 +172,10 @@ def subset_simulation(
         curve_down_to: keep adding levels past the failure threshold until the level
             probability p0^j is below this (for the CCDF curve only; 1 adds none).
         on_level: called after each level with (level, threshold, n_simulations so far).
+        journal: if given, each level's samples are committed to it as
+            ``<journal_unit>_<level>`` (with the generator's state and the key counter after
+            them), and a level committed already is read back instead of run: a rerun
+            continues after the last committed level, bitwise as if never stopped.
 
     Returns:
         A :class:`SubsetResult`. Keys are 0, 1, 2, ... in the order they are drawn.
@@ -183,10 +193,34 @@ def subset_simulation(
         next_key += n
         return k
 
-    z = rng.standard_normal((n_per_level, dim))
-    keys = fresh(n_per_level)
-    g = np.asarray(limit_state(z, keys), np.float64)
-    n_sim = n_per_level
+    def load(level: int) -> dict[str, Any] | None:
+        """Level ``level``'s committed unit, the generator and the key counter set as after
+        it; None if it is not committed."""
+        nonlocal next_key
+        unit = None if journal is None else journal.load(f"{journal_unit}_{level:03d}")
+        if unit is not None:
+            rng.bit_generator.state = json.loads(unit["attrs"]["rng_state"])
+            next_key = int(unit["attrs"]["next_key"])
+        return unit
+
+    def commit(level: int, tree: dict[str, Any]) -> dict[str, Any]:
+        """``tree`` (level ``level``'s samples and counts) with the generator's state and the
+        key counter after it, committed to ``journal`` as one unit."""
+        if journal is not None:
+            state = json.dumps(rng.bit_generator.state)  # its 128-bit integers exactly
+            tree["attrs"] |= {"rng_state": state, "next_key": next_key}
+            journal.save(f"{journal_unit}_{level:03d}", tree)
+        return tree
+
+    # A level is either run and committed, or read back from its unit: the rest (thresholds,
+    # seeds, the callbacks) is recomputed from the samples, so a rerun replays it exactly.
+    unit = load(0)
+    if unit is None:
+        z = rng.standard_normal((n_per_level, dim))
+        keys = fresh(n_per_level)
+        g = np.asarray(limit_state(z, keys), np.float64)
+        unit = commit(0, {"z": z, "keys": keys, "g": g, "attrs": {"n_sim": n_per_level}})
+    z, keys, g, n_sim = unit["z"], unit["keys"], unit["g"], int(unit["attrs"]["n_sim"])
     # every sample of every level, with the level it belongs to, for the curve and failures
     seen_z, seen_k, seen_g = [z], [keys], [g]
     levels_g = [g]  # the samples of each level, level order
@@ -215,36 +249,49 @@ def subset_simulation(
         thresholds.append(float(b))
         level_ps.append(n_seed / n_per_level)
         cum_p *= n_seed / n_per_level
-        ids = np.flatnonzero(above)
-        seeds = ids[np.argsort(g[ids], kind="stable")][np.arange(nc) % n_seed]
-        cz, ck, cg = z[seeds].copy(), keys[seeds].copy(), g[seeds].copy()
-        zs, ks, gs = [cz.copy()], [ck.copy()], [cg.copy()]
-        acc = 0
-        for _ in range(ns - 1):
-            xi = cz + spread * rng.standard_normal(cz.shape)
-            keep = rng.random(cz.shape) < np.exp(0.5 * (cz * cz - xi * xi))
-            redraw = rng.random(nc) < key_redraw
-            # one joint candidate: the z move and (with probability key_redraw) a new key.
-            # Measured on a linear g that ignores the key, making them alternative moves
-            # instead doubled the chain correlation (gamma 1.5 -> 3.5 per level).
-            cand = np.where(keep, xi, cz)
-            cand_k = ck.copy()
-            cand_k[redraw] = fresh(int(redraw.sum()))
-            cand_g = np.asarray(limit_state(cand, cand_k), np.float64)
-            n_sim += nc
-            ok = cand_g > b
-            acc += int(ok.sum())
-            cz, ck, cg = (
-                np.where(ok[:, None], cand, cz),
-                np.where(ok, cand_k, ck),
-                np.where(ok, cand_g, cg),
-            )
-            seen_z.append(cand), seen_k.append(cand_k), seen_g.append(cand_g)
-            zs.append(cz.copy()), ks.append(ck.copy()), gs.append(cg.copy())
-        acceptance.append(acc / (nc * (ns - 1)))
-        z = np.concatenate(zs)  # [Ns * Nc, dim], chain step major
-        keys = np.concatenate(ks)
-        g = np.concatenate(gs)
+        unit = load(level)
+        if unit is None:
+            ids = np.flatnonzero(above)
+            seeds = ids[np.argsort(g[ids], kind="stable")][np.arange(nc) % n_seed]
+            cz, ck, cg = z[seeds].copy(), keys[seeds].copy(), g[seeds].copy()
+            zs, ks, gs = [cz.copy()], [ck.copy()], [cg.copy()]
+            cands_z, cands_k, cands_g = [], [], []
+            acc = 0
+            for _ in range(ns - 1):
+                xi = cz + spread * rng.standard_normal(cz.shape)
+                keep = rng.random(cz.shape) < np.exp(0.5 * (cz * cz - xi * xi))
+                redraw = rng.random(nc) < key_redraw
+                # one joint candidate: the z move and (with probability key_redraw) a new
+                # key. Measured on a linear g that ignores the key, making them alternative
+                # moves instead doubled the chain correlation (gamma 1.5 -> 3.5 per level).
+                cand = np.where(keep, xi, cz)
+                cand_k = ck.copy()
+                cand_k[redraw] = fresh(int(redraw.sum()))
+                cand_g = np.asarray(limit_state(cand, cand_k), np.float64)
+                n_sim += nc
+                ok = cand_g > b
+                acc += int(ok.sum())
+                cz, ck, cg = (
+                    np.where(ok[:, None], cand, cz),
+                    np.where(ok, cand_k, ck),
+                    np.where(ok, cand_g, cg),
+                )
+                cands_z.append(cand), cands_k.append(cand_k), cands_g.append(cand_g)
+                zs.append(cz.copy()), ks.append(ck.copy()), gs.append(cg.copy())
+            level_tree = {
+                "z": np.concatenate(zs),  # [Ns * Nc, dim], chain step major
+                "keys": np.concatenate(ks),
+                "g": np.concatenate(gs),
+                "cand_z": np.concatenate(cands_z),  # every candidate, in the order drawn
+                "cand_keys": np.concatenate(cands_k),
+                "cand_g": np.concatenate(cands_g),
+                "attrs": {"n_sim": n_sim, "acceptance": acc / (nc * (ns - 1)), "threshold": b},
+            }
+            unit = commit(level, level_tree)
+        z, keys, g, n_sim = unit["z"], unit["keys"], unit["g"], int(unit["attrs"]["n_sim"])
+        seen_z.append(unit["cand_z"]), seen_k.append(unit["cand_keys"])
+        seen_g.append(unit["cand_g"])
+        acceptance.append(float(unit["attrs"]["acceptance"]))
         levels_g.append(g)
     if stop_level is None:  # max_levels reached below the failure threshold
         stop_level, n_sim_p = len(levels_g) - 1, n_sim
@@ -464,12 +511,17 @@ def format_rare(tree: dict[str, Any]) -> str:
 
 
 def run_rare(
-    config: StudyConfig, controller: str, progress: Progress | None = None
+    config: StudyConfig,
+    controller: str,
+    progress: Progress | None = None,
+    *,
+    journal: Journal | None = None,
 ) -> tuple[SubsetResult, float]:
-    """Subset simulation of one controller of the study; (result, wall seconds).
+    """Subset simulation of one controller of the study; (result, wall seconds, this call's).
 
     ``progress`` (silent if None) shows the phase ``<controller>: levels``, one step per
-    level, with its threshold and the simulations so far."""
+    level, with its threshold and the simulations so far. With ``journal`` each level is
+    committed to it (``<controller>_level_<j>``) and read back by a rerun, bitwise."""
     r = config.rare
     p = silent(progress)
     p.phase(f"{controller}: levels", r.max_levels, "level")
@@ -489,6 +541,8 @@ def run_rare(
         key_redraw=r.key_redraw,
         curve_down_to=r.curve_down_to,
         on_level=show,
+        journal=journal,
+        journal_unit=f"{controller}_level",
     )
     p.end()
     return res, time.perf_counter() - t0

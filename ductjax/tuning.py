@@ -27,7 +27,7 @@ import dataclasses
 import functools
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +38,9 @@ from ductjax.config import StudyConfig
 from ductjax.metrics import STATUS_OK
 from ductjax.params import GAIN_NAMES, GainSet
 from ductjax.progress import Progress, silent
+
+if TYPE_CHECKING:
+    from ductjax.journal import Journal
 
 __all__ = [
     "ALPHA",
@@ -208,7 +211,27 @@ def _objective_and_grad(
     return float(value), g_bar
 
 
-def tune(config: StudyConfig, *, log: Any = None, progress: Progress | None = None) -> TuningResult:
+def _step_unit(controller: str, step: int) -> str:
+    return f"{controller}_step_{step:05d}"
+
+
+def _last_step(journal: Journal | None, controller: str, steps: int) -> tuple[int, Any]:
+    """The last descent step of ``controller`` committed to ``journal`` and its unit, or
+    (-1, None)."""
+    if journal is None:
+        return -1, None
+    done = set(journal.units())
+    last = max((s for s in range(steps + 1) if _step_unit(controller, s) in done), default=-1)
+    return last, journal.load(_step_unit(controller, last)) if last >= 0 else None
+
+
+def tune(
+    config: StudyConfig,
+    *,
+    log: Any = None,
+    progress: Progress | None = None,
+    journal: Journal | None = None,
+) -> TuningResult:
     """Run the tuner of ``[tuning]`` from the study's gains.
 
     Args:
@@ -217,6 +240,10 @@ def tune(config: StudyConfig, *, log: Any = None, progress: Progress | None = No
         progress: display (silent if None) of the phases ``descend`` (one step per
             evaluation: the objective and the best so far) and ``held-out`` (one step per
             chunk of the held-out evaluation of the initial and the tuned gains).
+        journal: if given, each descent step is committed to it (``<controller>_step_<k>``:
+            the history so far, the next iterate and the Adam state), and the descent
+            continues after the last committed step, bitwise as if never stopped. The
+            result's ``seconds`` are this call's.
     """
     p = silent(progress)
     import optax  # the "tuning" extra
@@ -237,20 +264,29 @@ def tune(config: StudyConfig, *, log: Any = None, progress: Progress | None = No
         for a, b in ad.chunk_ranges(len(train), TRAIN_PIECE)
     ]
     weights = (jnp.asarray(t.cvar_weight), jnp.asarray(t.effort_weight))
-    # The descent's two programs and the held-out one compile at once, one per device.
+    # The descent's two programs (unless a journal holds every step already) and the
+    # held-out one compile at once, one per device.
+    last, unit = _last_step(journal, controller, t.steps)
     held = heldout_indices(config)
     size = min(config.study.chunk_size, len(held))
     cparams0 = ad.controller_params(config, controller, start)
     ad.compile_ahead(
         [(cparams0, ad.Batch.of(config, controller, held[:size], size), (t.metric,), None, None)],
-        [(cparams0, pieces[0], names)],
+        [(cparams0, pieces[0], names)] if last < t.steps else [],
     )
     opt = optax.adam(t.learning_rate)
     state = opt.init(jnp.asarray(theta))
 
     history, gain_history = [], []
-    p.phase("descend", t.steps + 1, "step")
-    for step in range(t.steps + 1):
+    if unit is not None:  # resume: the iterate, the Adam state and the history of step last
+        history, gain_history = list(unit["history"]), list(unit["gain_history"])
+        theta = unit["theta"]
+        leaves = [unit["adam"][k] for k in sorted(unit["adam"]) if k != "attrs"]
+        state = jax.tree_util.tree_unflatten(
+            jax.tree_util.tree_structure(state), [jnp.asarray(x) for x in leaves]
+        )
+    p.phase("descend", t.steps + 1, "step", done=last + 1)
+    for step in range(last + 1, t.steps + 1):
         g = np.where(logm, np.exp(theta), theta)
         cparams = ad.controller_params(config, controller, ad.gains_from(start, g))
         value, g_bar = _objective_and_grad(cparams, pieces, names, weights)
@@ -259,11 +295,22 @@ def tune(config: StudyConfig, *, log: Any = None, progress: Progress | None = No
         if log is not None:
             log(step, value)
         p.update(objective=float(value), best=float(min(history)))
-        if step == t.steps:
-            break
-        grad = g_bar * np.where(logm, g, 1.0)  # chain rule dg/dtheta
-        updates, state = opt.update(jnp.asarray(grad), state)
-        theta = np.asarray(optax.apply_updates(jnp.asarray(theta), updates))
+        if step < t.steps:
+            grad = g_bar * np.where(logm, g, 1.0)  # chain rule dg/dtheta
+            updates, state = opt.update(jnp.asarray(grad), state)
+            theta = np.asarray(optax.apply_updates(jnp.asarray(theta), updates))
+        if journal is not None:
+            leaves = jax.tree_util.tree_leaves(state)
+            journal.save(
+                _step_unit(controller, step),
+                {
+                    "history": np.array(history),
+                    "gain_history": np.array(gain_history),
+                    "theta": theta,  # the next iterate (the last step's own at the end)
+                    "adam": {f"{i:03d}": np.asarray(x) for i, x in enumerate(leaves)},
+                    "attrs": {"step": step, "best_step": int(np.argmin(history))},
+                },
+            )
 
     best = int(np.argmin(history))
     tuned = gain_history[best]

@@ -45,3 +45,18 @@ def merged_group(extra: dict[str, Any], name: str, new: dict[str, Any]) -> dict[
     ``--controller`` keeps the other controllers' results."""
     old = {k: v for k, v in extra.get(name, {}).items() if k != "attrs"}
     return old | new
+
+
+def open_journal(target: Path, name: str, key: dict[str, Any], command: str, what: str) -> Any:
+    """The :class:`ductjax.journal.Journal` of ``/name`` of ``target`` with ``key``, opened:
+    the units a killed run of the same command with the same key committed are kept, and
+    one stderr line says so ("resuming tune: 12 finished descent steps")."""
+    import sys
+
+    from ductjax.journal import Journal
+
+    journal = Journal(target, name, key)
+    n = journal.open()
+    if n:
+        print(f"resuming {command}: {n} finished {what}", file=sys.stderr)
+    return journal

@@ -61,6 +61,7 @@ def main(args: argparse.Namespace) -> int:
     import time
 
     from ductjax import store
+    from ductjax.commands._shared import open_journal
     from ductjax.config import StudyError, load_study
     from ductjax.gsa import run_gsa
     from ductjax.metrics import METRIC_NAMES
@@ -75,10 +76,20 @@ def main(args: argparse.Namespace) -> int:
         raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {allowed})")
     with store.locked_target(config, args.out, args.study) as path:
         t0 = time.perf_counter()
+        # The finished Saltelli blocks of a killed run with the same settings (ductjax.journal)
+        key = {
+            "fingerprint": config.fingerprint(),
+            "n_base": n,
+            "metric": args.metric,
+            "controllers": list(config.controller_names),
+            "chunk_size": config.study.chunk_size,  # the size of a block
+        }
+        journal = open_journal(path, "gsa", key, "gsa", "Saltelli blocks")
         with Progress("gsa", quiet=args.quiet) as p:
-            results = run_gsa(config, n, args.metric, p)
+            results = run_gsa(config, n, args.metric, p, journal=journal)
         store.ensure_study_file(config, path)
         store.write_group(path, "gsa", {c: dict(r) for c, r in results.items()})
+        journal.remove()
     print(
         f"study {config.name}: global sensitivity, {time.perf_counter() - t0:.1f} s "
         f"(every run on the nominal disturbance sequence)"

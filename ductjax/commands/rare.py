@@ -5,11 +5,12 @@ simulation, for failures too rare for plain Monte Carlo (:mod:`ductjax.rare`); w
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from typing import Any
 
 import numpy as np
 
-from ductjax.commands._shared import add_target_arguments
+from ductjax.commands._shared import add_target_arguments, open_journal
 from ductjax.config import StudyError
 
 __all__ = ["HELP", "add_arguments", "main"]
@@ -52,12 +53,22 @@ def main(args: argparse.Namespace) -> int:
     if not config.uncertainty:
         raise StudyError("[uncertainty]: is empty; nothing is random to estimate over")
     target = store.target_file(config, args.out, args.study)
+    # The finished subset levels of a killed run with the same settings (ductjax.journal);
+    # the limits count, though the fingerprint leaves them out: they make the limit state
+    key = {
+        "fingerprint": config.fingerprint(),
+        "rare": dataclasses.asdict(config.rare),
+        "limits": list(config.requirements.limits),
+        "controllers": ctrls,
+    }
+    journal = open_journal(target, "rare", key, "rare", "subset levels")
     results, secs = {}, {}
     with Progress("rare", quiet=args.quiet) as shown:
         for c in ctrls:
-            results[c], secs[c] = run_rare(config, c, shown)
+            results[c], secs[c] = run_rare(config, c, shown, journal=journal)
     tree = rare_tree(config, results, secs)
     store.write_group(store.ensure_study_file(config, target), "rare", tree)
+    journal.remove()
     print(format_rare(tree))
     print(f"wrote /rare to {target}")
     return 0

@@ -5,9 +5,10 @@ samples, checked on held-out ones (:mod:`ductjax.tuning`); writes
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
-from ductjax.commands._shared import add_study_arguments, write_group_figures
+from ductjax.commands._shared import add_study_arguments, open_journal, write_group_figures
 from ductjax.tuning import TuningResult
 
 __all__ = ["HELP", "add_arguments", "main", "format_result"]
@@ -52,13 +53,17 @@ def main(args: argparse.Namespace) -> int:
 
     config = load_study(args.study)
     with store.locked_target(config, args.out, args.study) as target:
+        # The finished descent steps of a killed run with the same settings (ductjax.journal)
+        key = {"fingerprint": config.fingerprint(), "tuning": dataclasses.asdict(config.tuning)}
+        journal = open_journal(target, "tuning", key, "tune", "descent steps")
         with Progress("tune", quiet=args.quiet) as p:
-            r = tune(config, progress=p)
+            r = tune(config, progress=p, journal=journal)
         store.ensure_study_file(config, target)
         # Keep the other controllers' /tuning/<controller> groups.
         tree = dict(store.open_results(target).extra.get("tuning", {}))
         tree[r.controller] = r.tree(config)
         store.write_group(target, "tuning", tree)
+        journal.remove()
     snippet = Path(target).with_name(f"{Path(target).stem}_tuned_{r.controller}.toml")
     snippet.write_text(gains_toml(r))
     print(format_result(r))
