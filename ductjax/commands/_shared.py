@@ -38,3 +38,18 @@ def write_group_figures(config: Any, group: str, tree: dict[str, Any], out_dir: 
     use_study(config)
     for f in group_figures(group, tree, out_dir):
         print(f"wrote {f}")
+
+
+def open_journal(job: Any, settings: dict[str, Any], command: str, what: str) -> Any:
+    """The opened :class:`ductjax.journal.Journal` of an analysis ``job``
+    (:func:`ductjax.store.analysis`) keyed by ``settings`` (and the study's fingerprint): the
+    units a killed run of the same command with the same key committed are kept, and one
+    stderr line says so ("resuming tune: 12 finished descent steps"). The job's write
+    removes it."""
+    import sys
+
+    journal = job.journal(settings)
+    n = len(journal.units())
+    if n:
+        print(f"resuming {command}: {n} finished {what}", file=sys.stderr)
+    return journal

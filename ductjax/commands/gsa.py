@@ -61,6 +61,7 @@ def main(args: argparse.Namespace) -> int:
     import time
 
     from ductjax import store
+    from ductjax.commands._shared import open_journal
     from ductjax.config import StudyError, load_study
     from ductjax.gsa import run_gsa
     from ductjax.metrics import METRIC_NAMES
@@ -75,8 +76,16 @@ def main(args: argparse.Namespace) -> int:
         raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {allowed})")
     with store.analysis(config, args.out, args.study, group="gsa") as job:
         t0 = time.perf_counter()
+        # The finished Saltelli blocks of a killed run with the same settings (ductjax.journal)
+        key = {
+            "n_base": n,
+            "metric": args.metric,
+            "controllers": list(config.controller_names),
+            "chunk_size": config.study.chunk_size,  # the size of a block
+        }
+        journal = open_journal(job, key, "gsa", "Saltelli blocks")
         with Progress("gsa", quiet=args.quiet) as p:
-            results = run_gsa(config, n, args.metric, p)
+            results = run_gsa(config, n, args.metric, p, journal=journal)
         job.write({c: dict(r) for c, r in results.items()})
     print(
         f"study {config.name}: global sensitivity, {time.perf_counter() - t0:.1f} s "

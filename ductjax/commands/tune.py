@@ -5,8 +5,9 @@ samples, checked on held-out ones (:mod:`ductjax.tuning`); writes
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
-from ductjax.commands._shared import add_study_arguments, write_group_figures
+from ductjax.commands._shared import add_study_arguments, open_journal, write_group_figures
 from ductjax.tuning import TuningResult
 
 __all__ = ["HELP", "add_arguments", "main", "format_result"]
@@ -51,8 +52,12 @@ def main(args: argparse.Namespace) -> int:
 
     config = load_study(args.study)
     with store.analysis(config, args.out, args.study, group="tuning") as job:
+        # The finished descent steps of a killed run with the same settings (ductjax.journal)
+        journal = open_journal(
+            job, {"tuning": dataclasses.asdict(config.tuning)}, "tune", "descent steps"
+        )
         with Progress("tune", quiet=args.quiet) as p:
-            r = tune(config, progress=p)
+            r = tune(config, progress=p, journal=journal)
         tree = job.write({r.controller: r.tree(config)})
     target = job.target
     snippet = target.with_name(f"{target.stem}_tuned_{r.controller}.toml")
