@@ -43,15 +43,30 @@ def sobol_points(seed: int, replicates: int, dim: int, indices: np.ndarray) -> n
 
 def sobol_draws(config: StudyConfig, indices: np.ndarray) -> dict[str, np.ndarray]:
     """Plant values of samples ``indices``: uniform (lo, hi) -> lo + (hi − lo) u, normal
-    (mean, std) -> mean + std Φ⁻¹(u)."""
+    (mean, std) -> mean + std Φ⁻¹(u), truncated normal by the inverse CDF that the random
+    draws use (docs/model.md §8)."""
     unc = config.uncertainty
     u = sobol_points(config.study.seed, config.study.qmc_replicates, max(len(unc), 1), indices)
     out = {}
     for j, p in enumerate(unc):
-        out[p.name] = (
-            p.a + (p.b - p.a) * u[:, j] if p.dist == "uniform" else p.a + p.b * _sp.ndtri(u[:, j])
-        )
+        if p.dist == "uniform":
+            out[p.name] = p.a + (p.b - p.a) * u[:, j]
+        elif p.dist == "truncated_normal":
+            out[p.name] = _truncated_normal(u[:, j], p.a, p.b, p.lo, p.hi)
+        else:
+            out[p.name] = p.a + p.b * _sp.ndtri(u[:, j])
     return out
+
+
+def _truncated_normal(u: np.ndarray, mean: float, std: float, lo: float, hi: float) -> np.ndarray:
+    """NumPy twin of ``montecarlo._truncated_normal``: normal(mean, std) cut to [lo, hi] from
+    uniforms ``u``, the mirror image in the upper tail, where the CDF keeps its precision."""
+    alpha, beta = (lo - mean) / std, (hi - mean) / std
+    sign = 1.0
+    if alpha > 0:
+        alpha, beta, sign, u = -beta, -alpha, -1.0, 1.0 - u
+    pa, pb = _sp.ndtr(alpha), _sp.ndtr(beta)
+    return np.clip(mean + sign * std * _sp.ndtri(pa + u * (pb - pa)), lo, hi)
 
 
 def replicate_interval(
