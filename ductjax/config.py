@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from ductjax.controllers import Controller, ControllerNotFound, is_external, resolve
+from ductjax.distributions import DISTRIBUTIONS, Distribution, Uniform
 from ductjax.metrics import METRIC_NAMES
 from ductjax.params import (
     GAIN_NAMES,
@@ -193,42 +194,28 @@ class RareSection:
 
 @dataclasses.dataclass(frozen=True)
 class Uncertain:
-    """One ``[uncertainty]`` entry: ``dist`` is "uniform" (a=lo, b=hi), "normal" (a=mean,
-    b=std) or "truncated_normal" (a=mean, b=std, cut to [lo, hi]; docs/model.md §8)."""
+    """One ``[uncertainty]`` entry: the parameter ``name`` and its distribution
+    (:mod:`ductjax.distributions`; docs/model.md §8)."""
 
     name: str
-    dist: str
-    a: float
-    b: float
-    lo: float = -math.inf  # truncated_normal only
-    hi: float = math.inf
-
-    def numbers(self) -> list[float]:
-        """The numbers of the study file's entry, ``{ dist = numbers }``."""
-        if self.dist == "truncated_normal":
-            return [self.a, self.b, self.lo, self.hi]
-        return [self.a, self.b]
+    dist: Distribution
 
     def support(self) -> tuple[float, float]:
         """The closed range [lo, hi] of the values a draw can take."""
-        if self.dist == "uniform":
-            return self.a, self.b
-        if self.dist == "truncated_normal":
-            return self.lo, self.hi
-        return (self.a, self.a) if self.b == 0 else (-math.inf, math.inf)
+        return self.dist.support
 
     def describe(self) -> str:
-        return f"{self.dist}({', '.join(repr(x) for x in self.numbers())})"
+        return self.dist.describe()
 
 
 DEFAULT_UNCERTAINTY: tuple[Uncertain, ...] = (  # docs/model.md §6, in the canonical order
-    Uncertain("arm_length", "uniform", 0.15, 0.25),
-    Uncertain("mu_x", "uniform", 0.05, 0.15),
-    Uncertain("mu_y", "uniform", 0.3, 0.7),
-    Uncertain("arm_frequency", "uniform", 0.1, 0.5),
-    Uncertain("arm_phase", "uniform", 0.0, 2.0 * math.pi),
-    Uncertain("cm_offset", "uniform", -0.02, 0.02),
-    Uncertain("pressing_force", "uniform", 10.0, 30.0),
+    Uncertain("arm_length", Uniform(0.15, 0.25)),
+    Uncertain("mu_x", Uniform(0.05, 0.15)),
+    Uncertain("mu_y", Uniform(0.3, 0.7)),
+    Uncertain("arm_frequency", Uniform(0.1, 0.5)),
+    Uncertain("arm_phase", Uniform(0.0, 2.0 * math.pi)),
+    Uncertain("cm_offset", Uniform(-0.02, 0.02)),
+    Uncertain("pressing_force", Uniform(10.0, 30.0)),
 )
 
 
@@ -426,19 +413,12 @@ def _check_bound(where: str, value: float, bound: str) -> None:
         raise StudyError(f"{where}: must be {bound}, got {value!r}")
 
 
-_DIST_NUMBERS = {
-    "uniform": "[lo, hi]",
-    "normal": "[mean, std]",
-    "truncated_normal": "[mean, std, lo, hi]",
-}
-
-
 def _parse_uncertainty(table: Any) -> tuple[Uncertain, ...]:
     """The ``[uncertainty]`` entries, in canonical order; the support of each distribution is
     checked against its parameter's bounds by :func:`_check_supports`."""
     if not isinstance(table, dict):
         raise StudyError(f"[uncertainty]: expected a table, got {_type_name(table)}")
-    forms = " or ".join(f"{{ {d} = {n} }}" for d, n in _DIST_NUMBERS.items())
+    forms = " or ".join(f"{{ {d} = {c.form} }}" for d, c in DISTRIBUTIONS.items())
     out = []
     for key, spec in table.items():
         where = f"[uncertainty] {key}"
@@ -447,45 +427,19 @@ def _parse_uncertainty(table: Any) -> tuple[Uncertain, ...]:
         if not isinstance(spec, dict) or len(spec) != 1:
             raise StudyError(f"{where}: expected {forms}")
         ((dist, numbers),) = spec.items()
-        if dist not in _DIST_NUMBERS:
+        if dist not in DISTRIBUTIONS:
             raise StudyError(
-                f"{where}: unknown distribution {dist!r} (use {', '.join(_DIST_NUMBERS)})"
+                f"{where}: unknown distribution {dist!r} (use {', '.join(DISTRIBUTIONS)})"
             )
-        want = _DIST_NUMBERS[dist]
-        if not isinstance(numbers, list) or len(numbers) != want.count(",") + 1:
-            raise StudyError(f"{where}: {dist} expects {want}, got {numbers!r}")
+        cls = DISTRIBUTIONS[dist]
+        if not isinstance(numbers, list) or len(numbers) != cls.form.count(",") + 1:
+            raise StudyError(f"{where}: {dist} expects {cls.form}, got {numbers!r}")
         x = [_check_type(f"{where}.{dist}", v, float) for v in numbers]
-        if dist == "uniform":
-            if x[0] > x[1]:
-                raise StudyError(f"{where}: uniform lo > hi ({x[0]!r} > {x[1]!r})")
-            out.append(Uncertain(key, dist, x[0], x[1]))
-            continue
-        if x[1] < 0:
-            raise StudyError(f"{where}: {dist} std must be >= 0, got {x[1]!r}")
-        if dist == "normal":
-            out.append(Uncertain(key, dist, x[0], x[1]))
-            continue
-        mean, std, lo, hi = x
-        if not std > 0 or not lo < hi:
-            raise StudyError(
-                f"{where}: truncated_normal needs std > 0 and lo < hi, got {numbers!r}"
-            )
-        if _normal_mass(mean, std, lo, hi) == 0.0:
-            raise StudyError(
-                f"{where}: truncated_normal [lo, hi] = [{lo!r}, {hi!r}] lies too far in the "
-                f"tail of normal({mean!r}, {std!r}) to draw from in float64"
-            )
-        out.append(Uncertain(key, dist, mean, std, lo, hi))
+        try:
+            out.append(Uncertain(key, cls(*x)))
+        except ValueError as exc:  # the distribution's own check of its numbers
+            raise StudyError(f"{where}: {exc}") from None
     return tuple(sorted(out, key=lambda u: STREAM_ORDER.index(u.name)))
-
-
-def _normal_mass(mean: float, std: float, lo: float, hi: float) -> float:
-    """P(lo <= X <= hi) for X ~ normal(mean, std), taken in the tail nearer the interval, as
-    ``montecarlo`` draws it (docs/model.md §8)."""
-    alpha, beta = (lo - mean) / std, (hi - mean) / std
-    if alpha > 0:  # upper tail: mirror it, where the CDF keeps its precision
-        alpha, beta = -beta, -alpha
-    return 0.5 * (math.erfc(-beta / math.sqrt(2)) - math.erfc(-alpha / math.sqrt(2)))
 
 
 def _check_supports(uncertainty: tuple[Uncertain, ...], plant: PlantParams) -> None:
@@ -494,13 +448,10 @@ def _check_supports(uncertainty: tuple[Uncertain, ...], plant: PlantParams) -> N
     bounded parameter; |cm_offset| stays below half of the smallest track drawn."""
     support = {u.name: u.support() for u in uncertainty}
     for u in uncertainty:
-        where = f"[uncertainty] {u.name}: {u.describe()}"
-        lo, hi = support[u.name]
-        bound = PARAMETERS[u.name].bound
-        if not satisfies(lo, bound):
-            how = "draws values on the whole real line" if math.isinf(lo) else f"can draw {lo!r}"
-            fix = " (use uniform or truncated_normal)" if u.dist == "normal" else ""
-            raise StudyError(f"{where} {how}, but {u.name} must be {bound}{fix}")
+        try:
+            u.dist.check_bound(u.name, PARAMETERS[u.name].bound)
+        except ValueError as exc:
+            raise StudyError(f"[uncertainty] {u.name}: {u.describe()} {exc}") from None
     if "cm_offset" in support or "track" in support:
         lo, hi = support.get("cm_offset", (plant.cm_offset, plant.cm_offset))
         half = 0.5 * support.get("track", (plant.track, plant.track))[0]
@@ -945,7 +896,7 @@ def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
             "brush": {k: plant[k] for k in section_keys("brush")},
             "sensor": dataclasses.asdict(cfg.sensor),
             "gains": dataclasses.asdict(cfg.gains) | own,  # own gains: [gains.<controller>]
-            "uncertainty": {u.name: {u.dist: u.numbers()} for u in cfg.uncertainty},
+            "uncertainty": {u.name: u.dist.toml() for u in cfg.uncertainty},
             "sensitivity": dataclasses.asdict(cfg.sensitivity),
             "tuning": dataclasses.asdict(cfg.tuning),
             "worst_case": dataclasses.asdict(cfg.worst_case),

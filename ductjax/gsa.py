@@ -7,16 +7,17 @@ For a metric Y = f(X_1..X_D) of the D uncertain plant parameters (``[uncertainty
     ST_i = E[Var(Y | X_~i)] / Var(Y)               total: X_i with all its interactions
 
 SALib (the ``gsa`` extra) draws the Saltelli design, N (D + 2) rows for a base sample N, from
-the study's distributions (uniform -> 'unif' on [lo, hi], normal -> 'norm' with [mean, std],
-truncated_normal -> 'truncnorm'),
+the study's distributions (each one's :meth:`ductjax.distributions.Distribution.salib`:
+uniform -> 'unif' on [lo, hi], normal -> 'norm' with [mean, std], a truncated normal ->
+'truncnorm'),
 and estimates the indices with bootstrap 95% intervals. ductjax evaluates the rows in padded
 batches of ``[study] chunk_size`` with the Monte Carlo engine.
 
 Every row sees the same brush-disturbance sequence, the nominal run's (key index
 :data:`ductjax.montecarlo.NOMINAL_INDEX` of the study seed), so Y is a deterministic function
 of the parameters and the indices apportion the parameters' effect, not disturbance noise.
-A parameter with zero spread (uniform lo = hi, normal std = 0) is held at its value and left
-out of the analysis. The Sobol design and the bootstrap are seeded with the study seed.
+A parameter with zero spread (a support of one point: uniform lo = hi, normal std = 0) is
+held at its value and left out of the analysis. The Sobol design and the bootstrap are seeded with the study seed.
 
 The command (``ductjax.commands.gsa``) writes them to ``/gsa/<controller>/`` (docs/results-format.md): ``names``, ``S1``,
 ``S1_conf``, ``ST``, ``ST_conf`` [D] and ``values`` [n_evaluations] (Y of each row), with attrs
@@ -54,23 +55,21 @@ def sobol_problem(uncertainty: Sequence[Any]) -> tuple[dict[str, Any], dict[str,
     those without one.
 
     Args:
-        uncertainty: :class:`ductjax.config.Uncertain` entries (name, dist, a, b).
+        uncertainty: :class:`ductjax.config.Uncertain` entries (name, dist).
 
     Returns:
         (problem with ``num_vars``, ``names``, ``bounds``, ``dists``; name -> fixed value).
     """
     names, bounds, dists, fixed = [], [], [], {}
     for u in uncertainty:
-        if (u.dist == "uniform" and u.b == u.a) or (u.dist == "normal" and u.b == 0):
-            fixed[u.name] = u.a
+        lo, hi = u.dist.support
+        if lo == hi:
+            fixed[u.name] = lo
             continue
         names.append(u.name)
-        if u.dist == "truncated_normal":  # SALib's order: [lo, hi, mean, std]
-            bounds.append([u.lo, u.hi, u.a, u.b])
-            dists.append("truncnorm")
-            continue
-        bounds.append([u.a, u.b])
-        dists.append("unif" if u.dist == "uniform" else "norm")
+        dist, numbers = u.dist.salib()
+        bounds.append(numbers)
+        dists.append(dist)
     problem = {"num_vars": len(names), "names": names, "bounds": bounds, "dists": dists}
     return problem, fixed
 

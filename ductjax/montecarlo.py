@@ -20,7 +20,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.special
 import numpy as np
 
 from ductjax import programs
@@ -92,29 +91,8 @@ def _draw(plant_keys: Any, uncertainty: tuple) -> dict[str, Any]:
     for u in uncertainty:
         j = STREAM_ORDER.index(u.name)  # its random stream (docs/model.md §8)
         ks = jax.vmap(lambda k, j=j: jax.random.fold_in(k, j))(plant_keys)
-        if u.dist == "uniform":
-            x = jax.vmap(lambda k: jax.random.uniform(k, (), jnp.float64))(ks)
-            out[u.name] = u.a + (u.b - u.a) * x
-        elif u.dist == "truncated_normal":
-            x = jax.vmap(lambda k: jax.random.uniform(k, (), jnp.float64))(ks)
-            out[u.name] = _truncated_normal(x, u.a, u.b, u.lo, u.hi)
-        else:
-            x = jax.vmap(lambda k: jax.random.normal(k, (), jnp.float64))(ks)
-            out[u.name] = u.a + u.b * x
+        out[u.name] = u.dist.draw(ks)  # ductjax.distributions
     return out
-
-
-def _truncated_normal(u: Any, mean: float, std: float, lo: float, hi: float) -> Any:
-    """Inverse-CDF draws of normal(mean, std) cut to [lo, hi] from uniforms ``u`` in [0, 1)
-    (docs/model.md §8). In the upper tail the mirror image is drawn, where the CDF keeps its
-    precision; the clip only absorbs the last bit of rounding at the ends."""
-    alpha, beta = (lo - mean) / std, (hi - mean) / std
-    sign = 1.0
-    if alpha > 0:
-        alpha, beta, sign, u = -beta, -alpha, -1.0, 1.0 - u
-    pa, pb = jax.scipy.special.ndtr(alpha), jax.scipy.special.ndtr(beta)
-    z = jax.scipy.special.ndtri(pa + u * (pb - pa))
-    return jnp.clip(mean + sign * std * z, lo, hi)
 
 
 @functools.partial(jax.jit, static_argnames=("uncertainty",))

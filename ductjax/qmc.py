@@ -14,7 +14,6 @@ import warnings
 from typing import Any
 
 import numpy as np
-from scipy import special as _sp
 from scipy.stats import qmc as _qmc
 
 from ductjax.config import StudyConfig
@@ -42,31 +41,13 @@ def sobol_points(seed: int, replicates: int, dim: int, indices: np.ndarray) -> n
 
 
 def sobol_draws(config: StudyConfig, indices: np.ndarray) -> dict[str, np.ndarray]:
-    """Plant values of samples ``indices``: uniform (lo, hi) -> lo + (hi − lo) u, normal
-    (mean, std) -> mean + std Φ⁻¹(u), truncated normal by the inverse CDF that the random
-    draws use (docs/model.md §8)."""
+    """Plant values of samples ``indices``: each parameter's inverse CDF of its coordinate
+    (:meth:`ductjax.distributions.Distribution.from_unit`): uniform (lo, hi) -> lo + (hi − lo) u,
+    normal (mean, std) -> mean + std Φ⁻¹(u), truncated normal by the inverse CDF of its random
+    draws (docs/model.md §8)."""
     unc = config.uncertainty
     u = sobol_points(config.study.seed, config.study.qmc_replicates, max(len(unc), 1), indices)
-    out = {}
-    for j, p in enumerate(unc):
-        if p.dist == "uniform":
-            out[p.name] = p.a + (p.b - p.a) * u[:, j]
-        elif p.dist == "truncated_normal":
-            out[p.name] = _truncated_normal(u[:, j], p.a, p.b, p.lo, p.hi)
-        else:
-            out[p.name] = p.a + p.b * _sp.ndtri(u[:, j])
-    return out
-
-
-def _truncated_normal(u: np.ndarray, mean: float, std: float, lo: float, hi: float) -> np.ndarray:
-    """NumPy twin of ``montecarlo._truncated_normal``: normal(mean, std) cut to [lo, hi] from
-    uniforms ``u``, the mirror image in the upper tail, where the CDF keeps its precision."""
-    alpha, beta = (lo - mean) / std, (hi - mean) / std
-    sign = 1.0
-    if alpha > 0:
-        alpha, beta, sign, u = -beta, -alpha, -1.0, 1.0 - u
-    pa, pb = _sp.ndtr(alpha), _sp.ndtr(beta)
-    return np.clip(mean + sign * std * _sp.ndtri(pa + u * (pb - pa)), lo, hi)
+    return {p.name: p.dist.from_unit(u[:, j]) for j, p in enumerate(unc)}
 
 
 def replicate_interval(

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from scipy import special as _sp
 
-from ductjax.config import StudyConfig, StudyError
+from ductjax.config import StudyConfig
 from ductjax.progress import Progress, silent
 
 __all__ = [
@@ -305,40 +305,23 @@ def subset_simulation(
 
 def to_physical(config: StudyConfig, z: np.ndarray) -> dict[str, np.ndarray]:
     """The isoprobabilistic map of standard-normal coordinates z [n, d] (d = the study's
-    uncertain parameters, in the order of ``config.uncertainty``) to plant values: uniform
-    (lo, hi) -> lo + (hi − lo) Φ(z); normal (mean, std) -> mean + std z.
+    uncertain parameters, in the order of ``config.uncertainty``) to plant values, each
+    parameter's :meth:`ductjax.distributions.Distribution.from_standard`: uniform (lo, hi)
+    -> lo + (hi − lo) Φ(z); normal (mean, std) -> mean + std z; truncated normal
+    -> its inverse CDF of Φ(z).
 
     Returns:
         parameter name -> float64 [n].
-
-    Raises:
-        StudyError: a distribution this map does not know.
     """
     z = np.asarray(z, np.float64)
-    out = {}
-    for j, u in enumerate(config.uncertainty):
-        if u.dist == "uniform":
-            out[u.name] = u.a + (u.b - u.a) * _sp.ndtr(z[:, j])
-        elif u.dist == "normal":
-            out[u.name] = u.a + u.b * z[:, j]
-        else:
-            raise StudyError(
-                f"[uncertainty] {u.name}: subset simulation has no map to "
-                f"standard-normal space for {u.dist!r}"
-            )
-    return out
+    return {u.name: u.dist.from_standard(z[:, j]) for j, u in enumerate(config.uncertainty)}
 
 
 def to_standard(config: StudyConfig, draws: dict[str, np.ndarray]) -> np.ndarray:
     """The inverse of :func:`to_physical`: plant values -> z [n, d]."""
-    cols = []
-    for u in config.uncertainty:
-        x = np.asarray(draws[u.name], np.float64)
-        if u.dist == "uniform":
-            cols.append(_sp.ndtri((x - u.a) / (u.b - u.a)))
-        else:
-            cols.append((x - u.a) / u.b)
-    return np.column_stack(cols)
+    return np.column_stack(
+        [u.dist.to_standard(np.asarray(draws[u.name], np.float64)) for u in config.uncertainty]
+    )
 
 
 def study_limit_state(config: StudyConfig, controller: str) -> LimitState:

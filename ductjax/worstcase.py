@@ -152,19 +152,16 @@ class Box:
 
 
 def support_box(config: StudyConfig) -> Box:
-    """The study's support box: [lo, hi] of a uniform parameter, mean +- sigma_box std of a
-    normal one; nominal = the study's plant value (uniform, clipped into [lo, hi]) or the
-    mean (normal)."""
+    """The study's support box, each parameter's
+    :meth:`ductjax.distributions.Distribution.box`: [lo, hi] of a uniform parameter,
+    mean +- sigma_box std of a normal one (cut to [lo, hi] for a truncated normal); nominal =
+    its :meth:`~ductjax.distributions.Distribution.nominal` (a uniform's: the study's plant
+    value), clipped into the box."""
     k = config.worst_case.sigma_box
     names, lo, hi, nom = [], [], [], []
     for u in config.uncertainty:
-        if u.dist == "uniform":
-            a, b = u.a, u.b
-            x0 = min(max(float(getattr(config.plant, u.name)), a), b)
-        else:  # normal; a truncated normal (fields lo, hi) is also cut to its bounds
-            a = max(u.a - k * u.b, getattr(u, "lo", -np.inf))
-            b = min(u.a + k * u.b, getattr(u, "hi", np.inf))
-            x0 = min(max(u.a, a), b)
+        a, b = u.dist.box(k)
+        x0 = min(max(u.dist.nominal(float(getattr(config.plant, u.name))), a), b)
         names.append(u.name)
         lo.append(a)
         hi.append(b)

@@ -29,9 +29,7 @@ def main() -> None:
     args = ap.parse_args()
     ductjax.configure()  # float64 and one CPU device per core, before any JAX operation
 
-    uncertainty = {
-        u.name: {u.dist: [u.a, u.b]} for u in DEFAULT_UNCERTAINTY if u.name != "arm_length"
-    }
+    uncertainty = {u.name: u.dist.toml() for u in DEFAULT_UNCERTAINTY if u.name != "arm_length"}
     rows = {}
     for value in args.values:
         name = f"arm_length_{value:g}"

@@ -32,7 +32,7 @@ def main() -> None:
     rows = {}
     for value in args.values:
         name = f"mu_y_{value:g}"
-        uncertainty = {u.name: {u.dist: [u.a, u.b]} for u in DEFAULT_UNCERTAINTY}
+        uncertainty = {u.name: u.dist.toml() for u in DEFAULT_UNCERTAINTY}
         uncertainty["mu_y"] = {"uniform": [value, value]}  # true plant; controller keeps 0.5
         config = ductjax.load_study(
             {

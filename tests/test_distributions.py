@@ -51,3 +51,151 @@ def test_sobol_marginals_follow_scipy(case):
     cfg, name, law = _study(case, "sobol")
     x = mc.draw_samples(cfg, np.arange(4096))[name]
     assert stats.kstest(x, law.cdf).pvalue > 0.01
+
+
+# ----------------------------------------------------------------------------------------
+# The draws of existing studies, bitwise those of the code before the distribution objects:
+# recomputed here from their formulas (docs/model.md §8, §15), not from ductjax's classes
+
+ALL = {
+    "mu_x": {"uniform": [0.05, 0.15]},
+    "arm_phase": {"normal": [1.0, 2.0]},
+    "mass": {"truncated_normal": [1.0, 0.5, 0.9, 1.1]},
+    "tool_mass": {"truncated_normal": [0.0, 1.0, 3.0, 4.0]},  # the upper tail: mirrored
+    "cm_offset": {"truncated_normal": [0.0, 0.01, -0.06, -0.05]},  # the lower tail
+}
+
+
+def _formula(kind: str, numbers: list, u, xp, special):
+    """A distribution's value of a uniform u (the normal's: of a standard normal u)."""
+    if kind == "uniform":
+        return numbers[0] + (numbers[1] - numbers[0]) * u
+    if kind == "normal":
+        return numbers[0] + numbers[1] * u
+    mean, std, lo, hi = numbers
+    alpha, beta = (lo - mean) / std, (hi - mean) / std
+    sign = 1.0
+    if alpha > 0:
+        alpha, beta, sign, u = -beta, -alpha, -1.0, 1.0 - u
+    pa, pb = special.ndtr(alpha), special.ndtr(beta)
+    return xp.clip(mean + sign * std * special.ndtri(pa + u * (pb - pa)), lo, hi)
+
+
+def test_random_and_sobol_draws_are_bitwise_their_formulas():
+    import jax
+    import jax.numpy as jnp
+    import jax.scipy.special as jsp
+    from scipy import special
+
+    from ductjax import qmc
+    from ductjax.params import STREAM_ORDER
+
+    n, seed = 64, 5
+    cfg = load_study({"study": {"seed": seed}, "uncertainty": ALL})
+
+    @jax.jit
+    def reference(idx):  # the engine's program: keys by sample, padded to 256 samples
+        root = jax.random.key(np.int64(seed))
+        pk = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(root, i))[0])(idx)
+        out = {}
+        for name, spec in ALL.items():
+            ((kind, numbers),) = spec.items()
+            j = STREAM_ORDER.index(name)
+            ks = jax.vmap(lambda k, j=j: jax.random.fold_in(k, j))(pk)
+            draw = jax.random.normal if kind == "normal" else jax.random.uniform
+            u = jax.vmap(lambda k, draw=draw: draw(k, (), jnp.float64))(ks)
+            out[name] = _formula(kind, numbers, u, jnp, jsp)
+        return out
+
+    got = mc.draw_samples(cfg, np.arange(n))
+    want = reference(np.arange(256, dtype=np.uint32) % n)
+    for name in ALL:
+        np.testing.assert_array_equal(got[name], np.asarray(want[name])[:n], err_msg=name)
+
+    sobol = load_study({"study": {"seed": seed, "sampling": "sobol"}, "uncertainty": ALL})
+    got = qmc.sobol_draws(sobol, np.arange(n))
+    names = sorted(ALL, key=STREAM_ORDER.index)  # the points' columns: the canonical order
+    u = qmc.sobol_points(seed, sobol.study.qmc_replicates, len(names), np.arange(n))
+    for j, name in enumerate(names):
+        ((kind, numbers),) = ALL[name].items()
+        x = special.ndtri(u[:, j]) if kind == "normal" else u[:, j]
+        want = _formula(kind, numbers, x, np, special)
+        np.testing.assert_array_equal(got[name], want, err_msg=name)
+
+
+# ----------------------------------------------------------------------------------------
+# The objects themselves
+
+
+def _objects():
+    from ductjax.distributions import Normal, TruncatedNormal, Uniform
+
+    return {
+        "uniform": (Uniform(0.05, 0.15), stats.uniform(0.05, 0.1)),
+        "normal": (Normal(1.0, 2.0), stats.norm(1.0, 2.0)),
+        "truncated_normal": (
+            TruncatedNormal(1.0, 0.5, 0.9, 1.1),
+            stats.truncnorm(-0.2, 0.2, loc=1.0, scale=0.5),
+        ),
+        "truncated_normal, upper tail": (
+            TruncatedNormal(0.0, 1.0, 3.0, 4.0),
+            stats.truncnorm(3.0, 4.0),
+        ),
+        "truncated_normal, lower tail": (
+            TruncatedNormal(0.0, 1.0, -6.0, -5.0),
+            stats.truncnorm(-6.0, -5.0),
+        ),
+    }
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_the_maps_are_scipys_and_invert_each_other(case):
+    import jax.numpy as jnp
+
+    dist, law = _objects()[case]
+    u = np.linspace(0.001, 0.999, 101)
+    z = stats.norm.ppf(u)
+    np.testing.assert_allclose(dist.from_unit(u), law.ppf(u), rtol=1e-9, atol=1e-12)
+    # the standard-normal map (rare): x = F⁻¹(Φ(z)), and back
+    np.testing.assert_allclose(dist.from_standard(z), law.ppf(u), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(dist.to_standard(law.ppf(u)), z, rtol=1e-6, atol=1e-9)
+    # NumPy in, NumPy out (the Sobol draws); JAX in, JAX out (the random draws), same values
+    assert type(dist.from_unit(u)) is np.ndarray
+    np.testing.assert_allclose(np.asarray(dist.from_unit(jnp.asarray(u))), dist.from_unit(u))
+    np.testing.assert_allclose(dist.support, law.support(), rtol=1e-15)
+
+
+def test_the_study_file_round_trips_through_the_objects():
+    import tomllib
+
+    from ductjax.distributions import DISTRIBUTIONS
+
+    assert list(DISTRIBUTIONS)[:3] == ["uniform", "normal", "truncated_normal"]
+    cfg = load_study({"uncertainty": ALL})
+    for u in cfg.uncertainty:
+        assert u.dist.toml() == ALL[u.name]
+        ((kind, numbers),) = ALL[u.name].items()
+        assert u.describe() == f"{kind}({', '.join(repr(float(x)) for x in numbers)})"
+        assert type(u.dist) is DISTRIBUTIONS[kind]
+    assert load_study(tomllib.loads(cfg.to_toml())) == cfg  # the resolved config's TOML
+
+
+def test_the_box_and_nominal_keep_the_worst_case_rule():
+    from ductjax.worstcase import support_box
+
+    cfg = load_study(
+        {
+            "worst_case": {"sigma_box": 2.0},
+            "platform": {"mu_x": 0.5},  # outside its uniform: the box's nominal is clipped in
+            "uncertainty": {
+                "mu_x": {"uniform": [0.05, 0.15]},
+                "arm_phase": {"normal": [1.0, 0.25]},
+                "mass": {"truncated_normal": [1.0, 0.5, 0.9, 1.9]},
+            },
+        }
+    )
+    box = support_box(cfg)
+    assert box.names == ("mass", "mu_x", "arm_phase")
+    np.testing.assert_array_equal(box.lo, [0.9, 0.05, 0.5])
+    np.testing.assert_array_equal(box.hi, [1.9, 0.15, 1.5])
+    np.testing.assert_array_equal(box.nominal, [1.0, 0.15, 1.0])

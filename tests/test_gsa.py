@@ -8,6 +8,7 @@ import pytest
 pytest.importorskip("SALib")
 
 from ductjax.config import Uncertain  # noqa: E402
+from ductjax.distributions import Normal, Uniform  # noqa: E402
 from ductjax.gsa import sobol_indices, sobol_problem  # noqa: E402
 
 
@@ -33,7 +34,7 @@ def test_ishigami_analytic_values():
 
 def test_sobol_indices_match_ishigami():
     pi = float(np.pi)
-    problem, fixed = sobol_problem([Uncertain(f"x{i}", "uniform", -pi, pi) for i in (1, 2, 3)])
+    problem, fixed = sobol_problem([Uncertain(f"x{i}", Uniform(-pi, pi)) for i in (1, 2, 3)])
     assert fixed == {} and problem["dists"] == ["unif"] * 3
     res = sobol_indices(problem, ishigami, n_base=2**13, seed=1)
     s1, st = ishigami_indices()
@@ -51,10 +52,10 @@ def test_sobol_indices_match_ishigami():
 def test_sobol_problem_maps_distributions_and_holds_constants():
     problem, fixed = sobol_problem(
         [
-            Uncertain("mu_x", "uniform", 0.05, 0.15),
-            Uncertain("mass", "normal", 7.8, 0.2),
-            Uncertain("cm_offset", "uniform", 0.01, 0.01),
-            Uncertain("mu_y", "normal", 0.5, 0.0),
+            Uncertain("mu_x", Uniform(0.05, 0.15)),
+            Uncertain("mass", Normal(7.8, 0.2)),
+            Uncertain("cm_offset", Uniform(0.01, 0.01)),
+            Uncertain("mu_y", Normal(0.5, 0.0)),
         ]
     )
     assert problem == {

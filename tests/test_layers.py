@@ -14,6 +14,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "ductjax"
 LAYERS: dict[str, tuple[str, ...]] = {
     "model": (
         "params",
+        "distributions",
         "trig",
         "plant",
         "reference",

@@ -43,7 +43,10 @@ def test_random_sampling_is_unchanged_and_sobol_is_validated():
             load_study({"study": bad})
     d = mc.draw_samples(s, np.arange(4000))
     for u in s.uncertainty:  # the image of the points is the parameter's distribution
-        assert stats.kstest(d[u.name], stats.uniform(u.a, u.b - u.a).cdf).pvalue > 0.01
+        assert (
+            stats.kstest(d[u.name], stats.uniform(u.dist.lo, u.dist.hi - u.dist.lo).cdf).pvalue
+            > 0.01
+        )
 
 
 def test_replicate_interval_is_student_t_over_replicates():

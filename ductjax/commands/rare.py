@@ -7,8 +7,6 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-import numpy as np
-
 from ductjax.commands._shared import add_target_arguments
 from ductjax.config import StudyError
 
@@ -31,7 +29,7 @@ def main(args: argparse.Namespace) -> int:
     from ductjax import store
     from ductjax.config import load_study
     from ductjax.progress import Progress
-    from ductjax.rare import format_rare, rare_tree, run_rare, to_physical
+    from ductjax.rare import format_rare, rare_tree, run_rare
 
     config = load_study(args.study)
     if not config.requirements.limits:
@@ -46,9 +44,6 @@ def main(args: argparse.Namespace) -> int:
             raise StudyError(
                 f"--controller: {c!r} is not a controller of the study ({', '.join(names)})"
             )
-    for u in config.uncertainty:  # before anything runs
-        if u.dist not in ("uniform", "normal"):
-            to_physical(config, np.zeros((1, len(config.uncertainty))))
     if not config.uncertainty:
         raise StudyError("[uncertainty]: is empty; nothing is random to estimate over")
     target = store.target_file(config, args.out, args.study)
