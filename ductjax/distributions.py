@@ -27,6 +27,7 @@ __all__ = [
     "Uniform",
     "Normal",
     "TruncatedNormal",
+    "LogNormal",
     "DISTRIBUTIONS",
 ]
 
@@ -284,3 +285,52 @@ class TruncatedNormal(Distribution):
         pa, pb = sp.ndtr(alpha), sp.ndtr(beta)
         v = (sp.ndtr(sign * (x - self.mean) / self.std) - pa) / (pb - pa)
         return sign * sp.ndtri(v)
+
+
+@dataclasses.dataclass(frozen=True)
+class LogNormal(Distribution):
+    """``{ lognormal = [mu, sigma] }``: x = exp(mu + sigma z), mu and sigma the mean and std
+    of ln x; sigma = 0 is the constant e^mu. Every value is > 0, so it keeps every bound.
+    Drawn as the normal is, from jax.random.normal."""
+
+    kind: ClassVar[str] = "lognormal"
+    form: ClassVar[str] = "[mu, sigma]"
+    draws_standard: ClassVar[bool] = True
+    mu: float
+    sigma: float
+
+    def check(self) -> None:
+        if self.sigma < 0:
+            raise ValueError(f"lognormal sigma must be >= 0, got {self.sigma!r}")
+        # a draw's z stays within ±10 (jax.random.normal's and the Sobol points' reach): its
+        # value must neither underflow to 0 nor overflow in float64 (e^±700 does not)
+        if not abs(self.mu) + 10 * self.sigma < 700:
+            raise ValueError(
+                f"lognormal [mu, sigma] = [{self.mu!r}, {self.sigma!r}] draws values that "
+                "underflow or overflow float64 (needs |mu| + 10 sigma < 700)"
+            )
+
+    def check_bound(self, name: str, bound: str) -> None:
+        if not satisfies(math.ulp(0.0), bound):  # its values reach down to (not to) 0
+            raise ValueError(f"draws values down to 0, but {name} must be {bound}")
+
+    @property
+    def support(self) -> tuple[float, float]:
+        return (math.exp(self.mu),) * 2 if self.sigma == 0 else (0.0, math.inf)
+
+    def nominal(self, default: float) -> float:
+        return math.exp(self.mu)  # the median
+
+    def box(self, sigma_box: float) -> tuple[float, float]:
+        return math.exp(self.mu - sigma_box * self.sigma), math.exp(
+            self.mu + sigma_box * self.sigma
+        )
+
+    def salib(self) -> tuple[str, list[float]]:
+        return "lognorm", [self.mu, self.sigma]
+
+    def from_standard(self, z: Any) -> Any:
+        return _ops(z)[0].exp(self.mu + self.sigma * z)
+
+    def to_standard(self, x: Any) -> Any:
+        return (_ops(x)[0].log(x) - self.mu) / self.sigma

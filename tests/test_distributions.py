@@ -28,6 +28,7 @@ CASES = {
         {"truncated_normal": [0.0, 1.0, -6.0, -5.0]},
         stats.truncnorm(-6.0, -5.0),
     ),
+    "lognormal": ("mass", {"lognormal": [2.0, 0.25]}, stats.lognorm(0.25, scale=np.exp(2.0))),
 }
 
 
@@ -46,9 +47,10 @@ def test_every_sampling_mode_draws_inside_the_support(case, sampling):
     assert np.all(np.isfinite(x)) and np.all((x >= lo) & (x <= hi)), (x.min(), x.max())
 
 
+@pytest.mark.parametrize("sampling", ["random", "sobol"])
 @pytest.mark.parametrize("case", list(CASES))
-def test_sobol_marginals_follow_scipy(case):
-    cfg, name, law = _study(case, "sobol")
+def test_the_draws_follow_scipy(case, sampling):
+    cfg, name, law = _study(case, sampling)
     x = mc.draw_samples(cfg, np.arange(4096))[name]
     assert stats.kstest(x, law.cdf).pvalue > 0.01
 
@@ -128,7 +130,7 @@ def test_random_and_sobol_draws_are_bitwise_their_formulas():
 
 
 def _objects():
-    from ductjax.distributions import Normal, TruncatedNormal, Uniform
+    from ductjax.distributions import LogNormal, Normal, TruncatedNormal, Uniform
 
     return {
         "uniform": (Uniform(0.05, 0.15), stats.uniform(0.05, 0.1)),
@@ -145,6 +147,7 @@ def _objects():
             TruncatedNormal(0.0, 1.0, -6.0, -5.0),
             stats.truncnorm(-6.0, -5.0),
         ),
+        "lognormal": (LogNormal(2.0, 0.25), stats.lognorm(0.25, scale=np.exp(2.0))),
     }
 
 
@@ -199,3 +202,91 @@ def test_the_box_and_nominal_keep_the_worst_case_rule():
     np.testing.assert_array_equal(box.lo, [0.9, 0.05, 0.5])
     np.testing.assert_array_equal(box.hi, [1.9, 0.15, 1.5])
     np.testing.assert_array_equal(box.nominal, [1.0, 0.15, 1.0])
+
+
+# ----------------------------------------------------------------------------------------
+# A new distribution is one class: a lognormal study through every consumer
+
+LOGNORMAL = """
+[study]
+name = "ln"
+n_samples = 8
+chunk_size = 8
+controllers = ["backstepping_ipd"]
+trace_samples = 0
+store_errors = false
+sampling = "{sampling}"
+qmc_replicates = 2
+[time]
+horizon = 1.0
+control_dt = 0.02
+substeps = 2
+[uncertainty]
+mass = {{ lognormal = [2.0, 0.05] }}
+mu_y = {{ uniform = [0.3, 0.7] }}
+[requirements]
+pos_max = 0.015
+[rare]
+n_per_level = 20
+max_levels = 2
+[worst_case]
+n_starts = 2
+steps = 1
+n_disturbances = 1
+"""
+
+
+def test_a_lognormal_study_runs_through_every_consumer(tmp_path, capsys):
+    import h5py
+
+    from ductjax.commands import main
+    from ductjax.gsa import sobol_problem
+    from ductjax.worstcase import support_box
+
+    law = stats.lognorm(0.05, scale=np.exp(2.0))
+    for sampling in ("random", "sobol"):
+        toml = tmp_path / f"{sampling}.toml"
+        toml.write_text(LOGNORMAL.format(sampling=sampling))
+        out = tmp_path / f"{sampling}.h5"
+        assert main(["run", str(toml), "--out", str(out), "--no-report", "--quiet"]) == 0
+        with h5py.File(out) as f:
+            x = f["samples/mass"][()]
+            assert f["samples/mass"].attrs["distribution"] == "lognormal(2.0, 0.05)"
+        assert np.all(x > 0) and stats.kstest(x, law.cdf).pvalue > 0.01
+    cfg = load_study(toml)
+    assert main(["rare", str(toml), "--out", str(out), "--quiet"]) == 0
+    assert main(["worst-case", str(toml), "--out", str(out), "--quiet"]) == 0
+    box = support_box(cfg)  # mass: e^(2 ± 3 · 0.05) (sigma_box = 3), about the median e^2
+    np.testing.assert_allclose(box.lo[0], law.ppf(stats.norm.cdf(-3)), rtol=1e-12)
+    np.testing.assert_allclose(box.hi[0], law.ppf(stats.norm.cdf(3)), rtol=1e-12)
+    assert box.nominal[0] == law.median()
+    with h5py.File(out) as f:
+        rare = f["rare/backstepping_ipd"]
+        rare_mass, rare_z = rare["failing_params/mass"][()], rare["failing_z"][()]
+        assert rare.attrs["n_levels"] == 2  # a level of Markov chains in z, mapped to mass
+        worst = f["worst_case/backstepping_ipd/params"].attrs["mass"]
+    assert len(rare_mass) > 0 and np.all(rare_mass > 0)
+    np.testing.assert_allclose(rare_mass, law.ppf(stats.norm.cdf(rare_z[:, 0])), rtol=1e-12)
+    assert box.lo[0] <= worst <= box.hi[0]
+    capsys.readouterr()
+    problem, fixed = sobol_problem(cfg.uncertainty)  # gsa's Saltelli design: SALib's lognorm
+    assert problem["dists"] == ["lognorm", "unif"] and problem["bounds"][0] == [2.0, 0.05]
+
+
+@pytest.mark.parametrize(
+    "uncertainty, words",
+    [
+        ({"mass": {"lognormal": [0.0, -1.0]}}, "mass: lognormal sigma must be >= 0, got -1.0"),
+        ({"mass": {"lognormal": [695.0, 1.0]}}, "underflow or overflow float64"),
+        ({"mass": {"lognormal": [0.0]}}, "lognormal expects [mu, sigma]"),
+        ({"cm_offset": {"lognormal": [-5.0, 0.1]}}, "half the smallest track"),
+    ],
+)
+def test_lognormal_numbers_and_bounds_are_checked(uncertainty, words):
+    from ductjax.config import StudyError
+
+    with pytest.raises(StudyError) as exc:
+        load_study({"uncertainty": uncertainty})
+    assert words in str(exc.value)
+    # and where every value it draws keeps the bound, it loads
+    assert load_study({"uncertainty": {"mass": {"lognormal": [0.0, 1.0]}}})
