@@ -14,7 +14,6 @@ import warnings
 from typing import Any
 
 import numpy as np
-from scipy import special as _sp
 from scipy.stats import qmc as _qmc
 
 from ductjax.config import StudyConfig
@@ -42,16 +41,13 @@ def sobol_points(seed: int, replicates: int, dim: int, indices: np.ndarray) -> n
 
 
 def sobol_draws(config: StudyConfig, indices: np.ndarray) -> dict[str, np.ndarray]:
-    """Plant values of samples ``indices``: uniform (lo, hi) -> lo + (hi − lo) u, normal
-    (mean, std) -> mean + std Φ⁻¹(u)."""
+    """Plant values of samples ``indices``: each parameter's inverse CDF of its coordinate
+    (:meth:`ductjax.distributions.Distribution.from_unit`): uniform (lo, hi) -> lo + (hi − lo) u,
+    normal (mean, std) -> mean + std Φ⁻¹(u), truncated normal by the inverse CDF of its random
+    draws (docs/model.md §8)."""
     unc = config.uncertainty
     u = sobol_points(config.study.seed, config.study.qmc_replicates, max(len(unc), 1), indices)
-    out = {}
-    for j, p in enumerate(unc):
-        out[p.name] = (
-            p.a + (p.b - p.a) * u[:, j] if p.dist == "uniform" else p.a + p.b * _sp.ndtri(u[:, j])
-        )
-    return out
+    return {p.name: p.dist.from_unit(u[:, j]) for j, p in enumerate(unc)}
 
 
 def replicate_interval(
