@@ -18,7 +18,14 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from ductjax.controllers import Controller, ControllerNotFound, is_external, resolve
+from ductjax.controllers import (
+    Controller,
+    ControllerNotFound,
+    ControllerSignatureError,
+    check_signature,
+    is_external,
+    resolve,
+)
 from ductjax.metrics import METRIC_NAMES
 from ductjax.params import (
     GAIN_NAMES,
@@ -26,6 +33,7 @@ from ductjax.params import (
     PARAMETERS,
     POSITIVE,
     STREAM_ORDER,
+    ControllerParams,
     Gains,
     GainSet,
     PlantParams,
@@ -671,7 +679,7 @@ def load_study(
     if stop_table is not None:
         study = dataclasses.replace(study, stop_when=_parse_stop_when(stop_table, requirements))
 
-    return StudyConfig(
+    config = StudyConfig(
         study=study,
         time=time,
         reference_kind=kind,
@@ -687,6 +695,9 @@ def load_study(
         worst_case=worst_case,
         rare=rare,
     )
+    if ctrls is not None:
+        _check_signatures(config, ctrls)
+    return config
 
 
 _REQUIREMENT_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
@@ -731,6 +742,28 @@ def _resolve_all(entries: tuple[str, ...], folder: str) -> tuple[Controller, ...
     if len(set(names)) != len(names):
         raise StudyError(f"[study] controllers: duplicate controller names in {names!r}")
     return tuple(out)
+
+
+def _check_signatures(config: StudyConfig, ctrls: tuple[Controller, ...]) -> None:
+    """Trace each "module:attribute" controller's init and one step abstractly with the
+    study's parameters (milliseconds), so that a wrong torque shape, return arity or cstate
+    is one line before anything runs or is written. The built-ins are checked by the tests.
+    The parameters are abstract (the shapes and the study dtype of ``controller_params``'s):
+    the trace sees tracers either way, and no array is made."""
+    import jax
+    import numpy as np
+
+    dtype = np.float32 if config.study.dtype == "float32" else np.float64
+    for entry, c in zip(config.study.controllers, ctrls):
+        if is_external(entry):
+            params = jax.tree_util.tree_map(
+                lambda x: jax.ShapeDtypeStruct(np.shape(x), dtype),
+                ControllerParams(config.gains_of(c), config.plant, config.time.control_dt),
+            )
+            try:
+                check_signature(c, params, entry)
+            except ControllerSignatureError as exc:
+                raise StudyError(f"[study] controllers: {exc}") from None
 
 
 def _parse_own_gains(

@@ -956,6 +956,31 @@ def read_config(path: str | os.PathLike) -> StudyConfig:
 _CHUNK_RE = re.compile(r"^chunk_(\d{10})_(\d{10})\.h5$")
 
 
+#: The stamp line (after the fingerprint) of a partial study with "module:attribute"
+#: controllers: each module's source hash, so that it resumes only with the same code.
+_CODE_PREFIX = "# controller code"
+
+
+def _controller_code(config: StudyConfig) -> dict[str, str]:
+    """module -> source hash of the study's "module:attribute" controllers' modules and the
+    modules they use from ``[study] controller_path`` (empty for built-ins: their code is the
+    package's, and the fingerprint leaves it out)."""
+    from ductjax.controllers import is_external, source_digests
+
+    modules = [e.partition(":")[0] for e in config.study.controllers if is_external(e)]
+    if not modules:
+        return {}
+    config.controllers()  # imported (already, for a config from load_study)
+    return source_digests(modules, config.study.controller_path)
+
+
+def _stamped_code(lines: list[str]) -> dict[str, str]:
+    """The module -> source hash table of a partial study's stamp lines (empty: none)."""
+    if len(lines) < 2 or not lines[1].startswith(_CODE_PREFIX):
+        return {}
+    return dict(item.split("=", 1) for item in lines[1][len(_CODE_PREFIX) :].split())
+
+
 class PartialStore:
     """The ``<out>.partial/`` directory of a Monte Carlo study in progress."""
 
@@ -978,20 +1003,33 @@ class PartialStore:
         """
         stamp = self.dir / "study.toml"
         mine = f"# fingerprint {config.fingerprint()}"
+        code = _controller_code(config)
         if self.dir.exists() and not stamp.exists():
             shutil.rmtree(self.dir)  # killed before the stamp was written: nothing committed
         if self.dir.exists():
-            if stamp.read_text().splitlines()[:1] != [mine]:
+            lines = stamp.read_text().splitlines()
+            if lines[:1] != [mine]:
                 if not discard:
                     raise StudyError(
                         f"{self.dir}: holds a partial study from a different configuration; "
                         f"rerun with --overwrite to discard it, or give another --out"
                     )
                 shutil.rmtree(self.dir)
+            elif (old := _stamped_code(lines)) != code:
+                if not discard:
+                    changed = sorted(set(old.items()) ^ set(code.items()))
+                    raise StudyError(
+                        f"{self.dir}: holds a partial study whose chunks ran other controller "
+                        f"code (module {', '.join(dict(changed))} changed since); rerun with "
+                        f"--overwrite to discard the partial study, or give another --out"
+                    )
+                shutil.rmtree(self.dir)
         if not stamp.exists():
             self.dir.mkdir(parents=True, exist_ok=True)
+            line = "".join(f" {k}={v}" for k, v in code.items())
+            head = f"{mine}\n{_CODE_PREFIX}{line}" if code else mine
             with replacing(stamp) as tmp:
-                tmp.write_text(f"{mine}\n{config.to_toml()}")
+                tmp.write_text(f"{head}\n{config.to_toml()}")
         for stale in self.dir.glob("*.tmp-*"):  # left by a killed writer
             stale.unlink(missing_ok=True)
 

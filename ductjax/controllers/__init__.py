@@ -12,6 +12,7 @@ import sys
 from ductjax.controllers.backstepping import backstepping
 from ductjax.controllers.backstepping_ipd import backstepping_ipd
 from ductjax.controllers.base import ControlInfo, Controller
+from ductjax.controllers.checks import ControllerSignatureError, check_signature, source_digests
 
 CONTROLLERS: dict[str, Controller] = {c.name: c for c in (backstepping, backstepping_ipd)}
 
@@ -20,10 +21,13 @@ __all__ = [
     "Controller",
     "ControlInfo",
     "ControllerNotFound",
+    "ControllerSignatureError",
     "backstepping",
     "backstepping_ipd",
+    "check_signature",
     "is_external",
     "resolve",
+    "source_digests",
 ]
 
 
@@ -71,6 +75,10 @@ def resolve(entry: str, folder: str | os.PathLike | None = None) -> Controller:
             ) from None
         raise ControllerNotFound(
             f"{entry!r}: importing {module!r} failed: {_first_line(exc)}"
+        ) from None
+    except SystemExit as exc:  # the module ended the process on import: not the command's way
+        raise ControllerNotFound(
+            f"{entry!r}: importing {module!r} failed: it called sys.exit({exc.code!r})"
         ) from None
     except Exception as exc:  # the user's module raised: say so on one line
         raise ControllerNotFound(
