@@ -954,8 +954,21 @@ def _validate_tuning(t: TuningSection, ctrls: tuple[Controller, ...] | None) -> 
     _check_bound("[tuning] effort_weight", t.effort_weight, NONNEG)
 
 
+#: The widest normal support box of the worst-case search [std devs]. No float64 draw lands
+#: beyond ~8.2 std: 1 - Phi(8.3) is below float64's resolution of the CDF near 1, so the
+#: inverse CDF of a uniform in (0, 1) never gets there. A wider box searches plants the study
+#: cannot draw, and a huge one has infinite edges (sigma_box = 1e308: arm_phase = inf).
+SIGMA_BOX_MAX = 8.0
+
+
 def _validate_worst_case(w: WorstCaseSection) -> None:
     _check_bound("[worst_case] sigma_box", w.sigma_box, POSITIVE)
+    if w.sigma_box > SIGMA_BOX_MAX:
+        raise StudyError(
+            f"[worst_case] sigma_box: must be <= {SIGMA_BOX_MAX:g} std devs (a normal's tail "
+            f"beyond ~8.2 std is below float64's resolution of its CDF: no draw lands there), "
+            f"got {w.sigma_box!r}"
+        )
     _check_bound("[worst_case] learning_rate", w.learning_rate, POSITIVE)
     for key in ("n_starts", "steps", "n_disturbances", "margin_starts", "margin_steps"):
         if getattr(w, key) < 1:

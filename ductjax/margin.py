@@ -59,7 +59,7 @@ def run_margins(
         rows[c], per[c], trees[c] = {}, {}, {}
         old = extra.get("worst_case", {}).get(c)
         for metric, limit in reqs.items():
-            mc_u = W.mc_starts(samples, metrics.get(c, {}).get(metric), box, n)
+            mc_u = W.mc_starts(samples, W.sample_values(metrics.get(c), metric), box, n)
             seeds = []
             if old is not None and old.get("attrs", {}).get("metric") == metric:
                 seeds = [np.array([old["params"]["attrs"][k] for k in box.names], float)]

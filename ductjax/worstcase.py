@@ -51,6 +51,7 @@ import numpy as np
 from ductjax import autodiff as ad
 from ductjax import montecarlo as mc
 from ductjax.config import StudyConfig
+from ductjax.metrics import STATUS_OK
 from ductjax.progress import Progress, silent
 
 __all__ = [
@@ -63,6 +64,8 @@ __all__ = [
     "support_box",
     "disturbance_keys",
     "requirement_limits",
+    "worst_values",
+    "sample_values",
     "forward_values",
     "objective_and_grad",
     "search",
@@ -220,6 +223,28 @@ def requirement_limits(config: StudyConfig) -> dict[str, float]:
 # The objective: forward engine and gradient engine
 
 
+def worst_values(values: Any, status: Any) -> np.ndarray:
+    """``values`` (float64, any shape) with every run that is not ok (``status`` != 0:
+    diverged or non-finite, docs/model.md §7) or not finite at +inf, the worst value.
+
+    The rollout freezes a failed run's state, so its metrics are finite (or NaN) but describe
+    no finished trajectory: a search that took them as they are would certify a controller
+    that never finishes one.
+    """
+    v = np.asarray(values, float)
+    ok = (np.asarray(status) == STATUS_OK) & np.isfinite(v)
+    return np.where(ok, v, np.inf)
+
+
+def sample_values(metrics: dict[str, np.ndarray] | None, metric: str) -> np.ndarray | None:
+    """A controller's Monte Carlo ``metric`` [N] (its ``/metrics/<controller>`` group) with
+    the samples that are not ok at +inf (:func:`worst_values`); None where absent."""
+    if not metrics or metric not in metrics:
+        return None
+    v = np.asarray(metrics[metric], float)
+    return worst_values(v, metrics.get("status", np.zeros(v.shape, np.int8)))
+
+
 def _draws(box: Box, x: np.ndarray, r: int) -> dict[str, np.ndarray]:
     """Plant values of candidates x [S, d], each repeated for the R draws: name -> [S R]."""
     return {n: np.repeat(x[:, j], r) for j, n in enumerate(box.names)}
@@ -229,7 +254,8 @@ def forward_values(
     config: StudyConfig, controller: str, box: Box, x: np.ndarray, metric: str
 ) -> np.ndarray:
     """f of candidates x [S, d] with the forward Monte Carlo engine: max over the R shared
-    disturbance draws of the metric, float64 [S]. A non-finite run counts as +inf."""
+    disturbance draws of the metric, float64 [S]. A run that is not ok or not finite counts
+    as +inf (:func:`worst_values`)."""
     keys = disturbance_keys(config)
     r = len(keys)
     m, _ = mc.evaluate(
@@ -239,15 +265,18 @@ def forward_values(
         jnp.tile(keys, len(x)),
         pad_to=config.worst_case.n_starts * r,
     )  # one compiled shape
-    values = np.asarray(getattr(m, metric), float).reshape(len(x), r)
-    return np.where(np.isfinite(values), values, np.inf).max(axis=1)
+    values = worst_values(getattr(m, metric), m.status).reshape(len(x), r)
+    return values.max(axis=1)
 
 
 def _max_over_draws(values: Any, status: Any, theta: Any) -> Any:
     """sum_s max_r m_{s r}; ``theta`` [S, R] only carries the shape. Candidates are
-    independent, so one reverse pass of the sum gives every candidate's gradient."""
+    independent, so one reverse pass of the sum gives every candidate's gradient. A run
+    that is not ok counts as +inf in f (:func:`objective_and_grad`); here it drops out."""
     v = values[0].reshape(theta.shape)
-    v = jnp.where(jnp.isfinite(v), v, 0.0)  # a frozen non-finite run has no useful gradient
+    # a frozen (failed or non-finite) run has no useful gradient
+    ok = jnp.isfinite(v) & (status.reshape(theta.shape) == STATUS_OK)
+    v = jnp.where(ok, v, 0.0)
     return jnp.sum(jnp.max(v, axis=1))
 
 
@@ -277,9 +306,9 @@ def objective_and_grad(
         jnp.zeros((size, r)),
     )
     values, p_bar = out.values, out.grad_params
-    v = values[0].reshape(size, r)[:s]
+    v = worst_values(values[0], out.status).reshape(size, r)[:s]
     p_bar = {k: g[: s * r] for k, g in p_bar.items()}
-    f = np.where(np.isfinite(v), v, np.inf).max(axis=1)
+    f = v.max(axis=1)
     g_x = np.stack([p_bar[nm].reshape(s, r).sum(axis=1) for nm in box.names], axis=1)
     return f, g_x * (box.hi - box.lo)
 
@@ -373,10 +402,11 @@ def mc_starts(
     samples: dict[str, np.ndarray] | None, values: np.ndarray | None, box: Box, n: int
 ) -> np.ndarray:
     """Box coordinates [<= n, d] of the n worst Monte Carlo samples (largest ``values`` [N]
-    first, non-finite ones last); empty without samples."""
+    first: pass :func:`sample_values`, whose failed samples are +inf; NaN counts as +inf
+    too); empty without samples."""
     if not samples or values is None or n <= 0:
         return np.zeros((0, len(box.names)))
-    v = np.where(np.isfinite(values), values, -np.inf)
+    v = np.where(np.isnan(values), np.inf, values)
     idx = np.argsort(-v, kind="stable")[:n]
     x = np.stack([np.asarray(samples[nm], float)[idx] for nm in box.names], axis=1)
     return box.to_u(x)
@@ -624,7 +654,8 @@ def run_worst_case(
     box = support_box(config)
     results = {}
     for c in ctrls:
-        mc_u = mc_starts(samples, metrics.get(c, {}).get(metric), box, config.worst_case.n_starts)
+        values = sample_values(metrics.get(c), metric)
+        mc_u = mc_starts(samples, values, box, config.worst_case.n_starts)
         results[c] = worst_case(config, c, metric, mc_u, box, progress)
     cross: dict[str, dict[str, float]] = {}
     for c in ctrls:

@@ -69,8 +69,12 @@ def _check_args(args: Any, config: StudyConfig) -> tuple[str, ...]:
 
 
 def _mc_max(metrics: dict[str, dict[str, np.ndarray]], controller: str, metric: str) -> float:
-    v = metrics.get(controller, {}).get(metric)
-    return float(np.nanmax(v)) if v is not None and len(v) else float("nan")
+    """The Monte Carlo max, a failed sample counting as +inf as in the search; NaN (said
+    as such) without samples."""
+    from ductjax.worstcase import sample_values
+
+    v = sample_values(metrics.get(controller), metric)
+    return float(np.max(v)) if v is not None and len(v) else float("nan")
 
 
 def format_worst_case(
