@@ -18,7 +18,14 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from ductjax.controllers import Controller, ControllerNotFound, is_external, resolve
+from ductjax.controllers import (
+    Controller,
+    ControllerNotFound,
+    ControllerSignatureError,
+    check_signature,
+    is_external,
+    resolve,
+)
 from ductjax.distributions import DISTRIBUTIONS, Distribution, Uniform
 from ductjax.metrics import METRIC_NAMES
 from ductjax.params import (
@@ -27,6 +34,7 @@ from ductjax.params import (
     PARAMETERS,
     POSITIVE,
     STREAM_ORDER,
+    ControllerParams,
     Gains,
     GainSet,
     PlantParams,
@@ -622,7 +630,7 @@ def load_study(
     if stop_table is not None:
         study = dataclasses.replace(study, stop_when=_parse_stop_when(stop_table, requirements))
 
-    return StudyConfig(
+    config = StudyConfig(
         study=study,
         time=time,
         reference_kind=kind,
@@ -638,6 +646,9 @@ def load_study(
         worst_case=worst_case,
         rare=rare,
     )
+    if ctrls is not None:
+        _check_signatures(config, ctrls)
+    return config
 
 
 _REQUIREMENT_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
@@ -682,6 +693,28 @@ def _resolve_all(entries: tuple[str, ...], folder: str) -> tuple[Controller, ...
     if len(set(names)) != len(names):
         raise StudyError(f"[study] controllers: duplicate controller names in {names!r}")
     return tuple(out)
+
+
+def _check_signatures(config: StudyConfig, ctrls: tuple[Controller, ...]) -> None:
+    """Trace each "module:attribute" controller's init and one step abstractly with the
+    study's parameters (milliseconds), so that a wrong torque shape, return arity or cstate
+    is one line before anything runs or is written. The built-ins are checked by the tests.
+    The parameters are abstract (the shapes and the study dtype of ``controller_params``'s):
+    the trace sees tracers either way, and no array is made."""
+    import jax
+    import numpy as np
+
+    dtype = np.float32 if config.study.dtype == "float32" else np.float64
+    for entry, c in zip(config.study.controllers, ctrls):
+        if is_external(entry):
+            params = jax.tree_util.tree_map(
+                lambda x: jax.ShapeDtypeStruct(np.shape(x), dtype),
+                ControllerParams(config.gains_of(c), config.plant, config.time.control_dt),
+            )
+            try:
+                check_signature(c, params, entry)
+            except ControllerSignatureError as exc:
+                raise StudyError(f"[study] controllers: {exc}") from None
 
 
 def _parse_own_gains(
@@ -872,8 +905,21 @@ def _validate_tuning(t: TuningSection, ctrls: tuple[Controller, ...] | None) -> 
     _check_bound("[tuning] effort_weight", t.effort_weight, NONNEG)
 
 
+#: The widest normal support box of the worst-case search [std devs]. No float64 draw lands
+#: beyond ~8.2 std: 1 - Phi(8.3) is below float64's resolution of the CDF near 1, so the
+#: inverse CDF of a uniform in (0, 1) never gets there. A wider box searches plants the study
+#: cannot draw, and a huge one has infinite edges (sigma_box = 1e308: arm_phase = inf).
+SIGMA_BOX_MAX = 8.0
+
+
 def _validate_worst_case(w: WorstCaseSection) -> None:
     _check_bound("[worst_case] sigma_box", w.sigma_box, POSITIVE)
+    if w.sigma_box > SIGMA_BOX_MAX:
+        raise StudyError(
+            f"[worst_case] sigma_box: must be <= {SIGMA_BOX_MAX:g} std devs (a normal's tail "
+            f"beyond ~8.2 std is below float64's resolution of its CDF: no draw lands there), "
+            f"got {w.sigma_box!r}"
+        )
     _check_bound("[worst_case] learning_rate", w.learning_rate, POSITIVE)
     for key in ("n_starts", "steps", "n_disturbances", "margin_starts", "margin_steps"):
         if getattr(w, key) < 1:
