@@ -716,7 +716,30 @@ def _parse_requirements(table: Any) -> RequirementsSection:
             )
     if not limits:
         raise StudyError("[requirements]: names no metric limit (e.g. pos_max = 0.05)")
-    return RequirementsSection(limits=tuple(limits), **kw)
+    section = RequirementsSection(limits=tuple(limits), **kw)
+    _check_zero_fail_size(section.confidence, section.target_p_fail)
+    return section
+
+
+#: The largest zero-failure sample size a verdict can hold: ``n_zero_fail`` is an int64
+#: attribute of ``/requirements`` (docs/results-format.md).
+MAX_ZERO_FAIL = 2**63 - 1
+
+
+def _check_zero_fail_size(confidence: float, eps: float) -> None:
+    """Refuse a target_p_fail so small that the zero-failure sample size
+    ceil(ln(1 - confidence) / ln(1 - eps)) of its verdicts does not fit an int64 (below about
+    3.2e-19 at confidence 0.95; an infinite size, from eps = 5e-324, cannot be rounded)."""
+    n = math.log1p(-confidence) / math.log1p(-eps)
+    if not n < 2.0**63:  # the float whose ceiling fits: every float < 2^63 is at most 2^63 - 1
+        bound = -math.log1p(-confidence) / 2.0**63  # to first order in eps
+        digit = 10.0 ** (math.floor(math.log10(bound)) - 2)
+        smallest = math.ceil(bound * (1 + 1e-9) / digit) * digit  # 3 digits, rounded up
+        raise StudyError(
+            f"[requirements] target_p_fail: {eps!r} would need {n:.3g} samples with no "
+            f"failure to certify at confidence {confidence!r}, more than an int64 holds "
+            f"(2^63 - 1); use a target_p_fail of at least {smallest:.3g}"
+        )
 
 
 def _resolve_all(entries: tuple[str, ...], folder: str) -> tuple[Controller, ...]:

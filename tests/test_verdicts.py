@@ -1,6 +1,7 @@
 """Requirement verdicts: exact bounds against scipy's binomial test, failure rules on hand-made
 metrics, the [requirements] table, and `run` / `verify` end to end."""
 
+import dataclasses
 import math
 import os
 import shutil
@@ -393,3 +394,57 @@ def test_verify_refuses_bad_input_with_one_line(ran):
     assert res.returncode == 2 and "missing.h5" in res.stderr
     assert out.read_bytes() == stamp
     assert not (d / "missing.h5").exists()
+
+
+def _smallest_target(confidence):
+    """The smallest float target_p_fail whose zero-failure sample size fits an int64, found
+    by stepping through the floats next to the first-order bound -ln(1 - confidence) / 2^63."""
+    eps = -math.log1p(-confidence) / 2.0**63
+
+    def fits(e):
+        return math.log1p(-confidence) / math.log1p(-e) < 2.0**63
+
+    while fits(eps):
+        eps = np.nextafter(eps, 0.0)
+    while not fits(eps):
+        eps = np.nextafter(eps, 1.0)
+    return float(eps)
+
+
+def test_a_target_p_fail_whose_zero_failure_size_overflows_int64_is_refused(ran, capsys):
+    """At 1e-300 verify and run wrote an object-dtype n_zero_fail (no HDF5 type), at 5e-324
+    ceil(inf) raised; the smallest target whose size fits an int64 verifies, the float below
+    it is one line before anything runs."""
+    from ductjax import commands
+    from ductjax.commands.verify import verify
+
+    d, out = ran
+    eps = _smallest_target(0.9)
+    assert 1e-19 < eps < 1e-18  # -ln(0.1) / 2^63 = 2.5e-19
+    copy = d / "tiny.h5"
+    shutil.copyfile(out, copy)
+    cfg = load_study(d / "v.toml")
+    cfg = dataclasses.replace(
+        cfg,
+        requirements=load_study(
+            {"requirements": {"pos_max": 0.012, "confidence": 0.9, "target_p_fail": eps}}
+        ).requirements,
+    )
+    verify(cfg, copy, "v.toml")
+    with h5py.File(copy) as f:
+        n0 = f["requirements/backstepping/all"].attrs["n_zero_fail"]
+    assert n0.dtype == np.int64 and int(n0) == vd.n_zero_fail(0.9, eps) > 2**62
+    below = float(np.nextafter(eps, 0.0))
+    for e in (below, 1e-300, 5e-324):
+        (d / "tiny.toml").write_text(
+            STUDY.replace("target_p_fail = 0.05", f"target_p_fail = {e!r}")
+        )
+        for cmd in ("verify", "run"):
+            code = commands.main([cmd, str(d / "tiny.toml"), "--out", str(d / "t.h5")])
+            err = capsys.readouterr().err
+            assert code == 2 and err.count("\n") == 1, err
+            assert err.startswith("ductjax: error: [requirements] target_p_fail:"), err
+            hint = float(err.split("at least ")[1])  # the smallest target it suggests loads
+            assert eps <= hint < 1.01 * eps
+    load_study({"requirements": {"pos_max": 0.012, "confidence": 0.9, "target_p_fail": hint}})
+    assert not (d / "t.h5").exists()
