@@ -436,6 +436,23 @@ def rare_tree(
     return tree
 
 
+def _not_converged_note(s: dict[str, Any], max_levels: int) -> str:
+    """Why a controller's levels stopped below the limit: at ``max_levels``, or earlier
+    because a level's Nc + 1 largest g tie (chains stuck on a plateau of g, e.g. a metric that
+    saturates), so that its threshold cannot move up and the chains never reach g > 0."""
+    bound = f"P(fail) <= {s['p_fail_hi']:.3g}, the last level's probability"
+    if int(s["n_levels"]) >= max_levels:
+        return (
+            f"  (max_levels reached below the limit: {bound}; raise [rare] max_levels to "
+            "resolve it)"
+        )
+    return (
+        f"  (the levels stopped moving after {int(s['n_levels'])} of at most {max_levels}: "
+        "the largest g of the last level tie, so its threshold cannot rise and the failure "
+        f"region g > 0 was not reached; {bound}; more levels would not help)"
+    )
+
+
 def format_rare(tree: dict[str, Any]) -> str:
     """One line per controller: p_fail [interval], cov, simulations, levels."""
     a = tree["attrs"]
@@ -446,14 +463,7 @@ def format_rare(tree: dict[str, Any]) -> str:
     ]
     for c in a["controllers"]:
         s = tree[str(c)]["attrs"]
-        note = (
-            ""
-            if s["converged"]
-            else (
-                f"  (max_levels reached below the limit: P(fail) <= {s['p_fail_hi']:.3g}, the "
-                "last level's probability; raise [rare] max_levels to resolve it)"
-            )
-        )
+        note = "" if s["converged"] else _not_converged_note(s, int(a["max_levels"]))
         lines.append(
             f"  {str(c):18s} p_fail = {s['p_fail']:.3g} [{s['p_fail_lo']:.3g}, "
             f"{s['p_fail_hi']:.3g}], cov {s['cov']:.2f}, {int(s['n_levels'])} levels, "
@@ -472,7 +482,9 @@ def run_rare(
     level, with its threshold and the simulations so far."""
     r = config.rare
     p = silent(progress)
-    p.phase(f"{controller}: levels", r.max_levels, "level")
+    # No total: the levels end where the thresholds reach the failure region, which is what
+    # is being estimated; max_levels is only a cap (a total of 10^9 showed an ETA of 10^9 s).
+    p.phase(f"{controller}: levels (at most {r.max_levels})", None, "level")
 
     def show(level: int, b: float, n: int) -> None:
         p.update(threshold_g=b, simulations=n)

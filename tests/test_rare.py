@@ -169,6 +169,50 @@ def test_rare_section_is_validated():
     assert load_study({"rare": {"n_per_level": 50}}).fingerprint() == load_study({}).fingerprint()
 
 
+def _stop_note(g, max_levels):
+    """format_rare's line of a subset simulation of g, with the study's 7 uncertain
+    parameters as the coordinates."""
+    cfg = load_study({"requirements": {"pos_max": 0.05}, "rare": {"max_levels": max_levels}})
+    res = rare.subset_simulation(
+        g, len(cfg.uncertainty), n_per_level=100, max_levels=max_levels, seed=3
+    )
+    text = rare.format_rare(rare.rare_tree(cfg, {"c": res}, {"c": 0.0}))
+    return res, text.splitlines()[1]
+
+
+def test_rare_says_why_its_levels_stopped_below_the_limit():
+    """g = min(z_0, 1) - 2 tops out at -1, which 16% of level 0 reach: the 11 largest g tie,
+    no threshold lies above the cut and the levels stop at once. That said "max_levels
+    reached ... raise [rare] max_levels" at max_levels = 10^9, which could not help."""
+    res, line = _stop_note(lambda z, k: np.minimum(z[:, 0], 1.0) - 2.0, 10**9)
+    assert not res.converged and res.n_levels == 1
+    assert "levels stopped moving after 1 of at most 1000000000" in line, line
+    assert "failure region g > 0 was not reached" in line and "max_levels" not in line, line
+    # a g that keeps rising, cut off by max_levels, still says so
+    res, line = _stop_note(lambda z, k: z[:, 0] - 10.0, 2)
+    assert not res.converged and res.n_levels == 2
+    assert "max_levels reached below the limit" in line and "stopped moving" not in line, line
+
+
+def test_rare_progress_claims_no_total_of_max_levels(monkeypatch):
+    """The levels end where the thresholds reach the failure region; max_levels = 10^9 was
+    the phase's total, and its ETA read 1.2e9 s."""
+    import io
+
+    from ductjax.progress import Progress
+
+    cfg = load_study(
+        {"requirements": {"pos_max": 0.05}, "rare": {"max_levels": 10**9, "n_per_level": 100}}
+    )
+    monkeypatch.setattr(rare, "study_limit_state", lambda config, c: lambda z, k: z[:, 0] - 2.0)
+    stream = io.StringIO()
+    res, _ = rare.run_rare(cfg, "backstepping", Progress("rare", stream=stream))
+    lines = stream.getvalue().splitlines()
+    assert res.converged and len(lines) == res.n_levels + 1, lines
+    assert lines[0].startswith("[rare] backstepping: levels (at most 1000000000) 1 level,")
+    assert not any("ETA" in x or "/1000000000" in x for x in lines), lines
+
+
 def test_isoprobabilistic_map_round_trip():
     cfg = load_study(
         {"uncertainty": {"mu_y": {"uniform": [0.3, 0.7]}, "arm_phase": {"normal": [1.0, 0.2]}}}
@@ -260,7 +304,8 @@ def test_rare_writes_its_group_into_the_study_file_and_the_report_draws_it(tmp_p
     assert out.returncode == 0, out.stderr
     assert "p_fail =" in out.stdout
     # progress in plain lines (stderr is no terminal): the phase, levels so far, threshold
-    assert "[rare] backstepping_ipd: levels 1/" in out.stderr and "threshold_g" in out.stderr
+    assert "[rare] backstepping_ipd: levels (at most 10) 1 level," in out.stderr
+    assert "threshold_g" in out.stderr and "ETA" not in out.stderr
     quiet = _cli("rare", "small.toml", "-q", cwd=tmp_path)
     assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr
     path = tmp_path / "results/small/small.h5"
