@@ -6,6 +6,7 @@ import math
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +21,8 @@ from ductjax.config import _SECTIONS, MAX_SAMPLES, StudyConfig, StudyError
 from ductjax.metrics import METRIC_NAMES, STATUS_OK
 from ductjax.params import STREAM_ORDER
 from ductjax.rollout import SIGNAL_NAMES
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _main(capsys, *argv) -> tuple[int, str]:
@@ -179,6 +182,130 @@ def test_the_estimate_counts_steps_and_memory():
     assert 0 < budget.total_memory() < 2**50
     huge = load_study({"time": {"substeps": 10**8}})
     assert budget.check(huge, force=True).seconds > budget.MAX_SECONDS
+
+
+def test_stage_times_of_many_substeps_are_counted(tmp_path, capsys, monkeypatch):
+    """[time] substeps = 10^8 on a 2 s, 16-sample study passed the estimate (1.5 days of
+    steps, a few MB of arrays), then XLA asked for 59.2 GB in one device call of 24 rows (the
+    nominal runs and traces) and died with RESOURCE_EXHAUSTED: the CM shift at the 2 x 10^8 + 1
+    stage times of a control period, 24.7 bytes per substep per row."""
+    monkeypatch.setattr(mc, "evaluate", _must_not_run)
+    study = {"study": {"n_samples": 16}, "time": {"horizon": 2.0, "substeps": 10**8}}
+    e = budget.estimate(load_study(study))
+    assert e.seconds < budget.MAX_SECONDS  # the run time alone let it through
+    # 2 devices each run one device call of 24 rows (mc.piece_size(17, 2, 2)) at once
+    assert mc.piece_size(16 + 1, 2, 2) == 24
+    assert e.memory["stage times"] == 2 * 24 * 25 * 10**8
+    f = tmp_path / "s.toml"
+    f.write_text("[study]\nn_samples = 16\n[time]\nhorizon = 2.0\nsubsteps = 100000000\n")
+    code, err = _main(capsys, "run", f, "--out", tmp_path / "r.h5")
+    _one_line_error(code, err, "[time] substeps", "stage times: 120 GB", "--force")
+    # a study of the usual size is as it was: its stage times are a few hundred kB
+    assert budget.estimate(load_study({})).memory["stage times"] < 10**6
+
+
+def test_the_budget_knows_the_analysis_sizes():
+    from ductjax import gsa, sensitivity, tuning, worstcase
+
+    assert budget._PIECES == {"sensitivity": sensitivity.PIECE, "tune": tuning.TRAIN_PIECE}
+    assert budget._MARGIN_SEARCHES == 1 + math.ceil(math.log2(1 / worstcase.ALPHA_TOL))
+    assert budget._GSA_RESAMPLES == gsa.NUM_RESAMPLES
+    assert budget.GRADIENT_COST == worstcase.GRADIENT_COST
+
+
+@pytest.mark.parametrize(
+    "command, section, key, value, flags, words",
+    [
+        # aborted inside XLA (exit 134), a RESOURCE_EXHAUSTED traceback, numpy's
+        # _ArrayMemoryError of 7.11 PiB, 5.09 TiB: before, each ran until it died
+        ("worst-case", "worst_case", "n_starts", 10**12, (), "n_starts"),
+        ("worst-case", "worst_case", "n_disturbances", 10**12, (), "n_disturbances"),
+        ("worst-case", "worst_case", "steps", 10**15, (), "steps"),
+        ("rare", "rare", "n_per_level", 10**11, (), "n_per_level"),
+        ("margin", "worst_case", "margin_starts", 10**12, (), "margin_starts"),
+        ("margin", "worst_case", "n_starts", 10**12, (), "n_starts"),
+        ("tune", "tuning", "n_train", 10**9, (), "n_train"),
+        ("sensitivity", "study", "n_samples", 2**32 - 1, (), "n_samples"),
+        ("sensitivity", "time", "substeps", 2 * 10**5, (), "substeps"),  # the tapes: memory
+        ("gsa", "study", "n_samples", 16, ("--n-base", 2**40), "--n-base"),
+    ],
+)
+def test_analyses_that_cannot_fit_are_refused_before_anything_runs(
+    tmp_path, capsys, monkeypatch, command, section, key, value, flags, words
+):
+    from ductjax import autodiff, programs
+
+    for mod, fn in [
+        (mc, "evaluate"),
+        (autodiff, "batch_metrics"),
+        (autodiff, "batch_pullback"),
+        (programs, "compile_ahead"),
+    ]:
+        monkeypatch.setattr(mod, fn, _must_not_run)
+    monkeypatch.setattr(budget, "total_memory", lambda: 8 * 10**9)  # an 8 GB machine
+    f = tmp_path / "s.toml"
+    table = {
+        "study": {"n_samples": 64},
+        "time": {"horizon": 2.0},
+        "requirements": {"pos_max": 0.05},
+    }
+    table.setdefault(section, {})[key] = value
+    f.write_text(
+        "".join(
+            f"[{k}]\n" + "".join(f"{a} = {v!r}\n" for a, v in t.items()) for k, t in table.items()
+        )
+    )
+    out = tmp_path / "r.h5"
+    code, err = _main(capsys, command, f, "--out", out, *flags)
+    _one_line_error(code, err, words, "--force")
+    assert not out.exists()
+    # --force skips the check (the estimate is still made)
+    args = commands.build_parser().parse_args([command, str(f), "--force", *map(str, flags)])
+    assert budget.check_command(load_study(f), args).steps > 0
+
+
+@pytest.mark.parametrize("command", ["sensitivity", "tune", "gsa", "worst-case", "margin", "rare"])
+def test_the_analyses_of_a_paper_size_study_pass_the_check(monkeypatch, command):
+    """The defaults (1000 samples of 60 s, the default [tuning], [worst_case], [rare] and
+    --n-base) on an 8 GB machine: no analysis is refused, and each estimate is plausible."""
+    monkeypatch.setattr(budget, "total_memory", lambda: 8 * 10**9)
+    f = ROOT / "studies" / "paper_mc.toml"
+    args = commands.build_parser().parse_args([command, str(f)])
+    e = budget.check_command(load_study(f), args)
+    assert 10**6 < e.memory_total < 8 * 10**9 and 0 < e.seconds < budget.MAX_SECONDS
+
+
+def test_running_out_of_memory_in_xla_is_one_line(tmp_path, capsys, monkeypatch):
+    """Whatever runs out of memory after the estimate let it start (XLA's RESOURCE_EXHAUSTED,
+    numpy's MemoryError) is one line naming the size keys, the estimate and --force."""
+    import jax
+
+    from ductjax.commands import run, worst_case
+
+    f = tmp_path / "s.toml"
+    f.write_text("[study]\nn_samples = 16\n[time]\nhorizon = 2.0\n")
+    oom = jax.errors.JaxRuntimeError(
+        "RESOURCE_EXHAUSTED: Out of memory allocating 59200039504 bytes."
+    )
+
+    def raise_(exc):
+        def main(args):
+            raise exc
+
+        return main
+
+    for module, cmd, exc, words in [
+        (run, "run", oom, ("59200039504 bytes", "[study] chunk_size", "an estimated")),
+        (worst_case, "worst-case", MemoryError("Unable to allocate 7.11 PiB"), ("7.11 PiB",)),
+    ]:
+        monkeypatch.setattr(module, "main", raise_(exc))
+        code, err = _main(capsys, cmd, f, "--out", tmp_path / "r.h5")
+        _one_line_error(code, err, "ran out of memory", "--force", *words)
+    code, err = _main(capsys, "run", f, "--force", "--out", tmp_path / "r.h5")
+    _one_line_error(code, err, "--force skipped the size check")
+    monkeypatch.setattr(run, "main", raise_(RuntimeError("a bug")))
+    with pytest.raises(RuntimeError, match="a bug"):  # any other error is no such line
+        commands.main(["run", str(f)])
 
 
 def test_force_runs_a_study_over_the_limits(monkeypatch, tmp_path):

@@ -90,6 +90,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"ductjax: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
+    except (RuntimeError, MemoryError) as exc:
+        # XLA's RESOURCE_EXHAUSTED (jax.errors.JaxRuntimeError, a RuntimeError) or numpy's
+        # MemoryError: a study larger than its estimate said, not a bug (docs/model.md §9)
+        if not isinstance(exc, MemoryError) and "RESOURCE_EXHAUSTED" not in str(exc):
+            raise
+        from ductjax import budget
+
+        print(f"ductjax: error: {budget.out_of_memory_message(args, exc)}", file=sys.stderr)
+        return 2
     except ModuleNotFoundError as exc:
         extra = _EXTRA_OF.get((exc.name or "").split(".")[0])
         if extra is None:

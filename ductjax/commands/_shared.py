@@ -9,7 +9,24 @@ from typing import Any
 
 from ductjax.progress import add_quiet_argument
 
-__all__ = ["add_study_arguments", "add_target_arguments", "merged_group", "write_group_figures"]
+__all__ = [
+    "add_analysis_arguments",
+    "add_force_argument",
+    "add_study_arguments",
+    "add_target_arguments",
+    "merged_group",
+    "write_group_figures",
+]
+
+#: ``--force`` of every command whose size is judged before it runs (ductjax.budget)
+FORCE_HELP = (
+    "run a study whose estimated memory, disk or run time is over the limits (docs/model.md §9)"
+)
+
+
+def add_force_argument(p: argparse.ArgumentParser) -> None:
+    """``--force``: skip the size check of :mod:`ductjax.budget`."""
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
 
 
 def add_target_arguments(p: argparse.ArgumentParser) -> None:
@@ -27,6 +44,12 @@ def add_study_arguments(p: argparse.ArgumentParser, what: str = "study file (TOM
     """The study file, then :func:`add_target_arguments`."""
     p.add_argument("study", help=what)
     add_target_arguments(p)
+
+
+def add_analysis_arguments(p: argparse.ArgumentParser) -> None:
+    """The study file, :func:`add_target_arguments` and :func:`add_force_argument`."""
+    add_study_arguments(p)
+    add_force_argument(p)
 
 
 def write_group_figures(config: Any, group: str, tree: dict[str, Any], out_dir: Path) -> None:

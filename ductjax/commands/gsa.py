@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from ductjax.commands._shared import add_force_argument
 from ductjax.progress import add_quiet_argument
 
 __all__ = ["HELP", "add_arguments", "main", "format_gsa"]
@@ -34,6 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--metric", default="pos_rms", help="metric to analyse (default pos_rms)")
     add_quiet_argument(p)
+    add_force_argument(p)
 
 
 def format_gsa(results: Mapping[str, Mapping[str, Any]]) -> str:
@@ -60,7 +62,7 @@ def format_gsa(results: Mapping[str, Mapping[str, Any]]) -> str:
 def main(args: argparse.Namespace) -> int:
     import time
 
-    from ductjax import store
+    from ductjax import budget, store
     from ductjax.config import StudyError, load_study
     from ductjax.gsa import run_gsa
     from ductjax.metrics import METRIC_NAMES
@@ -73,6 +75,7 @@ def main(args: argparse.Namespace) -> int:
     if args.metric not in METRIC_NAMES or args.metric == "status":
         allowed = ", ".join(m for m in METRIC_NAMES if m != "status")
         raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {allowed})")
+    budget.check_command(config, args)  # before anything runs (docs/model.md §9)
     with store.locked_target(config, args.out, args.study) as path:
         t0 = time.perf_counter()
         with Progress("gsa", quiet=args.quiet) as p:

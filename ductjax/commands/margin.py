@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from ductjax.commands._shared import add_target_arguments, merged_group
+from ductjax.commands._shared import add_force_argument, add_target_arguments, merged_group
 from ductjax.config import StudyError
 from ductjax.margin import N_PER_PARAMETER
 
@@ -86,6 +86,7 @@ def add_arguments(p: Any) -> None:
         f"(default {N_PER_PARAMETER}; 0: none)",
     )
     add_target_arguments(p)
+    add_force_argument(p)
 
 
 def main(args: argparse.Namespace) -> int:

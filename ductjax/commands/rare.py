@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from ductjax.commands._shared import add_target_arguments
+from ductjax.commands._shared import add_force_argument, add_target_arguments
 from ductjax.config import StudyError
 
 __all__ = ["HELP", "add_arguments", "main"]
@@ -25,10 +25,11 @@ def add_arguments(p: Any) -> None:
         help="only this controller (repeatable; default: every one of the study)",
     )
     add_target_arguments(p)
+    add_force_argument(p)
 
 
 def main(args: argparse.Namespace) -> int:
-    from ductjax import store
+    from ductjax import budget, store
     from ductjax.config import load_study
     from ductjax.progress import Progress
     from ductjax.rare import format_rare, rare_tree, run_rare, to_physical
@@ -51,6 +52,7 @@ def main(args: argparse.Namespace) -> int:
             to_physical(config, np.zeros((1, len(config.uncertainty))))
     if not config.uncertainty:
         raise StudyError("[uncertainty]: is empty; nothing is random to estimate over")
+    budget.check_command(config, args)  # before anything runs (docs/model.md §9)
     target = store.target_file(config, args.out, args.study)
     results, secs = {}, {}
     with Progress("rare", quiet=args.quiet) as shown:

@@ -8,7 +8,7 @@ import argparse
 
 import numpy as np
 
-from ductjax.commands._shared import add_study_arguments, write_group_figures
+from ductjax.commands._shared import add_analysis_arguments, write_group_figures
 from ductjax.config import StudyConfig
 from ductjax.sensitivity import GainSensitivity
 
@@ -48,16 +48,17 @@ def format_table(r: GainSensitivity, config: StudyConfig) -> str:
     return "\n".join(lines)
 
 
-add_arguments = add_study_arguments
+add_arguments = add_analysis_arguments
 
 
 def main(args: argparse.Namespace) -> int:
-    from ductjax import store
+    from ductjax import budget, store
     from ductjax.config import load_study
     from ductjax.progress import Progress
     from ductjax.sensitivity import compile_ahead, gain_sensitivity
 
     config = load_study(args.study)
+    budget.check_command(config, args)  # before anything runs (docs/model.md §9)
     with store.locked_target(config, args.out, args.study) as target:
         with Progress("sensitivity", quiet=args.quiet) as p:
             compile_ahead(config, config.controller_names)

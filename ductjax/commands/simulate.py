@@ -6,12 +6,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ductjax.commands._shared import FORCE_HELP
+
 __all__ = ["HELP", "FORCE_HELP", "add_arguments", "main", "format_metrics_table"]
 
 HELP = "nominal run of each controller; writes /nominal and Figs. 6-7"
-FORCE_HELP = (
-    "run a study whose estimated memory, disk or run time is over the limits (docs/model.md §9)"
-)
 
 
 def _fmt(v: float) -> str:

@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ductjax.commands._shared import add_study_arguments, write_group_figures
+from ductjax.commands._shared import add_analysis_arguments, write_group_figures
 from ductjax.tuning import TuningResult
 
 __all__ = ["HELP", "add_arguments", "main", "format_result"]
@@ -41,16 +41,17 @@ def format_result(r: TuningResult) -> str:
     return "\n".join(lines)
 
 
-add_arguments = add_study_arguments
+add_arguments = add_analysis_arguments
 
 
 def main(args: argparse.Namespace) -> int:
-    from ductjax import store
+    from ductjax import budget, store
     from ductjax.config import load_study
     from ductjax.progress import Progress
     from ductjax.tuning import gains_toml, tune
 
     config = load_study(args.study)
+    budget.check_command(config, args)  # before anything runs (docs/model.md §9)
     with store.locked_target(config, args.out, args.study) as target:
         with Progress("tune", quiet=args.quiet) as p:
             r = tune(config, progress=p)

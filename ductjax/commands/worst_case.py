@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from ductjax.commands._shared import add_target_arguments, merged_group
+from ductjax.commands._shared import add_force_argument, add_target_arguments, merged_group
 from ductjax.config import StudyConfig, StudyError
 from ductjax.worstcase import WorstCase, requirement_limits
 
@@ -26,6 +26,7 @@ def add_arguments(p: Any) -> None:
         help="metric to maximise (default: the first requirement's metric, else pos_max)",
     )
     add_target_arguments(p)
+    add_force_argument(p)
 
 
 def _mc_data(
@@ -98,11 +99,12 @@ def format_worst_case(
 def command_inputs(args: Any) -> tuple[StudyConfig, Path, tuple[str, ...], Any, Any, Any]:
     """(config, target file, controllers, samples, metrics, extra groups of the target) of a
     worst-case or margin command; bad flags or a bad target raise StudyError first."""
-    from ductjax import store
+    from ductjax import budget, store
     from ductjax.config import load_study
 
     config = load_study(args.study)
     ctrls = _check_args(args, config)
+    budget.check_command(config, args)  # before anything runs (docs/model.md §9)
     target = store.target_file(config, args.out, args.study)
     if target.exists():
         samples, metrics, extra = _mc_data(target)
