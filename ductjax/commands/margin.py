@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from ductjax.commands._shared import add_target_arguments
+from ductjax.commands._shared import add_force_argument, add_target_arguments
 from ductjax.config import StudyError
 from ductjax.margin import N_PER_PARAMETER
 
@@ -86,10 +86,11 @@ def add_arguments(p: Any) -> None:
         f"(default {N_PER_PARAMETER}; 0: none)",
     )
     add_target_arguments(p)
+    add_force_argument(p)
 
 
 def main(args: argparse.Namespace) -> int:
-    from ductjax import store
+    from ductjax import budget, store
     from ductjax.commands.worst_case import check_args, command_inputs, open_journal
     from ductjax.config import load_study
     from ductjax.margin import run_margins
@@ -99,6 +100,7 @@ def main(args: argparse.Namespace) -> int:
         raise StudyError(f"--parameters: must be >= 0, got {args.parameters!r}")
     config = load_study(args.study)
     ctrls, reqs = check_args(args, config), requirements_of(args, config)
+    budget.check_command(config, args)  # before anything runs (docs/model.md §9)
     with store.analysis(config, args.out, args.study, group="margin") as job:
         samples, metrics, extra = command_inputs(job)
         journal = open_journal(

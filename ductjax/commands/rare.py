@@ -8,7 +8,7 @@ import argparse
 import dataclasses
 from typing import Any
 
-from ductjax.commands._shared import add_target_arguments, open_journal
+from ductjax.commands._shared import add_force_argument, add_target_arguments, open_journal
 from ductjax.config import StudyError
 
 __all__ = ["HELP", "add_arguments", "main"]
@@ -24,10 +24,11 @@ def add_arguments(p: Any) -> None:
         help="only this controller (repeatable; default: every one of the study)",
     )
     add_target_arguments(p)
+    add_force_argument(p)
 
 
 def main(args: argparse.Namespace) -> int:
-    from ductjax import store
+    from ductjax import budget, store
     from ductjax.config import load_study
     from ductjax.progress import Progress
     from ductjax.rare import format_rare, rare_tree, run_rare
@@ -47,6 +48,7 @@ def main(args: argparse.Namespace) -> int:
             )
     if not config.uncertainty:
         raise StudyError("[uncertainty]: is empty; nothing is random to estimate over")
+    budget.check_command(config, args)  # before anything runs (docs/model.md §9)
     with store.analysis(config, args.out, args.study, group="rare") as job:
         # The finished subset levels of a killed run with the same settings (ductjax.journal);
         # the limits count, though the fingerprint leaves them out: they make the limit state

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ductjax.commands._shared import add_target_arguments
+from ductjax.commands._shared import add_force_argument, add_target_arguments
 from ductjax.config import StudyConfig, StudyError
 from ductjax.worstcase import WorstCase, requirement_limits
 
@@ -33,6 +33,7 @@ def add_arguments(p: Any) -> None:
         help="metric to maximise (default: the first requirement's metric, else pos_max)",
     )
     add_target_arguments(p)
+    add_force_argument(p)
 
 
 def _metric_of(args: Any, config: StudyConfig) -> str:
@@ -156,13 +157,14 @@ def open_journal(job: Any, settings: dict[str, Any], inputs: Any) -> Any:
 
 
 def main(args: argparse.Namespace) -> int:
-    from ductjax import store
+    from ductjax import budget, store
     from ductjax.config import load_study
     from ductjax.progress import Progress
     from ductjax.worstcase import run_worst_case, worst_case_signals, worst_case_tree
 
     config = load_study(args.study)
     ctrls, metric = check_args(args, config), _metric_of(args, config)
+    budget.check_command(config, args)  # before anything runs (docs/model.md §9)
     with store.analysis(config, args.out, args.study, group="worst_case") as job:
         samples, metrics, _ = command_inputs(job)
         journal = open_journal(
