@@ -1013,12 +1013,15 @@ class AnalysisJob:
         config: the study.
         target: the results file (it may not exist yet: :meth:`write` makes it).
         group: the top-level group the command writes ("worst_case", "margin", ...).
+        rewritten: whether :meth:`write` changed the file (False while it has not, and when
+            the group came out as the file held it).
     """
 
     def __init__(self, config: StudyConfig, target: Path, group: str) -> None:
         self.config = config
         self.target = target
         self.group = group
+        self.rewritten = False
         self._journals: list[Journal] = []
 
     def results(self) -> Results | None:
@@ -1055,7 +1058,9 @@ class AnalysisJob:
         """
         tree = dict(trees) if attrs is None else dict(trees) | {"attrs": dict(attrs)}
         ensure_study_file(self.config, self.target)
-        _put_group(self.target, self.group, tree, merge=self.config.controller_names)
+        self.rewritten = _put_group(
+            self.target, self.group, tree, merge=self.config.controller_names
+        )
         for j in self._journals:
             j.remove()
         with h5py.File(self.target, "r") as f:

@@ -128,7 +128,7 @@ def test_verify_with_current_verdicts_leaves_the_file_byte_for_byte(copy, capsys
     before = _md5(out)
     for _ in range(2):
         assert main(["verify", str(study), "--out", str(out)]) == 0
-    assert "wrote /requirements" in capsys.readouterr().out
+    assert capsys.readouterr().out.count("/requirements is current; the file is left as") == 2
     assert _md5(out) == before
 
 

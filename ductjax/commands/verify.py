@@ -16,7 +16,7 @@ __all__ = ["HELP", "add_arguments", "main", "verify"]
 HELP = "requirement verdicts (p_fail with exact bounds) of a results file, without re-simulating"
 
 
-def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict]:
+def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict, bool]:
     """Compute the study's verdicts on its results file (``out`` or its own) and write them.
 
     The file is chosen by :func:`ductjax.store.target_file` (same samples and model),
@@ -25,7 +25,7 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict]:
     it as it is, byte for byte.
 
     Returns:
-        The file written and the ``/requirements`` tree.
+        The file, the ``/requirements`` tree, and whether the file was rewritten.
 
     Raises:
         StudyError: no ``[requirements]``, no such file, a file of another study, or one
@@ -46,7 +46,7 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict]:
             )
         tree = verdict_groups(config, results.metrics)["requirements"]
         job.write(tree)  # verdicts that are current leave the file byte for byte
-    return job.target, tree
+    return job.target, tree, job.rewritten
 
 
 def add_arguments(p: Any) -> None:
@@ -65,7 +65,11 @@ def main(args: Any) -> int:
     from ductjax.verdicts import format_verdicts
 
     config = load_study(args.study)
-    target, tree = verify(config, args.out, args.study)
+    target, tree, rewritten = verify(config, args.out, args.study)
     print(format_verdicts(tree))
-    print(f"wrote /requirements to {target}")
+    print(
+        f"wrote /requirements to {target}"
+        if rewritten
+        else f"{target}: /requirements is current; the file is left as it was"
+    )
     return 0
