@@ -57,26 +57,32 @@ def format_gsa(results: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def main(args: argparse.Namespace) -> int:
-    import time
-
-    from ductjax import store
-    from ductjax.config import StudyError, load_study
-    from ductjax.gsa import run_gsa
+def _check_flags(args: argparse.Namespace) -> None:
+    from ductjax.config import StudyError
     from ductjax.metrics import METRIC_NAMES
-    from ductjax.progress import Progress
 
-    config = load_study(args.study)
     n = args.n_base
     if n < 2 or n & (n - 1):
         raise StudyError(f"--n-base: must be a power of 2 (>= 2), got {n}")
     if args.metric not in METRIC_NAMES or args.metric == "status":
         allowed = ", ".join(m for m in METRIC_NAMES if m != "status")
         raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {allowed})")
+
+
+def main(args: argparse.Namespace) -> int:
+    import time
+
+    from ductjax import store
+    from ductjax.config import load_study
+    from ductjax.gsa import run_gsa
+    from ductjax.progress import Progress
+
+    config = load_study(args.study)
+    _check_flags(args)
     with store.analysis(config, args.out, args.study, group="gsa") as job:
         t0 = time.perf_counter()
         with Progress("gsa", quiet=args.quiet) as p:
-            results = run_gsa(config, n, args.metric, p)
+            results = run_gsa(config, args.n_base, args.metric, p)
         job.write({c: dict(r) for c, r in results.items()})
     print(
         f"study {config.name}: global sensitivity, {time.perf_counter() - t0:.1f} s "

@@ -27,13 +27,11 @@ def add_arguments(p: Any) -> None:
     add_target_arguments(p)
 
 
-def main(args: argparse.Namespace) -> int:
-    from ductjax import store
-    from ductjax.config import load_study
-    from ductjax.progress import Progress
-    from ductjax.rare import format_rare, rare_tree, run_rare, to_physical
+def _controllers(args: argparse.Namespace, config: Any) -> list[str]:
+    """The controllers to run; a study or flag that cannot run raises StudyError before
+    anything runs."""
+    from ductjax.rare import to_physical
 
-    config = load_study(args.study)
     if not config.requirements.limits:
         raise StudyError(
             f"{args.study}: has no [requirements] table: subset simulation "
@@ -46,11 +44,22 @@ def main(args: argparse.Namespace) -> int:
             raise StudyError(
                 f"--controller: {c!r} is not a controller of the study ({', '.join(names)})"
             )
-    for u in config.uncertainty:  # before anything runs
+    for u in config.uncertainty:
         if u.dist not in ("uniform", "normal"):
             to_physical(config, np.zeros((1, len(config.uncertainty))))
     if not config.uncertainty:
         raise StudyError("[uncertainty]: is empty; nothing is random to estimate over")
+    return ctrls
+
+
+def main(args: argparse.Namespace) -> int:
+    from ductjax import store
+    from ductjax.config import load_study
+    from ductjax.progress import Progress
+    from ductjax.rare import format_rare, rare_tree, run_rare
+
+    config = load_study(args.study)
+    ctrls = _controllers(args, config)
     with store.analysis(config, args.out, args.study, group="rare") as job:
         results, secs = {}, {}
         with Progress("rare", quiet=args.quiet) as shown:
