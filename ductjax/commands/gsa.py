@@ -59,23 +59,30 @@ def format_gsa(results: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def main(args: argparse.Namespace) -> int:
-    import time
-
-    from ductjax import budget, store
-    from ductjax.config import StudyError, load_study
-    from ductjax.gsa import run_gsa
+def _check_flags(args: argparse.Namespace) -> None:
+    from ductjax.config import StudyError
     from ductjax.metrics import METRIC_NAMES
-    from ductjax.progress import Progress
 
-    config = load_study(args.study)
     n = args.n_base
     if n < 2 or n & (n - 1):
         raise StudyError(f"--n-base: must be a power of 2 (>= 2), got {n}")
     if args.metric not in METRIC_NAMES or args.metric == "status":
         allowed = ", ".join(m for m in METRIC_NAMES if m != "status")
         raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {allowed})")
+
+
+def main(args: argparse.Namespace) -> int:
+    import time
+
+    from ductjax import budget, store
+    from ductjax.config import load_study
+    from ductjax.gsa import run_gsa
+    from ductjax.progress import Progress
+
+    config = load_study(args.study)
+    _check_flags(args)
     budget.check_command(config, args)  # before anything runs (docs/model.md §9)
+    n = args.n_base
     with store.analysis(config, args.out, args.study, group="gsa") as job:
         t0 = time.perf_counter()
         # The finished Saltelli blocks of a killed run with the same settings (ductjax.journal)

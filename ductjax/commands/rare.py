@@ -27,13 +27,10 @@ def add_arguments(p: Any) -> None:
     add_force_argument(p)
 
 
-def main(args: argparse.Namespace) -> int:
-    from ductjax import budget, store
-    from ductjax.config import load_study
-    from ductjax.progress import Progress
-    from ductjax.rare import format_rare, rare_tree, run_rare
+def _controllers(args: argparse.Namespace, config: Any) -> list[str]:
+    """The controllers to run; a study or flag that cannot run raises StudyError before
+    anything runs."""
 
-    config = load_study(args.study)
     if not config.requirements.limits:
         raise StudyError(
             f"{args.study}: has no [requirements] table: subset simulation "
@@ -48,6 +45,17 @@ def main(args: argparse.Namespace) -> int:
             )
     if not config.uncertainty:
         raise StudyError("[uncertainty]: is empty; nothing is random to estimate over")
+    return ctrls
+
+
+def main(args: argparse.Namespace) -> int:
+    from ductjax import budget, store
+    from ductjax.config import load_study
+    from ductjax.progress import Progress
+    from ductjax.rare import format_rare, rare_tree, run_rare
+
+    config = load_study(args.study)
+    ctrls = _controllers(args, config)
     budget.check_command(config, args)  # before anything runs (docs/model.md §9)
     with store.analysis(config, args.out, args.study, group="rare") as job:
         # The finished subset levels of a killed run with the same settings (ductjax.journal);
