@@ -14,6 +14,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from ductjax.commands import _interrupt
 from ductjax.config import StudyError
 
 __all__ = ["COMMANDS", "build_parser", "main"]
@@ -70,6 +71,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     # parser imports the command modules (they import JAX but start no backend).
     jaxsetup.configure()
     args = build_parser().parse_args(argv)
+    if argv is None:  # this process runs the command: Ctrl-C always ends it with 130
+        _interrupt.guard(_interrupted_message(args.command))
     import warnings
 
     from ductjax import cache
@@ -110,8 +113,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         return 2
     except KeyboardInterrupt:
-        print("ductjax: interrupted; rerun the same command to resume", file=sys.stderr)
+        message = _interrupted_message(args.command)
+        if argv is None:  # the process's own command: end it now (commands/_interrupt.py)
+            _interrupt.leave()
+        print(message, file=sys.stderr)
         return 130
+
+
+#: The commands that continue from where an interrupted run of theirs stopped (committed
+#: chunks: docs/results-format.md); the others start again.
+RESUMABLE = frozenset({"run"})
+
+
+def _interrupted_message(command: str) -> str:
+    if command in RESUMABLE:
+        return "ductjax: interrupted; rerun the same command to resume"
+    return f"ductjax: interrupted; {command} wrote nothing: rerun the same command to start again"
 
 
 if __name__ == "__main__":  # pragma: no cover
