@@ -19,6 +19,8 @@ n_samples = 8
 trace_samples = 0
 [time]
 horizon = 1.0
+[requirements]
+pos_max = 0.05
 [worst_case]
 n_starts = 2
 steps = 2
@@ -37,7 +39,9 @@ def _guarded(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not Path("/proc/self/fd").exists(), reason="reads /proc")
-@pytest.mark.parametrize("command, resumes", [("worst-case", False), ("run", True)])
+@pytest.mark.parametrize(
+    "command, resumes", [("worst-case", False), ("margin", False), ("run", True)]
+)
 def test_ctrl_c_during_a_cold_compile_exits_130_with_one_line(tmp_path, command, resumes):
     (tmp_path / "w.toml").write_text(STUDY)
     (tmp_path / "cache").mkdir()
