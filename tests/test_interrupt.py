@@ -40,7 +40,8 @@ def _guarded(pid: int) -> bool:
 
 @pytest.mark.skipif(not Path("/proc/self/fd").exists(), reason="reads /proc")
 @pytest.mark.parametrize(
-    "command, resumes", [("worst-case", False), ("margin", False), ("run", True)]
+    "command, resumes",
+    [("worst-case", True), ("margin", True), ("run", True), ("sensitivity", False)],
 )
 def test_ctrl_c_during_a_cold_compile_exits_130_with_one_line(tmp_path, command, resumes):
     (tmp_path / "w.toml").write_text(STUDY)

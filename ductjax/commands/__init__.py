@@ -123,8 +123,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 #: The commands that continue from where an interrupted run of theirs stopped (committed
-#: chunks: docs/results-format.md); the others start again.
-RESUMABLE = frozenset({"run"})
+#: chunks of ``run``, the journal units of the long analyses: docs/results-format.md); the
+#: others start again.
+RESUMABLE = frozenset({"run", "worst-case", "margin", "tune", "gsa", "rare"})
 
 
 def _interrupted_message(command: str) -> str:
