@@ -54,6 +54,7 @@ __all__ = [
     "write_samples",
     "open_results",
     "PartialStore",
+    "controller_code",
     "is_finished",
     "write_group",
     "copy_study_core",
@@ -961,10 +962,11 @@ _CHUNK_RE = re.compile(r"^chunk_(\d{10})_(\d{10})\.h5$")
 _CODE_PREFIX = "# controller code"
 
 
-def _controller_code(config: StudyConfig) -> dict[str, str]:
+def controller_code(config: StudyConfig) -> dict[str, str]:
     """module -> source hash of the study's "module:attribute" controllers' modules and the
-    modules they use from ``[study] controller_path`` (empty for built-ins: their code is the
-    package's, and the fingerprint leaves it out)."""
+    modules they import from ``[study] controller_path`` (empty for built-ins: their code is
+    the package's, and the fingerprint leaves it out). What a resumable piece of work must
+    match besides the fingerprint: the partial study's stamp holds it."""
     from ductjax.controllers import is_external, source_digests
 
     modules = [e.partition(":")[0] for e in config.study.controllers if is_external(e)]
@@ -1003,7 +1005,7 @@ class PartialStore:
         """
         stamp = self.dir / "study.toml"
         mine = f"# fingerprint {config.fingerprint()}"
-        code = _controller_code(config)
+        code = controller_code(config)
         if self.dir.exists() and not stamp.exists():
             shutil.rmtree(self.dir)  # killed before the stamp was written: nothing committed
         if self.dir.exists():

@@ -157,8 +157,8 @@ def test_box_scaling_and_mc_starts():
     np.testing.assert_allclose(only.lo, [0.3, 0.001])
     np.testing.assert_allclose(only.hi, [0.7, 0.001])
     samples = {"mu_y": np.array([0.31, 0.69, 0.5]), "arm_phase": np.array([0.0, 0.5, 0.0])}
-    u = W.mc_starts(samples, np.array([1.0, 3.0, np.nan]), box, 2)
-    np.testing.assert_allclose(u, [[0.9750, 1.0], [0.025, (0.0 - box.lo[1]) / 0.012]])
+    u = W.mc_starts(samples, np.array([1.0, 3.0, np.nan]), box, 2)  # a NaN run is the worst
+    np.testing.assert_allclose(u, [[0.5, (0.0 - box.lo[1]) / 0.012], [0.9750, 1.0]])
 
 
 def write_study(tmp_path, **extra):
