@@ -1038,6 +1038,9 @@ class AnalysisJob:
         from ductjax.journal import Journal
 
         key = {"fingerprint": self.config.fingerprint(), **settings}
+        code = controller_code(self.config)
+        if code:  # a user controller edited since a kill: its units are not mixed in
+            key["controller_code"] = code
         j = Journal(self.target, self.group, key)
         j.open()
         self._journals.append(j)
