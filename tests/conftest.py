@@ -1,3 +1,7 @@
+import os
+import subprocess
+from pathlib import Path
+
 import pytest
 
 import ductjax
@@ -5,6 +9,47 @@ import ductjax
 # Importing ductjax configures nothing; the tests run as the command line does: float64 and
 # one CPU device per core (several tests need 2 devices), set before any JAX operation.
 ductjax.configure()
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _committed_bytes(rel: str) -> bytes:
+    """The committed version of ``rel`` (a path relative to the repository root): ``git show
+    HEAD:rel`` in a git checkout, else the working-tree file (an unpacked source tree has
+    nothing but its committed files)."""
+    try:
+        r = subprocess.run(
+            ["git", "-C", str(ROOT), "show", f"HEAD:{rel}"], capture_output=True, timeout=60
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        r = None
+    if r is not None and r.returncode == 0:
+        return r.stdout
+    return (ROOT / rel).read_bytes()
+
+
+@pytest.fixture(scope="session")
+def committed(tmp_path_factory):
+    """``committed("results/paper_mc/paper_mc.h5")``: a path to a copy of that file as it was
+    committed, under one session-wide folder that mirrors the repository's layout.
+
+    The README's main job (``ductjax run studies/paper_mc.toml --overwrite``) rewrites
+    results/paper_mc/ in the working tree, and the analysis commands add or replace its
+    groups, so a test that read the working-tree file would test whatever the last command
+    left there. Every test that reads a committed results file reads it through this."""
+    root = tmp_path_factory.mktemp("committed")
+
+    def get(rel: str | os.PathLike) -> Path:
+        rel = Path(rel).as_posix()
+        out = root / rel
+        if not out.exists():
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_bytes(_committed_bytes(rel))
+        return out
+
+    get.root = root
+    return get
 
 
 @pytest.fixture

@@ -28,11 +28,15 @@ def test_snippets_are_found():
 
 
 @pytest.mark.skipif(bool(MISSING), reason=f"the 'analysis' extra is not installed: {MISSING}")
-def test_every_snippet_runs(tmp_path, monkeypatch):
+def test_every_snippet_runs(tmp_path, monkeypatch, committed):
     import matplotlib
 
     matplotlib.use("Agg")
-    monkeypatch.chdir(ROOT)  # the snippets name the committed results by relative path
+    # the snippets name the committed results by relative path: run them where those paths
+    # are the committed files, not the working tree's (which the README's commands rewrite)
+    for rel in sorted(set(re.findall(r"results/[\w./-]+\.h5", DOC.read_text()))):
+        committed(rel)
+    monkeypatch.chdir(committed.root)
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # files they write go to tmp
     namespace: dict = {"__name__": "docs_analysis"}
     for i, code in enumerate(snippets(DOC.read_text())):

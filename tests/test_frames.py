@@ -17,15 +17,17 @@ from ductjax.commands import _EXTRA_OF
 from ductjax.store import ResultsError, open_results
 
 ROOT = Path(__file__).resolve().parents[1]
-# every committed results file, and a schema-1 file as version 0.1 wrote it
-COMMITTED = sorted((ROOT / "results").glob("*/*.h5")) + [
-    ROOT / "tests/data/schema1_paper_nominal_mc.h5"
+# every committed results file, and a schema-1 file as version 0.1 wrote it; paths relative
+# to the repository root, read through the `committed` fixture (as committed, whatever the
+# README's commands have since done to the working tree)
+COMMITTED = sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "results").glob("*/*.h5")) + [
+    "tests/data/schema1_paper_nominal_mc.h5"
 ]
 HAVE_ANALYSIS = all(importlib.util.find_spec(m) for m in ("pandas", "xarray"))
 needs_analysis = pytest.mark.skipif(
     not HAVE_ANALYSIS, reason="the 'analysis' extra (pandas, xarray) is not installed"
 )
-committed = pytest.mark.parametrize("path", COMMITTED, ids=lambda p: p.name)
+every_committed = pytest.mark.parametrize("rel", COMMITTED, ids=lambda p: Path(p).name)
 
 
 def _h5(path: Path) -> dict:
@@ -47,13 +49,14 @@ def _h5(path: Path) -> dict:
 
 def test_every_committed_kind_of_file_is_covered():
     # Monte Carlo with errors and parameters, nominal only, and no /samples and no /errors.
-    names = {p.name for p in COMMITTED}
+    names = {Path(p).name for p in COMMITTED}
     assert {"paper.h5", "paper_mc.h5", "paper_nominal_mc.h5"} <= names
 
 
 @needs_analysis
-@committed
-def test_to_pandas_equals_the_h5_arrays(path):
+@every_committed
+def test_to_pandas_equals_the_h5_arrays(rel, committed):
+    path = committed(rel)
     ref = _h5(path)
     df = open_results(path).to_pandas()
     ctrls = list(ref["metrics"])
@@ -81,8 +84,9 @@ def test_to_pandas_equals_the_h5_arrays(path):
 
 
 @needs_analysis
-@committed
-def test_to_xarray_equals_the_h5_arrays(path):
+@every_committed
+def test_to_xarray_equals_the_h5_arrays(rel, committed):
+    path = committed(rel)
     ref = _h5(path)
     res = open_results(path)
     ds = res.to_xarray()
@@ -122,8 +126,8 @@ def test_to_xarray_equals_the_h5_arrays(path):
 
 
 @needs_analysis
-def test_nominal_only_file_gives_the_columns_and_no_rows():
-    res = open_results(ROOT / "results/paper/paper.h5")
+def test_nominal_only_file_gives_the_columns_and_no_rows(committed):
+    res = open_results(committed("results/paper/paper.h5"))
     df = res.to_pandas()
     assert len(df) == 0
     assert {"sample", "controller", "pos_rms", "status"} <= set(df.columns)
@@ -140,8 +144,8 @@ def _copy(src: Path, dst: Path, edit) -> Path:
 
 
 @needs_analysis
-def test_time_coordinate_rebuilt_from_the_config_without_a_nominal_run(tmp_path):
-    src = ROOT / "results/paper_mc/paper_mc.h5"
+def test_time_coordinate_rebuilt_from_the_config_without_a_nominal_run(tmp_path, committed):
+    src = committed("results/paper_mc/paper_mc.h5")
     path = _copy(src, tmp_path / "no_nominal.h5", lambda f: f.__delitem__("nominal"))
     ds = open_results(path).to_xarray()
     np.testing.assert_allclose(
@@ -150,9 +154,9 @@ def test_time_coordinate_rebuilt_from_the_config_without_a_nominal_run(tmp_path)
 
 
 @needs_analysis
-def test_does_not_read_the_paired_summary(tmp_path):
+def test_does_not_read_the_paired_summary(tmp_path, committed):
     # /summary/paired changes layout between schema versions; the tables must not need it.
-    src = ROOT / "results/paper_mc/paper_mc.h5"
+    src = committed("results/paper_mc/paper_mc.h5")
     path = _copy(src, tmp_path / "no_paired.h5", lambda f: f.__delitem__("summary/paired"))
     ref = open_results(src)
     res = open_results(path)
@@ -161,13 +165,13 @@ def test_does_not_read_the_paired_summary(tmp_path):
 
 
 @needs_analysis
-def test_schema_2_file(tmp_path):
+def test_schema_2_file(tmp_path, committed):
     # ductjax-study/2 differs from /1 only in the layout of /summary/paired.
     def to_v2(f):
         f.attrs["schema"] = "ductjax-study/2"
         del f["summary/paired"]
 
-    src = ROOT / "results/paper_mc/paper_mc.h5"
+    src = committed("results/paper_mc/paper_mc.h5")
     path = _copy(src, tmp_path / "v2.h5", to_v2)
     try:
         res = open_results(path)
@@ -185,21 +189,21 @@ def test_schema_2_file(tmp_path):
 
 
 @needs_analysis
-def test_disagreeing_lengths_are_an_error(tmp_path):
+def test_disagreeing_lengths_are_an_error(tmp_path, committed):
     def cut(f):
         v = f["samples/mu_x"][:10]
         del f["samples/mu_x"]
         f["samples/mu_x"] = v
 
-    path = _copy(ROOT / "results/paper_mc/paper_mc.h5", tmp_path / "cut.h5", cut)
+    path = _copy(committed("results/paper_mc/paper_mc.h5"), tmp_path / "cut.h5", cut)
     # open_results checks every per-sample array against n_samples before any table is made
     with pytest.raises(ResultsError, match=r"samples/mu_x has shape \(10,\), expected \(1000,\)"):
         open_results(path)
 
 
 @pytest.mark.parametrize("module, method", [("pandas", "to_pandas"), ("xarray", "to_xarray")])
-def test_a_missing_package_names_the_extra(monkeypatch, module, method):
-    res = open_results(ROOT / "results/paper_nominal_mc/paper_nominal_mc.h5")
+def test_a_missing_package_names_the_extra(monkeypatch, module, method, committed):
+    res = open_results(committed("results/paper_nominal_mc/paper_nominal_mc.h5"))
     monkeypatch.setitem(sys.modules, module, None)  # makes `import module` fail
     with pytest.raises(ModuleNotFoundError, match=r"pip install 'ductjax\[analysis\]'") as exc:
         getattr(res, method)()

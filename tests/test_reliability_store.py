@@ -19,7 +19,8 @@ from ductjax import store
 from ductjax.commands import main
 
 ROOT = Path(__file__).resolve().parents[1]
-EVERY_GROUP = ROOT / "results" / "paper_mc" / "paper_mc.h5"  # holds /sensitivity, /tuning, /gsa
+# holds /sensitivity, /tuning, /gsa as committed (read through the `committed` fixture)
+EVERY_GROUP = "results/paper_mc/paper_mc.h5"
 STUDY = (
     '[study]\nname = "tiny"\nn_samples = 16\nchunk_size = 8\n[time]\nhorizon = 2.0\n'
     "[sensitivity]\nfd_samples = 1\n[tuning]\nn_train = 2\nn_heldout = 3\nsteps = 1\n"
@@ -42,7 +43,7 @@ def _env() -> dict:
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
+def built(tmp_path_factory, committed):
     """A finished tiny study (16 samples, 2 s), and a copy of it that also holds
     /sensitivity, /tuning and /gsa (copied from the committed paper study's file)."""
     d = tmp_path_factory.mktemp("built")
@@ -52,7 +53,7 @@ def built(tmp_path_factory):
     assert main(["run", str(study), "--out", str(plain), "--no-report"]) == 0
     full = d / "full.h5"
     shutil.copyfile(plain, full)
-    with h5py.File(EVERY_GROUP, "r") as src, h5py.File(full, "a") as dst:
+    with h5py.File(committed(EVERY_GROUP), "r") as src, h5py.File(full, "a") as dst:
         for g in ("sensitivity", "tuning", "gsa"):
             src.copy(g, dst)
     return study, plain, full

@@ -213,11 +213,23 @@ def test_a_child_that_dies_holding_the_next_figure_leaves_it_to_this_process(tmp
 
 
 _CTRL_C = """
-import os, signal, sys, time
+import os, signal, sys, threading, time
 import jax
 from ductjax.report import draw_in_processes
 
 jax.numpy.ones(3).block_until_ready()  # as in ductjax run: JAX's threads are up
+
+def resend(unraisable, hook=sys.unraisablehook):
+    # A SIGINT handled while Python code runs in a garbage-collector callback (JAX has one)
+    # raises KeyboardInterrupt there, and the collector swallows it: Ctrl-C again, until one
+    # is seen outside such a callback. From another thread, a moment later: one sent from
+    # here would be handled here, and swallowed too.
+    if issubclass(unraisable.exc_type, KeyboardInterrupt):
+        threading.Timer(0.05, os.killpg, (os.getpgrp(), signal.SIGINT)).start()
+    else:
+        hook(unraisable)
+
+sys.unraisablehook = resend
 
 def draw(i):
     if i == 2:
@@ -239,7 +251,7 @@ sys.exit("no KeyboardInterrupt")
 def test_an_interrupt_reaches_this_process_and_ends_the_children():
     # SIGINT to the whole process group (in a session of its own, so that the signal stays
     # there): the children ignore it, the parent raises KeyboardInterrupt and waits for
-    # every child first.
+    # every child first. An interrupt that the garbage collector swallowed is sent again.
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     r = subprocess.run(
         [sys.executable, "-c", _CTRL_C],
@@ -414,15 +426,17 @@ def test_bad_files_exit_2_with_one_line(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-PAPER = ROOT / "results" / "paper_mc" / "paper_mc.h5"
+@pytest.fixture(scope="module")
+def paper(committed):
+    """The committed results/paper_mc/paper_mc.h5 (not the working tree's: the README's main
+    job rewrites that one)."""
+    return committed("results/paper_mc/paper_mc.h5")
 
 
 @pytest.fixture(scope="module")
-def paper_report(tmp_path_factory):
-    if not PAPER.exists():
-        pytest.skip("no committed results/paper_mc/paper_mc.h5")
+def paper_report(tmp_path_factory, paper):
     out = tmp_path_factory.mktemp("paper")
-    return write_report(PAPER, out).read_text(), out  # the committed file is only read
+    return write_report(paper, out).read_text(), out
 
 
 def _rows(text: str, start: str, end: str = "</table>") -> list[list[str]]:
@@ -437,9 +451,9 @@ def _rows(text: str, start: str, end: str = "</table>") -> list[list[str]]:
     ]
 
 
-def test_paper_report_tuning_table_compares_paper_and_tuned_gains(paper_report):
+def test_paper_report_tuning_table_compares_paper_and_tuned_gains(paper_report, paper):
     text, _ = paper_report
-    with h5py.File(PAPER, "r") as f:
+    with h5py.File(paper, "r") as f:
         g = f["tuning"]["backstepping_ipd"]
         a = dict(g.attrs)
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in g["gain_names"][...]]
@@ -469,9 +483,9 @@ def test_paper_report_tuning_table_compares_paper_and_tuned_gains(paper_report):
     assert tuning.index("heldout_J_initial_ci95_hi") > tuning.index("<details>")
 
 
-def test_paper_report_sensitivity_and_gsa_lead_with_the_most_influential(paper_report):
+def test_paper_report_sensitivity_and_gsa_lead_with_the_most_influential(paper_report, paper):
     text, _ = paper_report
-    with h5py.File(PAPER, "r") as f:
+    with h5py.File(paper, "r") as f:
         s = f["sensitivity"]["backstepping"]
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in s["gain_names"][...]]
         e = s["elasticity"][...]

@@ -172,3 +172,46 @@ def test_under_sobol_sampling_the_stop_uses_the_summarys_interval():
         holds, line = stop_check(cfg, metrics)
         assert holds == (half <= 0.004), (k, half, line)
         assert f"half-width {half:.4g}" in line, (k, half, line)
+
+
+@pytest.mark.parametrize("sampling", ["random", "sobol"])
+@pytest.mark.parametrize(
+    "order", [("backstepping", "backstepping_ipd"), ("backstepping_ipd", "backstepping")]
+)
+def test_ci_halfwidth_waits_for_every_controller(sampling, order):
+    """With several controllers, ci_halfwidth holds only once the widest interval is within
+    the target: two controllers whose half-widths straddle it do not stop the study, in
+    either order of the controllers, and the line names the widest."""
+    from ductjax.study import stop_check, summarize_metrics
+
+    n = 40
+    rng = np.random.default_rng(3)
+    spread = {"backstepping": 0.02, "backstepping_ipd": 0.001}  # the first is ~20x wider
+    metrics = {}
+    for c in order:
+        metrics[c] = {m: rng.normal(0.05, spread[c], n) for m in METRIC_NAMES}
+        metrics[c]["status"] = np.zeros(n, np.int8)
+
+    def cfg(target):
+        study = {"n_samples": n, "controllers": list(order), "sampling": sampling}
+        study["stop_when"] = {"metric": "pos_rms", "ci_halfwidth": target}
+        return load_study({"study": study})
+
+    # the half-widths of /summary (computed independently of stop_check)
+    summary, _ = summarize_metrics(cfg(1.0), metrics)
+    half = {
+        c: 0.5 * (s["pos_rms"]["ci95_hi"] - s["pos_rms"]["ci95_lo"]) for c, s in summary.items()
+    }
+    wide, narrow = half["backstepping"], half["backstepping_ipd"]
+    assert narrow < 0.2 * wide
+    # targets between the two (above their mean, too), just below the wider, at it, above it
+    for target, holds in (
+        (0.5 * (narrow + wide), False),
+        (0.25 * narrow + 0.75 * wide, False),
+        (wide * (1 - 1e-9), False),
+        (wide, True),
+        (2 * wide, True),
+    ):
+        got, line = stop_check(cfg(target), metrics)
+        assert got is holds, (target, half, line)
+        assert f"half-width {wide:.4g}" in line, line

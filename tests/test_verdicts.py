@@ -111,6 +111,40 @@ def test_n_more():
     assert vd.upper_bound(math.floor(3 / 500 * big), big, 0.95) < 0.01
 
 
+CERTIFY = [(0.95, 0.01), (0.9, 0.05), (0.99, 0.001), (0.8, 0.2)]
+
+
+@pytest.mark.parametrize("conf,eps", CERTIFY)
+def test_certified_from_n_zero_fail_samples_without_failure_and_not_from_one_fewer(conf, eps):
+    n0 = vd.n_zero_fail(conf, eps)
+    for n, certified in ((n0, True), (n0 - 1, False)):
+        a = vd.requirement_verdict(np.full(n, -1.0), 1.0, conf, eps)["attrs"]
+        assert (a["n"], a["n_fail"]) == (n, 0)
+        # the bound that decides is the one-sided one: 1 - (1 - conf)^(1/n) at k = 0
+        ref = stats.binomtest(0, n, alternative="less").proportion_ci(confidence_level=conf)
+        assert a["p_fail_ub"] == pytest.approx(ref.high, rel=1e-8)
+        assert a["p_fail_ub"] == pytest.approx(1 - (1 - conf) ** (1 / n), rel=1e-10)
+        assert a["certified"] is certified, (n, a)
+        assert vd.certification(a) == ("certified" if certified else "needs +1 samples")
+
+
+@pytest.mark.parametrize("conf", [0.9, 0.95])
+@pytest.mark.parametrize("k,n", [(1, 400), (3, 1000), (7, 1000), (2, 50), (50, 10000)])
+def test_certified_with_failures_is_scipys_one_sided_bound_below_the_target(k, n, conf):
+    # scipy's exact one-sided Clopper-Pearson bound, and the beta quantile it is
+    ub = stats.binomtest(k, n, alternative="less").proportion_ci(confidence_level=conf).high
+    assert ub == pytest.approx(stats.beta.ppf(conf, k + 1, n - k), rel=1e-8)
+    margin = np.where(np.arange(n) < k, 1.0, -1.0)
+    # a target a hair on either side of the bound: the two-sided upper bound is above both
+    # and the lower bound and the observed rate below both, so a verdict decided by any of
+    # them gets one of the two wrong
+    for eps, certified in ((ub * (1 + 1e-6), True), (ub * (1 - 1e-6), False)):
+        a = vd.requirement_verdict(margin, 1.0, conf, eps)["attrs"]
+        assert a["n_fail"] == k and a["p_fail_ub"] == pytest.approx(ub, rel=1e-8)
+        assert a["certified"] is certified, (eps, a)
+        assert (a["n_more"] == 0) is certified
+
+
 def _metrics(pos_max, pos_ss, status):
     n = len(status)
     m = {k: np.zeros(n) for k in METRIC_NAMES}
