@@ -1032,21 +1032,44 @@ def _figure_html(spec: FigureSpec, path: Path, fmt: str) -> str:
     )
 
 
+#: what each analysis group of a results file holds, in the words of the report's first line
+_HOLDS = {
+    "worst_case": "the worst-case search (/worst_case)",
+    "margin": "the robustness margins (/margin)",
+    "sensitivity": "the gain sensitivities (/sensitivity)",
+    "tuning": "the robust gain tuning (/tuning)",
+    "gsa": "the Sobol indices (/gsa)",
+    "rare": "the subset simulation (/rare)",
+}
+
+
 def _compared(results) -> str:
     from ductjax.plots import label_of
 
     cfg = results.config
     ctrls = ", ".join(label_of(c) for c in results.controllers) or "no controllers"
-    n = int(results.attrs.get("n_samples", 0))
-    what = (
-        f"{n} Monte Carlo samples of the uncertain plant "
-        f"({', '.join(u.name for u in cfg.uncertainty)}) on common random numbers"
-        if n
-        else "the nominal run only (no Monte Carlo samples)"
-    )
+    # n_samples is the study's, also in a file that an analysis command made without `run`
+    # (its /samples drawn, none simulated): the samples are those with metrics
+    n = int(results.attrs.get("n_samples", 0)) if results.metrics else 0
+    held = [words for g, words in _HOLDS.items() if g in results.extra]
+    if n:
+        what = (
+            f"{n} Monte Carlo samples of the uncertain plant "
+            f"({', '.join(u.name for u in cfg.uncertainty)}) on common random numbers"
+        )
+    elif not held:
+        what = "the nominal run only (no Monte Carlo samples)"
+    else:
+        runs = ["the nominal run"] if results.nominal else []
+        what = f"no Monte Carlo samples; the file holds {_and(runs + held)}"
     return html.escape(
         f"{ctrls} tracking the {cfg.reference_kind} path for {cfg.time.horizon:g} s: {what}."
     )
+
+
+def _and(items: list[str]) -> str:
+    """'a', 'a and b', 'a, b and c'."""
+    return items[0] if len(items) == 1 else f"{', '.join(items[:-1])} and {items[-1]}"
 
 
 def _headline(results) -> str:
@@ -1069,6 +1092,43 @@ def _headline(results) -> str:
         vals = ", ".join(f"{_qty(v, 'm')} for {label_of(c)}" for c, v in nom.items())
         return f"Nominal run only: pos_rms is {vals}. Run a Monte Carlo study for robustness."
     return "This file holds no comparison."
+
+
+def _resolved_config(results) -> str:
+    """The stored config text, with its [requirements] table replaced by the limits of the
+    file's /requirements when they differ: ``ductjax verify`` with other limits rewrites the
+    verdicts but not the run's config, and the page must show what its verdicts judged."""
+    import re
+
+    from ductjax.config import RequirementsSection
+
+    text = str(results.attrs.get("config", ""))
+    _, limits = _stored_limits(results.requirements)
+    if not limits:
+        return text
+    a = results.requirements.get("attrs", {})
+    stored = RequirementsSection(
+        limits=limits,
+        confidence=float(a.get("confidence", results.config.requirements.confidence)),
+        target_p_fail=float(a.get("target_p_fail", results.config.requirements.target_p_fail)),
+    )
+    if stored == results.config.requirements:
+        return text
+    table = r"^\[requirements\]\n(?:[^\[\n].*\n|\n)*"  # to the next table's header
+    new = re.search(table, dataclasses.replace(results.config, requirements=stored).to_toml(), re.M)
+    note = (
+        "# the limits of /requirements, which the verdicts above were computed with "
+        "(ductjax verify), not the run's\n"
+    )
+    block = note + new.group(0).rstrip("\n") + "\n\n"
+    if re.search(table, text, re.M):
+        return re.sub(table, lambda _: block, text, count=1, flags=re.M)
+    at = re.search(r"^\[rare\]\n", text, re.M)  # the table after [requirements]
+    return (
+        text[: at.start()] + block + text[at.start() :]
+        if at
+        else text.rstrip("\n") + "\n\n" + block
+    )
 
 
 #: figures drawn in their own section (headline, figure, details) rather than in the grid
@@ -1108,7 +1168,7 @@ def render_html(results, figures: list[tuple[FigureSpec, Path]], fmt: str) -> st
             _figure_html(s, p, fmt) for s, p in figures if not s.name.startswith(_SECTION_FIGURES)
         )
         or '<p class="note">No figures: the file holds no runs.</p>',
-        config=html.escape(str(results.attrs.get("config", ""))),
+        config=html.escape(_resolved_config(results)),
         provenance=_provenance(results.attrs),
         source=f"<code>{html.escape(results.path.name)}</code>",
     )

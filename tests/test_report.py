@@ -1,6 +1,7 @@
 """``ductjax report``: files, images, the HTML page, optional groups and bad input."""
 
 import base64
+import dataclasses
 import os
 import shutil
 import signal
@@ -109,6 +110,48 @@ def extended_report(study_file, tmp_path_factory):
     )
     write_report(path, d / "out")
     return d / "out"
+
+
+def _resolved_config(results) -> str:
+    """The text of the page's "Resolved configuration" block (no figures drawn)."""
+    import html
+
+    from ductjax.report import render_html
+
+    page = render_html(results, [], "png")
+    body = page.split("<h2>Resolved configuration</h2>\n<pre>", 1)[1].split("</pre>", 1)[0]
+    return html.unescape(body)
+
+
+def test_resolved_configuration_shows_the_limits_the_verdicts_were_computed_with(
+    study_file, tmp_path
+):
+    """After `verify` with other limits, the page's config shows /requirements' limits (what
+    its verdicts judged), not the run's, and the rest of the run's config unchanged."""
+    from ductjax.commands.verify import verify
+    from ductjax.config import load_study, study_from_toml_text
+
+    run = ductjax.open_results(study_file).config
+    a = {"pos_max": 0.0123, "confidence": 0.9}
+    b = {"pos_max": 0.0456, "pos_ss": 0.0078, "target_p_fail": 0.05}
+    path = tmp_path / "v.h5"
+    for ran_with, verified_with in ((None, a), (a, b), (b, b)):
+        shutil.copyfile(study_file, path)
+        if ran_with is not None:  # as `run` of the study with these limits writes it
+            with h5py.File(path, "a") as f:
+                f.attrs["config"] = load_study(TINY | {"requirements": ran_with}).to_toml()
+        want = load_study(TINY | {"requirements": verified_with})
+        verify(want, path, "v.toml")
+        res = ductjax.open_results(path)
+        text = _resolved_config(res)
+        shown = study_from_toml_text(text)
+        assert shown.requirements == want.requirements, text
+        assert shown == dataclasses.replace(run, requirements=want.requirements)
+        if ran_with == verified_with:  # nothing to replace: the stored text as it is
+            assert text == res.attrs["config"]
+        else:
+            assert "# the limits of /requirements" in text
+            assert res.config.requirements != want.requirements  # the run's, in the file
 
 
 class _Page(HTMLParser):

@@ -170,15 +170,12 @@ def test_no_groups_no_sections(plain):
     assert not (d / "plain" / "worst_case_trajectories.png").exists()
 
 
-def test_synthetic_groups_tables_and_figure(plain, tmp_path):
-    """Hand-made groups with distinct numbers: each lands in its own cell."""
-    _, src = plain
-    path = tmp_path / "syn.h5"
-    path.write_bytes(src.read_bytes())
-    res = ductjax.open_results(path)
+def synthetic_worst_case(nominal: dict) -> dict:
+    """A /worst_case tree with distinct numbers in every cell, its signals those of the
+    ``nominal`` runs (Results.nominal) shifted visibly."""
     wc = {}
     for i, c in enumerate(CTRLS):
-        sig = dict(res.nominal[c]["signals"])
+        sig = dict(nominal[c]["signals"])
         sig["ex"] = sig["ex"] + 0.01 * (i + 1)  # a visibly different worst-case run
         wc[c] = {
             "attrs": {
@@ -193,7 +190,15 @@ def test_synthetic_groups_tables_and_figure(plain, tmp_path):
             "history": np.ones((2, 2)),
             "signals": sig,
         }
-    write_group(path, "worst_case", wc)
+    return wc
+
+
+def test_synthetic_groups_tables_and_figure(plain, tmp_path):
+    """Hand-made groups with distinct numbers: each lands in its own cell."""
+    _, src = plain
+    path = tmp_path / "syn.h5"
+    path.write_bytes(src.read_bytes())
+    write_group(path, "worst_case", synthetic_worst_case(ductjax.open_results(path).nominal))
     mg = {
         CTRLS[0]: {
             "pos_max": {
@@ -229,6 +234,48 @@ def test_synthetic_groups_tables_and_figure(plain, tmp_path):
     check_margin_table(page, mg_f)
     assert "0.375 … 0.3828; value_hi 0.0201" in page.read_text("utf-8")
     assert_figure(out / "worst_case_trajectories.png")
+
+
+def test_a_file_with_only_a_worst_case_says_it_holds_no_samples(plain, tmp_path, monkeypatch):
+    """What `worst-case --out new.h5` makes without `run`: the study's root attributes and
+    drawn /samples (n_samples of them, none simulated) and /worst_case. The page must not
+    count Monte Carlo samples it does not hold."""
+    from ductjax.store import ensure_study_file
+
+    _, src = plain
+    done = ductjax.open_results(src)
+    monkeypatch.chdir(tmp_path)  # no finished file of the study where it would look
+    path = ensure_study_file(done.config, tmp_path / "new.h5")
+    write_group(path, "worst_case", synthetic_worst_case(done.nominal))
+    res = ductjax.open_results(path)
+    assert res.attrs["n_samples"] == 8 and len(res.samples["mu_y"]) == 8 and not res.metrics
+    page = write_report(res, tmp_path / "rep")
+    text = page.read_text("utf-8")
+    assert "Monte Carlo samples of the uncertain plant" not in text
+    assert "no Monte Carlo samples; the file holds the worst-case search (/worst_case)." in text
+    check_worst_case_table(page, read_groups(path)[0])
+    # with a margin as well, both are named
+    write_group(
+        path,
+        "margin",
+        {
+            CTRLS[0]: {
+                "pos_max": {
+                    "attrs": {
+                        "metric": "pos_max",
+                        "limit": 0.02,
+                        "alpha_lo": 1.0,
+                        "meets_at_study_box": True,
+                    }
+                }
+            }
+        },
+    )
+    text = write_report(path, tmp_path / "rep2").read_text("utf-8")
+    assert (
+        "no Monte Carlo samples; the file holds the worst-case search (/worst_case) and the "
+        "robustness margins (/margin)."
+    ) in text
 
 
 @pytest.mark.slow
