@@ -170,6 +170,10 @@ def test_no_groups_no_sections(plain):
     assert not (d / "plain" / "worst_case_trajectories.png").exists()
 
 
+# a /margin requirement met at the study's box
+MEETS = {"attrs": {"metric": "pos_max", "limit": 0.02, "alpha_lo": 1.0, "meets_at_study_box": True}}
+
+
 def synthetic_worst_case(nominal: dict) -> dict:
     """A /worst_case tree with distinct numbers in every cell, its signals those of the
     ``nominal`` runs (Results.nominal) shifted visibly."""
@@ -215,16 +219,7 @@ def test_synthetic_groups_tables_and_figure(plain, tmp_path):
                 },
             }
         },
-        CTRLS[1]: {
-            "pos_max": {
-                "attrs": {
-                    "metric": "pos_max",
-                    "limit": 0.02,
-                    "alpha_lo": 1.0,
-                    "meets_at_study_box": True,
-                }
-            }
-        },
+        CTRLS[1]: {"pos_max": MEETS},
     }
     write_group(path, "margin", mg)
     out = tmp_path / "rep"
@@ -255,22 +250,7 @@ def test_a_file_with_only_a_worst_case_says_it_holds_no_samples(plain, tmp_path,
     assert "no Monte Carlo samples; the file holds the worst-case search (/worst_case)." in text
     check_worst_case_table(page, read_groups(path)[0])
     # with a margin as well, both are named
-    write_group(
-        path,
-        "margin",
-        {
-            CTRLS[0]: {
-                "pos_max": {
-                    "attrs": {
-                        "metric": "pos_max",
-                        "limit": 0.02,
-                        "alpha_lo": 1.0,
-                        "meets_at_study_box": True,
-                    }
-                }
-            }
-        },
-    )
+    write_group(path, "margin", {CTRLS[0]: {"pos_max": MEETS}})
     text = write_report(path, tmp_path / "rep2").read_text("utf-8")
     assert (
         "no Monte Carlo samples; the file holds the worst-case search (/worst_case) and the "

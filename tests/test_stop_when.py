@@ -215,3 +215,50 @@ def test_ci_halfwidth_waits_for_every_controller(sampling, order):
         got, line = stop_check(cfg(target), metrics)
         assert got is holds, (target, half, line)
         assert f"half-width {wide:.4g}" in line, line
+
+
+def test_p_fail_upper_waits_until_every_controller_is_decided():
+    """p_fail_upper holds once every controller is certified (one-sided upper bound below the
+    target) or shown above it (two-sided lower bound above it), with scipy's exact bounds;
+    one undecided controller keeps the study going. n_zero_fail(0.95, 0.05) = 59 samples
+    without a failure certify, 58 do not."""
+    from scipy import stats
+
+    from ductjax.study import stop_check
+
+    ctrls = ["backstepping", "backstepping_ipd"]
+    cfg = load_study(
+        {
+            "study": {
+                "n_samples": 100,
+                "controllers": ctrls,
+                "stop_when": {"requirement": "pos_max", "p_fail_upper": 0.05},
+            },
+            "requirements": {"pos_max": 0.05, "confidence": 0.95},
+        }
+    )
+    assert vd.n_zero_fail(0.95, 0.05) == 59
+
+    def metrics(n, fails):
+        out = {}
+        for c, k in zip(ctrls, fails):
+            m = {name: np.zeros(n) for name in METRIC_NAMES}
+            m["pos_max"] = np.where(np.arange(n) < k, 0.06, 0.01)
+            m["status"] = np.zeros(n, np.int8)
+            out[c] = m
+        return out
+
+    for n, fails, states, holds in (
+        (59, (0, 10), ("certified", "shown above target"), True),
+        (58, (0, 10), ("undecided", "shown above target"), False),
+        (59, (0, 3), ("certified", "undecided"), False),
+        (59, (3, 0), ("undecided", "certified"), False),
+        (59, (10, 12), ("shown above target", "shown above target"), True),
+    ):
+        got, line = stop_check(cfg, metrics(n, fails))
+        assert got is holds, line
+        for c, k, state in zip(ctrls, fails, states):
+            ub = stats.binomtest(k, n, alternative="less").proportion_ci(0.95).high
+            lo = stats.binomtest(k, n).proportion_ci(0.95).low
+            assert (ub < 0.05, lo > 0.05) == (state == "certified", state == "shown above target")
+            assert f"{c} p_fail {k}/{n}, upper bound {ub:.4g}, lower {lo:.4g}: {state}" in line
