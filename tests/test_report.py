@@ -478,7 +478,26 @@ def paper(committed):
 
 @pytest.fixture(scope="module")
 def paper_report(tmp_path_factory, paper):
+    """The committed paper study's page with the figures of its tuning, sensitivity and gsa
+    sections, which the tests below read; the grid's figures, most of the drawing time for
+    1000 samples, are left out (the tiny studies above draw every one)."""
+    from ductjax import report
+    from ductjax.plots import use_controllers
+
+    res = ductjax.open_results(paper)
+    use_controllers(res.controllers, res.labels)  # as write_report does
+    specs = [s for s in report.report_figures(res) if s.name.startswith(report._SECTION_FIGURES)]
     out = tmp_path_factory.mktemp("paper")
+    written = list(zip(specs, report._save_figures(specs, out, "png")))
+    return report.render_html(res, written, "png"), out
+
+
+@pytest.fixture(scope="module")
+def paper_report_full(tmp_path_factory, paper):
+    """The committed paper study's whole report, as `ductjax report` writes it."""
+    if shutil.which("chromium") is None and shutil.which("chromium-browser") is None:
+        pytest.skip("no chromium (Debian: apt-get install chromium)")
+    out = tmp_path_factory.mktemp("paper_full")
     return write_report(paper, out).read_text(), out
 
 
@@ -590,7 +609,7 @@ window.addEventListener('load', () => {
 
 
 @pytest.mark.slow
-def test_paper_report_renders_in_headless_chromium(paper_report):
+def test_paper_report_renders_in_headless_chromium(paper_report_full):
     """The page as a browser lays it out at 1,300 px: every image decoded, no table wider
     than the page; a full-page screenshot is left next to it for a look by eye."""
     import json
@@ -599,7 +618,7 @@ def test_paper_report_renders_in_headless_chromium(paper_report):
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
         pytest.skip("no chromium (Debian: apt-get install chromium)")
-    text, out = paper_report
+    text, out = paper_report_full
     page = out / "check.html"  # a copy with the check script: report.html stays as written
     page.write_text(text.replace("</body>", _BROWSER_CHECK + "</body>"))
     flags = [
