@@ -411,7 +411,12 @@ def _dead_pid() -> int:
     return p.pid
 
 
-def test_stale_temporaries_of_dead_processes_are_removed(full):
+def test_stale_temporaries_of_dead_processes_are_removed(full, monkeypatch):
+    from ductjax import report
+
+    # the page without its figures: the temporaries are removed before it is written, and
+    # drawing the figures (the rest of the report's time) decides nothing here
+    monkeypatch.setattr(report, "report_figures", lambda results: [])
     study, path = full
     dead, alive = _dead_pid(), os.getppid()
     stale = [path.with_name(f"{path.name}.tmp-{dead}"), path.with_name(f"report.html.tmp-{dead}")]
@@ -439,12 +444,16 @@ def test_an_interrupted_report_is_finished_by_the_rerun(built, tmp_path, capsys,
         raise KeyboardInterrupt
 
     monkeypatch.setattr(report, "render_html", interrupted)
+    # two of the figures, both times: what is checked is the page after the interruption
+    figures = report.report_figures
+    monkeypatch.setattr(report, "report_figures", lambda results: figures(results)[:2])
     # What the rerun of a `run` whose report was interrupted sees: the finished file, no
     # report.html, only the figures drawn so far.
     assert main(["report", str(out)]) == 130
     assert "rerun the same command" in capsys.readouterr().err
     assert not (tmp_path / "report.html").exists() and not list(tmp_path.glob("*.tmp-*"))
     monkeypatch.undo()
+    monkeypatch.setattr(report, "report_figures", lambda results: figures(results)[:2])
     before = out.read_bytes()
     assert main(["run", str(study), "--out", str(out)]) == 0
     assert "wrote " + str(tmp_path / "report.html") in capsys.readouterr().out
