@@ -19,7 +19,8 @@ from ductjax import store
 from ductjax.commands import main
 
 ROOT = Path(__file__).resolve().parents[1]
-EVERY_GROUP = ROOT / "results" / "paper_mc" / "paper_mc.h5"  # holds /sensitivity, /tuning, /gsa
+# holds /sensitivity, /tuning, /gsa as committed (read through the `committed` fixture)
+EVERY_GROUP = "results/paper_mc/paper_mc.h5"
 STUDY = (
     '[study]\nname = "tiny"\nn_samples = 16\nchunk_size = 8\n[time]\nhorizon = 2.0\n'
     "[sensitivity]\nfd_samples = 1\n[tuning]\nn_train = 2\nn_heldout = 3\nsteps = 1\n"
@@ -42,7 +43,7 @@ def _env() -> dict:
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
+def built(tmp_path_factory, committed):
     """A finished tiny study (16 samples, 2 s), and a copy of it that also holds
     /sensitivity, /tuning and /gsa (copied from the committed paper study's file)."""
     d = tmp_path_factory.mktemp("built")
@@ -52,7 +53,7 @@ def built(tmp_path_factory):
     assert main(["run", str(study), "--out", str(plain), "--no-report"]) == 0
     full = d / "full.h5"
     shutil.copyfile(plain, full)
-    with h5py.File(EVERY_GROUP, "r") as src, h5py.File(full, "a") as dst:
+    with h5py.File(committed(EVERY_GROUP), "r") as src, h5py.File(full, "a") as dst:
         for g in ("sensitivity", "tuning", "gsa"):
             src.copy(g, dst)
     return study, plain, full
@@ -414,7 +415,12 @@ def _dead_pid() -> int:
     return p.pid
 
 
-def test_stale_temporaries_of_dead_processes_are_removed(full):
+def test_stale_temporaries_of_dead_processes_are_removed(full, monkeypatch):
+    from ductjax import report
+
+    # the page without its figures: the temporaries are removed before it is written, and
+    # drawing the figures (the rest of the report's time) decides nothing here
+    monkeypatch.setattr(report, "report_figures", lambda results: [])
     study, path = full
     dead, alive = _dead_pid(), os.getppid()
     stale = [path.with_name(f"{path.name}.tmp-{dead}"), path.with_name(f"report.html.tmp-{dead}")]
@@ -442,12 +448,16 @@ def test_an_interrupted_report_is_finished_by_the_rerun(built, tmp_path, capsys,
         raise KeyboardInterrupt
 
     monkeypatch.setattr(report, "render_html", interrupted)
+    # two of the figures, both times: what is checked is the page after the interruption
+    figures = report.report_figures
+    monkeypatch.setattr(report, "report_figures", lambda results: figures(results)[:2])
     # What the rerun of a `run` whose report was interrupted sees: the finished file, no
     # report.html, only the figures drawn so far.
     assert main(["report", str(out)]) == 130
     assert "rerun the same command" in capsys.readouterr().err
     assert not (tmp_path / "report.html").exists() and not list(tmp_path.glob("*.tmp-*"))
     monkeypatch.undo()
+    monkeypatch.setattr(report, "report_figures", lambda results: figures(results)[:2])
     before = out.read_bytes()
     assert main(["run", str(study), "--out", str(out)]) == 0
     assert "wrote " + str(tmp_path / "report.html") in capsys.readouterr().out

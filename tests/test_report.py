@@ -1,6 +1,7 @@
 """``ductjax report``: files, images, the HTML page, optional groups and bad input."""
 
 import base64
+import dataclasses
 import os
 import shutil
 import signal
@@ -111,6 +112,48 @@ def extended_report(study_file, tmp_path_factory):
     return d / "out"
 
 
+def _resolved_config(results) -> str:
+    """The text of the page's "Resolved configuration" block (no figures drawn)."""
+    import html
+
+    from ductjax.report import render_html
+
+    page = render_html(results, [], "png")
+    body = page.split("<h2>Resolved configuration</h2>\n<pre>", 1)[1].split("</pre>", 1)[0]
+    return html.unescape(body)
+
+
+def test_resolved_configuration_shows_the_limits_the_verdicts_were_computed_with(
+    study_file, tmp_path
+):
+    """After `verify` with other limits, the page's config shows /requirements' limits (what
+    its verdicts judged), not the run's, and the rest of the run's config unchanged."""
+    from ductjax.commands.verify import verify
+    from ductjax.config import load_study, study_from_toml_text
+
+    run = ductjax.open_results(study_file).config
+    a = {"pos_max": 0.0123, "confidence": 0.9}
+    b = {"pos_max": 0.0456, "pos_ss": 0.0078, "target_p_fail": 0.05}
+    path = tmp_path / "v.h5"
+    for ran_with, verified_with in ((None, a), (a, b), (b, b)):
+        shutil.copyfile(study_file, path)
+        if ran_with is not None:  # as `run` of the study with these limits writes it
+            with h5py.File(path, "a") as f:
+                f.attrs["config"] = load_study(TINY | {"requirements": ran_with}).to_toml()
+        want = load_study(TINY | {"requirements": verified_with})
+        verify(want, path, "v.toml")
+        res = ductjax.open_results(path)
+        text = _resolved_config(res)
+        shown = study_from_toml_text(text)
+        assert shown.requirements == want.requirements, text
+        assert shown == dataclasses.replace(run, requirements=want.requirements)
+        if ran_with == verified_with:  # nothing to replace: the stored text as it is
+            assert text == res.attrs["config"]
+        else:
+            assert "# the limits of /requirements" in text
+            assert res.config.requirements != want.requirements  # the run's, in the file
+
+
 class _Page(HTMLParser):
     """Records the open-tag stack (to check balance), every <img> src and every figure id."""
 
@@ -213,11 +256,23 @@ def test_a_child_that_dies_holding_the_next_figure_leaves_it_to_this_process(tmp
 
 
 _CTRL_C = """
-import os, signal, sys, time
+import os, signal, sys, threading, time
 import jax
 from ductjax.report import draw_in_processes
 
 jax.numpy.ones(3).block_until_ready()  # as in ductjax run: JAX's threads are up
+
+def resend(unraisable, hook=sys.unraisablehook):
+    # A SIGINT handled while Python code runs in a garbage-collector callback (JAX has one)
+    # raises KeyboardInterrupt there, and the collector swallows it: Ctrl-C again, until one
+    # is seen outside such a callback. From another thread, a moment later: one sent from
+    # here would be handled here, and swallowed too.
+    if issubclass(unraisable.exc_type, KeyboardInterrupt):
+        threading.Timer(0.05, os.killpg, (os.getpgrp(), signal.SIGINT)).start()
+    else:
+        hook(unraisable)
+
+sys.unraisablehook = resend
 
 def draw(i):
     if i == 2:
@@ -239,7 +294,7 @@ sys.exit("no KeyboardInterrupt")
 def test_an_interrupt_reaches_this_process_and_ends_the_children():
     # SIGINT to the whole process group (in a session of its own, so that the signal stays
     # there): the children ignore it, the parent raises KeyboardInterrupt and waits for
-    # every child first.
+    # every child first. An interrupt that the garbage collector swallowed is sent again.
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     r = subprocess.run(
         [sys.executable, "-c", _CTRL_C],
@@ -414,15 +469,36 @@ def test_bad_files_exit_2_with_one_line(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-PAPER = ROOT / "results" / "paper_mc" / "paper_mc.h5"
+@pytest.fixture(scope="module")
+def paper(committed):
+    """The committed results/paper_mc/paper_mc.h5 (not the working tree's: the README's main
+    job rewrites that one)."""
+    return committed("results/paper_mc/paper_mc.h5")
 
 
 @pytest.fixture(scope="module")
-def paper_report(tmp_path_factory):
-    if not PAPER.exists():
-        pytest.skip("no committed results/paper_mc/paper_mc.h5")
+def paper_report(tmp_path_factory, paper):
+    """The committed paper study's page with the figures of its tuning, sensitivity and gsa
+    sections, which the tests below read; the grid's figures, most of the drawing time for
+    1000 samples, are left out (the tiny studies above draw every one)."""
+    from ductjax import report
+    from ductjax.plots import use_controllers
+
+    res = ductjax.open_results(paper)
+    use_controllers(res.controllers, res.labels)  # as write_report does
+    specs = [s for s in report.report_figures(res) if s.name.startswith(report._SECTION_FIGURES)]
     out = tmp_path_factory.mktemp("paper")
-    return write_report(PAPER, out).read_text(), out  # the committed file is only read
+    written = list(zip(specs, report._save_figures(specs, out, "png")))
+    return report.render_html(res, written, "png"), out
+
+
+@pytest.fixture(scope="module")
+def paper_report_full(tmp_path_factory, paper):
+    """The committed paper study's whole report, as `ductjax report` writes it."""
+    if shutil.which("chromium") is None and shutil.which("chromium-browser") is None:
+        pytest.skip("no chromium (Debian: apt-get install chromium)")
+    out = tmp_path_factory.mktemp("paper_full")
+    return write_report(paper, out).read_text(), out
 
 
 def _rows(text: str, start: str, end: str = "</table>") -> list[list[str]]:
@@ -437,9 +513,9 @@ def _rows(text: str, start: str, end: str = "</table>") -> list[list[str]]:
     ]
 
 
-def test_paper_report_tuning_table_compares_paper_and_tuned_gains(paper_report):
+def test_paper_report_tuning_table_compares_paper_and_tuned_gains(paper_report, paper):
     text, _ = paper_report
-    with h5py.File(PAPER, "r") as f:
+    with h5py.File(paper, "r") as f:
         g = f["tuning"]["backstepping_ipd"]
         a = dict(g.attrs)
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in g["gain_names"][...]]
@@ -469,9 +545,9 @@ def test_paper_report_tuning_table_compares_paper_and_tuned_gains(paper_report):
     assert tuning.index("heldout_J_initial_ci95_hi") > tuning.index("<details>")
 
 
-def test_paper_report_sensitivity_and_gsa_lead_with_the_most_influential(paper_report):
+def test_paper_report_sensitivity_and_gsa_lead_with_the_most_influential(paper_report, paper):
     text, _ = paper_report
-    with h5py.File(PAPER, "r") as f:
+    with h5py.File(paper, "r") as f:
         s = f["sensitivity"]["backstepping"]
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in s["gain_names"][...]]
         e = s["elasticity"][...]
@@ -533,7 +609,7 @@ window.addEventListener('load', () => {
 
 
 @pytest.mark.slow
-def test_paper_report_renders_in_headless_chromium(paper_report):
+def test_paper_report_renders_in_headless_chromium(paper_report_full):
     """The page as a browser lays it out at 1,300 px: every image decoded, no table wider
     than the page; a full-page screenshot is left next to it for a look by eye."""
     import json
@@ -542,7 +618,7 @@ def test_paper_report_renders_in_headless_chromium(paper_report):
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
         pytest.skip("no chromium (Debian: apt-get install chromium)")
-    text, out = paper_report
+    text, out = paper_report_full
     page = out / "check.html"  # a copy with the check script: report.html stays as written
     page.write_text(text.replace("</body>", _BROWSER_CHECK + "</body>"))
     flags = [

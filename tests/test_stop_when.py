@@ -172,3 +172,93 @@ def test_under_sobol_sampling_the_stop_uses_the_summarys_interval():
         holds, line = stop_check(cfg, metrics)
         assert holds == (half <= 0.004), (k, half, line)
         assert f"half-width {half:.4g}" in line, (k, half, line)
+
+
+@pytest.mark.parametrize("sampling", ["random", "sobol"])
+@pytest.mark.parametrize(
+    "order", [("backstepping", "backstepping_ipd"), ("backstepping_ipd", "backstepping")]
+)
+def test_ci_halfwidth_waits_for_every_controller(sampling, order):
+    """With several controllers, ci_halfwidth holds only once the widest interval is within
+    the target: two controllers whose half-widths straddle it do not stop the study, in
+    either order of the controllers, and the line names the widest."""
+    from ductjax.study import stop_check, summarize_metrics
+
+    n = 40
+    rng = np.random.default_rng(3)
+    spread = {"backstepping": 0.02, "backstepping_ipd": 0.001}  # the first is ~20x wider
+    metrics = {}
+    for c in order:
+        metrics[c] = {m: rng.normal(0.05, spread[c], n) for m in METRIC_NAMES}
+        metrics[c]["status"] = np.zeros(n, np.int8)
+
+    def cfg(target):
+        study = {"n_samples": n, "controllers": list(order), "sampling": sampling}
+        study["stop_when"] = {"metric": "pos_rms", "ci_halfwidth": target}
+        return load_study({"study": study})
+
+    # the half-widths of /summary (computed independently of stop_check)
+    summary, _ = summarize_metrics(cfg(1.0), metrics)
+    half = {
+        c: 0.5 * (s["pos_rms"]["ci95_hi"] - s["pos_rms"]["ci95_lo"]) for c, s in summary.items()
+    }
+    wide, narrow = half["backstepping"], half["backstepping_ipd"]
+    assert narrow < 0.2 * wide
+    # targets between the two (above their mean, too), just below the wider, at it, above it
+    for target, holds in (
+        (0.5 * (narrow + wide), False),
+        (0.25 * narrow + 0.75 * wide, False),
+        (wide * (1 - 1e-9), False),
+        (wide, True),
+        (2 * wide, True),
+    ):
+        got, line = stop_check(cfg(target), metrics)
+        assert got is holds, (target, half, line)
+        assert f"half-width {wide:.4g}" in line, line
+
+
+def test_p_fail_upper_waits_until_every_controller_is_decided():
+    """p_fail_upper holds once every controller is certified (one-sided upper bound below the
+    target) or shown above it (two-sided lower bound above it), with scipy's exact bounds;
+    one undecided controller keeps the study going. n_zero_fail(0.95, 0.05) = 59 samples
+    without a failure certify, 58 do not."""
+    from scipy import stats
+
+    from ductjax.study import stop_check
+
+    ctrls = ["backstepping", "backstepping_ipd"]
+    cfg = load_study(
+        {
+            "study": {
+                "n_samples": 100,
+                "controllers": ctrls,
+                "stop_when": {"requirement": "pos_max", "p_fail_upper": 0.05},
+            },
+            "requirements": {"pos_max": 0.05, "confidence": 0.95},
+        }
+    )
+    assert vd.n_zero_fail(0.95, 0.05) == 59
+
+    def metrics(n, fails):
+        out = {}
+        for c, k in zip(ctrls, fails):
+            m = {name: np.zeros(n) for name in METRIC_NAMES}
+            m["pos_max"] = np.where(np.arange(n) < k, 0.06, 0.01)
+            m["status"] = np.zeros(n, np.int8)
+            out[c] = m
+        return out
+
+    for n, fails, states, holds in (
+        (59, (0, 10), ("certified", "shown above target"), True),
+        (58, (0, 10), ("undecided", "shown above target"), False),
+        (59, (0, 3), ("certified", "undecided"), False),
+        (59, (3, 0), ("undecided", "certified"), False),
+        (59, (10, 12), ("shown above target", "shown above target"), True),
+    ):
+        got, line = stop_check(cfg, metrics(n, fails))
+        assert got is holds, line
+        for c, k, state in zip(ctrls, fails, states):
+            ub = stats.binomtest(k, n, alternative="less").proportion_ci(0.95).high
+            lo = stats.binomtest(k, n).proportion_ci(0.95).low
+            assert (ub < 0.05, lo > 0.05) == (state == "certified", state == "shown above target")
+            assert f"{c} p_fail {k}/{n}, upper bound {ub:.4g}, lower {lo:.4g}: {state}" in line
