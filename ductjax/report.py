@@ -1216,6 +1216,21 @@ def _save_figures(
     return paths
 
 
+def _die_with(parent: int) -> None:
+    """Have the kernel kill this (forked) process when ``parent`` ends, however it ends: a
+    command that leaves at once on Ctrl-C (commands/_interrupt.py) kills no child itself.
+    Linux's ``PR_SET_PDEATHSIG``; a parent already gone ends the child now."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # pragma: no cover - no prctl: the parent kills us
+        return
+    if os.getppid() != parent:
+        os._exit(1)
+
+
 def draw_in_processes(draw: Callable[[int], Any], n: int, processes: int | None = None) -> None:
     """Call ``draw(i)`` once for each i in 0 .. n-1, over up to ``processes`` processes.
 
@@ -1274,6 +1289,7 @@ def draw_in_processes(draw: Callable[[int], Any], n: int, processes: int | None 
     children: list[tuple[int, int]] = []  # (pid, read end of its pipe)
     mine: set[int] = set()
     done: set[int] = set()
+    parent = os.getpid()
     try:
         for _ in range(workers):
             r, w = os.pipe()
@@ -1289,6 +1305,7 @@ def draw_in_processes(draw: Callable[[int], Any], n: int, processes: int | None 
                 if pid == 0:  # the child: draw, report each finished figure, never return
                     status = 0
                     try:
+                        _die_with(parent)
                         os.close(r)
                         while (i := take()) is not None:
                             draw(i)

@@ -36,9 +36,11 @@ _message = ["ductjax: interrupted"]
 def _say_and_exit() -> None:
     try:
         sys.stdout.flush()
+        # a progress bar's line on a terminal ends without a newline
+        start = "\n" if sys.stderr.isatty() else ""
     except Exception:  # noqa: BLE001 - a closed stream: still leave
-        pass
-    os.write(2, (_message[0] + "\n").encode())
+        start = ""
+    os.write(2, (start + _message[0] + "\n").encode())
     os._exit(130)
 
 
@@ -64,6 +66,12 @@ def guard(message: str) -> None:
                 _say_and_exit()
 
     threading.Thread(target=watch, name="ductjax-sigint", daemon=True).start()
+    # The main thread leaves at the first bytecode after the signal, without unwinding: the
+    # unwinding itself, with XLA threads still compiling or running, crashed (a SIGINT 10-12 s
+    # into a cold worst-case or margin: "Segmentation fault" after the line, 4 of 6 tries).
+    # Nothing is lost that a SIGKILL would keep: every file is committed whole, the lock is a
+    # flock, and the report's drawing processes die with this one (report.draw_in_processes).
+    signal.signal(signal.SIGINT, lambda signum, frame: leave())
 
 
 def leave() -> None:
