@@ -7,7 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from ductjax.commands.simulate import FORCE_HELP
+from ductjax.commands._shared import add_force_argument
 from ductjax.progress import add_quiet_argument
 
 __all__ = ["HELP", "add_arguments", "main", "format_summary"]
@@ -134,7 +134,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "and metrics come out bit for bit the same, and otherwise dropped, said in one line)",
     )
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")
-    p.add_argument("--force", action="store_true", help=FORCE_HELP)
+    add_force_argument(p)
     add_quiet_argument(p)
     g = p.add_argument_group(
         "several processes or hosts",

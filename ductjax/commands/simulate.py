@@ -6,9 +6,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ductjax.commands._shared import FORCE_HELP
+from ductjax.commands._shared import add_force_argument
 
-__all__ = ["HELP", "FORCE_HELP", "add_arguments", "main", "format_metrics_table"]
+__all__ = ["HELP", "add_arguments", "main", "format_metrics_table"]
 
 HELP = "nominal run of each controller; writes /nominal and Figs. 6-7"
 
@@ -73,4 +73,4 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="replace a results file of a different study configuration",
     )
-    p.add_argument("--force", action="store_true", help=FORCE_HELP)
+    add_force_argument(p)
