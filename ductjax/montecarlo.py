@@ -56,6 +56,7 @@ __all__ = [
     "run_nominal_and_traces",
     "run_chunk",
     "piece_size",
+    "device_batch",
 ]
 
 NOMINAL_INDEX = 2**32 - 1  # fold_in index reserved for the nominal run's disturbance
@@ -316,18 +317,32 @@ def run_chunk(
 # differ from the general vectorised loop in the last bits (docs/performance.md); from 8 on,
 # every size tried gives the same bits, so chunking never shows.
 _LANES = 8
-#: Largest batch of one device call. Per sample, a device call of 512 samples ran 1.15x
-#: faster than one of 128, and one of 1024 no faster than 512 (docs/performance.md, "Pieces").
+#: Largest batch of one device call on a CPU. Per sample, a device call of 512 samples ran
+#: 1.15x faster than one of 128, and one of 1024 no faster than 512 (docs/performance.md,
+#: "Pieces"): a CPU core's caches, not its arithmetic, set the size.
 DEVICE_BATCH = 512
+#: Largest batch of one device call on an accelerator (GPU, TPU), which needs tens of
+#: thousands of trajectories in flight to fill its cores. A forward call keeps per sample
+#: only its carry and e_pos at the kept steps, about 0.4 MB for a 600 s horizon, so 65,536
+#: samples fit in the memory of any current card (docs/scaling.md).
+ACCELERATOR_BATCH = 65536
+
+
+def device_batch(platform: str) -> int:
+    """The largest samples per device call on ``platform`` (``jax.Device.platform``:
+    ``"cpu"``, ``"gpu"``, ``"cuda"``, ``"rocm"``, ``"tpu"``)."""
+    return DEVICE_BATCH if platform == "cpu" else ACCELERATOR_BATCH
+
+
 #: A device call's fixed cost, in samples' worth of engine time: the speed per sample of a
 #: call of b samples went as b / (b + 28) from b = 8 to 512 (docs/performance.md, "Pieces").
 _CALL_COST = 28
 
 
-def piece_size(n: int, n_devices: int, n_programs: int = 1) -> int:
+def piece_size(n: int, n_devices: int, n_programs: int = 1, *, largest: int = DEVICE_BATCH) -> int:
     """Samples per device call when ``n_programs`` programs (a study's controllers) each run
-    a batch of n samples over ``n_devices`` devices: a multiple of 8, at most
-    :data:`DEVICE_BATCH`.
+    a batch of n samples over ``n_devices`` devices: a multiple of 8, at most ``largest``
+    (:func:`device_batch` of the devices' platform).
 
     With p pieces per program, the n_programs p calls go to the devices in turn, so the
     busiest device makes ceil(n_programs p / n_devices) of them, each costing its samples
@@ -340,7 +355,7 @@ def piece_size(n: int, n_devices: int, n_programs: int = 1) -> int:
         calls = -(-(n_programs * -(-n // piece)) // n_devices)
         return calls * (piece + _CALL_COST)
 
-    largest = min(DEVICE_BATCH, _LANES * -(-n // _LANES))
+    largest = min(largest, _LANES * -(-n // _LANES))
     return min(range(largest, 0, -_LANES), key=cost)  # the first of equals: the largest
 
 
@@ -404,7 +419,12 @@ def _evaluate_many(
     devices = jax.local_devices()
     n = len(disturbance_keys)
     size = max(pad_to, n)
-    piece = piece_size(max(size, batch_like), len(devices), len(controllers))
+    piece = piece_size(
+        max(size, batch_like),
+        len(devices),
+        len(controllers),
+        largest=device_batch(devices[0].platform),
+    )
     n_pieces = -(-size // piece)
     total = piece * n_pieces
     take = np.minimum(np.arange(total), n - 1)  # pad by repeating the last sample
