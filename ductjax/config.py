@@ -27,7 +27,8 @@ from ductjax.controllers import (
     resolve,
 )
 from ductjax.distributions import DISTRIBUTIONS, Distribution, Uniform
-from ductjax.metrics import METRIC_NAMES
+from ductjax.metrics import VALUE
+from ductjax.metrics import names as metric_names
 from ductjax.params import (
     GAIN_NAMES,
     NONNEG,
@@ -651,9 +652,6 @@ def load_study(
     return config
 
 
-_REQUIREMENT_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
-
-
 def _parse_requirements(table: Any) -> RequirementsSection:
     """``[requirements]``: metric = limit (> 0, finite), confidence and target_p_fail in
     (0, 1). A table must name at least one metric."""
@@ -667,14 +665,14 @@ def _parse_requirements(table: Any) -> RequirementsSection:
             if not 0.0 < v < 1.0:
                 raise StudyError(f"{where}: must be in (0, 1), got {v!r}")
             kw[key] = v
-        elif key in _REQUIREMENT_METRICS:
+        elif key in metric_names(kind=VALUE):
             v = _check_type(where, value, float)
             _check_bound(where, v, POSITIVE)
             limits.append((key, v))
         else:
+            allowed = ", ".join(metric_names(kind=VALUE))
             raise StudyError(
-                f"{where}: unknown key (allowed: a metric, {', '.join(_REQUIREMENT_METRICS)}; "
-                f"or confidence, target_p_fail)"
+                f"{where}: unknown key (allowed: a metric, {allowed}; or confidence, target_p_fail)"
             )
     if not limits:
         raise StudyError("[requirements]: names no metric limit (e.g. pos_max = 0.05)")
@@ -808,7 +806,7 @@ def _parse_stop_when(table: Any, req: RequirementsSection) -> StopWhen:
 
 
 def _check_metric(where: str, metric: str) -> None:
-    allowed = tuple(m for m in METRIC_NAMES if m != "status")
+    allowed = metric_names(kind=VALUE)
     if metric not in allowed:
         raise StudyError(f"{where}: unknown metric {metric!r} (allowed: {', '.join(allowed)})")
 

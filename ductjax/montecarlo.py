@@ -26,7 +26,7 @@ from ductjax import programs
 from ductjax.config import StudyConfig
 from ductjax.controllers import Controller
 from ductjax.jaxsetup import require_x64
-from ductjax.metrics import METRIC_NAMES, STATUS_OK
+from ductjax.metrics import STATUS_OK
 from ductjax.params import (
     STREAM_ORDER,
     ControllerParams,
@@ -501,10 +501,10 @@ def defined_metrics(m: Any) -> dict[str, np.ndarray]:
     A diverged or non-finite trajectory's sums hold whatever its frozen state gave (inf, NaN
     or huge), so they are not metrics of anything (docs/model.md §7); NaN keeps them out of
     any statistic that forgets to filter on status, and the status says why."""
-    out = {k: np.asarray(v) for k, v in zip(METRIC_NAMES, m)}
+    out = {k: np.asarray(v) for k, v in m._asdict().items()}
     bad = out["status"] != STATUS_OK
     if bad.any():
-        for k in METRIC_NAMES:
+        for k in out:
             if k != "status":
                 out[k] = np.where(bad, np.nan, out[k])
     return out

@@ -565,8 +565,7 @@ def _verdict_table(results) -> str:
 
 
 def _summary_table(results) -> str:
-    from ductjax.metrics import METRIC_UNITS
-    from ductjax.study import SUMMARY_METRICS
+    from ductjax.metrics import METRIC_UNITS, VALUE, names
 
     if not results.summary:
         return ""
@@ -578,7 +577,8 @@ def _summary_table(results) -> str:
     )
     head2 = "<th>mean [95% CI]</th><th>p50</th><th>p95</th>" * len(ctrls)
     rows = []
-    for m in SUMMARY_METRICS:
+    # the declared metrics that the file holds (one written before a metric existed lacks it)
+    for m in (m for m in names(kind=VALUE) if any(m in results.summary[c] for c in ctrls)):
         cells = []
         for c in ctrls:
             s = results.summary[c].get(m)
@@ -625,12 +625,11 @@ def _paired_table(results) -> str:
 
 
 def _paired_table_of(a: str, b: str, paired: Mapping[str, Mapping[str, float]]) -> str:
-    from ductjax.metrics import METRIC_UNITS
+    from ductjax.metrics import METRIC_UNITS, VALUE, names
     from ductjax.plots import label_of
-    from ductjax.study import SUMMARY_METRICS
 
     rows = []
-    order = [m for m in SUMMARY_METRICS if m in paired]
+    order = [m for m in names(kind=VALUE) if m in paired]
     for m in order + sorted(set(paired) - set(order)):
         s = paired[m]
         if s["ci95_lo"] > 0:
@@ -659,7 +658,7 @@ def _paired_table_of(a: str, b: str, paired: Mapping[str, Mapping[str, float]]) 
 
 
 def _nominal_table(results) -> str:
-    from ductjax.metrics import METRIC_NAMES, METRIC_UNITS
+    from ductjax.metrics import METRIC_UNITS, names
 
     if not results.nominal:
         return ""
@@ -669,7 +668,8 @@ def _nominal_table(results) -> str:
         f'<tr><td class="name">{m}</td><td class="name">{html.escape(METRIC_UNITS[m])}</td>'
         + "".join(f"<td>{_f(results.nominal[c]['metrics'].get(m, ''))}</td>" for c in ctrls)
         + "</tr>"
-        for m in METRIC_NAMES
+        for m in names()
+        if any(m in results.nominal[c]["metrics"] for c in ctrls)
     ]
     return (
         '<h2>Nominal run</h2>\n<p class="note">Every controller at the nominal plant '

@@ -38,7 +38,9 @@ import h5py
 import numpy as np
 
 from ductjax.config import StudyConfig, StudyError, study_from_toml_text
-from ductjax.metrics import METRIC_NAMES, METRIC_UNITS
+from ductjax.metrics import VALUE
+from ductjax.metrics import names as metric_names
+from ductjax.metrics import units as metric_units
 from ductjax.params import PARAMETERS
 from ductjax.rollout import SIGNAL_NAMES, SIGNAL_UNITS
 
@@ -280,7 +282,7 @@ def write_nominal(f: h5py.File, nominal: Mapping[str, tuple[dict, dict]]) -> Non
         for name in SIGNAL_NAMES:
             ds = g.create_dataset(name, data=np.asarray(signals[name]))
             ds.attrs["units"] = SIGNAL_UNITS[name]
-        for name in METRIC_NAMES:
+        for name in metric_names():
             g.attrs[name] = np.asarray(metrics[name])
 
 
@@ -307,7 +309,7 @@ def write_results(
     group that is given, with its units, into the new file ``f``.
 
     ``nominal``: ``/nominal``; ``samples``: ``/samples``; ``metrics``: ``/metrics/<controller>``
-    (every metric of :data:`~ductjax.metrics.METRIC_NAMES`); ``summary`` and ``paired``: the
+    (every declared metric, :func:`ductjax.metrics.names`); ``summary`` and ``paired``: the
     attributes of ``/summary/<controller>/<metric>`` and ``/summary/paired/<controller>/<metric>``;
     ``groups``: further top-level groups as :func:`write_group` takes them."""
     write_root(f, config, prov, n_samples)
@@ -316,9 +318,10 @@ def write_results(
     if samples is not None:
         write_samples(f, config, samples)
     for c, ms in (metrics or {}).items():
-        for k in METRIC_NAMES:
+        units = metric_units()
+        for k in metric_names():
             ds = f.create_dataset(f"metrics/{c}/{k}", data=ms[k], **_COMPRESSION)
-            ds.attrs["units"] = METRIC_UNITS[k]
+            ds.attrs["units"] = units[k]
     for c, ms in (summary or {}).items():
         for k, stats in ms.items():
             g = f.require_group(f"summary/{c}/{k}")
@@ -520,7 +523,7 @@ class Results:
         ctrls = tuple(self.in_order(self.metrics)) or self.controllers
         first = next(iter(self.metrics.values()), None) or self.samples
         n = len(next(iter(first.values()))) if first else 0
-        names = [m for m in METRIC_NAMES if not self.metrics or m in self.metrics[ctrls[0]]]
+        names = [m for m in metric_names() if not self.metrics or m in self.metrics[ctrls[0]]]
         names += [m for m in (self.metrics[ctrls[0]] if self.metrics else ()) if m not in names]
         for p, v in self.samples.items():
             self._checked(f"samples/{p}", v, n)
@@ -550,7 +553,7 @@ class Results:
         parameters (docs/model.md §7, §10)."""
         dists = {u.name: u.describe() for u in self.config.uncertainty}
         units = {p: PARAMETERS[p].unit if p in PARAMETERS else "" for p in self.samples}
-        units |= {m: METRIC_UNITS.get(m, "") for m in names}
+        units |= {m: metric_units().get(m, "") for m in names}
         return {"units": units, "distributions": {p: dists.get(p, "") for p in self.samples}}
 
 
@@ -615,7 +618,6 @@ _READ_ERRORS = (
     ArithmeticError,
     MemoryError,
 )
-_SUMMARY_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
 _SUMMARY_STATS = ("mean", "std", "p05", "p50", "p95", "ci95_lo", "ci95_hi", "n_ok")
 
 
@@ -717,14 +719,16 @@ def _check_shapes(r: Results) -> None:
     for k, v in r.samples.items():
         if np.ndim(v) != 1 or len(v) != n:
             raise bad(f"/samples/{k} has shape {np.shape(v)}, expected ({n},)")
+    # A file holds a subset of the declared metrics, status always: one written before a
+    # metric was declared reads with that metric absent (no schema change for an addition).
+    summarised = metric_names(kind=VALUE)
     for c, ms in r.metrics.items():
-        for k in METRIC_NAMES:
-            if k not in ms:
-                raise bad(f"/metrics/{c}/{k} is missing")
+        if "status" not in ms:
+            raise bad(f"/metrics/{c}/status is missing")
         for k, v in ms.items():
             if np.ndim(v) != 1 or len(v) != n:
                 raise bad(f"/metrics/{c}/{k} has shape {np.shape(v)}, expected ({n},)")
-        for k in _SUMMARY_METRICS:
+        for k in (k for k in summarised if k in ms):
             stats = r.summary.get(c, {}).get(k)
             if stats is None or any(s not in stats for s in _SUMMARY_STATS):
                 raise bad(f"/summary/{c}/{k} is missing or incomplete")
@@ -741,7 +745,7 @@ def _check_shapes(r: Results) -> None:
             if missing or len(shapes) != 1:
                 raise bad(f"/{group}/{c} signals are missing or of unequal shapes")
     for c, v in r.nominal.items():
-        missing = [k for k in METRIC_NAMES if k not in v["metrics"]]
+        missing = [k for k in ("status",) if k not in v["metrics"]]
         if missing:
             raise bad(f"/nominal/{c} lacks the metric attributes {missing}")
 

@@ -20,10 +20,11 @@ import jax
 import numpy as np
 
 from ductjax import budget, distributed, store
+from ductjax import metrics as M
 from ductjax import montecarlo as mc
 from ductjax.config import StudyConfig, StudyError, load_study
 from ductjax.jaxsetup import require_x64, usable_cores
-from ductjax.metrics import METRIC_NAMES, STATUS_OK
+from ductjax.metrics import STATUS_OK
 from ductjax.progress import Progress
 
 __all__ = [
@@ -35,10 +36,18 @@ __all__ = [
     "stop_check",
 ]
 
-SUMMARY_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
-#: The bootstrap streams of /summary/paired: ``[seed, PAIRED_STREAM, metric index(, k)]``
-#: (docs/model.md §8); /summary/<controller> uses ``[seed, controller index, metric index]``.
+#: The bootstrap streams of /summary/paired: ``[seed, PAIRED_STREAM, metric stream(, k)]``
+#: (docs/model.md §8); /summary/<controller> uses ``[seed, controller index, metric stream]``,
+#: where a metric's stream is ``metrics.stream(name)`` (pinned by ``metrics.STREAM_ORDER``).
 PAIRED_STREAM = 99
+
+
+def __getattr__(name: str) -> object:
+    # SUMMARY_METRICS, the summarised metrics, is read from the registry at each access
+    # (ductjax.metrics), so that it cannot drift from it.
+    if name == "SUMMARY_METRICS":
+        return M.names(kind=M.VALUE)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _config(config: StudyConfig | str | os.PathLike | Mapping) -> StudyConfig:
@@ -129,27 +138,28 @@ def summarize_metrics(
 
     seed = config.study.seed
     names = [c for c in config.controller_names if c in metrics]
+    summarised = M.names(kind=M.VALUE)
     jobs: dict[tuple, Callable[[], dict]] = {}
     for ci, c in enumerate(metrics):
         ok = metrics[c]["status"] == STATUS_OK
-        for mi, m in enumerate(SUMMARY_METRICS):
-            rng = np.random.default_rng([seed, ci, mi])
+        for m in summarised:
+            rng = np.random.default_rng([seed, ci, M.stream(m)])
             jobs["summary", c, m] = partial(stats.summarize, metrics[c][m], ok, rng)
     for k, c in enumerate(names[1:]):
         a, b = metrics[names[0]], metrics[c]
         ok = (a["status"] == STATUS_OK) & (b["status"] == STATUS_OK)
-        for mi, m in enumerate(SUMMARY_METRICS):
-            rng = np.random.default_rng(_paired_seed(seed, mi, k))
+        for m in summarised:
+            rng = np.random.default_rng(_paired_seed(seed, M.stream(m), k))
             jobs["paired", c, m] = partial(stats.paired_difference, a[m], b[m], ok, rng)
     # Each statistic draws from a generator of its own, so computing them side by side gives
     # the same bits; numpy drops the GIL in the resampling, the bulk of the work (a
     # 10,000-sample study: 4.6 s in one thread, 2.4 s in two).
     with ThreadPoolExecutor(max_workers=usable_cores()) as pool:
         done = dict(zip(jobs, pool.map(lambda job: job(), jobs.values())))
-    summary = {c: {m: done["summary", c, m] for m in SUMMARY_METRICS} for c in metrics}
+    summary = {c: {m: done["summary", c, m] for m in summarised} for c in metrics}
     if config.study.sampling == "sobol":
         _qmc_intervals(config, metrics, summary)
-    paired = {c: {m: done["paired", c, m] for m in SUMMARY_METRICS} for c in names[1:]}
+    paired = {c: {m: done["paired", c, m] for m in summarised} for c in names[1:]}
     return summary, paired
 
 
@@ -172,7 +182,7 @@ def _qmc_intervals(config: StudyConfig, metrics: Mapping, summary: dict) -> None
     R = config.study.qmc_replicates
     for c, ms in metrics.items():
         ok = ms["status"] == STATUS_OK
-        for m in SUMMARY_METRICS:
+        for m in M.names(kind=M.VALUE):
             _, lo, hi = replicate_interval(ms[m], ok, R, np.mean)
             _, plo, phi = replicate_interval(ms[m], ok, R, lambda v: np.quantile(v, 0.95))
             summary[c][m] |= {
@@ -509,7 +519,7 @@ def stop_check(
     crit = config.study.stop_when
     seed = config.study.seed
     if crit.kind == "ci_halfwidth":
-        mi = SUMMARY_METRICS.index(crit.name)
+        mi = M.stream(crit.name)
         halves = []
         for ci, c in enumerate(metrics):
             ok = metrics[c]["status"] == STATUS_OK

@@ -7,7 +7,7 @@ import pytest
 
 from ductjax import bench, commands
 from ductjax._peers import PEERS, _model, engine, numpy_port
-from ductjax.metrics import METRIC_NAMES
+from ductjax.metrics import names as metric_names
 
 HEADLINE = ("pos_rms", "pos_max", "effort", "tau_peak")
 
@@ -23,7 +23,11 @@ def reference(spec):
 
 
 def test_peer_model_reports_the_engine_metrics():
-    assert _model.METRIC_NAMES == METRIC_NAMES
+    # the peers reproduce declared metrics, in the registry's order, status among them; a
+    # metric declared later is compared where both sides have it (bench.compare)
+    declared = metric_names()
+    assert "status" in _model.METRIC_NAMES
+    assert _model.METRIC_NAMES == tuple(m for m in declared if m in _model.METRIC_NAMES)
 
 
 def _peer_run(peer, spec):

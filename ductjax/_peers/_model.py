@@ -38,7 +38,9 @@ __all__ = [
     "N_ACC",
 ]
 
-#: the metrics of docs/model.md §7, in the order of :class:`ductjax.metrics.Metrics`
+#: the metrics of docs/model.md §7 that the peers reproduce, in the order of
+#: ``ductjax.metrics.METRICS`` (this package imports no ductjax): a metric declared there
+#: later is compared by the bench where both sides have it, with no edit here
 METRIC_NAMES = (
     "pos_rms",
     "pos_max",

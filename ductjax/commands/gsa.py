@@ -61,13 +61,13 @@ def format_gsa(results: Mapping[str, Mapping[str, Any]]) -> str:
 
 def _check_flags(args: argparse.Namespace) -> None:
     from ductjax.config import StudyError
-    from ductjax.metrics import METRIC_NAMES
+    from ductjax.metrics import VALUE, names
 
     n = args.n_base
     if n < 2 or n & (n - 1):
         raise StudyError(f"--n-base: must be a power of 2 (>= 2), got {n}")
-    if args.metric not in METRIC_NAMES or args.metric == "status":
-        allowed = ", ".join(m for m in METRIC_NAMES if m != "status")
+    if args.metric not in names(kind=VALUE):
+        allowed = ", ".join(names(kind=VALUE))
         raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {allowed})")
 
 

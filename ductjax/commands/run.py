@@ -31,7 +31,7 @@ def format_summary(results) -> str:
         n_ok = next(iter(ms.values()))["n_ok"] if ms else 0
         out.append(f"{c}  (n_ok = {n_ok} of {results.attrs['n_samples']})")
         out.append(f"  {'metric':12s} {'mean':>11s} {'95% CI':>25s} {'p50':>11s} {'p95':>11s}")
-        for m in SUMMARY_METRICS:
+        for m in (m for m in SUMMARY_METRICS if m in ms):
             s = ms[m]
             ci = f"[{s['ci95_lo']:.4g}, {s['ci95_hi']:.4g}]"
             out.append(f"  {m:12s} {s['mean']:11.4g} {ci:>25s} {s['p50']:11.4g} {s['p95']:11.4g}")
@@ -39,7 +39,7 @@ def format_summary(results) -> str:
     for c in [c for c in results.controllers[1:] if c in results.paired]:
         out.append(f"paired: {base} − {c} per sample (common random numbers); wins: {c} lower")
         out.append(f"  {'metric':12s} {'mean diff':>11s} {'95% CI':>25s} {'wins':>9s}")
-        for m in SUMMARY_METRICS:
+        for m in (m for m in SUMMARY_METRICS if m in results.paired[c]):
             s = results.paired[c][m]
             ci = f"[{s['ci95_lo']:.4g}, {s['ci95_hi']:.4g}]"
             out.append(f"  {m:12s} {s['mean']:11.4g} {ci:>25s} {100 * s['win_rate']:8.1f}%")

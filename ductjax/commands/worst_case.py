@@ -45,9 +45,9 @@ def _metric_of(args: Any, config: StudyConfig) -> str:
 
 def check_args(args: Any, config: StudyConfig) -> tuple[str, ...]:
     """The controllers to search; bad flags raise StudyError before anything runs."""
-    from ductjax.metrics import METRIC_NAMES
+    from ductjax.metrics import VALUE, names
 
-    allowed = tuple(m for m in METRIC_NAMES if m != "status")
+    allowed = names(kind=VALUE)
     if args.metric is not None and args.metric not in allowed:
         raise StudyError(
             f"--metric: unknown metric {args.metric!r} (allowed: {', '.join(allowed)})"
