@@ -32,7 +32,7 @@ from ductjax import programs
 from ductjax.config import StudyConfig
 from ductjax.controllers.base import Controller
 from ductjax.jaxsetup import require_x64
-from ductjax.params import ControllerParams, GainSet, TimeGrid, cast
+from ductjax.params import ControllerParams, GainSet, TimeGrid
 
 __all__ = [
     "CHECKPOINT_EVERY",
@@ -91,46 +91,51 @@ class Batch:
     @classmethod
     def of_draws(
         cls,
-        config: StudyConfig,
+        config: StudyConfig | mc.Prepared,
         controller: str | Controller,
         draws: dict[str, Any],
         keys: Any,
+        *,
         n: int | None = None,
     ) -> Batch:
         """The batch of plants ``draws`` (uncertain parameter -> [size]; the others at the
         study's values) with disturbance keys ``keys`` [size]; the first ``n`` (default all)
-        are real."""
+        are real. ``config``: the prepared study (``montecarlo.prepare``) or its config."""
+        engine = mc.prepare(config)
         size = len(keys)
         n = size if n is None else n
-        dtype = mc.dtype_of(config)
+        grid = engine.grid
         return cls(
             n=n,
             draws=draws,
-            plants=mc.plant_batch(config, draws, size),
+            plants=mc.plant_batch(engine, draws, size),
             keys=keys,
-            weight=jnp.asarray(np.arange(size) < n, dtype),
-            controller=config.controller(controller),
-            route=cast(config.reference, dtype),
-            sensor=mc.sensor_params(config),
-            grid=mc.time_grid(config, trace_every=min(CHECKPOINT_EVERY, config.time.n_steps)),
+            weight=jnp.asarray(np.arange(size) < n, engine.dtype),
+            controller=engine.controller(controller),
+            route=engine.path,
+            sensor=engine.sensor,
+            grid=dataclasses.replace(grid, trace_every=min(CHECKPOINT_EVERY, grid.n_steps)),
         )
 
     @classmethod
     def of(
         cls,
-        config: StudyConfig,
+        config: StudyConfig | mc.Prepared,
         controller: str | Controller,
         indices: np.ndarray,
+        *,
         size: int | None = None,
     ) -> Batch:
         """Study samples ``indices`` [n] (their draws and disturbance keys, docs/model.md §8),
         padded with repeats of the last to ``size``."""
+        engine = mc.prepare(config)
         indices = np.asarray(indices, np.int64)
         n = len(indices)
         size = max(size or n, n)
         idx = np.concatenate([indices, np.full(size - n, indices[-1])]).astype(np.uint32)
-        draws = mc.draw_samples(config, idx)
-        return cls.of_draws(config, controller, draws, mc.sample_keys(config.study.seed, idx)[1], n)
+        draws = mc.draw_samples(engine, idx)
+        keys = mc.sample_keys(engine.study.seed, idx)[1]
+        return cls.of_draws(engine, controller, draws, keys, n=n)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -230,6 +235,7 @@ def batch_metrics(
     cparams: ControllerParams,
     batch: Batch,
     names: tuple[str, ...],
+    *,
     reduce: Callable[[Any, Any, Any], Any] | None = None,
     weights: Any = None,
 ) -> BatchMetrics:

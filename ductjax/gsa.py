@@ -162,8 +162,8 @@ def evaluate_rows(
     from ductjax import montecarlo as mc
     from ductjax.metrics import METRIC_NAMES
 
-    size = config.study.chunk_size
-    _, key = mc.sample_keys(config.study.seed, np.array([mc.NOMINAL_INDEX], np.uint32))
+    size, engine = config.study.chunk_size, mc.prepare(config)
+    _, key = mc.sample_keys(engine.study.seed, np.array([mc.NOMINAL_INDEX], np.uint32))
     chunks = []
     for start in range(0, len(rows), size):
         done = None if journal is None else journal.load(_block_unit(unit, start // size))
@@ -174,7 +174,7 @@ def evaluate_rows(
         draws = {k: block[:, j] for j, k in enumerate(names)}
         draws |= {k: np.full(len(block), v) for k, v in (fixed or {}).items()}
         keys = jax.numpy.repeat(key, len(block), axis=0)
-        m, _ = mc.evaluate(config, controller, draws, keys, pad_to=size, observe=_no_signals)
+        m, _ = mc.evaluate(engine, controller, draws, keys, pad_to=size, observe=_no_signals)
         chunks.append(m)
         if journal is not None:
             journal.save(_block_unit(unit, start // size), dict(zip(METRIC_NAMES, m)))

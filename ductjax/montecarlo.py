@@ -40,6 +40,8 @@ from ductjax.rollout import SIGNAL_NAMES, SUBSTEP_UNROLL, e_pos_only, rollout
 
 __all__ = [
     "NOMINAL_INDEX",
+    "Prepared",
+    "prepare",
     "time_grid",
     "dtype_of",
     "sample_keys",
@@ -61,17 +63,89 @@ __all__ = [
 NOMINAL_INDEX = 2**32 - 1  # fold_in index reserved for the nominal run's disturbance
 
 
-def dtype_of(config: StudyConfig) -> Any:
-    return jnp.float32 if config.study.dtype == "float32" else jnp.float64
+@dataclasses.dataclass(frozen=True, eq=False)  # its arrays: compared by identity
+class Prepared:
+    """A study as the engine computes with it, made once by :func:`prepare`: what the rollout
+    takes (docs/architecture.md, the engine layer), so that the engine functions take this and
+    not the :class:`~ductjax.config.StudyConfig` (as gymnax's ``step(key, state, action,
+    params)`` takes what it computes with).
+
+    Every engine function also accepts the ``StudyConfig`` and prepares it (:func:`prepare`
+    keeps the last few, so a study is turned into this once per process)."""
+
+    dtype: Any  # jnp.float64 or jnp.float32 (``[study] dtype``)
+    grid: TimeGrid  # the study's time grid (``[study] trace_every``)
+    plant: PlantParams  # the nominal plant, the study's Python values
+    path: Any  # the reference path, in the study dtype
+    sensor: SensorParams | None  # the sensor std devs in the study dtype; None: noise off
+    controllers: tuple[Controller, ...]  # in ``[study] controllers`` order
+    cparams: tuple[ControllerParams, ...]  # each controller's, with the study's gains
+    uncertainty: tuple  # the ``[uncertainty]`` entries (``config.Uncertain``)
+    study: Any  # the ``[study]`` settings: seed, sampling, qmc_replicates
+    shared: ControllerParams  # the shared ``[gains]`` table's parameters
+
+    def controller(self, name: str | Controller) -> Controller:
+        """The study's controller called ``name`` (a :class:`Controller` is returned as is)."""
+        if isinstance(name, Controller):
+            return name
+        for c in self.controllers:
+            if c.name == name:
+                return c
+        from ductjax.config import StudyError
+
+        raise StudyError(
+            f"no controller {name!r} in [study] controllers "
+            f"(names: {', '.join(c.name for c in self.controllers)})"
+        )
 
 
-def time_grid(config: StudyConfig, trace_every: int | None = None) -> TimeGrid:
-    return TimeGrid(
-        n_steps=config.time.n_steps,
-        dt=config.time.control_dt,
-        substeps=config.time.substeps,
-        trace_every=config.study.trace_every if trace_every is None else trace_every,
+def _cparams(gains: Any, plant: PlantParams, dt: float, dtype: Any) -> ControllerParams:
+    return ControllerParams(
+        gains=cast(gains, dtype), model=cast(plant, dtype), dt=jnp.asarray(dt, dtype)
     )
+
+
+@functools.lru_cache(maxsize=8)
+def _prepare(config: StudyConfig) -> Prepared:
+    dtype = jnp.float32 if config.study.dtype == "float32" else jnp.float64
+    controllers = config.controllers()
+    dt = config.time.control_dt
+    return Prepared(
+        dtype=dtype,
+        grid=TimeGrid(
+            n_steps=config.time.n_steps,
+            dt=dt,
+            substeps=config.time.substeps,
+            trace_every=config.study.trace_every,
+        ),
+        plant=config.plant,
+        path=cast(config.reference, dtype),
+        sensor=None if config.sensor.is_off() else cast(config.sensor, dtype),
+        controllers=controllers,
+        cparams=tuple(_cparams(config.gains_of(c), config.plant, dt, dtype) for c in controllers),
+        uncertainty=config.uncertainty,
+        study=config.study,
+        shared=_cparams(config.gains, config.plant, dt, dtype),
+    )
+
+
+def prepare(config: StudyConfig | Prepared) -> Prepared:
+    """The study turned into what the engine computes with (a :class:`Prepared` is returned
+    as is). The last few are kept (a config is frozen and hashable), so every engine call of
+    one study finds the same one."""
+    if isinstance(config, Prepared):
+        return config
+    require_x64()  # its arrays are cast to the study dtype: never cache float32 in x64's place
+    return _prepare(config)
+
+
+def dtype_of(config: StudyConfig | Prepared) -> Any:
+    return prepare(config).dtype
+
+
+def time_grid(config: StudyConfig | Prepared, trace_every: int | None = None) -> TimeGrid:
+    grid = prepare(config).grid
+    return grid if trace_every is None else dataclasses.replace(grid, trace_every=trace_every)
 
 
 def sample_keys(seed: int, indices: Any) -> tuple[Any, Any]:
@@ -130,36 +204,39 @@ def _take_keys(keys: Any, n: int) -> Any:
     return jax.random.wrap_key_data(data, impl=jax.random.key_impl(keys))
 
 
-def draw_samples(config: StudyConfig, indices: Any) -> dict[str, np.ndarray]:
+def draw_samples(config: StudyConfig | Prepared, indices: Any) -> dict[str, np.ndarray]:
     """The drawn plant values of samples ``indices``: parameter name -> float64 [n]."""
-    if config.study.sampling == "sobol":  # docs/model.md, "Quasi-Monte Carlo"
+    engine = prepare(config)
+    if engine.study.sampling == "sobol":  # docs/model.md, "Quasi-Monte Carlo"
         from ductjax.qmc import sobol_draws
 
-        return sobol_draws(config, np.asarray(indices, np.int64))
-    return _keys_and_draws(config.study.seed, indices, config.uncertainty)[2]
+        # sobol_draws reads only .uncertainty and .study (seed, qmc_replicates)
+        return sobol_draws(engine, np.asarray(indices, np.int64))
+    return _keys_and_draws(engine.study.seed, indices, engine.uncertainty)[2]
 
 
-def _study_draws(config: StudyConfig, indices: Any) -> tuple[Any, dict[str, np.ndarray]]:
+def _study_draws(engine: Prepared, indices: Any) -> tuple[Any, dict[str, np.ndarray]]:
     """(disturbance keys [n], drawn plant values) of samples ``indices``: the keys always from
     the sample's own key, the values from the Sobol points under ``sampling = "sobol"``."""
-    _, disturbance_keys, draws = _keys_and_draws(config.study.seed, indices, config.uncertainty)
-    if config.study.sampling == "sobol":
+    _, disturbance_keys, draws = _keys_and_draws(engine.study.seed, indices, engine.uncertainty)
+    if engine.study.sampling == "sobol":
         idx = np.asarray(indices, np.int64).reshape(-1)
         real = idx != NOMINAL_INDEX  # the nominal row's values are replaced by the nominal plant
-        points = draw_samples(config, idx[real])
+        points = draw_samples(engine, idx[real])
         draws = {k: np.zeros(len(idx)) for k in points}
         for k, v in points.items():
             draws[k][real] = v
     return disturbance_keys, draws
 
 
-def plant_batch(config: StudyConfig, draws: dict[str, Any], n: int) -> PlantParams:
+def plant_batch(config: StudyConfig | Prepared, draws: dict[str, Any], n: int) -> PlantParams:
     """The true plants of n samples: every leaf a [n] array in the study dtype (static fields,
     such as ``load_transfer``, stay the study's)."""
-    dtype = dtype_of(config)
+    engine = prepare(config)
+    dtype = engine.dtype
     leaves = {}
     for f in dataclasses.fields(PlantParams):
-        v = getattr(config.plant, f.name)
+        v = getattr(engine.plant, f.name)
         if is_static(f):
             leaves[f.name] = v
         elif f.name in draws:
@@ -170,29 +247,30 @@ def plant_batch(config: StudyConfig, draws: dict[str, Any], n: int) -> PlantPara
 
 
 def controller_params(
-    config: StudyConfig, controller: str | Controller | None = None, gains: Any = None
+    config: StudyConfig | Prepared, controller: str | Controller | None = None, gains: Any = None
 ) -> ControllerParams:
     """The controller's gains, nominal model and period, in the study dtype.
 
     The gains are ``gains`` if given, else the study's :class:`~ductjax.params.GainSet` of
-    ``controller``; with neither, the shared ``[gains]`` table (which every built-in reads).
-    """
-    dtype = dtype_of(config)
-    if gains is None:
-        gains = config.gains if controller is None else config.gains_of(controller)
-    return ControllerParams(
-        gains=cast(gains, dtype),
-        model=cast(config.plant, dtype),
-        dt=jnp.asarray(config.time.control_dt, dtype),
-    )
+    ``controller`` (prepared once); with neither, the shared ``[gains]`` table (which every
+    built-in reads). A controller outside the study needs the ``StudyConfig`` (its own
+    gains' defaults)."""
+    engine = prepare(config)
+    if gains is not None:
+        return _cparams(gains, engine.plant, engine.grid.dt, engine.dtype)
+    if controller is None:
+        return engine.shared
+    if isinstance(controller, str) or controller in engine.controllers:
+        return engine.cparams[engine.controllers.index(engine.controller(controller))]
+    if isinstance(config, Prepared):
+        raise ValueError(f"controller {controller.name!r} is not one of the prepared study's")
+    return _cparams(config.gains_of(controller), engine.plant, engine.grid.dt, engine.dtype)
 
 
-def sensor_params(config: StudyConfig) -> SensorParams | None:
+def sensor_params(config: StudyConfig | Prepared) -> SensorParams | None:
     """The ``[sensor]`` std devs in the study dtype, or None when every one is 0 (noise off:
     the rollout then draws no noise at all)."""
-    if config.sensor.is_off():
-        return None
-    return cast(config.sensor, dtype_of(config))
+    return prepare(config).sensor
 
 
 def batch_rollout(
@@ -214,7 +292,16 @@ def batch_rollout(
 
     def one(p, key):
         return rollout(
-            p, controller, cparams, path, key, grid, observe, unroll, sensor, checkpoint=checkpoint
+            p,
+            controller,
+            cparams,
+            path,
+            key,
+            grid,
+            observe=observe,
+            unroll=unroll,
+            sensor=sensor,
+            checkpoint=checkpoint,
         )
 
     return jax.vmap(one)(plants, disturbance_keys)
@@ -235,17 +322,17 @@ def _signals_and_e_pos(s: Any) -> tuple[Any, Any]:
 
 
 def run_nominal(
-    config: StudyConfig, controller: str | Controller, batch_like: int = 0
+    config: StudyConfig | Prepared, controller: str | Controller, *, batch_like: int = 0
 ) -> tuple[dict, dict]:
     """The nominal run (docs/results-format.md ``/nominal``): nominal plant, disturbance on, drawn from the
     seed. Returns (metrics: name -> scalar, signals: name -> [K])."""
-    name = config.controller(controller).name
-    nominal, _ = run_nominal_and_traces(config, [controller], 0, batch_like=batch_like)
-    return nominal[name]
+    engine = prepare(config)
+    nominal, _ = run_nominal_and_traces(engine, [controller], 0, batch_like=batch_like)
+    return nominal[engine.controller(controller).name]
 
 
 def run_nominal_and_traces(
-    config: StudyConfig, controllers: Any, n_trace: int, *, batch_like: int = 0
+    config: StudyConfig | Prepared, controllers: Any, n_trace: int, *, batch_like: int = 0
 ) -> tuple[dict, dict]:
     """The nominal run of each controller and the traces of Monte Carlo samples 0..n_trace-1,
     in one batch per controller (nominal first) on the study's one compiled program.
@@ -261,7 +348,7 @@ def run_nominal_and_traces(
 
 
 def run_chunk(
-    config: StudyConfig,
+    config: StudyConfig | Prepared,
     controllers: Any,
     indices: np.ndarray,
     *,
@@ -281,15 +368,16 @@ def run_chunk(
         ({controller: (metrics: name -> [n], float32 e_pos [n, K])},
          run_nominal_and_traces's pair, or None without ``n_trace``).
     """
+    engine = prepare(config)
     indices = np.asarray(indices, np.int64).reshape(-1)
     m = len(indices)
     extra = np.array([] if n_trace is None else [NOMINAL_INDEX, *range(n_trace)], np.int64)
-    disturbance_keys, draws = _study_draws(config, np.concatenate([indices, extra]))
+    disturbance_keys, draws = _study_draws(engine, np.concatenate([indices, extra]))
     if n_trace is not None:
         for name, v in draws.items():  # the nominal row runs the nominal plant
-            v[m] = getattr(config.plant, name)
+            v[m] = getattr(engine.plant, name)
     outs = _evaluate_many(
-        config,
+        engine,
         controllers,
         draws,
         disturbance_keys,
@@ -299,7 +387,7 @@ def run_chunk(
     )
     samples, nominal, traces = {}, {}, {}
     for c, (met, (sig, e_pos)) in zip(controllers, outs):
-        c, metrics = config.controller(c).name, defined_metrics(met)
+        c, metrics = engine.controller(c).name, defined_metrics(met)
         samples[c] = ({k: v[:m] for k, v in metrics.items()}, e_pos[:m])
         if n_trace is None:
             continue
@@ -345,7 +433,7 @@ def piece_size(n: int, n_devices: int, n_programs: int = 1) -> int:
 
 
 def evaluate(
-    config: StudyConfig,
+    config: StudyConfig | Prepared,
     controller: str | Controller,
     draws: dict[str, Any],
     disturbance_keys: Any,
@@ -364,6 +452,7 @@ def evaluate(
     bits, so it is not used: docs/performance.md.)
 
     Args:
+        config: the prepared study (:func:`prepare`), or its ``StudyConfig``.
         controller: the study's controller, or its name.
         draws: parameter name -> [n] plant values (the other parameters stay nominal).
         disturbance_keys: [n] disturbance keys.
@@ -377,7 +466,7 @@ def evaluate(
         (Metrics of [n] numpy arrays, observe(signals) with leading axes [n, K]).
     """
     return _evaluate_many(
-        config,
+        prepare(config),
         [controller],
         draws,
         disturbance_keys,
@@ -388,7 +477,7 @@ def evaluate(
 
 
 def _evaluate_many(
-    config: StudyConfig,
+    engine: Prepared,
     controllers: Any,
     draws: dict[str, Any],
     disturbance_keys: Any,
@@ -400,7 +489,7 @@ def _evaluate_many(
     """:func:`evaluate` of the same samples under each controller, every piece of every
     controller dispatched over the devices together. Every engine call goes through here."""
     require_x64()
-    controllers = [config.controller(c) for c in controllers]
+    controllers = [engine.controller(c) for c in controllers]
     devices = jax.local_devices()
     n = len(disturbance_keys)
     size = max(pad_to, n)
@@ -408,15 +497,11 @@ def _evaluate_many(
     n_pieces = -(-size // piece)
     total = piece * n_pieces
     take = np.minimum(np.arange(total), n - 1)  # pad by repeating the last sample
-    dtype = dtype_of(config)
-    plants = plant_batch(config, {k: np.asarray(v)[take] for k, v in draws.items()}, total)
+    plants = plant_batch(engine, {k: np.asarray(v)[take] for k, v in draws.items()}, total)
     key_data = np.asarray(jax.random.key_data(disturbance_keys))[take]
     impl = jax.random.key_impl(disturbance_keys)
-    shared = {
-        c: (controller_params(config, c), cast(config.reference, dtype), sensor_params(config))
-        for c in controllers
-    }
-    grid = time_grid(config)
+    shared = {c: (controller_params(engine, c), engine.path, engine.sensor) for c in controllers}
+    grid = engine.grid
     jobs = [(c, j) for c in controllers for j in range(n_pieces)]
     used = devices[: min(len(devices), len(jobs))]
 
@@ -460,15 +545,15 @@ def _evaluate_many(
 
 
 def _run(
-    config: StudyConfig,
+    engine: Prepared,
     controller: str | Controller,
     indices: np.ndarray,
     pad_to: int,
     batch_like: int,
 ) -> tuple[Any, Any]:
-    disturbance_keys, draws = _study_draws(config, indices)
+    disturbance_keys, draws = _study_draws(engine, indices)
     return evaluate(
-        config,
+        engine,
         controller,
         draws,
         disturbance_keys,
@@ -479,9 +564,10 @@ def _run(
 
 
 def run_samples(
-    config: StudyConfig,
+    config: StudyConfig | Prepared,
     controller: str | Controller,
     indices: np.ndarray,
+    *,
     pad_to: int = 0,
     batch_like: int = 0,
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -491,8 +577,9 @@ def run_samples(
     It runs the same program as :func:`run_traces` (:func:`_signals_and_e_pos`), so a study
     compiles one rollout per controller (docs/performance.md). The draws and the engine
     call each check for float64 (:func:`ductjax.jaxsetup.require_x64`)."""
-    samples, _ = run_chunk(config, [controller], indices, pad_to=pad_to, batch_like=batch_like)
-    return samples[config.controller(controller).name]
+    engine = prepare(config)
+    samples, _ = run_chunk(engine, [controller], indices, pad_to=pad_to, batch_like=batch_like)
+    return samples[engine.controller(controller).name]
 
 
 def defined_metrics(m: Any) -> dict[str, np.ndarray]:
@@ -511,8 +598,12 @@ def defined_metrics(m: Any) -> dict[str, np.ndarray]:
 
 
 def run_traces(
-    config: StudyConfig, controller: str | Controller, indices: np.ndarray, batch_like: int = 0
+    config: StudyConfig | Prepared,
+    controller: str | Controller,
+    indices: np.ndarray,
+    *,
+    batch_like: int = 0,
 ) -> dict[str, np.ndarray]:
     """All signals (name -> [n, K]) of Monte Carlo samples ``indices`` (``/traces``)."""
-    _, (sig, _) = _run(config, controller, indices, 0, batch_like)
+    _, (sig, _) = _run(prepare(config), controller, indices, 0, batch_like)
     return dict(zip(SIGNAL_NAMES, sig))

@@ -384,12 +384,13 @@ def study_limit_state(config: StudyConfig, controller: str) -> LimitState:
 
     limits = config.requirements.limits
     pad = int(round(config.rare.n_per_level * config.rare.p0))
+    engine = mc.prepare(config)  # once per limit state, not per chain step
 
     def g(z: np.ndarray, keys: np.ndarray) -> np.ndarray:
         idx = (KEY_BASE + np.asarray(keys, np.int64)).astype(np.uint32)
-        _, dist_keys = mc.sample_keys(config.study.seed, idx)
+        _, dist_keys = mc.sample_keys(engine.study.seed, idx)
         m, _ = mc.evaluate(
-            config, controller, to_physical(config, z), dist_keys, pad_to=pad, observe=_nothing
+            engine, controller, to_physical(config, z), dist_keys, pad_to=pad, observe=_nothing
         )
         return margins(dict(zip(METRIC_NAMES, m)), limits)[ALL]
 

@@ -119,10 +119,10 @@ def rollout(
     path: Any,
     key: Any,
     grid: TimeGrid,
+    *,
     observe: Callable[[Signals], Any] = lambda s: s,
     unroll: int | bool = SUBSTEP_UNROLL,
     sensor: SensorParams | None = None,
-    *,
     checkpoint: bool = False,
 ) -> tuple[M.Metrics, Any]:
     """Simulate one trajectory.

@@ -39,6 +39,7 @@ from ductjax.autodiff import (
 from ductjax.autodiff import compile_ahead as _compile_calls
 from ductjax.config import StudyConfig
 from ductjax.metrics import STATUS_OK
+from ductjax.montecarlo import prepare
 from ductjax.params import GainSet
 from ductjax.progress import Progress, silent
 
@@ -80,12 +81,12 @@ def _grad_tasks(
 ) -> tuple[list[Task], Callable[[list], tuple]]:
     """The pieces of :func:`mean_and_grad` as tasks, and the function that sums their
     results in piece order (so the sums do not depend on which device ran a piece)."""
-    size = piece_size(config)
-    cparams = controller_params(config, controller, gains)
+    size, engine = piece_size(config), prepare(config)
+    cparams = controller_params(engine, controller, gains)
 
     def chunk(r: tuple[int, int]) -> tuple:
-        b = Batch.of(config, controller, np.arange(*r), size)
-        out = batch_metrics(cparams, b, (metric,), _ok_weighted_sum)
+        b = Batch.of(engine, controller, np.arange(*r), size=size)
+        out = batch_metrics(cparams, b, (metric,), reduce=_ok_weighted_sum)
         return out.value, out.status, out.grad_gains, out.grad_params
 
     def combine(results: list) -> tuple:
@@ -106,11 +107,13 @@ def _metric_tasks(
     config: StudyConfig, controller: str, gains: GainSet, n: int, metric: str
 ) -> tuple[list[Task], Callable[[list], float]]:
     """The forward pieces of :func:`mean_metric` as tasks, and their sum in piece order."""
-    size = piece_size(config)
-    cparams = controller_params(config, controller, gains)
+    size, engine = piece_size(config), prepare(config)
+    cparams = controller_params(engine, controller, gains)
 
     def chunk(r: tuple[int, int]) -> tuple:
-        out = batch_metrics(cparams, Batch.of(config, controller, np.arange(*r), size), (metric,))
+        out = batch_metrics(
+            cparams, Batch.of(engine, controller, np.arange(*r), size=size), (metric,)
+        )
         return out.values, out.status
 
     def combine(results: list) -> float:
@@ -210,11 +213,11 @@ def compile_ahead(config: StudyConfig, controllers: list[str] | tuple[str, ...])
     """Compile the gradient and forward programs :func:`gain_sensitivity` runs for
     ``controllers`` (one of each per controller: every pass is one piece), all at once over
     the device threads (each once per process)."""
-    metric, size = config.sensitivity.metric, piece_size(config)
+    metric, size, engine = config.sensitivity.metric, piece_size(config), prepare(config)
     calls = []
     for c in controllers:
-        cparams = controller_params(config, c, config.gains_of(c))
-        b = Batch.of(config, c, np.arange(min(size, config.study.n_samples)), size)
+        cparams = controller_params(engine, c, config.gains_of(c))
+        b = Batch.of(engine, c, np.arange(min(size, config.study.n_samples)), size=size)
         calls += [
             (cparams, b, (metric,), _ok_weighted_sum, None),
             (cparams, b, (metric,), None, None),

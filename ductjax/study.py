@@ -318,7 +318,8 @@ def _run_study(
 ) -> Path:
     """:func:`run_study` once process 0 holds the study's writer lock."""
     n, chunk = config.study.n_samples, config.study.chunk_size
-    controllers = config.controllers()
+    engine = mc.prepare(config)  # what the engine computes with, made once
+    controllers = engine.controllers
     lead, several = jax.process_index() == 0, jax.process_count() > 1
 
     partial = store.PartialStore(out)
@@ -348,7 +349,7 @@ def _run_study(
 
     def run_side_alone() -> None:  # in a batch of their own
         t0 = time.perf_counter()
-        side = mc.run_nominal_and_traces(config, controllers, n_side, batch_like=min(chunk, n))
+        side = mc.run_nominal_and_traces(engine, controllers, n_side, batch_like=min(chunk, n))
         save_side(*side, seconds=time.perf_counter() - t0)
 
     # The nominal run and the traces ride in the padding of this session's last chunk when
@@ -389,7 +390,7 @@ def _run_study(
                 partial.save_chunk(
                     start,
                     stop,
-                    mc.draw_samples(config, np.arange(start, stop)),
+                    mc.draw_samples(engine, np.arange(start, stop)),
                     {c: m for c, (m, _) in results.items()},
                     {c: e for c, (_, e) in results.items()} if config.study.store_errors else None,
                     seconds=time.perf_counter() - t0,
@@ -579,11 +580,12 @@ def _chunk_results(
     # Pad a short last chunk to the full chunk's shape (one compiled program), but never past
     # the study: a chunk_size above n_samples would only be padding.
     chunk = min(config.study.chunk_size, config.study.n_samples)
+    engine = mc.prepare(config)  # the study's, prepared once (montecarlo.prepare keeps it)
     if jax.process_count() == 1:
         idx = np.arange(start, stop)
         return mc.run_chunk(
-            config, config.controllers(), idx, pad_to=chunk, batch_like=chunk, n_trace=n_trace
+            engine, engine.controllers, idx, pad_to=chunk, batch_like=chunk, n_trace=n_trace
         )
     idx, n_real, pad_to = distributed.share(start, stop, chunk)
-    mine, _ = mc.run_chunk(config, config.controllers(), idx, pad_to=pad_to, batch_like=pad_to)
+    mine, _ = mc.run_chunk(engine, engine.controllers, idx, pad_to=pad_to, batch_like=pad_to)
     return distributed.gather_to_0(mine, n_real), None

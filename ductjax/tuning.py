@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ductjax import autodiff as ad
+from ductjax import montecarlo as mc
 from ductjax.config import StudyConfig
 from ductjax.metrics import STATUS_OK
 from ductjax.params import GAIN_NAMES, GainSet
@@ -172,11 +173,11 @@ def _heldout_tasks(
     config: StudyConfig, controller: str, gains: GainSet, idx: np.ndarray
 ) -> list[Callable[[], tuple]]:
     """The held-out evaluation of ``gains`` on samples ``idx``, one task per chunk."""
-    size = min(config.study.chunk_size, len(idx))
-    cparams = ad.controller_params(config, controller, gains)
+    size, engine = min(config.study.chunk_size, len(idx)), mc.prepare(config)
+    cparams = ad.controller_params(engine, controller, gains)
 
     def chunk(r: tuple[int, int]) -> tuple:
-        batch = ad.Batch.of(config, controller, idx[r[0] : r[1]], size)
+        batch = ad.Batch.of(engine, controller, idx[r[0] : r[1]], size=size)
         out = ad.batch_metrics(cparams, batch, (config.tuning.metric,))
         return out.values[0], out.status
 
@@ -258,9 +259,9 @@ def tune(
     # CVaR couples the training samples, so each step runs every piece's forward pass, then
     # every reverse pass. With checkpointing the reverse pass costs ~2 MB per 60 s sample:
     # n_train = 1000 needs about 2 GB (docs/performance.md).
-    train = train_indices(config)
+    train, engine = train_indices(config), mc.prepare(config)
     pieces = [
-        ad.Batch.of(config, controller, train[a:b], TRAIN_PIECE)
+        ad.Batch.of(engine, controller, train[a:b], size=TRAIN_PIECE)
         for a, b in ad.chunk_ranges(len(train), TRAIN_PIECE)
     ]
     weights = (jnp.asarray(t.cvar_weight), jnp.asarray(t.effort_weight))
@@ -269,9 +270,10 @@ def tune(
     last, unit = _last_step(journal, controller, t.steps)
     held = heldout_indices(config)
     size = min(config.study.chunk_size, len(held))
-    cparams0 = ad.controller_params(config, controller, start)
+    cparams0 = ad.controller_params(engine, controller, start)
+    held_batch = ad.Batch.of(engine, controller, held[:size], size=size)
     ad.compile_ahead(
-        [(cparams0, ad.Batch.of(config, controller, held[:size], size), (t.metric,), None, None)],
+        [(cparams0, held_batch, (t.metric,), None, None)],
         [(cparams0, pieces[0], names)] if last < t.steps else [],
     )
     opt = optax.adam(t.learning_rate)
@@ -288,7 +290,7 @@ def tune(
     p.phase("descend", t.steps + 1, "step", done=last + 1)
     for step in range(last + 1, t.steps + 1):
         g = np.where(logm, np.exp(theta), theta)
-        cparams = ad.controller_params(config, controller, ad.gains_from(start, g))
+        cparams = ad.controller_params(engine, controller, ad.gains_from(start, g))
         value, g_bar = _objective_and_grad(cparams, pieces, names, weights)
         history.append(value)
         gain_history.append(g)

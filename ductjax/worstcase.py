@@ -259,7 +259,7 @@ def forward_values(
     keys = disturbance_keys(config)
     r = len(keys)
     m, _ = mc.evaluate(
-        config,
+        mc.prepare(config),
         controller,
         _draws(box, x, r),
         jnp.tile(keys, len(x)),
@@ -297,13 +297,14 @@ def objective_and_grad(
     size = max(s, w.margin_starts if s <= w.margin_starts else w.n_starts)
     x = box.to_x(np.concatenate([u, np.repeat(u[-1:], size - s, axis=0)]))
     draws = _draws(box, x, r)
-    batch = ad.Batch.of_draws(config, controller, draws, jnp.tile(keys, size))
+    engine = mc.prepare(config)
+    batch = ad.Batch.of_draws(engine, controller, draws, jnp.tile(keys, size))
     out = ad.batch_metrics(
-        ad.controller_params(config, controller),
+        ad.controller_params(engine, controller),
         batch,
         (metric,),
-        _max_over_draws,
-        jnp.zeros((size, r)),
+        reduce=_max_over_draws,
+        weights=jnp.zeros((size, r)),
     )
     values, p_bar = out.values, out.grad_params
     v = worst_values(values[0], out.status).reshape(size, r)[:s]
@@ -377,13 +378,13 @@ def search(
     config: StudyConfig,
     controller: str,
     metric: str,
+    *,
     box: Box,
     starts: np.ndarray,
     steps: int,
     learning_rate: float,
     progress: Progress | None = None,
     label: str = "ascent",
-    *,
     journal: Journal | None = None,
     unit: str = "search",
 ) -> WorstCase:
@@ -498,10 +499,10 @@ def worst_case(
     config: StudyConfig,
     controller: str,
     metric: str,
+    *,
     mc_u: np.ndarray,
     box: Box | None = None,
     progress: Progress | None = None,
-    *,
     journal: Journal | None = None,
 ) -> WorstCase:
     """The full search with the ``[worst_case]`` settings in ``box`` (default: the support
@@ -515,12 +516,12 @@ def worst_case(
         config,
         controller,
         metric,
-        box,
-        starts,
-        w.steps,
-        w.learning_rate,
-        progress,
-        f"{controller}: ascent from {len(starts)} starts",
+        box=box,
+        starts=starts,
+        steps=w.steps,
+        learning_rate=w.learning_rate,
+        progress=progress,
+        label=f"{controller}: ascent from {len(starts)} starts",
         journal=journal,
         unit=unit_name(controller, metric),
     )
@@ -571,13 +572,13 @@ def margin(
     config: StudyConfig,
     controller: str,
     metric: str,
+    *,
     limit: float,
     box: Box,
     mc_u: np.ndarray,
     seeds: Sequence[np.ndarray] = (),
     progress: Progress | None = None,
     what: str = "",
-    *,
     journal: Journal | None = None,
     unit: str = "",
 ) -> Margin:
@@ -622,12 +623,12 @@ def margin(
             config,
             controller,
             metric,
-            b,
-            starts,
-            w.margin_steps,
-            w.learning_rate,
-            progress,
-            label,
+            box=b,
+            starts=starts,
+            steps=w.margin_steps,
+            learning_rate=w.learning_rate,
+            progress=progress,
+            label=label,
             journal=journal,
             unit=step,
         )
@@ -714,10 +715,10 @@ def worst_case_signals(
         controller -> {signal name (``SIGNAL_NAMES``): [K] float}, the layout of ``/nominal``.
         Its metric can be below ``value``, the max over all R draws.
     """
-    key = disturbance_keys(config)[:1]
+    key, engine = disturbance_keys(config)[:1], mc.prepare(config)
     out = {}
     for c, wc in results.items():
-        _, sig = mc.evaluate(config, c, _draws(wc.box, wc.x[None], 1), key, observe=mc._signals)
+        _, sig = mc.evaluate(engine, c, _draws(wc.box, wc.x[None], 1), key, observe=mc._signals)
         out[c] = {k: np.asarray(v[0]) for k, v in zip(mc.SIGNAL_NAMES, sig)}
     return out
 
@@ -773,7 +774,9 @@ def run_worst_case(
     for c in ctrls:
         values = sample_values(metrics.get(c), metric)
         mc_u = mc_starts(samples, values, box, config.worst_case.n_starts)
-        results[c] = worst_case(config, c, metric, mc_u, box, progress, journal=journal)
+        results[c] = worst_case(
+            config, c, metric, mc_u=mc_u, box=box, progress=progress, journal=journal
+        )
     cross: dict[str, dict[str, float]] = {}
     for c in ctrls:
         row = unit_name("cross", c, metric)

@@ -205,7 +205,7 @@ def main() -> None:
     grid, c, dtype = mc.time_grid(cfg), cfg.controller(a.controller), mc.dtype_of(cfg)
 
     def batch_args(n: int) -> tuple:
-        keys, draws = mc._study_draws(cfg, np.arange(n))
+        keys, draws = mc._study_draws(mc.prepare(cfg), np.arange(n))
         return (
             mc.plant_batch(cfg, draws, n),
             mc.controller_params(cfg, c),

@@ -53,8 +53,8 @@ def _row(cfg, c, cp, names, size) -> str:
     from ductjax import autodiff as ad
     from ductjax.sensitivity import _ok_weighted_sum
 
-    b = ad.Batch.of(cfg, c, np.arange(size), size)
-    rev = _best(lambda: ad.batch_metrics(cp, b, names, _ok_weighted_sum))
+    b = ad.Batch.of(cfg, c, np.arange(size), size=size)
+    rev = _best(lambda: ad.batch_metrics(cp, b, names, reduce=_ok_weighted_sum))
     fwd = _best(lambda: ad.batch_metrics(cp, b, names))
     held: list = []
     keep = _best(lambda: held.append(ad.batch_pullback(cp, b, names)))

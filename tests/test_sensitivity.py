@@ -69,7 +69,7 @@ def test_parameter_gradient_is_per_sample_and_matches_central_differences():
     c = "backstepping_ipd"
     cp = AD.controller_params(cfg, c)
     b = AD.Batch.of(cfg, c, np.arange(3))
-    p_bar = AD.batch_metrics(cp, b, ("pos_rms",), _sum_all).grad_params
+    p_bar = AD.batch_metrics(cp, b, ("pos_rms",), reduce=_sum_all).grad_params
     h = 1e-5
     out = []
     for sign in (1.0, -1.0):
@@ -97,7 +97,7 @@ def test_gradients_are_finite_on_the_paper_study(controller):
     b = AD.Batch.of(cfg, controller, np.arange(4))
     cp = AD.controller_params(cfg, controller)
     # A non-finite entry cannot cancel in a sum, so one pass checks all five metrics.
-    r = AD.batch_metrics(cp, b, METRICS, _sum_all)
+    r = AD.batch_metrics(cp, b, METRICS, reduce=_sum_all)
     assert np.all(r.status == STATUS_OK) and np.all(np.isfinite(r.values))
     assert np.isfinite(r.value) and np.all(np.isfinite(r.grad_gains)), r.grad_gains
     for k, v in r.grad_params.items():

@@ -85,11 +85,11 @@ def test_piecewise_gradient_is_one_reverse_pass_and_device_count_free(monkeypatc
     weights = (jnp.asarray(0.5), jnp.asarray(0.01))
     idx = T.train_indices(cfg)
     pieces = [
-        AD.Batch.of(cfg, c, idx[a:b], T.TRAIN_PIECE)
+        AD.Batch.of(cfg, c, idx[a:b], size=T.TRAIN_PIECE)
         for a, b in AD.chunk_ranges(len(idx), T.TRAIN_PIECE)
     ]
     value, grad = T._objective_and_grad(cp, pieces, names, weights)
-    one = AD.batch_metrics(cp, AD.Batch.of(cfg, c, idx), names, T.objective, weights)
+    one = AD.batch_metrics(cp, AD.Batch.of(cfg, c, idx), names, reduce=T.objective, weights=weights)
     assert value == pytest.approx(one.value, rel=1e-13)
     np.testing.assert_allclose(grad, one.grad_gains, rtol=1e-11, atol=1e-13 * np.abs(grad).max())
     assert np.all(grad != 0)

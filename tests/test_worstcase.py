@@ -71,7 +71,7 @@ def test_one_parameter_monotone_worst_case_is_the_bound():
     grid = box_grid(box, 5)
     f = grid_values(config, box, grid)
     assert np.all(np.diff(f) > 0), f  # the premise: monotone on [0.5, 0.7]
-    wc = W.worst_case(config, CTRL, METRIC, NO_MC, box)
+    wc = W.worst_case(config, CTRL, METRIC, mc_u=NO_MC, box=box)
     assert wc.x[0] == pytest.approx(0.7, abs=1e-12)
     assert box.faces(wc.x) == {"mu_y": "hi"}
     assert wc.value == pytest.approx(f[-1], rel=1e-9)  # the forward re-evaluation at the bound
@@ -90,7 +90,7 @@ def test_two_parameters_reach_the_grid_maximum():
     box = W.support_box(config)
     grid = box_grid(box, 7)
     g = grid_values(config, box, grid)
-    wc = W.worst_case(config, CTRL, METRIC, NO_MC, box)
+    wc = W.worst_case(config, CTRL, METRIC, mc_u=NO_MC, box=box)
     assert wc.value >= g.max() * (1 - 1e-9), (wc.value, g.max(), grid[np.argmax(g)], wc.x)
     # the reported value is the forward engine's, not the gradient code's
     assert wc.value == pytest.approx(grid_values(config, box, wc.x[None])[0], rel=1e-12)
@@ -124,7 +124,7 @@ def test_margin_bracket_against_forward_and_grid():
     nominal = grid_values(config, box, box.nominal[None])[0]
     top = grid_values(config, box, box.hi[None])[0]
     limit = nominal + 0.4 * (top - nominal)
-    m = W.margin(config, CTRL, METRIC, limit, box, NO_MC)
+    m = W.margin(config, CTRL, METRIC, limit=limit, box=box, mc_u=NO_MC)
     assert 0 < m.alpha_lo < m.alpha_hi < 1 and m.alpha_hi - m.alpha_lo <= W.ALPHA_TOL
     x_hi = np.array([m.at_hi.params[n] for n in box.names])
     assert grid_values(config, box, x_hi[None])[0] > limit  # violated at alpha_hi
@@ -138,7 +138,7 @@ def test_margin_bracket_against_forward_and_grid():
 
 def test_margin_meets_at_study_box_has_no_alpha_hi():
     config = load_study(study({"mu_y": {"uniform": [0.3, 0.7]}}))
-    m = W.margin(config, CTRL, METRIC, 1.0, W.support_box(config), NO_MC)
+    m = W.margin(config, CTRL, METRIC, limit=1.0, box=W.support_box(config), mc_u=NO_MC)
     assert m.alpha_lo == 1.0 and m.alpha_hi is None
     assert "alpha_hi" not in m.tree()["attrs"] and m.tree()["attrs"]["meets_at_study_box"]
 
