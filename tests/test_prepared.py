@@ -106,3 +106,33 @@ def test_run_study_prepares_its_config_once(short_study, tmp_path):
     assert set(entered["montecarlo.py"]) == {"prepare", "_prepare"}, entered
     assert entered["montecarlo.py"]["_prepare"] == 1
     assert entered["config.py"]["gains_of"] == len(cfg.controller_names), entered
+
+
+def test_the_engines_options_are_keyword_only():
+    """Past the data a public engine function computes with, its options are keyword-only;
+    the worst-case search and the margin take at most the study, controller and metric
+    positionally."""
+    import inspect
+
+    from ductjax import worstcase as W
+    from ductjax.rollout import rollout
+
+    def positional(f):
+        kinds = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+        return [p for p in inspect.signature(f).parameters.values() if p.kind in kinds]
+
+    for f in (
+        rollout,
+        mc.evaluate,
+        mc.run_samples,
+        mc.run_traces,
+        mc.run_nominal,
+        mc.run_chunk,
+        ad.Batch.of,
+        ad.Batch.of_draws,
+        ad.batch_metrics,
+    ):
+        with_default = [p.name for p in positional(f) if p.default is not p.empty]
+        assert not with_default, (f.__qualname__, with_default)
+    for f in (W.search, W.worst_case, W.margin):
+        assert [p.name for p in positional(f)] == ["config", "controller", "metric"], f
