@@ -20,6 +20,8 @@ import os
 import threading
 from pathlib import Path
 
+from ductjax.atomic import replacing
+
 __all__ = ["ENV", "cache_dir", "enable", "load_bytes", "save_bytes", "key_of"]
 
 ENV = "DUCTJAX_CACHE_DIR"
@@ -134,8 +136,6 @@ def save_bytes(name: str, payload: bytes) -> None:
     if folder is None:
         return
     try:
-        from ductjax.store import replacing
-
         folder.mkdir(parents=True, exist_ok=True)
         # One temporary per thread: the devices' threads may save the same program at once.
         with replacing(folder / name, f"-{threading.get_ident()}") as tmp:

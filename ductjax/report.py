@@ -1182,7 +1182,8 @@ def write_figures_and_page(
 
     ``processes``: how many processes draw the figures (see :func:`draw_in_processes`);
     None: one per core this process may run on."""
-    from ductjax.store import open_results, remove_stale_temporaries, replacing
+    from ductjax.atomic import remove_stale_temporaries, replacing
+    from ductjax.store import open_results
 
     if fmt not in FORMATS:
         raise StudyError(f"--format: must be one of {', '.join(FORMATS)}, got {fmt!r}")

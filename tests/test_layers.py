@@ -26,6 +26,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "controllers",
         "stats",
         "progress",
+        "atomic",
         "cache",
         "programs",
         "jaxsetup",
@@ -41,8 +42,6 @@ LAYERS: dict[str, tuple[str, ...]] = {
 }
 #: a lazy import inside a function that is allowed across layers, with the reason
 EXCEPTIONS = {
-    # the atomic replace of a cache entry is the results file's helper (one for the project)
-    ("cache", "store"),
     # ductjax.__version__ for the provenance attributes
     ("store", "ductjax"),
 }

@@ -117,7 +117,7 @@ def test_replacing_keeps_the_old_file_and_leaves_nothing_on_failure(tmp_path):
 
 
 def test_every_replace_in_the_package_goes_through_replacing():
-    """os.replace appears once in the package: inside store.replacing."""
+    """os.replace appears once in the package: inside atomic.replacing."""
     pkg = Path(__file__).resolve().parents[1] / "ductjax"
     hits = [
         (p.relative_to(pkg).as_posix(), n)
@@ -125,4 +125,4 @@ def test_every_replace_in_the_package_goes_through_replacing():
         for n, line in enumerate(p.read_text().splitlines(), 1)
         if "os.replace(" in line or "os.rename(" in line
     ]
-    assert [h[0] for h in hits] == ["store.py"], hits
+    assert [h[0] for h in hits] == ["atomic.py"], hits

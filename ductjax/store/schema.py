@@ -1,0 +1,274 @@
+"""The schema of a results file (docs/results-format.md, schema "ductjax-study/2"): the
+root attributes and the groups ``ductjax run`` writes (:func:`write_results`, the one writer
+of the layout), the provenance, and the study's writer lock."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime as _dt
+import fcntl
+import os
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from ductjax.atomic import remove_stale_temporaries, replacing
+from ductjax.config import StudyConfig, StudyError
+from ductjax.metrics import METRIC_NAMES, METRIC_UNITS
+from ductjax.params import PARAMETERS
+from ductjax.rollout import SIGNAL_NAMES, SIGNAL_UNITS
+
+SCHEMA = "ductjax-study/2"
+#: Older schemas that :func:`open_results` still reads. In "ductjax-study/1" the study had
+#: exactly the two built-in controllers and ``/summary/paired/<metric>`` was of
+#: backstepping − backstepping_ipd.
+READABLE_SCHEMAS = (SCHEMA, "ductjax-study/1")
+_COMPRESSION = dict(compression="gzip", compression_opts=4, shuffle=True)
+
+
+class ResultsError(StudyError):
+    """A results file that cannot be read as a ductjax study (exit status 2 at the CLI)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Provenance:
+    """Root attributes that are not the config: how and where the results were computed."""
+
+    ductjax_version: str
+    jax_version: str
+    backend: str
+    devices: int
+    wall_time_s: float
+    created: str = dataclasses.field(
+        default_factory=lambda: _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+    )
+
+
+@contextlib.contextmanager
+def _atomic_h5(path: Path) -> Iterator[h5py.File]:
+    """An h5py.File written at a temporary name and put in place by :func:`replacing`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with replacing(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            yield f
+
+
+def _os_error(path: Path, exc: OSError) -> ResultsError:
+    """The machine's refusal (read-only, not a folder, no space, ...) as a one-line error."""
+    where = exc.filename if exc.filename is not None else path
+    return ResultsError(f"{where}: cannot write {path}: {exc.strerror or exc}")
+
+
+#: The results files whose writer lock this process holds: the lock is re-entrant, so a
+#: command that holds it for its whole run can still write its group with write_group.
+_HELD: set[str] = set()
+
+
+@contextlib.contextmanager
+def writer_lock(out: str | os.PathLike) -> Iterator[Path]:
+    """Hold the exclusive writer's lock of the study whose results file is ``out``.
+
+    One lock covers ``out`` and ``<out>.partial/``: every command that writes a results file
+    holds it from before it computes until the file is written (run, simulate, and the
+    analysis commands through :func:`analysis`), and :func:`write_group` takes it while it
+    writes. The lock is an ``fcntl.flock`` on ``<out>.lock``, which holds the owner's pid; the
+    kernel drops it when its process dies however it dies, so a lock file left by a killed
+    process is simply taken over. Taking the lock also proves ``out``'s folder writable, and
+    clears the temporaries of dead writers. The lock file is removed on release.
+
+    Raises:
+        ResultsError: another live process holds the lock ("in use by process N"), or the
+            folder cannot be made or written (read-only, under /proc, a file in the way).
+    """
+    out = Path(out)
+    key = os.path.abspath(out)
+    if key in _HELD:  # this process holds it already (a command writing a group of its file)
+        yield out
+        return
+    lock = out.with_name(out.name + ".lock")
+    while True:
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise _os_error(out, exc) from exc
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise ResultsError(
+                f"{out}: in use by process {owner} (another ductjax command is writing this "
+                f"study); wait for it to finish, or give another --out"
+            ) from None
+        except OSError as exc:
+            os.close(fd)
+            raise _os_error(out, exc) from exc
+        # The previous owner may have removed the lock file between our open and our flock:
+        # then we hold a lock on a file nobody else can see, so try again on the new one.
+        try:
+            same = os.path.samestat(os.fstat(fd), os.stat(lock))
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        remove_stale_temporaries(out)
+        _HELD.add(key)
+        yield out
+    finally:
+        _HELD.discard(key)
+        # Unlink before unlocking, so a waiter that opened the old file sees the mismatch.
+        with contextlib.suppress(OSError):
+            os.unlink(lock)
+        os.close(fd)
+
+
+def write_root(f: h5py.File, config: StudyConfig, prov: Provenance, n_samples: int) -> None:
+    """The root attributes of docs/results-format.md."""
+    a = f.attrs
+    a["schema"] = SCHEMA
+    a["ductjax_version"] = prov.ductjax_version
+    a["jax_version"] = prov.jax_version
+    a["created"] = prov.created
+    a["config"] = config.to_toml()
+    a["seed"] = config.study.seed
+    a["n_samples"] = n_samples
+    a["dtype"] = config.study.dtype
+    a["backend"] = prov.backend
+    a["devices"] = prov.devices
+    a["wall_time_s"] = float(prov.wall_time_s)
+    # The controllers in study order (the first is the baseline) and their labels, so that a
+    # file reads without their code: HDF5 lists groups by name, not in study order.
+    ctrls = config.controllers()
+    a["controllers"] = np.array([c.name for c in ctrls], dtype=h5py.string_dtype())
+    a["controller_labels"] = np.array([c.label for c in ctrls], dtype=h5py.string_dtype())
+
+
+def write_nominal(f: h5py.File, nominal: Mapping[str, tuple[dict, dict]]) -> None:
+    """``/nominal/<controller>/``: signals as datasets, metrics as attributes."""
+    for ctrl, (metrics, signals) in nominal.items():
+        g = f.require_group(f"nominal/{ctrl}")
+        for name in SIGNAL_NAMES:
+            ds = g.create_dataset(name, data=np.asarray(signals[name]))
+            ds.attrs["units"] = SIGNAL_UNITS[name]
+        for name in METRIC_NAMES:
+            g.attrs[name] = np.asarray(metrics[name])
+
+
+def _write_signals(g: h5py.Group, signals: Mapping[str, np.ndarray]) -> None:
+    for name in SIGNAL_NAMES:
+        ds = g.create_dataset(name, data=np.asarray(signals[name]), **_COMPRESSION)
+        ds.attrs["units"] = SIGNAL_UNITS[name]
+
+
+def write_results(
+    f: h5py.File,
+    config: StudyConfig,
+    prov: Provenance,
+    n_samples: int,
+    *,
+    nominal: Mapping[str, tuple[dict, dict]] | None = None,
+    samples: Mapping[str, np.ndarray] | None = None,
+    metrics: Mapping[str, Mapping[str, np.ndarray]] | None = None,
+    summary: Mapping[str, Mapping[str, Mapping[str, float]]] | None = None,
+    paired: Mapping[str, Mapping[str, Mapping[str, float]]] | None = None,
+    groups: Mapping[str, Mapping[str, Any]] | None = None,
+) -> None:
+    """The one writer of the schema (docs/results-format.md): the root attributes and each
+    group that is given, with its units, into the new file ``f``.
+
+    ``nominal``: ``/nominal``; ``samples``: ``/samples``; ``metrics``: ``/metrics/<controller>``
+    (every metric of :data:`~ductjax.metrics.METRIC_NAMES`); ``summary`` and ``paired``: the
+    attributes of ``/summary/<controller>/<metric>`` and ``/summary/paired/<controller>/<metric>``;
+    ``groups``: further top-level groups as :func:`write_group` takes them."""
+    write_root(f, config, prov, n_samples)
+    if nominal is not None:
+        write_nominal(f, nominal)
+    if samples is not None:
+        write_samples(f, config, samples)
+    for c, ms in (metrics or {}).items():
+        for k in METRIC_NAMES:
+            ds = f.create_dataset(f"metrics/{c}/{k}", data=ms[k], **_COMPRESSION)
+            ds.attrs["units"] = METRIC_UNITS[k]
+    for c, ms in (summary or {}).items():
+        for k, stats in ms.items():
+            g = f.require_group(f"summary/{c}/{k}")
+            for sk, sv in stats.items():
+                g.attrs[sk] = sv
+    if paired:
+        f.require_group("summary/paired").attrs["baseline"] = config.controller_names[0]
+    for c, ms in (paired or {}).items():
+        for k, stats in ms.items():
+            g = f.require_group(f"summary/paired/{c}/{k}")
+            for sk, sv in stats.items():
+                g.attrs[sk] = sv
+    for name, tree in (groups or {}).items():
+        _write_tree(f.create_group(name), tree)
+
+
+def write_file(
+    path: str | os.PathLike,
+    config: StudyConfig,
+    prov: Provenance,
+    nominal: Mapping[str, tuple[dict, dict]],
+    n_samples: int = 0,
+) -> Path:
+    """Write a results file with the root attributes and ``/nominal`` only (``simulate``)."""
+    path = Path(path)
+    with _atomic_h5(path) as f:
+        write_results(f, config, prov, n_samples, nominal=nominal)
+    return path
+
+
+def provenance(wall_time_s: float) -> Provenance:
+    """This process's :class:`Provenance` for results computed in ``wall_time_s`` seconds."""
+    import jax
+
+    from ductjax import __version__, distributed
+
+    return Provenance(
+        ductjax_version=__version__,
+        jax_version=jax.__version__,
+        backend=jax.default_backend(),
+        devices=distributed.device_count(),
+        wall_time_s=wall_time_s,
+    )
+
+
+#: The top-level groups ``ductjax run`` writes; every other group of a results file is an
+#: analysis group, added by another command (docs/results-format.md).
+RUN_GROUPS = frozenset(
+    {"nominal", "samples", "metrics", "traces", "errors", "summary", "requirements"}
+)
+
+
+def _write_tree(g: h5py.Group, tree: Mapping[str, Any]) -> None:
+    for k, v in tree.items():
+        if k == "attrs":
+            for ak, av in v.items():
+                g.attrs[ak] = av
+        elif isinstance(v, Mapping):
+            _write_tree(g.create_group(k), v)
+        else:
+            arr = np.asarray(v)
+            if arr.dtype.kind in "UO":
+                g.create_dataset(k, data=arr.astype(object), dtype=h5py.string_dtype())
+            else:
+                g.create_dataset(k, data=arr)
+
+
+def write_samples(f: h5py.File, config: StudyConfig, samples: Mapping[str, np.ndarray]) -> None:
+    """``/samples/<parameter>`` with its units and distribution (docs/results-format.md)."""
+    units = {u.name: u for u in config.uncertainty}
+    for k, v in samples.items():
+        ds = f.create_dataset(f"samples/{k}", data=np.asarray(v))
+        ds.attrs["units"] = PARAMETERS[k].unit
+        ds.attrs["distribution"] = units[k].describe()
