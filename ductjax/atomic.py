@@ -1,5 +1,6 @@
 """The one way a file of the project is replaced (:func:`replacing`), and the clean-up of
-the temporaries a killed writer leaves (:func:`remove_stale_temporaries`).
+the temporaries a killed writer leaves (:func:`remove_stale_temporaries`), and the writer's
+lock of a study (:func:`writer_lock`, docs/model.md §10, "Who may replace what").
 
 A bottom-layer utility (docs/architecture.md): it imports no ductjax module, so the results
 file (:mod:`ductjax.store`), the compilation cache (:mod:`ductjax.cache`), the analysis
@@ -9,13 +10,19 @@ journals and the report all replace their files through it.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import glob
 import os
 import re
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["replacing", "remove_stale_temporaries"]
+__all__ = ["LockError", "replacing", "remove_stale_temporaries", "writer_lock"]
+
+
+class LockError(Exception):
+    """A writer's lock that cannot be taken: held by another live process, or its folder
+    cannot be made or written. The message is one line and names the file."""
 
 
 @contextlib.contextmanager
@@ -76,3 +83,78 @@ def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
             p.unlink(missing_ok=True)
             removed.append(p)
     return removed
+
+
+def _os_error(path: Path, exc: OSError) -> LockError:
+    """The machine's refusal (read-only, not a folder, no space, ...) as a one-line error."""
+    where = exc.filename if exc.filename is not None else path
+    return LockError(f"{where}: cannot write {path}: {exc.strerror or exc}")
+
+
+#: The results files whose writer lock this process holds: the lock is re-entrant, so a
+#: command that holds it for its whole run can still write its group (store.write_group).
+_HELD: set[str] = set()
+
+
+@contextlib.contextmanager
+def writer_lock(out: str | os.PathLike) -> Iterator[Path]:
+    """Hold the exclusive writer's lock of the study whose results file is ``out``.
+
+    One lock covers ``out`` and ``<out>.partial/``: every command that writes a results file
+    holds it from before it computes until the file is written (run, simulate, and the
+    analysis commands through :func:`ductjax.store.analysis`), and
+    :func:`ductjax.store.write_group` takes it while it writes. The lock is an
+    ``fcntl.flock`` on ``<out>.lock``, which holds the owner's pid; the kernel drops it when
+    its process dies however it dies, so a lock file left by a killed process is simply
+    taken over. Taking the lock also proves ``out``'s folder writable, and
+    clears the temporaries of dead writers. The lock file is removed on release.
+
+    Raises:
+        LockError: another live process holds the lock ("in use by process N"), or the
+            folder cannot be made or written (read-only, under /proc, a file in the way).
+    """
+    out = Path(out)
+    key = os.path.abspath(out)
+    if key in _HELD:  # this process holds it already (a command writing a group of its file)
+        yield out
+        return
+    lock = out.with_name(out.name + ".lock")
+    while True:
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise _os_error(out, exc) from exc
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise LockError(
+                f"{out}: in use by process {owner} (another ductjax command is writing this "
+                f"study); wait for it to finish, or give another --out"
+            ) from None
+        except OSError as exc:
+            os.close(fd)
+            raise _os_error(out, exc) from exc
+        # The previous owner may have removed the lock file between our open and our flock:
+        # then we hold a lock on a file nobody else can see, so try again on the new one.
+        try:
+            same = os.path.samestat(os.fstat(fd), os.stat(lock))
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        remove_stale_temporaries(out)
+        _HELD.add(key)
+        yield out
+    finally:
+        _HELD.discard(key)
+        # Unlink before unlocking, so a waiter that opened the old file sees the mismatch.
+        with contextlib.suppress(OSError):
+            os.unlink(lock)
+        os.close(fd)

@@ -101,3 +101,8 @@ def test_the_checker_sees_a_violation(tmp_path):
     bad.write_text("def f():\n    from ductjax.report import write_report\n")
     assert "report" in _imports(bad)
     assert _layer_of("report") > _layer_of("sensitivity")
+
+
+def test_the_atomic_replace_and_the_lock_import_no_ductjax_module():
+    """The bottom of the stack: cache, journal, store and report all use it."""
+    assert _imports(PACKAGE / "atomic.py") == set()

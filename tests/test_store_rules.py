@@ -10,7 +10,7 @@ from pathlib import Path
 import h5py
 import pytest
 
-from ductjax import load_study, run_study, store
+from ductjax import atomic, load_study, run_study, store
 from ductjax.commands import main as cli_main
 
 STUDY = """
@@ -126,3 +126,20 @@ def test_every_replace_in_the_package_goes_through_replacing():
         if "os.replace(" in line or "os.rename(" in line
     ]
     assert [h[0] for h in hits] == ["atomic.py"], hits
+
+
+def test_the_writer_lock_is_the_bottom_layer_s_and_the_store_refuses_with_a_results_error(
+    tmp_path,
+):
+    """ductjax.atomic holds the lock (importing no ductjax module); the store says its
+    refusal as a ResultsError, so that a command exits 2 with one line."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    out = blocker / "x.h5"  # its folder is a file: the lock cannot be taken
+    with pytest.raises(atomic.LockError, match=f"cannot write {out}"), atomic.writer_lock(out):
+        pass
+    with pytest.raises(store.ResultsError, match=f"cannot write {out}"), store.writer_lock(out):
+        pass
+    with atomic.writer_lock(tmp_path / "ok.h5"), store.writer_lock(tmp_path / "ok.h5"):
+        assert (tmp_path / "ok.h5.lock").exists()  # re-entrant across the two
+    assert not (tmp_path / "ok.h5.lock").exists()

@@ -7,7 +7,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime as _dt
-import fcntl
 import os
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -16,7 +15,8 @@ from typing import Any
 import h5py
 import numpy as np
 
-from ductjax.atomic import remove_stale_temporaries, replacing
+from ductjax import atomic
+from ductjax.atomic import replacing
 from ductjax.config import StudyConfig, StudyError
 from ductjax.metrics import METRIC_NAMES, METRIC_UNITS
 from ductjax.params import PARAMETERS
@@ -57,78 +57,22 @@ def _atomic_h5(path: Path) -> Iterator[h5py.File]:
             yield f
 
 
-def _os_error(path: Path, exc: OSError) -> ResultsError:
-    """The machine's refusal (read-only, not a folder, no space, ...) as a one-line error."""
-    where = exc.filename if exc.filename is not None else path
-    return ResultsError(f"{where}: cannot write {path}: {exc.strerror or exc}")
-
-
-#: The results files whose writer lock this process holds: the lock is re-entrant, so a
-#: command that holds it for its whole run can still write its group with write_group.
-_HELD: set[str] = set()
-
-
 @contextlib.contextmanager
 def writer_lock(out: str | os.PathLike) -> Iterator[Path]:
-    """Hold the exclusive writer's lock of the study whose results file is ``out``.
-
-    One lock covers ``out`` and ``<out>.partial/``: every command that writes a results file
-    holds it from before it computes until the file is written (run, simulate, and the
-    analysis commands through :func:`analysis`), and :func:`write_group` takes it while it
-    writes. The lock is an ``fcntl.flock`` on ``<out>.lock``, which holds the owner's pid; the
-    kernel drops it when its process dies however it dies, so a lock file left by a killed
-    process is simply taken over. Taking the lock also proves ``out``'s folder writable, and
-    clears the temporaries of dead writers. The lock file is removed on release.
+    """Hold the exclusive writer's lock of the study whose results file is ``out``
+    (:func:`ductjax.atomic.writer_lock`: one lock for ``out`` and ``<out>.partial/``,
+    re-entrant within a process, dropped by the kernel when its process dies).
 
     Raises:
         ResultsError: another live process holds the lock ("in use by process N"), or the
             folder cannot be made or written (read-only, under /proc, a file in the way).
     """
-    out = Path(out)
-    key = os.path.abspath(out)
-    if key in _HELD:  # this process holds it already (a command writing a group of its file)
-        yield out
-        return
-    lock = out.with_name(out.name + ".lock")
-    while True:
+    with contextlib.ExitStack() as held:
         try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as exc:
-            raise _os_error(out, exc) from exc
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            owner = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
-            os.close(fd)
-            raise ResultsError(
-                f"{out}: in use by process {owner} (another ductjax command is writing this "
-                f"study); wait for it to finish, or give another --out"
-            ) from None
-        except OSError as exc:
-            os.close(fd)
-            raise _os_error(out, exc) from exc
-        # The previous owner may have removed the lock file between our open and our flock:
-        # then we hold a lock on a file nobody else can see, so try again on the new one.
-        try:
-            same = os.path.samestat(os.fstat(fd), os.stat(lock))
-        except FileNotFoundError:
-            same = False
-        if same:
-            break
-        os.close(fd)
-    try:
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        remove_stale_temporaries(out)
-        _HELD.add(key)
-        yield out
-    finally:
-        _HELD.discard(key)
-        # Unlink before unlocking, so a waiter that opened the old file sees the mismatch.
-        with contextlib.suppress(OSError):
-            os.unlink(lock)
-        os.close(fd)
+            path = held.enter_context(atomic.writer_lock(out))
+        except atomic.LockError as exc:
+            raise ResultsError(str(exc)) from exc
+        yield path
 
 
 def write_root(f: h5py.File, config: StudyConfig, prov: Provenance, n_samples: int) -> None:
