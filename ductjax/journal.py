@@ -27,10 +27,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import h5py
-
 from ductjax.atomic import replacing
-from ductjax.store import _tree, _write_tree
+from ductjax.store import read_tree_file, write_tree_file
 
 __all__ = ["Journal"]
 
@@ -90,16 +88,12 @@ class Journal:
         path = self._path(unit)
         if not path.exists():
             return None
-        with h5py.File(path, "r") as f:
-            return _tree(f)
+        return read_tree_file(path)
 
     def save(self, unit: str, tree: Mapping[str, Any]) -> None:
         """Commit ``unit`` atomically: a mapping of dataset names to arrays, of sub-group
         names to nested mappings, ``"attrs"`` to attributes (as ``store.write_group``)."""
-        path = self._path(unit)
-        with replacing(path) as tmp:
-            with h5py.File(tmp, "w") as f:
-                _write_tree(f, tree)
+        write_tree_file(self._path(unit), tree)
 
     def remove(self) -> None:
         """Drop the folder (once the analysis's group is written)."""

@@ -106,3 +106,16 @@ def test_the_checker_sees_a_violation(tmp_path):
 def test_the_atomic_replace_and_the_lock_import_no_ductjax_module():
     """The bottom of the stack: cache, journal, store and report all use it."""
     assert _imports(PACKAGE / "atomic.py") == set()
+
+
+def test_h5py_is_imported_only_by_the_store():
+    """Every HDF5 read and write goes through ductjax/store/ (the journal's units too)."""
+    users = set()
+    for module, path in _modules():
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names = [node.module]
+            if any(n.split(".")[0] == "h5py" for n in names):
+                users.add(module)
+    assert users and all(m.split(".")[0] == "store" for m in users), sorted(users)

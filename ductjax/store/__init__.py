@@ -56,6 +56,7 @@ from ductjax.store.reader import (
     is_finished,
     open_results,
     read_config,
+    read_tree_file,
 )
 from ductjax.store.reader import (
     _tree as _tree,  # kept importable from here, as from the single module it was
@@ -72,6 +73,7 @@ from ductjax.store.schema import (
     write_results,
     write_root,
     write_samples,
+    write_tree_file,
     writer_lock,
 )
 from ductjax.store.schema import _write_tree as _write_tree
@@ -109,4 +111,6 @@ __all__ = [
     "has_metrics",
     "replace_nominal",
     "remove_stale_temporaries",
+    "read_tree_file",
+    "write_tree_file",
 ]

@@ -261,6 +261,13 @@ def _tree(g: h5py.Group) -> dict[str, Any]:
     return out
 
 
+def read_tree_file(path: str | os.PathLike) -> dict[str, Any]:
+    """The tree that :func:`~ductjax.store.schema.write_tree_file` wrote at ``path``
+    (datasets as numpy arrays, ``"attrs"`` holding the attributes)."""
+    with h5py.File(path, "r") as f:
+        return _tree(f)
+
+
 #: What a damaged file can make h5py or numpy raise while it is read.
 _READ_ERRORS = (
     OSError,

@@ -209,6 +209,14 @@ def _write_tree(g: h5py.Group, tree: Mapping[str, Any]) -> None:
                 g.create_dataset(k, data=arr)
 
 
+def write_tree_file(path: str | os.PathLike, tree: Mapping[str, Any]) -> None:
+    """A new HDF5 file at ``path`` holding ``tree`` (as :func:`write_group` takes it) at its
+    root, put in place atomically: the unit files of an analysis journal
+    (:mod:`ductjax.journal`)."""
+    with _atomic_h5(Path(path)) as f:
+        _write_tree(f, tree)
+
+
 def write_samples(f: h5py.File, config: StudyConfig, samples: Mapping[str, np.ndarray]) -> None:
     """``/samples/<parameter>`` with its units and distribution (docs/results-format.md)."""
     units = {u.name: u for u in config.uncertainty}
