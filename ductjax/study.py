@@ -33,6 +33,7 @@ __all__ = [
     "todo_ranges",
     "verdict_groups",
     "stop_check",
+    "study_draws",
 ]
 
 SUMMARY_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
@@ -587,3 +588,10 @@ def _chunk_results(
     idx, n_real, pad_to = distributed.share(start, stop, chunk)
     mine, _ = mc.run_chunk(config, config.controllers(), idx, pad_to=pad_to, batch_like=pad_to)
     return distributed.gather_to_0(mine, n_real), None
+
+
+def study_draws(config: StudyConfig) -> dict[str, np.ndarray]:
+    """Every Monte Carlo draw of ``config``'s study: parameter -> [n_samples], the
+    ``/samples`` of its results file (docs/model.md §8); what the store writes into a results
+    file it makes from nothing (``store.analysis(..., draws=study_draws)``)."""
+    return mc.draw_samples(config, np.arange(config.study.n_samples))

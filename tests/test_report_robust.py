@@ -236,11 +236,12 @@ def test_a_file_with_only_a_worst_case_says_it_holds_no_samples(plain, tmp_path,
     drawn /samples (n_samples of them, none simulated) and /worst_case. The page must not
     count Monte Carlo samples it does not hold."""
     from ductjax.store import ensure_study_file
+    from ductjax.study import study_draws
 
     _, src = plain
     done = ductjax.open_results(src)
     monkeypatch.chdir(tmp_path)  # no finished file of the study where it would look
-    path = ensure_study_file(done.config, tmp_path / "new.h5")
+    path = ensure_study_file(done.config, tmp_path / "new.h5", study_draws)
     write_group(path, "worst_case", synthetic_worst_case(done.nominal))
     res = ductjax.open_results(path)
     assert res.attrs["n_samples"] == 8 and len(res.samples["mu_y"]) == 8 and not res.metrics

@@ -8,10 +8,12 @@ import tomllib
 from pathlib import Path
 
 import h5py
+import numpy as np
 import pytest
 
 from ductjax import atomic, load_study, run_study, store
 from ductjax.commands import main as cli_main
+from ductjax.study import study_draws
 
 STUDY = """
 [study]
@@ -76,10 +78,42 @@ def test_a_new_out_file_gets_the_root_and_samples(finished):
     cfg = load_study(toml)
     new = out.with_name("new.h5")
     assert store.target_file(cfg, new, str(toml)) == new and not new.exists()
-    store.ensure_study_file(cfg, new)
+    store.ensure_study_file(cfg, new, study_draws)
     with h5py.File(new) as f, h5py.File(out) as g:
         assert f.attrs["schema"] == store.SCHEMA
         assert (f["samples/mu_x"][()] == g["samples/mu_x"][()]).all()
+
+
+def test_a_new_file_holds_the_draws_it_is_given_asked_for_only_when_it_must_be_drawn(
+    finished, tmp_path, monkeypatch
+):
+    """The store runs no engine: ensure_study_file writes the draws its caller gives, and
+    asks for them only for a file made from nothing."""
+    toml, out = finished
+    cfg = load_study(toml)
+    given = {"mu_x": np.array([0.081, 0.119, np.nextafter(0.1, 1.0), 0.1])}
+    asked = []
+
+    def draws(config):
+        asked.append(config.fingerprint())
+        return given
+
+    monkeypatch.chdir(tmp_path)  # no results/rules/rules.h5 here: the file is drawn
+    new = store.ensure_study_file(cfg, tmp_path / "drawn.h5", draws)
+    assert asked == [cfg.fingerprint()]
+    with h5py.File(new) as f:
+        assert f["samples/mu_x"][()].tobytes() == given["mu_x"].tobytes()
+        assert f.attrs["n_samples"] == 4 and "metrics" not in f
+    assert store.ensure_study_file(cfg, new, draws) == new and len(asked) == 1  # exists
+    with pytest.raises(TypeError, match="needs the study's draws"):
+        store.ensure_study_file(cfg, tmp_path / "none.h5", None)
+    own = cfg.default_out()
+    own.parent.mkdir(parents=True)
+    own.write_bytes(out.read_bytes())  # the study's own file: copied, nothing drawn
+    copied = store.ensure_study_file(cfg, tmp_path / "copied.h5", draws)
+    with h5py.File(copied) as f, h5py.File(out) as g:
+        assert f["samples/mu_x"][()].tobytes() == g["samples/mu_x"][()].tobytes()
+    assert len(asked) == 1
 
 
 def test_no_file_without_out_names_the_run_command(tmp_path):

@@ -78,12 +78,13 @@ def main(args: argparse.Namespace) -> int:
     from ductjax.config import load_study
     from ductjax.gsa import run_gsa
     from ductjax.progress import Progress
+    from ductjax.study import study_draws
 
     config = load_study(args.study)
     _check_flags(args)
     budget.check_command(config, args)  # before anything runs (docs/model.md §9)
     n = args.n_base
-    with store.analysis(config, args.out, args.study, group="gsa") as job:
+    with store.analysis(config, args.out, args.study, group="gsa", draws=study_draws) as job:
         t0 = time.perf_counter()
         # The finished Saltelli blocks of a killed run with the same settings (ductjax.journal)
         key = {

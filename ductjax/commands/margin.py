@@ -95,13 +95,14 @@ def main(args: argparse.Namespace) -> int:
     from ductjax.config import load_study
     from ductjax.margin import run_margins
     from ductjax.progress import Progress
+    from ductjax.study import study_draws
 
     if args.parameters < 0:
         raise StudyError(f"--parameters: must be >= 0, got {args.parameters!r}")
     config = load_study(args.study)
     ctrls, reqs = check_args(args, config), requirements_of(args, config)
     budget.check_command(config, args)  # before anything runs (docs/model.md §9)
-    with store.analysis(config, args.out, args.study, group="margin") as job:
+    with store.analysis(config, args.out, args.study, group="margin", draws=study_draws) as job:
         samples, metrics, extra = command_inputs(job)
         journal = open_journal(
             job,

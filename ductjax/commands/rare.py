@@ -53,11 +53,12 @@ def main(args: argparse.Namespace) -> int:
     from ductjax.config import load_study
     from ductjax.progress import Progress
     from ductjax.rare import format_rare, rare_tree, run_rare
+    from ductjax.study import study_draws
 
     config = load_study(args.study)
     ctrls = _controllers(args, config)
     budget.check_command(config, args)  # before anything runs (docs/model.md §9)
-    with store.analysis(config, args.out, args.study, group="rare") as job:
+    with store.analysis(config, args.out, args.study, group="rare", draws=study_draws) as job:
         # The finished subset levels of a killed run with the same settings (ductjax.journal);
         # the limits count, though the fingerprint leaves them out: they make the limit state
         key = {

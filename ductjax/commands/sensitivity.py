@@ -56,10 +56,13 @@ def main(args: argparse.Namespace) -> int:
     from ductjax.config import load_study
     from ductjax.progress import Progress
     from ductjax.sensitivity import compile_ahead, gain_sensitivity
+    from ductjax.study import study_draws
 
     config = load_study(args.study)
     budget.check_command(config, args)  # before anything runs (docs/model.md §9)
-    with store.analysis(config, args.out, args.study, group="sensitivity") as job:
+    with store.analysis(
+        config, args.out, args.study, group="sensitivity", draws=study_draws
+    ) as job:
         with Progress("sensitivity", quiet=args.quiet) as p:
             compile_ahead(config, config.controller_names)
             results = {c: gain_sensitivity(config, c, p) for c in config.controller_names}

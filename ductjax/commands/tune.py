@@ -48,11 +48,12 @@ def main(args: argparse.Namespace) -> int:
     from ductjax import budget, store
     from ductjax.config import load_study
     from ductjax.progress import Progress
+    from ductjax.study import study_draws
     from ductjax.tuning import gains_toml, tune
 
     config = load_study(args.study)
     budget.check_command(config, args)  # before anything runs (docs/model.md §9)
-    with store.analysis(config, args.out, args.study, group="tuning") as job:
+    with store.analysis(config, args.out, args.study, group="tuning", draws=study_draws) as job:
         # The finished descent steps of a killed run with the same settings (ductjax.journal)
         journal = open_journal(
             job, {"tuning": dataclasses.asdict(config.tuning)}, "tune", "descent steps"

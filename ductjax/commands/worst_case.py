@@ -160,12 +160,13 @@ def main(args: argparse.Namespace) -> int:
     from ductjax import budget, store
     from ductjax.config import load_study
     from ductjax.progress import Progress
+    from ductjax.study import study_draws
     from ductjax.worstcase import run_worst_case, worst_case_signals, worst_case_tree
 
     config = load_study(args.study)
     ctrls, metric = check_args(args, config), _metric_of(args, config)
     budget.check_command(config, args)  # before anything runs (docs/model.md §9)
-    with store.analysis(config, args.out, args.study, group="worst_case") as job:
+    with store.analysis(config, args.out, args.study, group="worst_case", draws=study_draws) as job:
         samples, metrics, _ = command_inputs(job)
         journal = open_journal(
             job, {"controllers": ctrls, "metric": metric}, {"samples": samples, "metrics": metrics}

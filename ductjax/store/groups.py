@@ -220,21 +220,30 @@ def locked_target(
         yield target_file(config, out, study_arg)
 
 
-def ensure_study_file(config: StudyConfig, path: str | os.PathLike) -> Path:
+def ensure_study_file(
+    config: StudyConfig,
+    path: str | os.PathLike,
+    draws: Callable[[StudyConfig], Mapping[str, np.ndarray]] | None,
+) -> Path:
     """Make ``path`` (chosen by :func:`target_file`) if it does not exist: the root attributes
     and ``/samples``, copied from the study's own results file when that is of this study,
-    else drawn here (so that a group written to it reads alone)."""
+    else ``draws(config)``, the study's samples (parameter -> [n_samples], as
+    :func:`ductjax.study.study_draws` gives them), so that a group written to it reads alone.
+    ``draws`` is called only then: the store runs no engine of its own.
+
+    Raises:
+        TypeError: the file must be drawn and ``draws`` is None.
+    """
     path = Path(path)
     if path.exists():
         return path
     src = config.default_out()
     if is_finished(src) and read_config(src).fingerprint() == config.fingerprint():
         copy_study_core(src, path)
+    elif draws is None:
+        raise TypeError(f"{path}: a new results file needs the study's draws (none given)")
     else:
-        from ductjax.montecarlo import draw_samples
-
-        draws = draw_samples(config, np.arange(config.study.n_samples))
-        write_study_core(path, config, provenance(0.0), draws)
+        write_study_core(path, config, provenance(0.0), draws(config))
     return path
 
 
@@ -248,12 +257,21 @@ class AnalysisJob:
         group: the top-level group the command writes ("worst_case", "margin", ...).
         rewritten: whether :meth:`write` changed the file (False while it has not, and when
             the group came out as the file held it).
+        draws: the study's samples for a target made from nothing (:func:`ensure_study_file`).
     """
 
-    def __init__(self, config: StudyConfig, target: Path, group: str) -> None:
+    def __init__(
+        self,
+        config: StudyConfig,
+        target: Path,
+        group: str,
+        *,
+        draws: Callable[[StudyConfig], Mapping[str, np.ndarray]] | None = None,
+    ) -> None:
         self.config = config
         self.target = target
         self.group = group
+        self.draws = draws
         self.rewritten = False
         self._journals: list[Journal] = []
 
@@ -293,7 +311,7 @@ class AnalysisJob:
             The group as the file now holds it (as :attr:`Results.extra` reads it).
         """
         tree = dict(trees) if attrs is None else dict(trees) | {"attrs": dict(attrs)}
-        ensure_study_file(self.config, self.target)
+        ensure_study_file(self.config, self.target, self.draws)
         self.rewritten = _put_group(
             self.target, self.group, tree, merge=self.config.controller_names
         )
@@ -311,19 +329,24 @@ def analysis(
     *,
     group: str,
     need_file: bool = False,
+    draws: Callable[[StudyConfig], Mapping[str, np.ndarray]] | None = None,
 ) -> Iterator[AnalysisJob]:
     """The one writer of every analysis command (sensitivity, tune, gsa, verify, worst-case,
     margin, rare): the study's writer lock held from before the command computes until its
     group is written, the target (:func:`target_file`) checked before the lock is taken and
     again under it, so that the group lands only in a file of the same study::
 
-        with store.analysis(config, args.out, args.study, group="worst_case") as job:
+        with store.analysis(
+            config, args.out, args.study, group="worst_case", draws=study_draws
+        ) as job:
             results = job.results()           # the target's samples and metrics, or None
             journal = job.journal({...})      # the command's settings
             trees = compute(...)
             job.write(trees)                  # {controller: subtree} merged into /worst_case
 
-    ``need_file``: the target must exist (``verify`` reads its metrics).
+    ``need_file``: the target must exist (``verify`` reads its metrics). ``draws``: the
+    study's samples, for a target made from nothing (:func:`ensure_study_file`;
+    :func:`ductjax.study.study_draws`).
 
     Raises:
         ResultsError: the target is refused (:func:`target_file`), missing with
@@ -339,7 +362,7 @@ def analysis(
 
     check(target_file(config, out, study_arg))  # before the lock makes its folder
     with locked_target(config, out, study_arg) as target:
-        yield AnalysisJob(config, check(target), group)
+        yield AnalysisJob(config, check(target), group, draws=draws)
 
 
 def inputs_unchanged(
