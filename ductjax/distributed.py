@@ -25,6 +25,7 @@ import jax
 import numpy as np
 
 from ductjax.config import StudyError
+from ductjax.jaxsetup import device_count  # re-exported: the devices of a study
 
 __all__ = [
     "initialize",
@@ -93,11 +94,6 @@ def initialize(
             f"up ({exc}); give --coordinator, --num-processes and --process-id"
         ) from exc
     return jax.process_count() > 1
-
-
-def device_count() -> int:
-    """How many devices compute a study: local devices × processes (root attr ``devices``)."""
-    return jax.local_device_count() * jax.process_count()
 
 
 def share(start: int, stop: int, chunk: int) -> tuple[np.ndarray, int, int]:

@@ -15,7 +15,7 @@ import warnings
 
 import jax
 
-__all__ = ["PrecisionError", "configure", "require_x64"]
+__all__ = ["PrecisionError", "configure", "device_count", "require_x64"]
 
 
 class PrecisionError(RuntimeError):
@@ -38,6 +38,11 @@ def require_x64() -> None:
     """Raise :class:`PrecisionError` unless ``jax_enable_x64`` is on (a config read)."""
     if not jax.config.jax_enable_x64:
         raise PrecisionError(_PRECISION_MESSAGE)
+
+
+def device_count() -> int:
+    """How many devices compute a study: local devices × processes (root attr ``devices``)."""
+    return jax.local_device_count() * jax.process_count()
 
 
 def usable_cores() -> int:

@@ -40,11 +40,6 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "figures": ("plots", "report"),
     "commands": ("commands", "__main__"),
 }
-#: a lazy import inside a function that is allowed across layers, with the reason
-EXCEPTIONS = {
-    # ductjax.__version__ for the provenance attributes
-    ("store", "ductjax"),
-}
 
 
 def _layer_of(module: str) -> int:
@@ -56,14 +51,15 @@ def _layer_of(module: str) -> int:
 
 
 def _imports(path: Path) -> set[str]:
-    """The ductjax modules (relative names) that ``path`` imports anywhere in it."""
+    """The ductjax modules (relative names) that ``path`` imports anywhere in it.
+
+    ``from ductjax import __version__`` is none: it reads an attribute of the package, which
+    Python has imported before any of its modules."""
     out = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             if node.module == "ductjax":
                 out |= {a.name for a in node.names if a.name != "__version__"}
-                if any(a.name == "__version__" for a in node.names):
-                    out.add("ductjax")
             elif node.module.startswith("ductjax."):
                 out.add(node.module.removeprefix("ductjax."))
         elif isinstance(node, ast.Import):
@@ -88,8 +84,6 @@ def test_module_imports_only_its_layer_and_below(module, path):
     mine = _layer_of(module)
     names = list(LAYERS)
     for imported in sorted(_imports(path)):
-        if imported == "ductjax" or (module.split(".")[0], imported.split(".")[0]) in EXCEPTIONS:
-            continue
         theirs = _layer_of(imported)
         assert theirs <= mine, (
             f"ductjax.{module} ({names[mine]}) imports ductjax.{imported} ({names[theirs]})"
@@ -119,3 +113,16 @@ def test_h5py_is_imported_only_by_the_store():
             if any(n.split(".")[0] == "h5py" for n in names):
                 users.add(module)
     assert users and all(m.split(".")[0] == "store" for m in users), sorted(users)
+
+
+def test_the_store_runs_no_engine():
+    """The results file reads and writes; it is given what the engine computes (the draws of
+    ensure_study_file), so it imports no module of the engine's layer: only the results file's
+    own and those below the engine."""
+    engine, results = list(LAYERS).index("engine"), list(LAYERS).index("results file")
+    for module, path in _modules():
+        if _layer_of(module) == results:
+            for imported in _imports(path):
+                assert _layer_of(imported) in (*range(engine), results), (
+                    f"ductjax.{module} imports ductjax.{imported}"
+                )

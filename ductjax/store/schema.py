@@ -176,13 +176,14 @@ def provenance(wall_time_s: float) -> Provenance:
     """This process's :class:`Provenance` for results computed in ``wall_time_s`` seconds."""
     import jax
 
-    from ductjax import __version__, distributed
+    from ductjax import __version__
+    from ductjax.jaxsetup import device_count
 
     return Provenance(
         ductjax_version=__version__,
         jax_version=jax.__version__,
         backend=jax.default_backend(),
-        devices=distributed.device_count(),
+        devices=device_count(),
         wall_time_s=wall_time_s,
     )
 
