@@ -235,7 +235,8 @@ def run_study(
     # directory and the results file, and tells the others which chunks remain; it alone
     # holds the writer lock, for the whole run.
     lead, several = jax.process_index() == 0, jax.process_count() > 1
-    budget.check(config, force=force, out=out)  # before anything is written (docs/model.md §9)
+    if not force:  # `ductjax run` judged it before any process connected, and gives force
+        budget.check(config, out=out)  # before anything is written (docs/model.md §9)
 
     with contextlib.ExitStack() as held:
         try:

@@ -308,6 +308,22 @@ def test_running_out_of_memory_in_xla_is_one_line(tmp_path, capsys, monkeypatch)
         commands.main(["run", str(f)])
 
 
+def test_run_judges_the_study_once(tmp_path, capsys, monkeypatch):
+    """`ductjax run` checks the size before any process connects, and run_study, given
+    force, does not check it again."""
+    judged = []
+    real = budget.estimate
+    monkeypatch.setattr(budget, "estimate", lambda *a, **k: judged.append(a) or real(*a, **k))
+    monkeypatch.setattr(mc, "evaluate", _must_not_run)
+    f = tmp_path / "s.toml"
+    f.write_text('[study]\nname = "once"\n')
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")  # the results file's folder is a file: run stops at its lock
+    code, err = _main(capsys, "run", f, "--out", blocker / "x.h5", "--no-report")
+    _one_line_error(code, err, "cannot write")
+    assert len(judged) == 1
+
+
 def test_force_runs_a_study_over_the_limits(monkeypatch, tmp_path):
     monkeypatch.setattr(budget, "MAX_SECONDS", 1e-9)
     cfg = load_study(
