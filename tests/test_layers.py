@@ -126,3 +126,29 @@ def test_the_store_runs_no_engine():
                 assert _layer_of(imported) in (*range(engine), results), (
                     f"ductjax.{module} imports ductjax.{imported}"
                 )
+
+
+def import_graph(width: int = 100) -> str:
+    """The import graph in layers, as docs/architecture.md shows it: each module (those with
+    the same imports on one line) and the ductjax modules it imports.
+    ``python tests/test_layers.py`` prints it."""
+    import textwrap
+
+    graph = {m: sorted(_imports(p) - {m}) for m, p in _modules()}
+    lines = []
+    for i, layer in enumerate(LAYERS):
+        same: dict[tuple[str, ...], list[str]] = {}
+        for m, imported in graph.items():
+            if _layer_of(m) == i:
+                same.setdefault(tuple(imported), []).append(m)
+        for imported, mods in sorted(same.items(), key=lambda kv: kv[1]):
+            head = f"{layer if not lines or lines[-1][0] != layer else '':14s}"
+            text = f"{', '.join(mods)}: {', '.join(imported) or 'nothing'}"
+            lines.append(
+                (layer, textwrap.fill(text, width, initial_indent=head, subsequent_indent=" " * 18))
+            )
+    return "\n".join(line for _, line in lines)
+
+
+if __name__ == "__main__":
+    print(import_graph())

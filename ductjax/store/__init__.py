@@ -27,7 +27,9 @@ way to call it):
   pandas and xarray, the small readers;
 - :mod:`ductjax.store.groups`: :func:`write_group`, the file a command writes into
   (:func:`target_file`, :func:`ensure_study_file`), :func:`analysis`;
-- :mod:`ductjax.store.partial`: :class:`PartialStore`, a study in progress.
+- :mod:`ductjax.store.partial`: :class:`PartialStore`, a study in progress;
+- :mod:`ductjax.store.journal`: the :class:`~ductjax.journal.Journal` of an analysis in
+  progress (imported as ``ductjax.journal``).
 
 The atomic replace itself is :mod:`ductjax.atomic`'s, shared with the cache and the report.
 """

@@ -11,13 +11,14 @@ import io
 import os
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import h5py
 import numpy as np
 
 from ductjax.atomic import replacing
 from ductjax.config import StudyConfig
+from ductjax.store.journal import Journal
 from ductjax.store.partial import controller_code
 from ductjax.store.reader import (
     Results,
@@ -38,9 +39,6 @@ from ductjax.store.schema import (
     write_results,
     writer_lock,
 )
-
-if TYPE_CHECKING:
-    from ductjax.journal import Journal
 
 
 def _rewrite(path: Path, name: str, write: Callable[[h5py.File, h5py.File], None]) -> None:
@@ -285,8 +283,6 @@ class AnalysisJob:
         .partial/``), keyed by the study's fingerprint and ``settings`` (everything else the
         units depend on: the command's flags, its study section); removed by :meth:`write`
         once the group is written."""
-        from ductjax.journal import Journal
-
         key = {"fingerprint": self.config.fingerprint(), **settings}
         code = controller_code(self.config)
         if code:  # a user controller edited since a kill: its units are not mixed in
