@@ -34,6 +34,7 @@ __all__ = [
     "todo_ranges",
     "verdict_groups",
     "stop_check",
+    "study_draws",
 ]
 
 #: The bootstrap streams of /summary/paired: ``[seed, PAIRED_STREAM, metric stream(, k)]``
@@ -244,7 +245,8 @@ def run_study(
     # directory and the results file, and tells the others which chunks remain; it alone
     # holds the writer lock, for the whole run.
     lead, several = jax.process_index() == 0, jax.process_count() > 1
-    budget.check(config, force=force, out=out)  # before anything is written (docs/model.md §9)
+    if not force:  # `ductjax run` judged it before any process connected, and gives force
+        budget.check(config, out=out)  # before anything is written (docs/model.md §9)
 
     with contextlib.ExitStack() as held:
         try:
@@ -599,3 +601,10 @@ def _chunk_results(
     idx, n_real, pad_to = distributed.share(start, stop, chunk)
     mine, _ = mc.run_chunk(engine, engine.controllers, idx, pad_to=pad_to, batch_like=pad_to)
     return distributed.gather_to_0(mine, n_real), None
+
+
+def study_draws(config: StudyConfig) -> dict[str, np.ndarray]:
+    """Every Monte Carlo draw of ``config``'s study: parameter -> [n_samples], the
+    ``/samples`` of its results file (docs/model.md §8); what the store writes into a results
+    file it makes from nothing (``store.analysis(..., draws=study_draws)``)."""
+    return mc.draw_samples(config, np.arange(config.study.n_samples))
