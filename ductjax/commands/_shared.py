@@ -4,6 +4,7 @@ a study's results file, and the figures of such a group."""
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +15,9 @@ __all__ = [
     "add_force_argument",
     "add_study_arguments",
     "add_target_arguments",
+    "AnalysisRun",
     "open_journal",
+    "run_analysis",
     "write_group_figures",
 ]
 
@@ -63,16 +66,92 @@ def write_group_figures(config: Any, group: str, tree: dict[str, Any], out_dir: 
         print(f"wrote {f}")
 
 
-def open_journal(job: Any, settings: dict[str, Any], command: str, what: str) -> Any:
+class AnalysisRun:
+    """What the compute step of an analysis command is given by :func:`run_analysis`: its
+    arguments, the study, the writer's job (:func:`ductjax.store.analysis`, under the study's
+    lock) and the progress display; and what it leaves for the write: the path the
+    "wrote" line names (``written``, default ``/<group>``) and the side files to write
+    after the group (``files``: path -> text, as ``tune``'s gains snippet). After the write,
+    ``tree`` is the group as the file holds it (merged), for the command's ``format``.
+
+    Attributes:
+        args, config, job, progress: the command's arguments, the study, the job, the display.
+        checked: what the command's ``check`` returned (its controllers, metric, ...).
+    """
+
+    def __init__(self, args: argparse.Namespace, config: Any, job: Any, checked: Any) -> None:
+        self.args, self.config, self.job, self.checked = args, config, job, checked
+        self.progress: Any = None
+        self.written = f"/{job.group}"
+        self.files: dict[Path, str] = {}
+        self.tree: dict[str, Any] = {}  # the group as the file holds it after the write
+
+    def journal(self, settings: dict[str, Any], what: str) -> Any:
+        """:func:`open_journal` of this run's job, its stderr line naming the command."""
+        return open_journal(self.job, settings, command=self.args.command, what=what)
+
+
+def run_analysis(
+    args: argparse.Namespace,
+    *,
+    group: str,
+    compute: Callable[[AnalysisRun], tuple[Mapping[str, Any], Any]],
+    format: Callable[[Any, AnalysisRun], str],
+    check: Callable[[argparse.Namespace, Any], Any] | None = None,
+    figures: bool = False,
+) -> int:
+    """The one writer of every analysis command (docs/results-format.md, "How an analysis
+    command writes its group"): load the study, ``check(args, config)`` its flags (a
+    StudyError before anything runs), judge its size (:func:`ductjax.budget.check_command`),
+    then under the study's writer lock (:func:`ductjax.store.analysis`: the target's
+    fingerprint checked there) ``compute(run)`` -> (trees, result), merge ``trees`` into
+    ``/<group>`` of the file as it is at the write (made if absent; the other controllers'
+    members are kept) and write the side files; then print ``format(result, run)``, the
+    "wrote" lines and, with ``figures``, draw the group's figures. Returns the exit status 0.
+    """
+    from ductjax import budget, store
+    from ductjax.config import load_study
+    from ductjax.progress import Progress
+
+    config = load_study(args.study)
+    checked = None if check is None else check(args, config)
+    budget.check_command(config, args)  # before anything runs (docs/model.md §9)
+    with store.analysis(config, args.out, args.study, group=group) as job:
+        run = AnalysisRun(args, config, job, checked)
+        with Progress(args.command, quiet=args.quiet) as run.progress:
+            trees, result = compute(run)
+        run.tree = job.write(trees)
+        for path, text in run.files.items():
+            path.write_text(text)
+    print(format(result, run))
+    print(f"wrote {run.written} to {job.target}")
+    for path in run.files:
+        print(f"wrote {path}")
+    if figures:
+        write_group_figures(config, group, run.tree, job.target.parent)
+    return 0
+
+
+def open_journal(job: Any, settings: dict[str, Any], *, command: str, what: str) -> Any:
     """The opened :class:`ductjax.journal.Journal` of an analysis ``job``
     (:func:`ductjax.store.analysis`) keyed by ``settings`` (and the study's fingerprint): the
     units a killed run of the same command with the same key committed are kept, and one
-    stderr line says so ("resuming tune: 12 finished descent steps"). The job's write
+    stderr line says so ("resuming tune: 12 finished descent steps"; a search's ascent in
+    progress, ``<unit>.ascent``, is said apart, and the helper units of worst-case and margin,
+    ``<unit>.nominal`` and the cross-table rows ``cross.*``, are not counted). The job's write
     removes it."""
     import sys
 
     journal = job.journal(settings)
-    n = len(journal.units())
-    if n:
-        print(f"resuming {command}: {n} finished {what}", file=sys.stderr)
+    units = journal.units()
+    if units:
+        ascents = sum(u.endswith(".ascent") for u in units)
+        n = sum(
+            not u.endswith((".ascent", ".nominal")) and not u.startswith("cross.") for u in units
+        )
+        print(
+            f"resuming {command}: {n} finished {what}"
+            + (f", {ascents} ascent(s) in progress" if ascents else ""),
+            file=sys.stderr,
+        )
     return journal

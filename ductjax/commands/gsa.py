@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from ductjax.commands._shared import add_force_argument, open_journal
+from ductjax.commands._shared import AnalysisRun, add_force_argument, run_analysis
 from ductjax.progress import add_quiet_argument
 
 __all__ = ["HELP", "add_arguments", "main", "format_gsa"]
@@ -59,7 +59,7 @@ def format_gsa(results: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def _check_flags(args: argparse.Namespace) -> None:
+def _check_flags(args: argparse.Namespace, config: Any = None) -> None:
     from ductjax.config import StudyError
     from ductjax.metrics import METRIC_NAMES
 
@@ -71,35 +71,35 @@ def _check_flags(args: argparse.Namespace) -> None:
         raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {allowed})")
 
 
-def main(args: argparse.Namespace) -> int:
+def _compute(run: AnalysisRun) -> tuple[dict, tuple[dict, float]]:
+    """The Sobol indices of every controller: the ``/gsa`` trees, and the results with the
+    start time."""
     import time
 
-    from ductjax import budget, store
-    from ductjax.config import load_study
     from ductjax.gsa import run_gsa
-    from ductjax.progress import Progress
 
-    config = load_study(args.study)
-    _check_flags(args)
-    budget.check_command(config, args)  # before anything runs (docs/model.md §9)
-    n = args.n_base
-    with store.analysis(config, args.out, args.study, group="gsa") as job:
-        t0 = time.perf_counter()
-        # The finished Saltelli blocks of a killed run with the same settings (ductjax.journal)
-        key = {
-            "n_base": n,
-            "metric": args.metric,
-            "controllers": list(config.controller_names),
-            "chunk_size": config.study.chunk_size,  # the size of a block
-        }
-        journal = open_journal(job, key, "gsa", "Saltelli blocks")
-        with Progress("gsa", quiet=args.quiet) as p:
-            results = run_gsa(config, n, args.metric, p, journal=journal)
-        job.write({c: dict(r) for c, r in results.items()})
-    print(
-        f"study {config.name}: global sensitivity, {time.perf_counter() - t0:.1f} s "
-        f"(every run on the nominal disturbance sequence)"
+    args, config, t0 = run.args, run.config, time.perf_counter()
+    # The finished Saltelli blocks of a killed run with the same settings (ductjax.journal)
+    key = {
+        "n_base": args.n_base,
+        "metric": args.metric,
+        "controllers": list(config.controller_names),
+        "chunk_size": config.study.chunk_size,  # the size of a block
+    }
+    journal = run.journal(key, "Saltelli blocks")
+    results = run_gsa(config, args.n_base, args.metric, run.progress, journal=journal)
+    return {c: dict(r) for c, r in results.items()}, (results, t0)
+
+
+def _format(shown: tuple[dict, float], run: AnalysisRun) -> str:
+    import time
+
+    results, t0 = shown
+    return (
+        f"study {run.config.name}: global sensitivity, {time.perf_counter() - t0:.1f} s "
+        f"(every run on the nominal disturbance sequence)\n" + format_gsa(results)
     )
-    print(format_gsa(results))
-    print(f"wrote /gsa to {job.target}")
-    return 0
+
+
+def main(args: argparse.Namespace) -> int:
+    return run_analysis(args, group="gsa", compute=_compute, format=_format, check=_check_flags)

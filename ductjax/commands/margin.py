@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from ductjax.commands._shared import add_force_argument, add_target_arguments
+from ductjax.commands._shared import add_force_argument, add_target_arguments, run_analysis
 from ductjax.config import StudyError
 from ductjax.margin import N_PER_PARAMETER
 
@@ -89,42 +89,45 @@ def add_arguments(p: Any) -> None:
     add_force_argument(p)
 
 
-def main(args: argparse.Namespace) -> int:
-    from ductjax import budget, store
-    from ductjax.commands.worst_case import check_args, command_inputs, open_journal
-    from ductjax.config import load_study
-    from ductjax.margin import run_margins
-    from ductjax.progress import Progress
+def _checked(args: Any, config: Any) -> tuple[tuple[str, ...], dict[str, float]]:
+    """The controllers and the requirements (metric -> limit) to bracket; bad flags raise
+    StudyError before anything runs."""
+    from ductjax.commands.worst_case import check_args
 
     if args.parameters < 0:
         raise StudyError(f"--parameters: must be >= 0, got {args.parameters!r}")
-    config = load_study(args.study)
-    ctrls, reqs = check_args(args, config), requirements_of(args, config)
-    budget.check_command(config, args)  # before anything runs (docs/model.md §9)
-    with store.analysis(config, args.out, args.study, group="margin") as job:
-        samples, metrics, extra = command_inputs(job)
-        journal = open_journal(
-            job,
-            {"controllers": ctrls, "requirements": reqs, "parameters": args.parameters},
-            {
-                "samples": samples,
-                "metrics": metrics,
-                "seeds": {g: extra.get(g, {}) for g in ("worst_case", "gsa")},
-            },
-        )
-        with Progress("margin", quiet=args.quiet) as prog:
-            rows, per, ranking, trees = run_margins(
-                config,
-                ctrls,
-                reqs,
-                samples,
-                metrics,
-                extra,
-                args.parameters,
-                prog,
-                journal=journal,
-            )
-        job.write(trees)
-    print(format_margins(rows, per, ranking))
-    print(f"wrote /margin to {job.target}")
-    return 0
+    return check_args(args, config), requirements_of(args, config)
+
+
+def _compute(run: Any) -> tuple[dict, tuple]:
+    """The margins of each controller of ``run.checked``: the ``/margin`` trees and what the
+    table prints."""
+    from ductjax.commands.worst_case import command_inputs, search_journal
+    from ductjax.margin import run_margins
+
+    (ctrls, reqs), n_params = run.checked, run.args.parameters
+    samples, metrics, extra = command_inputs(run.job)
+    journal = search_journal(
+        run,
+        {"controllers": ctrls, "requirements": reqs, "parameters": n_params},
+        {
+            "samples": samples,
+            "metrics": metrics,
+            "seeds": {g: extra.get(g, {}) for g in ("worst_case", "gsa")},
+        },
+        "bisection steps",
+    )
+    rows, per, ranking, trees = run_margins(
+        run.config, ctrls, reqs, samples, metrics, extra, n_params, run.progress, journal=journal
+    )
+    return trees, (rows, per, ranking)
+
+
+def main(args: argparse.Namespace) -> int:
+    return run_analysis(
+        args,
+        group="margin",
+        compute=_compute,
+        format=lambda shown, _: format_margins(*shown),
+        check=_checked,
+    )

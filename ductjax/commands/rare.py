@@ -8,7 +8,12 @@ import argparse
 import dataclasses
 from typing import Any
 
-from ductjax.commands._shared import add_force_argument, add_target_arguments, open_journal
+from ductjax.commands._shared import (
+    AnalysisRun,
+    add_force_argument,
+    add_target_arguments,
+    run_analysis,
+)
 from ductjax.config import StudyError
 
 __all__ = ["HELP", "add_arguments", "main"]
@@ -48,29 +53,30 @@ def _controllers(args: argparse.Namespace, config: Any) -> list[str]:
     return ctrls
 
 
-def main(args: argparse.Namespace) -> int:
-    from ductjax import budget, store
-    from ductjax.config import load_study
-    from ductjax.progress import Progress
-    from ductjax.rare import format_rare, rare_tree, run_rare
+def _compute(run: AnalysisRun) -> tuple[dict, None]:
+    """Subset simulation of each controller of ``run.checked``: the ``/rare`` tree."""
+    from ductjax.rare import rare_tree, run_rare
 
-    config = load_study(args.study)
-    ctrls = _controllers(args, config)
-    budget.check_command(config, args)  # before anything runs (docs/model.md §9)
-    with store.analysis(config, args.out, args.study, group="rare") as job:
-        # The finished subset levels of a killed run with the same settings (ductjax.journal);
-        # the limits count, though the fingerprint leaves them out: they make the limit state
-        key = {
-            "rare": dataclasses.asdict(config.rare),
-            "limits": list(config.requirements.limits),
-            "controllers": ctrls,
-        }
-        journal = open_journal(job, key, "rare", "subset levels")
-        results, secs = {}, {}
-        with Progress("rare", quiet=args.quiet) as shown:
-            for c in ctrls:
-                results[c], secs[c] = run_rare(config, c, shown, journal=journal)
-        tree = job.write(rare_tree(config, results, secs))
-    print(format_rare(tree))
-    print(f"wrote /rare to {job.target}")
-    return 0
+    config, ctrls = run.config, run.checked
+    # The finished subset levels of a killed run with the same settings (ductjax.journal);
+    # the limits count, though the fingerprint leaves them out: they make the limit state
+    key = {
+        "rare": dataclasses.asdict(config.rare),
+        "limits": list(config.requirements.limits),
+        "controllers": ctrls,
+    }
+    journal = run.journal(key, "subset levels")
+    results, secs = {}, {}
+    for c in ctrls:
+        results[c], secs[c] = run_rare(config, c, run.progress, journal=journal)
+    return rare_tree(config, results, secs), None
+
+
+def _format(_: None, run: AnalysisRun) -> str:
+    from ductjax.rare import format_rare
+
+    return format_rare(run.tree)  # the group as written: every controller it holds
+
+
+def main(args: argparse.Namespace) -> int:
+    return run_analysis(args, group="rare", compute=_compute, format=_format, check=_controllers)

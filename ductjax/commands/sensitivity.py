@@ -8,7 +8,7 @@ import argparse
 
 import numpy as np
 
-from ductjax.commands._shared import add_analysis_arguments, write_group_figures
+from ductjax.commands._shared import AnalysisRun, add_analysis_arguments, run_analysis
 from ductjax.config import StudyConfig
 from ductjax.sensitivity import GainSensitivity
 
@@ -51,21 +51,19 @@ def format_table(r: GainSensitivity, config: StudyConfig) -> str:
 add_arguments = add_analysis_arguments
 
 
-def main(args: argparse.Namespace) -> int:
-    from ductjax import budget, store
-    from ductjax.config import load_study
-    from ductjax.progress import Progress
+def _compute(run: AnalysisRun) -> tuple[dict, dict[str, GainSensitivity]]:
+    """Every controller's gain sensitivity: the ``/sensitivity`` trees and the results."""
     from ductjax.sensitivity import compile_ahead, gain_sensitivity
 
-    config = load_study(args.study)
-    budget.check_command(config, args)  # before anything runs (docs/model.md §9)
-    with store.analysis(config, args.out, args.study, group="sensitivity") as job:
-        with Progress("sensitivity", quiet=args.quiet) as p:
-            compile_ahead(config, config.controller_names)
-            results = {c: gain_sensitivity(config, c, p) for c in config.controller_names}
-        tree = job.write({c: r.tree() for c, r in results.items()})
-    for r in results.values():
-        print(format_table(r, config))
-    print(f"wrote /sensitivity to {job.target}")
-    write_group_figures(config, "sensitivity", tree, job.target.parent)
-    return 0
+    config = run.config
+    compile_ahead(config, config.controller_names)
+    results = {c: gain_sensitivity(config, c, run.progress) for c in config.controller_names}
+    return {c: r.tree() for c, r in results.items()}, results
+
+
+def _format(results: dict[str, GainSensitivity], run: AnalysisRun) -> str:
+    return "\n".join(format_table(r, run.config) for r in results.values())
+
+
+def main(args: argparse.Namespace) -> int:
+    return run_analysis(args, group="sensitivity", compute=_compute, format=_format, figures=True)

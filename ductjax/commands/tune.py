@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from ductjax.commands._shared import add_analysis_arguments, open_journal, write_group_figures
+from ductjax.commands._shared import AnalysisRun, add_analysis_arguments, run_analysis
 from ductjax.tuning import TuningResult
 
 __all__ = ["HELP", "add_arguments", "main", "format_result"]
@@ -44,27 +44,22 @@ def format_result(r: TuningResult) -> str:
 add_arguments = add_analysis_arguments
 
 
-def main(args: argparse.Namespace) -> int:
-    from ductjax import budget, store
-    from ductjax.config import load_study
-    from ductjax.progress import Progress
+def _compute(run: AnalysisRun) -> tuple[dict, TuningResult]:
+    """The tuning of ``[tuning] controller``: its ``/tuning`` tree and the result; the gains
+    snippet is written next to the target."""
     from ductjax.tuning import gains_toml, tune
 
-    config = load_study(args.study)
-    budget.check_command(config, args)  # before anything runs (docs/model.md §9)
-    with store.analysis(config, args.out, args.study, group="tuning") as job:
-        # The finished descent steps of a killed run with the same settings (ductjax.journal)
-        journal = open_journal(
-            job, {"tuning": dataclasses.asdict(config.tuning)}, "tune", "descent steps"
-        )
-        with Progress("tune", quiet=args.quiet) as p:
-            r = tune(config, progress=p, journal=journal)
-        tree = job.write({r.controller: r.tree(config)})
-    target = job.target
-    snippet = target.with_name(f"{target.stem}_tuned_{r.controller}.toml")
-    snippet.write_text(gains_toml(r))
-    print(format_result(r))
-    print(f"wrote /tuning/{r.controller} to {target}")
-    print(f"wrote {snippet}")
-    write_group_figures(config, "tuning", tree, target.parent)
-    return 0
+    config = run.config
+    # The finished descent steps of a killed run with the same settings (ductjax.journal)
+    journal = run.journal({"tuning": dataclasses.asdict(config.tuning)}, "descent steps")
+    r = tune(config, progress=run.progress, journal=journal)
+    target = run.job.target
+    run.written = f"/tuning/{r.controller}"
+    run.files[target.with_name(f"{target.stem}_tuned_{r.controller}.toml")] = gains_toml(r)
+    return {r.controller: r.tree(config)}, r
+
+
+def main(args: argparse.Namespace) -> int:
+    return run_analysis(
+        args, group="tuning", compute=_compute, format=lambda r, _: format_result(r), figures=True
+    )

@@ -4,11 +4,12 @@ the uncertainty box (:mod:`ductjax.worstcase`), written to ``/worst_case/<contro
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from ductjax.commands._shared import add_force_argument, add_target_arguments
+from ductjax.commands._shared import add_force_argument, add_target_arguments, run_analysis
 from ductjax.config import StudyConfig, StudyError
 from ductjax.worstcase import WorstCase, requirement_limits
 
@@ -19,7 +20,7 @@ __all__ = [
     "check_args",
     "command_inputs",
     "format_worst_case",
-    "open_journal",
+    "search_journal",
 ]
 
 HELP = "gradient worst-case plant of each controller in the uncertainty box (/worst_case)"
@@ -127,56 +128,103 @@ def _digest(tree: Any) -> str:
     return h.hexdigest()
 
 
-def open_journal(job: Any, settings: dict[str, Any], inputs: Any) -> Any:
-    """The opened :class:`ductjax.journal.Journal` of a worst-case or margin ``job``
-    (:func:`ductjax.store.analysis`), keyed by the study's fingerprint, the ``[worst_case]``
-    settings, the command's ``settings`` (flags, controllers) and a digest of the
-    results-file ``inputs`` it reads; one stderr line when it resumes finished units. The
-    job's write removes it."""
+def search_journal(run: Any, settings: dict[str, Any], inputs: Any, what: str) -> Any:
+    """The opened journal (:func:`ductjax.commands._shared.open_journal`) of a worst-case or
+    margin ``run``, keyed by the study's fingerprint, the ``[worst_case]`` settings, the
+    command's ``settings`` (flags, controllers) and a digest of the results-file ``inputs``
+    it reads."""
     import dataclasses
-    import sys
 
-    name = job.group
-    journal = job.journal(
-        {"worst_case": dataclasses.asdict(job.config.worst_case), "inputs": _digest(inputs)}
-        | settings
+    key = {"worst_case": dataclasses.asdict(run.config.worst_case), "inputs": _digest(inputs)}
+    return run.journal(key | settings, what)
+
+
+def _held_plants(
+    config: StudyConfig, metric: str, held: dict[str, Any] | None, searched: Sequence[str]
+) -> dict[str, np.ndarray]:
+    """The worst plants x [d] (in :func:`ductjax.worstcase.support_box`'s parameter order)
+    of the controllers that ``/worst_case`` as the file holds it (``held``) keeps from an
+    earlier run: study controllers not ``searched`` now, searched for the same ``metric``
+    over the same uncertain parameters."""
+    from ductjax.worstcase import support_box
+
+    names = support_box(config).names
+    out = {}
+    for c in config.controller_names:
+        g = (held or {}).get(c, {})
+        x = g.get("params", {}).get("attrs", {})
+        if (
+            c not in searched
+            and g.get("attrs", {}).get("metric") == metric
+            and set(x) == set(names)
+        ):
+            out[c] = np.array([float(x[n]) for n in names])
+    return out
+
+
+def _cross_with_held(
+    config: StudyConfig,
+    metric: str,
+    results: dict[str, WorstCase],
+    cross: dict[str, dict[str, float]],
+    held: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """The cross table across the controllers searched now and those ``/worst_case`` keeps
+    (``held``, the group as the file holds it under the lock): each searched row ``cross[c]``
+    gains c's value at every kept worst plant, and each kept controller's subgroup (returned,
+    to be written again as it is but for its ``cross``) gains its value at every new worst
+    plant, so that a ``--controller`` run loses no entry of the table."""
+    from ductjax.worstcase import forward_values, support_box
+
+    box, kept = support_box(config), _held_plants(config, metric, held, tuple(results))
+
+    def f(c: str, x: np.ndarray) -> float:
+        return float(forward_values(config, c, box, x[None], metric)[0])
+
+    for c in results:
+        cross[c] |= {w: f(c, x) for w, x in kept.items()}
+    trees = {}
+    for w in kept:
+        tree = dict(held[w])
+        row = dict(tree.get("cross", {}).get("attrs", {}))
+        tree["cross"] = {"attrs": row | {c: f(w, wc.x) for c, wc in results.items()}}
+        trees[w] = tree
+    return trees
+
+
+def _checked(args: Any, config: StudyConfig) -> tuple[tuple[str, ...], str]:
+    return check_args(args, config), _metric_of(args, config)
+
+
+def _compute(run: Any) -> tuple[dict, tuple]:
+    """The search of each controller of ``run.checked``, the cross table and the signals at
+    the worst plants: the ``/worst_case`` trees (a kept controller's with its cross row
+    completed) and what the table prints."""
+    from ductjax.worstcase import run_worst_case, worst_case_signals, worst_case_tree
+
+    config, (ctrls, metric) = run.config, run.checked
+    samples, metrics, extra = command_inputs(run.job)
+    journal = search_journal(
+        run,
+        {"controllers": ctrls, "metric": metric},
+        {"samples": samples, "metrics": metrics},
+        "searches",
     )
-    if journal.units():
-        units = journal.units()
-        ascents = sum(u.endswith(".ascent") for u in units)
-        searches = sum(  # the other units: cross-table rows, the nominal plant's value
-            not u.endswith((".ascent", ".nominal")) and not u.startswith("cross.") for u in units
-        )
-        what = "bisection steps" if name == "margin" else "searches"
-        print(
-            f"resuming {name.replace('_', '-')}: {searches} finished {what}"
-            + (f", {ascents} ascent(s) in progress" if ascents else ""),
-            file=sys.stderr,
-        )
-    return journal
+    results, cross = run_worst_case(
+        config, ctrls, metric, samples, metrics, run.progress, journal=journal
+    )
+    mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
+    kept = _cross_with_held(config, metric, results, cross, extra.get("worst_case"))
+    signals = worst_case_signals(config, results)
+    trees = {c: worst_case_tree(results[c], mc_max[c], cross[c], signals[c]) for c in ctrls}
+    return trees | kept, (results, cross, mc_max)
 
 
 def main(args: argparse.Namespace) -> int:
-    from ductjax import budget, store
-    from ductjax.config import load_study
-    from ductjax.progress import Progress
-    from ductjax.worstcase import run_worst_case, worst_case_signals, worst_case_tree
-
-    config = load_study(args.study)
-    ctrls, metric = check_args(args, config), _metric_of(args, config)
-    budget.check_command(config, args)  # before anything runs (docs/model.md §9)
-    with store.analysis(config, args.out, args.study, group="worst_case") as job:
-        samples, metrics, _ = command_inputs(job)
-        journal = open_journal(
-            job, {"controllers": ctrls, "metric": metric}, {"samples": samples, "metrics": metrics}
-        )
-        with Progress("worst-case", quiet=args.quiet) as p:
-            results, cross = run_worst_case(
-                config, ctrls, metric, samples, metrics, p, journal=journal
-            )
-        mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
-        signals = worst_case_signals(config, results)
-        job.write({c: worst_case_tree(results[c], mc_max[c], cross[c], signals[c]) for c in ctrls})
-    print(format_worst_case(results, cross, mc_max))
-    print(f"wrote /worst_case to {job.target}")
-    return 0
+    return run_analysis(
+        args,
+        group="worst_case",
+        compute=_compute,
+        format=lambda shown, _: format_worst_case(*shown),
+        check=_checked,
+    )
