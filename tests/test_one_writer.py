@@ -292,3 +292,145 @@ def test_two_controller_runs_of_rare_keep_both(tmp_path):
         assert sorted(f["rare"]) == ["backstepping", "backstepping_ipd"]
         assert list(f["rare"].attrs["controllers"]) == ["backstepping", "backstepping_ipd"]
     assert _objects(out, ("rare/backstepping_ipd",)) == first  # kept bit for bit
+
+
+# ----------------------------------------------------------------------------------------
+# Each analysis command: its arguments and one call into the writer
+
+
+ANALYSIS_COMMANDS = ("sensitivity", "tune", "gsa", "worst_case", "margin", "rare", "verify")
+
+
+@pytest.mark.parametrize("name", ANALYSIS_COMMANDS)
+def test_each_analysis_commands_main_is_at_most_25_lines(name):
+    import ast
+
+    tree = ast.parse((ROOT / "ductjax" / "commands" / f"{name}.py").read_text())
+    (fn,) = [f for f in tree.body if isinstance(f, ast.FunctionDef) and f.name == "main"]
+    assert fn.end_lineno - fn.lineno + 1 <= 25
+
+
+# A study of tests/test_sensitivity.py's shapes (2 samples, 0.2 s, one FD sample).
+SMALL = '[study]\nname = "s"\nn_samples = 2\n[time]\nhorizon = 0.2\n[sensitivity]\nfd_samples = 1\n'
+
+
+def _stand_in_sensitivity(config, controller, progress=None):
+    """A gain sensitivity of ones (no gradient programs to compile): the merge of its group
+    is what the test is about."""
+    from ductjax.sensitivity import GainSensitivity
+
+    names = config.controller(controller).gain_names
+    one, n = np.ones(len(names)), config.study.n_samples
+    grads = {u.name: np.ones(n) for u in config.uncertainty}
+    return GainSensitivity(
+        controller,
+        "pos_rms",
+        names,
+        1.0,
+        n,
+        n,
+        one,
+        one,
+        one,
+        1,
+        1e-6,
+        one,
+        one,
+        0 * one,
+        grads,
+        0.0,
+    )
+
+
+@pytest.mark.parametrize("cmd, extra", [("sensitivity", []), ("gsa", ["--n-base", "2"])])
+def test_sensitivity_and_gsa_keep_the_members_they_do_not_compute(
+    tmp_path, monkeypatch, cmd, extra
+):
+    """The one merge policy for the commands that compute every controller at once: a member
+    of the group they do not write (here one written by hand) is kept bit for bit."""
+    from ductjax import load_study
+    from ductjax import sensitivity as S
+
+    monkeypatch.setattr(S, "compile_ahead", lambda *a: None)
+    monkeypatch.setattr(S, "gain_sensitivity", _stand_in_sensitivity)
+    study = tmp_path / "s.toml"
+    study.write_text(SMALL)
+    out = tmp_path / "s.h5"
+    store.ensure_study_file(load_study(study), out)
+    store.write_group(out, cmd, {"by_hand": {"attrs": {"note": "kept"}, "x": np.arange(3.0)}})
+    kept = _objects(out, (f"{cmd}/by_hand",))
+    assert main([cmd, str(study), "--out", str(out), "-q", *extra]) == 0
+    with h5py.File(out, "r") as f:
+        assert sorted(f[cmd]) == ["backstepping", "backstepping_ipd", "by_hand"]
+        assert f[cmd]["backstepping"].attrs["n_samples" if cmd == "sensitivity" else "n_base"] == 2
+    assert _objects(out, (f"{cmd}/by_hand",)) == kept
+
+
+WC2 = """
+[study]
+name = "wc2"
+n_samples = 4
+controllers = ["backstepping", "backstepping_ipd"]
+[time]
+horizon = 0.5
+[uncertainty]
+mu_y = { uniform = [0.3, 0.7] }
+[worst_case]
+n_starts = 2
+steps = 1
+n_disturbances = 2
+"""
+
+#: The box coordinate of each controller's worst plant in the searches stood in below.
+_WORST_U = {"backstepping": 0.25, "backstepping_ipd": 1.0}
+
+
+def _stand_in_search(config, controller, metric, mc_u, box=None, progress=None, *, journal=None):
+    """A worst-case search that "finds" the plant at ``_WORST_U`` (no gradient programs to
+    compile): the cross table is what this test is about."""
+    from ductjax import worstcase as W
+
+    box = box or W.support_box(config)
+    x = box.to_x(np.full(len(box.names), _WORST_U[controller]))
+    value = float(W.forward_values(config, controller, box, x[None], metric)[0])
+    z = np.zeros((1, 1))
+    return W.WorstCase(controller, metric, box, x, value, z, z[0], z[0], 2, 1.0, 0.0)
+
+
+def test_worst_case_runs_of_one_controller_each_make_the_whole_cross_table(tmp_path, monkeypatch):
+    """``worst-case --controller A`` then ``--controller B`` leave the cross table a run of
+    both makes (each controller at each one's worst plant), not A's row without B's column:
+    each entry the max over the shared disturbance draws at that plant, from the forward
+    engine directly."""
+
+    from ductjax import load_study
+    from ductjax import montecarlo as mc
+    from ductjax import worstcase as W
+
+    monkeypatch.setattr(W, "worst_case", _stand_in_search)
+    study = tmp_path / "wc2.toml"
+    study.write_text(WC2)
+    one, both = tmp_path / "one.h5", tmp_path / "both.h5"
+    for c in ("backstepping_ipd", "backstepping"):
+        assert main(["worst-case", str(study), "--out", str(one), "-q", "--controller", c]) == 0
+    assert main(["worst-case", str(study), "--out", str(both), "-q"]) == 0
+
+    config = load_study(study)
+    box, keys = W.support_box(config), W.disturbance_keys(config)
+    ctrls = config.controller_names
+    tables = []
+    for path in (one, both):
+        with h5py.File(path, "r") as f:
+            g = f["worst_case"]
+            assert sorted(g) == sorted(ctrls)
+            tables.append({c: dict(g[c]["cross"].attrs) for c in ctrls})
+            plants = {w: g[w]["params"].attrs["mu_y"] for w in ctrls}
+    assert tables[0] == tables[1]
+    for c in ctrls:
+        assert sorted(tables[0][c]) == sorted(ctrls)
+        for w in ctrls:
+            draws = {"mu_y": np.full(len(keys), plants[w])}
+            m, _ = mc.evaluate(config, c, draws, keys)
+            want = float(np.max(np.asarray(m.pos_max)))
+            assert tables[0][c][w] == pytest.approx(want, rel=1e-12)
+    assert plants["backstepping"] == pytest.approx(box.to_x(np.array([0.25]))[0])
