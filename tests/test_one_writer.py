@@ -263,6 +263,27 @@ def test_the_writer_merges_with_the_group_as_it_is_at_the_write(copy):
     assert list(tree["attrs"]["controllers"]) == list(r["attrs"]["controllers"])
 
 
+def test_the_fingerprint_is_checked_again_at_the_write(copy, tmp_path, monkeypatch, capsys):
+    """A file replaced by another study's while the command computes (by hand: every ductjax
+    writer waits for the lock) gets no group: one line, exit 2, its bytes as they were."""
+    study, out, other = copy
+    from ductjax import gsa, load_study
+
+    foreign = store.ensure_study_file(load_study(other), tmp_path / "seed7.h5")
+
+    def computing(*args, **kw):  # the file is swapped in the middle of the computation
+        shutil.copyfile(foreign, out)
+        return {}
+
+    monkeypatch.setattr(gsa, "run_gsa", computing)
+    capsys.readouterr()
+    assert main(["gsa", str(study), "--out", str(out), "-q", "--n-base", "2"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ductjax: error: ") and err.count("\n") == 1
+    assert "different study" in err
+    assert _md5(out) == _md5(foreign)
+
+
 RARE = """
 [study]
 name = "rare2"

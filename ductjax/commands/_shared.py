@@ -104,10 +104,11 @@ def run_analysis(
     command writes its group"): load the study, ``check(args, config)`` its flags (a
     StudyError before anything runs), judge its size (:func:`ductjax.budget.check_command`),
     then under the study's writer lock (:func:`ductjax.store.analysis`: the target's
-    fingerprint checked there) ``compute(run)`` -> (trees, result), merge ``trees`` into
-    ``/<group>`` of the file as it is at the write (made if absent; the other controllers'
-    members are kept) and write the side files; then print ``format(result, run)``, the
-    "wrote" lines and, with ``figures``, draw the group's figures. Returns the exit status 0.
+    fingerprint checked there, and again at the write) ``compute(run)`` -> (trees, result),
+    merge ``trees`` into ``/<group>`` of the file as it is at the write (made if absent; the
+    other controllers' members are kept) and write the side files; then print
+    ``format(result, run)``, the "wrote" lines and, with ``figures``, draw the group's
+    figures. Returns the exit status 0.
     """
     from ductjax import budget, store
     from ductjax.config import load_study
@@ -120,6 +121,9 @@ def run_analysis(
         run = AnalysisRun(args, config, job, checked)
         with Progress(args.command, quiet=args.quiet) as run.progress:
             trees, result = compute(run)
+        # the file as it is at the write must still be of this study (the lock keeps every
+        # ductjax writer out, not a hand that replaced it meanwhile)
+        store.target_file(config, job.target, args.study)
         run.tree = job.write(trees)
         for path, text in run.files.items():
             path.write_text(text)
