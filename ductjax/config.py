@@ -56,6 +56,9 @@ __all__ = [
     "StopWhen",
     "Uncertain",
     "StudyConfig",
+    "StudyPath",
+    "apply_overrides",
+    "did_you_mean",
     "load_study",
     "to_toml",
     "DEFAULT_UNCERTAINTY",
@@ -68,6 +71,65 @@ class StudyError(ValueError):
     def __init__(self, message: str) -> None:
         # One line whatever a key or value holds: control characters are shown escaped.
         super().__init__("".join(c if c.isprintable() else repr(c)[1:-1] for c in message))
+
+
+def did_you_mean(word: str, allowed: Any) -> str:
+    """The hint "did you mean X? " for the allowed name closest to a misspelt ``word``, or ""."""
+    import difflib
+
+    close = difflib.get_close_matches(str(word), [str(a) for a in allowed], n=1, cutoff=0.6)
+    return f"did you mean {close[0]}? " if close else ""
+
+
+class StudyPath(str):
+    """A study file's path that carries the command line's ``--set SECTION.KEY=VALUE``
+    changes, which :func:`load_study` applies to the parsed file before validating it; in
+    every message it reads as the path."""
+
+    overrides: tuple[str, ...]
+
+    def __new__(cls, path: str | os.PathLike, *, overrides: Any = ()) -> StudyPath:
+        self = super().__new__(cls, os.fspath(path))
+        self.overrides = tuple(overrides)
+        return self
+
+
+def _override_value(text: str) -> Any:
+    """A ``--set`` value: TOML (``64``, ``2.5``, ``true``, ``"x"``, ``[1, 2]``,
+    ``{ uniform = [0.3, 0.7] }``), or else the bare text as a string (``duct_route``)."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(raw: Mapping[str, Any], overrides: Any) -> dict[str, Any]:
+    """The study table ``raw`` with each ``"SECTION.KEY=VALUE"`` of ``overrides`` set (a
+    dotted key reaches into a sub-table: ``gains.backstepping.k1=2``); ``raw`` is left as it
+    is. The keys and values are validated afterwards, like the file's.
+
+    Raises:
+        StudyError: an entry that is not ``SECTION.KEY=VALUE``, or one whose key runs into
+            a value that is not a table.
+    """
+
+    def copy(t: Any) -> Any:
+        return {k: copy(v) for k, v in t.items()} if isinstance(t, Mapping) else t
+
+    out = copy(raw)
+    for item in overrides:
+        key, eq, text = str(item).partition("=")
+        path = [p.strip() for p in key.split(".")]
+        if not eq or len(path) < 2 or not all(path):
+            raise StudyError(f"--set {item}: expected SECTION.KEY=VALUE, e.g. study.n_samples=64")
+        table = out
+        for i, part in enumerate(path[:-1]):
+            table = table.setdefault(part, {})
+            if not isinstance(table, dict):
+                where = ".".join(path[: i + 1])
+                raise StudyError(f"--set {item}: {where} is a value, not a table")
+        table[path[-1]] = _override_value(text.strip())
+    return out
 
 
 # The [platform], [brush], [sensor] and [gains] keys, their bounds and units are declared
@@ -396,7 +458,10 @@ def _parse_section(
     out = {}
     for key, value in table.items():
         if key not in allowed:
-            raise StudyError(f"[{section}] {key}: unknown key (allowed: {', '.join(allowed)})")
+            raise StudyError(
+                f"[{section}] {key}: unknown key ({did_you_mean(key, allowed)}"
+                f"allowed: {', '.join(allowed)})"
+            )
         out[key] = _check_type(f"[{section}] {key}", value, types[key], key in inf_ok)
     return out
 
@@ -431,13 +496,17 @@ def _parse_uncertainty(table: Any) -> tuple[Uncertain, ...]:
     for key, spec in table.items():
         where = f"[uncertainty] {key}"
         if key not in STREAM_ORDER:
-            raise StudyError(f"{where}: unknown parameter (allowed: {', '.join(STREAM_ORDER)})")
+            raise StudyError(
+                f"{where}: unknown parameter ({did_you_mean(key, STREAM_ORDER)}"
+                f"allowed: {', '.join(STREAM_ORDER)})"
+            )
         if not isinstance(spec, dict) or len(spec) != 1:
             raise StudyError(f"{where}: expected {forms}")
         ((dist, numbers),) = spec.items()
         if dist not in DISTRIBUTIONS:
             raise StudyError(
-                f"{where}: unknown distribution {dist!r} (use {', '.join(DISTRIBUTIONS)})"
+                f"{where}: unknown distribution {dist!r} ({did_you_mean(dist, DISTRIBUTIONS)}"
+                f"use {', '.join(DISTRIBUTIONS)})"
             )
         cls = DISTRIBUTIONS[dist]
         if not isinstance(numbers, list) or len(numbers) != cls.form.count(",") + 1:
@@ -513,7 +582,10 @@ _SECTIONS = (
 
 
 def load_study(
-    source: str | os.PathLike | Mapping[str, Any], *, import_controllers: bool = True
+    source: str | os.PathLike | Mapping[str, Any],
+    *,
+    import_controllers: bool = True,
+    overrides: Any = (),
 ) -> StudyConfig:
     """Parse and validate a study.
 
@@ -522,6 +594,9 @@ def load_study(
         import_controllers: import the "module:attribute" controllers and check their gains.
             False (for a results file's stored config) accepts them unchecked, so that a file
             opens for its metrics where their module is absent.
+        overrides: ``"SECTION.KEY=VALUE"`` changes (the command line's ``--set``) applied to
+            the parsed table before it is validated (:func:`apply_overrides`); a
+            :class:`StudyPath` source brings its own.
 
     Returns:
         The resolved :class:`StudyConfig`.
@@ -538,9 +613,30 @@ def load_study(
         default_name = path.stem
         folder = path.resolve().parent
         raw = _read_toml(path)
+    overrides = tuple(overrides) or getattr(source, "overrides", ())
+    if overrides:
+        raw = apply_overrides(raw, overrides)
+        try:
+            return _load(raw, default_name, folder, import_controllers)
+        except StudyError as exc:  # name the --set entry whose key the message names
+            for item in overrides:
+                *sections, key = item.partition("=")[0].strip().split(".")
+                if str(exc).startswith((f"[{'.'.join(sections)}] {key}", f"[{sections[0]}]:")):
+                    raise StudyError(f"--set {item}: {exc}") from None
+            raise
+    return _load(raw, default_name, folder, import_controllers)
+
+
+def _load(
+    raw: dict[str, Any], default_name: str, folder: Path, import_controllers: bool
+) -> StudyConfig:
+    """:func:`load_study` of the parsed table ``raw``."""
     for section in raw:
         if section not in _SECTIONS:
-            raise StudyError(f"[{section}]: unknown section (allowed: {', '.join(_SECTIONS)})")
+            raise StudyError(
+                f"[{section}]: unknown section ({did_you_mean(section, _SECTIONS)}"
+                f"allowed: {', '.join(_SECTIONS)})"
+            )
 
     study_table = raw.get("study", {})
     stop_table = None
@@ -673,7 +769,8 @@ def _parse_requirements(table: Any) -> RequirementsSection:
             limits.append((key, v))
         else:
             raise StudyError(
-                f"{where}: unknown key (allowed: a metric, {', '.join(_REQUIREMENT_METRICS)}; "
+                f"{where}: unknown key ({did_you_mean(key, (*_REQUIREMENT_METRICS, 'confidence', 'target_p_fail'))}"
+                f"allowed: a metric, {', '.join(_REQUIREMENT_METRICS)}; "
                 f"or confidence, target_p_fail)"
             )
     if not limits:
@@ -810,7 +907,10 @@ def _parse_stop_when(table: Any, req: RequirementsSection) -> StopWhen:
 def _check_metric(where: str, metric: str) -> None:
     allowed = tuple(m for m in METRIC_NAMES if m != "status")
     if metric not in allowed:
-        raise StudyError(f"{where}: unknown metric {metric!r} (allowed: {', '.join(allowed)})")
+        raise StudyError(
+            f"{where}: unknown metric {metric!r} ({did_you_mean(metric, allowed)}"
+            f"allowed: {', '.join(allowed)})"
+        )
 
 
 #: Longest study name, in UTF-8 bytes: it becomes a file name (``<name>.h5``, and beside it

@@ -12,20 +12,23 @@ throughout, the file chosen by :func:`ductjax.store.target_file`). Heavy imports
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
+import re
 import sys
 from collections.abc import Sequence
 
-from ductjax.commands import _interrupt
-from ductjax.config import StudyError
+from ductjax.commands import _flags, _interrupt
 
 __all__ = ["COMMANDS", "build_parser", "main"]
 
 #: command name -> its module in this package, in the order ``ductjax --help`` lists them
 COMMANDS: dict[str, str] = {
+    "init": "init",
     "simulate": "simulate",
     "run": "run",
     "report": "report",
+    "info": "info",
     "verify": "verify",
     "sensitivity": "sensitivity",
     "tune": "tune",
@@ -35,6 +38,10 @@ COMMANDS: dict[str, str] = {
     "rare": "rare",
     "bench": "bench",
 }
+
+#: The commands that only read or write a file of their own: no JAX setup, no compilation
+#: cache, and their modules import neither JAX nor matplotlib.
+LIGHT = frozenset({"init", "info"})
 
 
 def _module(name: str):
@@ -52,67 +59,77 @@ _EXTRA_OF = {
 }
 
 
+def _did_you_mean(word: str, choices: Sequence[str]) -> str:
+    """The hint " (did you mean X?)" for the closest of ``choices``, or ""."""
+    close = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]}?)" if close else ""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the errors of its own subcommand: a command's unknown flag is reported
+    with that command's usage (argparse leaves unknown flags to the top-level parser, which
+    prints its own), and an unknown command, choice or flag names the closest one
+    ("did you mean ..."; argparse 3.11 has no such hint)."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        ns, extras = super().parse_known_args(args, namespace)
+        if extras and self._is_command():
+            self.error("unrecognized arguments: " + " ".join(extras) + self._hint(extras))
+        return ns, extras
+
+    def _is_command(self) -> bool:
+        return self.prog != "ductjax"
+
+    def _hint(self, extras: Sequence[str]) -> str:
+        flags = [s for s in self._option_string_actions if s.startswith("--")]
+        for e in extras:
+            if e.startswith("--"):
+                hint = _did_you_mean(e.split("=", 1)[0], flags)
+                if hint:
+                    return hint
+        return ""
+
+    def error(self, message: str):
+        m = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+        if m:
+            message += _did_you_mean(m[1], re.findall(r"'([^']*)'", m[2]))
+        super().error(message)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    """The parser of every command, built from :mod:`ductjax.commands._flags` without
+    importing any command's module (nor JAX)."""
+    from ductjax import __version__
+
+    parser = _Parser(
         prog="ductjax",
         description="Monte Carlo robustness studies of skid-steer trajectory tracking.",
     )
+    parser.add_argument("--version", action="version", version=f"ductjax {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
-        mod = _module(name)
-        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
-        mod.add_arguments(p)
-        p.set_defaults(_fn=mod.main)
+        p = sub.add_parser(name, help=_flags.HELP[name], description=_flags.HELP[name])
+        _flags.ADD_ARGUMENTS[name](p)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from ductjax import jaxsetup
-
-    # The command owns its process: float64 and one CPU device per core, set before the
-    # parser imports the command modules (they import JAX but start no backend).
-    jaxsetup.configure()
     args = build_parser().parse_args(argv)
     if argv is None:  # this process runs the command: Ctrl-C always ends it with 130
         _interrupt.guard(_interrupted_message(args.command))
-    import warnings
+    if args.command not in LIGHT:
+        _set_up_jax()
+    if getattr(args, "set", None):  # the study file with its --set changes (ductjax.config)
+        from ductjax.config import StudyPath
 
-    from ductjax import cache
-
-    with warnings.catch_warnings(record=True) as said:
-        warnings.simplefilter("always", RuntimeWarning)
-        cache.enable()  # a command's programs are compiled once per machine, not once per run
-    for w in said:  # one plain line, not a warning with its source line
-        print(f"ductjax: warning: {w.message}", file=sys.stderr)
+        args.study = StudyPath(args.study, overrides=args.set)
     try:
-        return args._fn(args)
-    except StudyError as exc:
-        print(f"ductjax: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        # The machine's state (a full disk, a read-only file system, a file where a folder
-        # should be), not a bug: one line, like a bad study.
-        where = f"{exc.filename}: " if exc.filename else ""
-        print(f"ductjax: error: {where}{exc.strerror or exc}", file=sys.stderr)
-        return 2
-    except (RuntimeError, MemoryError) as exc:
-        # XLA's RESOURCE_EXHAUSTED (jax.errors.JaxRuntimeError, a RuntimeError) or numpy's
-        # MemoryError: a study larger than its estimate said, not a bug (docs/model.md §9)
-        if not isinstance(exc, MemoryError) and "RESOURCE_EXHAUSTED" not in str(exc):
+        return _module(args.command).main(args)
+    except Exception as exc:
+        said = _one_line(args, exc)
+        if said is None:
             raise
-        from ductjax import budget
-
-        print(f"ductjax: error: {budget.out_of_memory_message(args, exc)}", file=sys.stderr)
-        return 2
-    except ModuleNotFoundError as exc:
-        extra = _EXTRA_OF.get((exc.name or "").split(".")[0])
-        if extra is None:
-            raise
-        print(
-            f"ductjax: error: {args.command} needs the optional package {exc.name}: "
-            f"pip install 'ductjax[{extra}]'",
-            file=sys.stderr,
-        )
+        print(f"ductjax: error: {said}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         message = _interrupted_message(args.command)
@@ -120,6 +137,49 @@ def main(argv: Sequence[str] | None = None) -> int:
             _interrupt.leave()
         print(message, file=sys.stderr)
         return 130
+
+
+def _set_up_jax() -> None:
+    """float64 and one CPU device per core (the command owns its process), set before any
+    JAX computation; then the persistent compilation cache."""
+    import warnings
+
+    from ductjax import cache, jaxsetup
+
+    jaxsetup.configure()
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always", RuntimeWarning)
+        cache.enable()  # a command's programs are compiled once per machine, not once per run
+    for w in said:  # one plain line, not a warning with its source line
+        print(f"ductjax: warning: {w.message}", file=sys.stderr)
+
+
+def _one_line(args: argparse.Namespace, exc: Exception) -> str | None:
+    """The one line a failed command says (exit status 2), or None for a bug (raised)."""
+    config = sys.modules.get("ductjax.config")  # not imported: the error is no StudyError
+    if config is not None and isinstance(exc, config.StudyError):
+        return str(exc)
+    if isinstance(exc, OSError):
+        # The machine's state (a full disk, a read-only file system, a file where a folder
+        # should be), not a bug: one line, like a bad study.
+        where = f"{exc.filename}: " if exc.filename else ""
+        return f"{where}{exc.strerror or exc}"
+    if isinstance(exc, (RuntimeError, MemoryError)):
+        # XLA's RESOURCE_EXHAUSTED (jax.errors.JaxRuntimeError, a RuntimeError) or numpy's
+        # MemoryError: a study larger than its estimate said, not a bug (docs/model.md §9)
+        if not isinstance(exc, MemoryError) and "RESOURCE_EXHAUSTED" not in str(exc):
+            return None
+        from ductjax import budget
+
+        return budget.out_of_memory_message(args, exc)
+    if isinstance(exc, ModuleNotFoundError):
+        extra = _EXTRA_OF.get((exc.name or "").split(".")[0])
+        if extra is None:
+            return None
+        return (
+            f"{args.command} needs the optional package {exc.name}: pip install 'ductjax[{extra}]'"
+        )
+    return None
 
 
 #: The commands that continue from where an interrupted run of theirs stopped (committed

@@ -6,38 +6,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
-from ductjax.progress import add_quiet_argument
-
-__all__ = ["HELP", "add_arguments", "main"]
-
-HELP = "benchmark the engine against NumPy, scipy and numba ports of the same closed loop"
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    from ductjax._peers import PEERS
-
-    p.add_argument("--batch", type=int, default=1024, help="trajectories per peer (default 1024)")
-    p.add_argument("--horizon", type=float, default=10.0, help="seconds simulated (default 10)")
-    p.add_argument("--substeps", type=int, default=10, help="RK4 steps per control period (10)")
-    p.add_argument(
-        "--peers",
-        default=",".join(PEERS),
-        help=f"comma-separated, from {', '.join(PEERS)} (default all; ductjax-f64, "
-        "the reference, always runs; a peer whose package is missing is skipped)",
-    )
-    p.add_argument(
-        "--repeat", type=int, default=1, help="steady runs per peer; the best counts (default 1)"
-    )
-    p.add_argument(
-        "--scipy-trajectories",
-        type=int,
-        default=2,
-        help="trajectories solve_ivp runs before scaling to the batch (default 2)",
-    )
-    p.add_argument("--json", type=Path, metavar="FILE", help="write the report as JSON")
-    add_quiet_argument(p)
+__all__ = ["main"]
 
 
 def main(args: argparse.Namespace) -> int:

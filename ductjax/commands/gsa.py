@@ -5,37 +5,13 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ductjax.commands._shared import add_force_argument, open_journal
-from ductjax.progress import add_quiet_argument
+from ductjax.commands._shared import open_journal
 
-__all__ = ["HELP", "add_arguments", "main", "format_gsa"]
-
-HELP = "Sobol first-order and total indices of pos_rms w.r.t. the uncertain parameters (SALib)"
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("study", help="study file (TOML)")
-    p.add_argument(
-        "--out",
-        type=Path,
-        help="results file to add /gsa to; made (root attributes and /samples) if absent "
-        "(default: the study's results file, which must exist)",
-    )
-    p.add_argument(
-        "--n-base",
-        type=int,
-        default=64,
-        help="Saltelli base sample N, a power of 2; each controller runs N (D + 2) "
-        "trajectories for D uncertain parameters (default 64)",
-    )
-    p.add_argument("--metric", default="pos_rms", help="metric to analyse (default pos_rms)")
-    add_quiet_argument(p)
-    add_force_argument(p)
+__all__ = ["main", "format_gsa"]
 
 
 def format_gsa(results: Mapping[str, Mapping[str, Any]]) -> str:

@@ -7,13 +7,9 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from ductjax.commands._shared import add_force_argument, add_target_arguments
 from ductjax.config import StudyError
-from ductjax.margin import N_PER_PARAMETER
 
-__all__ = ["HELP", "requirements_of", "format_margins", "add_arguments", "main"]
-
-HELP = "robustness margin: largest scaling of the uncertainty box that meets each requirement"
+__all__ = ["requirements_of", "format_margins", "main"]
 
 
 def requirements_of(args: Any, config: Any) -> dict[str, float]:
@@ -68,25 +64,6 @@ def format_margins(
             for p, m in by_p.items():
                 lines.append(f"  {p:15s} {_fmt(m):>24s}")
     return "\n".join(lines)
-
-
-def add_arguments(p: Any) -> None:
-    p.add_argument("study", help="study file (TOML)")
-    p.add_argument("--controller", help="only this controller (default: every one)")
-    p.add_argument("--metric", help="only this requirement's metric")
-    p.add_argument(
-        "--limit", type=float, help="the limit of --metric (default: its [requirements] value)"
-    )
-    p.add_argument(
-        "--parameters",
-        type=int,
-        default=N_PER_PARAMETER,
-        metavar="N",
-        help=f"per-parameter margins for the N most influential parameters "
-        f"(default {N_PER_PARAMETER}; 0: none)",
-    )
-    add_target_arguments(p)
-    add_force_argument(p)
 
 
 def main(args: argparse.Namespace) -> int:

@@ -8,23 +8,10 @@ import argparse
 import dataclasses
 from typing import Any
 
-from ductjax.commands._shared import add_force_argument, add_target_arguments, open_journal
+from ductjax.commands._shared import open_journal
 from ductjax.config import StudyError
 
-__all__ = ["HELP", "add_arguments", "main"]
-
-HELP = "P(fail) of the requirements by subset simulation, for rare failures (down to 1e-5)"
-
-
-def add_arguments(p: Any) -> None:
-    p.add_argument("study", help="study file (TOML) with a [requirements] table")
-    p.add_argument(
-        "--controller",
-        action="append",
-        help="only this controller (repeatable; default: every one of the study)",
-    )
-    add_target_arguments(p)
-    add_force_argument(p)
+__all__ = ["main"]
 
 
 def _controllers(args: argparse.Namespace, config: Any) -> list[str]:

@@ -4,19 +4,8 @@ file (:mod:`ductjax.report`); nothing is re-simulated."""
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-from ductjax.report import FORMATS
-
-__all__ = ["HELP", "add_arguments", "main"]
-
-HELP = "figures and a self-contained report.html from a results file"
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", type=Path, help="results file (HDF5, schema ductjax-study/2 or /1)")
-    p.add_argument("--out", type=Path, help="output directory (default: the file's directory)")
-    p.add_argument("--format", choices=FORMATS, default="png", help="figure format (default png)")
+__all__ = ["main"]
 
 
 def main(args: argparse.Namespace) -> int:
@@ -25,7 +14,7 @@ def main(args: argparse.Namespace) -> int:
 
     results = open_results(args.file)
     page, figs = write_figures_and_page(
-        results, args.out if args.out is not None else args.file.parent, args.format
+        results, args.report_dir if args.report_dir is not None else args.file.parent, args.format
     )
     for f in figs:
         print(f"wrote {f}")

@@ -7,12 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from ductjax.commands._shared import add_force_argument
-from ductjax.progress import add_quiet_argument
-
-__all__ = ["HELP", "add_arguments", "main", "format_summary"]
-
-HELP = "Monte Carlo study of every controller on common random numbers"
+__all__ = ["main", "format_summary"]
 
 
 def format_summary(results) -> str:
@@ -122,37 +117,3 @@ def _summary_and_report(config, out: Path, report: bool) -> int:
         page = write_report(results, out.parent)
         print(f"wrote {page}")
     return 0
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("study", help="study file (TOML)")
-    p.add_argument("--out", type=Path, help="results file (default results/<name>/<name>.h5)")
-    p.add_argument(
-        "--overwrite",
-        action="store_true",
-        help="replace a finished results file (its analysis groups are kept when its samples "
-        "and metrics come out bit for bit the same, and otherwise dropped, said in one line)",
-    )
-    p.add_argument("--no-report", action="store_true", help="skip the report at the end")
-    add_force_argument(p)
-    add_quiet_argument(p)
-    g = p.add_argument_group(
-        "several processes or hosts",
-        "give all three, or none: then a Slurm (srun) or Open MPI launch is detected, and "
-        "otherwise the study runs in one process. See docs/scaling.md.",
-    )
-    g.add_argument(
-        "--coordinator",
-        metavar="HOST:PORT",
-        help="address of process 0, which runs JAX's coordination service",
-    )
-    g.add_argument("--num-processes", type=int, metavar="N", help="how many processes in all")
-    g.add_argument("--process-id", type=int, metavar="I", help="this process, 0 to N-1")
-    g.add_argument(
-        "--heartbeat-timeout",
-        type=int,
-        default=100,
-        metavar="S",
-        help="seconds without a heartbeat after which a process counts as dead "
-        "and the study stops (default 100)",
-    )

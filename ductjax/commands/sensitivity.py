@@ -8,13 +8,11 @@ import argparse
 
 import numpy as np
 
-from ductjax.commands._shared import add_analysis_arguments, write_group_figures
+from ductjax.commands._shared import write_group_figures
 from ductjax.config import StudyConfig
 from ductjax.sensitivity import GainSensitivity
 
-__all__ = ["HELP", "add_arguments", "main", "format_table"]
-
-HELP = "gradient of the mean metric w.r.t. the gains, elasticities, FD check, parameter gradients"
+__all__ = ["main", "format_table"]
 
 
 def format_table(r: GainSensitivity, config: StudyConfig) -> str:
@@ -46,9 +44,6 @@ def format_table(r: GainSensitivity, config: StudyConfig) -> str:
     for k, mean_abs, rel in sorted(rows, key=lambda x: -x[2]):
         lines.append(f"  {k:15s} {mean_abs:13.4e} {rel:12.4f}")
     return "\n".join(lines)
-
-
-add_arguments = add_analysis_arguments
 
 
 def main(args: argparse.Namespace) -> int:

@@ -4,13 +4,8 @@ paper's Figs. 6-7."""
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-from ductjax.commands._shared import add_force_argument
-
-__all__ = ["HELP", "add_arguments", "main", "format_metrics_table"]
-
-HELP = "nominal run of each controller; writes /nominal and Figs. 6-7"
+__all__ = ["main", "format_metrics_table"]
 
 
 def _fmt(v: float) -> str:
@@ -58,19 +53,3 @@ def main(args: argparse.Namespace) -> int:
     for f in figs:
         print(f"wrote {f}")
     return 0
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("study", help="study file (TOML)")
-    p.add_argument(
-        "--out",
-        type=Path,
-        help="results file (default results/<name>/<name>.h5); "
-        "a results file of the same study keeps its groups and gets /nominal",
-    )
-    p.add_argument(
-        "--overwrite",
-        action="store_true",
-        help="replace a results file of a different study configuration",
-    )
-    add_force_argument(p)

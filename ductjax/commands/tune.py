@@ -7,12 +7,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from ductjax.commands._shared import add_analysis_arguments, open_journal, write_group_figures
+from ductjax.commands._shared import open_journal, write_group_figures
 from ductjax.tuning import TuningResult
 
-__all__ = ["HELP", "add_arguments", "main", "format_result"]
-
-HELP = "robust gradient-based tuning of one controller's gains, judged on held-out samples"
+__all__ = ["main", "format_result"]
 
 
 def format_result(r: TuningResult) -> str:
@@ -39,9 +37,6 @@ def format_result(r: TuningResult) -> str:
         f"{'yes' if s['heldout_improvement_ci95_lo'] > 0 else 'no'}",
     ]
     return "\n".join(lines)
-
-
-add_arguments = add_analysis_arguments
 
 
 def main(args: argparse.Namespace) -> int:

@@ -9,11 +9,8 @@ from pathlib import Path
 from typing import Any
 
 from ductjax.config import StudyError
-from ductjax.progress import add_quiet_argument
 
-__all__ = ["HELP", "add_arguments", "main", "verify"]
-
-HELP = "requirement verdicts (p_fail with exact bounds) of a results file, without re-simulating"
+__all__ = ["main", "verify"]
 
 
 def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict, bool]:
@@ -47,17 +44,6 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict, b
         tree = verdict_groups(config, results.metrics)["requirements"]
         job.write(tree)  # verdicts that are current leave the file byte for byte
     return job.target, tree, job.rewritten
-
-
-def add_arguments(p: Any) -> None:
-    p.add_argument("study", help="study file (TOML) with a [requirements] table")
-    p.add_argument(
-        "--out",
-        type=Path,
-        help="the results file to verify and write to (default: the study's results file)",
-    )
-    # verify only reads the file (seconds): nothing to show, but every command takes -q
-    add_quiet_argument(p)
 
 
 def main(args: Any) -> int:

@@ -8,32 +8,16 @@ from typing import Any
 
 import numpy as np
 
-from ductjax.commands._shared import add_force_argument, add_target_arguments
 from ductjax.config import StudyConfig, StudyError
 from ductjax.worstcase import WorstCase, requirement_limits
 
 __all__ = [
-    "HELP",
-    "add_arguments",
     "main",
     "check_args",
     "command_inputs",
     "format_worst_case",
     "open_journal",
 ]
-
-HELP = "gradient worst-case plant of each controller in the uncertainty box (/worst_case)"
-
-
-def add_arguments(p: Any) -> None:
-    p.add_argument("study", help="study file (TOML)")
-    p.add_argument("--controller", help="search only this controller (default: every one)")
-    p.add_argument(
-        "--metric",
-        help="metric to maximise (default: the first requirement's metric, else pos_max)",
-    )
-    add_target_arguments(p)
-    add_force_argument(p)
 
 
 def _metric_of(args: Any, config: StudyConfig) -> str:
@@ -53,17 +37,28 @@ def check_args(args: Any, config: StudyConfig) -> tuple[str, ...]:
             f"--metric: unknown metric {args.metric!r} (allowed: {', '.join(allowed)})"
         )
     ctrls = config.controller_names
-    if args.controller is not None and args.controller not in ctrls:
-        raise StudyError(
-            f"--controller: {args.controller!r} is not a controller of the study "
-            f"(study controllers: {', '.join(ctrls)})"
-        )
+    only = _only_controllers(args)
+    for c in only or ():
+        if c not in ctrls:
+            raise StudyError(
+                f"--controller: {c!r} is not a controller of the study "
+                f"(study controllers: {', '.join(ctrls)})"
+            )
     limit = getattr(args, "limit", None)
     if limit is not None and (not np.isfinite(limit) or limit <= 0):
         raise StudyError(f"--limit: must be a finite number > 0, got {args.limit!r}")
     if not config.uncertainty:
         raise StudyError("[uncertainty]: the study has no uncertain parameter to search")
-    return ctrls if args.controller is None else (args.controller,)
+    return ctrls if only is None else only
+
+
+def _only_controllers(args: Any) -> tuple[str, ...] | None:
+    """``--controller`` (repeatable; a plain string from a caller of :func:`check_args`
+    counts once), each name once, in the order given; None when absent."""
+    only = getattr(args, "controller", None)
+    if only is None:
+        return None
+    return tuple(dict.fromkeys([only] if isinstance(only, str) else only))
 
 
 def _mc_max(metrics: dict[str, dict[str, np.ndarray]], controller: str, metric: str) -> float:
