@@ -3,6 +3,7 @@ JAX setting, every computation refuses to run without float64, ``ductjax.configu
 opt-in and gives the command line's bits. Every check runs in a fresh process, since the
 conftest has already configured this one."""
 
+import json
 import os
 import subprocess
 import sys
@@ -238,3 +239,70 @@ print("again ok")
         JAX_NUM_CPU_DEVICES="3",
     )
     assert r.stdout.split() == ["devices", "3", "again", "ok"], r.stdout
+
+
+#: the public API as the package imported it eagerly: name -> the module that defines it
+PUBLIC = {
+    "CONTROLLERS": "ductjax.controllers",
+    "ControlInfo": "ductjax.controllers.base",
+    "Controller": "ductjax.controllers.base",
+    "ControllerParams": "ductjax.params",
+    "Gains": "ductjax.params",
+    "GainSet": "ductjax.params",
+    "METRIC_NAMES": "ductjax.metrics",
+    "Metrics": "ductjax.metrics",
+    "PATHS": "ductjax.reference",
+    "PrecisionError": "ductjax.jaxsetup",
+    "PlantParams": "ductjax.params",
+    "PlantState": "ductjax.plant",
+    "RefSample": "ductjax.reference",
+    "Results": "ductjax.store",
+    "ResultsError": "ductjax.store",
+    "SIGNAL_NAMES": "ductjax.rollout",
+    "SensorParams": "ductjax.params",
+    "Signals": "ductjax.rollout",
+    "StudyConfig": "ductjax.config",
+    "StudyError": "ductjax.config",
+    "TimeGrid": "ductjax.params",
+    "configure": "ductjax.jaxsetup",
+    "load_study": "ductjax.config",
+    "open_results": "ductjax.store",
+    "require_x64": "ductjax.jaxsetup",
+    "rollout": "ductjax.rollout",
+    "run_study": "ductjax.study",
+    "simulate": "ductjax.study",
+}
+
+
+def test_import_ductjax_imports_no_jax_and_keeps_its_public_api():
+    """``import ductjax`` is cheap (its names are imported on first use), and each public
+    name is the object its module defines; ``ductjax.rollout`` stays the function although
+    importing the submodule ``ductjax.rollout`` binds the package attribute to the module."""
+    r = _python(
+        """
+import importlib, json, sys
+import ductjax
+print("heavy", sorted(m for m in ("jax", "numpy", "h5py", "matplotlib") if m in sys.modules))
+print("all", json.dumps(sorted(ductjax.__all__)))
+import ductjax.rollout
+from ductjax import rollout
+import ductjax.rollout as r
+same = {}
+for name, module in json.loads(sys.argv[1]).items():
+    obj = getattr(importlib.import_module(module), name)
+    same[name] = getattr(ductjax, name) is obj and name in dir(ductjax)
+print("same", json.dumps(same))
+print("rollout", rollout is r is ductjax.rollout is sys.modules["ductjax.rollout"].rollout)
+try:
+    ductjax.no_such_name
+except AttributeError as exc:
+    print("missing", exc)
+""",
+        json.dumps(PUBLIC),
+    )
+    out = dict(line.split(" ", 1) for line in r.stdout.splitlines())
+    assert out["heavy"] == "[]", r.stdout
+    assert json.loads(out["all"]) == sorted(PUBLIC)
+    assert json.loads(out["same"]) == dict.fromkeys(PUBLIC, True)
+    assert out["rollout"] == "True"
+    assert "no_such_name" in out["missing"]

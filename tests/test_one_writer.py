@@ -127,7 +127,7 @@ def test_verify_with_current_verdicts_leaves_the_file_byte_for_byte(copy, capsys
     study, out, _ = copy
     before = _md5(out)
     for _ in range(2):
-        assert main(["verify", str(study), "--out", str(out)]) == 0
+        assert main(["verify", str(study), str(out)]) == 0
     assert capsys.readouterr().out.count("/requirements is current; the file is left as") == 2
     assert _md5(out) == before
 
@@ -141,7 +141,7 @@ def test_a_rewrite_leaves_the_file_no_larger_than_a_fresh_write(finished, copy, 
     sizes = []
     for s in (stricter, study, stricter, study):  # each rewrites /requirements
         before = _md5(out)
-        assert main(["verify", str(s), "--out", str(out)]) == 0
+        assert main(["verify", str(s), str(out)]) == 0
         assert _md5(out) != before
         sizes.append(out.stat().st_size)
     # back to the study's own limits: the content of the fresh file, and no larger than it
@@ -199,7 +199,7 @@ def held(*args, **kw):
     sys.stdin.readline()
     return real(*args, **kw)
 study.verdict_groups = held
-sys.exit(main(["verify", sys.argv[1], "--out", sys.argv[2], "-q"]))
+sys.exit(main(["verify", sys.argv[1], sys.argv[2], "-q"]))
 """
 
 

@@ -309,7 +309,7 @@ def test_cli_worst_case_margin_report(tmp_path):
             )
         limit = 0.5 * float(g.attrs["value"])
     cli("margin", str(toml), "--metric", "pos_max", "--limit", repr(limit), "--parameters", "1")
-    cli("report", str(path), "--out", str(tmp_path / "rep"))
+    cli("report", str(path), "--report-dir", str(tmp_path / "rep"))
     page = tmp_path / "rep" / "report.html"
     wc, mg = read_groups(path)
     check_worst_case_table(page, wc)

@@ -381,7 +381,7 @@ def test_run_writes_requirements_and_verify_writes_the_same(ran):
     shutil.copyfile(out, copy)
     with h5py.File(copy, "a") as f:
         del f["requirements"]
-    res = _cli("verify", "v.toml", "--out", "copy.h5", cwd=d)
+    res = _cli("verify", "v.toml", "copy.h5", cwd=d)
     assert res.returncode == 0, res.stderr
     assert "certified" in res.stdout and "pos_max <= 0.012" in res.stdout
     assert _attrs(copy) == before  # bitwise the same values and dtypes
@@ -413,18 +413,19 @@ def test_verify_refuses_bad_input_with_one_line(ran):
     stamp = out.read_bytes()
     (d / "bad.toml").write_text(STUDY.replace("pos_ss = 0.006", "pos_sss = 0.006"))
     for cmd in ("verify", "run"):
-        res = _cli(cmd, "bad.toml", "--out", "v.h5" if cmd == "verify" else "new.h5", cwd=d)
+        out_args = ["v.h5"] if cmd == "verify" else ["--out", "new.h5"]
+        res = _cli(cmd, "bad.toml", *out_args, cwd=d)
         assert res.returncode == 2
         assert res.stderr.strip().splitlines() == [res.stderr.strip()]
         assert res.stderr.startswith("ductjax: error: [requirements] pos_sss")
     assert not (d / "new.h5").exists() and not (d / "new.h5.partial").exists()
     (d / "none.toml").write_text(STUDY.split("[requirements]")[0])
-    res = _cli("verify", "none.toml", "--out", "v.h5", cwd=d)
+    res = _cli("verify", "none.toml", "v.h5", cwd=d)
     assert res.returncode == 2 and "no [requirements]" in res.stderr
     (d / "other.toml").write_text(STUDY.replace("n_samples = 16", "n_samples = 17"))
-    res = _cli("verify", "other.toml", "--out", "v.h5", cwd=d)
+    res = _cli("verify", "other.toml", "v.h5", cwd=d)
     assert res.returncode == 2 and "different study" in res.stderr
-    res = _cli("verify", "v.toml", "--out", "missing.h5", cwd=d)
+    res = _cli("verify", "v.toml", "missing.h5", cwd=d)
     assert res.returncode == 2 and "missing.h5" in res.stderr
     assert out.read_bytes() == stamp
     assert not (d / "missing.h5").exists()

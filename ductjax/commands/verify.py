@@ -1,4 +1,4 @@
-"""``ductjax verify STUDY.toml [--out FILE]``: the requirement verdicts of a finished results
+"""``ductjax verify STUDY.toml [FILE.h5]``: the requirement verdicts of a finished results
 file, from its stored metrics and the limits of the study file's ``[requirements]``, without
 re-simulating. Writes ``/requirements`` (docs/results-format.md) and prints the verdict table.
 """
