@@ -346,3 +346,32 @@ def test_help_imports_no_jax_nor_matplotlib(argv):
 def test_info_and_init_import_no_jax_nor_matplotlib(committed, tmp_path):
     assert _probe("info", str(committed(PAPER_MC))) == "HEAVY  CODE 0"
     assert _probe("init", str(tmp_path / "s.toml")) == "HEAVY  CODE 0"
+
+
+def test_tab_completion_with_argcomplete(tmp_path):
+    """With the completion extra, the shell's tab completes commands and a command's flags
+    (argcomplete's protocol: the line in COMP_LINE, the words written to a file)."""
+    pytest.importorskip("argcomplete")
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
+    words = {}
+    for line in ("ductjax wo", "ductjax gsa s.toml --n-"):
+        out = tmp_path / "words"
+        r = subprocess.run(
+            [sys.executable, "-m", "ductjax"],
+            env=env
+            | {
+                "PYTHONPATH": str(ROOT),
+                "_ARGCOMPLETE": "1",
+                "_ARGCOMPLETE_IFS": "\n",
+                "COMP_LINE": line,
+                "COMP_POINT": str(len(line)),
+                "_ARGCOMPLETE_STDOUT_FILENAME": str(out),
+            },
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert r.returncode == 0, r.stderr
+        words[line] = out.read_text().split()
+    assert words["ductjax wo"] == ["worst-case"]
+    assert words["ductjax gsa s.toml --n-"] == ["--n-base"]

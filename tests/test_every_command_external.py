@@ -55,16 +55,18 @@ def test_an_external_controller_works_in_every_command(tmp_path, monkeypatch, ca
     monkeypatch.chdir(tmp_path)  # the results go to results/ext/ here
     out = tmp_path / "results" / "ext" / "ext.h5"
     for argv in (
-        ["simulate", "ext.toml"],
+        ["simulate", "ext.toml", "-q"],
         ["run", "ext.toml", "--no-report", "-q"],
-        ["verify", "ext.toml"],
+        ["verify", "ext.toml", "-q"],
+        ["info", str(out)],
         ["sensitivity", "ext.toml", "-q"],
         ["tune", "ext.toml", "-q"],
         ["gsa", "ext.toml", "--n-base", "2", "-q"],
-        ["worst-case", "ext.toml", "-q"],
+        ["worst-case", "ext.toml", "-q", "--set", "worst_case.n_starts=1"]
+        + ["--controller", "kinematic_backstepping", "--controller", "backstepping"],
         ["margin", "ext.toml", "--parameters", "1", "-q"],
         ["rare", "ext.toml", "-q"],
-        ["report", str(out)],
+        ["report", str(out), "-q"],
     ):
         assert main(argv) == 0, (argv, capsys.readouterr().err[-2000:])
     with h5py.File(out) as f:

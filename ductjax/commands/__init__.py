@@ -1,8 +1,9 @@
 """The ``ductjax`` command line: one module per command in this package.
 
-Each command module defines ``HELP``, ``add_arguments(parser)`` and ``main(args) -> int``. It
-parses its arguments, loads and validates the study (a bad study exits with status 2 before
-anything is written), calls the analysis modules, which compute and return data, and writes
+Each command's one-line help and flags are in :mod:`ductjax.commands._flags`, which imports
+neither JAX nor matplotlib, so that parsing and ``--help`` cost no heavy import; the command's
+module, imported only to run it, defines ``main(args) -> int``. A command loads and
+validates the study (a bad study exits with status 2 before anything is written), calls the analysis modules, which compute and return data, and writes
 what they return: the group, the printed table, the figures. An analysis command computes and
 writes its group inside :func:`ductjax.store.analysis`, the one writer (the study's lock held
 throughout, the file chosen by :func:`ductjax.store.target_file`). Heavy imports stay inside
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 import difflib
 import importlib
+import os
 import re
 import sys
 from collections.abc import Sequence
@@ -114,7 +116,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    if argv is None and "_ARGCOMPLETE" in os.environ:  # a shell asks for tab completions
+        _complete(parser)
+    args = parser.parse_args(argv)
     if argv is None:  # this process runs the command: Ctrl-C always ends it with 130
         _interrupt.guard(_interrupted_message(args.command))
     if args.command not in LIGHT:
@@ -137,6 +142,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             _interrupt.leave()
         print(message, file=sys.stderr)
         return 130
+
+
+def _complete(parser: argparse.ArgumentParser) -> None:
+    """Print the shell's completions and exit, with argcomplete (the ``completion`` extra;
+    ``eval "$(register-python-argcomplete ductjax)"`` in the shell's rc file); without it,
+    return and parse as usual."""
+    try:
+        import argcomplete
+    except ModuleNotFoundError:
+        return
+    argcomplete.autocomplete(parser)
 
 
 def _set_up_jax() -> None:

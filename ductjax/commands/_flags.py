@@ -238,10 +238,13 @@ def _gsa(p: argparse.ArgumentParser) -> None:
         "--n-base",
         type=int,
         default=64,
+        metavar="N",
         help="Saltelli base sample N, a power of 2; each controller runs N (D + 2) "
         "trajectories for D uncertain parameters (default 64)",
     )
-    p.add_argument("--metric", default="pos_rms", help="metric to analyse (default pos_rms)")
+    p.add_argument(
+        "--metric", default="pos_rms", metavar="NAME", help="metric to analyse (default pos_rms)"
+    )
 
 
 def _worst_case(p: argparse.ArgumentParser) -> None:
@@ -249,6 +252,7 @@ def _worst_case(p: argparse.ArgumentParser) -> None:
     _controller(p, "search only this controller")
     p.add_argument(
         "--metric",
+        metavar="NAME",
         help="metric to maximise (default: the first requirement's metric, else pos_max)",
     )
 
@@ -256,9 +260,12 @@ def _worst_case(p: argparse.ArgumentParser) -> None:
 def _margin(p: argparse.ArgumentParser) -> None:
     _analysis(p)
     _controller(p)
-    p.add_argument("--metric", help="only this requirement's metric")
+    p.add_argument("--metric", metavar="NAME", help="only this requirement's metric")
     p.add_argument(
-        "--limit", type=float, help="the limit of --metric (default: its [requirements] value)"
+        "--limit",
+        type=float,
+        metavar="X",
+        help="the limit of --metric (default: its [requirements] value)",
     )
     p.add_argument(
         "--parameters",
@@ -278,21 +285,33 @@ def _rare(p: argparse.ArgumentParser) -> None:
 def _bench(p: argparse.ArgumentParser) -> None:
     from ductjax._peers import PEERS  # names only: the ports import their packages when run
 
-    p.add_argument("--batch", type=int, default=1024, help="trajectories per peer (default 1024)")
-    p.add_argument("--horizon", type=float, default=10.0, help="seconds simulated (default 10)")
-    p.add_argument("--substeps", type=int, default=10, help="RK4 steps per control period (10)")
+    p.add_argument(
+        "--batch", type=int, default=1024, metavar="N", help="trajectories per peer (default 1024)"
+    )
+    p.add_argument(
+        "--horizon", type=float, default=10.0, metavar="S", help="seconds simulated (default 10)"
+    )
+    p.add_argument(
+        "--substeps", type=int, default=10, metavar="N", help="RK4 steps per control period (10)"
+    )
     p.add_argument(
         "--peers",
+        metavar="NAMES",
         default=",".join(PEERS),
         help=f"comma-separated, from {', '.join(PEERS)} (default all; ductjax-f64, "
         "the reference, always runs; a peer whose package is missing is skipped)",
     )
     p.add_argument(
-        "--repeat", type=int, default=1, help="steady runs per peer; the best counts (default 1)"
+        "--repeat",
+        type=int,
+        default=1,
+        metavar="N",
+        help="steady runs per peer; the best counts (default 1)",
     )
     p.add_argument(
         "--scipy-trajectories",
         type=int,
+        metavar="N",
         default=2,
         help="trajectories solve_ivp runs before scaling to the batch (default 2)",
     )
