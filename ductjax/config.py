@@ -769,8 +769,7 @@ def _parse_requirements(table: Any) -> RequirementsSection:
             limits.append((key, v))
         else:
             raise StudyError(
-                f"{where}: unknown key ({did_you_mean(key, (*_REQUIREMENT_METRICS, 'confidence', 'target_p_fail'))}"
-                f"allowed: a metric, {', '.join(_REQUIREMENT_METRICS)}; "
+                f"{where}: unknown key (allowed: a metric, {', '.join(_REQUIREMENT_METRICS)}; "
                 f"or confidence, target_p_fail)"
             )
     if not limits:

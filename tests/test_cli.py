@@ -185,7 +185,6 @@ def test_version(capsys):
         ({"study": {"n_sample": 3}}, ["[study] n_sample: unknown key", "did you mean n_samples?"]),
         ({"tiem": {"horizon": 3.0}}, ["[tiem]: unknown section", "did you mean time?"]),
         ({"uncertainty": {"arm_lenght": {"uniform": [0, 1]}}}, ["did you mean arm_length?"]),
-        ({"requirements": {"pos_mx": 0.1}}, ["pos_mx", "did you mean pos_max?"]),
     ],
 )
 def test_a_misspelt_key_names_the_closest(table, words):

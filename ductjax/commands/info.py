@@ -83,9 +83,10 @@ def describe(path: str | Path) -> str:
         except tomllib.TOMLDecodeError:
             study = {}
         ctrls = _names(attrs.get("controllers"))
+        n = int(attrs.get("n_samples", 0))
         lines = [
             f"{path}: study {study.get('name', '?')!s}, schema {_text(attrs['schema'])}",
-            f"  samples: {int(attrs.get('n_samples', 0))} (seed {attrs.get('seed', '?')}), "
+            f"  samples: {n or 'none (the nominal run only)'} (seed {attrs.get('seed', '?')}), "
             f"controllers: {', '.join(ctrls) or 'none'}",
         ]
         groups = sorted(f)
