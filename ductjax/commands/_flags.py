@@ -7,7 +7,7 @@ The same flag means the same on every command that takes it:
 - ``STUDY.toml`` (positional) and ``--set SECTION.KEY=VALUE`` (repeatable): the study file,
   and one-off changes to it, applied to the parsed TOML before it is validated
   (:func:`ductjax.config.load_study`); the resolved study, changes included, is what the
-  results file's ``config`` attribute stores.
+  results file's ``config`` attribute stores (``run``, ``simulate``).
 - ``--out FILE.h5``: the results file written to (default ``results/<name>/<name>.h5``).
 - ``--overwrite``: replace an output file that exists (what is replaced is said per command).
 - ``--force``: run a study whose estimated size is over the limits (docs/model.md §9).
@@ -86,8 +86,9 @@ def _study(p: argparse.ArgumentParser, what: str = "study file (TOML)") -> None:
         default=[],
         metavar="SECTION.KEY=VALUE",
         help="change one key of the study file for this run (repeatable), e.g. "
-        "study.n_samples=64, time.horizon=20, reference.kind=duct_route; VALUE is TOML "
-        "(a bare word is a string); checked like the file and stored in the results' config",
+        "study.n_samples=64, time.horizon=20, requirements.pos_max=0.04; VALUE is TOML "
+        "(a bare word is a string); checked like the file. run and simulate store the "
+        "resolved study, changes included, in the results file's config",
     )
 
 
