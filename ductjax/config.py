@@ -663,7 +663,10 @@ def _load(
     ref_table = dict(ref_table)
     kind = ref_table.pop("kind", "paper_sine")
     if not isinstance(kind, str) or kind not in PATHS:
-        raise StudyError(f"[reference] kind: unknown path {kind!r} (allowed: {', '.join(PATHS)})")
+        raise StudyError(
+            f"[reference] kind: unknown path {kind!r} ({did_you_mean(kind, PATHS)}"
+            f"allowed: {', '.join(PATHS)})"
+        )
     path_cls = PATHS[kind]
     ref_kw = _parse_section("reference", ref_table, path_cls)
     reference = path_cls(**ref_kw)

@@ -184,6 +184,7 @@ def test_version(capsys):
     [
         ({"study": {"n_sample": 3}}, ["[study] n_sample: unknown key", "did you mean n_samples?"]),
         ({"tiem": {"horizon": 3.0}}, ["[tiem]: unknown section", "did you mean time?"]),
+        ({"reference": {"kind": "duct_rout"}}, ["did you mean duct_route?"]),
         ({"uncertainty": {"arm_lenght": {"uniform": [0, 1]}}}, ["did you mean arm_length?"]),
     ],
 )
