@@ -5,37 +5,13 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ductjax.commands._shared import AnalysisRun, add_force_argument, run_analysis
-from ductjax.progress import add_quiet_argument
+from ductjax.commands._shared import AnalysisRun, run_analysis
 
-__all__ = ["HELP", "add_arguments", "main", "format_gsa"]
-
-HELP = "Sobol first-order and total indices of pos_rms w.r.t. the uncertain parameters (SALib)"
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("study", help="study file (TOML)")
-    p.add_argument(
-        "--out",
-        type=Path,
-        help="results file to add /gsa to; made (root attributes and /samples) if absent "
-        "(default: the study's results file, which must exist)",
-    )
-    p.add_argument(
-        "--n-base",
-        type=int,
-        default=64,
-        help="Saltelli base sample N, a power of 2; each controller runs N (D + 2) "
-        "trajectories for D uncertain parameters (default 64)",
-    )
-    p.add_argument("--metric", default="pos_rms", help="metric to analyse (default pos_rms)")
-    add_quiet_argument(p)
-    add_force_argument(p)
+__all__ = ["main", "format_gsa"]
 
 
 def format_gsa(results: Mapping[str, Mapping[str, Any]]) -> str:
@@ -61,13 +37,13 @@ def format_gsa(results: Mapping[str, Mapping[str, Any]]) -> str:
 
 def _check_flags(args: argparse.Namespace, config: Any = None) -> None:
     from ductjax.config import StudyError
-    from ductjax.metrics import METRIC_NAMES
+    from ductjax.metrics import VALUE, names
 
     n = args.n_base
     if n < 2 or n & (n - 1):
         raise StudyError(f"--n-base: must be a power of 2 (>= 2), got {n}")
-    if args.metric not in METRIC_NAMES or args.metric == "status":
-        allowed = ", ".join(m for m in METRIC_NAMES if m != "status")
+    if args.metric not in names(kind=VALUE):
+        allowed = ", ".join(names(kind=VALUE))
         raise StudyError(f"--metric: unknown metric {args.metric!r} (allowed: {allowed})")
 
 
