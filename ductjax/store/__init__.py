@@ -28,6 +28,7 @@ way to call it):
 - :mod:`ductjax.store.groups`: :func:`write_group`, the file a command writes into
   (:func:`target_file`, :func:`ensure_study_file`), :func:`analysis`;
 - :mod:`ductjax.store.partial`: :class:`PartialStore`, a study in progress;
+- :mod:`ductjax.store.info`: what ``ductjax info`` prints, read with h5py alone;
 - :mod:`ductjax.store.journal`: the :class:`~ductjax.journal.Journal` of an analysis in
   progress (imported as ``ductjax.journal``).
 
@@ -36,49 +37,70 @@ The atomic replace itself is :mod:`ductjax.atomic`'s, shared with the cache and 
 
 from __future__ import annotations
 
-from ductjax.atomic import remove_stale_temporaries, replacing
-from ductjax.store.groups import (
-    AnalysisJob,
-    analysis,
-    analysis_groups,
-    copy_study_core,
-    ensure_study_file,
-    inputs_unchanged,
-    locked_target,
-    replace_nominal,
-    target_file,
-    write_group,
-    write_study_core,
-)
-from ductjax.store.partial import PartialStore, controller_code
-from ductjax.store.reader import (
-    Results,
-    existing_config,
-    has_metrics,
-    is_finished,
-    open_results,
-    read_config,
-    read_tree_file,
-)
-from ductjax.store.reader import (
-    _tree as _tree,  # kept importable from here, as from the single module it was
-)
-from ductjax.store.schema import READABLE_SCHEMAS as READABLE_SCHEMAS
-from ductjax.store.schema import (
-    RUN_GROUPS,
-    SCHEMA,
-    Provenance,
-    ResultsError,
-    provenance,
-    write_file,
-    write_nominal,
-    write_results,
-    write_root,
-    write_samples,
-    write_tree_file,
-    writer_lock,
-)
-from ductjax.store.schema import _write_tree as _write_tree
+import importlib
+from typing import Any
+
+#: Where each name of the package lives. Read on first use (a module ``__getattr__``), so that
+#: a reader that needs h5py alone (``ductjax info``: :mod:`ductjax.store.info`) imports
+#: neither the study code nor JAX.
+_HOME: dict[str, str] = {
+    "remove_stale_temporaries": "ductjax.atomic",
+    "replacing": "ductjax.atomic",
+    "AnalysisJob": "ductjax.store.groups",
+    "analysis": "ductjax.store.groups",
+    "analysis_groups": "ductjax.store.groups",
+    "copy_study_core": "ductjax.store.groups",
+    "ensure_study_file": "ductjax.store.groups",
+    "inputs_unchanged": "ductjax.store.groups",
+    "locked_target": "ductjax.store.groups",
+    "replace_nominal": "ductjax.store.groups",
+    "target_file": "ductjax.store.groups",
+    "write_group": "ductjax.store.groups",
+    "write_study_core": "ductjax.store.groups",
+    "PartialStore": "ductjax.store.partial",
+    "controller_code": "ductjax.store.partial",
+    "Results": "ductjax.store.reader",
+    "existing_config": "ductjax.store.reader",
+    "has_metrics": "ductjax.store.reader",
+    "is_finished": "ductjax.store.reader",
+    "open_results": "ductjax.store.reader",
+    "read_config": "ductjax.store.reader",
+    "read_tree_file": "ductjax.store.reader",
+    "_tree": "ductjax.store.reader",
+    "READABLE_SCHEMAS": "ductjax.store.schema",
+    "RUN_GROUPS": "ductjax.store.schema",
+    "SCHEMA": "ductjax.store.schema",
+    "Provenance": "ductjax.store.schema",
+    "ResultsError": "ductjax.store.schema",
+    "provenance": "ductjax.store.schema",
+    "write_file": "ductjax.store.schema",
+    "write_nominal": "ductjax.store.schema",
+    "write_results": "ductjax.store.schema",
+    "write_root": "ductjax.store.schema",
+    "write_samples": "ductjax.store.schema",
+    "write_tree_file": "ductjax.store.schema",
+    "writer_lock": "ductjax.store.schema",
+    "_write_tree": "ductjax.store.schema",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _HOME:
+        value = getattr(importlib.import_module(_HOME[name]), name)
+    elif name in _SUBMODULES:
+        value = importlib.import_module(f"{__name__}.{name}")
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value  # once
+    return value
+
+
+_SUBMODULES = ("schema", "reader", "groups", "partial", "journal", "info")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_HOME) | set(_SUBMODULES))
+
 
 __all__ = [
     "SCHEMA",

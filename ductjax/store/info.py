@@ -1,0 +1,114 @@
+"""What a results file holds, read with h5py alone (no JAX, no study code, well under a
+second): the study, the schema, the groups present, the sample counts, the requirement
+verdicts and the provenance (docs/results-format.md); the text of ``ductjax info``."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+__all__ = ["describe"]
+
+#: the groups ``ductjax run`` writes; every other top-level group is an analysis group
+#: (docs/results-format.md, "Who writes a group")
+_STUDY_GROUPS = ("samples", "metrics", "traces", "errors", "summary", "requirements", "nominal")
+
+#: the root attributes that say where and how the file was made
+_PROVENANCE = ("created", "ductjax_version", "jax_version", "backend", "devices", "dtype")
+
+
+def _text(v: Any) -> str:
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def _names(v: Any) -> list[str]:
+    return [_text(x) for x in v] if v is not None else []
+
+
+def _verdict(a: Any) -> str:
+    """One requirement's verdict in words (as ductjax.verdicts.certification says it)."""
+    if bool(a["certified"]):
+        return "certified"
+    more = int(a["n_more"])
+    return "not certifiable" if more < 0 else f"needs +{more} samples"
+
+
+def _verdict_lines(req: Any) -> list[str]:
+    """The verdict table of ``/requirements``: controller x requirement."""
+    ctrls = _names(req.attrs.get("controllers")) or [k for k in req if k != "paired"]
+    names = _names(req.attrs.get("requirements"))
+    if not ctrls:
+        return []
+    names = names or list(req[ctrls[0]])
+    rows = [("requirement", *ctrls)]
+    for r in names:
+        a0 = req[ctrls[0]][r].attrs
+        label = r if r == "all" else f"{r} <= {float(a0['limit']):g}"
+        cells = []
+        for c in ctrls:
+            a = req[c][r].attrs
+            cells.append(
+                f"p_fail {float(a['p_fail']):.4f} (upper {float(a['p_fail_ub']):.4f}) {_verdict(a)}"
+            )
+        rows.append((label, *cells))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    a = req[ctrls[0]][names[0]].attrs
+    head = (
+        f"verdicts (target p_fail < {float(a['target_p_fail']):g} at "
+        f"{100 * float(a['confidence']):g}% confidence):"
+    )
+    body = ["  " + "  ".join(x.ljust(w) for x, w in zip(row, widths)).rstrip() for row in rows]
+    return [head, *body]
+
+
+def describe(path: str | Path) -> str:
+    """The text ``ductjax info`` prints for the results file ``path``.
+
+    Raises:
+        OSError: not a readable HDF5 file.
+        ValueError: an HDF5 file that is not a ductjax results file.
+    """
+    import h5py
+    import numpy as np
+
+    with h5py.File(path, "r") as f:
+        attrs = f.attrs
+        if "schema" not in attrs:
+            raise ValueError(f"{path}: not a ductjax results file (no schema attribute)")
+        try:
+            study = tomllib.loads(_text(attrs.get("config", ""))).get("study", {})
+        except tomllib.TOMLDecodeError:
+            study = {}
+        ctrls = _names(attrs.get("controllers"))
+        n = int(attrs.get("n_samples", 0))
+        lines = [
+            f"{path}: study {study.get('name', '?')!s}, schema {_text(attrs['schema'])}",
+            f"  samples: {n or 'none (the nominal run only)'} (seed {attrs.get('seed', '?')}), "
+            f"controllers: {', '.join(ctrls) or 'none'}",
+        ]
+        groups = sorted(f)
+        study_groups = [g for g in _STUDY_GROUPS if g in f]
+        analysis = [g for g in groups if g not in _STUDY_GROUPS]
+        lines.append(f"  groups: {', '.join('/' + g for g in study_groups) or 'none'}")
+        lines.append(f"  analysis groups: {', '.join('/' + g for g in analysis) or 'none'}")
+        if "samples" in f:
+            lines.append(f"  /samples: {len(f['samples'])} uncertain parameters")
+        for c in ctrls:
+            status = f.get(f"metrics/{c}/status")
+            if status is None:
+                continue
+            s = np.asarray(status[()])
+            tr = f.get(f"traces/{c}/t")
+            traced = f", {tr.shape[0]} traced" if tr is not None and tr.ndim == 2 else ""
+            lines.append(
+                f"  /metrics/{c}: {s.size} samples, {int((s == 0).sum())} ok, "
+                f"{int((s == 1).sum())} non-finite, {int((s == 2).sum())} diverged{traced}"
+            )
+        if "requirements" in f:
+            lines += ["  " + x for x in _verdict_lines(f["requirements"])]
+        prov = [f"{k} {_text(attrs[k])}" for k in _PROVENANCE if k in attrs]
+        if "wall_time_s" in attrs:
+            prov.append(f"wall time {float(attrs['wall_time_s']):.1f} s")
+        lines.append(f"  provenance: {', '.join(prov) or 'none'}")
+    return "\n".join(lines)
