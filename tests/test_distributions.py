@@ -6,7 +6,7 @@ import pytest
 from scipy import stats
 
 from ductjax import montecarlo as mc
-from ductjax.config import load_study
+from ductjax.config import StudyError, load_study
 
 #: (parameter, study-file entry, the scipy law it must follow)
 CASES = {
@@ -290,3 +290,92 @@ def test_lognormal_numbers_and_bounds_are_checked(uncertainty, words):
     assert words in str(exc.value)
     # and where every value it draws keeps the bound, it loads
     assert load_study({"uncertainty": {"mass": {"lognormal": [0.0, 1.0]}}})
+
+
+# --- a new distribution is one class (docs/architecture.md, "Where a new piece goes") ---
+
+
+@pytest.fixture
+def triangular():
+    """A ``Triangular`` kind defined here, as a user would add it to distributions.py: one
+    class, no other edit; removed from the registry afterwards."""
+    import dataclasses
+    from typing import ClassVar
+
+    from ductjax import distributions as D
+
+    @dataclasses.dataclass(frozen=True)
+    class Triangular(D.Distribution):
+        """``{ triangular = [lo, hi, c] }``, the peak at lo + c (hi - lo), c in [0, 1]."""
+
+        kind: ClassVar[str] = "triangular"
+        form: ClassVar[str] = "[lo, hi, c]"
+        lo: float
+        hi: float
+        c: float
+
+        def check(self) -> None:
+            if not (self.lo < self.hi and 0.0 <= self.c <= 1.0):
+                raise ValueError(f"triangular needs lo < hi and 0 <= c <= 1, got {self.numbers}")
+
+        @property
+        def support(self) -> tuple[float, float]:
+            return self.lo, self.hi
+
+        def nominal(self, default: float) -> float:
+            return self.lo + self.c * (self.hi - self.lo)
+
+        def box(self, sigma_box: float) -> tuple[float, float]:
+            return self.lo, self.hi
+
+        def salib(self) -> tuple[str, list[float]]:
+            return "triang", [self.lo, self.hi, self.c]
+
+        def from_unit(self, u):
+            xp = D._ops(u)[0]
+            w, c = self.hi - self.lo, self.c
+            left = self.lo + w * xp.sqrt(u * c)
+            right = self.hi - w * xp.sqrt((1.0 - u) * (1.0 - c))
+            return xp.where(u < c, left, right)
+
+        def to_standard(self, x):
+            xp, special = D._ops(x)
+            w, c = self.hi - self.lo, self.c
+            s = (x - self.lo) / w
+            cdf = xp.where(s < c, s * s / c, 1.0 - (1.0 - s) ** 2 / (1.0 - c))
+            return special.ndtri(cdf)
+
+    yield Triangular
+    del D.DISTRIBUTIONS["triangular"]
+
+
+def test_a_new_distribution_is_one_class(triangular):
+    """Defined once, the new kind is accepted by the study file, drawn inside its support by
+    the random and the Sobol draws with scipy's law, mapped to and from rare's standard
+    normal space, boxed for the worst-case search and handed to SALib."""
+    from ductjax import montecarlo as mc
+    from ductjax.gsa import sobol_problem
+    from ductjax.worstcase import support_box
+
+    law = stats.triang(0.25, loc=0.3, scale=0.4)
+    for sampling in ("random", "sobol"):
+        cfg = load_study(
+            {
+                "study": {"n_samples": 512, "sampling": sampling, "qmc_replicates": 2},
+                "uncertainty": {"mu_y": {"triangular": [0.3, 0.7, 0.25]}},
+            }
+        )
+        x = np.asarray(mc.draw_samples(cfg, np.arange(512))["mu_y"])
+        assert np.all((x >= 0.3) & (x <= 0.7)), sampling
+        assert stats.kstest(x, law.cdf).pvalue > 0.01, sampling
+    (u,) = cfg.uncertainty
+    assert type(u.dist) is triangular and u.dist.describe() == "triangular(0.3, 0.7, 0.25)"
+    z = np.linspace(-3, 3, 13)
+    np.testing.assert_allclose(u.dist.from_standard(z), law.ppf(stats.norm.cdf(z)), rtol=1e-12)
+    np.testing.assert_allclose(u.dist.to_standard(u.dist.from_standard(z)), z, atol=1e-9)
+    box = support_box(cfg)
+    np.testing.assert_allclose([box.lo[0], box.hi[0], box.nominal[0]], [0.3, 0.7, 0.4], rtol=1e-15)
+    problem, _ = sobol_problem(cfg.uncertainty)
+    assert problem["dists"] == ["triang"] and problem["bounds"] == [[0.3, 0.7, 0.25]]
+    with pytest.raises(StudyError, match=r"mu_y: .*triangular needs lo < hi"):
+        load_study({"uncertainty": {"mu_y": {"triangular": [0.7, 0.3, 0.5]}}})
