@@ -19,6 +19,7 @@ import os
 import re
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from ductjax.commands import _flags, _interrupt
 
@@ -47,7 +48,32 @@ LIGHT = frozenset({"init", "info"})
 
 
 def _module(name: str):
-    return importlib.import_module(f"ductjax.commands.{COMMANDS[name]}")
+    return importlib.import_module(f"ductjax.commands.{_commands()[name]}")
+
+
+def _commands() -> dict[str, str]:
+    """:data:`COMMANDS` and, after them, every other public module of this package: a new
+    command is one module here with ``HELP`` (its one-line help), ``add_arguments(parser)``
+    and ``main(args) -> int`` (docs/architecture.md, "Where a new piece goes"). The built-in
+    commands' flags are in :mod:`ductjax.commands._flags`, so that ``--help`` imports none of
+    their modules; a new one's module is imported to read its flags."""
+    import pkgutil
+
+    known = set(COMMANDS.values())
+    found = {
+        m.name.replace("_", "-"): m.name
+        for m in pkgutil.iter_modules(__path__)
+        if not m.name.startswith("_") and m.name not in known
+    }
+    return COMMANDS | dict(sorted(found.items()))
+
+
+def _help_and_flags(name: str) -> tuple[str, Any]:
+    """(one-line help, add_arguments) of command ``name``."""
+    if name in _flags.HELP:
+        return _flags.HELP[name], _flags.ADD_ARGUMENTS[name]
+    module = _module(name)
+    return module.HELP, module.add_arguments
 
 
 #: optional package -> the extra that installs it
@@ -109,9 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"ductjax {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMANDS:
-        p = sub.add_parser(name, help=_flags.HELP[name], description=_flags.HELP[name])
-        _flags.ADD_ARGUMENTS[name](p)
+    for name in _commands():
+        text, add_arguments = _help_and_flags(name)
+        add_arguments(sub.add_parser(name, help=text, description=text))
     return parser
 
 
