@@ -1,7 +1,10 @@
 """Figures. Each plot function takes data (never computes it), an optional ``ax`` and returns
-the figure. The palette is Okabe-Ito (colour-blind safe): a controller's colour is the one at
-its position in the study's list of controllers, the same in every figure. Call
-:func:`use_controllers` with the study's controllers (in order) before drawing."""
+the figure. The palette is Okabe-Ito (colour-blind safe), and a controller's colour follows
+its name, so that it is the same in every figure of every study: the built-in controllers
+have fixed colours (:data:`CONTROLLER_COLORS`), any other name takes the free colour its
+name hashes to. Call :func:`use_controllers` with the study's controllers before drawing
+(their labels, and two other names of one study never share a colour). Legends sit outside
+the axes, where they cover no data."""
 
 from __future__ import annotations
 
@@ -18,6 +21,8 @@ import numpy as np  # noqa: E402
 
 __all__ = [
     "OKABE_ITO",
+    "CONTROLLER_COLORS",
+    "plot_param_importance",
     "plot_rare_p_fail_curve",
     "REFERENCE_COLOR",
     "use_controllers",
@@ -36,33 +41,49 @@ __all__ = [
     "plot_error_band",
     "plot_metric_vs_parameters",
     "plot_elasticity_tornado",
-    "plot_param_grad_bars",
     "plot_tuning_history",
     "plot_sobol_indices",
     "plot_p_fail_vs_limit",
     "plot_worst_case_runs",
 ]
 
-# Okabe & Ito (2008), without black (the reference) and in the order controllers take them;
-# the 8th controller starts the cycle again.
+# Okabe & Ito (2008), without black (the reference).
 OKABE_ITO = ("#E69F00", "#0072B2", "#009E73", "#CC79A7", "#D55E00", "#56B4E9", "#F0E442")
 REFERENCE_COLOR = "#000000"
+#: the built-in controllers' colours, whatever study they are in (docs/analysis.md's plots
+#: use the same): backstepping orange, backstepping + I-PD blue
+CONTROLLER_COLORS = {"backstepping": OKABE_ITO[0], "backstepping_ipd": OKABE_ITO[1]}
 
 Signals = Mapping[str, np.ndarray]
 
-# name -> position and label of the controllers being drawn (set by use_controllers); a name
-# not there takes the next free position when first drawn.
-_POSITION: dict[str, int] = {}
+# name -> colour and label of the controllers being drawn (set by use_controllers); a name
+# not there takes its own colour when first drawn.
+_COLOR: dict[str, str] = {}
 _LABEL: dict[str, str] = {}
 
 
+def _own_color(name: str, taken: set[str]) -> str:
+    """A controller's colour: its fixed one, else the colour its name hashes to (crc32, the
+    same in every process), else the next one not ``taken``."""
+    import zlib
+
+    if name in CONTROLLER_COLORS:
+        return CONTROLLER_COLORS[name]
+    free = [c for c in OKABE_ITO if c not in CONTROLLER_COLORS.values()]
+    start = zlib.crc32(name.encode("utf-8")) % len(free)
+    ring = free[start:] + free[:start]
+    return next((c for c in ring if c not in taken), ring[0])
+
+
 def use_controllers(names: Sequence[str], labels: Mapping[str, str] | None = None) -> None:
-    """Colour and label the controllers ``names`` by their position in that list (the study's
-    order) from now on."""
+    """Colour and label the controllers ``names`` (a study's) from now on: each by its name
+    (:func:`color_of`), two of them never alike while the palette lasts."""
     from ductjax.controllers import CONTROLLERS
 
-    _POSITION.clear()
-    _POSITION.update({c: i for i, c in enumerate(names)})
+    _COLOR.clear()
+    fixed = [c for c in names if c in CONTROLLER_COLORS]  # the built-ins keep theirs first
+    for c in fixed + [c for c in names if c not in CONTROLLER_COLORS]:
+        _COLOR[c] = _own_color(c, set(_COLOR.values()))
     _LABEL.clear()
     _LABEL.update({c: CONTROLLERS[c].label for c in names if c in CONTROLLERS})
     _LABEL.update(labels or {})
@@ -75,10 +96,11 @@ def use_study(config: Any) -> None:
 
 
 def color_of(controller: str) -> str:
-    """The colour of ``controller``: Okabe-Ito by its position in the study's list."""
-    if controller not in _POSITION:
-        _POSITION[controller] = len(_POSITION)
-    return OKABE_ITO[_POSITION[controller] % len(OKABE_ITO)]
+    """The colour of ``controller``, by its name: fixed for a built-in, the same in every
+    figure and study for any other (see :func:`use_controllers`)."""
+    if controller not in _COLOR:
+        _COLOR[controller] = _own_color(controller, set(_COLOR.values()))
+    return _COLOR[controller]
 
 
 def label_of(controller: str) -> str:
@@ -99,14 +121,34 @@ def _fig_ax(ax: Any = None, figsize=(7.0, 4.0)):
     return ax.figure, ax
 
 
+#: where a one-panel figure's legend goes: right of the axes, outside the data (constrained
+#: layout makes room for it)
+OUTSIDE = {"loc": "upper left", "bbox_to_anchor": (1.02, 1.0), "borderaxespad": 0.0}
+
+
 def _label(ax: Any, xlabel: str, ylabel: str, title: str, grid: str = "both", **legend) -> None:
-    """Axis labels (with units), title, legend and a light grid: every panel has them."""
+    """Axis labels (with units), title, legend (outside the axes) and a light grid: every
+    panel has them."""
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
-    # Translucent, so that a legend that must sit on the data does not hide it.
-    ax.legend(**({"framealpha": 0.6} | legend))
+    ax.legend(**(OUTSIDE | legend))
     ax.grid(axis=grid, alpha=0.3)
+
+
+def _figure_legend(fig: Any, axes: Sequence[Any], **kw: Any) -> None:
+    """One legend for a figure of several panels, right of them all (outside the data): each
+    label once, in the order the panels first show it."""
+    entries: dict[str, Any] = {}
+    for a in axes:
+        for h, lab in zip(*a.get_legend_handles_labels()):
+            if not lab.startswith("_"):
+                entries.setdefault(lab, h)
+        if a.get_legend() is not None:
+            a.get_legend().remove()
+    if entries:
+        # centred on the right: clear of a suptitle, which spans the legend's column too
+        fig.legend(list(entries.values()), list(entries), **({"loc": "outside right center"} | kw))
 
 
 def plot_trajectory(runs: Mapping[str, Signals], ax: Any = None):
@@ -131,9 +173,9 @@ def _two_panels(runs, signals, ylabels, title, lw, axes):
     for a, ylabel in zip(axes, ylabels):
         a.set_ylabel(ylabel)
         a.grid(alpha=0.3)
-        a.legend(loc="upper right")
     axes[1].set_xlabel("t [s]")
     axes[0].set_title(title)
+    _figure_legend(fig, axes)
     return fig
 
 
@@ -207,13 +249,6 @@ def _unit(u: str) -> str:
     return f" [{u}]" if u else ""
 
 
-def _per(num: str, den: str) -> str:
-    """The unit num/den, where "1" is dimensionless."""
-    if den in ("", "1"):
-        return num
-    return f"{num}/{den}" if " " not in den else f"{num}/({den})"
-
-
 def _row_axes(n: int, axes: Any = None, width: float = 4.2, height: float = 3.6):
     if axes is None:
         _, axes = plt.subplots(
@@ -268,7 +303,7 @@ def plot_metric_ecdfs(
         ax.set_ylim(0, 1.02)
         ax.set_title(f"{m} (dotted: median)")
         ax.grid(alpha=0.3)
-        ax.legend(loc="lower right", fontsize="small")
+    _figure_legend(fig, axes, fontsize="small")
     return fig
 
 
@@ -300,12 +335,12 @@ def plot_paired_differences(
         ax.axvspan(
             s["ci95_lo"], s["ci95_hi"], color=REFERENCE_COLOR, alpha=0.18, label="95% CI of mean"
         )
-        ax.axvline(s["mean"], color=REFERENCE_COLOR, lw=2.0, label=f"mean {s['mean']:.3g}")
+        ax.axvline(s["mean"], color=REFERENCE_COLOR, lw=2.0, label="mean")
         ax.set_xlabel(f"Δ{m}{_unit(units.get(m, ''))}")
         ax.set_ylabel("samples")
-        ax.set_title(f"{m}: win rate {100 * s['win_rate']:.0f}%")
+        ax.set_title(f"{m}: mean {s['mean']:.3g}, win rate {100 * s['win_rate']:.0f}%")
         ax.grid(alpha=0.3)
-        ax.legend(loc="upper right", fontsize="small")
+    _figure_legend(fig, axes, fontsize="small")
     fig.suptitle(
         f"Paired difference per sample: {label_of(a)} − {label_of(b)} "
         f"(win rate: share of samples where {label_of(b)} is lower)"
@@ -313,31 +348,48 @@ def plot_paired_differences(
     return fig
 
 
+#: hatches that tell overlapping bands apart, one per controller in drawing order
+HATCHES = ("//", "\\\\", "..", "xx", "++", "--", "oo")
+
+
 def plot_error_band(
-    t: np.ndarray, bands: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]], ax: Any = None
+    t: np.ndarray,
+    bands: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    ax: Any = None,
+    *,
+    unit: str = "m",
 ):
-    """e_pos over time: the median and the p5-p95 band across samples, per controller.
+    """e_pos over time: the median and the p5-p95 band across samples, per controller. Each
+    band is lightly filled, hatched (a hatch per controller) and edged by thin lines in its
+    controller's colour, so that where two bands overlap both stay readable.
 
     Args:
         t: [K] times [s].
-        bands: controller -> (p05, p50, p95), each [K] [m].
+        bands: controller -> (p05, p50, p95), each [K] in ``unit``.
     """
     fig, ax = _fig_ax(ax)
-    for c, (lo, med, hi) in bands.items():
+    for i, (c, (lo, med, hi)) in enumerate(bands.items()):
+        col = color_of(c)
+        ax.fill_between(t, lo, hi, facecolor=col, alpha=0.12, lw=0)
         ax.fill_between(
-            t, lo, hi, color=color_of(c), alpha=0.25, lw=0, label=f"{label_of(c)} p5–p95"
+            t,
+            lo,
+            hi,
+            facecolor="none",
+            edgecolor=col,
+            hatch=HATCHES[i % len(HATCHES)],
+            lw=0,
+            label=f"{label_of(c)} p5–p95",
         )
-        ax.plot(t, med, color=color_of(c), lw=1.5, label=f"{label_of(c)} median")
-    # The bands fill the axes from end to end: the legend goes outside, right of the data
-    # (constrained layout makes room for it).
+        for edge in (lo, hi):
+            ax.plot(t, edge, color=col, lw=0.7, ls="--")
+        ax.plot(t, med, color=col, lw=1.8, label=f"{label_of(c)} median")
+    # The bands fill the axes from end to end: the legend goes outside, right of the data.
     _label(
         ax,
         "t [s]",
-        "e_pos [m]",
+        f"e_pos{_unit(unit)}",
         "Position error across Monte Carlo samples",
-        loc="upper left",
-        bbox_to_anchor=(1.02, 1.0),
-        borderaxespad=0.0,
         fontsize="small",
     )
     return fig
@@ -366,7 +418,7 @@ def plot_metric_vs_parameters(
         ax.set_xlabel(f"{p}{_unit(param_units.get(p, ''))}")
         ax.set_ylabel(f"{metric}{_unit(metric_unit)}")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize="small")
+    _figure_legend(fig, axes, fontsize="small")
     fig.suptitle(f"{metric} against each uncertain parameter")
     return fig
 
@@ -408,22 +460,22 @@ def plot_p_fail_vs_limit(
                 lw=0,
             )
             ax.step(x, d["p"], where="post", color=color_of(c), lw=1.4, label=label_of(c))
-        ax.axvline(limit, color=REFERENCE_COLOR, ls="--", lw=1.0, label=f"limit {limit:g}")
+        ax.axvline(limit, color=REFERENCE_COLOR, ls="--", lw=1.0, label="the study's limit")
         if target_p_fail is not None:
             ax.axhline(
                 target_p_fail,
                 color=REFERENCE_COLOR,
                 ls=":",
                 lw=1.0,
-                label=f"target {target_p_fail:g}",
+                label=f"target p_fail {target_p_fail:g}",
             )
         ax.set_yscale("log", nonpositive="mask")
         ax.set_ylim(bottom, 1.5)
         ax.set_xlabel(f"limit x on {m}{_unit(units.get(m, ''))}")
         ax.set_ylabel("P(fail) = P(metric > x)")
-        ax.set_title(f"{m}: p_fail against the limit")
+        ax.set_title(f"{m}: limit {limit:g}{_unit(units.get(m, ''))}")
         ax.grid(alpha=0.3, which="both")
-        ax.legend(loc="upper right", fontsize="small")
+    _figure_legend(fig, axes, fontsize="small")
     fig.suptitle(
         f"p_fail against the limit (shaded: exact {100 * confidence:g}% Clopper–Pearson band)"
     )
@@ -508,7 +560,7 @@ def plot_rare_p_fail_curve(
         f"P(fail) against the limit (bars: {100 * confidence:g}% interval at the study's limit)"
     )
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize="small", loc="upper right")
+    ax.legend(fontsize="small", **OUTSIDE)
     return fig
 
 
@@ -533,28 +585,24 @@ def plot_elasticity_tornado(
     return fig
 
 
-def plot_param_grad_bars(
-    mean_abs: Mapping[str, Mapping[str, float]],
-    metric: str,
-    metric_unit: str,
-    param_units: Mapping[str, str],
-    ax: Any = None,
+def plot_param_importance(
+    index: Mapping[str, Mapping[str, float]], metric: str = "pos_rms", ax: Any = None
 ):
-    """Mean |∂metric/∂parameter| over samples: grouped horizontal bars, one colour per
-    controller. The values are scaled by nothing, so each row has its own unit.
+    """The spread-scaled index of each uncertain parameter, mean |∂metric/∂p| × sd(p) / J
+    (dimensionless: the relative change of the mean metric J per standard deviation of p),
+    grouped horizontal bars, one colour per controller, the largest on top.
 
     Args:
-        mean_abs: controller -> parameter -> mean over samples of |∂metric/∂parameter|.
+        index: controller -> parameter -> index [1].
     """
-    # largest on top, ranked by the largest value over controllers
     params = sorted(
-        {p for v in mean_abs.values() for p in v},
-        key=lambda p: max(v.get(p, 0.0) for v in mean_abs.values()),
+        {p for v in index.values() for p in v},
+        key=lambda p: max(v.get(p, 0.0) for v in index.values()),
     )
-    fig, ax = _fig_ax(ax, figsize=(7.0, 0.5 * len(params) * max(1, len(mean_abs)) / 1.5 + 1.6))
-    h = 0.8 / max(len(mean_abs), 1)
+    fig, ax = _fig_ax(ax, figsize=(7.0, 0.5 * len(params) * max(1, len(index)) / 1.5 + 1.6))
+    h = 0.8 / max(len(index), 1)
     y = np.arange(len(params))
-    for i, (c, v) in enumerate(mean_abs.items()):
+    for i, (c, v) in enumerate(index.items()):
         ax.barh(
             y + i * h,
             [v.get(p, np.nan) for p in params],
@@ -562,15 +610,14 @@ def plot_param_grad_bars(
             color=color_of(c),
             label=label_of(c),
         )
-    ax.set_yticks(
-        y + h * (len(mean_abs) - 1) / 2,
-        [f"{p}{_unit(_per(metric_unit, param_units.get(p, '1')))}" for p in params],
+    ax.set_yticks(y + h * (len(index) - 1) / 2, list(params))
+    _label(
+        ax,
+        f"mean |∂{metric}/∂p| × sd(p) / J [1]  (J = mean {metric})",
+        "uncertain parameter",
+        f"Which parameter drives {metric}: change of J per standard deviation",
+        grid="x",
     )
-    ax.set_xscale("log")
-    ax.set_xlabel(f"mean |∂{metric}/∂parameter| over samples (log scale)")
-    ax.set_title("Local sensitivity to the uncertain parameters")
-    ax.legend()
-    ax.grid(axis="x", alpha=0.3)
     return fig
 
 
@@ -629,8 +676,8 @@ def plot_sobol_indices(indices: Mapping[str, Mapping[str, np.ndarray]], metric: 
         ax.set_ylabel("Sobol index [1]")
         ax.set_xlabel("uncertain parameter")
         ax.set_title(f"{metric}: {label_of(c)}")
-        ax.legend(fontsize="small")
         ax.grid(axis="y", alpha=0.3)
+    _figure_legend(fig, axes, fontsize="small")
     return fig
 
 
@@ -659,7 +706,7 @@ def plot_sweep(
     ax.set_xlabel(xlabel)
     ax.set_ylabel(f"{metric} [{unit}]")
     ax.set_title(f"{metric} across the sweep")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, **OUTSIDE)
     ax.grid(alpha=0.3)
     return fig
 
@@ -680,6 +727,7 @@ def plot_worst_case_runs(nominal: Mapping[str, Signals], worst: Mapping[str, Sig
             kw = {"color": color_of(c), "ls": ls, "lw": 1.3, "label": f"{label_of(c)}, {tag}"}
             a.plot(s["t"], np.hypot(s["ex"], s["ey"]), **kw)
             b.plot(s["X"], s["Y"], **kw)
-    _label(a, "t [s]", "e_pos [m]", "Position error: worst plant vs nominal", fontsize="small")
-    _label(b, "X [m]", "Y [m]", "Path: worst plant vs nominal", fontsize="small")
+    _label(a, "t [s]", "e_pos [m]", "Position error: worst plant vs nominal")
+    _label(b, "X [m]", "Y [m]", "Path: worst plant vs nominal")
+    _figure_legend(fig, (a, b), fontsize="small")
     return fig

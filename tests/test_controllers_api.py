@@ -219,9 +219,12 @@ def test_one_two_or_three_controllers_run_summarise_and_report(tmp_path, control
     for c in names[1:] if len(names) > 2 else ():
         assert f"mc_paired_difference_{c}" in figures
     assert html.count("<h2>Paired comparison") == len(names) - 1
-    from ductjax.plots import OKABE_ITO, color_of
+    from ductjax.plots import CONTROLLER_COLORS, OKABE_ITO, color_of
 
-    assert [color_of(c) for c in names] == list(OKABE_ITO[: len(names)])
+    # each controller's colour follows its name (the built-ins' are fixed), none alike
+    colors = [color_of(c) for c in names]
+    assert all(color_of(c) == CONTROLLER_COLORS[c] for c in names if c in CONTROLLER_COLORS)
+    assert len(set(colors)) == len(colors) and set(colors) <= set(OKABE_ITO)
 
 
 def test_a_file_opens_where_its_controller_module_is_gone(tmp_path):

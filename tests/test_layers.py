@@ -36,7 +36,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "results file": ("store", "journal"),
     "analysis": ("sensitivity", "tuning", "gsa", "worstcase", "margin", "rare", "bench"),
     "study": ("study",),
-    "figures": ("plots", "report"),
+    "figures": ("plots", "views", "report"),
     "commands": ("commands", "__main__"),
 }
 #: a lazy import inside a function that is allowed across layers, with the reason

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import ductjax
+from ductjax.plots import label_of
 from ductjax.report import draw_in_processes, headline, write_report
 from ductjax.store import write_group
 
@@ -28,7 +29,8 @@ NOMINAL = [
     "fig6d_motor_torque",
     "fig7_position_error",
 ]
-MC = ["mc_distributions", "mc_paired_difference", "mc_error_band", "mc_pos_rms_vs_parameters"]
+# in page order: the summary's figures, then the paired comparison's
+MC = ["mc_distributions", "mc_error_band", "mc_pos_rms_vs_parameters", "mc_paired_difference"]
 OPTIONAL = [
     "sensitivity_elasticity_backstepping",
     "sensitivity_elasticity_backstepping_ipd",
@@ -358,10 +360,12 @@ def test_html_parses_and_embeds_every_figure(report_dir, study_file):
         "wall_time_s",
     ):
         assert f">{key}<" in text
-    # the summary table: mean with 95% CI, p50, p95, n_ok, for both controllers
+    # the summary table: mean with 95% CI, p50, p95 in mm, n_ok, for both controllers
     s = res.summary["backstepping_ipd"]["pos_rms"]
-    assert f"{s['mean']:.4g} [{s['ci95_lo']:.4g}, {s['ci95_hi']:.4g}]" in text
-    assert f"{s['p95']:.4g}" in text and "n_ok = 8 of 8" in text
+    mm = {k: f"{1000 * s[k]:.3g}" for k in ("mean", "ci95_lo", "ci95_hi", "p95")}
+    assert f"{mm['mean']} [{mm['ci95_lo']}, {mm['ci95_hi']}]" in text
+    assert f"<td>{mm['p95']}</td>" in text and "n_ok = 8 of 8" in text
+    assert "pos_rms [mm]" in text
     assert "Robustness study: tiny" in text
 
 
@@ -375,7 +379,31 @@ def test_report_with_sensitivity_tuning_and_gsa_groups(extended_report):
     page = _parse(extended_report / "report.html")
     assert set(page.ids) == set(NOMINAL + MC + OPTIONAL)
     text = (extended_report / "report.html").read_text()
-    assert "Robust gain tuning" in text and "heldout_J_tuned" in text
+    assert "Robust gain tuning" in text and ">tuned gains<" in text
+
+
+def test_a_command_draws_its_group_figures_from_the_tree_alone(extended_report, tmp_path):
+    """What `ductjax sensitivity` draws after writing its group: the view's figures from the
+    tree and the study config only (the spread of each parameter from the study's draws),
+    the same index as from the results file's /samples."""
+    from ductjax import views
+
+    res = ductjax.open_results(extended_report.parent / "ext.h5")
+    tree = res.extra["sensitivity"]
+    paths = views.group_figures("sensitivity", tree, tmp_path, config=res.config)
+    assert {p.stem for p in paths} == {n for n in OPTIONAL if n.startswith("sensitivity_")}
+    from ductjax.views.gains import spread_scaled_index
+
+    alone = spread_scaled_index(tree["backstepping"], views.study_only(res.config))
+    stored = spread_scaled_index(tree["backstepping"], res)
+    assert set(alone) == set(stored) == set(res.samples)
+    for p in alone:
+        assert alone[p]["index"] == pytest.approx(stored[p]["index"], rel=1e-12)
+    g = tree["backstepping"]
+    for p, v in alone.items():  # mean |dm/dp| x sd(p) / J, by hand
+        x = res.samples[p]
+        want = np.mean(np.abs(g["param_grad"][p])) * np.std(x) / g["attrs"]["J"]
+        assert v["index"] == pytest.approx(want, rel=1e-12)
 
 
 def test_simulate_file_reports_nominal_figures_only(tmp_path):
@@ -486,7 +514,8 @@ def paper_report(tmp_path_factory, paper):
 
     res = ductjax.open_results(paper)
     use_controllers(res.controllers, res.labels)  # as write_report does
-    specs = [s for s in report.report_figures(res) if s.name.startswith(report._SECTION_FIGURES)]
+    sections = ("tuning_", "sensitivity_", "gsa_")
+    specs = [s for s in report.report_figures(res) if s.name.startswith(sections)]
     out = tmp_path_factory.mktemp("paper")
     written = list(zip(specs, report._save_figures(specs, out, "png")))
     return report.render_html(res, written, "png"), out
@@ -506,7 +535,8 @@ def _rows(text: str, start: str, end: str = "</table>") -> list[list[str]]:
     import re
 
     body = text[text.index(start) :]
-    body = body[body.index("<table>") : body.index(end)]
+    body = body[body.index("<table") :]
+    body = body[: body.index(end)]
     return [
         [re.sub(r"<[^>]+>", "", c).strip() for c in re.findall(r"<t[dh][^>]*>(.*?)</t[dh]>", r)]
         for r in re.findall(r"<tr[^>]*>(.*?)</tr>", body, re.S)
@@ -521,11 +551,12 @@ def test_paper_report_tuning_table_compares_paper_and_tuned_gains(paper_report, 
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in g["gain_names"][...]]
         initial, tuned = g["initial"][...], g["tuned"][...]
 
-    def ci(k):
-        return f"{a[k]:.4g} [{a[k + '_ci95_lo']:.4g}, {a[k + '_ci95_hi']:.4g}]"
+    def ci(k):  # in mm
+        v = [1000 * a[k + x] for x in ("", "_ci95_lo", "_ci95_hi")]
+        return f"{v[0]:.3g} [{v[1]:.3g}, {v[2]:.3g}]"
 
     rows = _rows(text, "Robust gain tuning")
-    assert rows[0][1:-1] == names and "held-out mean pos_rms [m] [95% CI]" == rows[0][-1]
+    assert rows[0][1:-1] == names and "held-out mean pos_rms [mm] [95% CI]" == rows[0][-1]
     assert rows[1] == [
         "paper gains (the study's)",
         *(f"{v:.4g}" for v in initial),
@@ -535,14 +566,16 @@ def test_paper_report_tuning_table_compares_paper_and_tuned_gains(paper_report, 
     n_held = int(a["heldout_stop"] - a["heldout_start"])
     assert rows[3][0].startswith("improvement (paired")
     assert rows[3][1] == (
-        f"tuned better on {100 * a['heldout_win_rate']:.0f} % of the "
-        f"{n_held} held-out samples (win rate {a['heldout_win_rate']:.4g})"
+        f"tuned better on {100 * a['heldout_win_rate']:.0f} % of the {n_held} held-out samples"
     )
     assert rows[3][2] == ci("heldout_improvement")
-    # the raw attributes are still there, folded away
+    # the settings, folded away, in words: no raw attribute names
     tuning = text[text.index("Robust gain tuning") : text.index("Gain sensitivity")]
-    assert "<details><summary>All tuning attributes</summary>" in tuning
-    assert tuning.index("heldout_J_initial_ci95_hi") > tuning.index("<details>")
+    assert "<details><summary>Tuning settings</summary>" in tuning
+    settings = _rows(tuning, "Tuning settings")
+    assert ["CVaR weight λ", f"{a['cvar_weight']:g}"] in settings
+    assert ["steps", str(int(a["steps"]))] in settings
+    assert "heldout_J_initial" not in tuning and "cvar_weight" not in tuning
 
 
 def test_paper_report_sensitivity_and_gsa_lead_with_the_most_influential(paper_report, paper):
@@ -576,31 +609,254 @@ def test_paper_report_sensitivity_and_gsa_lead_with_the_most_influential(paper_r
     assert text.count('id="gsa_sobol"') == 1
 
 
-def test_error_band_legend_sits_outside_the_data():
-    import matplotlib
+def _legends_clear_of_the_data(fig) -> None:
+    """Every legend of ``fig`` overlaps no axes and stays inside the figure."""
+    fig.canvas.draw()
+    legends = list(fig.legends) + [a.get_legend() for a in fig.axes if a.get_legend()]
+    assert legends
+    for leg in legends:
+        box = leg.get_window_extent()
+        for ax in fig.axes:
+            assert not box.overlaps(ax.get_window_extent()), (leg, ax.get_title())
+        assert box.x1 <= fig.bbox.x1 + 1 and box.x0 >= -1
 
-    matplotlib.use("Agg")
+
+def _figure_data(k: int = 50):
+    t = np.linspace(0.0, 10.0, k)
+    sig = {
+        "t": t,
+        "X": t,
+        "Y": np.sin(t),
+        "Xr": t,
+        "Yr": np.sin(t),
+        "ex": 0.01 * np.cos(t),
+        "ey": 0.01 * np.sin(t),
+        "tau_R": np.cos(t),
+        "tau_L": np.sin(t),
+    }
+    return t, {"backstepping": sig, "backstepping_ipd": dict(sig, Y=np.cos(t))}
+
+
+def test_legends_sit_outside_the_data():
+    """The error band, the motor torques (Fig. 6d), p_fail against the limit and the
+    worst-case runs: each legend is beside the axes, on no data."""
+    from ductjax import plots
+
+    t, runs = _figure_data()
+    band = (np.zeros_like(t), 0.5 + 0 * t, 1.0 + 0 * t)
+    x = np.linspace(0, 0.1, 20)
+    curve = {"x": x, "p": 1 - x * 9, "lo": 0.5 - x * 4, "hi": 1 + 0 * x}
+    pfail = {m: {"limit": 0.05, **dict.fromkeys(runs, curve)} for m in ("pos_max", "pos_ss")}
+    for fig in (
+        plots.plot_error_band(t, {"backstepping": band, "backstepping_ipd": band}),
+        plots.plot_motor_torque(runs),
+        plots.plot_p_fail_vs_limit(pfail, {"pos_max": "m", "pos_ss": "m"}, 0.95, 0.01),
+        plots.plot_worst_case_runs(runs, runs),
+        plots.plot_trajectory(runs),
+    ):
+        _legends_clear_of_the_data(fig)
+        plots.plt.close(fig)
+
+
+def test_error_bands_are_told_apart_where_they_overlap():
+    """Each controller's p5–p95 band is edged by two lines in its colour and hatched with a
+    hatch of its own, so two overlapping bands do not blend into one colour."""
+    from matplotlib.colors import to_hex
+
     from ductjax import plots
 
     t = np.linspace(0.0, 10.0, 50)
     band = (np.zeros_like(t), 0.5 + 0 * t, 1.0 + 0 * t)
     fig = plots.plot_error_band(t, {"backstepping": band, "backstepping_ipd": band})
-    fig.canvas.draw()
     ax = fig.axes[0]
-    legend = ax.get_legend().get_window_extent()
-    data = ax.get_window_extent()
-    assert legend.x0 >= data.x1  # right of the axes: it covers no band
-    assert legend.x1 <= fig.bbox.x1 + 1  # and still inside the figure
+    hatches = set()
+    for c in ("backstepping", "backstepping_ipd"):
+        col = plots.color_of(c)
+        lines = [ln for ln in ax.get_lines() if to_hex(ln.get_color()) == col.lower()]
+        assert len(lines) == 3  # median and both edges
+        hatched = [
+            p
+            for p in ax.collections
+            if p.get_hatch() and to_hex(p.get_edgecolor()[0]) == col.lower()
+        ]
+        assert len(hatched) == 1
+        hatches.add(hatched[0].get_hatch())
+    assert len(hatches) == 2
+    plots.plt.close(fig)
+
+
+def test_colours_follow_the_controller_name_in_every_study():
+    from ductjax import plots
+
+    try:
+        plots.use_controllers(["backstepping_ipd"])
+        alone = plots.color_of("backstepping_ipd")
+        plots.use_controllers(["backstepping", "backstepping_ipd"])
+        assert (
+            plots.color_of("backstepping_ipd")
+            == alone
+            == plots.CONTROLLER_COLORS["backstepping_ipd"]
+        )
+        assert plots.color_of("backstepping") == plots.CONTROLLER_COLORS["backstepping"]
+        # a user controller keeps its colour from one study to the next
+        plots.use_controllers(["my_controller"])
+        mine = plots.color_of("my_controller")
+        plots.use_controllers(["backstepping_ipd", "backstepping", "my_controller"])
+        assert plots.color_of("my_controller") == mine
+        assert mine not in plots.CONTROLLER_COLORS.values()
+        # and five of them in one study are five colours
+        plots.use_controllers([f"c{i}" for i in range(5)])
+        assert len({plots.color_of(f"c{i}") for i in range(5)}) == 5
+    finally:
+        plots.use_controllers(("backstepping", "backstepping_ipd"))
+
+
+def test_a_registered_view_reaches_the_page_with_no_other_edit(study_file, tmp_path):
+    """A new group, its view registered from outside the report: its section, figure,
+    verdict line and words in the first line appear, at the view's place on the page."""
+    from ductjax import plots, views
+
+    path = tmp_path / "fake.h5"
+    shutil.copyfile(study_file, path)
+    write_group(
+        path,
+        "fake_analysis",
+        {"backstepping": {"attrs": {"score": 0.25}, "curve": np.linspace(0.0, 1.0, 7)}},
+    )
+
+    def figures(tree, results):
+        y = np.asarray(tree["backstepping"]["curve"])
+
+        def draw():
+            fig, ax = plots.plt.subplots()
+            ax.plot(y, color=plots.color_of("backstepping"))
+            return fig
+
+        return [views.FigureSpec("fake_curve", "The fake curve.", draw)]
+
+    def section(tree, results, figs):
+        score = tree["backstepping"]["attrs"]["score"]
+        return f"<h2>Fake analysis</h2>\n<p>score {score:g}</p>\n" + "\n".join(figs)
+
+    views.register(
+        views.View(
+            "fake_analysis",
+            "Fake analysis",
+            figures=figures,
+            section=section,
+            findings=lambda tree, results: [views.Finding("fake", "The fake line.")],
+            holds="the fake analysis (/fake_analysis)",
+        )
+    )
+    try:
+        page = write_report(path, tmp_path / "out")
+    finally:
+        views.unregister("fake_analysis")
+    text = page.read_text("utf-8")
+    assert "<h2>Fake analysis</h2>\n<p>score 0.25</p>" in text
+    fig = text[text.index("<h2>Fake analysis</h2>") : text.index("<h2>Nominal run</h2>")]
+    assert 'id="fake_curve"' in fig and "data:image/png;base64," in fig
+    assert (tmp_path / "out" / "fake_curve.png").stat().st_size > 1000
+    head = text[text.index('<div class="headline">') : text.index("<h2>")]
+    assert "The fake line." in head
+    assert "the fake analysis (/fake_analysis)" in text
+    # unregistered, the group is in the file but not on the page
+    again = write_report(path, tmp_path / "out2").read_text("utf-8")
+    assert "Fake analysis" not in again and not (tmp_path / "out2" / "fake_curve.png").exists()
+
+
+def test_the_report_module_names_no_results_group():
+    """report.py loops over the registered views: no group's name is written in it."""
+    import re
+
+    from ductjax import views
+
+    src = (ROOT / "ductjax" / "report.py").read_text("utf-8")
+    names = {v.name for v in views.registered()} | {
+        "metrics",
+        "samples",
+        "errors",
+        "traces",
+        "paired",
+        "mc",
+    }
+    assert len(names) >= 14
+    assert [n for n in sorted(names) if re.search(rf"\b{n}\b", src)] == []
+
+
+def test_paper_report_opens_with_the_verdict(paper_report, paper):
+    """The five first lines, checked against the file's arrays: the best controller and by
+    how much, the requirements' verdict, the worst case, the margin, the driving parameter."""
+    import re
+
+    text, _ = paper_report
+    head = text[text.index('<div class="headline">') : text.index("</div>")]
+    assert text.index('<div class="headline">') < text.index("<h2>")  # before any section
+    lines = [re.sub(r"<[^>]+>", "", x) for x in re.findall(r"<p>(.*?)</p>", head, re.S)]
+    assert len(lines) == 5, lines
+    with h5py.File(paper, "r") as f:
+        m = {c: {k: f["metrics"][c][k][()] for k in f["metrics"][c]} for c in f["metrics"]}
+        wc = {c: dict(f["worst_case"][c].attrs) for c in f["worst_case"]}
+        mg = {c: {k: dict(g[k].attrs) for k in g} for c, g in f["margin"].items()}
+        grad = {p: f["sensitivity/backstepping/param_grad"][p][()] for p in f["samples"]}
+        J = f["sensitivity/backstepping"].attrs["J"]
+        samples = {p: f["samples"][p][()] for p in f["samples"]}
+    bs, ipd = m["backstepping"], m["backstepping_ipd"]
+    d = np.mean(bs["pos_rms"] - ipd["pos_rms"])
+    assert lines[0].startswith("Best: backstepping + I-PD, mean pos_rms ")
+    assert f"{1000 * ipd['pos_rms'].mean():.3g} mm: {1000 * d:.3g} mm" in lines[0]
+    assert f"({100 * d / bs['pos_rms'].mean():.0f} %) lower than backstepping" in lines[0]
+    # any limit broken (or not ok): the study's pos_max <= 0.05 m, pos_ss <= 0.02 m
+    for c, ms in m.items():
+        broke = (ms["pos_max"] > 0.05) | (ms["pos_ss"] > 0.02) | (ms["status"] != 0)
+        assert f"{label_of(c)} {100 * broke.mean():.0f} %" in lines[1]
+    assert "failed: no controller meets them" in lines[1]
+    assert lines[1].startswith("Requirements (pos_max ≤ 50 mm, pos_ss ≤ 20 mm;")
+    for c, a in wc.items():
+        assert f"{label_of(c)} pos_max {1000 * a['value']:.3g} mm (at {a['faces']}" in lines[2]
+    for c, g in mg.items():
+        k = min(g, key=lambda k: g[k]["alpha_lo"])
+        assert f"{label_of(c)} α = {g[k]['alpha_lo']:.2g} (binding: {k}" in lines[3]
+    index = {p: np.mean(np.abs(grad[p])) * np.std(samples[p][: len(grad[p])]) / J for p in grad}
+    top = max(index, key=index.get)
+    assert top == "mu_y"
+    assert lines[4].startswith("The parameter that drives it: mu_y (spread-scaled index")
+    assert f"{index[top]:.3g} (backstepping)" in lines[4]
+
+
+def test_paper_report_tables_in_display_units(paper_report, paper):
+    """The summary in mm and degrees with the unit in each row's name; no sat_fraction row
+    without a torque limit; counts as integers; the worst-case table one column per
+    controller."""
+    text, _ = paper_report
+    with h5py.File(paper, "r") as f:
+        s = dict(f["summary/backstepping/pos_rms"].attrs)
+        h = dict(f["summary/backstepping/heading_rms"].attrs)
+    rows = {r[0]: r[1:] for r in _rows(text, "<h2>Monte Carlo summary</h2>")[2:]}
+    assert rows["pos_rms [mm]"][:3] == [
+        f"{1000 * s['mean']:.3g} [{1000 * s['ci95_lo']:.3g}, {1000 * s['ci95_hi']:.3g}]",
+        f"{1000 * s['p50']:.3g}",
+        f"{1000 * s['p95']:.3g}",
+    ]
+    assert rows["heading_rms [deg]"][1] == f"{np.degrees(h['p50']):.3g}"
+    assert "sat_fraction" not in text and "n_ok = 1000 of 1000" in text
+    wc = _rows(text, "<h2>Worst case</h2>")
+    assert len(wc[0]) == 3 and ["cost [forward runs]", "858", "858"] in wc
 
 
 _BROWSER_CHECK = """<script>
 window.addEventListener('load', () => {
   const W = document.documentElement.clientWidth;
   const imgs = [...document.images];
+  const rows = t => [...t.rows].map(r => r.getBoundingClientRect());
   const out = {width: W, height: document.documentElement.scrollHeight, images: imgs.length,
     unloaded: imgs.filter(i => !(i.complete && i.naturalWidth > 0)).length,
+    // a table's own width: that of its widest row (the table element scrolls inside itself)
+    widest_table: Math.max(...[...document.querySelectorAll('table')]
+      .map(t => Math.max(0, ...rows(t).map(r => r.width)))),
     overflowing: [...document.querySelectorAll('table')]
       .filter(t => t.getBoundingClientRect().right > W + 0.5).length,
+    headline_bottom: document.querySelector('.headline').getBoundingClientRect().bottom,
     scroll_width: document.documentElement.scrollWidth};
   const p = document.createElement('pre'); p.id = 'browser-check';
   p.textContent = JSON.stringify(out); document.body.appendChild(p);
@@ -609,9 +865,11 @@ window.addEventListener('load', () => {
 
 
 @pytest.mark.slow
-def test_paper_report_renders_in_headless_chromium(paper_report_full):
-    """The page as a browser lays it out at 1,300 px: every image decoded, no table wider
-    than the page; a full-page screenshot is left next to it for a look by eye."""
+@pytest.mark.parametrize("width", [1400, 800])
+def test_paper_report_renders_in_headless_chromium(paper_report_full, width):
+    """The page as a browser lays it out at 1,400 and 800 px: every image decoded, no table
+    wider than 1,200 px nor than the page, the verdict on the first screen (900 px high);
+    a screenshot of that screen is left next to it for a look by eye."""
     import json
     import re
 
@@ -628,23 +886,26 @@ def test_paper_report_renders_in_headless_chromium(paper_report_full):
         "--disable-gpu",
         "--hide-scrollbars",
         "--virtual-time-budget=10000",
+        f"--window-size={width},900",
     ]
     dom = subprocess.run(
-        [*flags, "--window-size=1300,2000", "--dump-dom", page.as_uri()],
+        [*flags, "--dump-dom", page.as_uri()],
         capture_output=True,
         text=True,
         timeout=120,
         check=True,
     ).stdout
     check = json.loads(re.search(r'<pre id="browser-check">([^<]*)</pre>', dom).group(1))
-    assert check["width"] == 1300
+    assert check["width"] == width
     assert check["images"] == text.count("<img ") > 0 and check["unloaded"] == 0
-    assert check["overflowing"] == 0 and check["scroll_width"] <= 1300
-    shot = out / "report_1300.png"
+    assert check["overflowing"] == 0 and check["scroll_width"] <= width
+    assert check["widest_table"] <= min(1200, width)
+    assert check["headline_bottom"] < 900
+    shot = out / f"report_{width}.png"
     subprocess.run(
-        [*flags, f"--window-size=1300,{check['height']}", f"--screenshot={shot}", page.as_uri()],
+        [*flags, f"--screenshot={shot}", (out / "report.html").as_uri()],
         capture_output=True,
         timeout=120,
         check=True,
     )
-    assert mpimg.imread(shot).shape[1] == 1300
+    assert mpimg.imread(shot).shape[1] == width

@@ -59,9 +59,15 @@ def tables_of(page: Path) -> dict[str, list[list[str]]]:
     return p.tables
 
 
-def g4(v) -> str:
-    """How the report prints a number (4 significant digits)."""
-    return f"{float(v):.4g}"
+def g3(v, k: float = 1.0) -> str:
+    """How the report prints a number in its display unit (3 significant digits; k: the
+    factor from the stored unit, 1000 for m -> mm)."""
+    x = k * float(v)
+    return (f"{x:.3g}" if abs(x) < 1000 else f"{x:.0f}").replace("-", "−")
+
+
+#: stored unit -> factor to the report's display unit (mm, degrees)
+TO_SHOWN = {"m": 1e3, "rad": 180 / np.pi}
 
 
 def assert_figure(path: Path) -> None:
@@ -72,27 +78,41 @@ def assert_figure(path: Path) -> None:
 
 def check_worst_case_table(page: Path, wc: dict) -> None:
     """Every cell of the worst-case and cross tables against the file's attributes ``wc``
-    (controller -> {"attrs", "params", "cross"})."""
+    (controller -> {"attrs", "params", "cross"}): one column per controller, lengths in mm,
+    angles in degrees, the cost an integer."""
+    from ductjax.params import units
+
     t = tables_of(page)
-    params = sorted(next(iter(wc.values()))["params"])
-    head = t["worst_case"][0]
-    assert head[1:6] == ["metric", "value", "mc_max", "n_simulations", "faces"]
-    assert sorted(head[6:]) == params
-    rows = {r[0]: r for r in t["worst_case"][1:]}
     labels = {c: label_of(c) for c in wc}
-    assert sorted(rows) == sorted(labels.values())
-    for c, g in wc.items():
-        r = rows[labels[c]]
-        a = g["attrs"]
-        assert r[1] == a["metric"] and r[5] == a["faces"]
-        assert [r[2], r[3], r[4]] == [g4(a["value"]), g4(a["mc_max"]), g4(a["n_simulations"])]
-        assert [r[6 + j] for j in range(len(params))] == [g4(g["params"][p]) for p in head[6:]]
+    table = t["worst_case"]
+    assert table[0][1:] == [labels[c] for c in wc]
+    rows = {r[0]: r[1:] for r in table[1:]}
+    m = next(iter(wc.values()))["attrs"]["metric"]
+    ctrls = list(wc)
+    assert rows["metric"] == [wc[c]["attrs"]["metric"] for c in ctrls]
+    assert rows[f"worst {m} [mm]"] == [g3(wc[c]["attrs"]["value"], 1e3) for c in ctrls]
+    assert rows[f"largest Monte Carlo {m} [mm]"] == [
+        g3(wc[c]["attrs"]["mc_max"], 1e3) for c in ctrls
+    ]
+    assert rows["cost [forward runs]"] == [
+        str(round(wc[c]["attrs"]["n_simulations"])) for c in ctrls
+    ]
+    assert rows["on the box faces"] == [wc[c]["attrs"]["faces"] for c in ctrls]
+    u = units()
+    params = sorted(next(iter(wc.values()))["params"])
+    shown = {"m": "mm", "rad": "deg", "1": ""}
+    for p in params:
+        unit = shown.get(u[p], u[p])
+        head = f"{p} [{unit}]" if unit else p
+        k = TO_SHOWN.get(u[p], 1.0)
+        assert rows[head] == [g3(wc[c]["params"][p], k) for c in ctrls], p
+    assert len(rows) == 5 + len(params)
     cross = t["worst_case_cross"]
     whose = cross[0][1:]
     for r in cross[1:]:
         c = next(k for k, v in labels.items() if v == r[0])
         w = [next(k for k, v in labels.items() if v == h) for h in whose]
-        assert r[1:] == [g4(wc[c]["cross"][x]) for x in w]
+        assert r[1:] == [g3(wc[c]["cross"][x], 1e3) for x in w]
 
 
 def read_groups(path: Path) -> tuple[dict, dict]:
@@ -123,32 +143,41 @@ def read_groups(path: Path) -> tuple[dict, dict]:
     return wc, mg
 
 
-def alpha_text(a: dict) -> str:
+def alpha_cells(a: dict) -> list[str]:
+    """[meets at α, breaks at α, the worst value there in mm]."""
     if a["meets_at_study_box"]:
-        return "≥ 1: meets at the study box"
-    return f"{g4(a['alpha_lo'])} … {g4(a['alpha_hi'])}"
+        return ["≥ 1 (meets at the study box)", "–", "–"]
+    return [g3(a["alpha_lo"]), g3(a["alpha_hi"]), g3(a["value_hi"], 1e3)]
 
 
 def check_margin_table(page: Path, mg: dict) -> None:
+    """One row per controller and requirement: the limit in mm, the α bracket and the worst
+    value in mm at the breaking α (the unit in the header)."""
     t = tables_of(page)
     labels = {c: label_of(c) for c in mg}
-    reqs = [h.split(" ≤ ")[0] for h in t["margin"][0][1:]]
-    assert sorted(reqs) == sorted({k for g in mg.values() for k in g})
-    for r in t["margin"][1:]:
-        c = next(k for k, v in labels.items() if v == r[0])
-        for k, cell in zip(reqs, r[1:]):
-            a = mg[c][k]["attrs"]
-            hi = g4(a["value_hi"]) if "value_hi" in a else "–"
-            assert cell == f"{alpha_text(a)}; value_hi {hi}"
-    per = [(c, k, p, a) for c, g in mg.items() for k, m in g.items() for p, a in m["per"].items()]
+    assert t["margin"][0] == [
+        "controller",
+        "requirement",
+        "meets at α",
+        "breaks at α",
+        "worst value at the breaking α [mm]",
+    ]
+    want = [
+        [labels[c], f"{k} ≤ {g3(m['attrs']['limit'], 1e3)} mm", *alpha_cells(m["attrs"])]
+        for c, g in mg.items()
+        for k, m in g.items()
+    ]
+    assert t["margin"][1:] == want
+    per = [
+        [labels[c], f"{k} ≤ {g3(m['attrs']['limit'], 1e3)} mm", p, *alpha_cells(a)]
+        for c, g in mg.items()
+        for k, m in g.items()
+        for p, a in m["per"].items()
+    ]
     if not per:
         assert "margin_per_parameter" not in t
         return
-    got = {(r[0], r[1], r[2]): r[3:] for r in t["margin_per_parameter"][1:]}
-    assert len(got) == len(per)
-    for c, k, p, a in per:
-        hi = g4(a["value_hi"]) if "value_hi" in a else "–"
-        assert got[(labels[c], k, p)] == [alpha_text(a), hi]
+    assert t["margin_per_parameter"][1:] == per
 
 
 @pytest.fixture(scope="module")
@@ -227,7 +256,7 @@ def test_synthetic_groups_tables_and_figure(plain, tmp_path):
     wc_f, mg_f = read_groups(path)
     check_worst_case_table(page, wc_f)
     check_margin_table(page, mg_f)
-    assert "0.375 … 0.3828; value_hi 0.0201" in page.read_text("utf-8")
+    assert ["0.375", "0.383", "20.1"] == tables_of(page)["margin"][1][2:]
     assert_figure(out / "worst_case_trajectories.png")
 
 
@@ -247,14 +276,13 @@ def test_a_file_with_only_a_worst_case_says_it_holds_no_samples(plain, tmp_path,
     page = write_report(res, tmp_path / "rep")
     text = page.read_text("utf-8")
     assert "Monte Carlo samples of the uncertain plant" not in text
-    assert "no Monte Carlo samples; the file holds the worst-case search (/worst_case)." in text
+    assert "The file holds the worst-case search (/worst_case)." in text
     check_worst_case_table(page, read_groups(path)[0])
     # with a margin as well, both are named
     write_group(path, "margin", {CTRLS[0]: {"pos_max": MEETS}})
     text = write_report(path, tmp_path / "rep2").read_text("utf-8")
     assert (
-        "no Monte Carlo samples; the file holds the worst-case search (/worst_case) and the "
-        "robustness margins (/margin)."
+        "The file holds the worst-case search (/worst_case) and the robustness margins (/margin)."
     ) in text
 
 

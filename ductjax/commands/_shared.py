@@ -56,10 +56,10 @@ def write_group_figures(config: Any, group: str, tree: dict[str, Any], out_dir: 
     """Draw the figures of ``/<group>`` (drawn by the report module, so that they look the
     same in the report), in the study's controller colours, and print their paths."""
     from ductjax.plots import use_study
-    from ductjax.report import group_figures
+    from ductjax.views import group_figures
 
     use_study(config)
-    for f in group_figures(group, tree, out_dir):
+    for f in group_figures(group, tree, out_dir, config=config):
         print(f"wrote {f}")
 
 

@@ -20,8 +20,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    import importlib
+
+    from ductjax.commands import COMMANDS
     from ductjax.report import write_figures_and_page
     from ductjax.store import open_results
+
+    for name in COMMANDS.values():  # a command module may register its group's view
+        importlib.import_module(f"ductjax.commands.{name}")
 
     results = open_results(args.file)
     page, figs = write_figures_and_page(
