@@ -115,6 +115,14 @@ def render_html(results, figures: list[tuple[FigureSpec, Path]], fmt: str) -> st
     for s, p in figures:
         drawn.setdefault(s.group, []).append(_figure_html(s, p, fmt))
     sections = [v.section(tree, results, drawn.pop(v.name, [])) for v, tree in present]
+    names = {v.name for v in views.registered()}
+    unknown = sorted(g for g in results.extra if g not in names)
+    if unknown:  # a group of a newer ductjax, or of an analysis whose view is not loaded
+        sections.append(
+            '<p class="note">The file also holds '
+            + ", ".join(f"<code>/{html.escape(g)}</code>" for g in unknown)
+            + ", which no registered view shows.</p>"
+        )
     # figures of no present view (drawn by a caller's own specs) still show, at the end
     rest = [f for figs in drawn.values() for f in figs]
     if rest:

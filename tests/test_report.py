@@ -763,6 +763,7 @@ def test_a_registered_view_reaches_the_page_with_no_other_edit(study_file, tmp_p
     # unregistered, the group is in the file but not on the page
     again = write_report(path, tmp_path / "out2").read_text("utf-8")
     assert "Fake analysis" not in again and not (tmp_path / "out2" / "fake_curve.png").exists()
+    assert "<code>/fake_analysis</code>, which no registered view shows." in again
 
 
 def test_the_report_module_names_no_results_group():

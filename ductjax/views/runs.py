@@ -330,6 +330,13 @@ def _summary_figures(summary, results) -> list[FigureSpec]:
     return out
 
 
+def _summary_holds(summary, results) -> str:
+    names = ", ".join(u.name for u in results.config.uncertainty)
+    what = f"the uncertain plant ({names})" if names else "the disturbance alone"
+    n = results.attrs.get("n_samples", 0)
+    return f"{n} Monte Carlo samples of {what} on common random numbers"
+
+
 def _n_ok(ms: Mapping[str, Mapping]) -> Any:
     return next(iter(ms.values()))["n_ok"] if ms else 0
 
@@ -467,10 +474,7 @@ register(
         figures=_summary_figures,
         section=_summary_section,
         findings=_summary_findings,
-        holds=lambda summary, results: (
-            f"{results.attrs.get('n_samples', 0)} Monte Carlo samples of the uncertain plant "
-            f"({', '.join(u.name for u in results.config.uncertainty)}) on common random numbers"
-        ),
+        holds=_summary_holds,
         order=50,
     )
 )
