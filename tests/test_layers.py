@@ -37,7 +37,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "results file": ("store", "journal"),
     "analysis": ("sensitivity", "tuning", "gsa", "worstcase", "margin", "rare", "bench"),
     "study": ("study",),
-    "figures": ("plots", "report"),
+    "figures": ("plots", "views", "report"),
     "commands": ("commands", "__main__"),
 }
 

@@ -23,7 +23,7 @@ from typing import Any
 
 from ductjax.commands import _flags, _interrupt
 
-__all__ = ["COMMANDS", "build_parser", "main"]
+__all__ = ["COMMANDS", "build_parser", "load_views", "main"]
 
 #: command name -> its module in this package, in the order ``ductjax --help`` lists them
 COMMANDS: dict[str, str] = {
@@ -66,6 +66,14 @@ def _commands() -> dict[str, str]:
         if not m.name.startswith("_") and m.name not in known
     }
     return COMMANDS | dict(sorted(found.items()))
+
+
+def load_views() -> None:
+    """Import the commands that are not built-ins, so that a view one registers
+    (:func:`ductjax.views.register`) is on every report; the built-in views are
+    :mod:`ductjax.views`' own."""
+    for module in set(_commands().values()) - set(COMMANDS.values()):
+        importlib.import_module(f"ductjax.commands.{module}")
 
 
 def _help_and_flags(name: str) -> tuple[str, Any]:

@@ -9,8 +9,11 @@ __all__ = ["main"]
 
 
 def main(args: argparse.Namespace) -> int:
+    from ductjax.commands import load_views
     from ductjax.report import write_figures_and_page
     from ductjax.store import open_results
+
+    load_views()  # a command of one's own may register its group's view
 
     results = open_results(args.file)
     page, figs = write_figures_and_page(

@@ -112,8 +112,10 @@ def _summary_and_report(config, out: Path, report: bool) -> int:
     print(format_summary(results))
     print(f"wrote {out}")
     if report:
+        from ductjax.commands import load_views
         from ductjax.report import write_report
 
+        load_views()  # a command of one's own may register its group's view
         page = write_report(results, out.parent)
         print(f"wrote {page}")
     return 0
