@@ -9,14 +9,16 @@ before anything runs or is written.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
 import os
+import re
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ductjax.controllers import (
     Controller,
@@ -43,6 +45,9 @@ from ductjax.params import (
     section_keys,
 )
 from ductjax.reference import PATHS
+
+if TYPE_CHECKING:
+    from ductjax.stl import Monitor
 
 __all__ = [
     "StudyError",
@@ -163,13 +168,22 @@ class RequirementsSection:
     """``[requirements]``: the largest acceptable value of each named metric, and the
     statistics of the verdicts (docs/results-format.md, "/requirements").
 
-    ``limits`` is ((metric, limit), ...) in the order of the study file; empty means the study
-    has no requirements (and its results file no ``/requirements`` group).
+    ``limits`` is ((metric, limit), ...) in the order of the study file, the scalar limits
+    (sugar for ``always[0, T] (metric <= limit)``, margin rho = limit - metric); ``formulas``
+    is ((name, formula), ...), the ``[requirements.<name>] formula`` tables (docs/model.md,
+    "Requirements as formulas"). Both empty means the study has no requirements (and its
+    results file no ``/requirements`` group).
     """
 
     limits: tuple[tuple[str, float], ...] = ()
+    formulas: tuple[tuple[str, str], ...] = ()
     confidence: float = 0.95  # of every interval and certificate
     target_p_fail: float = 0.01  # the epsilon of "p_fail <= epsilon is certified"
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Every requirement's name: the limits' metrics, then the formulas'."""
+        return tuple(k for k, _ in self.limits) + tuple(k for k, _ in self.formulas)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -313,12 +327,21 @@ class StudyConfig:
         # The verdicts are computed from the metrics, which the limits do not change: a study
         # resumes, and ``verify`` accepts its file, whatever its [requirements] say.
         data.pop("requirements", None)
+        # A formula's robustness is computed inside the simulation and kept per chunk, so
+        # the formulas (only they) are part of what a chunk holds.
+        if self.requirements.formulas:
+            data["requirement_formulas"] = [list(f) for f in self.requirements.formulas]
         data["study"].pop("controller_path", None)  # where the code is, not what it computes
         # The sections that only steer one analysis command (each records its settings in its
         # own group): no sample of the study changes, so every command accepts the file.
         for section in ("sensitivity", "tuning", "worst_case", "rare"):
             data.pop(section, None)
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+    def monitors(self) -> tuple[Monitor, ...]:
+        """The compiled ``[requirements.<name>] formula`` of each formula requirement, in
+        order (:func:`ductjax.stl.compile` at the study's control period and horizon)."""
+        return _monitors(self)
 
 
 # ----------------------------------------------------------------------------------------
@@ -648,18 +671,25 @@ def load_study(
     )
     if ctrls is not None:
         _check_signatures(config, ctrls)
+    if requirements.formulas:
+        _check_formulas(config)
     return config
 
 
 _REQUIREMENT_METRICS = tuple(m for m in METRIC_NAMES if m != "status")
 
 
+#: A formula requirement's name: it names an HDF5 group and a ``--requirement``.
+_REQUIREMENT_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+
+
 def _parse_requirements(table: Any) -> RequirementsSection:
-    """``[requirements]``: metric = limit (> 0, finite), confidence and target_p_fail in
-    (0, 1). A table must name at least one metric."""
+    """``[requirements]``: metric = limit (> 0, finite), ``[requirements.<name>] formula =
+    "..."`` (checked against the study in :func:`_check_formulas`), confidence and
+    target_p_fail in (0, 1). A table must name at least one requirement."""
     if not isinstance(table, dict):
         raise StudyError(f"[requirements]: expected a table, got {_type_name(table)}")
-    limits, kw = [], {}
+    limits, formulas, kw = [], [], {}
     for key, value in table.items():
         where = f"[requirements] {key}"
         if key in ("confidence", "target_p_fail"):
@@ -671,16 +701,56 @@ def _parse_requirements(table: Any) -> RequirementsSection:
             v = _check_type(where, value, float)
             _check_bound(where, v, POSITIVE)
             limits.append((key, v))
+        elif isinstance(value, dict):
+            where = f"[requirements.{key}]"
+            if not _REQUIREMENT_NAME.fullmatch(key) or key == "all":
+                raise StudyError(
+                    f"{where}: a requirement's name must be a word of letters, digits and _ "
+                    f"(not starting with a digit), and not 'all'"
+                )
+            if set(value) != {"formula"}:
+                raise StudyError(
+                    f'{where}: expected exactly one key, formula = "...", got keys {sorted(value)}'
+                )
+            formulas.append((key, _check_type(f"{where} formula", value["formula"], str)))
         else:
             raise StudyError(
                 f"{where}: unknown key (allowed: a metric, {', '.join(_REQUIREMENT_METRICS)}; "
-                f"or confidence, target_p_fail)"
+                f"a table [requirements.<name>] with a formula; or confidence, target_p_fail)"
             )
-    if not limits:
-        raise StudyError("[requirements]: names no metric limit (e.g. pos_max = 0.05)")
-    section = RequirementsSection(limits=tuple(limits), **kw)
+    if not limits and not formulas:
+        raise StudyError(
+            "[requirements]: names no requirement (e.g. pos_max = 0.05, or "
+            '[requirements.<name>] formula = "always[0, T] (e_pos <= 0.05)")'
+        )
+    section = RequirementsSection(limits=tuple(limits), formulas=tuple(formulas), **kw)
     _check_zero_fail_size(section.confidence, section.target_p_fail)
     return section
+
+
+@functools.lru_cache(maxsize=32)
+def _monitors(config: StudyConfig) -> tuple[Monitor, ...]:
+    """Compile every formula of ``config`` (raises :class:`ductjax.stl.FormulaError`)."""
+    # lazily: lark is imported only by a study that has formulas
+    from ductjax.signals import available as available_signals
+    from ductjax.stl import compile as stl_compile
+
+    known = available_signals(config.reference, config.plant.tau_max)
+    dt, n = config.time.control_dt, config.time.n_steps
+    return tuple(
+        stl_compile(text, dt, n, known, name=name) for name, text in config.requirements.formulas
+    )
+
+
+def _check_formulas(config: StudyConfig) -> None:
+    """Refuse, before anything runs, a formula that does not parse or fit the study (one
+    line: the requirement, the column, what was expected)."""
+    from ductjax.stl import FormulaError
+
+    try:
+        _monitors(config)
+    except FormulaError as exc:
+        raise StudyError(str(exc)) from None
 
 
 #: The largest zero-failure sample size a verdict can hold: ``n_zero_fail`` is an int64
@@ -792,8 +862,8 @@ def _parse_stop_when(table: Any, req: RequirementsSection) -> StopWhen:
         return StopWhen("ci_halfwidth", name, h)
     if set(table) == {"requirement", "p_fail_upper"}:
         name = _check_type(f"{where}.requirement", table["requirement"], str)
-        names = [k for k, _ in req.limits] + ["all"]
-        if not req.limits:
+        names = [*req.names, "all"]
+        if not req.names:
             raise StudyError(f"{where}.requirement: the study has no [requirements] table")
         if name not in names:
             raise StudyError(
@@ -960,7 +1030,7 @@ def _as_dict(cfg: StudyConfig) -> dict[str, dict[str, Any]]:
         {
             "study": _study_dict(cfg.study),
             "time": dataclasses.asdict(cfg.time),
-            "reference": {"kind": cfg.reference_kind} | _plain(dataclasses.asdict(cfg.reference)),
+            "reference": {"kind": cfg.reference_kind} | _reference_dict(cfg.reference),
             "platform": {k: plant[k] for k in section_keys("platform")},
             "brush": {k: plant[k] for k in section_keys("brush")},
             "sensor": dataclasses.asdict(cfg.sensor),
@@ -999,10 +1069,20 @@ def _rare_dict(r: RareSection) -> dict[str, dict[str, Any]]:
 def _requirements_dict(r: RequirementsSection) -> dict[str, dict[str, Any]]:
     """The [requirements] table, or nothing for a study without one (so that its resolved
     config, and every results file of it, stays as it was before requirements existed)."""
-    if not r.limits:
+    if not r.names:
         return {}
     table = dict(r.limits) | {"confidence": r.confidence, "target_p_fail": r.target_p_fail}
+    table |= {name: {"formula": text} for name, text in r.formulas}
     return {"requirements": table}
+
+
+def _reference_dict(path: Any) -> dict[str, Any]:
+    """[reference]'s keys, with duct_width only where it is set (so that the resolved config
+    of every other study stays as it was)."""
+    d = _plain(dataclasses.asdict(path))
+    if d.get("duct_width") == 0.0:
+        del d["duct_width"]
+    return d
 
 
 def _plain(d: dict[str, Any]) -> dict[str, Any]:

@@ -37,6 +37,7 @@ from ductjax.params import (
     is_static,
 )
 from ductjax.rollout import SIGNAL_NAMES, SUBSTEP_UNROLL, e_pos_only, rollout
+from ductjax.signals import RHO_PREFIX
 
 __all__ = [
     "NOMINAL_INDEX",
@@ -207,20 +208,33 @@ def batch_rollout(
     observe: Callable = e_pos_only,
     unroll: int | bool = SUBSTEP_UNROLL,
     checkpoint: bool = False,
-) -> tuple[Any, Any]:
+    monitors: tuple = (),
+) -> tuple[Any, Any] | tuple[Any, Any, Any]:
     """``vmap`` of :func:`~ductjax.rollout.rollout` over samples (leading axis of ``plants``
-    and ``disturbance_keys``); the controller and the sensor are shared. ``checkpoint``: see
-    ``rollout``."""
+    and ``disturbance_keys``); the controller and the sensor are shared. ``checkpoint`` and
+    ``monitors`` (then also rho [n, R]): see ``rollout``."""
 
     def one(p, key):
         return rollout(
-            p, controller, cparams, path, key, grid, observe, unroll, sensor, checkpoint=checkpoint
+            p,
+            controller,
+            cparams,
+            path,
+            key,
+            grid,
+            observe,
+            unroll,
+            sensor,
+            checkpoint=checkpoint,
+            monitors=monitors,
         )
 
     return jax.vmap(one)(plants, disturbance_keys)
 
 
-_batch_jit = jax.jit(batch_rollout, static_argnames=("controller", "grid", "observe", "unroll"))
+_batch_jit = jax.jit(
+    batch_rollout, static_argnames=("controller", "grid", "observe", "unroll", "monitors")
+)
 
 
 def _signals(s: Any) -> Any:
@@ -296,10 +310,14 @@ def run_chunk(
         pad_to=pad_to,
         batch_like=batch_like,
         observe=_signals_and_e_pos,
+        monitors=config.monitors(),
     )
+    names = [name for name, _ in config.requirements.formulas]
     samples, nominal, traces = {}, {}, {}
-    for c, (met, (sig, e_pos)) in zip(controllers, outs):
+    for c, (met, (sig, e_pos), *rho) in zip(controllers, outs):
         c, metrics = config.controller(c).name, defined_metrics(met)
+        for i, name in enumerate(names):  # the formulas' rho, computed in the program
+            metrics[RHO_PREFIX + name] = np.asarray(rho[0][:, i], np.float64)
         samples[c] = ({k: v[:m] for k, v in metrics.items()}, e_pos[:m])
         if n_trace is None:
             continue
@@ -396,7 +414,8 @@ def _evaluate_many(
     pad_to: int,
     batch_like: int,
     observe: Callable,
-) -> list[tuple[Any, Any]]:
+    monitors: tuple = (),
+) -> list[tuple[Any, ...]]:
     """:func:`evaluate` of the same samples under each controller, every piece of every
     controller dispatched over the devices together. Every engine call goes through here."""
     require_x64()
@@ -433,7 +452,8 @@ def _evaluate_many(
             _batch_jit,
             "rollout",
             piece_args(c, 0, used[0]),
-            dict(controller=c, grid=grid, observe=observe),
+            dict(controller=c, grid=grid, observe=observe)
+            | ({"monitors": monitors} if monitors else {}),
         )
         for c in controllers
     }

@@ -19,6 +19,7 @@ values (a turn list, a turn direction) are static pytree metadata; the rest are 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -256,7 +257,7 @@ def _corner_offset(sigma: Any, length: Any) -> tuple[Any, Any]:
     return sigma * jnp.sum(_GL_W * jnp.cos(theta)), sigma * jnp.sum(_GL_W * jnp.sin(theta))
 
 
-@_pytree(meta=("turns",))
+@_pytree(meta=("turns", "duct_width"))
 class DuctRoute:
     """A duct run: straight segments joined by 90 degree corners, driven at constant speed.
 
@@ -274,13 +275,19 @@ class DuctRoute:
 
     Keys: ``segments`` [L_1, ..., L_n] [m] (n >= 1, each long enough for its cut-backs);
     ``turns`` ["left" | "right"] * (n - 1); ``radius`` R [m] (> 0), the smallest radius of
-    curvature of each corner; ``speed`` v_r [m/s] (> 0).
+    curvature of each corner; ``speed`` v_r [m/s] (> 0); ``duct_width`` w [m] (static; 0,
+    the default, means no walls are modelled), the inner width of the duct whose walls are the
+    centre line's parallels at +-w/2 (docs/model.md, "Requirements as formulas": it gives the
+    signals ``wall_left``, ``wall_right`` and ``wall_clearance``). It must exceed no corner's
+    2R, so that both walls are smooth curves and the distance to them is w/2 - |lateral
+    offset|.
     """
 
     segments: Any = (1.5, 1.5, 1.5, 1.5)  # L_i [m], vertex to vertex
     turns: tuple[str, ...] = ("left", "right", "left")  # static
     radius: Any = 0.2  # R [m]
     speed: Any = 0.1  # v_r [m/s]
+    duct_width: float = 0.0  # w [m], static; 0: no walls
 
     def pieces(self) -> tuple[Any, Any, Any, Any, np.ndarray]:
         """The route as 2n - 1 pieces (straight, corner, straight, ...): arc length at the
@@ -330,7 +337,41 @@ class DuctRoute:
     def sample(self, t: Any) -> RefSample:
         return sample_from_position(self.position, t)
 
+    def in_corner(self, t: Any) -> Any:
+        """Whether the reference is in a corner (a fillet piece) at time t: bool."""
+        starts, _, _, _, signs = self.pieces()
+        j = jnp.clip(jnp.searchsorted(starts, self.speed * t, side="right") - 1, 0, len(signs) - 1)
+        return jnp.asarray(signs)[j] != 0
+
+    def lateral_offset(self, x: Any, y: Any, t: Any, iterations: int = 3) -> Any:
+        """Signed distance [m] of the point (x, y) from the centre line, left of it positive:
+        (p - c(tau*)) . n(tau*), with c(tau*) the centre line's closest point and n its left
+        normal. tau* minimises |p - c(tau)|^2 / 2 by Newton's method, tau <- tau + (p - c) .
+        c' / (|c'|^2 - (p - c) . c''), started at the reference's own time t: quadratic
+        convergence from there (docs/model.md, "Requirements as formulas", gives the error
+        of 3 steps)."""
+        one = jnp.ones_like(t)
+
+        def velocity(tau: Any) -> Any:
+            return jax.jvp(self.position, (tau,), (one,))[1]
+
+        tau = t
+        for _ in range(iterations):
+            (cx, cy), (vx, vy) = jax.jvp(self.position, (tau,), (one,))
+            _, (ax, ay) = jax.jvp(velocity, (tau,), (one,))
+            rx, ry = x - cx, y - cy
+            tau = tau + (rx * vx + ry * vy) / (vx * vx + vy * vy - (rx * ax + ry * ay))
+        (cx, cy), (vx, vy) = jax.jvp(self.position, (tau,), (one,))
+        return ((y - cy) * vx - (x - cx) * vy) / jnp.sqrt(vx * vx + vy * vy)
+
     def validate(self) -> None:
+        if not (self.duct_width >= 0 and math.isfinite(self.duct_width)):
+            raise ValueError(f"duct_width: must be a finite number >= 0, got {self.duct_width!r}")
+        if self.duct_width > 2 * self.radius:
+            raise ValueError(
+                f"duct_width: {self.duct_width!r} m is wider than twice the corners' radius "
+                f"({2 * self.radius!r} m): the inner wall would fold over itself"
+            )
         n = len(self.segments)
         if n < 1:
             raise ValueError("segments: must list at least one segment length")

@@ -33,6 +33,7 @@ from ductjax.jaxsetup import require_x64
 from ductjax.params import ControllerParams, PlantParams, SensorParams, TimeGrid
 from ductjax.plant import SUBSTEP_UNROLL, PlantState, at_limit, cm_shift, integrate, saturate
 from ductjax.sensor import measure, noise_key
+from ductjax.signals import Step, evaluate
 from ductjax.tracking import tracking_error
 
 __all__ = ["Signals", "SIGNAL_NAMES", "SIGNAL_UNITS", "initial_state", "rollout", "e_pos_only"]
@@ -124,7 +125,8 @@ def rollout(
     sensor: SensorParams | None = None,
     *,
     checkpoint: bool = False,
-) -> tuple[M.Metrics, Any]:
+    monitors: tuple = (),
+) -> tuple[M.Metrics, Any] | tuple[M.Metrics, Any, Any]:
     """Simulate one trajectory.
 
     Args:
@@ -140,10 +142,16 @@ def rollout(
         checkpoint: wrap each outer block (``trace_every`` control steps) in
             ``jax.checkpoint``, so that reverse mode stores one carry per block and recomputes
             the block's inside; memory for a gradient then grows with K, not with N x substeps.
+        monitors: requirement formulas (:class:`ductjax.stl.Monitor`, static): the signals
+            they read (:mod:`ductjax.signals`) are recorded at every control step, at the
+            control rate, and each formula's exact robustness rho at t = 0 is computed from
+            them inside the program (docs/model.md, "Requirements as formulas"); only the
+            [R] robustness values leave it.
 
     Returns:
         The :class:`~ductjax.metrics.Metrics` and ``observe(signals)`` stacked over the
-        K = ceil(N / trace_every) kept steps (leading axis K).
+        K = ceil(N / trace_every) kept steps (leading axis K); with ``monitors``, also rho
+        [R], one per monitor, in their order.
 
     Raises:
         PrecisionError: ``jax_enable_x64`` is off (a Python check at trace time: free per
@@ -156,8 +164,9 @@ def rollout(
     dtype = jnp.result_type(plant.mass)
     dt = jnp.asarray(grid.dt, dtype)
     nkey = noise_key(key) if sensor is not None else None
+    needed = tuple(sorted({name for m in monitors for name in m.signals}))
 
-    def step(carry: _Carry, k: Any) -> tuple[_Carry, Signals]:
+    def step(carry: _Carry, k: Any) -> tuple[_Carry, tuple[Signals, tuple]]:
         t = k.astype(dtype) * dt
         ref = path.sample(t)
         state = carry.state
@@ -204,12 +213,13 @@ def rollout(
             tau_L=tau[1],
             dcm=cm_shift(plant, t),
         )
-        return out, sig
+        at = Step(t, dt, state, ref, e, ev, ew, tau, tau_cmd, plant, path)
+        return out, (sig, evaluate(needed, at))
 
     def block(carry: _Carry, ks: Any) -> tuple[_Carry, Any]:
-        carry, sigs = jax.lax.scan(step, carry, ks)
+        carry, (sigs, req) = jax.lax.scan(step, carry, ks)
         first = jax.tree_util.tree_map(lambda x: x[0], sigs)
-        return carry, observe(first)
+        return carry, (observe(first), req)
 
     carry0 = _Carry(
         state=initial_state(path, dtype),
@@ -229,5 +239,10 @@ def rollout(
     ks = jnp.arange(n_blocks * every, dtype=jnp.int32).reshape(n_blocks, every)
     # prevent_cse=False is safe inside scan (jax.checkpoint docs) and lets XLA fuse the block.
     body = jax.checkpoint(block, prevent_cse=False) if checkpoint else block
-    carry, recorded = jax.lax.scan(body, carry0, ks)
-    return M.finalize(carry.acc, n, dt), recorded
+    carry, (recorded, req) = jax.lax.scan(body, carry0, ks)
+    metrics = M.finalize(carry.acc, n, dt)
+    if not monitors:
+        return metrics, recorded
+    # [K, trace_every] -> the N control steps' signals, for each formula's robustness
+    full = {name: v.reshape(-1)[:n] for name, v in zip(needed, req)}
+    return metrics, recorded, jnp.stack([m.rho(full) for m in monitors])

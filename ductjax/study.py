@@ -430,7 +430,9 @@ def _run_study(
     samples, metrics = partial.load_metrics()
     dropped = ""
     if replaces:
-        keep, dropped = _carried(config, out, samples, metrics)
+        # the metrics proper: a formula's rho (a chunk's "rho:" entries) is not in /metrics
+        plain = {c: {k: ms[k] for k in METRIC_NAMES} for c, ms in metrics.items()}
+        keep, dropped = _carried(config, out, samples, plain)
     summary, paired = summarize_metrics(config, metrics)
     partial.assemble(
         config,
@@ -528,7 +530,7 @@ def stop_check(
     req = config.requirements
     parts, decided = [], True
     for c, ms in metrics.items():
-        fail = margins(ms, req.limits)[crit.name] > 0
+        fail = margins(ms, req.limits, req.formulas)[crit.name] > 0
         k, n = int(fail.sum()), len(fail)
         ub = upper_bound(k, n, req.confidence)
         lo, _ = clopper_pearson(k, n, req.confidence)
@@ -550,12 +552,17 @@ def verdict_groups(
     """{"requirements": tree} of the study's [requirements] (docs/results-format.md), or {}
     for a study without them; ``run`` and ``verify`` both write exactly this."""
     req = config.requirements
-    if not req.limits:
+    if not req.names:
         return {}
     from ductjax.verdicts import requirements_tree
 
     tree = requirements_tree(
-        metrics, config.controller_names, req.limits, req.confidence, req.target_p_fail
+        metrics,
+        config.controller_names,
+        req.limits,
+        req.confidence,
+        req.target_p_fail,
+        formulas=req.formulas,
     )
     return {"requirements": tree}
 

@@ -18,6 +18,7 @@ import numpy as np
 from scipy import stats as _st
 
 from ductjax.metrics import STATUS_OK
+from ductjax.signals import RHO_PREFIX
 
 __all__ = [
     "ALL",
@@ -42,30 +43,64 @@ N_WORST = 10  # how many of the worst samples each verdict names
 NOT_CERTIFIABLE = -1  # n_more when the observed rate is not below target_p_fail
 
 Limits = Sequence[tuple[str, float]]
+#: ((name, formula), ...) of ``[requirements.<name>] formula``; each one's rho per sample is
+#: ``metrics[RHO_PREFIX + name]``.
+Formulas = Sequence[tuple[str, str]]
 
 
 def _not_ok(metrics: Mapping[str, np.ndarray]) -> np.ndarray:
     return np.asarray(metrics["status"]) != STATUS_OK
 
 
-def margins(metrics: Mapping[str, np.ndarray], limits: Limits) -> dict[str, np.ndarray]:
-    """Per requirement, the margin of every sample: [n] metric − limit (in the metric's unit),
-    +inf where the status is not ok or the metric is not finite. For "all", the largest
-    *relative* margin (metric − limit) / limit over the requirements, since their units
-    differ. A sample fails where its margin is > 0: a metric exactly at its limit passes."""
+def margins(
+    metrics: Mapping[str, np.ndarray], limits: Limits, formulas: Formulas = ()
+) -> dict[str, np.ndarray]:
+    """Per requirement, the margin of every sample, the negated robustness -rho: [n] metric −
+    limit (in the metric's unit) for a limit, -rho for a formula (in its predicates' unit);
+    +inf where the status is not ok, where a limit's metric is not finite or a formula's rho
+    is NaN (a formula of boolean atoms only has rho = +-inf). For "all", the largest
+    *relative* margin over the requirements, (metric − limit) / limit for a limit and -rho
+    for a formula, since their units differ. A sample fails where its margin is > 0 (rho <
+    0): a metric exactly at its limit passes."""
     bad = _not_ok(metrics)
     out: dict[str, np.ndarray] = {}
     for name, limit in limits:
         m = np.asarray(metrics[name], np.float64) - limit
         out[name] = np.where(bad | ~np.isfinite(m), np.inf, m)
-    out[ALL] = np.max([out[name] / limit for name, limit in limits], axis=0)
+    for name, _ in formulas:
+        m = -np.asarray(metrics[RHO_PREFIX + name], np.float64)
+        out[name] = np.where(bad | np.isnan(m), np.inf, m)
+    scaled = [out[name] / limit for name, limit in limits] + [out[n] for n, _ in formulas]
+    out[ALL] = np.max(scaled, axis=0)
     return out
 
 
-def fail_masks(metrics: Mapping[str, np.ndarray], limits: Limits) -> dict[str, np.ndarray]:
-    """Per requirement and for "all": [n] bool, the samples that fail it (metric > limit, or
-    status not ok, or a non-finite metric)."""
-    return {k: m > 0 for k, m in margins(metrics, limits).items()}
+def fail_masks(
+    metrics: Mapping[str, np.ndarray], limits: Limits, formulas: Formulas = ()
+) -> dict[str, np.ndarray]:
+    """Per requirement and for "all": [n] bool, the samples that fail it (metric > limit or
+    rho < 0, or status not ok, or a non-finite metric)."""
+    return {k: m > 0 for k, m in margins(metrics, limits, formulas).items()}
+
+
+def with_stored_rho(
+    metrics: Mapping[str, Mapping[str, np.ndarray]],
+    requirements: Mapping[str, Any],
+    formulas: Formulas,
+) -> tuple[dict[str, dict[str, np.ndarray]], list[str]]:
+    """``metrics`` (controller -> name -> [n]) with each formula's rho per sample taken from
+    a stored ``/requirements`` tree (``verify`` re-derives the verdicts without simulating),
+    and the "controller/name" entries that the tree lacks or holds for another formula."""
+    out, missing = {}, []
+    for c, ms in metrics.items():
+        out[c] = dict(ms)
+        for name, text in formulas:
+            g = requirements.get(c, {}).get(name, {})
+            if "rho" not in g or str(g.get("attrs", {}).get("formula")) != text:
+                missing.append(f"{c}/{name}")
+                continue
+            out[c][RHO_PREFIX + name] = np.asarray(g["rho"], np.float64)
+    return out, missing
 
 
 def clopper_pearson(k: Any, n: Any, confidence: float) -> tuple[Any, Any]:
@@ -202,14 +237,18 @@ def requirements_tree(
     limits: Limits,
     confidence: float,
     eps: float,
+    formulas: Formulas = (),
 ) -> dict[str, Any]:
     """The ``/requirements`` group as a tree for ``store.write_group``.
 
     Args:
-        metrics: controller -> metric -> [n] (with "status").
+        metrics: controller -> metric -> [n] (with "status"; and RHO_PREFIX + name, each
+            formula's rho per sample).
         controllers: the study's controllers; the first is the baseline of the paired tests.
         limits: ((metric, limit), ...) of ``[requirements]``.
         confidence, eps: ``[requirements] confidence`` and ``target_p_fail``.
+        formulas: ((name, formula), ...) of ``[requirements.<name>]``: their verdicts (limit
+            NaN) also hold the attribute "formula" and the dataset "rho" [n] (float64).
 
     Returns:
         {controller: {requirement or "all": verdict}, "paired": {controller: {requirement or
@@ -219,8 +258,8 @@ def requirements_tree(
         requirements (the names, in order: HDF5 lists groups alphabetically), confidence,
         target_p_fail}.
     """
-    limit_of = dict(limits) | {ALL: float("nan")}
-    names = [name for name, _ in limits] + [ALL]
+    limit_of = dict(limits) | {ALL: float("nan")} | {n: float("nan") for n, _ in formulas}
+    names = [name for name, _ in limits] + [name for name, _ in formulas] + [ALL]
     tree: dict[str, Any] = {
         "attrs": {
             "baseline": controllers[0],
@@ -232,9 +271,12 @@ def requirements_tree(
     }
     fails = {}
     for c in controllers:
-        mg = margins(metrics[c], limits)
+        mg = margins(metrics[c], limits, formulas)
         fails[c] = {r: mg[r] > 0 for r in names}
         tree[c] = {r: requirement_verdict(mg[r], limit_of[r], confidence, eps) for r in names}
+        for name, text in formulas:
+            tree[c][name]["attrs"]["formula"] = text
+            tree[c][name]["rho"] = np.asarray(metrics[c][RHO_PREFIX + name], np.float64)
     base = controllers[0]
     paired = {}
     for c in controllers[1:]:
@@ -322,7 +364,13 @@ def format_verdicts(requirements: Mapping[str, Any]) -> str:
         f"one-sided {100 * conf:g}% upper bound is below {eps:g} (with no failure that takes "
         f"{int(a0['n_zero_fail'])} samples)"
     ]
-    label = {r: (f"{r} <= {first[r]['attrs']['limit']:g}" if r != ALL else "all") for r in names}
+
+    def label_of(r: str) -> str:
+        if r == ALL or "formula" in first[r]["attrs"]:  # a formula: its name (rho >= 0)
+            return r
+        return f"{r} <= {first[r]['attrs']['limit']:g}"
+
+    label = {r: label_of(r) for r in names}
     cells = {}
     for r in names:
         for c in ctrls:

@@ -30,6 +30,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "programs",
         "jaxsetup",
         "stl",
+        "signals",
     ),
     "study file": ("config",),
     "engine": ("montecarlo", "autodiff", "qmc", "distributed", "budget", "verdicts", "_peers"),

@@ -34,7 +34,7 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict, b
     from ductjax import store
     from ductjax.study import verdict_groups
 
-    if not config.requirements.limits:
+    if not config.requirements.names:
         raise StudyError(f"{study_arg}: has no [requirements] table to verify")
     with store.analysis(config, out, study_arg, group="requirements", need_file=True) as job:
         results = job.results()
@@ -44,7 +44,19 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict, b
                 f"{job.target}: holds no Monte Carlo metrics of {', '.join(missing)}; run "
                 f"`ductjax run {study_arg}` first"
             )
-        tree = verdict_groups(config, results.metrics)["requirements"]
+        metrics = results.metrics
+        formulas = config.requirements.formulas
+        if formulas:  # rho is computed in the simulation: the file's own, for this formula
+            from ductjax.verdicts import with_stored_rho
+
+            metrics, missing = with_stored_rho(metrics, results.requirements, formulas)
+            if missing:
+                raise StudyError(
+                    f"{job.target}: holds no robustness of {', '.join(missing)} for the "
+                    f"formula the study file gives (it is computed while simulating); run "
+                    f"`ductjax run {study_arg} --overwrite`"
+                )
+        tree = verdict_groups(config, metrics)["requirements"]
         job.write(tree)  # verdicts that are current leave the file byte for byte
     return job.target, tree, job.rewritten
 
