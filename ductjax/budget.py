@@ -153,6 +153,29 @@ def _tape_bytes(config: StudyConfig) -> int:
     return math.ceil(TAPE_FACTOR * _word(config) * words)
 
 
+#: [N] arrays that one windowed operator of a formula holds while it is evaluated, over the
+#: signals themselves: its argument, its shifted copy and the doubling's running block
+#: (``stl._window``); ``until`` holds a pair of each.
+MONITOR_ARRAYS = 3
+
+
+def _timed_nodes(node: Any) -> int:
+    from ductjax import stl
+
+    own = 2 if isinstance(node, stl.Until) else int(isinstance(node, stl.Always | stl.Eventually))
+    kids = [getattr(node, f) for f in ("arg", "left", "right") if hasattr(node, f)]
+    return own + sum(_timed_nodes(k) for k in kids)
+
+
+def _monitor_bytes(config: StudyConfig) -> int:
+    """One sample's full-rate requirement signals and its monitors' working arrays [bytes]:
+    (signals read + MONITOR_ARRAYS per windowed operator) x N words."""
+    monitors = config.monitors()
+    n_signals = len({name for m in monitors for name in m.signals})
+    arrays = n_signals + MONITOR_ARRAYS * max((_timed_nodes(m.tree) for m in monitors), default=0)
+    return arrays * config.time.n_steps * _word(config)
+
+
 def _in_flight(rows: int, n_programs: int, per_sample: int) -> int:
     """Bytes that the device calls of ``n_programs`` programs on ``rows`` samples each hold
     at once: every device runs one piece (``montecarlo.piece_size``) at a time."""
@@ -195,6 +218,16 @@ def estimate(config: StudyConfig, *, nominal_only: bool = False) -> Estimate:
         # their own when they do not fit in its padding (study.run_study).
         "stage times": _in_flight(max(chunk, n_trace + 1), n_ctrl, _stage_bytes(config)),
     }
+    if config.requirements.formulas:
+        # Each formula's rho per sample rides with the metrics; the signals the formulas
+        # read are held at the control rate for every sample of a device call while the
+        # monitors run (docs/model.md, "Requirements as formulas": evaluated on the device).
+        rho = 8 * len(config.requirements.formulas)
+        memory["stored metrics"] += 2 * n * n_ctrl * rho
+        memory["requirement signals"] = _in_flight(
+            max(chunk, n_trace + 1), n_ctrl, _monitor_bytes(config)
+        )
+        row += rho
     errors = n * n_ctrl * 4 * k if s.store_errors else 0
     disk = 2 * (errors + n * n_ctrl * row) + n_ctrl * (n_trace + 1) * signals
     steps = (n + n_trace + 1) * n_ctrl * per_step

@@ -273,3 +273,20 @@ def test_stl_monitor_is_the_one_the_config_compiles():
     cfg = load_study(_study())
     m = dict((m.name, m) for m in cfg.monitors())
     assert isinstance(m["settle"], stl.Monitor) and m["settle"].n_steps == 200
+
+
+def test_budget_counts_the_requirement_signals_linearly_in_the_horizon():
+    from ductjax import budget
+
+    plain = budget.estimate(load_study({"time": {"horizon": 6.0}})).memory
+    assert "requirement signals" not in plain
+
+    def signals_bytes(horizon):
+        d = _study()
+        d["time"]["horizon"] = horizon
+        return budget.estimate(load_study(d)).memory["requirement signals"]
+
+    # e_pos, ephi, ey; the deepest formula has 2 windowed operators (until counts 2)
+    per_sample = (3 + budget.MONITOR_ARRAYS * 2) * 8
+    assert signals_bytes(6.0) == 8 * per_sample * 600
+    assert signals_bytes(60.0) == 10 * signals_bytes(6.0)
