@@ -371,7 +371,8 @@ def evaluate(
     pad_to: int = 0,
     batch_like: int = 0,
     observe: Callable = e_pos_only,
-) -> tuple[Any, Any]:
+    monitors: tuple = (),
+) -> tuple[Any, ...]:
     """Run n trajectories with the given plant values and disturbance keys.
 
     The batch is cut into pieces of :func:`piece_size` samples (a multiple of 8), padded by
@@ -390,9 +391,11 @@ def evaluate(
             so that calls of different sizes (a study's nominal run, traces and chunks) run
             one compiled program.
         observe: what the rollout records at each kept step.
+        monitors: requirement formulas (``config.monitors()``) whose rho the program computes.
 
     Returns:
-        (Metrics of [n] numpy arrays, observe(signals) with leading axes [n, K]).
+        (Metrics of [n] numpy arrays, observe(signals) with leading axes [n, K]), and with
+        ``monitors`` rho [n, R].
     """
     return _evaluate_many(
         config,
@@ -402,6 +405,7 @@ def evaluate(
         pad_to=pad_to,
         batch_like=batch_like,
         observe=observe,
+        monitors=monitors,
     )[0]
 
 

@@ -373,25 +373,37 @@ def to_standard(config: StudyConfig, draws: dict[str, np.ndarray]) -> np.ndarray
 
 def study_limit_state(config: StudyConfig, controller: str) -> LimitState:
     """g(z, key) of one controller: the relative requirement margin
-    max_r metric_r / limit_r − 1 (+inf for a run whose status is not ok), of the plant
+    max_r metric_r / limit_r − 1 over the limits and -rho over the formulas (+inf for a run
+    whose status is not ok), of the plant
     :func:`to_physical` (z) and the disturbance of Monte Carlo sample index KEY_BASE + key.
 
     Each call is one batched engine call (:func:`ductjax.montecarlo.evaluate`), padded to
     ``n_per_level · p0`` samples so that every chain step runs the same compiled program."""
     from ductjax import montecarlo as mc
     from ductjax.metrics import METRIC_NAMES
+    from ductjax.signals import RHO_PREFIX
     from ductjax.verdicts import ALL, margins
 
-    limits = config.requirements.limits
+    limits, formulas = config.requirements.limits, config.requirements.formulas
+    monitors = config.monitors()
     pad = int(round(config.rare.n_per_level * config.rare.p0))
 
     def g(z: np.ndarray, keys: np.ndarray) -> np.ndarray:
         idx = (KEY_BASE + np.asarray(keys, np.int64)).astype(np.uint32)
         _, dist_keys = mc.sample_keys(config.study.seed, idx)
-        m, _ = mc.evaluate(
-            config, controller, to_physical(config, z), dist_keys, pad_to=pad, observe=_nothing
+        m, _, *rho = mc.evaluate(
+            config,
+            controller,
+            to_physical(config, z),
+            dist_keys,
+            pad_to=pad,
+            observe=_nothing,
+            monitors=monitors,
         )
-        return margins(dict(zip(METRIC_NAMES, m)), limits)[ALL]
+        metrics = dict(zip(METRIC_NAMES, m))
+        for i, (name, _) in enumerate(formulas):  # a formula's g is -rho (docs/model.md §16)
+            metrics[RHO_PREFIX + name] = rho[0][:, i]
+        return margins(metrics, limits, formulas)[ALL]
 
     return g
 
@@ -411,9 +423,11 @@ def rare_tree(
         "attrs": {
             "method": "subset simulation (Au & Beck 2001), modified Metropolis",
             "controllers": list(results),
-            "requirements": [k for k, _ in config.requirements.limits],
+            "requirements": list(config.requirements.names),
             "limits": [v for _, v in config.requirements.limits],
-            "limit_state": "g = max over requirements of metric / limit - 1; fails where g > 0",
+            "limit_state": "g = max over requirements of metric / limit - 1"
+            + (" (-rho for a formula)" if config.requirements.formulas else "")
+            + "; fails where g > 0",
             "confidence": float(conf),
             "interval": "lognormal: log p_fail normal with variance ln(1 + cov^2)",
             "p0": float(r.p0),

@@ -290,3 +290,30 @@ def test_budget_counts_the_requirement_signals_linearly_in_the_horizon():
     per_sample = (3 + budget.MONITOR_ARRAYS * 2) * 8
     assert signals_bytes(6.0) == 8 * per_sample * 600
     assert signals_bytes(60.0) == 10 * signals_bytes(6.0)
+
+
+def test_rare_limit_state_of_a_formula_is_minus_rho():
+    """g = -rho: for always[0, T] (e_pos <= 0.05), g = pos_max - 0.05 of the same runs."""
+    from ductjax import montecarlo as mc
+    from ductjax import rare
+
+    d = _study()
+    d["time"]["horizon"] = 1.0
+    d["requirements"] = {"track": {"formula": FORMULAS["track"]}}
+    d["rare"] = {"n_per_level": 80, "p0": 0.1}
+    cfg = load_study(d)
+    z = np.random.default_rng(1).normal(size=(8, len(cfg.uncertainty)))
+    keys = np.arange(8)
+    g = rare.study_limit_state(cfg, "backstepping")(z, keys)
+    _, dist = mc.sample_keys(cfg.study.seed, (rare.KEY_BASE + keys).astype(np.uint32))
+    m, _, rho = mc.evaluate(
+        cfg,
+        "backstepping",
+        rare.to_physical(cfg, z),
+        dist,
+        pad_to=8,
+        observe=rare._nothing,
+        monitors=cfg.monitors(),
+    )
+    np.testing.assert_array_equal(rho[:, 0], 0.05 - m.pos_max)
+    np.testing.assert_array_equal(g, -rho[:, 0])

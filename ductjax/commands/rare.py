@@ -31,7 +31,7 @@ def _controllers(args: argparse.Namespace, config: Any) -> list[str]:
     """The controllers to run; a study or flag that cannot run raises StudyError before
     anything runs."""
 
-    if not config.requirements.limits:
+    if not config.requirements.names:
         raise StudyError(
             f"{args.study}: has no [requirements] table: subset simulation "
             "estimates the probability of failing them"
@@ -65,6 +65,8 @@ def main(args: argparse.Namespace) -> int:
             "limits": list(config.requirements.limits),
             "controllers": ctrls,
         }
+        if config.requirements.formulas:  # so do the formulas
+            key["formulas"] = [list(f) for f in config.requirements.formulas]
         journal = open_journal(job, key, "rare", "subset levels")
         results, secs = {}, {}
         with Progress("rare", quiet=args.quiet) as shown:
