@@ -317,3 +317,20 @@ def test_rare_limit_state_of_a_formula_is_minus_rho():
     )
     np.testing.assert_array_equal(rho[:, 0], 0.05 - m.pos_max)
     np.testing.assert_array_equal(g, -rho[:, 0])
+
+
+def test_stop_when_reads_the_formulas_rho():
+    """stop_when p_fail_upper on a formula counts the samples with rho < 0."""
+    from ductjax.study import stop_check
+
+    d = _study()
+    d["study"]["stop_when"] = {"requirement": "settle", "p_fail_upper": 0.5}
+    cfg = load_study(d)
+    n = 40
+    rho = np.where(np.arange(n) < 2, -1.0, 1.0)  # 2 failures in 40
+    ms = {"status": np.zeros(n, np.int8), RHO_PREFIX + "settle": rho}
+    ms |= {k: np.zeros(n) for k in ("pos_max",)} | {RHO_PREFIX + k: rho for k in FORMULAS}
+    holds, line = stop_check(cfg, {"backstepping": ms})
+    ub = verdicts.upper_bound(2, n, cfg.requirements.confidence)
+    assert holds == (ub < 0.5) and holds
+    assert f"p_fail 2/{n}, upper bound {ub:.4g}" in line
