@@ -169,6 +169,8 @@ def _stored_limits(req: Mapping[str, Any]) -> tuple[list[str], tuple[tuple[str, 
     attrs = req.get("attrs", {})
     ctrls = [str(c) for c in attrs.get("controllers", [])]
     names = [str(r) for r in attrs.get("requirements", []) if str(r) != ALL]
+    if ctrls:  # the scalar limits only: a formula (docs/model.md §16) has no metric to sweep
+        names = [r for r in names if "formula" not in req[ctrls[0]][r]["attrs"]]
     if not ctrls or not names:
         return [], ()
     return ctrls, tuple((r, float(req[ctrls[0]][r]["attrs"]["limit"])) for r in names)

@@ -334,3 +334,14 @@ def test_stop_when_reads_the_formulas_rho():
     ub = verdicts.upper_bound(2, n, cfg.requirements.confidence)
     assert holds == (ub < 0.5) and holds
     assert f"p_fail 2/{n}, upper bound {ub:.4g}" in line
+
+
+def test_the_report_sweeps_the_limits_only(finished):
+    """The p_fail-against-limit figure sweeps a metric's limit; a formula has none, and the
+    report of a study with formulas draws it for its limits without failing."""
+    from ductjax import report
+
+    _, res = finished
+    ctrls, limits = report._stored_limits(res.requirements)
+    assert ctrls == ["backstepping"] and limits == (("pos_max", 0.05),)
+    assert [f.name for f in report._requirements_figures(res)] == ["requirements_p_fail"]
