@@ -257,6 +257,11 @@ def _corner_offset(sigma: Any, length: Any) -> tuple[Any, Any]:
     return sigma * jnp.sum(_GL_W * jnp.cos(theta)), sigma * jnp.sum(_GL_W * jnp.sin(theta))
 
 
+#: Candidate start points of :meth:`DuctRoute.lateral_offset`, in units of 0.1 m of path
+#: from the reference's own position: a robot within the divergence limit (1 m, §7) of it.
+PROJECTION_CANDIDATES = tuple(float(j) for j in range(-12, 13))
+
+
 @_pytree(meta=("turns", "duct_width"))
 class DuctRoute:
     """A duct run: straight segments joined by 90 degree corners, driven at constant speed.
@@ -346,21 +351,29 @@ class DuctRoute:
     def lateral_offset(self, x: Any, y: Any, t: Any, iterations: int = 3) -> Any:
         """Signed distance [m] of the point (x, y) from the centre line, left of it positive:
         (p - c(tau*)) . n(tau*), with c(tau*) the centre line's closest point and n its left
-        normal. tau* minimises |p - c(tau)|^2 / 2 by Newton's method, tau <- tau + (p - c) .
-        c' / (|c'|^2 - (p - c) . c''), started at the reference's own time t: quadratic
-        convergence from there (docs/model.md, "Requirements as formulas", gives the error
-        of 3 steps)."""
+        normal. tau* is the best of :data:`PROJECTION_CANDIDATES` times around the
+        reference's own t (every 0.1 m of path within 1.2 m), refined by Newton's method on
+        |p - c(tau)|^2 / 2, tau <- tau + (p - c) . c' / (|c'|^2 - (p - c) . c''), the
+        denominator held >= |c'|^2 / 4 and the step within one candidate spacing (a point
+        beyond a corner's centre of curvature would otherwise step to a far maximum):
+        quadratic convergence from the candidate (docs/model.md, "Requirements as
+        formulas", gives the error)."""
         one = jnp.ones_like(t)
+        spacing = 0.1 / self.speed  # [s] between candidates: 0.1 m of path
+        taus = t + spacing * jnp.asarray(PROJECTION_CANDIDATES, jnp.result_type(t))
+        cx, cy = jax.vmap(self.position)(taus)
+        tau = taus[jnp.argmin((cx - x) ** 2 + (cy - y) ** 2)]
 
         def velocity(tau: Any) -> Any:
             return jax.jvp(self.position, (tau,), (one,))[1]
 
-        tau = t
         for _ in range(iterations):
             (cx, cy), (vx, vy) = jax.jvp(self.position, (tau,), (one,))
             _, (ax, ay) = jax.jvp(velocity, (tau,), (one,))
             rx, ry = x - cx, y - cy
-            tau = tau + (rx * vx + ry * vy) / (vx * vx + vy * vy - (rx * ax + ry * ay))
+            v2 = vx * vx + vy * vy
+            den = jnp.maximum(v2 - (rx * ax + ry * ay), 0.25 * v2)
+            tau = tau + jnp.clip((rx * vx + ry * vy) / den, -spacing, spacing)
         (cx, cy), (vx, vy) = jax.jvp(self.position, (tau,), (one,))
         return ((y - cy) * vx - (x - cx) * vy) / jnp.sqrt(vx * vx + vy * vy)
 

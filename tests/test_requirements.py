@@ -84,6 +84,22 @@ def test_lateral_offset_is_the_distance_to_the_centre_line():
     np.testing.assert_allclose(np.asarray(got), d, rtol=0, atol=1e-12)
 
 
+def test_lateral_offset_of_far_points_is_the_distance_to_the_nearest_point():
+    """Points anywhere within 0.3 m of the reference point (the robot off by that much, on
+    either side of a corner): |d| is the distance to a dense polyline of the centre line."""
+    route = DuctRoute(duct_width=0.33)
+    dense = np.linspace(-10.0, 70.0, 160001)  # 0.05 mm of path apart
+    cx, cy = (np.asarray(v) for v in jax.jit(jax.vmap(route.position))(jnp.asarray(dense)))
+    rng = np.random.default_rng(1)
+    t = rng.uniform(0, 60, 300)
+    x0, y0 = (np.asarray(v) for v in jax.vmap(route.position)(jnp.asarray(t)))
+    ang, rad = rng.uniform(0, 2 * np.pi, 300), rng.uniform(0, 0.3, 300)
+    x, y = x0 + rad * np.cos(ang), y0 + rad * np.sin(ang)
+    got = np.abs(np.asarray(jax.jit(jax.vmap(route.lateral_offset))(x, y, t)))
+    want = np.array([np.min(np.hypot(cx - a, cy - b)) for a, b in zip(x, y)])
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
+
+
 def test_corner_flags_follow_the_route():
     route = DuctRoute()
     joints = route.joint_times()  # corner 1 is [joints[0], joints[1]]
