@@ -492,6 +492,12 @@ def _eval(node: Node, x: Mapping[str, jax.Array], first: bool, lat: _Lattice) ->
             return (lat.min_all if is_min else lat.max_all)(part)
         combine = lat.min2 if is_min else lat.max2
         width = node.hi - node.lo + 1
+        if lat is _EXACT and node.hi >= v.shape[0] - 1:
+            # The window reaches the last sample from every k: a suffix min (max) from k + lo,
+            # one O(N) scan instead of the O(N log w) doubling; the same values (min and max
+            # only select).
+            cum = jax.lax.cummin if is_min else jax.lax.cummax
+            return _shift(cum(v, reverse=True), node.lo, pad)
         (out,) = _window(
             lambda a, b: (combine(a[0], b[0]),), (_shift(v, node.lo, pad),), width, (pad,)
         )
