@@ -37,6 +37,7 @@ from ductjax.params import (
     is_static,
 )
 from ductjax.rollout import SIGNAL_NAMES, SUBSTEP_UNROLL, e_pos_only, rollout
+from ductjax.signals import RHO_PREFIX
 
 __all__ = [
     "NOMINAL_INDEX",
@@ -84,6 +85,9 @@ class Prepared:
     uncertainty: tuple  # the ``[uncertainty]`` entries (``config.Uncertain``)
     study: Any  # the ``[study]`` settings: seed, sampling, qmc_replicates
     shared: ControllerParams  # the shared ``[gains]`` table's parameters
+    #: the compiled ``[requirements.<name>] formula`` monitors and their names, in order
+    monitors: tuple = ()
+    formula_names: tuple[str, ...] = ()
 
     def controller(self, name: str | Controller) -> Controller:
         """The study's controller called ``name`` (a :class:`Controller` is returned as is)."""
@@ -127,6 +131,8 @@ def _prepare(config: StudyConfig) -> Prepared:
         uncertainty=config.uncertainty,
         study=config.study,
         shared=_cparams(config.gains, config.plant, dt, dtype),
+        monitors=config.monitors(),
+        formula_names=tuple(name for name, _ in config.requirements.formulas),
     )
 
 
@@ -286,10 +292,11 @@ def batch_rollout(
     observe: Callable = e_pos_only,
     unroll: int | bool = SUBSTEP_UNROLL,
     checkpoint: bool = False,
-) -> tuple[Any, Any]:
+    monitors: tuple = (),
+) -> tuple[Any, Any] | tuple[Any, Any, Any]:
     """``vmap`` of :func:`~ductjax.rollout.rollout` over samples (leading axis of ``plants``
-    and ``disturbance_keys``); the controller and the sensor are shared. ``checkpoint``: see
-    ``rollout``."""
+    and ``disturbance_keys``); the controller and the sensor are shared. ``checkpoint`` and
+    ``monitors`` (then also rho [n, R]): see ``rollout``."""
 
     def one(p, key):
         return rollout(
@@ -303,12 +310,15 @@ def batch_rollout(
             unroll=unroll,
             sensor=sensor,
             checkpoint=checkpoint,
+            monitors=monitors,
         )
 
     return jax.vmap(one)(plants, disturbance_keys)
 
 
-_batch_jit = jax.jit(batch_rollout, static_argnames=("controller", "grid", "observe", "unroll"))
+_batch_jit = jax.jit(
+    batch_rollout, static_argnames=("controller", "grid", "observe", "unroll", "monitors")
+)
 
 
 def _signals(s: Any) -> Any:
@@ -385,10 +395,14 @@ def run_chunk(
         pad_to=pad_to,
         batch_like=batch_like,
         observe=_signals_and_e_pos,
+        monitors=engine.monitors,
     )
+    names = engine.formula_names
     samples, nominal, traces = {}, {}, {}
-    for c, (met, (sig, e_pos)) in zip(controllers, outs):
+    for c, (met, (sig, e_pos), *rho) in zip(controllers, outs):
         c, metrics = engine.controller(c).name, defined_metrics(met)
+        for i, name in enumerate(names):  # the formulas' rho, computed in the program
+            metrics[RHO_PREFIX + name] = np.asarray(rho[0][:, i], np.float64)
         samples[c] = ({k: v[:m] for k, v in metrics.items()}, e_pos[:m])
         if n_trace is None:
             continue
@@ -456,7 +470,8 @@ def evaluate(
     pad_to: int = 0,
     batch_like: int = 0,
     observe: Callable = e_pos_only,
-) -> tuple[Any, Any]:
+    monitors: tuple = (),
+) -> tuple[Any, ...]:
     """Run n trajectories with the given plant values and disturbance keys.
 
     The batch is cut into pieces of :func:`piece_size` samples (a multiple of 8), padded by
@@ -476,9 +491,11 @@ def evaluate(
             so that calls of different sizes (a study's nominal run, traces and chunks) run
             one compiled program.
         observe: what the rollout records at each kept step.
+        monitors: requirement formulas (``config.monitors()``) whose rho the program computes.
 
     Returns:
-        (Metrics of [n] numpy arrays, observe(signals) with leading axes [n, K]).
+        (Metrics of [n] numpy arrays, observe(signals) with leading axes [n, K]), and with
+        ``monitors`` rho [n, R].
     """
     return _evaluate_many(
         prepare(config),
@@ -488,6 +505,7 @@ def evaluate(
         pad_to=pad_to,
         batch_like=batch_like,
         observe=observe,
+        monitors=monitors,
     )[0]
 
 
@@ -500,7 +518,8 @@ def _evaluate_many(
     pad_to: int,
     batch_like: int,
     observe: Callable,
-) -> list[tuple[Any, Any]]:
+    monitors: tuple = (),
+) -> list[tuple[Any, ...]]:
     """:func:`evaluate` of the same samples under each controller, every piece of every
     controller dispatched over the devices together. Every engine call goes through here."""
     require_x64()
@@ -538,7 +557,8 @@ def _evaluate_many(
             _batch_jit,
             "rollout",
             piece_args(c, 0, used[0]),
-            dict(controller=c, grid=grid, observe=observe),
+            dict(controller=c, grid=grid, observe=observe)
+            | ({"monitors": monitors} if monitors else {}),
         )
         for c in controllers
     }

@@ -21,7 +21,7 @@ def _controllers(args: argparse.Namespace, config: Any) -> list[str]:
     """The controllers to run; a study or flag that cannot run raises StudyError before
     anything runs."""
 
-    if not config.requirements.limits:
+    if not config.requirements.names:
         raise StudyError(
             f"{args.study}: has no [requirements] table: subset simulation "
             "estimates the probability of failing them"
@@ -50,6 +50,8 @@ def _compute(run: AnalysisRun) -> tuple[dict, None]:
         "limits": list(config.requirements.limits),
         "controllers": ctrls,
     }
+    if config.requirements.formulas:  # so do the formulas
+        key["formulas"] = [list(f) for f in config.requirements.formulas]
     journal = run.journal(key, "subset levels")
     results, secs = {}, {}
     for c in ctrls:
