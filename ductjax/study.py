@@ -444,7 +444,7 @@ def _run_study(
     dropped = ""
     if replaces:
         # the metrics proper: a formula's rho (a chunk's "rho:" entries) is not in /metrics
-        plain = {c: {k: ms[k] for k in METRIC_NAMES} for c, ms in metrics.items()}
+        plain = {c: {k: ms[k] for k in M.names() if k in ms} for c, ms in metrics.items()}
         keep, dropped = _carried(config, out, samples, plain)
     summary, paired = summarize_metrics(config, metrics)
     partial.assemble(

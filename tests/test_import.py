@@ -290,7 +290,9 @@ import ductjax.rollout as r
 same = {}
 for name, module in json.loads(sys.argv[1]).items():
     obj = getattr(importlib.import_module(module), name)
-    same[name] = getattr(ductjax, name) is obj and name in dir(ductjax)
+    value = getattr(ductjax, name)
+    # METRIC_NAMES is computed from the metric declarations at each access: equal, not same
+    same[name] = (value is obj or (name == "METRIC_NAMES" and value == obj)) and name in dir(ductjax)
 print("same", json.dumps(same))
 print("rollout", rollout is r is ductjax.rollout is sys.modules["ductjax.rollout"].rollout)
 try:

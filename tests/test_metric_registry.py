@@ -123,7 +123,7 @@ def test_a_metric_declared_once_reaches_every_consumer(study, tmp_path, monkeypa
     for c in ctrls[1:]:
         assert r.paired[c]["pos_mean"]["n_ok"] > 0
     # the report: the summary, the nominal and each paired table have its row
-    assert page.count('<td class="name">pos_mean</td>') == 2 + len(ctrls) - 1
+    assert page.count('<td class="name">pos_mean [mm]</td>') == 2 + len(ctrls) - 1
     # to_pandas: a column of its values, with its unit
     assert df.attrs["units"]["pos_mean"] == "m"
     for c in ctrls:
@@ -145,7 +145,7 @@ def test_a_metric_declared_once_reaches_every_consumer(study, tmp_path, monkeypa
 
     # the file from before reads with the metric absent: no column, no row, no error
     assert "pos_mean" not in old.metrics[ctrls[0]] and "pos_mean" not in old_df.columns
-    assert 'class="name">pos_mean<' not in old_page and "pos_rms" in old_page
+    assert "pos_mean" not in old_page and "pos_rms" in old_page
 
 
 def test_the_study_file_takes_a_declared_metric(monkeypatch):
@@ -193,8 +193,11 @@ def test_a_file_without_a_declared_metric_reads_and_one_without_status_does_not(
     assert all("pos_final" not in r.metrics[c] and "pos_rms" in r.metrics[c] for c in ctrls)
     assert "pos_final" not in r.to_pandas().columns
     page = render_html(r, [], "png")
-    assert '<td class="name">pos_final</td>' not in page
-    assert '<td class="name">pos_max</td>' in page
+    # the Monte Carlo summary table (the analysis groups' own tables keep what they stored)
+    table = page[page.index("Monte Carlo summary") :]
+    table = table[: table.index("</table>")]
+    assert '<td class="name">pos_final [mm]</td>' not in table
+    assert '<td class="name">pos_max [mm]</td>' in table
 
     with h5py.File(path, "r+") as f:
         del f[f"metrics/{ctrls[0]}/status"]

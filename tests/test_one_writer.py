@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from ductjax import store
+from ductjax.study import study_draws
 from ductjax.commands import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -269,7 +270,7 @@ def test_the_fingerprint_is_checked_again_at_the_write(copy, tmp_path, monkeypat
     study, out, other = copy
     from ductjax import gsa, load_study
 
-    foreign = store.ensure_study_file(load_study(other), tmp_path / "seed7.h5")
+    foreign = store.ensure_study_file(load_study(other), tmp_path / "seed7.h5", study_draws)
 
     def computing(*args, **kw):  # the file is swapped in the middle of the computation
         shutil.copyfile(foreign, out)
@@ -377,7 +378,7 @@ def test_sensitivity_and_gsa_keep_the_members_they_do_not_compute(
     study = tmp_path / "s.toml"
     study.write_text(SMALL)
     out = tmp_path / "s.h5"
-    store.ensure_study_file(load_study(study), out)
+    store.ensure_study_file(load_study(study), out, study_draws)
     store.write_group(out, cmd, {"by_hand": {"attrs": {"note": "kept"}, "x": np.arange(3.0)}})
     kept = _objects(out, (f"{cmd}/by_hand",))
     assert main([cmd, str(study), "--out", str(out), "-q", *extra]) == 0

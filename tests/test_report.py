@@ -490,7 +490,7 @@ def test_bad_files_exit_2_with_one_line(tmp_path):
         (other, "schema is 'someone-else/3'"),
         (tmp_path / "missing.h5", "no such results file"),
     ):
-        r = _cli(path, "--out", tmp_path / "out")
+        r = _cli(path, "--report-dir", tmp_path / "out")
         assert r.returncode == 2, r.stderr
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("ductjax: error:") and words in lines[0]

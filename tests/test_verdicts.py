@@ -475,7 +475,8 @@ def test_a_target_p_fail_whose_zero_failure_size_overflows_int64_is_refused(ran,
             STUDY.replace("target_p_fail = 0.05", f"target_p_fail = {e!r}")
         )
         for cmd in ("verify", "run"):
-            code = commands.main([cmd, str(d / "tiny.toml"), "--out", str(d / "t.h5")])
+            out = [str(d / "t.h5")] if cmd == "verify" else ["--out", str(d / "t.h5")]
+            code = commands.main([cmd, str(d / "tiny.toml"), *out])
             err = capsys.readouterr().err
             assert code == 2 and err.count("\n") == 1, err
             assert err.startswith("ductjax: error: [requirements] target_p_fail:"), err

@@ -678,10 +678,16 @@ def _nominal_figures(nominal, results) -> list[FigureSpec]:
 
 
 def _nominal_section(nominal, results, figs) -> str:
-    from ductjax.metrics import METRIC_NAMES, STATUS_OK
+    from ductjax.metrics import STATUS_OK, VALUE
+    from ductjax.metrics import names as declared
 
     ctrls = results.in_order(nominal)
-    names = [m for m in METRIC_NAMES if meaningful(m, results.config)]
+    # the declared metrics the file holds (one written before a metric existed lacks it)
+    names = [
+        m
+        for m in declared(kind=VALUE)
+        if meaningful(m, results.config) and any(m in nominal[c]["metrics"] for c in ctrls)
+    ]
     rows = [
         [_head(m), *(_shown(m, nominal[c]["metrics"].get(m, "")) for c in ctrls)] for m in names
     ]
