@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from ductjax import store
-from ductjax.study import study_draws
 from ductjax.commands import main
+from ductjax.study import study_draws
 
 ROOT = Path(__file__).resolve().parents[1]
 # The shapes of tests/test_reliability_store.py's study (one compiled program for both).
