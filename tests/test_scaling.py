@@ -48,11 +48,12 @@ def test_the_platform_sets_the_largest_call():
 
 
 @pytest.mark.parametrize(
-    "call", [4096, pytest.param(N, marks=pytest.mark.slow, id="65536")], ids=str
+    "call", [1024, pytest.param(N, marks=pytest.mark.slow, id="65536")], ids=str
 )
 def test_calls_of_8_to_65536_samples_give_the_same_bits(cfg, monkeypatch, call):
-    """One call of ``call`` samples (the 65,536 of an accelerator in the slow run, about a
-    minute of CPU) against calls of 8 and 512 (a CPU's) on samples drawn from it."""
+    """One call of ``call`` samples (twice a CPU's largest in the default run, the 65,536 of
+    an accelerator in the slow one, about a minute of CPU) against calls of 8 and 512 (a
+    CPU's) on samples drawn from it."""
     monkeypatch.setattr(mc, "DEVICE_BATCH", call)
     whole = _metrics(cfg, np.arange(call))
     assert whole["status"].shape == (call,) and np.all(whole["status"] == 0)
