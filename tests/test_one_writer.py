@@ -285,6 +285,38 @@ def test_the_fingerprint_is_checked_again_at_the_write(copy, tmp_path, monkeypat
     assert _md5(out) == _md5(foreign)
 
 
+def test_overwrite_replaces_another_studys_file_and_only_then(copy, tmp_path, monkeypatch, capsys):
+    """An analysis command's --out at a results file of another study: refused with one line
+    and the file's bytes as they were; with --overwrite, replaced by a file of this study (its
+    root attributes and the study's own draws in /samples) before the group is added."""
+    study, out, other = copy
+    from ductjax import gsa, load_study
+
+    foreign = tmp_path / "foreign.h5"
+    shutil.copyfile(out, foreign)  # the seed-0 study's file, at the seed-7 study's --out
+    before = _md5(foreign)
+    from ductjax.commands import gsa as gsa_command
+
+    monkeypatch.setattr(gsa, "run_gsa", lambda *a, **kw: {"backstepping": {"S1": np.ones(2)}})
+    monkeypatch.setattr(gsa_command, "format_gsa", lambda results: "")
+    argv = ["gsa", str(other), "--out", str(foreign), "-q", "--n-base", "2"]
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "different study" in err and "--overwrite" in err
+    assert _md5(foreign) == before
+    assert main([*argv, "--overwrite"]) == 0
+    seven = load_study(other)
+    with h5py.File(foreign, "r") as f:
+        assert f.attrs["seed"] == 7 and "metrics" not in f and "gsa" in f
+        for k, v in study_draws(seven).items():
+            assert f[f"samples/{k}"][()].tobytes() == np.asarray(v).tobytes(), k
+    # a second run of the same study merges into its own file: --overwrite replaces nothing
+    samples = _objects(foreign, ("samples",))
+    assert main([*argv, "--overwrite"]) == 0
+    assert _objects(foreign, ("samples",)) == samples
+
+
 RARE = """
 [study]
 name = "rare2"

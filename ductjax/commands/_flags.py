@@ -111,6 +111,11 @@ def _analysis(p: argparse.ArgumentParser) -> None:
     """The flags of every command that adds its group to a study's results file."""
     _study(p)
     _out(p, _ADD_TO)
+    _overwrite(
+        p,
+        "replace a results file of another study at --out by one of this study (its "
+        "samples) before adding the group; without it such a file is refused",
+    )
     add_force_argument(p)
     add_quiet_argument(p)
 

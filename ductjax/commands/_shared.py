@@ -119,7 +119,10 @@ def run_analysis(
     checked = None if check is None else check(args, config)
     budget.check_command(config, args)  # before anything runs (docs/model.md §9)
 
-    with store.analysis(config, args.out, args.study, group=group, draws=study_draws) as job:
+    overwrite = getattr(args, "overwrite", False)
+    with store.analysis(
+        config, args.out, args.study, group=group, draws=study_draws, overwrite=overwrite
+    ) as job:
         run = AnalysisRun(args, config, job, checked)
         with Progress(args.command, quiet=args.quiet) as run.progress:
             trees, result = compute(run)

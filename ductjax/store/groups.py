@@ -178,7 +178,13 @@ def write_study_core(
     return path
 
 
-def target_file(config: StudyConfig, out: str | os.PathLike | None, study_arg: str) -> Path:
+def target_file(
+    config: StudyConfig,
+    out: str | os.PathLike | None,
+    study_arg: str,
+    *,
+    overwrite: bool = False,
+) -> Path:
     """The results file a command that adds its group writes to (sensitivity, tune, gsa,
     verify, worst-case, margin, rare), checked before anything runs: the one rule.
 
@@ -188,9 +194,13 @@ def target_file(config: StudyConfig, out: str | os.PathLike | None, study_arg: s
     sections that only steer one command do not count), and a missing one is made by
     :func:`ensure_study_file`.
 
+    ``overwrite``: a results file of another study is accepted, to be replaced by one of
+    this study (:func:`analysis` replaces it under the lock); a folder or a file that is not
+    a ductjax results file is still refused.
+
     Raises:
-        ResultsError: no results file without ``out``, a file of another study, a folder or
-            a file that is not a ductjax results file.
+        ResultsError: no results file without ``out``, a file of another study (without
+            ``overwrite``), a folder or a file that is not a ductjax results file.
     """
     path = config.default_out() if out is None else Path(out)
     existing = existing_config(path)
@@ -199,31 +209,38 @@ def target_file(config: StudyConfig, out: str | os.PathLike | None, study_arg: s
             f"{path}: no results file for study {config.name!r}; run `ductjax run {study_arg}` "
             f"first, or give --out FILE.h5 for a new file"
         )
-    if existing is not None and existing.fingerprint() != config.fingerprint():
+    if existing is not None and existing.fingerprint() != config.fingerprint() and not overwrite:
         raise ResultsError(
             f"{path}: was computed from a different study (samples or model differ); "
-            f"give another --out"
+            f"give another --out, or --overwrite to replace it"
         )
     return path
 
 
 @contextlib.contextmanager
 def locked_target(
-    config: StudyConfig, out: str | os.PathLike | None, study_arg: str
+    config: StudyConfig,
+    out: str | os.PathLike | None,
+    study_arg: str,
+    *,
+    overwrite: bool = False,
 ) -> Iterator[Path]:
     """:func:`target_file` under its writer lock, for a command that holds the lock while it
     computes: checked before the lock is taken (taking it makes the folder, which a refused
     target must not get) and again under it (another writer may have changed the file)."""
-    with writer_lock(target_file(config, out, study_arg)):
-        yield target_file(config, out, study_arg)
+    with writer_lock(target_file(config, out, study_arg, overwrite=overwrite)):
+        yield target_file(config, out, study_arg, overwrite=overwrite)
 
 
 def ensure_study_file(
     config: StudyConfig,
     path: str | os.PathLike,
     draws: Callable[[StudyConfig], Mapping[str, np.ndarray]] | None,
+    *,
+    replace: bool = False,
 ) -> Path:
-    """Make ``path`` (chosen by :func:`target_file`) if it does not exist: the root attributes
+    """Make ``path`` (chosen by :func:`target_file`) if it does not exist, or, with
+    ``replace``, if it is a results file of another study (replaced atomically): the root attributes
     and ``/samples``, copied from the study's own results file when that is of this study,
     else ``draws(config)``, the study's samples (parameter -> [n_samples], as
     :func:`ductjax.study.study_draws` gives them), so that a group written to it reads alone.
@@ -234,7 +251,9 @@ def ensure_study_file(
     """
     path = Path(path)
     if path.exists():
-        return path
+        existing = existing_config(path) if replace else None
+        if existing is None or existing.fingerprint() == config.fingerprint():
+            return path
     src = config.default_out()
     if is_finished(src) and read_config(src).fingerprint() == config.fingerprint():
         copy_study_core(src, path)
@@ -326,6 +345,7 @@ def analysis(
     group: str,
     need_file: bool = False,
     draws: Callable[[StudyConfig], Mapping[str, np.ndarray]] | None = None,
+    overwrite: bool = False,
 ) -> Iterator[AnalysisJob]:
     """The one writer of every analysis command (sensitivity, tune, gsa, verify, worst-case,
     margin, rare): the study's writer lock held from before the command computes until its
@@ -342,7 +362,9 @@ def analysis(
 
     ``need_file``: the target must exist (``verify`` reads its metrics). ``draws``: the
     study's samples, for a target made from nothing (:func:`ensure_study_file`;
-    :func:`ductjax.study.study_draws`).
+    :func:`ductjax.study.study_draws`). ``overwrite``: a results file of another study at
+    ``out`` is replaced, before anything is computed, by a file of this study (its root
+    attributes and ``/samples``), which the group is then written into.
 
     Raises:
         ResultsError: the target is refused (:func:`target_file`), missing with
@@ -356,8 +378,10 @@ def analysis(
             )
         return target
 
-    check(target_file(config, out, study_arg))  # before the lock makes its folder
-    with locked_target(config, out, study_arg) as target:
+    check(target_file(config, out, study_arg, overwrite=overwrite))  # before the lock
+    with locked_target(config, out, study_arg, overwrite=overwrite) as target:
+        if overwrite:  # another study's file: this study's in its place, before computing
+            ensure_study_file(config, target, draws, replace=True)
         yield AnalysisJob(config, check(target), group, draws=draws)
 
 
