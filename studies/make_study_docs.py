@@ -234,6 +234,12 @@ NOTES: dict[tuple[str, str], tuple[str, str, str]] = {
         "R, the smallest radius of curvature of each C² corner",
     ),
     ("reference.duct_route", "speed"): ("m/s", "> 0", "v_r"),
+    ("reference.duct_route", "duct_width"): (
+        "m",
+        "≥ 0 and ≤ 2 radius (0: no walls)",
+        "w, the duct's inner width about the path: the wall_left, wall_right and "
+        "wall_clearance signals of the requirement formulas (docs/model.md §16)",
+    ),
     ("reference.pivot_turn", "speed"): ("m/s", "> 0", "v_r"),
     ("reference.pivot_turn", "approach"): ("s", "≥ 0", "straight drive before braking"),
     ("reference.pivot_turn", "ramp_time"): ("s", "> 0", "braking and accelerating time"),
@@ -489,12 +495,19 @@ def _requirements() -> list[str]:
     return (
         [
             "`<metric> = limit`: a sample fails a requirement where its metric exceeds the",
-            "limit (or it is not ok). A table must name at least one metric; a study without",
-            "the table has no verdicts and its results file no `/requirements`.",
+            "limit (or it is not ok). A table must name at least one requirement; a study",
+            "without the table has no verdicts and its results file no `/requirements`.",
             "",
         ]
         + _table(rows)
-        + [""]
+        + [
+            "",
+            "`[requirements.<name>]` with one key, `formula = \"...\"`: a requirement as a",
+            "signal temporal logic formula over the per-control-step signals (docs/model.md",
+            "§16, \"Requirements as formulas\"); a sample fails it where its robustness ρ < 0",
+            "(or it is not ok). `<name>` is a word of letters, digits and `_`, not `all`.",
+            "",
+        ]
     )
 
 

@@ -355,9 +355,10 @@ def test_stop_when_reads_the_formulas_rho():
 def test_the_report_sweeps_the_limits_only(finished):
     """The p_fail-against-limit figure sweeps a metric's limit; a formula has none, and the
     report of a study with formulas draws it for its limits without failing."""
-    from ductjax import report
+    from ductjax.views import runs
 
     _, res = finished
-    ctrls, limits = report._stored_limits(res.requirements)
+    ctrls, limits = runs.stored_limits(res.requirements)
     assert ctrls == ["backstepping"] and limits == (("pos_max", 0.05),)
-    assert [f.name for f in report._requirements_figures(res)] == ["requirements_p_fail"]
+    figs = runs._requirements_figures(res.requirements, res)
+    assert [f.name for f in figs] == ["requirements_p_fail"]

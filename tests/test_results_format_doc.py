@@ -36,9 +36,15 @@ def sections(text: str) -> dict[str, str]:
     return out
 
 
+#: the names of a file's requirements (its metrics' limits and its formulas), set per file
+_REQUIREMENTS: set[str] = set()
+
+
 def _family(name: str, controllers: set[str]) -> str | None:
     if name in controllers:
         return "controller"
+    if name in _REQUIREMENTS:  # a formula's name, chosen in the study file like a metric's
+        return "metric"
     if name in PARAMETERS:
         return "parameter"
     if name in METRIC_NAMES:
@@ -64,6 +70,9 @@ def undocumented(path: Path, doc: str) -> list[str]:
     missing = []
     with h5py.File(path, "r") as f:
         controllers = {str(c) for c in f.attrs.get("controllers", [])}
+        _REQUIREMENTS.clear()
+        if "requirements" in f:
+            _REQUIREMENTS.update(str(r) for r in f["requirements"].attrs.get("requirements", []))
         missing += [
             f"/ (root attribute): {a}" for a in f.attrs if not _named(a, root_doc, controllers)
         ]

@@ -40,7 +40,7 @@ def _listed(message: str, word: str = "allowed") -> list[str]:
     return [
         n.strip().strip("'\"")
         for n in re.split(r"[,;]| or ", m.group(1).replace("a metric", ""))
-        if n.strip()
+        if n.strip() and not n.strip().startswith("a table")  # [requirements.<name>], below
     ]
 
 
@@ -63,6 +63,7 @@ def accepted() -> dict[str, list[str]]:
         _refusal({"uncertainty": {"mu_y": {UNKNOWN: [0.0, 1.0]}}}), "use"
     )
     out["[requirements]"] = _listed(_refusal({"requirements": {UNKNOWN: 1.0}}))
+    out["[requirements]"] += ["[requirements.<name>]", "formula"]
     out["[gains]"].append("[gains.<controller name>]")
     return out
 
@@ -100,7 +101,7 @@ def test_every_key_the_parser_accepts_is_documented():
 
 def test_the_check_finds_an_undocumented_key_and_section():
     doc = DOC.read_text(encoding="utf-8")
-    assert len(accepted()["[study]"]) > 10 and len(accepted()['kind = "duct_route"']) == 4
+    assert len(accepted()["[study]"]) > 10 and len(accepted()['kind = "duct_route"']) == 5
     no_seed = "\n".join(line for line in doc.splitlines() if not line.startswith("| `seed`"))
     assert "[study] seed" in missing(no_seed) and "[rare] seed" in missing(no_seed)
     no_rare = doc.split("## `[rare]`")[0]
