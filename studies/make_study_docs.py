@@ -502,9 +502,9 @@ def _requirements() -> list[str]:
         + _table(rows)
         + [
             "",
-            "`[requirements.<name>]` with one key, `formula = \"...\"`: a requirement as a",
+            '`[requirements.<name>]` with one key, `formula = "..."`: a requirement as a',
             "signal temporal logic formula over the per-control-step signals (docs/model.md",
-            "§16, \"Requirements as formulas\"); a sample fails it where its robustness ρ < 0",
+            '§16, "Requirements as formulas"); a sample fails it where its robustness ρ < 0',
             "(or it is not ok). `<name>` is a word of letters, digits and `_`, not `all`.",
             "",
         ]
