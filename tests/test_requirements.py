@@ -7,6 +7,7 @@ the scalar limits' sugar bit for bit, and the verdicts read from rho."""
 from __future__ import annotations
 
 import dataclasses
+import html
 import subprocess
 import sys
 
@@ -362,3 +363,23 @@ def test_the_report_sweeps_the_limits_only(finished):
     assert ctrls == ["backstepping"] and limits == (("pos_max", 0.05),)
     figs = runs._requirements_figures(res.requirements, res)
     assert [f.name for f in figs] == ["requirements_p_fail"]
+
+
+def test_the_report_gives_the_verdict_of_every_formula(finished):
+    """The report's verdict lines and its verdict table name each formula requirement, with
+    its p_fail as the file holds it (a study of formulas only used to show no verdict)."""
+    from ductjax.report import render_html
+    from ductjax.views.runs import stored_requirements
+
+    cfg, res = finished
+    ctrls, labels = stored_requirements(res.requirements)
+    assert [r for r, _ in labels] == [r for r, _ in cfg.requirements.limits] + [
+        r for r, _ in cfg.requirements.formulas
+    ]
+    page = render_html(res, [], "png")
+    top = page[: page.index("Requirement verdicts")]
+    for name, formula in cfg.requirements.formulas:
+        assert name in top  # the verdict at the top names it
+        assert html.escape(formula) in page  # the table gives it whole
+        n_fail = int(res.requirements["backstepping"][name]["attrs"]["n_fail"])
+        assert f"({n_fail} of {len(res.metrics['backstepping']['status'])})" in page

@@ -28,7 +28,13 @@ from ductjax.views._format import (
 )
 from ductjax.views._format import metric_unit as _unit
 
-__all__ = ["DISTRIBUTION_METRICS", "headline", "stored_limits", "requirement_state"]
+__all__ = [
+    "DISTRIBUTION_METRICS",
+    "headline",
+    "stored_limits",
+    "stored_requirements",
+    "requirement_state",
+]
 
 #: the metrics whose distributions and paired differences are drawn
 DISTRIBUTION_METRICS = ("pos_rms", "pos_ss", "pos_max")
@@ -78,6 +84,27 @@ def stored_limits(req: Mapping[str, Any]) -> tuple[list[str], tuple[tuple[str, f
     return ctrls, tuple((r, float(req[ctrls[0]][r]["attrs"]["limit"])) for r in names)
 
 
+def stored_requirements(req: Mapping[str, Any]) -> tuple[list[str], list[tuple[str, str]]]:
+    """(controllers, ((name, label), ...)) of every requirement of a /requirements tree, in
+    the study's order: a metric's limit labelled "metric ≤ limit", a formula (docs/model.md
+    §16) by its name and formula."""
+    from ductjax.verdicts import ALL
+
+    attrs = (req or {}).get("attrs", {})
+    ctrls = [str(c) for c in attrs.get("controllers", [])]
+    names = [str(r) for r in attrs.get("requirements", []) if str(r) != ALL]
+    if not ctrls or not names:
+        return [], []
+    out = []
+    for r in names:
+        a = req[ctrls[0]][r]["attrs"]
+        if "formula" in a:
+            out.append((r, f"{esc(r)}: <code>{esc(str(a['formula']))}</code>"))
+        else:
+            out.append((r, _limit_text(r, float(a["limit"]))))
+    return ctrls, out
+
+
 def requirement_state(a: Mapping[str, Any], target: float) -> str:
     """ "certified" (the one-sided upper bound is below the target p_fail), "failed" (the
     interval's lower end is above it: the rate is over the target) or "undecided"."""
@@ -119,12 +146,12 @@ def _requirements_figures(req, results) -> list[FigureSpec]:
 def _requirements_section(req, results, figs) -> str:
     from ductjax.verdicts import ALL, certification
 
-    ctrls, limits = stored_limits(req)
+    ctrls, labels = stored_requirements(req)
     if not ctrls:
         return ""
     a = req["attrs"]
     conf, eps = float(a["confidence"]), float(a["target_p_fail"])
-    names = [r for r, _ in limits] + [ALL]
+    names = [r for r, _ in labels] + [ALL]
     rows = []
     for r in names:
         cells = []
@@ -138,7 +165,7 @@ def _requirements_section(req, results, figs) -> str:
                 f"{pct(v['p_fail'], 3)} [{pct(v['p_fail_lo'], 3)}, {pct(v['p_fail_hi'], 3)}] "
                 f"({count(v['n_fail'])} of {count(v['n'])}): {tag}"
             )
-        label = "any of them" if r == ALL else _limit_text(r, dict(limits)[r])
+        label = "any of them" if r == ALL else dict(labels)[r]
         rows.append([label, *cells])
     n0 = int(req[ctrls[0]][ALL]["attrs"]["n_zero_fail"])
     paired = []
@@ -162,7 +189,8 @@ def _requirements_section(req, results, figs) -> str:
         )
     note = (
         f'<p class="note">p_fail [exact {100 * conf:g}% Clopper–Pearson interval]: the share of '
-        "samples that exceed the limit (a sample that did not finish ok fails all). "
+        "samples that exceed the limit, or whose robustness ρ of a formula is below 0 (a "
+        "sample that did not finish ok fails all). "
         f"<i>Certified</i>: the one-sided {100 * conf:g}% upper bound is below the target "
         f"p_fail = {pct(eps, 3)} (with no failure that takes {n0} samples); <i>failed</i>: the "
         "interval lies above the target; <i>undecided</i>: neither.</p>"
@@ -180,14 +208,16 @@ def _requirements_findings(req, results) -> list[Finding]:
     from ductjax.plots import label_of
     from ductjax.verdicts import ALL
 
-    ctrls, limits = stored_limits(req)
+    ctrls, labels = stored_requirements(req)
     if not ctrls:
         return []
     a = req["attrs"]
     conf, eps = float(a["confidence"]), float(a["target_p_fail"])
     v = {c: req[c][ALL]["attrs"] for c in ctrls}
     state = {c: requirement_state(v[c], eps) for c in ctrls}
-    reqs = ", ".join(_limit_text(r, x) for r, x in limits)
+    # a formula by its name only: the section below gives it whole
+    first = req[ctrls[0]]
+    reqs = ", ".join(esc(r) if "formula" in first[r]["attrs"] else label for r, label in labels)
 
     def rate(c: str) -> str:
         return (
@@ -228,6 +258,7 @@ def _requirements_config(req, results, text: str) -> str:
     a = req.get("attrs", {})
     stored = RequirementsSection(
         limits=limits,
+        formulas=results.config.requirements.formulas,
         confidence=float(a.get("confidence", results.config.requirements.confidence)),
         target_p_fail=float(a.get("target_p_fail", results.config.requirements.target_p_fail)),
     )
@@ -453,12 +484,18 @@ def _summary_findings(summary, results) -> list[Finding]:
         ]
     lo, hi = p["ci95_lo"], p["ci95_hi"]
     ci = f"paired 95% CI [{qty(lo, u)}, {qty(hi, u)}]"
+    # by how much: on the samples both finished ok, the ones the paired CI is of (the two
+    # means above may be over different samples when some runs failed)
+    d = p["mean"]
+    both = _ok(results, nxt) & _ok(results, best)
+    base = float(np.mean(np.asarray(results.metrics[nxt][m])[both]))
+    rel = f" ({pct(d / base)})" if base else ""
     if lo > 0:
         win = p["win_rate"] if p.get("b_lower", True) else 1 - p["win_rate"]
         text = (
             f"Best: <b>{swatch(best)}</b>, mean {m} {qty(means[best], u)}: {qty(d, u)}{rel} lower "
-            f"than {esc(label_of(nxt))}, the next best ({ci}; lower in {pct(win)} of the "
-            f"{count(p['n_ok'])} paired samples){others}."
+            f"than {esc(label_of(nxt))}, the next best, on the samples both finished ok ({ci}; "
+            f"lower in {pct(win)} of the {count(p['n_ok'])} paired samples){others}."
         )
     else:
         text = (
