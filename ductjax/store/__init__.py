@@ -68,7 +68,7 @@ _HOME: dict[str, str] = {
     "read_tree_file": "ductjax.store.reader",
     "_tree": "ductjax.store.reader",
     "READABLE_SCHEMAS": "ductjax.store.schema",
-    "RUN_GROUPS": "ductjax.store.schema",
+    "RUN_GROUPS": "ductjax.store.info",
     "SCHEMA": "ductjax.store.schema",
     "Provenance": "ductjax.store.schema",
     "ResultsError": "ductjax.store.schema",

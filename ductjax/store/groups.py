@@ -18,6 +18,7 @@ import numpy as np
 
 from ductjax.atomic import replacing
 from ductjax.config import StudyConfig
+from ductjax.store.info import RUN_GROUPS
 from ductjax.store.journal import Journal
 from ductjax.store.partial import controller_code
 from ductjax.store.reader import (
@@ -29,7 +30,6 @@ from ductjax.store.reader import (
     read_config,
 )
 from ductjax.store.schema import (
-    RUN_GROUPS,
     Provenance,
     ResultsError,
     _atomic_h5,

@@ -8,11 +8,13 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-__all__ = ["describe"]
+__all__ = ["RUN_GROUPS", "describe"]
 
-#: the groups ``ductjax run`` writes; every other top-level group is an analysis group
-#: (docs/results-format.md, "Who writes a group")
-_STUDY_GROUPS = ("samples", "metrics", "traces", "errors", "summary", "requirements", "nominal")
+#: The groups ``ductjax run`` writes, in the order ``ductjax info`` lists them; every other
+#: top-level group is an analysis group (docs/results-format.md, "Who writes a group"). Kept
+#: here, in the store's one module that imports nothing heavy, so that the schema and
+#: ``ductjax info`` read the same list.
+RUN_GROUPS = ("samples", "metrics", "traces", "errors", "summary", "requirements", "nominal")
 
 #: the root attributes that say where and how the file was made
 _PROVENANCE = ("created", "ductjax_version", "jax_version", "backend", "devices", "dtype")
@@ -88,8 +90,8 @@ def describe(path: str | Path) -> str:
             f"controllers: {', '.join(ctrls) or 'none'}",
         ]
         groups = sorted(f)
-        study_groups = [g for g in _STUDY_GROUPS if g in f]
-        analysis = [g for g in groups if g not in _STUDY_GROUPS]
+        study_groups = [g for g in RUN_GROUPS if g in f]
+        analysis = [g for g in groups if g not in RUN_GROUPS]
         lines.append(f"  groups: {', '.join('/' + g for g in study_groups) or 'none'}")
         lines.append(f"  analysis groups: {', '.join('/' + g for g in analysis) or 'none'}")
         if "samples" in f:

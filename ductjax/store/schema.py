@@ -190,13 +190,6 @@ def provenance(wall_time_s: float) -> Provenance:
     )
 
 
-#: The top-level groups ``ductjax run`` writes; every other group of a results file is an
-#: analysis group, added by another command (docs/results-format.md).
-RUN_GROUPS = frozenset(
-    {"nominal", "samples", "metrics", "traces", "errors", "summary", "requirements"}
-)
-
-
 def _write_tree(g: h5py.Group, tree: Mapping[str, Any]) -> None:
     for k, v in tree.items():
         if k == "attrs":
