@@ -385,7 +385,6 @@ def study_limit_state(config: StudyConfig, controller: str) -> LimitState:
     from ductjax.verdicts import ALL, margins
 
     limits, formulas = config.requirements.limits, config.requirements.formulas
-    monitors = config.monitors()
     pad = int(round(config.rare.n_per_level * config.rare.p0))
     engine = mc.prepare(config)  # once per limit state, not per chain step
 
@@ -399,7 +398,7 @@ def study_limit_state(config: StudyConfig, controller: str) -> LimitState:
             dist_keys,
             pad_to=pad,
             observe=_nothing,
-            monitors=monitors,
+            monitors=engine.monitors,
         )
         metrics = dict(zip(METRIC_NAMES, m))
         for i, (name, _) in enumerate(formulas):  # a formula's g is -rho (docs/model.md §16)
