@@ -45,6 +45,9 @@ __all__ = [
     "plot_sobol_indices",
     "plot_p_fail_vs_limit",
     "plot_worst_case_runs",
+    "plot_rho_distributions",
+    "plot_worst_violations",
+    "VIOLATION_COLOR",
 ]
 
 # Okabe & Ito (2008), without black (the reference).
@@ -730,4 +733,147 @@ def plot_worst_case_runs(nominal: Mapping[str, Signals], worst: Mapping[str, Sig
     _label(a, "t [s]", "e_pos [m]", "Position error: worst plant vs nominal")
     _label(b, "X [m]", "Y [m]", "Path: worst plant vs nominal")
     _figure_legend(fig, (a, b), fontsize="small")
+    return fig
+
+
+# ----------------------------------------------------------------------------------------
+# Requirements: the robustness of every sample, and where the worst sample fails
+
+
+#: the colour of a violated stretch of time (Okabe-Ito reddish purple: no controller's)
+VIOLATION_COLOR = OKABE_ITO[3]
+
+
+def _rho_edges(values: Sequence[np.ndarray]) -> tuple[float, float]:
+    """The x positions that stand for -inf and +inf on a robustness axis: just outside the
+    finite values and 0."""
+    finite = np.concatenate([np.asarray(v, float)[np.isfinite(v)] for v in values] + [[0.0]])
+    lo, hi = float(finite.min()), float(finite.max())
+    pad = 0.08 * (hi - lo) if hi > lo else 1.0
+    return lo - pad, hi + pad
+
+
+def plot_rho_distributions(
+    rho: Mapping[str, Mapping[str, np.ndarray]],
+    titles: Mapping[str, str],
+    units: Mapping[str, str],
+    counts: Mapping[str, Mapping[str, tuple[int, int, int]]],
+):
+    """The ECDF of the robustness ρ of every sample, one panel per requirement, the
+    controllers overlaid, ρ = 0 marked: the curve's height just left of 0 is the share of
+    samples that fail. Infinite ρ (a boolean formula, or a sample whose status is not ok,
+    drawn at −∞ since it fails) sits at the axis' ends, ticked −∞ and +∞.
+
+    Args:
+        rho: requirement -> controller -> [n] ρ per sample (not-ok samples at −inf).
+        titles: requirement -> panel title.
+        units: requirement -> ρ's unit ("" for none).
+        counts: requirement -> controller -> (n_fail, of which not ok, n), for the legend.
+    """
+    names = list(rho)
+    fig, axes = _grid_axes(len(names), ncols=min(3, max(len(names), 1)), width=4.6, height=3.4)
+    for ax, r in zip(axes, names):
+        left, right = _rho_edges(list(rho[r].values()))
+        for c, v in rho[r].items():
+            x = np.sort(np.clip(np.asarray(v, float), left, right))
+            y = np.arange(1, len(x) + 1) / max(len(x), 1)
+            n_fail, n_bad, n = counts[r][c]
+            label = f"{label_of(c)}: {n_fail}/{n} fail" + (f" ({n_bad} not ok)" if n_bad else "")
+            ax.step(
+                np.concatenate([[left], x, [right]]),
+                np.concatenate([[0.0], y, [1.0]]),
+                where="post",
+                color=color_of(c),
+                lw=1.4,
+                label=label,
+            )
+        ax.axvline(0.0, color=REFERENCE_COLOR, ls="--", lw=1.0)
+        ax.set_xlim(left, right)
+        room = 0.06 * (right - left)  # no tick label runs into the ends' -inf and +inf
+        ticks = [t for t in ax.get_xticks() if left + room < t < right - room]
+        ax.set_xticks([left, *ticks, right], ["−∞", *(f"{t:g}" for t in ticks), "+∞"])
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel(f"ρ{_unit(units.get(r, ''))} (dashed: ρ = 0; < 0 fails)")
+        ax.set_ylabel("share of samples with ρ ≤ x")
+        ax.set_title(titles.get(r, r), fontsize="small")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="x-small", loc="upper left")
+    fig.suptitle("Robustness ρ of every sample, per requirement")
+    return fig
+
+
+def _spans(ax: Any, intervals: np.ndarray, span: float, label: str) -> None:
+    """Shade the time intervals [m, 2]; one too narrow to see is drawn as a line."""
+    for i, (a, b) in enumerate(np.asarray(intervals, float)):
+        kw = {"color": VIOLATION_COLOR, "label": label if i == 0 else "_"}
+        if b - a < 0.004 * span:
+            ax.axvline(0.5 * (a + b), lw=1.0, alpha=0.6, **kw)
+        else:
+            ax.axvspan(a, b, alpha=0.3, lw=0, **kw)
+
+
+def plot_worst_violations(panels: Sequence[Sequence[Mapping[str, Any] | None]]):
+    """The worst sample of each requirement (rows) under each controller (columns): the
+    signals its formula reads against time, its predicates' thresholds dashed, and the time
+    intervals where the formula is violated shaded.
+
+    Args:
+        panels: rows of panels, each None (nothing stored) or a mapping with ``title``,
+            ``controller``, ``t`` [N] [s], ``real`` {signal: [N]}, ``bool`` {signal: [N]},
+            ``units`` {signal: unit}, ``thresholds`` [(signal, c, absolute)], ``intervals``
+            [m, 2] [s].
+    """
+    nrows, ncols = len(panels), max((len(r) for r in panels), default=1)
+    fig, axes = plt.subplots(
+        nrows,
+        ncols,
+        figsize=(5.6 * ncols, 2.9 * nrows),
+        constrained_layout=True,
+        squeeze=False,
+    )
+    styles = ("-", "--", ":", "-.")
+    for row, row_axes in zip(panels, axes):
+        for p, ax in zip(row, row_axes):
+            if p is None:
+                ax.set_visible(False)
+                continue
+            t = np.asarray(p["t"], float)
+            span = float(t[-1] - t[0]) if len(t) > 1 else 1.0
+            real, flags = p["real"], p["bool"]
+            color = color_of(p["controller"])
+            for i, (s, v) in enumerate(real.items()):
+                ax.plot(t, v, styles[i % 4], color=color, lw=1.1, label=s)
+            for s, c, absolute in p["thresholds"]:
+                label = f"{s}: {'±' if absolute else ''}{c:g}"
+                for level in (c, -c) if absolute and c else (c,):
+                    ax.axhline(level, color=REFERENCE_COLOR, ls="--", lw=0.8, label=label)
+                    label = "_"
+            if real:
+                for j, (s, v) in enumerate(flags.items()):  # a strip along the bottom each
+                    on = np.asarray(v, bool)
+                    y0 = 0.02 + 0.06 * j
+                    ax.fill_between(
+                        t,
+                        y0,
+                        y0 + 0.04,
+                        where=on,
+                        step="post",
+                        transform=ax.get_xaxis_transform(),
+                        color=OKABE_ITO[2 + j % 2],
+                        alpha=0.6,
+                        lw=0,
+                        label=f"{s} (strip)",
+                    )
+            else:  # booleans only: each one 0/1
+                for j, (s, v) in enumerate(flags.items()):
+                    ax.step(t, np.asarray(v, float), where="post", color=color, lw=1.1, ls=styles[j % 4], label=s)  # fmt: skip
+                ax.set_yticks([0, 1], ["false", "true"])
+            _spans(ax, p["intervals"], span, "violated")
+            units = {p["units"].get(s, "") for s in real}
+            ax.set_ylabel(f"signal{_unit(units.pop())}" if len(units) == 1 else "signal")
+            ax.set_xlabel("t [s]")
+            ax.set_title(p["title"], fontsize="small")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize="x-small", loc="best")
+    fig.suptitle("Worst sample of each requirement (shaded: where its formula is violated)")
     return fig

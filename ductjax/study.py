@@ -447,12 +447,17 @@ def _run_study(
         plain = {c: {k: ms[k] for k in M.names() if k in ms} for c, ms in metrics.items()}
         keep, dropped = _carried(config, out, samples, plain)
     summary, paired = summarize_metrics(config, metrics)
+    groups = verdict_groups(config, metrics)
+    if "requirements" in groups:  # each formula's worst sample, for the report to draw
+        from ductjax.violations import add_worst
+
+        add_worst(engine, groups["requirements"])
     partial.assemble(
         config,
         store.provenance(partial.elapsed()),
         summary,
         paired,
-        groups=verdict_groups(config, metrics),
+        groups=groups,
         keep=keep,
         root_attrs=root,
         n_used=stop_at,

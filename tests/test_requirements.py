@@ -362,7 +362,12 @@ def test_the_report_sweeps_the_limits_only(finished):
     ctrls, limits = runs.stored_limits(res.requirements)
     assert ctrls == ["backstepping"] and limits == (("pos_max", 0.05),)
     figs = runs._requirements_figures(res.requirements, res)
-    assert [f.name for f in figs] == ["requirements_p_fail"]
+    # then the rho of every requirement and the formulas' worst samples (tests/test_violations.py)
+    assert [f.name for f in figs] == [
+        "requirements_p_fail",
+        "requirements_rho",
+        "requirements_worst",
+    ]
 
 
 def test_the_report_gives_the_verdict_of_every_formula(finished):

@@ -14,6 +14,7 @@ import pytest
 from ductjax.metrics import METRIC_NAMES
 from ductjax.params import PARAMETERS
 from ductjax.rollout import SIGNAL_NAMES
+from ductjax.signals import SIGNALS
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "results-format.md"
@@ -49,7 +50,7 @@ def _family(name: str, controllers: set[str]) -> str | None:
         return "parameter"
     if name in METRIC_NAMES:
         return "metric"
-    if name in SIGNAL_NAMES:
+    if name in SIGNAL_NAMES or name in SIGNALS:  # recorded, or a formula's (worst sample)
         return "signal"
     return None
 

@@ -54,6 +54,10 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict, b
                     f"`ductjax run {study_arg} --overwrite`"
                 )
         tree = verdict_groups(config, metrics)["requirements"]
+        if formulas:  # the worst samples' trajectories, simulated by run: kept as they are
+            from ductjax.violations import carry_worst
+
+            carry_worst(tree, results.requirements)
         job.write(tree)  # verdicts that are current leave the file byte for byte
     return job.target, tree, job.rewritten
 

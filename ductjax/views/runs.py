@@ -118,6 +118,10 @@ def _limit_text(r: str, limit: float) -> str:
 
 
 def _requirements_figures(req, results) -> list[FigureSpec]:
+    return _p_fail_figures(req, results) + _rho_figures(req, results)
+
+
+def _p_fail_figures(req, results) -> list[FigureSpec]:
     from ductjax import plots
     from ductjax.verdicts import exceedance_curves
 
@@ -141,6 +145,139 @@ def _requirements_figures(req, results) -> list[FigureSpec]:
             wide=True,
         )
     ]
+
+
+def _monitors(results) -> dict[str, Any]:
+    """The study's compiled formulas by requirement name ({} where the config has none)."""
+    try:
+        return {m.name: m for m in results.config.monitors()}
+    except Exception:  # noqa: BLE001 - a stored config this code cannot compile: no levels
+        return {}
+
+
+def _formula_unit(monitor: Any) -> str:
+    """The unit of a formula's ρ: its real signals' one unit, or "" when they differ."""
+    from ductjax.signals import units
+
+    found = {units()[s] for s in monitor.signals if monitor.kinds[s] == "real"}
+    return found.pop() if len(found) == 1 else ""
+
+
+def _wrapped(text: str, width: int = 58) -> str:
+    import textwrap
+
+    return "\n".join(textwrap.wrap(text, width))
+
+
+def _rho_of(req, results, c: str, r: str) -> np.ndarray:
+    """ρ of every sample of controller c on requirement r, as the verdict reads it: the
+    stored ρ of a formula, limit − metric of a limit; −inf where the sample fails whatever
+    its value (status not ok, a NaN ρ or a non-finite metric)."""
+    a = req[c][r]["attrs"]
+    if "formula" in a:
+        v = np.asarray(req[c][r]["rho"], np.float64)
+    else:
+        v = float(a["limit"]) - np.asarray(results.metrics[c][r], np.float64)
+        v = np.where(np.isinf(v), np.nan, v)
+    return np.where(_ok(results, c) & ~np.isnan(v), v, -np.inf)
+
+
+def _rho_figures(req, results) -> list[FigureSpec]:
+    """For a study with a formula requirement: the ρ distributions of every requirement
+    (its limits' too), and the worst samples' trajectories of the formulas whose ``worst``
+    the file holds (docs/results-format.md)."""
+    from ductjax import plots
+    from ductjax.metrics import METRIC_UNITS
+
+    ctrls, labels = stored_requirements(req)
+    ctrls = [c for c in ctrls if c in results.metrics]
+    # Limits alone have their p_fail-against-limit figure, which says the same.
+    if not ctrls or not any("formula" in req[ctrls[0]][r]["attrs"] for r, _ in labels):
+        return []
+    monitors = _monitors(results)
+    rho, counts, titles, units = {}, {}, {}, {}
+    for r, _ in labels:
+        a = req[ctrls[0]][r]["attrs"]
+        rho[r] = {c: _rho_of(req, results, c, r) for c in ctrls}
+        counts[r] = {
+            c: (
+                int(req[c][r]["attrs"]["n_fail"]),
+                int(np.count_nonzero(~_ok(results, c))),
+                int(req[c][r]["attrs"]["n"]),
+            )
+            for c in ctrls
+        }
+        if "formula" in a:
+            titles[r] = _wrapped(f"{r}: {a['formula']}")
+            units[r] = _formula_unit(monitors[r]) if r in monitors else ""
+        else:
+            units[r] = METRIC_UNITS.get(r, "")
+            titles[r] = (
+                f"{r} ≤ {float(a['limit']):g}{f' {units[r]}' if units[r] else ''}: ρ = limit − {r}"
+            )
+    figs = [
+        FigureSpec(
+            "requirements_rho",
+            "The robustness ρ of every Monte Carlo sample, per requirement: the share of "
+            "samples with ρ ≤ x (ρ of a formula, limit − metric of a limit); a sample fails "
+            "where ρ < 0 (left of the dashed line) or where its status is not ok (drawn at "
+            "−∞), as the legend counts.",
+            lambda: plots.plot_rho_distributions(rho, titles, units, counts),
+            wide=True,
+        )
+    ]
+    panels = _worst_panels(req, results, ctrls, [r for r, _ in labels], monitors)
+    if panels:
+        figs.append(
+            FigureSpec(
+                "requirements_worst",
+                "The worst sample of each formula requirement under each controller (the "
+                "lowest ρ; a sample that did not finish ok first), re-simulated at the "
+                "control rate: the signals its formula reads, its thresholds dashed, and "
+                "shaded the control periods where the formula is violated (docs/model.md "
+                "§16, “Where a formula is violated”).",
+                lambda: plots.plot_worst_violations(panels),
+                wide=True,
+            )
+        )
+    return figs
+
+
+def _worst_panels(req, results, ctrls, names, monitors) -> list[list[dict | None]]:
+    from ductjax.metrics import STATUS_OK
+    from ductjax.plots import label_of
+    from ductjax.signals import units
+    from ductjax.violations import WORST, intervals, thresholds
+
+    dt = float(results.config.time.control_dt)
+    panels = []
+    for r in names:
+        row: list[dict | None] = []
+        for c in ctrls:
+            w = req[c][r].get(WORST)
+            if not w:
+                row.append(None)
+                continue
+            k = int(w["attrs"]["sample"])
+            sig = {s: np.asarray(v) for s, v in w.items() if s not in ("attrs", "t", "violated")}
+            status = int(results.metrics[c]["status"][k])
+            state = "" if status == STATUS_OK else ", status not ok"
+            row.append(
+                {
+                    "title": f"{r}: {label_of(c)}, sample {k}, ρ = {float(w['attrs']['rho']):.3g}"
+                    + state,
+                    "controller": c,
+                    "t": np.asarray(w["t"]),
+                    "real": {s: v for s, v in sig.items() if v.dtype != bool},
+                    "bool": {s: v for s, v in sig.items() if v.dtype == bool},
+                    "units": units(),
+                    "thresholds": thresholds(monitors[r]) if r in monitors else [],
+                    "intervals": intervals(w["violated"], w["t"], dt),
+                }
+            )
+        if any(p is not None for p in row):
+            panels.append(row)
+    return panels
 
 
 def _requirements_section(req, results, figs) -> str:
