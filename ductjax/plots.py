@@ -797,7 +797,8 @@ def plot_rho_distributions(
         ax.set_ylabel("share of samples with ρ ≤ x")
         ax.set_title(titles.get(r, r), fontsize="small")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize="x-small", loc="upper left")
+        # below the panel, on no data: the counts are the panel's own
+        ax.legend(fontsize="x-small", loc="upper center", bbox_to_anchor=(0.5, -0.22))
     fig.suptitle("Robustness ρ of every sample, per requirement")
     return fig
 
@@ -874,6 +875,8 @@ def plot_worst_violations(panels: Sequence[Sequence[Mapping[str, Any] | None]]):
             ax.set_xlabel("t [s]")
             ax.set_title(p["title"], fontsize="small")
             ax.grid(alpha=0.3)
-            ax.legend(fontsize="x-small", loc="best")
+        shown = [a for p, a in zip(row, row_axes) if p is not None]
+        if shown:  # one legend per row (one requirement's signals), right of its last panel
+            shown[-1].legend(fontsize="x-small", **OUTSIDE)
     fig.suptitle("Worst sample of each requirement (shaded: where its formula is violated)")
     return fig

@@ -637,9 +637,34 @@ def _figure_data(k: int = 50):
     return t, {"backstepping": sig, "backstepping_ipd": dict(sig, Y=np.cos(t))}
 
 
+def _requirement_figures(t):
+    """The ρ distributions and the worst samples' figure, on made-up data."""
+    from ductjax import plots
+
+    rho = {"f": {"backstepping": np.r_[-np.inf, -0.1, 0.2], "backstepping_ipd": np.r_[0.1, 0.3, 2]}}
+    counts = {"f": {"backstepping": (2, 1, 3), "backstepping_ipd": (0, 0, 3)}}
+    panel = {
+        "title": "f",
+        "t": t,
+        "real": {"e_pos": np.abs(np.sin(t))},
+        "bool": {"in_corner": t > 5},
+        "units": {"e_pos": "m"},
+        "thresholds": [("e_pos", 0.5, False)],
+        "intervals": np.array([[1.0, 2.0], [6.0, 6.01]]),
+    }
+    rows = [[dict(panel, controller=c) for c in ("backstepping", "backstepping_ipd")]] * 2
+    return (
+        plots.plot_rho_distributions(
+            rho | {"g": rho["f"]}, {}, {"f": "m"}, counts | {"g": counts["f"]}
+        ),
+        plots.plot_worst_violations(rows),
+    )
+
+
 def test_legends_sit_outside_the_data():
-    """The error band, the motor torques (Fig. 6d), p_fail against the limit and the
-    worst-case runs: each legend is beside the axes, on no data."""
+    """The error band, the motor torques (Fig. 6d), p_fail against the limit, the
+    worst-case runs, the requirements' ρ and worst samples: each legend is beside the axes,
+    on no data."""
     from ductjax import plots
 
     t, runs = _figure_data()
@@ -653,6 +678,7 @@ def test_legends_sit_outside_the_data():
         plots.plot_p_fail_vs_limit(pfail, {"pos_max": "m", "pos_ss": "m"}, 0.95, 0.01),
         plots.plot_worst_case_runs(runs, runs),
         plots.plot_trajectory(runs),
+        *_requirement_figures(t),
     ):
         _legends_clear_of_the_data(fig)
         plots.plt.close(fig)
