@@ -852,7 +852,14 @@ def plot_worst_violations(panels: Sequence[Sequence[Mapping[str, Any] | None]]):
             if real:
                 for j, (s, v) in enumerate(flags.items()):  # a strip along the bottom each
                     on = np.asarray(v, bool)
-                    y0 = 0.02 + 0.06 * j
+                    y0, kw = (
+                        0.02 + 0.06 * j,
+                        {"color": OKABE_ITO[2 + j % 2], "label": f"{s} (strip)"},
+                    )
+                    if on.sum() <= 0.004 * len(on):  # a few instants (corner_exit): marked
+                        strip = np.full(on.sum(), y0 + 0.02)
+                        ax.plot(t[on], strip, "^", ms=5, transform=ax.get_xaxis_transform(), **kw)
+                        continue
                     ax.fill_between(
                         t,
                         y0,
@@ -860,10 +867,9 @@ def plot_worst_violations(panels: Sequence[Sequence[Mapping[str, Any] | None]]):
                         where=on,
                         step="post",
                         transform=ax.get_xaxis_transform(),
-                        color=OKABE_ITO[2 + j % 2],
                         alpha=0.6,
                         lw=0,
-                        label=f"{s} (strip)",
+                        **kw,
                     )
             else:  # booleans only: each one 0/1
                 for j, (s, v) in enumerate(flags.items()):
