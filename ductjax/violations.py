@@ -218,6 +218,21 @@ def _jitted() -> dict[str, Any]:
     return _JITS
 
 
+def _rollout_request(engine: Any, controller: Any, indices: Sequence[int]) -> tuple:
+    """(jitted, tag, args, static) of the rollout of samples ``indices`` with every control
+    step kept, padded to a multiple of :data:`_LANES` (:mod:`ductjax.programs`'s request)."""
+    from ductjax import montecarlo as mc
+
+    c = engine.controller(controller)
+    idx = np.asarray(indices, np.int64)
+    take = idx[np.minimum(np.arange(-(-len(idx) // _LANES) * _LANES), len(idx) - 1)]
+    _, keys = mc.sample_keys(engine.study.seed, take)
+    plants = mc.plant_batch(engine, mc.draw_samples(engine, take), len(take))
+    args = (plants, mc.controller_params(engine, c), engine.path, keys, engine.sensor)
+    static = dict(controller=c, grid=mc.time_grid(engine, 1), observe=_everything)
+    return _jitted()["rollout"], "worst-rollout", args, static
+
+
 def resimulate(
     engine: Any, controller: Any, indices: Sequence[int], names: Sequence[str]
 ) -> list[dict[str, np.ndarray]]:
@@ -235,23 +250,23 @@ def resimulate(
     from ductjax import programs
 
     engine = mc.prepare(engine)
-    c = engine.controller(controller)
-    idx = np.asarray(indices, np.int64)
-    n = len(idx)
-    take = idx[np.minimum(np.arange(-(-n // _LANES) * _LANES), n - 1)]
-    _, keys = mc.sample_keys(engine.study.seed, take)
-    plants = mc.plant_batch(engine, mc.draw_samples(engine, take), len(take))
-    jits, device = _jitted(), jax.local_devices()[0]
-    args = (plants, mc.controller_params(engine, c), engine.path, keys, engine.sensor)
-    static = dict(controller=c, grid=mc.time_grid(engine, 1), observe=_everything)
-    _, rec = programs.run(jits["rollout"], "worst-rollout", args, static, device)
+    device = jax.local_devices()[0]
+    request = _rollout_request(engine, controller, indices)
+    _, rec = programs.run(*request, device)
     names = tuple(s for s in names if s != "t")
     dt = jnp.asarray(engine.grid.dt, engine.dtype)
+    plants = request[2][0]
     got = programs.run(
-        jits["values"], "worst-signals", (plants, rec, engine.path, dt), {"names": names}, device
+        _jitted()["values"],
+        "worst-signals",
+        (plants, rec, engine.path, dt),
+        {"names": names},
+        device,
     )
     t = np.asarray(rec.t)
-    return [{"t": t[i]} | {k: np.asarray(v[i]) for k, v in zip(names, got)} for i in range(n)]
+    return [
+        {"t": t[i]} | {k: np.asarray(v[i]) for k, v in zip(names, got)} for i in range(len(indices))
+    ]
 
 
 def add_worst(engine: Any, tree: dict[str, Any]) -> dict[str, Any]:
@@ -263,22 +278,28 @@ def add_worst(engine: Any, tree: dict[str, Any]) -> dict[str, Any]:
     (:func:`violated`). One re-simulation per controller, of its distinct worst samples.
     ``tree`` is returned, changed in place; without formulas, as it was."""
     from ductjax import montecarlo as mc
+    from ductjax import programs
 
     engine = mc.prepare(engine)
     monitors = dict(zip(engine.formula_names, engine.monitors))
     if not monitors:
         return tree
-    for c in tree["attrs"]["controllers"]:
-        worst = {
+    worst_of = {
+        c: {
             name: int(tree[c][name]["worst_samples"][0])
             for name in monitors
             if len(tree[c][name]["worst_samples"])
         }
+        for c in tree["attrs"]["controllers"]
+    }
+    samples = {c: sorted(set(w.values())) for c, w in worst_of.items() if w}
+    # the controllers' programs compiled at once, one per device (as the study's are)
+    programs.compile_ahead([_rollout_request(engine, c, k) for c, k in samples.items()])
+    for c, worst in worst_of.items():
         if not worst:
             continue
-        samples = sorted(set(worst.values()))
         names = sorted({s for name in worst for s in monitors[name].signals})
-        runs = dict(zip(samples, resimulate(engine, c, samples, names)))
+        runs = dict(zip(samples[c], resimulate(engine, c, samples[c], names)))
         for name, k in worst.items():
             mon, sig = monitors[name], runs[k]
             tree[c][name][WORST] = {
