@@ -268,3 +268,20 @@ def test_a_study_without_formulas_draws_neither(committed):
     names = [f.name for f in report_figures(res)]
     assert "requirements_p_fail" in names
     assert "requirements_rho" not in names and "requirements_worst" not in names
+
+
+def test_a_file_without_worst_samples_draws_the_rho_figure_alone(finished, tmp_path):
+    """A results file written before the worst samples were stored (its /requirements
+    without ``worst``): the ρ figure, and no worst-sample figure."""
+    import copy
+
+    from ductjax.views import runs
+
+    _, res = finished
+    req = copy.deepcopy(res.requirements)
+    for c in req["attrs"]["controllers"]:
+        for v in req[c].values():
+            v.pop("worst", None)
+    figs = runs._requirements_figures(req, res)
+    assert [f.name for f in figs] == ["requirements_p_fail", "requirements_rho"]
+    figs[1].draw()
