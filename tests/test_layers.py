@@ -102,7 +102,7 @@ def test_module_imports_only_its_layer_and_below(module, path):
 
 def test_the_checker_sees_a_violation(tmp_path):
     bad = tmp_path / "m.py"
-    bad.write_text("def f():\n    from ductjax.report import write_report\n")
+    bad.write_text("def f():\n    from ductjax.figures.report import write_report\n")
     assert "report" in _imports(bad)
     assert _layer_of("report") > _layer_of("sensitivity")
 

@@ -1,4 +1,4 @@
-"""Where a requirement formula is violated (ductjax/violations.py, docs/model.md §16, "Where
+"""Where a requirement formula is violated (ductjax/engine/violations.py, docs/model.md §16, "Where
 a formula is violated"): the witness set on hand-made signals whose violated samples are
 known, against rtamt's robustness of the operands on random ones, non-empty exactly where
 ρ < 0; the worst sample of each formula stored by ``run`` (docs/results-format.md,
@@ -11,8 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from ductjax import stl
-from ductjax.violations import intervals, violated
+from ductjax.engine.violations import intervals, violated
+from ductjax.model import stl
 
 DT = 0.01
 N = 240
@@ -189,8 +189,8 @@ def _study(tmp_path, **requirements):
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
     from ductjax import store
-    from ductjax.config import load_study
-    from ductjax.study import run_study
+    from ductjax.analysis.study import run_study
+    from ductjax.model.config import load_study
 
     tmp = tmp_path_factory.mktemp("viol")
     d = _study(
@@ -246,8 +246,8 @@ def test_verify_keeps_the_worst_samples(finished):
 
 
 def test_the_report_draws_the_rho_and_worst_sample_figures(finished, tmp_path):
-    from ductjax import views
-    from ductjax.report import render_html
+    from ductjax.figures import views
+    from ductjax.figures.report import render_html
 
     _, res = finished
     paths = views.group_figures("requirements", res.requirements, tmp_path, results=res)
@@ -262,7 +262,7 @@ def test_the_report_draws_the_rho_and_worst_sample_figures(finished, tmp_path):
 def test_a_study_without_formulas_draws_neither(committed):
     """paper_mc's requirements are limits only: its p_fail figure alone, and no failure."""
     from ductjax import store
-    from ductjax.report import report_figures
+    from ductjax.figures.report import report_figures
 
     res = store.open_results(committed("results/paper_mc/paper_mc.h5"))
     names = [f.name for f in report_figures(res)]
@@ -275,7 +275,7 @@ def test_a_file_without_worst_samples_draws_the_rho_figure_alone(finished, tmp_p
     without ``worst``): the ρ figure, and no worst-sample figure."""
     import copy
 
-    from ductjax.views import runs
+    from ductjax.figures.views import runs
 
     _, res = finished
     req = copy.deepcopy(res.requirements)
