@@ -147,7 +147,7 @@ class BatchMetrics:
     ``grad_params`` maps each uncertain parameter p to d value / d p_i [n] (both empty
     without ``reduce``)."""
 
-    values: np.ndarray  # [len(names), n]
+    values: np.ndarray  # [len(names) + len(monitors), n]
     status: np.ndarray  # [n]
     value: float = float("nan")
     grad_gains: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
@@ -158,8 +158,10 @@ def _nothing(signals: Any) -> tuple[()]:
     return ()
 
 
-def _metrics(cparams, plants, keys, route, sensor, controller, grid, names, checkpoint):
-    m, _ = mc.batch_rollout(
+def _metrics(cparams, plants, keys, route, sensor, controller, grid, names, checkpoint, monitors):
+    """The metrics ``names``, then the robustness rho of each of ``monitors``, as rows
+    [len(names) + len(monitors), size], and the status [size]."""
+    out = mc.batch_rollout(
         plants,
         cparams,
         route,
@@ -169,22 +171,29 @@ def _metrics(cparams, plants, keys, route, sensor, controller, grid, names, chec
         grid=grid,
         observe=_nothing,
         checkpoint=checkpoint,
+        monitors=monitors,
     )
-    return jnp.stack([getattr(m, k) for k in names]), m.status
+    m = out[0]
+    rows = [getattr(m, k) for k in names]
+    if monitors:  # rho [size, R]: one row per formula
+        rows += [out[2][:, j] for j in range(len(monitors))]
+    return jnp.stack(rows), m.status
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "grid", "names"))
-def _forward(cparams, plants, keys, route, sensor, *, controller, grid, names):
-    return _metrics(cparams, plants, keys, route, sensor, controller, grid, names, False)
+@functools.partial(jax.jit, static_argnames=("controller", "grid", "names", "monitors"))
+def _forward(cparams, plants, keys, route, sensor, *, controller, grid, names, monitors=()):
+    return _metrics(cparams, plants, keys, route, sensor, controller, grid, names, False, monitors)
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "grid", "names", "reduce"))
+@functools.partial(jax.jit, static_argnames=("controller", "grid", "names", "reduce", "monitors"))
 def _value_and_grads(
-    cparams, plants, keys, route, sensor, weights, *, controller, grid, names, reduce
+    cparams, plants, keys, route, sensor, weights, *, controller, grid, names, reduce, monitors=()
 ):
     def f(g, p):
         cp = dataclasses.replace(cparams, gains=g)
-        values, status = _metrics(cp, p, keys, route, sensor, controller, grid, names, True)
+        values, status = _metrics(
+            cp, p, keys, route, sensor, controller, grid, names, True, monitors
+        )
         return reduce(values, status, weights), (values, status)
 
     (value, (values, status)), (g_bar, p_bar) = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(
@@ -197,7 +206,7 @@ def _value_and_grads(
 def _values_and_pullback(cparams, plants, keys, route, sensor, *, controller, grid, names):
     def f(g, p):
         cp = dataclasses.replace(cparams, gains=g)
-        return _metrics(cp, p, keys, route, sensor, controller, grid, names, True)
+        return _metrics(cp, p, keys, route, sensor, controller, grid, names, True, ())
 
     values, pullback, status = jax.vjp(f, cparams.gains, plants, has_aux=True)
     return values, status, pullback
@@ -209,10 +218,13 @@ def _pull(pullback, cotangent):
 
 
 def _rollout_args(
-    cparams: ControllerParams, batch: Batch, names: tuple[str, ...]
+    cparams: ControllerParams, batch: Batch, names: tuple[str, ...], monitors: tuple = ()
 ) -> tuple[tuple, dict]:
-    """(args, static) of the gradient engine's programs for ``batch``."""
+    """(args, static) of the gradient engine's programs for ``batch``; ``monitors`` only
+    where there are some, so that a metrics-only call is the program it always was."""
     statics = {"controller": batch.controller, "grid": batch.grid, "names": names}
+    if monitors:
+        statics["monitors"] = tuple(monitors)
     return (cparams, batch.plants, batch.keys, batch.route, batch.sensor), statics
 
 
@@ -222,9 +234,10 @@ def _call(
     names: tuple[str, ...],
     reduce: Callable | None,
     weights: Any,
+    monitors: tuple = (),
 ) -> tuple[Any, str, tuple, dict]:
     """The program of :func:`batch_metrics` as (jitted, tag, args, static)."""
-    args, statics = _rollout_args(cparams, batch, names)
+    args, statics = _rollout_args(cparams, batch, names, monitors)
     if reduce is None:
         return _forward, "forward", args, statics
     weights = batch.weight if weights is None else weights
@@ -238,6 +251,7 @@ def batch_metrics(
     *,
     reduce: Callable[[Any, Any, Any], Any] | None = None,
     weights: Any = None,
+    monitors: tuple = (),
 ) -> BatchMetrics:
     """The metrics ``names`` of every sample of ``batch`` under ``cparams``; with ``reduce``,
     also one reverse pass of ``reduce(values [len(names), size], status [size], weights)``
@@ -247,9 +261,16 @@ def batch_metrics(
     ``weights`` is any pytree it needs (default: the batch's weights, 0 on padding). The
     program runs on the current default device (``jax.default_device``, the first local
     device otherwise), compiled once per process for every device (:mod:`ductjax.programs`).
+
+    ``monitors`` (:class:`ductjax.stl.Monitor`, static) add one row per formula after the
+    metrics' rows: its exact robustness rho at t = 0 [the predicates' unit], computed inside
+    the program from the per-step signals (``rollout(..., monitors=)``); ``reduce`` and its
+    reverse pass see them like the metrics (min and max have a subgradient: the active
+    sample's, docs/model.md "Worst case and margins").
     """
     require_x64()
-    out = programs.run(*_call(cparams, batch, names, reduce, weights), _current_device())
+    call = _call(cparams, batch, names, reduce, weights, tuple(monitors))
+    out = programs.run(*call, _current_device())
     n = batch.n
     if reduce is None:
         values, status = out

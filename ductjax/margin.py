@@ -3,7 +3,8 @@ nominal plant) at which each controller's worst case still meets each requiremen
 whole box and for the three most influential parameters alone. The algorithm is in
 :mod:`ductjax.worstcase` (docs/model.md, "Worst case and margins").
 
-Output: ``/margin/<controller>/<metric>/`` with attrs ``limit``, ``alpha_lo``, ``alpha_hi``
+Output: ``/margin/<controller>/<metric>/`` (a formula requirement: ``<name>/``, the worst
+case's rho against 0) with attrs ``limit``, ``alpha_lo``, ``alpha_hi``
 (absent when alpha = 1 meets the requirement: ``meets_at_study_box``), ``value_hi``, a
 subgroup ``params`` (the worst plant at alpha_hi) and ``per_parameter/<name>/`` with the same
 layout for the box where only that parameter is uncertain.
@@ -38,12 +39,13 @@ def run_margins(
     journal: Journal | None = None,
 ) -> tuple[dict, dict, dict, dict]:
     """The margin of each controller of ``ctrls`` for each requirement ``reqs`` (metric ->
-    limit), for the whole box and for each of the ``n_parameters`` most influential
-    parameters alone.
+    limit; a formula requirement's name -> 0, the rho it must stay above), for the whole box
+    and for each of the ``n_parameters`` most influential parameters alone.
 
     ``samples``, ``metrics`` and ``extra`` are those of the study's results file (empty where
     it has none): the Monte Carlo samples seed the search, a stored ``/worst_case`` of the
-    same metric is a start, and ``/gsa`` ranks the parameters (else the gradient at alpha = 1).
+    same metric (``/worst_case/<controller>/requirements/<name>`` of a formula) is a start,
+    and ``/gsa`` ranks the parameters (else the gradient at alpha = 1).
 
     With a ``journal``, every bisection step commits its search (:func:`ductjax.worstcase.margin`,
     units ``<controller>.<metric>.box.*`` and ``<controller>.<metric>.only.<parameter>.*``),
@@ -66,10 +68,14 @@ def run_margins(
         rows[c], per[c], trees[c] = {}, {}, {}
         old = extra.get("worst_case", {}).get(c)
         for metric, limit in reqs.items():
-            mc_u = W.mc_starts(samples, W.sample_values(metrics.get(c), metric), box, n)
+            sign = W.sign_of(config, metric)
+            values = W.sample_objective(metrics.get(c), metric, sign)
+            mc_u = W.mc_starts(samples, values, box, n)
             seeds = []
-            if old is not None and old.get("attrs", {}).get("metric") == metric:
-                seeds = [np.array([old["params"]["attrs"][k] for k in box.names], float)]
+            held = old if sign > 0 else (old or {}).get("requirements", {}).get(metric)
+            key = "metric" if sign > 0 else "requirement"
+            if held is not None and held.get("attrs", {}).get(key) == metric:
+                seeds = [np.array([held["params"]["attrs"][k] for k in box.names], float)]
             m = W.margin(
                 config,
                 c,

@@ -66,6 +66,9 @@ __all__ = [
     "support_box",
     "disturbance_keys",
     "requirement_limits",
+    "formula_index",
+    "sign_of",
+    "sample_objective",
     "worst_values",
     "sample_values",
     "forward_values",
@@ -219,6 +222,20 @@ def requirement_limits(config: StudyConfig) -> dict[str, float]:
     return {k: float(v) for k, v in pairs if k in METRIC_NAMES and v is not None}
 
 
+def formula_index(config: StudyConfig | mc.Prepared, name: str) -> int | None:
+    """The position of the formula requirement ``name`` among the study's monitors
+    (``config.monitors()``, :attr:`ductjax.montecarlo.Prepared.monitors`), or None where
+    ``name`` is a metric."""
+    names = mc.prepare(config).formula_names
+    return names.index(name) if name in names else None
+
+
+def sign_of(config: StudyConfig | mc.Prepared, name: str) -> float:
+    """+1 for a metric (larger is worse: the search maximises it), -1 for a formula
+    requirement (smaller rho is worse: the search maximises -rho)."""
+    return 1.0 if formula_index(config, name) is None else -1.0
+
+
 # ----------------------------------------------------------------------------------------
 # The objective: forward engine and gradient engine
 
@@ -245,6 +262,24 @@ def sample_values(metrics: dict[str, np.ndarray] | None, metric: str) -> np.ndar
     return worst_values(v, metrics.get("status", np.zeros(v.shape, np.int8)))
 
 
+def sample_objective(
+    metrics: dict[str, np.ndarray] | None, name: str, sign: float
+) -> np.ndarray | None:
+    """A controller's Monte Carlo samples [N] in the search's convention (larger is worse):
+    the metric ``name`` (:func:`sample_values`), or for a formula requirement (``sign`` -1)
+    -rho of ``metrics[RHO_PREFIX + name]`` (its ``/requirements/<controller>/<name>/rho``),
+    a sample that is not ok at +inf; None where absent."""
+    from ductjax.signals import RHO_PREFIX
+
+    if sign > 0:
+        return sample_values(metrics, name)
+    key = RHO_PREFIX + name
+    if not metrics or key not in metrics:
+        return None
+    rho = np.asarray(metrics[key], float)
+    return worst_values(-rho, metrics.get("status", np.zeros(rho.shape, np.int8)))
+
+
 def _draws(box: Box, x: np.ndarray, r: int) -> dict[str, np.ndarray]:
     """Plant values of candidates x [S, d], each repeated for the R draws: name -> [S R]."""
     return {n: np.repeat(x[:, j], r) for j, n in enumerate(box.names)}
@@ -253,13 +288,28 @@ def _draws(box: Box, x: np.ndarray, r: int) -> dict[str, np.ndarray]:
 def forward_values(
     config: StudyConfig, controller: str, box: Box, x: np.ndarray, metric: str
 ) -> np.ndarray:
-    """f of candidates x [S, d] with the forward Monte Carlo engine: max over the R shared
-    disturbance draws of the metric, float64 [S]. A run that is not ok or not finite counts
-    as +inf (:func:`worst_values`)."""
+    """The value of candidates x [S, d] with the forward Monte Carlo engine, float64 [S]: for a
+    metric f, the max over the R shared disturbance draws (a run that is not ok or not
+    finite counts as +inf, :func:`worst_values`); for a formula requirement ``metric``, the
+    min over the draws of its exact robustness rho (a run that is not ok: -inf)."""
     keys = disturbance_keys(config)
     r = len(keys)
+    engine = mc.prepare(config)
+    j = formula_index(engine, metric)
+    if j is not None:
+        # every formula of the study in one program (one compile per controller and shape)
+        m, _, rho = mc.evaluate(
+            engine,
+            controller,
+            _draws(box, x, r),
+            jnp.tile(keys, len(x)),
+            pad_to=config.worst_case.n_starts * r,
+            monitors=engine.monitors,
+        )
+        f = worst_values(-np.asarray(rho)[:, j], m.status).reshape(len(x), r)
+        return -f.max(axis=1)
     m, _ = mc.evaluate(
-        mc.prepare(config),
+        engine,
         controller,
         _draws(box, x, r),
         jnp.tile(keys, len(x)),
@@ -280,10 +330,22 @@ def _max_over_draws(values: Any, status: Any, theta: Any) -> Any:
     return jnp.sum(jnp.max(v, axis=1))
 
 
+def _max_over_draws_of_formula(values: Any, status: Any, weights: Any) -> Any:
+    """sum_s max_r (-rho_{s r}) of the formula that ``weights`` = (theta [S, R], pick [F])
+    picks among the F formula rows of ``values``: a dynamic choice, so that one compiled
+    reverse pass serves every formula of the study. ``where``, not a product with pick: a
+    formula's rho may be +-inf (a boolean atom), and 0 inf is NaN."""
+    theta, pick = weights
+    rho = jnp.sum(jnp.where(pick[:, None], values, 0.0), axis=0)
+    return _max_over_draws((-rho)[None], status, theta)
+
+
 def objective_and_grad(
     config: StudyConfig, controller: str, box: Box, u: np.ndarray, metric: str
 ) -> tuple[np.ndarray, np.ndarray]:
-    """f and df/du of candidates u [S, d] with the gradient engine.
+    """f and df/du of candidates u [S, d] with the gradient engine. f is the metric, or for a
+    formula requirement ``metric`` -rho (its exact robustness: min and max, whose gradient is
+    that of the active sample, as for pos_max), so that the search always ascends f.
 
     Returns:
         (f [S] (max over the R draws), df/du [S, d] (box-normalised: df/dx times the width)).
@@ -299,15 +361,29 @@ def objective_and_grad(
     draws = _draws(box, x, r)
     engine = mc.prepare(config)
     batch = ad.Batch.of_draws(engine, controller, draws, jnp.tile(keys, size))
-    out = ad.batch_metrics(
-        ad.controller_params(engine, controller),
-        batch,
-        (metric,),
-        reduce=_max_over_draws,
-        weights=jnp.zeros((size, r)),
-    )
-    values, p_bar = out.values, out.grad_params
-    v = worst_values(values[0], out.status).reshape(size, r)[:s]
+    j = formula_index(engine, metric)
+    if j is None:
+        out = ad.batch_metrics(
+            ad.controller_params(engine, controller),
+            batch,
+            (metric,),
+            reduce=_max_over_draws,
+            weights=jnp.zeros((size, r)),
+        )
+        row = out.values[0]
+    else:
+        pick = jnp.asarray(np.arange(len(engine.monitors)) == j)
+        out = ad.batch_metrics(
+            ad.controller_params(engine, controller),
+            batch,
+            (),
+            reduce=_max_over_draws_of_formula,
+            weights=(jnp.zeros((size, r)), pick),
+            monitors=engine.monitors,
+        )
+        row = -out.values[j]
+    p_bar = out.grad_params
+    v = worst_values(row, out.status).reshape(size, r)[:s]
     p_bar = {k: g[: s * r] for k, g in p_bar.items()}
     f = v.max(axis=1)
     g_x = np.stack([p_bar[nm].reshape(s, r).sum(axis=1) for nm in box.names], axis=1)
@@ -323,12 +399,12 @@ class WorstCase:
     """One search's result: the worst plant found in ``box`` for ``controller``."""
 
     controller: str
-    metric: str
+    metric: str  # the metric, or the formula requirement's name
     box: Box
     x: np.ndarray  # [d] the worst plant
-    value: float  # f(x), forward engine
-    history: np.ndarray  # [steps, starts] f per step per start, gradient engine
-    best_per_start: np.ndarray  # [starts] forward f at each start's best point
+    value: float  # f(x), forward engine (a formula: its worst rho, min over the draws)
+    history: np.ndarray  # [steps, starts] f (rho) per step per start, gradient engine
+    best_per_start: np.ndarray  # [starts] forward f (rho) at each start's best point
     grad_u: np.ndarray  # [d] df/du at x (gradient engine), for the influence ranking
     n_disturbances: int  # R
     n_simulations: float
@@ -391,7 +467,9 @@ def search(
     """Projected Adam ascent of f on u in [0, 1]^d from ``starts`` [S, d] (box coordinates).
 
     Each start keeps its best point over the steps (gradient engine); those S points are
-    re-evaluated with the forward engine and the largest is the worst case. ``progress``
+    re-evaluated with the forward engine and the largest is the worst case. For a formula
+    requirement ``metric`` the ascent is on f = -rho and ``history``, ``best_per_start``
+    and ``value`` are rho itself (the smallest is the worst), re-evaluated exactly. ``progress``
     (silent if None) shows phase ``label``, one step per ascent step of all S starts at
     once, with the best metric so far over the starts.
 
@@ -405,6 +483,7 @@ def search(
     t0 = time.perf_counter()
     u = np.clip(np.asarray(starts, float), 0.0, 1.0)
     s, r = len(u), config.worst_case.n_disturbances
+    sign = sign_of(config, metric)
     opt = optax.adam(learning_rate)
     state = opt.init(jnp.asarray(u))
     history = np.empty((steps, s))
@@ -429,11 +508,11 @@ def search(
     p.phase(label, steps, "step", done=k0)
     for k in range(k0, steps):
         f, g = objective_and_grad(config, controller, box, u, metric)
-        history[k] = f
+        history[k] = f if sign > 0 else -f
         better = f > best_f
         best_f = np.where(better, f, best_f)
         best_u[better], best_g[better] = u[better], g[better]
-        p.update(starts=s, best=float(np.max(best_f)))
+        p.update(starts=s, best=float(sign * np.max(best_f)))
         # optax minimises: ascend f by descending -f; then project back onto the box.
         g = np.where(np.isfinite(g), g, 0.0)
         updates, state = opt.update(jnp.asarray(-g), state, jnp.asarray(u))
@@ -455,7 +534,7 @@ def search(
     p.end()
     xs = box.to_x(best_u)
     fwd = forward_values(config, controller, box, xs, metric)
-    i = int(np.argmax(fwd))
+    i = int(np.argmax(fwd if sign > 0 else -fwd))
     wc = WorstCase(
         controller=controller,
         metric=metric,
@@ -533,9 +612,9 @@ def worst_case(
 
 @dataclasses.dataclass(frozen=True)
 class Margin:
-    """The bisection bracket: the worst case meets ``metric <= limit`` at ``alpha_lo`` and
-    breaks it at ``alpha_hi`` (None when even alpha = 1 meets it); ``at_hi`` is the worst
-    case found at alpha_hi."""
+    """The bisection bracket: the worst case meets ``metric <= limit`` (a formula requirement
+    ``metric``: rho >= ``limit``, 0) at ``alpha_lo`` and breaks it at ``alpha_hi`` (None
+    when even alpha = 1 meets it); ``at_hi`` is the worst case found at alpha_hi."""
 
     controller: str
     metric: str
@@ -547,10 +626,16 @@ class Margin:
     n_searches: int
     n_simulations: float
     seconds: float
+    formula: str = ""  # the formula of a formula requirement, "" for a metric
 
     def tree(self) -> dict[str, Any]:
-        attrs: dict[str, Any] = {
-            "metric": self.metric,
+        # a metric's margin names its metric (as it always did); a formula's its requirement
+        what = (
+            {"requirement": self.metric, "formula": self.formula}
+            if self.formula
+            else {"metric": self.metric}
+        )
+        attrs: dict[str, Any] = what | {
             "limit": self.limit,
             "alpha_lo": self.alpha_lo,
             "n_searches": self.n_searches,
@@ -583,7 +668,8 @@ def margin(
     unit: str = "",
 ) -> Margin:
     """Largest alpha in [0, 1] at which the worst case of ``box.scaled(alpha)`` meets
-    ``metric <= limit``, bracketed to :data:`ALPHA_TOL` by bisection.
+    ``metric <= limit`` (a formula requirement ``metric``: its worst rho >= ``limit``, which
+    is 0), bracketed to :data:`ALPHA_TOL` by bisection.
 
     Each search (alpha = 1 first) uses the ``margin_starts``/``margin_steps`` settings and
     starts from the previous violating plant (at alpha = 1: ``seeds`` [d] plants, e.g. the
@@ -602,6 +688,13 @@ def margin(
     w = config.worst_case
     n_sim, n_search = 0.0, 0
     unit = unit or unit_name(controller, metric)
+    sign = sign_of(config, metric)
+    formulas = dict(getattr(getattr(config, "requirements", None), "formulas", ()))
+    text = formulas.get(metric, "") if sign < 0 else ""
+
+    def breaks(value: float) -> bool:
+        return sign * value > sign * limit  # a metric above its limit, rho below it
+
     resumed_s = 0.0  # the seconds of the steps read back from the journal
 
     def elapsed() -> float:
@@ -637,7 +730,7 @@ def margin(
         return wc
 
     at_one = hi_wc = run(1.0, list(seeds))
-    if hi_wc.value <= limit:
+    if not breaks(hi_wc.value):
         return Margin(
             controller,
             metric,
@@ -649,6 +742,7 @@ def margin(
             n_search,
             n_sim,
             elapsed(),
+            text,
         )
     saved = None if journal is None else journal.load(f"{unit}.nominal")
     if saved is not None:
@@ -659,7 +753,7 @@ def margin(
             journal.save(f"{unit}.nominal", {"value": nominal})
     n_sim += config.worst_case.n_disturbances
     lo, hi = 0.0, 1.0
-    if nominal > limit:
+    if breaks(nominal):
         point = dataclasses.replace(
             hi_wc, box=box.scaled(0.0), x=box.nominal.copy(), value=float(nominal)
         )
@@ -674,15 +768,18 @@ def margin(
             n_search,
             n_sim,
             elapsed(),
+            text,
         )
     while hi - lo > ALPHA_TOL:
         mid = 0.5 * (lo + hi)
         wc = run(mid, [hi_wc.x])
-        if wc.value > limit:
+        if breaks(wc.value):
             hi, hi_wc = mid, wc
         else:
             lo = mid
-    return Margin(controller, metric, limit, lo, hi, hi_wc, at_one, n_search, n_sim, elapsed())
+    return Margin(
+        controller, metric, limit, lo, hi, hi_wc, at_one, n_search, n_sim, elapsed(), text
+    )
 
 
 def influence_ranking(
@@ -728,19 +825,31 @@ def worst_case_tree(
     mc_max: float,
     cross: dict[str, float],
     signals: dict[str, np.ndarray] | None = None,
+    *,
+    formula: str = "",
 ) -> dict[str, Any]:
     """The ``/worst_case/<controller>/`` group for :func:`ductjax.store.write_group`;
-    ``signals`` (name -> [K], :func:`worst_case_signals`) become its ``signals/`` subgroup."""
+    ``signals`` (name -> [K], :func:`worst_case_signals`) become its ``signals/`` subgroup.
+
+    With ``formula`` (the search of that formula requirement, ``wc.metric`` its name), the
+    ``/worst_case/<controller>/requirements/<name>/`` group: the same members, with
+    ``requirement`` and ``formula`` for ``metric``, ``value`` the worst rho and ``mc_min``
+    (``mc_max`` here: the smallest rho of the Monte Carlo samples) for ``mc_max``."""
     faces = wc.box.faces(wc.x)
     extra = {} if signals is None else {"signals": dict(signals)}
+    if formula:
+        what = {"requirement": wc.metric, "formula": formula, "value": wc.value}
+        what |= {"mc_min": mc_max}
+        objective = "min over the shared disturbance draws of the exact robustness rho"
+    else:
+        what = {"metric": wc.metric, "value": wc.value, "mc_max": mc_max}
+        objective = "max over the shared disturbance draws"
     return extra | {
-        "attrs": {
-            "metric": wc.metric,
-            "value": wc.value,
-            "mc_max": mc_max,
+        "attrs": what
+        | {
             "n_simulations": wc.n_simulations,
             "gradient_cost": GRADIENT_COST,
-            "objective": "max over the shared disturbance draws",
+            "objective": objective,
             "n_disturbances": wc.n_disturbances,
             "n_starts": wc.history.shape[1],
             "faces": ", ".join(f"{k} {v}" for k, v in faces.items()) or "interior",
@@ -771,8 +880,9 @@ def run_worst_case(
     so that a rerun computes only what is missing."""
     box = support_box(config)
     results = {}
+    sign = sign_of(config, metric)
     for c in ctrls:
-        values = sample_values(metrics.get(c), metric)
+        values = sample_objective(metrics.get(c), metric, sign)
         mc_u = mc_starts(samples, values, box, config.worst_case.n_starts)
         results[c] = worst_case(
             config, c, metric, mc_u=mc_u, box=box, progress=progress, journal=journal

@@ -261,12 +261,24 @@ def _worst_case(p: argparse.ArgumentParser) -> None:
         metavar="NAME",
         help="metric to maximise (default: the first requirement's metric, else pos_max)",
     )
+    _requirement(p, "search")
+
+
+def _requirement(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--requirement",
+        metavar="NAME",
+        help=f"{what} only this requirement of the study: a [requirements] metric or a "
+        "[requirements.<name>] formula, whose robustness rho is minimised (default: every "
+        "requirement)",
+    )
 
 
 def _margin(p: argparse.ArgumentParser) -> None:
     _analysis(p)
     _controller(p)
     p.add_argument("--metric", metavar="NAME", help="only this requirement's metric")
+    _requirement(p, "bracket")
     p.add_argument(
         "--limit",
         type=float,

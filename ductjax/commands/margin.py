@@ -1,6 +1,7 @@
 """``ductjax margin STUDY.toml``: the largest scaling of the uncertainty box at which each
 controller's worst case still meets each requirement (:mod:`ductjax.margin`), written to
-``/margin/<controller>/<metric>/``."""
+``/margin/<controller>/<metric>/`` (a formula requirement: ``/margin/<controller>/<name>/``,
+against rho >= 0)."""
 
 from __future__ import annotations
 
@@ -14,15 +15,27 @@ __all__ = ["requirements_of", "format_margins", "main"]
 
 
 def requirements_of(args: Any, config: Any) -> dict[str, float]:
-    """metric -> limit to bracket: ``--metric``/``--limit`` when given, else every
-    ``[requirements]`` entry.
+    """metric -> limit to bracket (a formula requirement's name -> 0, the rho its worst case
+    must stay above): ``--requirement NAME`` alone, ``--metric``/``--limit`` when given, else
+    every ``[requirements]`` entry, the scalar limits then the formulas.
 
     Raises:
-        StudyError: no limit to use.
+        StudyError: no limit to use, or an unknown ``--requirement``.
     """
+    from ductjax.commands.worst_case import check_requirement
     from ductjax.worstcase import requirement_limits
 
     limits = requirement_limits(config)
+    formulas = {name: 0.0 for name, _ in config.requirements.formulas}
+    name = check_requirement(args, config)
+    if name is not None:
+        if name in formulas and args.limit is not None:
+            raise StudyError(
+                f"--limit: {name!r} is a formula requirement, whose margin is against rho >= 0"
+            )
+        if name in formulas:
+            return {name: 0.0}
+        return {name: float(args.limit) if args.limit is not None else limits[name]}
     if args.limit is not None:
         metric = args.metric or (next(iter(limits)) if limits else "pos_max")
         return {metric: float(args.limit)}
@@ -30,11 +43,15 @@ def requirements_of(args: Any, config: Any) -> dict[str, float]:
         if args.metric not in limits:
             raise StudyError(f"--metric: no [requirements] limit for {args.metric!r}; give --limit")
         return {args.metric: limits[args.metric]}
-    if not limits:
+    if not limits and not formulas:
         raise StudyError(
             "[requirements]: the study has no requirement; give --limit (and --metric)"
         )
-    return limits
+    return limits | formulas
+
+
+def _head(k: str, m: Any) -> str:
+    return f"{k} >= 0" if m.formula else f"{k} <= {m.limit:g}"
 
 
 def _fmt(m: Any) -> str:
@@ -53,7 +70,7 @@ def format_margins(
     lines = [
         "margin alpha (scaling of the uncertainty box about the nominal plant)",
         f"{'controller':18s}"
-        + "".join(f"{f'{k} <= {rows[next(iter(rows))][k].limit:g}':>24s}" for k in reqs),
+        + "".join(f"{_head(k, rows[next(iter(rows))][k]):>24s}" for k in reqs),
     ]
     for c, ms in rows.items():
         lines.append(f"{c:18s}" + "".join(f"{_fmt(ms[k]):>24s}" for k in reqs))

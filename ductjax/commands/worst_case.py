@@ -1,5 +1,7 @@
 """``ductjax worst-case STUDY.toml``: the gradient search for each controller's worst plant in
-the uncertainty box (:mod:`ductjax.worstcase`), written to ``/worst_case/<controller>/``."""
+the uncertainty box (:mod:`ductjax.worstcase`), written to ``/worst_case/<controller>/`` (a
+metric's search) and ``/worst_case/<controller>/requirements/<name>/`` (a formula
+requirement's, by its robustness rho)."""
 
 from __future__ import annotations
 
@@ -10,23 +12,62 @@ from typing import Any
 import numpy as np
 
 from ductjax.commands._shared import run_analysis
-from ductjax.config import StudyConfig, StudyError
+from ductjax.config import StudyConfig, StudyError, did_you_mean
 from ductjax.worstcase import WorstCase, requirement_limits
 
 __all__ = [
     "main",
     "check_args",
+    "check_requirement",
+    "targets_of",
     "command_inputs",
     "format_worst_case",
+    "format_formula_worst_case",
     "search_journal",
 ]
 
 
-def _metric_of(args: Any, config: StudyConfig) -> str:
+def _formula_names(config: StudyConfig) -> tuple[str, ...]:
+    return tuple(n for n, _ in config.requirements.formulas)
+
+
+def check_requirement(args: Any, config: StudyConfig) -> str | None:
+    """``--requirement NAME`` (None when absent), checked to be a requirement of the study
+    (a metric of ``[requirements]`` or a ``[requirements.<name>]`` formula) and not given
+    with ``--metric``; else StudyError, which lists the study's requirements."""
+    name = getattr(args, "requirement", None)
+    if name is None:
+        return None
+    if getattr(args, "metric", None) is not None:
+        raise StudyError("--requirement: give --requirement or --metric, not both")
+    names = config.requirements.names
+    if name not in names:
+        known = ", ".join(names) if names else "none: the study has no [requirements]"
+        raise StudyError(
+            f"--requirement: unknown requirement {name!r} "
+            f"({did_you_mean(name, names)}the study's requirements: {known})"
+        )
+    return name
+
+
+def targets_of(args: Any, config: StudyConfig) -> tuple[str | None, tuple[str, ...]]:
+    """(the metric to search into ``/worst_case/<controller>/``, or None; the formula
+    requirements to search into its ``requirements/<name>/``).
+
+    ``--requirement NAME``: that one (a scalar limit's metric, or a formula); ``--metric M``:
+    M alone, as it always was; no flag: every requirement of the study, i.e. the first
+    scalar limit's metric as before (pos_max for a study without requirements) and every
+    formula. A study whose requirements are all formulas searches only them."""
+    name = check_requirement(args, config)
+    formulas = _formula_names(config)
+    if name is not None:
+        return (None, (name,)) if name in formulas else (name, ())
     if args.metric is not None:
-        return args.metric
+        return args.metric, ()
     limits = requirement_limits(config)
-    return next(iter(limits)) if limits else "pos_max"
+    if limits:
+        return next(iter(limits)), formulas
+    return (None, formulas) if formulas else ("pos_max", ())
 
 
 def check_args(args: Any, config: StudyConfig) -> tuple[str, ...]:
@@ -63,13 +104,16 @@ def _only_controllers(args: Any) -> tuple[str, ...] | None:
     return tuple(dict.fromkeys([only] if isinstance(only, str) else only))
 
 
-def _mc_max(metrics: dict[str, dict[str, np.ndarray]], controller: str, metric: str) -> float:
-    """The Monte Carlo max, a failed sample counting as +inf as in the search; NaN (said
-    as such) without samples."""
-    from ductjax.worstcase import sample_values
+def _mc_max(
+    metrics: dict[str, dict[str, np.ndarray]], controller: str, metric: str, sign: float = 1.0
+) -> float:
+    """The Monte Carlo max, a failed sample counting as +inf as in the search (a formula,
+    ``sign`` -1: the Monte Carlo min of rho, a failed sample -inf); NaN (said as such)
+    without samples."""
+    from ductjax.worstcase import sample_objective
 
-    v = sample_values(metrics.get(controller), metric)
-    return float(np.max(v)) if v is not None and len(v) else float("nan")
+    v = sample_objective(metrics.get(controller), metric, sign)
+    return sign * float(np.max(v)) if v is not None and len(v) else float("nan")
 
 
 def format_worst_case(
@@ -86,19 +130,57 @@ def format_worst_case(
         )
         for n, v in wc.params.items():
             lines.append(f"  {n:15s} {v:12.6g}  {faces.get(n, '')}")
-    names = list(results)
     lines.append("cross: row controller at column's worst plant")
-    lines.append(" " * 18 + "".join(f"{n:>18s}" for n in names))
-    for c in names:
-        lines.append(f"{c:18s}" + "".join(f"{cross[c][w]:18.6g}" for w in names))
-    return "\n".join(lines)
+    return "\n".join(lines + _cross_lines(results, cross, ""))
+
+
+def _cross_lines(results: dict[str, WorstCase], cross: dict, indent: str) -> list[str]:
+    """The cross table: a row per controller evaluated, a column per worst plant."""
+    names = list(results)
+    head = indent + " " * 18 + "".join(f"{n:>18s}" for n in names)
+    return [head] + [
+        f"{indent}{c:18s}" + "".join(f"{cross[c][w]:18.6g}" for w in names) for c in names
+    ]
+
+
+def format_formula_worst_case(
+    name: str,
+    results: dict[str, WorstCase],
+    cross: dict[str, dict[str, float]],
+    mc_min: dict[str, float],
+) -> str:
+    """The block of one formula requirement: each controller's worst rho (forward, exact)
+    against the Monte Carlo min, and its cross table."""
+    lines = [f"requirement {name}: worst robustness rho (< 0: violated)"]
+    for c, wc in results.items():
+        lines.append(
+            f"  {c}: worst rho = {wc.value:.6g} (forward, exact) vs Monte Carlo min "
+            f"{mc_min[c]:.6g}; {wc.n_simulations:.0f} simulations, {wc.seconds:.1f} s; "
+            f"at {', '.join(f'{k} {v}' for k, v in wc.box.faces(wc.x).items()) or 'interior'}"
+        )
+    lines.append("  cross: row controller's rho at column's worst plant")
+    return "\n".join(lines + _cross_lines(results, cross, "  "))
 
 
 def command_inputs(job: Any) -> tuple[dict, dict, dict]:
     """(samples, metrics, extra groups) of the target of a worst-case or margin job
-    (:func:`ductjax.store.analysis`), read under its lock; empty where the file has none."""
+    (:func:`ductjax.store.analysis`), read under its lock; empty where the file has none.
+    A formula requirement's per-sample rho (``/requirements/<controller>/<name>/rho``) is in
+    ``metrics[controller]`` under ``RHO_PREFIX + name``, where the file has one."""
+    from ductjax.signals import RHO_PREFIX
+
     r = job.results()
-    return ({}, {}, {}) if r is None else (r.samples, r.metrics, r.extra)
+    if r is None:
+        return {}, {}, {}
+    rho = {
+        c: {RHO_PREFIX + n: g["rho"] for n, g in reqs.items() if isinstance(g, dict) and "rho" in g}
+        for c, reqs in r.requirements.items()
+        if c in r.metrics and isinstance(reqs, dict)
+    }
+    metrics = r.metrics
+    if any(rho.values()):  # a file without formulas: its metrics as they are
+        metrics = {c: dict(m) | rho.get(c, {}) for c, m in metrics.items()}
+    return r.samples, metrics, r.extra
 
 
 # -- the journal of a worst-case or margin run ---------------------------------------------
@@ -188,32 +270,77 @@ def _cross_with_held(
     return trees
 
 
-def _checked(args: Any, config: StudyConfig) -> tuple[tuple[str, ...], str]:
-    return check_args(args, config), _metric_of(args, config)
+def _checked(
+    args: Any, config: StudyConfig
+) -> tuple[tuple[str, ...], tuple[str | None, tuple[str, ...]]]:
+    return check_args(args, config), targets_of(args, config)
+
+
+def _with_held(
+    config: StudyConfig, tree: dict[str, Any], held: dict[str, Any] | None, metric_now: bool
+) -> dict[str, Any]:
+    """A searched controller's ``/worst_case/<controller>/`` tree: what this run searched
+    (``tree``), and what the file holds (``held``) of what it did not: the metric search
+    when ``metric_now`` is false, the study's other formula requirements' searches."""
+    held = held or {}
+    out = dict(tree) if metric_now else {k: v for k, v in held.items() if k != "requirements"}
+    formulas = set(_formula_names(config))
+    reqs = {k: v for k, v in held.get("requirements", {}).items() if k in formulas}
+    reqs |= tree.get("requirements", {})
+    if reqs:
+        out["requirements"] = reqs
+    return out
 
 
 def _compute(run: Any) -> tuple[dict, tuple]:
     """The search of each controller of ``run.checked``, the cross table and the signals at
     the worst plants: the ``/worst_case`` trees (a kept controller's with its cross row
     completed) and what the table prints."""
-    from ductjax.worstcase import run_worst_case, worst_case_signals, worst_case_tree
+    from ductjax.worstcase import (
+        run_worst_case,
+        sign_of,
+        worst_case_signals,
+        worst_case_tree,
+    )
 
-    config, (ctrls, metric) = run.config, run.checked
+    config, (ctrls, (metric, formulas)) = run.config, run.checked
     samples, metrics, extra = command_inputs(run.job)
-    journal = search_journal(
-        run,
-        {"controllers": ctrls, "metric": metric},
-        {"samples": samples, "metrics": metrics},
-        "searches",
-    )
-    results, cross = run_worst_case(
-        config, ctrls, metric, samples, metrics, run.progress, journal=journal
-    )
-    mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
-    kept = _cross_with_held(config, metric, results, cross, extra.get("worst_case"))
-    signals = worst_case_signals(config, results)
-    trees = {c: worst_case_tree(results[c], mc_max[c], cross[c], signals[c]) for c in ctrls}
-    return trees | kept, (results, cross, mc_max)
+    settings: dict[str, Any] = {"controllers": ctrls, "metric": metric}
+    if formulas:  # (a run of a metric alone keeps the journal key it always had)
+        settings["requirements"] = formulas
+    journal = search_journal(run, settings, {"samples": samples, "metrics": metrics}, "searches")
+    held = extra.get("worst_case") or {}
+    trees: dict[str, Any] = {}
+    kept: dict[str, Any] = {}
+    shown: list[Any] = [None, []]
+    if metric is not None:
+        results, cross = run_worst_case(
+            config, ctrls, metric, samples, metrics, run.progress, journal=journal
+        )
+        mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
+        kept = _cross_with_held(config, metric, results, cross, held)
+        signals = worst_case_signals(config, results)
+        trees = {c: worst_case_tree(results[c], mc_max[c], cross[c], signals[c]) for c in ctrls}
+        shown[0] = (results, cross, mc_max)
+    text = dict(config.requirements.formulas)
+    for name in formulas:
+        results, cross = run_worst_case(
+            config, ctrls, name, samples, metrics, run.progress, journal=journal
+        )
+        mc_min = {c: _mc_max(metrics, c, name, sign_of(config, name)) for c in ctrls}
+        signals = worst_case_signals(config, results)
+        for c in ctrls:
+            tree = worst_case_tree(results[c], mc_min[c], cross[c], signals[c], formula=text[name])
+            trees.setdefault(c, {}).setdefault("requirements", {})[name] = tree
+        shown[1].append((name, results, cross, mc_min))
+    trees = {c: _with_held(config, trees[c], held.get(c), metric is not None) for c in ctrls}
+    return trees | kept, tuple(shown)
+
+
+def _format(shown: tuple) -> str:
+    metric, formulas = shown
+    blocks = [] if metric is None else [format_worst_case(*metric)]
+    return "\n".join(blocks + [format_formula_worst_case(*f) for f in formulas])
 
 
 def main(args: argparse.Namespace) -> int:
@@ -221,6 +348,6 @@ def main(args: argparse.Namespace) -> int:
         args,
         group="worst_case",
         compute=_compute,
-        format=lambda shown, _: format_worst_case(*shown),
+        format=lambda shown, _: _format(shown),
         check=_checked,
     )
