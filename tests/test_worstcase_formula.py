@@ -119,6 +119,7 @@ def test_rho_gain_gradient_matches_central_differences():
         fd[i] = (sums[0] - sums[1]) / (2 * h)
     assert np.all(np.abs(fd) > 1e-6)  # every gain moves rho: the check has teeth
     np.testing.assert_allclose(out.grad_gains, fd, rtol=1e-4, atol=1e-9)
+    assert not np.allclose(-out.grad_gains, fd, rtol=0.5)  # a wrong sign would fail
 
 
 def _write_toml(tmp_path, data: dict) -> str:
