@@ -1,6 +1,6 @@
 """Formula requirements in the gradient engine, ``worst-case`` and ``margin``.
 
-- d rho / d gains through the simulator (the reverse pass of :func:`ductjax.autodiff.
+- d rho / d gains through the simulator (the reverse pass of :func:`ductjax.engine.autodiff.
   batch_metrics` with a monitor) against central differences of the exact forward rho, on
   samples whose active time step (the sample at which the min and max select rho) is the
   same in the +h and -h runs;
@@ -22,11 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ductjax import autodiff as ad
-from ductjax import montecarlo as mc
-from ductjax import worstcase as W
+from ductjax.analysis import worstcase as W
 from ductjax.commands import main as cli_main
-from ductjax.config import load_study
+from ductjax.engine import autodiff as ad
+from ductjax.engine import montecarlo as mc
+from ductjax.model.config import load_study
 
 pytest.importorskip("optax")
 

@@ -1,5 +1,5 @@
 """``ductjax margin STUDY.toml``: the largest scaling of the uncertainty box at which each
-controller's worst case still meets each requirement (:mod:`ductjax.margin`), written to
+controller's worst case still meets each requirement (:mod:`ductjax.analysis.margin`), written to
 ``/margin/<controller>/<metric>/`` (a formula requirement: ``/margin/<controller>/<name>/``,
 against rho >= 0)."""
 
@@ -9,7 +9,7 @@ import argparse
 from typing import Any
 
 from ductjax.commands._shared import run_analysis
-from ductjax.config import StudyError
+from ductjax.model.config import StudyError
 
 __all__ = ["requirements_of", "format_margins", "main"]
 
@@ -22,8 +22,8 @@ def requirements_of(args: Any, config: Any) -> dict[str, float]:
     Raises:
         StudyError: no limit to use, or an unknown ``--requirement``.
     """
+    from ductjax.analysis.worstcase import requirement_limits
     from ductjax.commands.worst_case import check_requirement
-    from ductjax.worstcase import requirement_limits
 
     limits = requirement_limits(config)
     formulas = {name: 0.0 for name, _ in config.requirements.formulas}
@@ -97,8 +97,8 @@ def _checked(args: Any, config: Any) -> tuple[tuple[str, ...], dict[str, float]]
 def _compute(run: Any) -> tuple[dict, tuple]:
     """The margins of each controller of ``run.checked``: the ``/margin`` trees and what the
     table prints."""
+    from ductjax.analysis.margin import run_margins
     from ductjax.commands.worst_case import command_inputs, search_journal
-    from ductjax.margin import run_margins
 
     (ctrls, reqs), n_params = run.checked, run.args.parameters
     samples, metrics, extra = command_inputs(run.job)
