@@ -25,6 +25,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from ductjax.progress import compiling
+
 __all__ = ["executable", "executables", "run", "compile_ahead", "PROGRAMS_MAX"]
 
 #: Programs kept in this process (least recently used dropped first). The gradient commands
@@ -209,6 +211,11 @@ def compile_ahead(requests: Sequence[tuple[Any, str, tuple, dict]]) -> None:
         if not done:
             todo.setdefault(sig, r)
     pending = list(todo.values())
+    with compiling(len(pending)):  # a phase of the command's progress display, if it has one
+        _compile_all(pending)
+
+
+def _compile_all(pending: list[tuple[Any, str, tuple, dict]]) -> None:
     devices = jax.local_devices()
     if len(pending) <= 1 or len(devices) == 1:
         for r in pending:

@@ -20,17 +20,32 @@ line per phase::
 
 The rate and the ETA count only the steps done in this session, so a resumed phase (``done``
 > 0) does not claim the earlier work as speed. ``quiet`` shows nothing (``--quiet``).
+
+Compiling is a phase too. A display entered with :meth:`Progress.showing_compiles` shows
+every compile that :func:`compiling` announces while it is open (``programs.compile_ahead``
+announces its own) as a phase "compiling", with its elapsed time from the first second
+(a line at once, then one a second, every 5 s after 10 s), and then goes back to the phase
+it interrupted, whose rate leaves the compile out::
+
+    [paper_mc] compiling 2 programs, 0 s
+    [paper_mc] compiling 2 programs, 1 s
+    [paper_mc] compiling done: 2 programs in 1.3 s
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import IO, Any
 
-__all__ = ["Progress", "add_quiet_argument", "silent"]
+__all__ = ["Progress", "add_quiet_argument", "compiling", "silent"]
+
+#: The open displays that show compiles (:meth:`Progress.showing_compiles`), innermost last.
+_SHOWING: list[Progress] = []
 
 
 def add_quiet_argument(parser: argparse.ArgumentParser) -> None:
@@ -47,6 +62,18 @@ def silent(progress: Progress | None) -> Progress:
     """``progress``, or a display that shows nothing where it is None: the analysis functions
     take an optional display from their command and stay silent without one."""
     return progress if progress is not None else Progress("", quiet=True)
+
+
+@contextlib.contextmanager
+def compiling(n_programs: int) -> Iterator[None]:
+    """Around the compiles of ``n_programs`` programs: the innermost open display that shows
+    compiles (:meth:`Progress.showing_compiles`) shows them as the phase "compiling"; without
+    one, or with no program to compile, nothing is shown."""
+    if not _SHOWING or n_programs <= 0:
+        yield
+        return
+    with _SHOWING[-1]._compiling(n_programs):
+        yield
 
 
 def _fmt(v: Any) -> str:
@@ -81,6 +108,9 @@ class Progress:
         self.name: str | None = None
         self._bar = None
 
+    #: Seconds between two lines of the compiling phase: (in its first 10 s, after them).
+    compile_ticks_s = (1.0, 5.0)
+
     # -- phases ----------------------------------------------------------------------------
 
     def phase(self, name: str, total: int | None, unit: str = "step", done: int = 0) -> None:
@@ -91,17 +121,89 @@ class Progress:
         self.done = self.start_done = done
         self.t0 = self._last_line = self.clock()
         self._shown = False
+        self.info = {}
         if self.tty:
-            from tqdm import tqdm
+            self._open_bar()
 
-            self._bar = tqdm(
-                total=total,
-                initial=done,
-                unit=unit,
-                file=self.stream,
-                desc=f"{self.command}: {name}",
-                dynamic_ncols=True,
-            )
+    def _open_bar(self) -> None:
+        from tqdm import tqdm
+
+        self._bar = tqdm(
+            total=self.total,
+            initial=self.done,
+            unit=self.unit,
+            file=self.stream,
+            desc=f"{self.command}: {self.name}",
+            dynamic_ncols=True,
+        )
+
+    # -- compiling -------------------------------------------------------------------------
+
+    @contextlib.contextmanager
+    def showing_compiles(self) -> Iterator[Progress]:
+        """While open, :func:`compiling` shows its compiles on this display (nothing where
+        it is quiet)."""
+        _SHOWING.append(self)
+        try:
+            yield self
+        finally:
+            _SHOWING.remove(self)
+
+    @contextlib.contextmanager
+    def _compiling(self, n: int) -> Iterator[None]:
+        """The phase "compiling" of ``n`` programs around the block, between the lines (or in
+        the bar) of the phase it interrupts; that phase then goes on, its clock moved on by
+        the compile so that its rate counts only its own work."""
+        if self.quiet:
+            yield
+            return
+        saved = None
+        if self.name is not None:
+            if self._bar is not None:  # its bar gives way to the compile's, then comes back
+                self._bar.leave = False
+                self._bar.close()
+                self._bar = None
+            saved = dict(vars(self))
+            self.name = None
+        self.phase("compiling", n, "program")
+        t0, stop = self.t0, threading.Event()
+
+        def tick() -> None:
+            first, later = self.compile_ticks_s
+            while not stop.wait(first if self.clock() - t0 < 10.0 else later):
+                if self._bar is not None:
+                    self._bar.refresh()
+                else:
+                    self._compile_line(f", {self.clock() - t0:.0f} s")
+
+        if self._bar is None:
+            self._compile_line(", 0 s")
+        ticker = threading.Thread(target=tick, name="progress-compiling", daemon=True)
+        ticker.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            ticker.join()
+            took = self.clock() - t0
+            if self._bar is not None:
+                self._bar.update(n)
+                self._bar.close()
+                self._bar = None
+            else:
+                self._write(
+                    f"[{self.command}] compiling done: {n} {self._units(n)} in {took:.1f} s"
+                )
+            self.name = None
+            if saved is not None:
+                vars(self).update(saved)
+                self.t0 += took
+                self._last_line += took
+                if self.tty:
+                    self._open_bar()
+
+    def _compile_line(self, elapsed: str) -> None:
+        self._write(f"[{self.command}] compiling {self.total} {self._units(self.total)}{elapsed}")
 
     def update(self, n: int = 1, **info: Any) -> None:
         """``n`` more units of the current phase done; ``info`` (name -> value) is shown

@@ -370,29 +370,27 @@ def _run_study(
     last = _last_chunk(gaps, chunk) if n_side is not None and not several else None
     if last is not None and last[1] - last[0] + 1 + n_side > min(chunk, n):
         last = None
-    if n_side is not None and last is None:
-        run_side_alone()
-        n_side = None
+    # Compiling is a phase of the display, shown from its first second (docs/performance.md).
+    bar = Progress(config.name, quiet=not (progress and lead))
+    with bar, bar.showing_compiles():
+        if n_side is not None and last is None:
+            run_side_alone()
+            n_side = None
 
-    crit = config.study.stop_when
-    stop_at, reason = None, ""
-    if crit is not None and lead:
-        # A resumed study replays the decision at every committed chunk boundary, so it
-        # stops where the first run would have (the chunks are the same samples).
-        stop_at, reason = _replay_stop(config, partial)
-        if stop_at is not None:
-            gaps = []
-    if crit is not None and several:
-        stop_at, reason = distributed.broadcast_from_0((stop_at, reason))
-        gaps = [] if stop_at is not None else gaps
+        crit = config.study.stop_when
+        stop_at, reason = None, ""
+        if crit is not None and lead:
+            # A resumed study replays the decision at every committed chunk boundary, so it
+            # stops where the first run would have (the chunks are the same samples).
+            stop_at, reason = _replay_stop(config, partial)
+            if stop_at is not None:
+                gaps = []
+        if crit is not None and several:
+            stop_at, reason = distributed.broadcast_from_0((stop_at, reason))
+            gaps = [] if stop_at is not None else gaps
 
-    show = progress and lead
-    bar = None
-    if show:
         # One phase of samples, resumed at what the partial file already holds.
-        bar = Progress(config.name)
         bar.phase("samples", n, "sample", done=n - sum(b - a for a, b in gaps))
-    try:
         for start, stop in iter_chunks(gaps, chunk):
             t0 = time.perf_counter()
             side_here = n_side if (start, stop) == last else None
@@ -412,8 +410,7 @@ def _run_study(
                     n_side = None
                 if crit is not None:
                     decided, note = _stop_after(config, partial, stop)
-                if bar is not None:
-                    bar.update(stop - start, **({"stop_when": note} if note else {}))
+                bar.update(stop - start, **({"stop_when": note} if note else {}))
                 if on_chunk is not None:
                     on_chunk(start, stop)
             if crit is not None:
@@ -422,9 +419,6 @@ def _run_study(
                 if decided is not None:
                     stop_at, reason = decided
                     break
-    finally:
-        if bar is not None:
-            bar.close()
     if not lead:
         return out
     if n_side is not None:  # stopped (stop_when) before the chunk that was to carry them

@@ -129,3 +129,105 @@ def test_run_shows_sample_lines_on_stderr_and_quiet_silences_them(tmp_path, caps
     assert any(ln.startswith("[s] samples done: 4 samples in") for ln in err)
     assert cli_main(["run", str(study), "--out", str(out), "--no-report", "--overwrite", "-q"]) == 0
     assert "[s]" not in capsys.readouterr().err
+
+
+def test_compiling_is_a_phase_between_the_lines_of_the_one_it_interrupts():
+    from ductjax.progress import compiling
+
+    out, clock = io.StringIO(), Clock()
+    p = Progress("run", stream=out, clock=clock)
+    p.compile_ticks_s = (60.0, 60.0)  # no tick line in this test's fraction of a second
+    with p, p.showing_compiles():
+        p.phase("samples", total=100, unit="sample")
+        with compiling(2):
+            clock.t += 3.25
+        with compiling(0):  # nothing to compile: nothing shown
+            clock.t += 1.0
+        clock.t += 1.0
+        p.update(20)
+    assert out.getvalue().splitlines() == [
+        "[run] compiling 2 programs, 0 s",
+        "[run] compiling done: 2 programs in 3.2 s",
+        # 20 samples in the 2 s that were not the compile's: 10 samples/s, 80 left: 8 s
+        "[run] samples 20/100 samples (20.0%), 10.00 samples/s, ETA 8 s",
+        "[run] samples done: 20 samples in 2 s",
+    ]
+
+
+def test_compiling_shows_its_elapsed_time_while_it_lasts():
+    import re
+    import time
+
+    from ductjax.progress import compiling
+
+    out = io.StringIO()
+    p = Progress("run", stream=out)
+    p.compile_ticks_s = (0.02, 0.02)
+    with p.showing_compiles(), compiling(1):
+        time.sleep(0.2)
+    lines = out.getvalue().splitlines()
+    assert lines[0] == "[run] compiling 1 program, 0 s"
+    ticks = [ln for ln in lines[1:-1] if re.fullmatch(r"\[run\] compiling 1 program, \d+ s", ln)]
+    assert len(ticks) >= 2 and len(ticks) == len(lines) - 2
+    assert re.fullmatch(r"\[run\] compiling done: 1 program in 0\.\d s", lines[-1])
+
+
+def test_compiling_is_shown_only_by_an_open_display_that_shows_compiles():
+    from ductjax.progress import compiling
+
+    out, quiet = io.StringIO(), io.StringIO()
+    p = Progress("run", stream=out)
+    with compiling(1):  # no display shows compiles
+        pass
+    with p.showing_compiles():
+        pass
+    with compiling(1):  # closed again
+        pass
+    with Progress("run", stream=quiet, quiet=True).showing_compiles(), compiling(1):
+        pass
+    assert out.getvalue() == "" and quiet.getvalue() == ""
+
+
+def test_compiling_on_a_terminal_is_a_bar_and_the_interrupted_bar_comes_back():
+    from ductjax.progress import compiling
+
+    out = Tty()
+    p = Progress("run", stream=out)
+    p.compile_ticks_s = (60.0, 60.0)
+    with p, p.showing_compiles():
+        p.phase("samples", total=4, unit="sample")
+        with compiling(2):
+            pass
+        p.update(3)
+    text = out.getvalue()
+    assert "run: compiling" in text and "2/2" in text and "run: samples" in text and "3/4" in text
+    assert "[run]" not in text
+
+
+def test_run_shows_compiling_as_a_phase_from_an_empty_cache_and_quiet_shows_none(tmp_path):
+    import os
+    import re
+    import subprocess
+    import sys
+
+    study = tmp_path / "c.toml"
+    study.write_text('[study]\nname = "c"\nn_samples = 4\nchunk_size = 2\n[time]\nhorizon = 0.2\n')
+    env = os.environ | {"DUCTJAX_CACHE_DIR": str(tmp_path / "cache")}
+    cmd = [sys.executable, "-m", "ductjax", "run", str(study), "--no-report"]
+    first = subprocess.run(
+        cmd + ["--out", str(tmp_path / "a.h5")], env=env, capture_output=True, text=True
+    )
+    assert first.returncode == 0, first.stderr
+    err = first.stderr.splitlines()
+    start = err.index("[c] compiling 2 programs, 0 s")  # both controllers' rollouts
+    done = [
+        i
+        for i, ln in enumerate(err)
+        if re.fullmatch(r"\[c\] compiling done: 2 programs in \d+\.\d s", ln)
+    ]
+    samples = [i for i, ln in enumerate(err) if ln.startswith("[c] samples ")]
+    assert done and start < done[0] < samples[0]
+    quiet = subprocess.run(
+        cmd + ["--out", str(tmp_path / "b.h5"), "-q"], env=env, capture_output=True, text=True
+    )
+    assert quiet.returncode == 0 and "compiling" not in quiet.stderr and "[c]" not in quiet.stderr
