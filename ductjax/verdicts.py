@@ -3,7 +3,8 @@ failure with exact Clopper–Pearson bounds, how many samples would certify it, 
 McNemar comparison of each controller with the baseline (docs/results-format.md,
 "/requirements"; the statistics are stated in docs/model.md, "Requirements").
 
-Pure computation on the per-sample metrics: numpy and scipy.stats, no file access. The
+Pure computation on the per-sample metrics: numpy and scipy's special functions, no file
+access. The
 results are plain dicts laid out as the ``/requirements`` group, so the store writes them as
 they are (:func:`requirements_tree`).
 """
@@ -15,10 +16,15 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from scipy import stats as _st
 
 from ductjax.metrics import STATUS_OK
 from ductjax.signals import RHO_PREFIX
+
+try:  # the Boost ufuncs scipy.stats's beta.ppf and binom.cdf call (see _beta_ppf)
+    from scipy.special._ufuncs import _beta_ppf as _boost_beta_ppf
+    from scipy.special._ufuncs import _binom_cdf as _boost_binom_cdf
+except ImportError:  # pragma: no cover - a scipy that moved them: scipy.stats's own
+    _boost_beta_ppf = _boost_binom_cdf = None
 
 __all__ = [
     "ALL",
@@ -103,6 +109,36 @@ def with_stored_rho(
     return out, missing
 
 
+def _beta_ppf(q: Any, a: Any, b: Any) -> np.ndarray:
+    """``scipy.stats.beta.ppf(q, a, b)``, bit for bit, without importing scipy.stats (about
+    0.6 s, most of a study's verdicts): the same Boost ufunc where 0 < q < 1 and a, b > 0,
+    the support's ends at q = 0 and 1, NaN elsewhere, as ``rv_continuous.ppf`` gives."""
+    if _boost_beta_ppf is None:  # pragma: no cover
+        from scipy import stats
+
+        return np.asarray(stats.beta.ppf(q, a, b), np.float64)
+    q, a, b = np.broadcast_arrays(*(np.asarray(v, np.float64) for v in (q, a, b)))
+    valid = (a > 0) & (b > 0)
+    inside = valid & (q > 0) & (q < 1)
+    with np.errstate(invalid="ignore"):
+        x = _boost_beta_ppf(
+            np.where(inside, q, 0.5), np.where(valid, a, 1.0), np.where(valid, b, 1.0)
+        )
+    return np.where(
+        inside, x, np.where(valid & (q == 0), 0.0, np.where(valid & (q == 1), 1.0, np.nan))
+    )
+
+
+def _binom_cdf(k: int, n: int, p: float) -> float:
+    """``scipy.stats.binom.cdf(k, n, p)`` for 0 <= k < n, bit for bit (the same Boost ufunc,
+    clipped to [0, 1] as ``rv_discrete.cdf`` does), without importing scipy.stats."""
+    if _boost_binom_cdf is None:  # pragma: no cover
+        from scipy import stats
+
+        return float(stats.binom.cdf(k, n, p))
+    return float(np.clip(_boost_binom_cdf(float(math.floor(k)), float(n), float(p)), 0.0, 1.0))
+
+
 def clopper_pearson(k: Any, n: Any, confidence: float) -> tuple[Any, Any]:
     """The exact two-sided Clopper–Pearson interval of a binomial proportion.
 
@@ -118,8 +154,8 @@ def clopper_pearson(k: Any, n: Any, confidence: float) -> tuple[Any, Any]:
     k, n = np.asarray(k, np.float64), np.asarray(n, np.float64)
     a = 1.0 - confidence
     with np.errstate(invalid="ignore", divide="ignore"):
-        lo = np.where(k > 0, _st.beta.ppf(a / 2, np.maximum(k, 1e-300), n - k + 1), 0.0)
-        hi = np.where(k < n, _st.beta.ppf(1 - a / 2, k + 1, np.maximum(n - k, 1e-300)), 1.0)
+        lo = np.where(k > 0, _beta_ppf(a / 2, np.maximum(k, 1e-300), n - k + 1), 0.0)
+        hi = np.where(k < n, _beta_ppf(1 - a / 2, k + 1, np.maximum(n - k, 1e-300)), 1.0)
     return (float(lo), float(hi)) if lo.ndim == 0 else (lo, hi)
 
 
@@ -129,7 +165,7 @@ def upper_bound(k: Any, n: Any, confidence: float) -> Any:
     1 − (1 − confidence)^(1/n), which is what :func:`n_zero_fail` inverts."""
     k, n = np.asarray(k, np.float64), np.asarray(n, np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
-        ub = np.where(k < n, _st.beta.ppf(confidence, k + 1, np.maximum(n - k, 1e-300)), 1.0)
+        ub = np.where(k < n, _beta_ppf(confidence, k + 1, np.maximum(n - k, 1e-300)), 1.0)
     return float(ub) if ub.ndim == 0 else ub
 
 
@@ -180,7 +216,8 @@ def mcnemar_exact(b: int, c: int) -> float:
     n = b + c
     if n == 0:
         return 1.0
-    return float(min(1.0, 2.0 * _st.binom.cdf(min(b, c), n, 0.5)))
+    # min(b, c) <= n / 2 < n: inside binom's support, where _binom_cdf is scipy's
+    return float(min(1.0, 2.0 * _binom_cdf(min(b, c), n, 0.5)))
 
 
 def _worst(margin: np.ndarray, n_worst: int = N_WORST) -> np.ndarray:

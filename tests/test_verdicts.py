@@ -73,6 +73,42 @@ def test_clopper_pearson_vectorised_equals_scalar():
         assert (lo[i], hi[i]) == vd.clopper_pearson(int(ki), 10, 0.95)
 
 
+def test_the_bounds_and_mcnemar_are_scipy_stats_bit_for_bit():
+    # verdicts calls scipy.stats's own Boost ufuncs, so that a run need not import
+    # scipy.stats; the committed verdicts keep their bits only if they are the same numbers
+    n = np.array([1, 5, 16, 299, 1000, 10000] * 4, np.float64)
+    k = np.concatenate([np.zeros(6), np.ones(6), 0.37 * n[:6], n[:6]])  # fractional k too
+    for conf in (0.8, 0.95, 0.99):
+        a = 1 - conf
+        lo = stats.beta.ppf(a / 2, np.maximum(k, 1e-300), n - k + 1)
+        hi = stats.beta.ppf(1 - a / 2, k + 1, np.maximum(n - k, 1e-300))
+        ub = stats.beta.ppf(conf, k + 1, np.maximum(n - k, 1e-300))
+        got_lo, got_hi = vd.clopper_pearson(k, n, conf)
+        np.testing.assert_array_equal(got_lo, np.where(k > 0, lo, 0.0))
+        np.testing.assert_array_equal(got_hi, np.where(k < n, hi, 1.0))
+        np.testing.assert_array_equal(vd.upper_bound(k, n, conf), np.where(k < n, ub, 1.0))
+    q = np.array([0.0, 0.3, 1.0, 0.5, 0.5, np.nan])
+    a_, b_ = np.array([2.0, 2.0, 2.0, -1.0, 0.0, 1.0]), np.array([3.0, 3.0, 3.0, 1.0, 1.0, 1.0])
+    np.testing.assert_array_equal(vd._beta_ppf(q, a_, b_), stats.beta.ppf(q, a_, b_))
+    for b in range(0, 60, 3):
+        for c in range(0, 60, 7):
+            if b + c:
+                ref = min(1.0, 2.0 * stats.binom.cdf(min(b, c), b + c, 0.5))
+                assert vd.mcnemar_exact(b, c) == ref
+
+
+def test_verdicts_do_not_import_scipy_stats():
+    code = (
+        "import sys; import numpy as np; from ductjax import verdicts as vd; "
+        "vd.clopper_pearson(np.arange(5), 10, 0.95); vd.upper_bound(0, 10, 0.95); "
+        "vd.mcnemar_exact(3, 4); print('scipy.stats' in sys.modules)"
+    )
+    env = os.environ | {"PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
+
+
 @pytest.mark.parametrize(
     "b,c", [(0, 0), (0, 1), (1, 0), (3, 3), (0, 7), (2, 9), (12, 4), (40, 25), (100, 130), (0, 30)]
 )
