@@ -121,6 +121,8 @@ def main() -> None:
                 text=True,
             ).stdout
             runs.append((load, json.loads(out.strip().splitlines()[-1])))
+            if args.json:  # after each repeat, so that an interrupted series keeps its runs
+                args.json.write_text(json.dumps({"runs": runs}, indent=1))
     phases = list(dict.fromkeys(k for _, r in runs for k in r))
     best = {k: [min(r[k][i] for _, r in runs if k in r) for i in (0, 1)] for k in phases}
     print(f"{'phase':32s} {'wall s':>8s} {'cpu s':>8s}   (best of {len(runs)})")
