@@ -10,7 +10,7 @@ shared machine stretches the first, less the second); the table shows the best o
 repeats for each. "simulation" is the chunks' engine calls less the compiles inside them;
 "compile (trace, lower, load)" is ``programs.compile_ahead``, which on a warm cache traces
 and lowers the programs and loads their code; "imports" is the import of the command's
-modules before it starts ("report imports": of ``ductjax.report``, before it too). See
+modules before it starts ("report imports": of ``ductjax.figures.report``, before it too). See
 docs/performance.md, "Fixed costs of run".
 """
 
@@ -27,19 +27,19 @@ from pathlib import Path
 
 #: (phase, module, attribute path) of each timed piece, in the order of a run.
 PIECES = [
-    ("compile (trace, lower, load)", "ductjax.programs", "compile_ahead"),
-    ("chunks (engine calls)", "ductjax.montecarlo", "run_chunk"),
-    ("draws for /samples", "ductjax.montecarlo", "draw_samples"),
+    ("compile (trace, lower, load)", "ductjax.engine.programs", "compile_ahead"),
+    ("chunks (engine calls)", "ductjax.engine.montecarlo", "run_chunk"),
+    ("draws for /samples", "ductjax.engine.montecarlo", "draw_samples"),
     ("HDF5: chunks, nominal, traces", "ductjax.store.partial", "PartialStore.save_chunk"),
     ("HDF5: chunks, nominal, traces", "ductjax.store.partial", "PartialStore.save_nominal"),
     ("HDF5: chunks, nominal, traces", "ductjax.store.partial", "PartialStore.save_traces"),
     ("HDF5: load the chunks", "ductjax.store.partial", "PartialStore.load_metrics"),
-    ("summary (bootstrap)", "ductjax.study", "summarize_metrics"),
-    ("verdicts", "ductjax.study", "verdict_groups"),
+    ("summary (bootstrap)", "ductjax.analysis.study", "summarize_metrics"),
+    ("verdicts", "ductjax.analysis.study", "verdict_groups"),
     ("HDF5: the results file", "ductjax.store.partial", "PartialStore.assemble"),
     ("summary text (open, format)", "ductjax.commands.run", "format_summary"),
     ("summary text (open, format)", "ductjax.store", "open_results"),
-    ("report", "ductjax.report", "write_report"),
+    ("report", "ductjax.figures.report", "write_report"),
 ]
 
 
@@ -51,16 +51,16 @@ def _child(argv: list[str]) -> dict:
 
     import jax  # noqa: F401 - the imports the command makes before it starts
 
-    import ductjax.budget  # noqa: F401
+    import ductjax.analysis.study  # noqa: F401
     import ductjax.commands.run  # noqa: F401
-    import ductjax.config  # noqa: F401
-    import ductjax.montecarlo  # noqa: F401
+    import ductjax.engine.budget  # noqa: F401
+    import ductjax.engine.montecarlo  # noqa: F401
+    import ductjax.model.config  # noqa: F401
     import ductjax.store.partial  # noqa: F401
-    import ductjax.study  # noqa: F401
 
     times = {"imports": [time.perf_counter() - t_start, time.process_time() - c_start]}
     t0, c0 = time.perf_counter(), time.process_time()
-    import ductjax.report  # noqa: F401
+    import ductjax.figures.report  # noqa: F401
 
     times["report imports"] = [time.perf_counter() - t0, time.process_time() - c0]
 

@@ -5,7 +5,7 @@ import io
 
 import pytest
 
-from ductjax.progress import Progress, add_quiet_argument
+from ductjax.base.progress import Progress, add_quiet_argument
 
 
 class Clock:
@@ -132,7 +132,7 @@ def test_run_shows_sample_lines_on_stderr_and_quiet_silences_them(tmp_path, caps
 
 
 def test_compiling_is_a_phase_between_the_lines_of_the_one_it_interrupts():
-    from ductjax.progress import compiling
+    from ductjax.base.progress import compiling
 
     out, clock = io.StringIO(), Clock()
     p = Progress("run", stream=out, clock=clock)
@@ -158,7 +158,7 @@ def test_compiling_shows_its_elapsed_time_while_it_lasts():
     import re
     import time
 
-    from ductjax.progress import compiling
+    from ductjax.base.progress import compiling
 
     out = io.StringIO()
     p = Progress("run", stream=out)
@@ -173,7 +173,7 @@ def test_compiling_shows_its_elapsed_time_while_it_lasts():
 
 
 def test_compiling_is_shown_only_by_an_open_display_that_shows_compiles():
-    from ductjax.progress import compiling
+    from ductjax.base.progress import compiling
 
     out, quiet = io.StringIO(), io.StringIO()
     p = Progress("run", stream=out)
@@ -189,7 +189,7 @@ def test_compiling_is_shown_only_by_an_open_display_that_shows_compiles():
 
 
 def test_compiling_on_a_terminal_is_a_bar_and_the_interrupted_bar_comes_back():
-    from ductjax.progress import compiling
+    from ductjax.base.progress import compiling
 
     out = Tty()
     p = Progress("run", stream=out)
