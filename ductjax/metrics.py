@@ -33,6 +33,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = [
     "METRICS",
@@ -58,6 +59,7 @@ __all__ = [
     "accumulate",
     "finalize",
     "ss_start",
+    "reciprocals",
     "safe_sqrt",
 ]
 
@@ -84,12 +86,21 @@ class Step(NamedTuple):
 
 
 class Window(NamedTuple):
-    """The horizon a metric finishes over: N control steps of period dt."""
+    """The horizon a metric finishes over: N control steps of period dt.
 
-    n_steps: int  # N (static)
-    n: float  # N as a float
-    n_ss: float  # number of steps in the steady-state window t_k >= 2T/3
+    N is a Python int for a program compiled for one horizon, and a run-time int32 for the
+    forward program that serves every horizon (docs/model.md §5); then ``n`` and ``n_ss``
+    are run-time values too. A mean multiplies by ``inv_n`` rather than dividing by ``n``:
+    XLA turns a division by a constant into that product, so a run-time N keeps the bits of
+    a compiled-in one only if the reciprocal is taken on the host (:func:`reciprocals`).
+    """
+
+    n_steps: Any  # N
+    n: Any  # N as a float
+    n_ss: Any  # number of steps in the steady-state window t_k >= 2T/3
     dt: Any  # [s]
+    inv_n: Any  # 1 / N in the study dtype
+    inv_ss: Any  # 1 / n_ss in the study dtype
 
 
 def _zero(dtype: Any) -> Any:
@@ -105,11 +116,11 @@ def _kept(state: Any, step: Step) -> Any:
 
 
 def _root_mean(state: Any, window: Window) -> Any:
-    return safe_sqrt(state / window.n)
+    return safe_sqrt(state * window.inv_n)
 
 
 def _mean(state: Any, window: Window) -> Any:
-    return state / window.n
+    return state * window.inv_n
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,7 +172,7 @@ METRICS: tuple[Metric, ...] = (
         "m",
         "mean e_pos over the steady-state window t_k >= 2T/3",
         update=lambda s, x: s + jnp.where(x.in_ss, x.e_pos, 0.0),
-        finish=lambda s, w: s / w.n_ss,
+        finish=lambda s, w: s * w.inv_ss,
     ),
     Metric("pos_final", "m", "e_pos at the last control step", update=lambda s, x: x.e_pos),
     Metric(
@@ -361,9 +372,18 @@ def safe_sqrt(x: Any) -> Any:
     return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, x)))
 
 
-def ss_start(n_steps: int) -> int:
-    """First k of the steady-state window t_k >= 2T/3, i.e. 3k >= 2N (exact in integers)."""
-    return -(-2 * n_steps // 3)
+def ss_start(n_steps: Any) -> Any:
+    """First k of the steady-state window t_k >= 2T/3, i.e. 3k >= 2N (exact in integers; N
+    a Python int or a run-time integer array)."""
+    return (2 * n_steps + 2) // 3
+
+
+def reciprocals(n_steps: int, dtype: Any) -> tuple[Any, Any]:
+    """(1 / N, 1 / n_ss) as ``dtype`` scalars, rounded once from the ``dtype`` values of N and
+    n_ss, as XLA folds the reciprocal of a constant divisor: a mean computed with them has
+    the bits of a division by the compiled-in N (:class:`Window`)."""
+    one = np.ones((), dtype)
+    return one / np.asarray(n_steps, dtype), one / np.asarray(n_steps - ss_start(n_steps), dtype)
 
 
 def accumulator_init(dtype: Any) -> Accumulator:
@@ -383,12 +403,21 @@ def accumulate(
     saturated: Any = False,
 ) -> Accumulator:
     """Add control step k. ``tau`` [2] is the applied torque, ``saturated`` whether either
-    side was at the limit; ``n_steps`` (N) is static."""
+    side was at the limit; ``n_steps`` (N) is a Python int or a run-time int32."""
     step = Step(k, 3 * k >= 2 * n_steps, e_pos, ephi, ev, ew, tau, saturated)
     return Accumulator({n: metric(n).update(s, step) for n, s in zip(acc._fields, acc)})
 
 
-def finalize(acc: Accumulator, n_steps: int, dt: Any) -> Metrics:
-    """Metrics from the running states over N = ``n_steps`` samples of period ``dt`` [s]."""
-    window = Window(n_steps, float(n_steps), float(n_steps - ss_start(n_steps)), dt)
+def finalize(acc: Accumulator, n_steps: Any, dt: Any, inverse: tuple | None = None) -> Metrics:
+    """Metrics from the running states over N = ``n_steps`` samples of period ``dt`` [s].
+
+    N is a Python int, or a run-time int32 with ``inverse``, its :func:`reciprocals` made on
+    the host (in the dtype of ``dt``)."""
+    n_ss = n_steps - ss_start(n_steps)
+    if inverse is None:
+        inverse = reciprocals(n_steps, jnp.result_type(dt))
+        window = Window(n_steps, float(n_steps), float(n_ss), dt, *inverse)
+    else:
+        as_float = jnp.result_type(dt)
+        window = Window(n_steps, n_steps.astype(as_float), n_ss.astype(as_float), dt, *inverse)
     return Metrics({n: metric(n).finish(s, window) for n, s in zip(acc._fields, acc)})

@@ -36,7 +36,17 @@ from ductjax.params import (
     cast,
     is_static,
 )
-from ductjax.rollout import SIGNAL_NAMES, SUBSTEP_UNROLL, e_pos_only, rollout
+from ductjax.rollout import (
+    SIGNAL_NAMES,
+    SUBSTEP_UNROLL,
+    Horizon,
+    e_pos_only,
+    horizon,
+    initial_carry,
+    rollout,
+    rollout_segment,
+    segment_blocks,
+)
 from ductjax.signals import RHO_PREFIX
 
 __all__ = [
@@ -51,6 +61,7 @@ __all__ = [
     "controller_params",
     "sensor_params",
     "batch_rollout",
+    "batch_segment",
     "evaluate",
     "run_nominal",
     "run_samples",
@@ -59,6 +70,7 @@ __all__ = [
     "run_nominal_and_traces",
     "run_chunk",
     "piece_size",
+    "piece_sizes",
     "device_batch",
 ]
 
@@ -321,6 +333,54 @@ _batch_jit = jax.jit(
 )
 
 
+def batch_segment(
+    plants: PlantParams,
+    cparams: ControllerParams,
+    path: Any,
+    disturbance_keys: Any,
+    sensor: SensorParams | None,
+    carry: Any,
+    start: Any,
+    steps: Horizon,
+    *,
+    controller: Controller,
+    trace_every: int,
+    dt: float,
+    substeps: int,
+    observe: Callable = e_pos_only,
+    unroll: int | bool = SUBSTEP_UNROLL,
+) -> tuple[Any, Any, Any]:
+    """``vmap`` of :func:`~ductjax.rollout.rollout_segment` over samples (leading axis of
+    ``plants``, ``disturbance_keys`` and ``carry``): the forward program, whose horizon
+    ``steps`` and first block ``start`` are run-time values shared by the batch."""
+
+    def one(p, key, c):
+        return rollout_segment(
+            p,
+            controller,
+            cparams,
+            path,
+            key,
+            c,
+            start,
+            steps,
+            trace_every=trace_every,
+            dt=dt,
+            substeps=substeps,
+            observe=observe,
+            unroll=unroll,
+            sensor=sensor,
+        )
+
+    return jax.vmap(one)(plants, disturbance_keys, carry)
+
+
+_segment_jit = jax.jit(
+    batch_segment,
+    static_argnames=("controller", "trace_every", "dt", "substeps", "observe", "unroll"),
+)
+
+
 def _signals(s: Any) -> Any:
     return s
 
@@ -441,10 +501,19 @@ def device_batch(platform: str) -> int:
 _CALL_COST = 28
 
 
+def piece_sizes(largest: int = DEVICE_BATCH) -> tuple[int, ...]:
+    """The sizes a device call may have, largest first: 8 (a call of a few trajectories: a
+    nominal run, a worst case), then the powers of two from 32 up to ``largest`` (and
+    ``largest`` itself). Each size is one compiled program per controller, so that a study of
+    another sample count finds its program compiled (docs/performance.md, "Pieces")."""
+    sizes = {_LANES, largest} | {1 << b for b in range(5, largest.bit_length()) if 1 << b < largest}
+    return tuple(sorted((b for b in sizes if b >= _LANES), reverse=True))
+
+
 def piece_size(n: int, n_devices: int, n_programs: int = 1, *, largest: int = DEVICE_BATCH) -> int:
     """Samples per device call when ``n_programs`` programs (a study's controllers) each run
-    a batch of n samples over ``n_devices`` devices: a multiple of 8, at most ``largest``
-    (:func:`device_batch` of the devices' platform).
+    a batch of n samples over ``n_devices`` devices: one of :func:`piece_sizes` (``largest``
+    is :func:`device_batch` of the devices' platform).
 
     With p pieces per program, the n_programs p calls go to the devices in turn, so the
     busiest device makes ceil(n_programs p / n_devices) of them, each costing its samples
@@ -457,8 +526,7 @@ def piece_size(n: int, n_devices: int, n_programs: int = 1, *, largest: int = DE
         calls = -(-(n_programs * -(-n // piece)) // n_devices)
         return calls * (piece + _CALL_COST)
 
-    largest = min(largest, _LANES * -(-n // _LANES))
-    return min(range(largest, 0, -_LANES), key=cost)  # the first of equals: the largest
+    return min(piece_sizes(largest), key=cost)  # the first of equals: the largest
 
 
 def evaluate(
@@ -552,26 +620,52 @@ def _evaluate_many(
         keys_j = jax.random.wrap_key_data(keys_j, impl=impl)
         return plants_j, cparams_j, path_j, keys_j, sensor_j
 
-    requests = {
-        c: (
-            _batch_jit,
-            "rollout",
-            piece_args(c, 0, used[0]),
-            dict(controller=c, grid=grid, observe=observe)
-            | ({"monitors": monitors} if monitors else {}),
+    # A program compiled for the horizon where the formulas read the whole horizon's signals,
+    # and at trace_every = 1: there XLA inlines the one-step block into the loop over blocks,
+    # whose fusion then differs from the run-time loop's in the last bits (docs/performance.md,
+    # "One forward program for every horizon").
+    if monitors or grid.trace_every == 1:
+        jitted, tag = _batch_jit, "rollout"
+        static = dict(grid=grid, observe=observe, monitors=monitors)
+        blocks = calls = 0
+    else:  # one program for every horizon, run in calls of `blocks` kept steps each
+        jitted, tag = _segment_jit, "forward"
+        static = dict(
+            trace_every=grid.trace_every, dt=grid.dt, substeps=grid.substeps, observe=observe
         )
-        for c in controllers
+        blocks = segment_blocks(grid.trace_every)
+        calls = -(-grid.n_kept // blocks)
+        steps = horizon(grid.n_steps, engine.dtype)
+        blank = {c: _blank_carry(engine, c, piece) for c in controllers}
+
+    def call_args(c: Controller, j: int, device: Any) -> tuple:
+        args = piece_args(c, j, device)
+        if not blocks:
+            return args
+        return args + jax.device_put((blank[c], np.int32(0), steps), device)
+
+    requests = {
+        c: (jitted, tag, call_args(c, 0, used[0]), static | {"controller": c}) for c in controllers
     }
     programs.compile_ahead(list(requests.values()))  # the controllers' programs at once
     exes = {c: programs.executables(*requests[c], used) for c in controllers}
 
+    def run_piece(c: Controller, j: int, d: int) -> Any:
+        exe, args = exes[c][d], call_args(c, j, used[d])
+        if not blocks:
+            return jax.tree_util.tree_map(np.asarray, exe(*args))
+        *inputs, carry, _, steps_d = args
+        recorded = []
+        for i in range(calls):  # each call from the carry the last one left on the device
+            start = jax.device_put(np.int32(i * blocks), used[d])
+            carry, metrics, out = exe(*inputs, carry, start, steps_d)
+            recorded.append(jax.tree_util.tree_map(np.asarray, out))
+        kept = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1), *recorded)
+        cut = jax.tree_util.tree_map(lambda x: x[:, : grid.n_kept], kept)
+        return jax.tree_util.tree_map(np.asarray, metrics), cut
+
     def device_worker(d: int) -> list[tuple[int, Any]]:
-        done = []
-        for i in range(d, len(jobs), len(used)):
-            c, j = jobs[i]
-            out = exes[c][d](*piece_args(c, j, used[d]))
-            done.append((i, jax.tree_util.tree_map(np.asarray, out)))
-        return done
+        return [(i, run_piece(*jobs[i], d)) for i in range(d, len(jobs), len(used))]
 
     # One thread per device: a CPU device computes in the thread that waits for it, so one
     # dispatching thread would run the devices one after the other (docs/performance.md).
@@ -582,6 +676,18 @@ def _evaluate_many(
         outs = [done[ci * n_pieces + j] for j in range(n_pieces)]
         results.append(jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *outs))
     return results
+
+
+def _blank_carry(engine: Prepared, controller: Controller, piece: int) -> Any:
+    """Zeros in the shape of the forward program's carry for a piece of ``piece`` samples
+    (its first call's carry argument, which it ignores)."""
+    cparams, one = controller_params(engine, controller), cast(engine.plant, engine.dtype)
+
+    def carry(p: PlantParams) -> Any:
+        return initial_carry(p, controller, cparams, engine.path)
+
+    shapes = jax.eval_shape(jax.vmap(carry), jax.tree_util.tree_map(lambda x: x[None], one))
+    return jax.tree_util.tree_map(lambda s: np.zeros((piece, *s.shape[1:]), s.dtype), shapes)
 
 
 def _run(

@@ -10,8 +10,12 @@ A control step is a short list of pure stages:
 tau_max = inf). The controller sees the measurement; the metrics, the recorded signals and
 the plant use the true state and the applied (clipped) torque.
 
-The scan is nested: an outer scan over the K kept steps and an inner scan over the
+The scan is nested: an outer loop over the K kept steps and an inner scan over the
 ``trace_every`` control steps between them, so only decimated signals ever leave the loop.
+:func:`rollout` compiles the horizon in (the gradient programs and the formula
+requirements need it static); :func:`rollout_segment`, the forward engine's, takes it as a
+run-time value and runs a fixed number of blocks per call, so one program serves every
+horizon (docs/model.md §5).
 Batching (``vmap``) and compilation (``jit``) happen outside, in :mod:`ductjax.montecarlo`.
 
 A trajectory that diverges (e_pos > 1 m) or goes non-finite gets its status (docs/model.md §7) and its
@@ -36,7 +40,20 @@ from ductjax.sensor import measure, noise_key
 from ductjax.signals import Step, evaluate
 from ductjax.tracking import tracking_error
 
-__all__ = ["Signals", "SIGNAL_NAMES", "SIGNAL_UNITS", "initial_state", "rollout", "e_pos_only"]
+__all__ = [
+    "Signals",
+    "SIGNAL_NAMES",
+    "SIGNAL_UNITS",
+    "initial_state",
+    "initial_carry",
+    "rollout",
+    "rollout_segment",
+    "Horizon",
+    "horizon",
+    "segment_blocks",
+    "SEGMENT_STEPS",
+    "e_pos_only",
+]
 
 
 class Signals(NamedTuple):
@@ -100,6 +117,17 @@ class _Carry(NamedTuple):
     acc: M.Accumulator
 
 
+def initial_carry(plant: PlantParams, controller: Controller, cparams: ControllerParams, path: Any):
+    """The loop's carry before step 0: on the reference, the controller's initial state and
+    every metric's initial running state (a ``_Carry``)."""
+    dtype = jnp.result_type(plant.mass)
+    return _Carry(
+        state=initial_state(path, dtype),
+        cstate=controller.init(cparams),
+        acc=M.accumulator_init(dtype),
+    )
+
+
 def _varying(tree: Any, like: Any, floats_only: bool = False) -> Any:
     """``tree`` with the same values, but varying wherever ``like`` does (under vmap: batched
     like it); with ``floats_only``, its floating-point leaves only."""
@@ -160,7 +188,61 @@ def rollout(
     require_x64()
     n, every = grid.n_steps, grid.trace_every
     n_blocks = grid.n_kept
-    padded = n_blocks * every != n
+    loop = _loop(
+        plant,
+        controller,
+        cparams,
+        path,
+        key,
+        grid,
+        n,
+        masked=n_blocks * every != n,
+        observe=observe,
+        unroll=unroll,
+        sensor=sensor,
+        monitors=monitors,
+    )
+    ks = jnp.arange(n_blocks * every, dtype=jnp.int32).reshape(n_blocks, every)
+    # prevent_cse=False is safe inside scan (jax.checkpoint docs) and lets XLA fuse the block.
+    body = jax.checkpoint(loop.block, prevent_cse=False) if checkpoint else loop.block
+    carry, (recorded, req) = jax.lax.scan(body, loop.carry0, ks)
+    metrics = M.finalize(carry.acc, n, loop.dt)
+    if not monitors:
+        return metrics, recorded
+    # [K, trace_every] -> the N control steps' signals, for each formula's robustness
+    full = {name: v.reshape(-1)[:n] for name, v in zip(loop.needed, req)}
+    return metrics, recorded, jnp.stack([m.rho(full) for m in monitors])
+
+
+class _Loop(NamedTuple):
+    """What both loops over blocks share: the first carry, the body of one block
+    ((carry, ks [trace_every]) -> (carry, (observe(signals of ks[0]), req))), the dtype and
+    dt, and the control-rate signals the monitors read."""
+
+    carry0: _Carry
+    block: Callable
+    dtype: Any
+    dt: Any
+    needed: tuple[str, ...]
+
+
+def _loop(
+    plant: PlantParams,
+    controller: Controller,
+    cparams: ControllerParams,
+    path: Any,
+    key: Any,
+    grid: TimeGrid,
+    n: Any,
+    *,
+    masked: bool,
+    observe: Callable[[Signals], Any],
+    unroll: int | bool,
+    sensor: SensorParams | None,
+    monitors: tuple,
+) -> _Loop:
+    """The control step and its block for N = ``n`` steps (a Python int, or a run-time int32
+    of the forward program); ``masked``: steps k >= N may run, and change nothing."""
     dtype = jnp.result_type(plant.mass)
     dt = jnp.asarray(grid.dt, dtype)
     nkey = noise_key(key) if sensor is not None else None
@@ -190,7 +272,7 @@ def rollout(
         keep = status == M.STATUS_OK
         new = PlantState(*(jnp.where(keep, a, b) for a, b in zip(new, state)))
         out = _Carry(state=new, cstate=cstate, acc=acc._replace(status=status))
-        if padded:  # steps past N (only in the last block) change nothing
+        if masked:  # steps past N (only in the last block) change nothing
             active = k < n
             out = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), out, carry)
 
@@ -221,11 +303,7 @@ def rollout(
         first = jax.tree_util.tree_map(lambda x: x[0], sigs)
         return carry, (observe(first), req)
 
-    carry0 = _Carry(
-        state=initial_state(path, dtype),
-        cstate=controller.init(cparams),
-        acc=M.accumulator_init(dtype),
-    )
+    carry0 = initial_carry(plant, controller, cparams, path)
     # Under vmap a scan finds which carry leaves vary over the batch by batching its body
     # until that set stops growing: twice when the carry starts as constants, and so on
     # down the nested scans. The state, the metrics and the controller's floats vary in any
@@ -236,13 +314,112 @@ def rollout(
         acc=_varying(carry0.acc, plant.mass),
         cstate=_varying(carry0.cstate, plant.mass, floats_only=True),
     )
-    ks = jnp.arange(n_blocks * every, dtype=jnp.int32).reshape(n_blocks, every)
-    # prevent_cse=False is safe inside scan (jax.checkpoint docs) and lets XLA fuse the block.
-    body = jax.checkpoint(block, prevent_cse=False) if checkpoint else block
-    carry, (recorded, req) = jax.lax.scan(body, carry0, ks)
-    metrics = M.finalize(carry.acc, n, dt)
-    if not monitors:
-        return metrics, recorded
-    # [K, trace_every] -> the N control steps' signals, for each formula's robustness
-    full = {name: v.reshape(-1)[:n] for name, v in zip(needed, req)}
-    return metrics, recorded, jnp.stack([m.rho(full) for m in monitors])
+    return _Loop(carry0, block, dtype, dt, needed)
+
+
+class Horizon(NamedTuple):
+    """The horizon as run-time values of the forward program (:func:`rollout_segment`), so
+    that one compiled program serves every horizon (docs/model.md §5)."""
+
+    n_steps: Any  # N, int32
+    inv_n: Any  # 1 / N in the study dtype (metrics.reciprocals)
+    inv_ss: Any  # 1 / (steps in the steady-state window)
+
+
+def horizon(n_steps: int, dtype: Any) -> Horizon:
+    """The run-time :class:`Horizon` of N = ``n_steps`` control steps, as host (numpy) values,
+    in float ``dtype``."""
+    import numpy as np
+
+    return Horizon(np.int32(n_steps), *M.reciprocals(n_steps, dtype))
+
+
+def segment_blocks(trace_every: int) -> int:
+    """Blocks of ``trace_every`` control steps per call of the forward program: at least
+    :data:`SEGMENT_STEPS` control steps (one block when trace_every is longer)."""
+    return max(1, -(-SEGMENT_STEPS // trace_every))
+
+
+#: Control steps per call of the forward program (:func:`rollout_segment`), rounded up to
+#: whole blocks: a call's cost is its samples' steps plus a fixed ~0.1 ms, and its recorded
+#: signals take ``segment_blocks`` rows whatever the horizon (docs/performance.md,
+#: "One forward program for every horizon").
+SEGMENT_STEPS = 1024
+
+
+def rollout_segment(
+    plant: PlantParams,
+    controller: Controller,
+    cparams: ControllerParams,
+    path: Any,
+    key: Any,
+    carry: _Carry,
+    start: Any,
+    steps: Horizon,
+    *,
+    trace_every: int,
+    dt: float,
+    substeps: int,
+    observe: Callable[[Signals], Any] = lambda s: s,
+    unroll: int | bool = SUBSTEP_UNROLL,
+    sensor: SensorParams | None = None,
+) -> tuple[_Carry, M.Metrics, Any]:
+    """Blocks ``start`` .. ``start + segment_blocks(trace_every) - 1`` of a trajectory of
+    ``steps.n_steps`` control steps: :func:`rollout` with the horizon and the block a
+    run-time value, so that one compiled program serves every horizon; the caller runs the
+    calls in turn, each from the carry the last one returned. The arithmetic of each step is
+    :func:`rollout`'s, so the bits are too.
+
+    Args:
+        carry: the carry after block ``start - 1`` (a ``_Carry``, as the last call returned
+            it); ignored when ``start`` is 0, where the trajectory starts on the reference.
+        start: int32, the first block of this call (a multiple of ``segment_blocks``).
+        steps: the run-time horizon (:func:`horizon`).
+        trace_every, dt, substeps: the static part of the time grid.
+        observe, unroll, sensor: as for :func:`rollout` (no monitors: formulas read the whole
+            horizon's control-rate signals, so their program is compiled per horizon).
+
+    Returns:
+        (the carry after this call's last block, the metrics over the blocks run so far as if
+        they were all N steps: the trajectory's metrics after its last call, and
+        ``observe(signals)`` of this call's kept steps [segment_blocks(trace_every)], whose
+        rows past K = ceil(N / trace_every) are zeros).
+    """
+    require_x64()
+    n = steps.n_steps
+    grid = TimeGrid(n_steps=trace_every, dt=dt, substeps=substeps, trace_every=trace_every)
+    loop = _loop(
+        plant,
+        controller,
+        cparams,
+        path,
+        key,
+        grid,
+        n,
+        masked=True,
+        observe=observe,
+        unroll=unroll,
+        sensor=sensor,
+        monitors=(),
+    )
+    size = segment_blocks(trace_every)
+    first = start == 0
+    carry = jax.tree_util.tree_map(lambda a, b: jnp.where(first, a, b), loop.carry0, carry)
+    blank = Signals(*[jax.ShapeDtypeStruct((), loop.dtype)] * len(SIGNAL_NAMES))
+    out = jax.tree_util.tree_map(
+        lambda s: jnp.zeros((size, *s.shape), s.dtype), jax.eval_shape(observe, blank)
+    )
+    out = _varying(out, plant.mass)  # batched from the start, as the carry (see rollout)
+    offsets = jnp.arange(trace_every, dtype=jnp.int32)
+
+    def body(j: Any, c: tuple) -> tuple:
+        carry, out = c
+        carry, (rec, _) = loop.block(carry, j * trace_every + offsets)
+        out = jax.tree_util.tree_map(
+            lambda o, r: jax.lax.dynamic_update_index_in_dim(o, r, j - start, 0), out, rec
+        )
+        return carry, out
+
+    stop = jnp.minimum(start + size, (n + trace_every - 1) // trace_every)
+    carry, out = jax.lax.fori_loop(start, stop, body, (carry, out))
+    return carry, M.finalize(carry.acc, n, loop.dt, (steps.inv_n, steps.inv_ss)), out

@@ -73,10 +73,12 @@ def run_child(argv: list[str], cache_dir: Path) -> dict:
         "compile_s": sum(t for _, t in compiled),
         "xla_compiles": len(compiled),
         "cache_hits": len(loaded),
-        "rollout_compiles": sum(1 for name, _ in compiled if name == "batch_rollout"),
+        "rollout_compiles": sum(1 for name, _ in compiled if name in _ROLLOUTS),
     }
 
 
+#: the engine's programs: forward (one for every horizon) and horizon-static
+_ROLLOUTS = ("batch_segment", "batch_rollout")
 _COMPILED = re.compile(r"Finished XLA compilation of jit\(([^)]*)\) in ([0-9.eE+-]+) sec")
 
 

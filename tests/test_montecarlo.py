@@ -38,21 +38,30 @@ def test_chunk_size_does_not_change_any_bit(short_study):
 
 @settings(max_examples=300, deadline=None)
 @given(n=st.integers(1, 5000), n_devices=st.integers(1, 8), n_programs=st.integers(1, 4))
-def test_piece_size_is_the_cheapest_multiple_of_8(n, n_devices, n_programs):
+def test_piece_size_is_the_cheapest_bucket(n, n_devices, n_programs):
     """Against every candidate: the busiest device's calls, each its samples plus the fixed
-    cost, made as short as any multiple of 8 up to DEVICE_BATCH makes it; the largest such."""
+    cost, made as short as any of the sizes 8, 32, 64, ..., DEVICE_BATCH makes it; the
+    largest such."""
     piece = mc.piece_size(n, n_devices, n_programs)
 
     def span(b):
         calls = math.ceil(n_programs * math.ceil(n / b) / n_devices)
         return calls * (b + mc._CALL_COST)
 
-    candidates = range(8, mc.DEVICE_BATCH + 1, 8)
+    candidates = [8] + [2**i for i in range(5, 10)]
+    assert mc.piece_sizes() == tuple(reversed(candidates))
     best = min(span(b) for b in candidates)
-    assert piece % 8 == 0 and 8 <= piece <= mc.DEVICE_BATCH
-    assert piece <= 8 * math.ceil(n / 8)  # never a call of padding only
+    assert piece in candidates
+    assert piece <= min(b for b in candidates if b >= min(n, mc.DEVICE_BATCH))  # no idle call
     assert span(piece) == best
-    assert piece == max(b for b in candidates if span(b) == best and b <= 8 * math.ceil(n / 8))
+    assert piece == max(b for b in candidates if span(b) == best)
+
+
+def test_another_sample_count_of_a_small_study_keeps_its_call_size():
+    """A study of 9 to 32 samples (its chunk, and its nominal run and traces beside it) on two
+    controllers runs calls of 32, whatever its count, so its program is compiled once."""
+    assert {mc.piece_size(n, 2, 2) for n in range(9, 33)} == {32}
+    assert mc.piece_sizes(65536)[:2] == (65536, 32768) and mc.piece_sizes(65536)[-2:] == (32, 8)
 
 
 def test_a_chunk_of_every_controller_fills_the_devices_in_one_call_each():

@@ -193,13 +193,13 @@ def test_stage_times_of_many_substeps_are_counted(tmp_path, capsys, monkeypatch)
     study = {"study": {"n_samples": 16}, "time": {"horizon": 2.0, "substeps": 10**8}}
     e = budget.estimate(load_study(study))
     assert e.seconds < budget.MAX_SECONDS  # the run time alone let it through
-    # 2 devices each run one device call of 24 rows (mc.piece_size(17, 2, 2)) at once
-    assert mc.piece_size(16 + 1, 2, 2) == 24
-    assert e.memory["stage times"] == 2 * 24 * 25 * 10**8
+    # 2 devices each run one device call of 32 rows (mc.piece_size(17, 2, 2)) at once
+    assert mc.piece_size(16 + 1, 2, 2) == 32
+    assert e.memory["stage times"] == 2 * 32 * 25 * 10**8
     f = tmp_path / "s.toml"
     f.write_text("[study]\nn_samples = 16\n[time]\nhorizon = 2.0\nsubsteps = 100000000\n")
     code, err = _main(capsys, "run", f, "--out", tmp_path / "r.h5")
-    _one_line_error(code, err, "[time] substeps", "stage times: 120 GB", "--force")
+    _one_line_error(code, err, "[time] substeps", "stage times: 160 GB", "--force")
     # a study of the usual size is as it was: its stage times are a few hundred kB
     assert budget.estimate(load_study({})).memory["stage times"] < 10**6
 
