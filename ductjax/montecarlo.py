@@ -681,12 +681,14 @@ def _evaluate_many(
 def _blank_carry(engine: Prepared, controller: Controller, piece: int) -> Any:
     """Zeros in the shape of the forward program's carry for a piece of ``piece`` samples
     (its first call's carry argument, which it ignores)."""
-    cparams, one = controller_params(engine, controller), cast(engine.plant, engine.dtype)
+    cparams = controller_params(engine, controller)
+    # abstract plants: eval_shape then runs no device operation (an eager one compiles)
+    one = jax.tree_util.tree_map(lambda _: jax.ShapeDtypeStruct((1,), engine.dtype), engine.plant)
 
     def carry(p: PlantParams) -> Any:
         return initial_carry(p, controller, cparams, engine.path)
 
-    shapes = jax.eval_shape(jax.vmap(carry), jax.tree_util.tree_map(lambda x: x[None], one))
+    shapes = jax.eval_shape(jax.vmap(carry), one)
     return jax.tree_util.tree_map(lambda s: np.zeros((piece, *s.shape[1:]), s.dtype), shapes)
 
 
