@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 import ductjax
-from ductjax import config as C
-from ductjax import montecarlo as mc
-from ductjax import programs
-from ductjax.config import to_toml
+from ductjax.engine import montecarlo as mc
+from ductjax.engine import programs
+from ductjax.model import config as C
+from ductjax.model.config import to_toml
 
 #: the module names of the engine's programs in JAX's compile log and lowered text
 _FORWARD = ("batch_segment", "batch_rollout")
