@@ -94,8 +94,8 @@ class Batch:
         config: StudyConfig | mc.Prepared,
         controller: str | Controller,
         draws: dict[str, Any],
-        keys: Any,
         *,
+        keys: Any,
         n: int | None = None,
     ) -> Batch:
         """The batch of plants ``draws`` (uncertain parameter -> [size]; the others at the
@@ -135,7 +135,7 @@ class Batch:
         idx = np.concatenate([indices, np.full(size - n, indices[-1])]).astype(np.uint32)
         draws = mc.draw_samples(engine, idx)
         keys = mc.sample_keys(engine.study.seed, idx)[1]
-        return cls.of_draws(engine, controller, draws, keys, n=n)
+        return cls.of_draws(engine, controller, draws, keys=keys, n=n)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -249,7 +249,8 @@ def batch_metrics(
     device otherwise), compiled once per process for every device (:mod:`ductjax.programs`).
     """
     require_x64()
-    out = programs.run(*_call(cparams, batch, names, reduce, weights), _current_device())
+    f, tag, args, static = _call(cparams, batch, names, reduce, weights)
+    out = programs.run(f, tag, args, static=static, device=_current_device())
     n = batch.n
     if reduce is None:
         values, status = out
@@ -303,7 +304,7 @@ class Pullback:
         ct = np.zeros((self.values.shape[0], size))
         ct[:, :n] = cotangent  # the padding's metrics count for nothing
         args = (self.vjp, jnp.asarray(ct, self.values.dtype))
-        g_bar, p_bar = programs.run(_pull, "pullback", args, {}, self.device)
+        g_bar, p_bar = programs.run(_pull, "pullback", args, static={}, device=self.device)
         grads = {k: np.asarray(getattr(p_bar, k))[:n] for k in self.batch.draws}
         return gains_array(g_bar), grads
 
@@ -317,7 +318,7 @@ def batch_pullback(cparams: ControllerParams, batch: Batch, names: tuple[str, ..
     args, statics = _rollout_args(cparams, batch, names)
     device = _current_device()
     values, status, vjp = programs.run(
-        _values_and_pullback, "values-pullback", args, statics, device
+        _values_and_pullback, "values-pullback", args, static=statics, device=device
     )
     n = batch.n
     return Pullback(np.asarray(values)[:, :n], np.asarray(status)[:n], batch, vjp, device)

@@ -72,7 +72,7 @@ TABLE_METRICS = (("pos_rms", "m"), ("pos_max", "m"), ("effort", "N^2 m^2 s"), ("
 
 
 def bench_spec(
-    batch: int, horizon: float, substeps: int = 10, repeat: int = 1, scipy_trajectories: int = 2
+    batch: int, horizon: float, substeps: int = 10, *, repeat: int = 1, scipy_trajectories: int = 2
 ) -> dict[str, Any]:
     """The closed loop every peer runs, as plain values (the children get it as JSON)."""
     import dataclasses
@@ -212,6 +212,7 @@ def run_bench(
     batch: int = 1024,
     horizon: float = 10.0,
     substeps: int = 10,
+    *,
     peers: Sequence[str] | None = None,
     repeat: int = 1,
     scipy_trajectories: int = 2,
@@ -226,7 +227,9 @@ def run_bench(
     if unknown:
         raise ValueError(f"unknown peer(s) {', '.join(unknown)} (allowed: {', '.join(PEERS)})")
     order = [REFERENCE_PEER] + [p for p in PEERS if p in peers and p != REFERENCE_PEER]
-    spec = bench_spec(batch, horizon, substeps, repeat, scipy_trajectories)
+    spec = bench_spec(
+        batch, horizon, substeps, repeat=repeat, scipy_trajectories=scipy_trajectories
+    )
     steps = batch * spec["n_steps"] * spec["substeps"]
     load_before = os.getloadavg()
     results: dict[str, dict[str, Any]] = {}

@@ -88,6 +88,7 @@ def sobol_indices(
     problem: Mapping[str, Any],
     evaluate: Callable[[np.ndarray], np.ndarray],
     n_base: int,
+    *,
     seed: int,
     num_resamples: int = NUM_RESAMPLES,
 ) -> dict[str, np.ndarray]:
@@ -145,10 +146,10 @@ def evaluate_rows(
     config: Any,
     controller: str,
     names: Sequence[str],
+    *,
     rows: np.ndarray,
     fixed: Mapping[str, float] | None = None,
     progress: Progress | None = None,
-    *,
     journal: Journal | None = None,
     unit: str = "block",
 ) -> dict[str, np.ndarray]:
@@ -174,7 +175,9 @@ def evaluate_rows(
         draws = {k: block[:, j] for j, k in enumerate(names)}
         draws |= {k: np.full(len(block), v) for k, v in (fixed or {}).items()}
         keys = jax.numpy.repeat(key, len(block), axis=0)
-        m, _ = mc.evaluate(engine, controller, draws, keys, pad_to=size, observe=_no_signals)
+        m, _ = mc.evaluate(
+            engine, controller, draws, disturbance_keys=keys, pad_to=size, observe=_no_signals
+        )
         chunks.append(m)
         if journal is not None:
             journal.save(_block_unit(unit, start // size), dict(zip(METRIC_NAMES, m)))
@@ -186,8 +189,8 @@ def run_gsa(
     config: Any,
     n_base: int,
     metric: str = "pos_rms",
-    progress: Progress | None = None,
     *,
+    progress: Progress | None = None,
     journal: Journal | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Sobol indices of ``metric`` for every controller of the study; ``progress`` (silent if
@@ -213,13 +216,20 @@ def run_gsa(
             done = _committed_rows(journal, unit, len(rows), size)
             p.phase(f"{c}: Saltelli design", len(rows), "sample", done=done)
             m = evaluate_rows(
-                config, c, problem["names"], rows, fixed, p, journal=journal, unit=unit
+                config,
+                c,
+                problem["names"],
+                rows=rows,
+                fixed=fixed,
+                progress=p,
+                journal=journal,
+                unit=unit,
             )
             p.end()
             status.append(m["status"])
             return m[metric]
 
-        res = sobol_indices(problem, evaluate, n_base, config.study.seed)
+        res = sobol_indices(problem, evaluate, n_base, seed=config.study.seed)
         res["names"] = np.array(problem["names"])
         res["attrs"] = {
             "metric": metric,

@@ -29,12 +29,12 @@ def run_margins(
     config: StudyConfig,
     ctrls: tuple[str, ...],
     reqs: dict[str, float],
+    *,
     samples: dict[str, np.ndarray],
     metrics: dict[str, dict[str, np.ndarray]],
     extra: dict[str, Any],
     n_parameters: int = N_PER_PARAMETER,
     progress: Progress | None = None,
-    *,
     journal: Journal | None = None,
 ) -> tuple[dict, dict, dict, dict]:
     """The margin of each controller of ``ctrls`` for each requirement ``reqs`` (metric ->
@@ -66,7 +66,7 @@ def run_margins(
         rows[c], per[c], trees[c] = {}, {}, {}
         old = extra.get("worst_case", {}).get(c)
         for metric, limit in reqs.items():
-            mc_u = W.mc_starts(samples, W.sample_values(metrics.get(c), metric), box, n)
+            mc_u = W.mc_starts(samples, W.sample_values(metrics.get(c), metric), box, n=n)
             seeds = []
             if old is not None and old.get("attrs", {}).get("metric") == metric:
                 seeds = [np.array([old["params"]["attrs"][k] for k in box.names], float)]

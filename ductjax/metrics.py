@@ -375,6 +375,7 @@ def accumulate(
     acc: Accumulator,
     k: Any,
     e_pos: Any,
+    *,
     ephi: Any,
     ev: Any,
     ew: Any,

@@ -465,8 +465,8 @@ def evaluate(
     config: StudyConfig | Prepared,
     controller: str | Controller,
     draws: dict[str, Any],
-    disturbance_keys: Any,
     *,
+    disturbance_keys: Any,
     pad_to: int = 0,
     batch_like: int = 0,
     observe: Callable = e_pos_only,
@@ -563,7 +563,10 @@ def _evaluate_many(
         for c in controllers
     }
     programs.compile_ahead(list(requests.values()))  # the controllers' programs at once
-    exes = {c: programs.executables(*requests[c], used) for c in controllers}
+    exes = {
+        c: programs.executables(f, tag, args, static=static, devices=used)
+        for c, (f, tag, args, static) in requests.items()
+    }
 
     def device_worker(d: int) -> list[tuple[int, Any]]:
         done = []
@@ -596,7 +599,7 @@ def _run(
         engine,
         controller,
         draws,
-        disturbance_keys,
+        disturbance_keys=disturbance_keys,
         pad_to=pad_to,
         batch_like=batch_like,
         observe=_signals_and_e_pos,

@@ -84,9 +84,9 @@ def param(
     default: Any,
     section: str,
     unit: str,
+    *,
     bound: str | None,
     doc: str,
-    *,
     inf_ok: bool = False,
     static: bool = False,
 ) -> Any:
@@ -118,18 +118,22 @@ class PlantParams:
     """
 
     # [platform]
-    length: Any = param(0.30, "platform", "m", POSITIVE, "L, front axle at +L/2, rear at -L/2")
-    track: Any = param(0.23, "platform", "m", POSITIVE, "W")
-    wheel_radius: Any = param(0.05, "platform", "m", POSITIVE, "r")
-    mass: Any = param(7.823, "platform", "kg", POSITIVE, "m, total")
-    inertia: Any = param(0.19, "platform", "kg m^2", POSITIVE, "I")
-    tool_mass: Any = param(1.777, "platform", "kg", NONNEG, "m_b")
-    arm_length: Any = param(0.20, "platform", "m", NONNEG, "l_arm")
-    mu_x: Any = param(0.10, "platform", "1", NONNEG, "longitudinal rolling-resistance coefficient")
-    mu_y: Any = param(0.50, "platform", "1", NONNEG, "lateral scrubbing coefficient")
-    gravity: Any = param(9.81, "platform", "m/s^2", POSITIVE, "g")
+    length: Any = param(
+        0.30, "platform", "m", bound=POSITIVE, doc="L, front axle at +L/2, rear at -L/2"
+    )
+    track: Any = param(0.23, "platform", "m", bound=POSITIVE, doc="W")
+    wheel_radius: Any = param(0.05, "platform", "m", bound=POSITIVE, doc="r")
+    mass: Any = param(7.823, "platform", "kg", bound=POSITIVE, doc="m, total")
+    inertia: Any = param(0.19, "platform", "kg m^2", bound=POSITIVE, doc="I")
+    tool_mass: Any = param(1.777, "platform", "kg", bound=NONNEG, doc="m_b")
+    arm_length: Any = param(0.20, "platform", "m", bound=NONNEG, doc="l_arm")
+    mu_x: Any = param(
+        0.10, "platform", "1", bound=NONNEG, doc="longitudinal rolling-resistance coefficient"
+    )
+    mu_y: Any = param(0.50, "platform", "1", bound=NONNEG, doc="lateral scrubbing coefficient")
+    gravity: Any = param(9.81, "platform", "m/s^2", bound=POSITIVE, doc="g")
     friction_eps: Any = param(
-        0.01, "platform", "m/s", POSITIVE, "eps of the smoothed sign tanh(x/eps)"
+        0.01, "platform", "m/s", bound=POSITIVE, doc="eps of the smoothed sign tanh(x/eps)"
     )
     # The extensions (docs/model.md, "Extensions"). Both are static (pytree metadata, not
     # leaves): each picks a model, so jit traces only the branch in use and with the defaults
@@ -141,25 +145,29 @@ class PlantParams:
         False,
         "platform",
         "",
-        None,
-        "per-side normal loads from the moment balance",
+        bound=None,
+        doc="per-side normal loads from the moment balance",
         static=True,
     )
     tau_max: float = param(
         float("inf"),
         "platform",
         "N m",
-        POSITIVE,
-        "motor torque limit per side; inf = off",
+        bound=POSITIVE,
+        doc="motor torque limit per side; inf = off",
         inf_ok=True,
         static=True,
     )
     # [brush]
-    arm_frequency: Any = param(0.25, "brush", "Hz", NONNEG, "f_arm")
-    arm_phase: Any = param(0.0, "brush", "rad", FINITE, "psi_arm")
-    cm_offset: Any = param(0.0, "brush", "m", FINITE, "delta_0, static lateral CM offset, + left")
-    pressing_force: Any = param(20.0, "brush", "N", NONNEG, "F_p")
-    disturbance_fraction: Any = param(0.2, "brush", "1", NONNEG, "delta, d ~ U(-delta, delta) F_p")
+    arm_frequency: Any = param(0.25, "brush", "Hz", bound=NONNEG, doc="f_arm")
+    arm_phase: Any = param(0.0, "brush", "rad", bound=FINITE, doc="psi_arm")
+    cm_offset: Any = param(
+        0.0, "brush", "m", bound=FINITE, doc="delta_0, static lateral CM offset, + left"
+    )
+    pressing_force: Any = param(20.0, "brush", "N", bound=NONNEG, doc="F_p")
+    disturbance_fraction: Any = param(
+        0.2, "brush", "1", bound=NONNEG, doc="delta, d ~ U(-delta, delta) F_p"
+    )
 
 
 @_pytree
@@ -170,10 +178,10 @@ class SensorParams:
     the rollout draws no noise at all.
     """
 
-    sigma_xy: Any = param(0.0, "sensor", "m", NONNEG, "on X and Y, each")
-    sigma_phi: Any = param(0.0, "sensor", "rad", NONNEG, "on phi")
-    sigma_v: Any = param(0.0, "sensor", "m/s", NONNEG, "on v")
-    sigma_omega: Any = param(0.0, "sensor", "rad/s", NONNEG, "on omega")
+    sigma_xy: Any = param(0.0, "sensor", "m", bound=NONNEG, doc="on X and Y, each")
+    sigma_phi: Any = param(0.0, "sensor", "rad", bound=NONNEG, doc="on phi")
+    sigma_v: Any = param(0.0, "sensor", "m/s", bound=NONNEG, doc="on v")
+    sigma_omega: Any = param(0.0, "sensor", "rad/s", bound=NONNEG, doc="on omega")
 
     def is_off(self) -> bool:
         """True if every std is exactly 0 (concrete values only: decide it at the edge)."""
@@ -188,14 +196,14 @@ class Gains:
     I-PD entries of a backstepping gradient are exactly zero.
     """
 
-    k1: Any = param(9.0, "gains", "1/s", FINITE, "backstepping")
-    k2: Any = param(40.0, "gains", "1/m^2", FINITE, "backstepping")
-    k3: Any = param(0.0, "gains", "1/m", FINITE, "backstepping")
-    k4: Any = param(20.0, "gains", "1/s", FINITE, "backstepping")
-    kp: Any = param(12.0, "gains", "1/s^2", FINITE, "I-PD proportional gain")
-    Ti: Any = param(2.3, "gains", "s", POSITIVE, "I-PD integral time")
-    Td: Any = param(3.0, "gains", "s", NONNEG, "I-PD derivative time")
-    eta: Any = param(0.1, "gains", "1", NONNEG, "I-PD derivative filter ratio")
+    k1: Any = param(9.0, "gains", "1/s", bound=FINITE, doc="backstepping")
+    k2: Any = param(40.0, "gains", "1/m^2", bound=FINITE, doc="backstepping")
+    k3: Any = param(0.0, "gains", "1/m", bound=FINITE, doc="backstepping")
+    k4: Any = param(20.0, "gains", "1/s", bound=FINITE, doc="backstepping")
+    kp: Any = param(12.0, "gains", "1/s^2", bound=FINITE, doc="I-PD proportional gain")
+    Ti: Any = param(2.3, "gains", "s", bound=POSITIVE, doc="I-PD integral time")
+    Td: Any = param(3.0, "gains", "s", bound=NONNEG, doc="I-PD derivative time")
+    eta: Any = param(0.1, "gains", "1", bound=NONNEG, doc="I-PD derivative filter ratio")
 
 
 #: The gains shared by name between controllers: a controller that reads one of these names

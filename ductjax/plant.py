@@ -104,7 +104,7 @@ def normal_loads(p: PlantParams, W_R: Any, W_L: Any) -> tuple[Any, Any]:
 
 
 def resistance(
-    p: PlantParams, v: Any, omega: Any, W_R: Any, W_L: Any, load_transfer: bool = False
+    p: PlantParams, v: Any, omega: Any, *, W_R: Any, W_L: Any, load_transfer: bool = False
 ) -> Resistance:
     """Rolling resistance and resistive yaw moment at speeds (v, omega) (eqs. 2-4, 11).
 
@@ -129,7 +129,7 @@ def resistance(
     return Resistance(R_R=R_R, R_L=R_L, R_x=R_R + R_L, M_r=M_lat + W_R * R_R - W_L * R_L)
 
 
-def dynamics(p: PlantParams, s: PlantState, tau: Any, d: Any, dcm: Any) -> PlantState:
+def dynamics(p: PlantParams, s: PlantState, tau: Any, *, d: Any, dcm: Any) -> PlantState:
     """Time derivative of the state (docs/model.md §2).
 
     Args:
@@ -144,7 +144,7 @@ def dynamics(p: PlantParams, s: PlantState, tau: Any, d: Any, dcm: Any) -> Plant
     half_W = 0.5 * p.track
     W_R = half_W + dcm
     W_L = half_W - dcm
-    res = resistance(p, s.v, s.omega, W_R, W_L, p.load_transfer)
+    res = resistance(p, s.v, s.omega, W_R=W_R, W_L=W_L, load_transfer=p.load_transfer)
     inv_r = 1.0 / p.wheel_radius
     force = (tau_R + tau_L) * inv_r - res.R_x + d_R + d_L
     moment = (W_R * tau_R - W_L * tau_L) * inv_r - res.M_r + W_R * d_R - W_L * d_L
@@ -181,7 +181,7 @@ def _axpy(a: Any, x: PlantState, y: PlantState) -> PlantState:
 
 
 def rk4_step(
-    p: PlantParams, s: PlantState, tau: Any, d: Any, h: Any, dcm: tuple[Any, Any, Any]
+    p: PlantParams, s: PlantState, tau: Any, *, d: Any, h: Any, dcm: tuple[Any, Any, Any]
 ) -> PlantState:
     """One classical RK4 step of length h, tau and d held (docs/model.md §5).
 
@@ -189,10 +189,10 @@ def rk4_step(
     only, so :func:`integrate` evaluates it for all the stage times of a control period at once.
     """
     dcm0, dcm_half, dcm1 = dcm
-    k1 = dynamics(p, s, tau, d, dcm0)
-    k2 = dynamics(p, _axpy(0.5 * h, k1, s), tau, d, dcm_half)
-    k3 = dynamics(p, _axpy(0.5 * h, k2, s), tau, d, dcm_half)
-    k4 = dynamics(p, _axpy(h, k3, s), tau, d, dcm1)
+    k1 = dynamics(p, s, tau, d=d, dcm=dcm0)
+    k2 = dynamics(p, _axpy(0.5 * h, k1, s), tau, d=d, dcm=dcm_half)
+    k3 = dynamics(p, _axpy(0.5 * h, k2, s), tau, d=d, dcm=dcm_half)
+    k4 = dynamics(p, _axpy(h, k3, s), tau, d=d, dcm=dcm1)
     return PlantState(
         *(si + (h / 6.0) * (a + 2.0 * b + 2.0 * c + e) for si, a, b, c, e in zip(s, k1, k2, k3, k4))
     )
@@ -209,6 +209,7 @@ def integrate(
     p: PlantParams,
     s: PlantState,
     tau: Any,
+    *,
     d: Any,
     t0: Any,
     dt: Any,
@@ -223,7 +224,7 @@ def integrate(
     stages = (dcm[0:-1:2], dcm[1::2], dcm[2::2])
 
     def body(state, dcm_j):
-        return rk4_step(p, state, tau, d, h, dcm_j), None
+        return rk4_step(p, state, tau, d=d, h=h, dcm=dcm_j), None
 
     s, _ = jax.lax.scan(body, s, stages, unroll=unroll)
     return s

@@ -278,6 +278,7 @@ def plot_metric_ecdfs(
     values: Mapping[str, Mapping[str, np.ndarray]],
     medians: Mapping[str, Mapping[str, float]],
     units: Mapping[str, str],
+    *,
     axes: Any = None,
 ):
     """Overlaid ECDFs of each metric, one panel per metric, the medians marked.
@@ -311,6 +312,7 @@ def plot_paired_differences(
     diffs: Mapping[str, np.ndarray],
     stats: Mapping[str, Mapping[str, float]],
     units: Mapping[str, str],
+    *,
     names: tuple[str, str] = ("backstepping", "backstepping_ipd"),
     axes: Any = None,
 ):
@@ -399,6 +401,7 @@ def plot_metric_vs_parameters(
     samples: Mapping[str, np.ndarray],
     values: Mapping[str, np.ndarray],
     metric: str,
+    *,
     metric_unit: str,
     param_units: Mapping[str, str],
 ):
@@ -427,6 +430,7 @@ def plot_p_fail_vs_limit(
     curves: Mapping[str, Mapping[str, Any]],
     units: Mapping[str, str],
     confidence: float = 0.95,
+    *,
     target_p_fail: float | None = None,
     axes: Any = None,
 ):
@@ -486,6 +490,7 @@ def plot_rare_p_fail_curve(
     curves: Mapping[str, Mapping[str, Any]],
     xlabel: str,
     limit: float,
+    *,
     confidence: float = 0.95,
     floor: float = 1e-5,
     ax: Any = None,
@@ -565,7 +570,7 @@ def plot_rare_p_fail_curve(
 
 
 def plot_elasticity_tornado(
-    gain_names: Any, elasticity: np.ndarray, controller: str, metric: str, ax: Any = None
+    gain_names: Any, elasticity: np.ndarray, controller: str, *, metric: str, ax: Any = None
 ):
     """Elasticities g·∂J/∂g / J of one controller, sorted by magnitude (largest on top)."""
     fig, ax = _fig_ax(ax, figsize=(6.0, 0.45 * len(gain_names) + 1.5))
@@ -625,6 +630,7 @@ def plot_tuning_history(
     histories: Mapping[str, np.ndarray],
     metric: str = "pos_rms",
     metric_unit: str = "m",
+    *,
     ax: Any = None,
 ):
     """The tuning objective (in the tuned metric's unit) per optimiser step, per tuned
@@ -685,6 +691,7 @@ def plot_sweep(
     values: np.ndarray,
     stats: Mapping[str, Mapping[str, np.ndarray]],
     xlabel: str,
+    *,
     metric: str = "pos_rms",
     unit: str = "m",
     nominal: float | None = None,

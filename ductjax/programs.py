@@ -161,7 +161,7 @@ def _compile_first(prog: _Program, jitted: Any, tag: str, args: tuple, static: d
     return None
 
 
-def executable(jitted: Any, tag: str, args: tuple, static: dict, device: Any) -> Any:
+def executable(jitted: Any, tag: str, args: tuple, *, static: dict, device: Any) -> Any:
     """The compiled ``jitted(*args, **static)`` for ``device`` (a ``jax.stages.Compiled``;
     call it with ``args`` placed on that device). ``args`` may hold abstract values
     (``jax.ShapeDtypeStruct``) in place of arrays, to compile ahead.
@@ -187,14 +187,16 @@ def executable(jitted: Any, tag: str, args: tuple, static: dict, device: Any) ->
         return exe
 
 
-def executables(jitted: Any, tag: str, args: tuple, static: dict, devices: Sequence) -> list:
+def executables(jitted: Any, tag: str, args: tuple, *, static: dict, devices: Sequence) -> list:
     """:func:`executable` for each of ``devices``, in order."""
-    return [executable(jitted, tag, args, static, d) for d in devices]
+    return [executable(jitted, tag, args, static=static, device=d) for d in devices]
 
 
-def run(jitted: Any, tag: str, args: tuple, static: dict, device: Any) -> Any:
+def run(jitted: Any, tag: str, args: tuple, *, static: dict, device: Any) -> Any:
     """``jitted(*args, **static)`` computed on ``device`` by its :func:`executable`."""
-    return executable(jitted, tag, args, static, device)(*jax.device_put(args, device))
+    return executable(jitted, tag, args, static=static, device=device)(
+        *jax.device_put(args, device)
+    )
 
 
 def compile_ahead(requests: Sequence[tuple[Any, str, tuple, dict]]) -> None:
@@ -211,13 +213,13 @@ def compile_ahead(requests: Sequence[tuple[Any, str, tuple, dict]]) -> None:
     pending = list(todo.values())
     devices = jax.local_devices()
     if len(pending) <= 1 or len(devices) == 1:
-        for r in pending:
-            executable(*r, devices[0])
+        for f, tag, args, static in pending:
+            executable(f, tag, args, static=static, device=devices[0])
         return
 
     def work(i: int) -> None:
-        for r in pending[i :: len(devices)]:
-            executable(*r, devices[i])
+        for f, tag, args, static in pending[i :: len(devices)]:
+            executable(f, tag, args, static=static, device=devices[i])
 
     with ThreadPoolExecutor(max_workers=len(devices)) as pool:
         list(pool.map(work, range(min(len(devices), len(pending)))))

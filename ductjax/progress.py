@@ -83,7 +83,7 @@ class Progress:
 
     # -- phases ----------------------------------------------------------------------------
 
-    def phase(self, name: str, total: int | None, unit: str = "step", done: int = 0) -> None:
+    def phase(self, name: str, total: int | None, unit: str = "step", *, done: int = 0) -> None:
         """Start phase ``name`` of ``total`` ``unit``s (None: unknown), ``done`` of them
         already done (a resumed phase); the phase before it ends."""
         self.end()

@@ -21,7 +21,7 @@ from ductjax.config import StudyConfig
 __all__ = ["sobol_points", "sobol_draws", "replicate_interval"]
 
 
-def sobol_points(seed: int, replicates: int, dim: int, indices: np.ndarray) -> np.ndarray:
+def sobol_points(seed: int, replicates: int, dim: int, *, indices: np.ndarray) -> np.ndarray:
     """The points u [n, dim] in (0, 1) of samples ``indices`` [n]."""
     indices = np.asarray(indices, np.int64)
     out = np.empty((len(indices), dim))
@@ -46,12 +46,14 @@ def sobol_draws(config: StudyConfig, indices: np.ndarray) -> dict[str, np.ndarra
     normal (mean, std) -> mean + std Φ⁻¹(u), truncated normal by the inverse CDF of its random
     draws (docs/model.md §8)."""
     unc = config.uncertainty
-    u = sobol_points(config.study.seed, config.study.qmc_replicates, max(len(unc), 1), indices)
+    u = sobol_points(
+        config.study.seed, config.study.qmc_replicates, max(len(unc), 1), indices=indices
+    )
     return {p.name: p.dist.from_unit(u[:, j]) for j, p in enumerate(unc)}
 
 
 def replicate_interval(
-    values: np.ndarray, ok: np.ndarray, replicates: int, stat: Any, confidence: float = 0.95
+    values: np.ndarray, ok: np.ndarray, replicates: int, *, stat: Any, confidence: float = 0.95
 ) -> tuple[float, float, float]:
     """(estimate, lo, hi) of a statistic from the R replicates: the mean of the replicates'
     ``stat`` (over their ok samples) ± t_{R−1} · sd / √R (Student t on R independent

@@ -395,7 +395,7 @@ def study_limit_state(config: StudyConfig, controller: str) -> LimitState:
             engine,
             controller,
             to_physical(config, z),
-            dist_keys,
+            disturbance_keys=dist_keys,
             pad_to=pad,
             observe=_nothing,
             monitors=engine.monitors,

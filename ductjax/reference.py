@@ -348,7 +348,7 @@ class DuctRoute:
         j = jnp.clip(jnp.searchsorted(starts, self.speed * t, side="right") - 1, 0, len(signs) - 1)
         return jnp.asarray(signs)[j] != 0
 
-    def lateral_offset(self, x: Any, y: Any, t: Any, iterations: int = 3) -> Any:
+    def lateral_offset(self, x: Any, y: Any, t: Any, *, iterations: int = 3) -> Any:
         """Signed distance [m] of the point (x, y) from the centre line, left of it positive:
         (p - c(tau*)) . n(tau*), with c(tau*) the centre line's closest point and n its left
         normal. tau* is the best of :data:`PROJECTION_CANDIDATES` times around the

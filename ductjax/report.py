@@ -177,7 +177,7 @@ def _figure_html(spec: FigureSpec, path: Path, fmt: str) -> str:
 
 
 def write_figures_and_page(
-    results, out_dir: str | os.PathLike, fmt: str = "png", processes: int | None = None
+    results, out_dir: str | os.PathLike, fmt: str = "png", *, processes: int | None = None
 ) -> tuple[Path, list[Path]]:
     """Draw every figure of ``results`` (a :class:`~ductjax.store.Results` or a file path)
     into ``out_dir`` as ``fmt`` and write ``report.html`` there; returns (page, figures).
@@ -197,7 +197,7 @@ def write_figures_and_page(
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         specs = report_figures(results)
-        written = list(zip(specs, save_figures(specs, out_dir, fmt, processes)))
+        written = list(zip(specs, save_figures(specs, out_dir, fmt, processes=processes)))
         page = out_dir / "report.html"
         remove_stale_temporaries(page)  # of reports killed before they were renamed
         with replacing(page) as tmp:
@@ -208,7 +208,7 @@ def write_figures_and_page(
 
 
 def save_figures(
-    specs: list[FigureSpec], out_dir: Path, fmt: str, processes: int | None = None
+    specs: list[FigureSpec], out_dir: Path, fmt: str, *, processes: int | None = None
 ) -> list[Path]:
     """Draw each figure into ``out_dir/<name>.<fmt>`` (:func:`draw_in_processes`); their paths."""
     from ductjax.plots import save_figure
@@ -366,7 +366,7 @@ def report_is_current(path: str | os.PathLike, out_dir: str | os.PathLike | None
 
 
 def write_report(
-    results, out_dir: str | os.PathLike, fmt: str = "png", processes: int | None = None
+    results, out_dir: str | os.PathLike, fmt: str = "png", *, processes: int | None = None
 ) -> Path:
     """Write every figure the results support and ``report.html`` into ``out_dir``.
 
@@ -384,7 +384,7 @@ def write_report(
         StudyError: a bad format, an unreadable results file (:class:`ResultsError`) or an
             output directory that cannot be written.
     """
-    return write_figures_and_page(results, out_dir, fmt, processes)[0]
+    return write_figures_and_page(results, out_dir, fmt, processes=processes)[0]
 
 
 _save_figures = save_figures  # the name tests and older callers use

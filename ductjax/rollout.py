@@ -170,13 +170,23 @@ def rollout(
         t = k.astype(dtype) * dt
         ref = path.sample(t)
         state = carry.state
-        obs = measure(sensor, state, nkey, k)
+        obs = measure(sensor, state, nkey, k=k)
         e = tracking_error(state, ref)
         tau_cmd, cstate, info = controller.step(carry.cstate, obs, ref, cparams)
         tau = saturate(plant, tau_cmd)
         e_pos = M.safe_sqrt(e.ex * e.ex + e.ey * e.ey)
         ev, ew = info.vc1 - state.v, info.vc2 - state.omega
-        acc = M.accumulate(carry.acc, k, e_pos, e.ephi, ev, ew, tau, n, at_limit(plant, tau_cmd))
+        acc = M.accumulate(
+            carry.acc,
+            k,
+            e_pos,
+            ephi=e.ephi,
+            ev=ev,
+            ew=ew,
+            tau=tau,
+            n_steps=n,
+            saturated=at_limit(plant, tau_cmd),
+        )
 
         status = jnp.where(
             (acc.status == M.STATUS_OK) & (e_pos > M.DIVERGENCE_LIMIT),
@@ -184,7 +194,7 @@ def rollout(
             acc.status,
         )
         d = brush_force(plant, key, k)
-        new = integrate(plant, state, tau, d, t, dt, grid.substeps, unroll)
+        new = integrate(plant, state, tau, d=d, t0=t, dt=dt, substeps=grid.substeps, unroll=unroll)
         finite = jnp.all(jnp.stack([jnp.isfinite(x) for x in new]))
         status = jnp.where((status == M.STATUS_OK) & ~finite, jnp.int8(M.STATUS_NONFINITE), status)
         keep = status == M.STATUS_OK

@@ -48,7 +48,7 @@ def sensor_noise(sensor: SensorParams, nkey: Any, k: Any) -> PlantState:
     )
 
 
-def measure(sensor: SensorParams | None, s: PlantState, nkey: Any, k: Any) -> PlantState:
+def measure(sensor: SensorParams | None, s: PlantState, nkey: Any, *, k: Any) -> PlantState:
     """The controller's observation of the true state s at control step k; s itself if ``sensor``
     is None (noise off, decided statically)."""
     if sensor is None:

@@ -14,7 +14,7 @@ N_BOOT = 2000
 
 
 def bootstrap_mean_ci(
-    x: np.ndarray, rng: np.random.Generator, n_boot: int = N_BOOT, level: float = 0.95
+    x: np.ndarray, rng: np.random.Generator, n_boot: int = N_BOOT, *, level: float = 0.95
 ) -> tuple[float, float]:
     """Percentile bootstrap CI of the mean of ``x`` [n]; (nan, nan) for an empty ``x``."""
     x = np.asarray(x, np.float64)
@@ -53,7 +53,7 @@ def summarize(x: np.ndarray, ok: np.ndarray, rng: np.random.Generator) -> dict[s
 
 
 def paired_difference(
-    a: np.ndarray, b: np.ndarray, ok: np.ndarray, rng: np.random.Generator
+    a: np.ndarray, b: np.ndarray, ok: np.ndarray, *, rng: np.random.Generator
 ) -> dict[str, Any]:
     """Statistics of a - b per sample over the samples where ``ok`` (both controllers ok).
 

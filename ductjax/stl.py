@@ -568,8 +568,8 @@ def compile(
     formula: str,
     dt: float,
     n_steps: int,
-    signals_known: Mapping[str, str],
     *,
+    signals_known: Mapping[str, str],
     name: str | None = None,
 ) -> Monitor:
     """Parse and check ``formula`` for a rollout of ``n_steps`` control steps of period

@@ -97,7 +97,9 @@ def simulate(
         if same:
             store.replace_nominal(out, nominal)
         else:
-            store.write_file(out, config, store.provenance(time.perf_counter() - t0), nominal)
+            store.write_file(
+                out, config, store.provenance(time.perf_counter() - t0), nominal=nominal
+            )
     return out, nominal
 
 
@@ -151,7 +153,7 @@ def summarize_metrics(
         ok = (a["status"] == STATUS_OK) & (b["status"] == STATUS_OK)
         for m in summarised:
             rng = np.random.default_rng(_paired_seed(seed, M.stream(m), k))
-            jobs["paired", c, m] = partial(stats.paired_difference, a[m], b[m], ok, rng)
+            jobs["paired", c, m] = partial(stats.paired_difference, a[m], b[m], ok, rng=rng)
     # Each statistic draws from a generator of its own, so computing them side by side gives
     # the same bits; numpy drops the GIL in the resampling, the bulk of the work (a
     # 10,000-sample study: 4.6 s in one thread, 2.4 s in two).
@@ -184,8 +186,8 @@ def _qmc_intervals(config: StudyConfig, metrics: Mapping, summary: dict) -> None
     for c, ms in metrics.items():
         ok = ms["status"] == STATUS_OK
         for m in M.names(kind=M.VALUE):
-            _, lo, hi = replicate_interval(ms[m], ok, R, np.mean)
-            _, plo, phi = replicate_interval(ms[m], ok, R, lambda v: np.quantile(v, 0.95))
+            _, lo, hi = replicate_interval(ms[m], ok, R, stat=np.mean)
+            _, plo, phi = replicate_interval(ms[m], ok, R, stat=lambda v: np.quantile(v, 0.95))
             summary[c][m] |= {
                 "ci95_lo": lo,
                 "ci95_hi": hi,
@@ -307,7 +309,7 @@ def _carried(
     """(the file to keep groups from, the line that names what is dropped) when
     ``--overwrite`` replaces ``out``: its analysis groups are kept when their inputs, the
     fingerprint, ``/samples`` and ``/metrics``, are bit for bit unchanged; otherwise dropped."""
-    if store.inputs_unchanged(out, config, samples, metrics):
+    if store.inputs_unchanged(out, config, samples, metrics=metrics):
         return out, ""
     dropped = store.analysis_groups(out)
     if not dropped:
@@ -403,8 +405,10 @@ def _run_study(
                     start,
                     stop,
                     mc.draw_samples(engine, np.arange(start, stop)),
-                    {c: m for c, (m, _) in results.items()},
-                    {c: e for c, (_, e) in results.items()} if config.study.store_errors else None,
+                    metrics={c: m for c, (m, _) in results.items()},
+                    errors={c: e for c, (_, e) in results.items()}
+                    if config.study.store_errors
+                    else None,
                     seconds=time.perf_counter() - t0,
                 )
                 if side is not None:
@@ -451,7 +455,7 @@ def _run_study(
         config,
         store.provenance(partial.elapsed()),
         summary,
-        paired,
+        paired=paired,
         groups=verdict_groups(config, metrics),
         keep=keep,
         root_attrs=root,
@@ -532,7 +536,9 @@ def stop_check(
             if config.study.sampling == "sobol":  # /summary's interval: over the scrambles
                 from ductjax.qmc import replicate_interval
 
-                _, lo, hi = replicate_interval(values, ok, config.study.qmc_replicates, np.mean)
+                _, lo, hi = replicate_interval(
+                    values, ok, config.study.qmc_replicates, stat=np.mean
+                )
             else:
                 s = stats.summarize(values, ok, np.random.default_rng([seed, ci, mi]))
                 lo, hi = s["ci95_lo"], s["ci95_hi"]
@@ -573,8 +579,8 @@ def verdict_groups(
         metrics,
         config.controller_names,
         req.limits,
-        req.confidence,
-        req.target_p_fail,
+        confidence=req.confidence,
+        eps=req.target_p_fail,
         formulas=req.formulas,
     )
     return {"requirements": tree}

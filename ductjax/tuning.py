@@ -152,7 +152,9 @@ def _heldout_stats(
     ok_a, ok_b = sa == STATUS_OK, sb == STATUS_OK
     ia = stats.summarize(a, ok_a, np.random.default_rng([seed, HELDOUT_STREAM, 0]))
     ib = stats.summarize(b, ok_b, np.random.default_rng([seed, HELDOUT_STREAM, 1]))
-    d = stats.paired_difference(a, b, ok_a & ok_b, np.random.default_rng([seed, HELDOUT_STREAM, 2]))
+    d = stats.paired_difference(
+        a, b, ok_a & ok_b, rng=np.random.default_rng([seed, HELDOUT_STREAM, 2])
+    )
     return {
         "heldout_J_initial": ia["mean"],
         "heldout_J_initial_ci95_lo": ia["ci95_lo"],

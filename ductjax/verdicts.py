@@ -145,7 +145,7 @@ def n_zero_fail(confidence: float, eps: float) -> int:
     return int(n)
 
 
-def n_more(k: int, n: int, confidence: float, eps: float) -> int:
+def n_more(k: int, n: int, confidence: float, *, eps: float) -> int:
     """How many more samples would certify p_fail < eps if failures kept coming at the
     observed rate p̂ = k/n: the smallest N >= n with upper_bound(p̂·N, N) < eps, minus n
     (the projected failure count p̂·N is left fractional: the beta quantile is smooth in it,
@@ -191,7 +191,7 @@ def _worst(margin: np.ndarray, n_worst: int = N_WORST) -> np.ndarray:
 
 
 def requirement_verdict(
-    margin: np.ndarray, limit: float, confidence: float, eps: float
+    margin: np.ndarray, limit: float, confidence: float, *, eps: float
 ) -> dict[str, Any]:
     """The verdict of one controller on one requirement.
 
@@ -224,7 +224,7 @@ def requirement_verdict(
             "target_p_fail": float(eps),
             "n_zero_fail": n_zero_fail(confidence, eps),
             "certified": bool(ub < eps),
-            "n_more": n_more(k, n, confidence, eps),
+            "n_more": n_more(k, n, confidence, eps=eps),
         },
         "worst_samples": worst,
         "worst_margins": margin[worst].astype(np.float64),
@@ -235,6 +235,7 @@ def requirements_tree(
     metrics: Mapping[str, Mapping[str, np.ndarray]],
     controllers: Sequence[str],
     limits: Limits,
+    *,
     confidence: float,
     eps: float,
     formulas: Formulas = (),
@@ -273,7 +274,7 @@ def requirements_tree(
     for c in controllers:
         mg = margins(metrics[c], limits, formulas)
         fails[c] = {r: mg[r] > 0 for r in names}
-        tree[c] = {r: requirement_verdict(mg[r], limit_of[r], confidence, eps) for r in names}
+        tree[c] = {r: requirement_verdict(mg[r], limit_of[r], confidence, eps=eps) for r in names}
         for name, text in formulas:
             tree[c][name]["attrs"]["formula"] = text
             tree[c][name]["rho"] = np.asarray(metrics[c][RHO_PREFIX + name], np.float64)
@@ -305,6 +306,7 @@ def exceedance_curves(
     metrics: Mapping[str, Mapping[str, np.ndarray]],
     limits: Limits,
     confidence: float,
+    *,
     n_points: int = 200,
 ) -> dict[str, dict[str, dict[str, np.ndarray]]]:
     """P(metric > x) against x, per requirement metric and controller, with its exact

@@ -251,7 +251,7 @@ def _draws(box: Box, x: np.ndarray, r: int) -> dict[str, np.ndarray]:
 
 
 def forward_values(
-    config: StudyConfig, controller: str, box: Box, x: np.ndarray, metric: str
+    config: StudyConfig, controller: str, box: Box, *, x: np.ndarray, metric: str
 ) -> np.ndarray:
     """f of candidates x [S, d] with the forward Monte Carlo engine: max over the R shared
     disturbance draws of the metric, float64 [S]. A run that is not ok or not finite counts
@@ -262,7 +262,7 @@ def forward_values(
         mc.prepare(config),
         controller,
         _draws(box, x, r),
-        jnp.tile(keys, len(x)),
+        disturbance_keys=jnp.tile(keys, len(x)),
         pad_to=config.worst_case.n_starts * r,
     )  # one compiled shape
     values = worst_values(getattr(m, metric), m.status).reshape(len(x), r)
@@ -281,7 +281,7 @@ def _max_over_draws(values: Any, status: Any, theta: Any) -> Any:
 
 
 def objective_and_grad(
-    config: StudyConfig, controller: str, box: Box, u: np.ndarray, metric: str
+    config: StudyConfig, controller: str, box: Box, *, u: np.ndarray, metric: str
 ) -> tuple[np.ndarray, np.ndarray]:
     """f and df/du of candidates u [S, d] with the gradient engine.
 
@@ -298,7 +298,7 @@ def objective_and_grad(
     x = box.to_x(np.concatenate([u, np.repeat(u[-1:], size - s, axis=0)]))
     draws = _draws(box, x, r)
     engine = mc.prepare(config)
-    batch = ad.Batch.of_draws(engine, controller, draws, jnp.tile(keys, size))
+    batch = ad.Batch.of_draws(engine, controller, draws, keys=jnp.tile(keys, size))
     out = ad.batch_metrics(
         ad.controller_params(engine, controller),
         batch,
@@ -428,7 +428,7 @@ def search(
     p = silent(progress)
     p.phase(label, steps, "step", done=k0)
     for k in range(k0, steps):
-        f, g = objective_and_grad(config, controller, box, u, metric)
+        f, g = objective_and_grad(config, controller, box, u=u, metric=metric)
         history[k] = f
         better = f > best_f
         best_f = np.where(better, f, best_f)
@@ -454,7 +454,7 @@ def search(
             )
     p.end()
     xs = box.to_x(best_u)
-    fwd = forward_values(config, controller, box, xs, metric)
+    fwd = forward_values(config, controller, box, x=xs, metric=metric)
     i = int(np.argmax(fwd))
     wc = WorstCase(
         controller=controller,
@@ -475,7 +475,7 @@ def search(
 
 
 def mc_starts(
-    samples: dict[str, np.ndarray] | None, values: np.ndarray | None, box: Box, n: int
+    samples: dict[str, np.ndarray] | None, values: np.ndarray | None, box: Box, *, n: int
 ) -> np.ndarray:
     """Box coordinates [<= n, d] of the n worst Monte Carlo samples (largest ``values`` [N]
     first: pass :func:`sample_values`, whose failed samples are +inf; NaN counts as +inf
@@ -654,7 +654,7 @@ def margin(
     if saved is not None:
         nominal = saved["value"]
     else:
-        nominal = forward_values(config, controller, box, box.nominal[None], metric)[0]
+        nominal = forward_values(config, controller, box, x=box.nominal[None], metric=metric)[0]
         if journal is not None:
             journal.save(f"{unit}.nominal", {"value": nominal})
     n_sim += config.worst_case.n_disturbances
@@ -718,7 +718,9 @@ def worst_case_signals(
     key, engine = disturbance_keys(config)[:1], mc.prepare(config)
     out = {}
     for c, wc in results.items():
-        _, sig = mc.evaluate(engine, c, _draws(wc.box, wc.x[None], 1), key, observe=mc._signals)
+        _, sig = mc.evaluate(
+            engine, c, _draws(wc.box, wc.x[None], 1), disturbance_keys=key, observe=mc._signals
+        )
         out[c] = {k: np.asarray(v[0]) for k, v in zip(mc.SIGNAL_NAMES, sig)}
     return out
 
@@ -727,6 +729,7 @@ def worst_case_tree(
     wc: WorstCase,
     mc_max: float,
     cross: dict[str, float],
+    *,
     signals: dict[str, np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """The ``/worst_case/<controller>/`` group for :func:`ductjax.store.write_group`;
@@ -757,10 +760,10 @@ def run_worst_case(
     config: StudyConfig,
     ctrls: Sequence[str],
     metric: str,
+    *,
     samples: Any,
     metrics: Any,
     progress: Progress | None = None,
-    *,
     journal: Journal | None = None,
 ) -> tuple[dict[str, WorstCase], dict[str, dict[str, float]]]:
     """Search each controller of ``ctrls``, then evaluate every study controller at every
@@ -773,7 +776,7 @@ def run_worst_case(
     results = {}
     for c in ctrls:
         values = sample_values(metrics.get(c), metric)
-        mc_u = mc_starts(samples, values, box, config.worst_case.n_starts)
+        mc_u = mc_starts(samples, values, box, n=config.worst_case.n_starts)
         results[c] = worst_case(
             config, c, metric, mc_u=mc_u, box=box, progress=progress, journal=journal
         )
@@ -787,7 +790,9 @@ def run_worst_case(
         cross[c] = {}
         for w, wc in results.items():
             cross[c][w] = (
-                wc.value if c == w else float(forward_values(config, c, box, wc.x[None], metric)[0])
+                wc.value
+                if c == w
+                else float(forward_values(config, c, box, x=wc.x[None], metric=metric)[0])
             )
         if journal is not None:
             journal.save(row, {"values": np.array([cross[c][w] for w in results])})

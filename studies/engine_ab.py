@@ -96,7 +96,7 @@ def _integrate_xy_complex(p, s, tau, d, t0, dt, substeps, unroll=SUBSTEP_UNROLL)
     def body(carry, dcm_j):
         z, phi, v, omega = carry
         state = PlantState(X=jnp.real(z), Y=jnp.imag(z), phi=phi, v=v, omega=omega)
-        new = rk4_step(p, state, tau, d, h, dcm_j)
+        new = rk4_step(p, state, tau, d=d, h=h, dcm=dcm_j)
         return (jax.lax.complex(new.X, new.Y), new.phi, new.v, new.omega), None
 
     carry = (jax.lax.complex(s.X, s.Y), s.phi, s.v, s.omega)

@@ -41,10 +41,10 @@ sizes = [(256, 256), (512, 512), (1000, 1024), (8000, 8192)]
 for n_r, n_s in [(a, b) for a, b in sizes if a <= len(rnd["pos_rms"]) and b <= len(sob["pos_rms"])]:
     vr, vs = rnd["pos_rms"][:n_r], sob["pos_rms"][:n_s]
     okr, oks = rnd["status"][:n_r] == 0, sob["status"][:n_s] == 0
-    wr = [boot(vr[okr], np.mean), np.ptp(replicate_interval(vr, okr, 8, np.mean)[1:])]
-    ws = np.ptp(replicate_interval(vs, oks, 8, np.mean)[1:])
-    pr = [boot(vr[okr], p95), np.ptp(replicate_interval(vr, okr, 8, p95)[1:])]
-    ps = np.ptp(replicate_interval(vs, oks, 8, p95)[1:])
+    wr = [boot(vr[okr], np.mean), np.ptp(replicate_interval(vr, okr, 8, stat=np.mean)[1:])]
+    ws = np.ptp(replicate_interval(vs, oks, 8, stat=np.mean)[1:])
+    pr = [boot(vr[okr], p95), np.ptp(replicate_interval(vr, okr, 8, stat=p95)[1:])]
+    ps = np.ptp(replicate_interval(vs, oks, 8, stat=p95)[1:])
     print(
         f"{n_r}/{n_s} | {wr[0] * 1e3:.3f} / {wr[1] * 1e3:.3f} mm | {ws * 1e3:.3f} mm | {ws / wr[1]:.2f} (vs bootstrap {ws / wr[0]:.2f}) | {pr[0] * 1e3:.2f} / {pr[1] * 1e3:.2f} mm | {ps * 1e3:.2f} mm | {ps / pr[1]:.2f} (vs bootstrap {ps / pr[0]:.2f})"
     )

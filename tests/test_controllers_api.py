@@ -110,7 +110,10 @@ def test_a_clone_loaded_as_module_attribute_gives_the_builtin_metrics_bitwise(tm
 def test_a_clone_has_the_builtin_gradient_bitwise_and_own_gains_get_one(tmp_path):
     mod = _module(tmp_path)
     cfg = load_study(_study(tmp_path, ["backstepping", f"{mod}:CLONE", f"{mod}:SCALED"], n=3))
-    out = {c: S.mean_and_grad(cfg, c, cfg.gains_of(c), 3, "pos_rms") for c in cfg.controller_names}
+    out = {
+        c: S.mean_and_grad(cfg, c, cfg.gains_of(c), n=3, metric="pos_rms")
+        for c in cfg.controller_names
+    }
     J, grad, n_ok, params = out["backstepping"]
     assert n_ok == 3 and np.all(grad != 0)
     J2, grad2, _, params2 = out["my_bs"]
@@ -125,7 +128,9 @@ def test_a_clone_has_the_builtin_gradient_bitwise_and_own_gains_get_one(tmp_path
     h = 1e-5
     g = cfg.gains_of("scaled_bs")
     jp, jm = (
-        S.mean_metric(cfg, "scaled_bs", g.replace([*g.values()[:4], 1.0 + s]), 3, "pos_rms")
+        S.mean_metric(
+            cfg, "scaled_bs", g.replace([*g.values()[:4], 1.0 + s]), n=3, metric="pos_rms"
+        )
         for s in (h, -h)
     )
     assert grad3[4] != 0 and abs((jp - jm) / (2 * h) - grad3[4]) < 1e-4 * abs(grad3[4])
@@ -263,7 +268,7 @@ def test_paired_win_rate_counts_ties_as_no_win():
     a = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
     b = np.array([1.0, 1.0, 3.0, 5.0, 4.0])  # d = a - b = 0, 1, 0, -1, 1
     ok = np.array([True, True, True, True, False])
-    p = stats.paired_difference(a, b, ok, np.random.default_rng(0))
+    p = stats.paired_difference(a, b, ok, rng=np.random.default_rng(0))
     assert p["n_ok"] == 4 and p["win_rate"] == 0.25 and p["mean"] == 0.0
 
 
@@ -286,7 +291,7 @@ def test_every_controller_is_compared_with_the_first_on_the_old_streams():
         metrics["backstepping"]["pos_rms"],
         metrics["backstepping_ipd"]["pos_rms"],
         ok,
-        np.random.default_rng([5, 99, mi]),
+        rng=np.random.default_rng([5, 99, mi]),
     )
     assert p == want
 
@@ -322,6 +327,6 @@ def test_every_summary_cell_is_its_own_stream_whatever_the_threads(monkeypatch):
             metrics["backstepping"][m],
             metrics["backstepping_ipd"][m],
             ok,
-            np.random.default_rng([7, 99, mi]),
+            rng=np.random.default_rng([7, 99, mi]),
         )
         assert paired["backstepping_ipd"][m] == want, m

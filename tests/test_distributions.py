@@ -117,7 +117,7 @@ def test_random_and_sobol_draws_are_bitwise_their_formulas():
     sobol = load_study({"study": {"seed": seed, "sampling": "sobol"}, "uncertainty": ALL})
     got = qmc.sobol_draws(sobol, np.arange(n))
     names = sorted(ALL, key=STREAM_ORDER.index)  # the points' columns: the canonical order
-    u = qmc.sobol_points(seed, sobol.study.qmc_replicates, len(names), np.arange(n))
+    u = qmc.sobol_points(seed, sobol.study.qmc_replicates, len(names), indices=np.arange(n))
     for j, name in enumerate(names):
         ((kind, numbers),) = ALL[name].items()
         x = special.ndtri(u[:, j]) if kind == "normal" else u[:, j]

@@ -42,8 +42,8 @@ def test_load_transfer_without_cm_shift_changes_nothing():
         normal_loads(p, half_W, half_W), [0.5 * 7.823 * 9.81] * 2, rtol=1e-15
     )
     for v, w in [(0.1, 0.0), (0.05, 0.3), (-0.02, -1.0), (0.0, 0.004)]:
-        on = resistance(p, v, w, half_W, half_W, load_transfer=True)
-        off = resistance(p, v, w, half_W, half_W)
+        on = resistance(p, v, w, W_R=half_W, W_L=half_W, load_transfer=True)
+        off = resistance(p, v, w, W_R=half_W, W_L=half_W)
         np.testing.assert_allclose(on, off, rtol=1e-15, atol=1e-15)
 
 
@@ -55,8 +55,8 @@ def test_load_transfer_without_cm_shift_gives_the_same_trajectory():
     on = dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, load_transfer=True))
     _, keys = mc.sample_keys(0, np.array([0]))
     for c in sorted(CONTROLLERS):
-        m_off, _ = mc.evaluate(cfg, c, {}, keys)
-        m_on, _ = mc.evaluate(on, c, {}, keys)
+        m_off, _ = mc.evaluate(cfg, c, {}, disturbance_keys=keys)
+        m_on, _ = mc.evaluate(on, c, {}, disturbance_keys=keys)
         for name, a, b in zip(METRIC_NAMES, m_off, m_on):
             np.testing.assert_allclose(b, a, rtol=1e-12, err_msg=name)
 
@@ -69,16 +69,16 @@ def test_shifted_loads_and_resistances_match_hand_values():
     np.testing.assert_allclose(normal_loads(p, W_R, W_L), (32.0, 48.0), rtol=1e-14)
 
     # Straight ahead (v = 1, omega = 0): both sides roll forwards, M_lat = 0.
-    r = resistance(p, 1.0, 0.0, W_R, W_L, load_transfer=True)
+    r = resistance(p, 1.0, 0.0, W_R=W_R, W_L=W_L, load_transfer=True)
     np.testing.assert_allclose((r.R_R, r.R_L, r.R_x), (3.2, 4.8, 8.0), rtol=1e-14)
     # M_r = W_R R_R - W_L R_L = 0.12 * 3.2 - 0.08 * 4.8 = 0: the loads balance the lever arms.
     assert abs(float(r.M_r)) < 1e-15
     # Without load transfer (4 N each side) the same shift gives 0.04 * 4 = 0.16 N m.
-    r0 = resistance(p, 1.0, 0.0, W_R, W_L)
+    r0 = resistance(p, 1.0, 0.0, W_R=W_R, W_L=W_L)
     np.testing.assert_allclose((r0.R_R, r0.R_L, r0.M_r), (4.0, 4.0, 0.16), rtol=1e-14)
 
     # Turning on the spot (v = 0, omega = 1): v_R = +0.12, v_L = -0.08.
-    r = resistance(p, 0.0, 1.0, W_R, W_L, load_transfer=True)
+    r = resistance(p, 0.0, 1.0, W_R=W_R, W_L=W_L, load_transfer=True)
     m_lat = 0.5 * 80.0 * 0.15  # mu_y m g L/2, unchanged by a lateral shift
     np.testing.assert_allclose(
         (r.R_R, r.R_L, r.R_x, r.M_r),
@@ -92,8 +92,8 @@ def test_the_plant_uses_load_transfer_and_the_controller_does_not():
     p_off = cast(PlantParams(**HAND, inertia=0.5), F64)
     s = PlantState(X=0.0, Y=0.0, phi=0.0, v=1.0, omega=0.0)
     zero = jnp.zeros(2)
-    on = dynamics(p_on, s, zero, zero, 0.02)
-    off = dynamics(p_off, s, zero, zero, 0.02)
+    on = dynamics(p_on, s, zero, d=zero, dcm=0.02)
+    off = dynamics(p_off, s, zero, d=zero, dcm=0.02)
     np.testing.assert_allclose((on.v, on.omega), (-1.0, 0.0), atol=1e-14)  # -R_x / m, -M_r / I
     np.testing.assert_allclose((off.v, off.omega), (-1.0, -0.16 / 0.5), rtol=1e-14)
     # The controller's nominal model keeps m g / 2 a side, bit for bit.
@@ -166,7 +166,13 @@ def test_plant_sees_the_applied_torque_the_true_state_and_the_same_brush_forces(
         s_k = PlantState(*(x[k] for x in state))
         tau = jnp.array([sig.tau_R[k], sig.tau_L[k]])
         nxt = integrate(
-            plant, s_k, tau, brush_force(plant, key, k), sig.t[k], grid.dt, grid.substeps
+            plant,
+            s_k,
+            tau,
+            d=brush_force(plant, key, k),
+            t0=sig.t[k],
+            dt=grid.dt,
+            substeps=grid.substeps,
         )
         np.testing.assert_allclose(nxt, [x[k + 1] for x in state], rtol=1e-12, atol=1e-14)
 

@@ -165,7 +165,7 @@ def test_the_bootstrap_half_widths_repeat_with_the_default_seed_0():
     def f(x):
         return x[:, 0] + 0.3 * x[:, 1] ** 2
 
-    runs = [sobol_indices(problem, f, 16, 0) for _ in range(2)]
+    runs = [sobol_indices(problem, f, 16, seed=0) for _ in range(2)]
     for k in ("S1_conf", "ST_conf"):
         assert np.array_equal(runs[0][k], runs[1][k]), k
     assert bootstrap_seed(0) != 0 and bootstrap_seed(0) != bootstrap_seed(1)

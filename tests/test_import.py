@@ -97,7 +97,7 @@ calls = {
     "simulate": lambda: ductjax.simulate(cfg, tmp / "a.h5"),
     "run_study": lambda: ductjax.run_study(cfg, tmp / "b.h5", progress=False),
     "run_samples": lambda: mc.run_samples(cfg, "backstepping", np.arange(3)),
-    "evaluate": lambda: mc.evaluate(cfg, "backstepping", {}, None),
+    "evaluate": lambda: mc.evaluate(cfg, "backstepping", {}, disturbance_keys=None),
     "draw_samples": lambda: mc.draw_samples(cfg, np.arange(3)),
     "rollout": lambda: ductjax.rollout(
         PlantParams(), ductjax.CONTROLLERS["backstepping"],

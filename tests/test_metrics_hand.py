@@ -53,12 +53,12 @@ def _accumulate(tr: dict[str, np.ndarray], dt: float = DT) -> M.Metrics:
             acc,
             jnp.int32(k),
             F64(tr["e_pos"][k]),
-            F64(tr["ephi"][k]),
-            F64(tr["ev"][k]),
-            F64(tr["ew"][k]),
-            jnp.array([tr["tau_R"][k], tr["tau_L"][k]], F64),
-            n,
-            jnp.bool_(tr["saturated"][k]),
+            ephi=F64(tr["ephi"][k]),
+            ev=F64(tr["ev"][k]),
+            ew=F64(tr["ew"][k]),
+            tau=jnp.array([tr["tau_R"][k], tr["tau_L"][k]], F64),
+            n_steps=n,
+            saturated=jnp.bool_(tr["saturated"][k]),
         )
     return M.finalize(acc, n, F64(dt))
 
@@ -142,11 +142,11 @@ def test_saturation_is_not_counted_unless_passed():
             acc,
             jnp.int32(k),
             F64(0.1),
-            F64(0.0),
-            F64(0.0),
-            F64(0.0),
-            jnp.array([9.0, -9.0], F64),
-            3,
+            ephi=F64(0.0),
+            ev=F64(0.0),
+            ew=F64(0.0),
+            tau=jnp.array([9.0, -9.0], F64),
+            n_steps=3,
         )
     assert float(M.finalize(acc, 3, F64(DT)).sat_fraction) == 0.0
 
@@ -154,7 +154,16 @@ def test_saturation_is_not_counted_unless_passed():
 def test_effort_of_a_numpy_torque():
     """A plain numpy tau [2] (JAX clamps an out-of-range index, numpy does not, so this also
     pins the index of each side)."""
-    acc = M.accumulate(M.accumulator_init(F64), 0, 0.1, 0.0, 0.0, 0.0, np.array([-3.0, 2.0]), 1)
+    acc = M.accumulate(
+        M.accumulator_init(F64),
+        0,
+        0.1,
+        ephi=0.0,
+        ev=0.0,
+        ew=0.0,
+        tau=np.array([-3.0, 2.0]),
+        n_steps=1,
+    )
     m = M.finalize(acc, 1, F64(0.5))
     assert float(m.effort) == (9.0 + 4.0) * 0.5 and float(m.tau_peak) == 3.0
 

@@ -61,7 +61,9 @@ def _open_loop(substeps, T=1.0):
     s = PlantState(*(jnp.float64(x) for x in (0.0, 0.0, 0.3, 0.2, 0.4)))
     tau = jnp.array([0.9, 0.4])
     d = jnp.array([1.5, -2.0])
-    return jax.jit(integrate, static_argnums=(6,))(p, s, tau, d, 0.0, T, substeps)
+    return jax.jit(integrate, static_argnames=("substeps",))(
+        p, s, tau, d=d, t0=0.0, dt=T, substeps=substeps
+    )
 
 
 def test_rk4_fourth_order():
@@ -91,7 +93,7 @@ def test_ipd_hand_sequence():
     expected_u = [(0.4, -0.4), (13.2, -0.8), (9.0, -1.2), (-17.5, -1.6)]
     expected_d = [(0.0, 0.0), (5.0, 0.0), (2.5, 0.0), (-8.75, 0.0)]
     for e, u_exp, d_exp in zip(es, expected_u, expected_d):
-        u, state = ipd_update(state, jnp.array(e), g, cp.dt)
+        u, state = ipd_update(state, jnp.array(e), g, dt=cp.dt)
         np.testing.assert_allclose(u, u_exp, atol=1e-12)
         np.testing.assert_allclose(state.d_prev, d_exp, atol=1e-12)
 

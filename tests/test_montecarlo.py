@@ -184,12 +184,16 @@ def test_one_study_program_gives_each_single_programs_bits(short_study, dtype):
     idx = np.arange(8)
     m, e_pos = mc.run_samples(cfg, "backstepping_ipd", idx)
     _, keys, draws = mc._keys_and_draws(cfg.study.seed, idx, cfg.uncertainty)
-    m_ref, e_ref = mc.evaluate(cfg, "backstepping_ipd", draws, keys, observe=e_pos_only)
+    m_ref, e_ref = mc.evaluate(
+        cfg, "backstepping_ipd", draws, disturbance_keys=keys, observe=e_pos_only
+    )
     assert e_pos.dtype == np.float32 and np.array_equal(e_pos, e_ref)
     for k, v in zip(METRIC_NAMES, m_ref):
         assert np.array_equal(m[k], v, equal_nan=True), k
     traces = mc.run_traces(cfg, "backstepping_ipd", idx)
-    _, sig_ref = mc.evaluate(cfg, "backstepping_ipd", draws, keys, observe=mc._signals)
+    _, sig_ref = mc.evaluate(
+        cfg, "backstepping_ipd", draws, disturbance_keys=keys, observe=mc._signals
+    )
     for k, v in zip(SIGNAL_NAMES, sig_ref):
         assert np.array_equal(traces[k], v, equal_nan=True), k
 

@@ -446,7 +446,7 @@ def _stand_in_search(config, controller, metric, mc_u, box=None, progress=None, 
 
     box = box or W.support_box(config)
     x = box.to_x(np.full(len(box.names), _WORST_U[controller]))
-    value = float(W.forward_values(config, controller, box, x[None], metric)[0])
+    value = float(W.forward_values(config, controller, box, x=x[None], metric=metric)[0])
     z = np.zeros((1, 1))
     return W.WorstCase(controller, metric, box, x, value, z, z[0], z[0], 2, 1.0, 0.0)
 
@@ -484,7 +484,7 @@ def test_worst_case_runs_of_one_controller_each_make_the_whole_cross_table(tmp_p
         assert sorted(tables[0][c]) == sorted(ctrls)
         for w in ctrls:
             draws = {"mu_y": np.full(len(keys), plants[w])}
-            m, _ = mc.evaluate(config, c, draws, keys)
+            m, _ = mc.evaluate(config, c, draws, disturbance_keys=keys)
             want = float(np.max(np.asarray(m.pos_max)))
             assert tables[0][c][w] == pytest.approx(want, rel=1e-12)
     assert plants["backstepping"] == pytest.approx(box.to_x(np.array([0.25]))[0])

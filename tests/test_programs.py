@@ -46,7 +46,7 @@ def test_one_compile_serves_every_device_with_the_same_bits(compiles):
     devices = jax.local_devices()
     assert len(devices) > 1, "needs several CPU devices"
     f = _fresh_function()
-    exes = programs.executables(f, "test", _args(), {}, devices)
+    exes = programs.executables(f, "test", _args(), static={}, devices=devices)
     assert compiles[0] == 1
     expected = jax.tree_util.tree_map(np.asarray, f(*_args()))  # jit's own compile, not counted
     for d, exe in zip(devices, exes):
@@ -55,7 +55,7 @@ def test_one_compile_serves_every_device_with_the_same_bits(compiles):
         for a, b in zip(out, expected):
             assert np.array_equal(np.asarray(a), b)
     # asked again, each device gets the executable it has
-    assert programs.executable(f, "test", _args(), {}, devices[1]) is exes[1]
+    assert programs.executable(f, "test", _args(), static={}, device=devices[1]) is exes[1]
     assert compiles[0] == 1
 
 
@@ -68,7 +68,7 @@ def test_a_program_that_cannot_be_loaded_is_compiled_per_device(compiles, monkey
 
     monkeypatch.setattr(programs, "_load_for", broken)
     f = _fresh_function()
-    exes = programs.executables(f, "test", _args(), {}, devices)
+    exes = programs.executables(f, "test", _args(), static={}, devices=devices)
     assert compiles[0] == 2
     expected = np.asarray(f(*_args())[0])
     for d, exe in zip(devices, exes):
@@ -78,9 +78,9 @@ def test_a_program_that_cannot_be_loaded_is_compiled_per_device(compiles, monkey
 def test_another_shape_is_another_program(compiles):
     f = _fresh_function()
     d = jax.local_devices()[0]
-    programs.executable(f, "test", _args(), {}, d)
+    programs.executable(f, "test", _args(), static={}, device=d)
     x = np.arange(5.0)
-    exe = programs.executable(f, "test", (x, x), {}, d)
+    exe = programs.executable(f, "test", (x, x), static={}, device=d)
     assert compiles[0] == 2
     assert np.array_equal(np.asarray(exe(x, x)[1]), np.sum(x * x))
 
@@ -91,6 +91,6 @@ def test_compile_ahead_compiles_each_distinct_program_once(compiles):
     programs.compile_ahead([(f, "test", _args(), {}), (g, "test", (x, x), {})])
     assert compiles[0] == 2
     for dev in jax.local_devices():
-        programs.executable(f, "test", _args(), {}, dev)
-        programs.executable(g, "test", (x, x), {}, dev)
+        programs.executable(f, "test", _args(), static={}, device=dev)
+        programs.executable(g, "test", (x, x), static={}, device=dev)
     assert compiles[0] == 2

@@ -14,7 +14,7 @@ from ductjax.study import run_study
 
 
 def test_sobol_points_are_the_scrambled_sequence_by_index():
-    u = sobol_points(3, 4, 7, np.arange(64))
+    u = sobol_points(3, 4, 7, indices=np.arange(64))
     # sample i is point i // 4 of replicate i % 4: the replicate's 16 points are a
     # (0, 4, 7)-net of a base-2 Sobol sequence, so each of the 16 equal bins of every
     # coordinate holds exactly one
@@ -23,7 +23,7 @@ def test_sobol_points_are_the_scrambled_sequence_by_index():
         for j in range(7):
             assert sorted(np.floor(pts[:, j] * 16).astype(int)) == list(range(16))
     # any index range gives the same bits as the whole sequence
-    np.testing.assert_array_equal(sobol_points(3, 4, 7, np.arange(37, 61)), u[37:61])
+    np.testing.assert_array_equal(sobol_points(3, 4, 7, indices=np.arange(37, 61)), u[37:61])
     # and it is scipy's own scrambled sequence for that seed
     ref = qmc.Sobol(7, scramble=True, seed=np.random.default_rng([3, 7919, 2])).random(16)
     np.testing.assert_array_equal(u[2::4], ref)
@@ -51,7 +51,7 @@ def test_random_sampling_is_unchanged_and_sobol_is_validated():
 
 def test_replicate_interval_is_student_t_over_replicates():
     x = np.arange(40.0)
-    m, lo, hi = replicate_interval(x, np.ones(40, bool), 4, np.mean)
+    m, lo, hi = replicate_interval(x, np.ones(40, bool), 4, stat=np.mean)
     per = np.array([x[r::4].mean() for r in range(4)])
     h = stats.t.ppf(0.975, 3) * per.std(ddof=1) / 2
     assert (m, lo, hi) == pytest.approx((per.mean(), per.mean() - h, per.mean() + h))
@@ -82,7 +82,7 @@ def test_sobol_study_end_to_end(tmp_path):
         r.metrics["backstepping_ipd"]["pos_rms"],
         r.metrics["backstepping_ipd"]["status"] == 0,
         4,
-        np.mean,
+        stat=np.mean,
     )
     assert (s["ci95_lo"], s["ci95_hi"]) == pytest.approx((lo, hi))
     assert "Sobol" in str(s["ci_method"]) and s["p95_ci95_lo"] < s["p95"] < s["p95_ci95_hi"]

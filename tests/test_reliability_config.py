@@ -485,7 +485,7 @@ def test_a_failed_sample_has_no_metrics_and_no_warnings(recwarn):
         summary, paired = study.summarize_metrics(cfg, metrics)
         # even raw inf metrics, as an older file may hold, do not warn
         stats.paired_difference(
-            np.full(8, np.inf), np.full(8, np.inf), np.zeros(8, bool), np.random.default_rng(0)
+            np.full(8, np.inf), np.full(8, np.inf), np.zeros(8, bool), rng=np.random.default_rng(0)
         )
     assert summary["backstepping"]["pos_rms"]["n_ok"] == 0
     assert paired["backstepping_ipd"]["pos_rms"]["n_ok"] == 0
@@ -641,7 +641,7 @@ def test_a_field_without_a_declaration_or_declared_twice_is_refused():
 
     @dataclasses.dataclass(frozen=True)
     class Declared:
-        a: float = param(1.0, "platform", "m", "> 0", "declared")
+        a: float = param(1.0, "platform", "m", bound="> 0", doc="declared")
 
     @dataclasses.dataclass(frozen=True)
     class Undeclared:

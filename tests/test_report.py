@@ -650,7 +650,9 @@ def test_legends_sit_outside_the_data():
     for fig in (
         plots.plot_error_band(t, {"backstepping": band, "backstepping_ipd": band}),
         plots.plot_motor_torque(runs),
-        plots.plot_p_fail_vs_limit(pfail, {"pos_max": "m", "pos_ss": "m"}, 0.95, 0.01),
+        plots.plot_p_fail_vs_limit(
+            pfail, {"pos_max": "m", "pos_ss": "m"}, 0.95, target_p_fail=0.01
+        ),
         plots.plot_worst_case_runs(runs, runs),
         plots.plot_trajectory(runs),
     ):

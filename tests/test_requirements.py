@@ -210,7 +210,12 @@ def test_verdicts_fail_where_rho_is_negative_or_the_status_is_not_ok():
     assert fail["f"].tolist() == [False, False, True, False, True, True, True]
     assert fail[verdicts.ALL].tolist() == fail["f"].tolist()
     tree = verdicts.requirements_tree(
-        {"a": metrics, "b": metrics}, ["a", "b"], (("pos_max", 0.05),), 0.95, 0.01, formulas
+        {"a": metrics, "b": metrics},
+        ["a", "b"],
+        (("pos_max", 0.05),),
+        confidence=0.95,
+        eps=0.01,
+        formulas=formulas,
     )
     v = tree["a"]["f"]
     assert v["attrs"]["n_fail"] == 4 and v["attrs"]["formula"] == formulas[0][1]
@@ -327,7 +332,7 @@ def test_rare_limit_state_of_a_formula_is_minus_rho():
         cfg,
         "backstepping",
         rare.to_physical(cfg, z),
-        dist,
+        disturbance_keys=dist,
         pad_to=8,
         observe=rare._nothing,
         monitors=cfg.monitors(),

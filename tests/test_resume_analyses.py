@@ -177,9 +177,10 @@ def test_a_journal_changes_no_bit_and_its_units_name_their_controller(study, tmp
     config = load_study(study)
     journal = J.Journal(tmp_path / "r.h5", "margin", {"k": 1})
     journal.open()
-    args = (config, (CTRL,), {"pos_max": 0.05}, {}, {}, {}, 0)
-    plain = run_margins(*args)[0][CTRL]["pos_max"]
-    kept = run_margins(*args, journal=journal)[0][CTRL]["pos_max"]
+    args = (config, (CTRL,), {"pos_max": 0.05})
+    opts = dict(samples={}, metrics={}, extra={}, n_parameters=0)
+    plain = run_margins(*args, **opts)[0][CTRL]["pos_max"]
+    kept = run_margins(*args, **opts, journal=journal)[0][CTRL]["pos_max"]
     for a, b in ((plain.at_one, kept.at_one), (plain.at_hi, kept.at_hi)):
         for f in ("x", "value", "history", "best_per_start", "grad_u", "n_simulations"):
             assert np.asarray(getattr(a, f)).tobytes() == np.asarray(getattr(b, f)).tobytes()

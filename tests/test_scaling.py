@@ -34,7 +34,7 @@ def cfg():
 
 def _metrics(cfg, indices: np.ndarray) -> dict[str, np.ndarray]:
     keys, draws = mc._study_draws(mc.prepare(cfg), indices)
-    met, _ = mc.evaluate(cfg, "backstepping_ipd", draws, keys)
+    met, _ = mc.evaluate(cfg, "backstepping_ipd", draws, disturbance_keys=keys)
     return {k: np.asarray(v) for k, v in met._asdict().items()}
 
 

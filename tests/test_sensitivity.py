@@ -45,9 +45,9 @@ BOTH = [pytest.param("backstepping", marks=pytest.mark.slow), "backstepping_ipd"
 def test_gain_gradient_matches_central_differences(controller):
     cfg = _short()
     gains = cfg.gains_of(controller)
-    J, grad, n_ok, _ = S.mean_and_grad(cfg, controller, gains, 3, "pos_rms")
+    J, grad, n_ok, _ = S.mean_and_grad(cfg, controller, gains, n=3, metric="pos_rms")
     assert n_ok == 3 and J > 0
-    fd = S.central_differences(cfg, controller, gains, 3, "pos_rms", 1e-4)
+    fd = S.central_differences(cfg, controller, gains, n=3, metric="pos_rms", step=1e-4)
     assert grad.shape == fd.shape == (len(gains),) and np.all(np.isfinite(fd))
     checked = np.abs(grad) > 1e-6 * J
     assert checked.sum() >= 3
@@ -59,7 +59,7 @@ def test_backstepping_reads_only_its_own_gains():
     cfg = _short()
     gains = cfg.gains_of("backstepping")
     assert gains.names == ("k1", "k2", "k3", "k4")
-    _, grad, _, _ = S.mean_and_grad(cfg, "backstepping", gains, 3, "pos_rms")
+    _, grad, _, _ = S.mean_and_grad(cfg, "backstepping", gains, n=3, metric="pos_rms")
     assert np.all(grad != 0.0)
 
 
@@ -124,7 +124,7 @@ def test_gradients_are_finite_on_the_paper_study(controller):
 def test_diverged_samples_keep_the_gradient_finite():
     cfg = load_study({"study": {"n_samples": 2}, "time": {"horizon": 2.0}, "gains": {"k4": -30.0}})
     J, grad, n_ok, params = S.mean_and_grad(
-        cfg, "backstepping", cfg.gains_of("backstepping"), 2, "pos_rms"
+        cfg, "backstepping", cfg.gains_of("backstepping"), n=2, metric="pos_rms"
     )
     assert n_ok == 0
     assert np.all(np.isfinite(grad))
@@ -209,11 +209,19 @@ def test_gradient_on_every_device_is_one_devices_bitwise(monkeypatch):
         {"study": {"name": "g", "n_samples": 72, "chunk_size": 8}, "time": {"horizon": 1.0}}
     )
     assert S.piece_size(cfg) == 64  # two pieces, the second padded
-    many = S.mean_and_grad(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 72, "pos_rms")
-    j_many = S.mean_metric(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 72, "pos_rms")
+    many = S.mean_and_grad(
+        cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), n=72, metric="pos_rms"
+    )
+    j_many = S.mean_metric(
+        cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), n=72, metric="pos_rms"
+    )
     monkeypatch.setattr(AD, "_devices", lambda: jax.local_devices()[:1])
-    one = S.mean_and_grad(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 72, "pos_rms")
-    j_one = S.mean_metric(cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), 72, "pos_rms")
+    one = S.mean_and_grad(
+        cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), n=72, metric="pos_rms"
+    )
+    j_one = S.mean_metric(
+        cfg, "backstepping_ipd", cfg.gains_of("backstepping_ipd"), n=72, metric="pos_rms"
+    )
     assert many[0] == one[0] and many[2] == one[2] and j_many == j_one
     assert np.array_equal(many[1], one[1])
     for k in one[3]:
@@ -243,6 +251,6 @@ def test_sensitivity_is_chunk_size_free_and_reuses_the_shared_pieces(monkeypatch
     for k in a.param_grad:
         assert np.array_equal(a.param_grad[k], b.param_grad[k], equal_nan=True), k
     gains = cfg.gains_of("backstepping_ipd")
-    ref = S.mean_and_grad(cfg, "backstepping_ipd", gains, 10, "pos_rms")[1]
+    ref = S.mean_and_grad(cfg, "backstepping_ipd", gains, n=10, metric="pos_rms")[1]
     assert np.array_equal(a.fd_grad_ad, ref)
     assert not np.array_equal(a.fd_grad_ad, a.grad)

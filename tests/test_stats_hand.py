@@ -152,7 +152,7 @@ PAIR_OK = np.array([1, 1, 1, 1, 1, 1, 0, 1], bool)
 
 
 def test_paired_difference_by_hand_with_ties():
-    p = stats.paired_difference(A, B, PAIR_OK, _rng(5))
+    p = stats.paired_difference(A, B, PAIR_OK, rng=_rng(5))
     d = np.array([0.0, 1.0, -1.0, 0.0, 5.0, -3.0, 0.0])  # a - b over the ok samples
     assert p["n_ok"] == 7
     assert p["mean"] == pytest.approx(2.0 / 7.0, rel=1e-15)
@@ -165,15 +165,15 @@ def test_paired_difference_by_hand_with_ties():
 def test_paired_win_rate_all_ties_is_zero_and_direction_matters():
     x = np.array([0.3, 0.1, 0.2])
     ok = np.ones(3, bool)
-    assert stats.paired_difference(x, x.copy(), ok, _rng())["win_rate"] == 0.0
+    assert stats.paired_difference(x, x.copy(), ok, rng=_rng())["win_rate"] == 0.0
     lower = x - 0.05
-    assert stats.paired_difference(x, lower, ok, _rng())["win_rate"] == 1.0
-    assert stats.paired_difference(lower, x, ok, _rng())["win_rate"] == 0.0
-    assert stats.paired_difference(lower, x, ok, _rng())["mean"] == pytest.approx(-0.05)
+    assert stats.paired_difference(x, lower, ok, rng=_rng())["win_rate"] == 1.0
+    assert stats.paired_difference(lower, x, ok, rng=_rng())["win_rate"] == 0.0
+    assert stats.paired_difference(lower, x, ok, rng=_rng())["mean"] == pytest.approx(-0.05)
 
 
 def test_paired_difference_no_ok_sample():
-    p = stats.paired_difference(A, B, np.zeros(8, bool), _rng())
+    p = stats.paired_difference(A, B, np.zeros(8, bool), rng=_rng())
     assert set(p) == {"mean", "ci95_lo", "ci95_hi", "win_rate", "n_ok"}
     assert p["n_ok"] == 0 and all(math.isnan(p[k]) for k in p if k != "n_ok")
 
@@ -181,14 +181,14 @@ def test_paired_difference_no_ok_sample():
 def test_paired_difference_one_ok_sample():
     ok = np.zeros(8, bool)
     ok[4] = True  # a - b = 5
-    p = stats.paired_difference(A, B, ok, _rng())
+    p = stats.paired_difference(A, B, ok, rng=_rng())
     assert p == dict(mean=5.0, ci95_lo=5.0, ci95_hi=5.0, win_rate=1.0, n_ok=1)
 
 
 def test_paired_difference_accepts_an_integer_mask():
     """ok as 0/1 integers is a mask (as a bool array), not a list of indices."""
-    want = stats.paired_difference(A, B, PAIR_OK, _rng(5))
-    assert stats.paired_difference(list(A), list(B), PAIR_OK.astype(np.int64), _rng(5)) == want
+    want = stats.paired_difference(A, B, PAIR_OK, rng=_rng(5))
+    assert stats.paired_difference(list(A), list(B), PAIR_OK.astype(np.int64), rng=_rng(5)) == want
 
 
 # A value exactly between two float64 numbers, representable where long double is wider
@@ -206,7 +206,7 @@ def test_statistics_are_taken_in_float64():
     one = np.ones(2)
     # a - b is 0 in float64 on either side, so no win and a zero mean
     for a, b in ((x, one), (one, 2.0 - x)):
-        p = stats.paired_difference(a, b, ok, _rng())
+        p = stats.paired_difference(a, b, ok, rng=_rng())
         assert p["win_rate"] == 0.0 and p["mean"] == 0.0
 
 

@@ -71,7 +71,7 @@ def _rtamt(formula: str, signals: dict[str, np.ndarray], kinds=KINDS) -> np.ndar
 
 
 def _ours(formula: str, signals, kinds=KINDS, n=N) -> tuple[np.ndarray, float]:
-    m = stl.compile(formula, DT, n, kinds)
+    m = stl.compile(formula, DT, n, signals_known=kinds)
     return np.asarray(m.robustness(signals)), float(m.rho(signals))
 
 
@@ -195,7 +195,7 @@ def test_duct_formulas_agree_with_rtamt_under_jit_and_vmap():
         "not (eventually[0ms:4000ms](always[0ms:500ms](saturated)))",
     )
     for ours, rt in zip(DUCT_FORMULAS, theirs):
-        m = stl.compile(ours, DT, n, DUCT_KINDS, name="duct")
+        m = stl.compile(ours, DT, n, signals_known=DUCT_KINDS, name="duct")
         rho = np.asarray(jax.jit(jax.vmap(m.rho))(sig))
         for i in range(batch):
             one = {k: v[i] for k, v in sig.items()}
@@ -209,7 +209,7 @@ def test_pos_max_sugar_bitwise():
     rng = np.random.default_rng(3)
     kinds = {"e_pos": "real"}
     for c in (0.05, 0.01, 0.1 / 3):
-        m = stl.compile(f"always[0, T] (e_pos <= {c!r})", DT, 6000, kinds)
+        m = stl.compile(f"always[0, T] (e_pos <= {c!r})", DT, 6000, signals_known=kinds)
         for _ in range(5):
             e = np.abs(rng.normal(0, 0.02, 6000))
             want = np.float64(c) - e.max()
@@ -226,16 +226,21 @@ def test_bounds_in_control_steps():
     steps; T is N steps and covers every sample; a window past the end is cut there."""
     x = np.arange(N, dtype=np.float64)[::-1].copy()  # decreasing: min at the window's end
     sig = {"x": x}
-    assert float(stl.compile("always[0, 0.03] (x >= 0)", DT, N, KINDS).rho(sig)) == x[3]
-    assert float(stl.compile("always[0.02, 0.07] (x >= 0)", DT, N, KINDS).rho(sig)) == x[7]
-    assert float(stl.compile("always[0, T] (x >= 0)", DT, N, KINDS).rho(sig)) == x[-1]
-    trace = stl.compile("always[0, 0.5] (x >= 0)", DT, N, KINDS).robustness(sig)
+    assert (
+        float(stl.compile("always[0, 0.03] (x >= 0)", DT, N, signals_known=KINDS).rho(sig)) == x[3]
+    )
+    assert (
+        float(stl.compile("always[0.02, 0.07] (x >= 0)", DT, N, signals_known=KINDS).rho(sig))
+        == x[7]
+    )
+    assert float(stl.compile("always[0, T] (x >= 0)", DT, N, signals_known=KINDS).rho(sig)) == x[-1]
+    trace = stl.compile("always[0, 0.5] (x >= 0)", DT, N, signals_known=KINDS).robustness(sig)
     np.testing.assert_array_equal(trace, [x[min(k + 50, N - 1)] for k in range(N)])
     # T - a is N - a/dt steps
-    tail = stl.compile("always[T - 0.5, T] (x >= 0)", DT, N, KINDS).tree
+    tail = stl.compile("always[T - 0.5, T] (x >= 0)", DT, N, signals_known=KINDS).tree
     assert (tail.lo, tail.hi) == (N - 50, N)
     # a window wholly past the end: always is +inf, eventually -inf
-    late = stl.compile("always[0, T] (eventually[2, 2] (x >= 0))", DT, N, KINDS)
+    late = stl.compile("always[0, T] (eventually[2, 2] (x >= 0))", DT, N, signals_known=KINDS)
     assert float(late.robustness(sig)[N - 1]) == -math.inf
     assert np.all(np.asarray(late.robustness(sig))[N - 200 :] == -math.inf)
 
@@ -245,7 +250,7 @@ def test_windows_match_a_direct_min_and_max():
     x = _signals(4)["x"]
     for lo, hi in [(0, 0), (0, 1), (3, 10), (0, 63), (0, 64), (5, 141), (0, N), (N - 1, N)]:
         f = f"always[{lo * DT:.10g}, {hi * DT:.10g}] (x <= 0)"
-        got = np.asarray(stl.compile(f, DT, N, KINDS).robustness({"x": x}))
+        got = np.asarray(stl.compile(f, DT, N, signals_known=KINDS).robustness({"x": x}))
         want = [(-x[k + lo : k + hi + 1]).min(initial=math.inf) for k in range(N)]
         np.testing.assert_array_equal(got, want)
 
@@ -253,8 +258,8 @@ def test_windows_match_a_direct_min_and_max():
 def test_strict_comparisons_read_as_non_strict():
     sig = _signals(5)
     for a, b in [("x < 0.5", "x <= 0.5"), ("abs(y) > 1", "abs(y) >= 1")]:
-        ra = stl.compile(f"always[0, 1] ({a})", DT, N, KINDS).robustness(sig)
-        rb = stl.compile(f"always[0, 1] ({b})", DT, N, KINDS).robustness(sig)
+        ra = stl.compile(f"always[0, 1] ({a})", DT, N, signals_known=KINDS).robustness(sig)
+        rb = stl.compile(f"always[0, 1] ({b})", DT, N, signals_known=KINDS).robustness(sig)
         np.testing.assert_array_equal(ra, rb)
 
 
@@ -272,7 +277,7 @@ def test_gradient_matches_central_differences(formula):
     continuous random signals (no ties: the min and max do not switch within +-h)."""
     sig = _signals(11)
     base = sig["x"]
-    m = stl.compile(formula, DT, N, KINDS)
+    m = stl.compile(formula, DT, N, signals_known=KINDS)
 
     def rho(s):
         return m.rho({**sig, "x": s * jnp.asarray(base)})
@@ -292,7 +297,7 @@ def test_smooth_surrogate(formula):
     """The log-sum-exp surrogate tends to the exact rho as the temperature falls, and its
     gradient (finite, also with boolean atoms) matches central differences."""
     sig = _signals(11)
-    m = stl.compile(formula, DT, N, KINDS)
+    m = stl.compile(formula, DT, N, signals_known=KINDS)
     exact = float(m.rho(sig))
     errs = [abs(float(m.smooth_rho(sig, temperature=t)) - exact) for t in (1e-1, 1e-3, 1e-5)]
     assert errs[2] < 1e-3 and errs[2] <= errs[0]
@@ -328,7 +333,7 @@ def test_smooth_surrogate(formula):
 )
 def test_bad_formulas_are_refused_in_one_line(formula, column, words):
     with pytest.raises(stl.FormulaError) as info:
-        stl.compile(formula, DT, N, DUCT_KINDS, name="stay_in_duct")
+        stl.compile(formula, DT, N, signals_known=DUCT_KINDS, name="stay_in_duct")
     msg = str(info.value)
     assert msg.startswith(f"[requirements.stay_in_duct] formula, column {column}: "), msg
     assert "\n" not in msg and isinstance(info.value, ValueError)
@@ -339,10 +344,10 @@ def test_bad_formulas_are_refused_in_one_line(formula, column, words):
 def test_precedence():
     """`->` is loosest and right-associative, then or, and, until; not, always and
     eventually bind tightest."""
-    tree = stl.compile("not p and q or p -> q -> p", DT, N, KINDS).tree
+    tree = stl.compile("not p and q or p -> q -> p", DT, N, signals_known=KINDS).tree
     p, q = stl.Atom("p"), stl.Atom("q")
     assert tree == stl.Implies(stl.Or(stl.And(stl.Not(p), q), p), stl.Implies(q, p))
-    tree = stl.compile("always[0, 1] p until[0, 1] q and p", DT, N, KINDS).tree
+    tree = stl.compile("always[0, 1] p until[0, 1] q and p", DT, N, signals_known=KINDS).tree
     assert tree == stl.And(stl.Until(0, 100, stl.Always(0, 100, p), q), p)
 
 
@@ -351,7 +356,7 @@ def test_speed_shapes_compile_for_the_duct_formulas():
     check only; the timing is in docs/model.md)."""
     n = 6000
     for f in DUCT_FORMULAS:
-        m = stl.compile(f, DT, n, DUCT_KINDS)
+        m = stl.compile(f, DT, n, signals_known=DUCT_KINDS)
         sig = {
             k: jnp.zeros((2, n), bool if v == "bool" else jnp.float64)
             for k, v in DUCT_KINDS.items()

@@ -290,7 +290,7 @@ def test_paired_difference_and_summary_exclude_failed_samples():
     a = np.array([3.0, 2.0, 5.0, 1.0])
     b = np.array([1.0, 2.5, np.nan, 0.5])
     ok = np.array([True, True, False, True])
-    p = stats.paired_difference(a, b, ok, np.random.default_rng(0))
+    p = stats.paired_difference(a, b, ok, rng=np.random.default_rng(0))
     assert p["n_ok"] == 3 and p["win_rate"] == pytest.approx(2 / 3)
     assert p["mean"] == pytest.approx((2.0 - 0.5 + 0.5) / 3)
     s = stats.summarize(b, ok, np.random.default_rng(0))
@@ -325,8 +325,8 @@ def test_overwrite_resumes_a_partial_study_of_the_same_configuration(tmp_path):
         0,
         8,
         ductjax.montecarlo.draw_samples(config, np.arange(8)),
-        fake,
-        {c: np.zeros((8, 10), np.float32) for c in config.study.controllers},
+        metrics=fake,
+        errors={c: np.zeros((8, 10), np.float32) for c in config.study.controllers},
     )
     ductjax.run_study(cfg, out=out, overwrite=True, progress=False)
     r = ductjax.open_results(out)
@@ -384,7 +384,7 @@ def test_nominal_and_traces_are_the_same_wherever_they_run(
     assert n_used == (8 if stop_when else n)
     for c in config.controller_names:
         m, (signals, _) = mc.evaluate(
-            config, c, plant, key, batch_like=chunk, observe=mc._signals_and_e_pos
+            config, c, plant, disturbance_keys=key, batch_like=chunk, observe=mc._signals_and_e_pos
         )
         traces = mc.run_traces(config, c, np.arange(3), batch_like=chunk)
         for k, v in zip(SIGNAL_NAMES, signals):

@@ -96,19 +96,19 @@ def test_zero_failure_sample_size(conf, eps, n):
 
 
 def test_n_more():
-    assert vd.n_more(0, 100, 0.95, 0.01) == 199  # 299 - 100
-    assert vd.n_more(0, 400, 0.95, 0.01) == 0  # already certified
-    assert vd.n_more(2, 100, 0.95, 0.01) == vd.NOT_CERTIFIABLE  # 2% observed > 1%
-    assert vd.n_more(1, 100, 0.95, 0.01) == vd.NOT_CERTIFIABLE  # p̂ = eps: never below
-    assert vd.n_more(3, 1000, 0.95, 0.01) == 0  # bound 0.0078 < 0.01
+    assert vd.n_more(0, 100, 0.95, eps=0.01) == 199  # 299 - 100
+    assert vd.n_more(0, 400, 0.95, eps=0.01) == 0  # already certified
+    assert vd.n_more(2, 100, 0.95, eps=0.01) == vd.NOT_CERTIFIABLE  # 2% observed > 1%
+    assert vd.n_more(1, 100, 0.95, eps=0.01) == vd.NOT_CERTIFIABLE  # p̂ = eps: never below
+    assert vd.n_more(3, 1000, 0.95, eps=0.01) == 0  # bound 0.0078 < 0.01
     for k, n in [(1, 300), (3, 500), (5, 700)]:  # bounds 0.016, 0.015, 0.015
-        more = vd.n_more(k, n, 0.95, 0.01)
+        more = vd.n_more(k, n, 0.95, eps=0.01)
         assert more > 0
         big, p = n + more, k / n
         assert vd.upper_bound(p * big, big, 0.95) < 0.01
         assert vd.upper_bound(p * (big - 1), big - 1, 0.95) >= 0.01
     # at n + more samples with the observed count rounded down the bound certifies
-    big = 500 + vd.n_more(3, 500, 0.95, 0.01)
+    big = 500 + vd.n_more(3, 500, 0.95, eps=0.01)
     assert vd.upper_bound(math.floor(3 / 500 * big), big, 0.95) < 0.01
 
 
@@ -119,7 +119,7 @@ CERTIFY = [(0.95, 0.01), (0.9, 0.05), (0.99, 0.001), (0.8, 0.2)]
 def test_certified_from_n_zero_fail_samples_without_failure_and_not_from_one_fewer(conf, eps):
     n0 = vd.n_zero_fail(conf, eps)
     for n, certified in ((n0, True), (n0 - 1, False)):
-        a = vd.requirement_verdict(np.full(n, -1.0), 1.0, conf, eps)["attrs"]
+        a = vd.requirement_verdict(np.full(n, -1.0), 1.0, conf, eps=eps)["attrs"]
         assert (a["n"], a["n_fail"]) == (n, 0)
         # the bound that decides is the one-sided one: 1 - (1 - conf)^(1/n) at k = 0
         ref = stats.binomtest(0, n, alternative="less").proportion_ci(confidence_level=conf)
@@ -140,7 +140,7 @@ def test_certified_with_failures_is_scipys_one_sided_bound_below_the_target(k, n
     # and the lower bound and the observed rate below both, so a verdict decided by any of
     # them gets one of the two wrong
     for eps, certified in ((ub * (1 + 1e-6), True), (ub * (1 - 1e-6), False)):
-        a = vd.requirement_verdict(margin, 1.0, conf, eps)["attrs"]
+        a = vd.requirement_verdict(margin, 1.0, conf, eps=eps)["attrs"]
         assert a["n_fail"] == k and a["p_fail_ub"] == pytest.approx(ub, rel=1e-8)
         assert a["certified"] is certified, (eps, a)
         assert (a["n_more"] == 0) is certified
@@ -168,7 +168,7 @@ def test_fail_rules_on_hand_made_metrics():
     assert f["pos_max"].tolist() == [False, False, True, False, True, True, True]
     assert f["pos_ss"].tolist() == [False, False, False, True, True, True, False]
     assert f["all"].tolist() == [False, False, True, True, True, True, True]
-    v = vd.requirement_verdict(vd.margins(m, LIMITS)["pos_max"], 0.05, 0.95, 0.01)
+    v = vd.requirement_verdict(vd.margins(m, LIMITS)["pos_max"], 0.05, 0.95, eps=0.01)
     a = v["attrs"]
     assert (a["n"], a["n_fail"], a["p_fail"]) == (7, 4, 4 / 7)
     assert not a["certified"] and a["n_more"] == vd.NOT_CERTIFIABLE
@@ -182,7 +182,7 @@ def test_worst_samples_are_the_ten_largest_margins():
     rng = np.random.default_rng(0)
     x = rng.uniform(0, 0.1, 50)
     m = _metrics(x, np.zeros(50), np.zeros(50))
-    v = vd.requirement_verdict(vd.margins(m, LIMITS)["pos_max"], 0.05, 0.95, 0.01)
+    v = vd.requirement_verdict(vd.margins(m, LIMITS)["pos_max"], 0.05, 0.95, eps=0.01)
     assert v["worst_samples"].tolist() == np.argsort(-x)[:10].tolist()
     assert v["attrs"]["n_fail"] == int((x > 0.05).sum())
 
@@ -194,7 +194,7 @@ def test_tree_is_generic_over_controllers_first_is_baseline():
         c: _metrics(rng.uniform(0, 0.1, n), rng.uniform(0, 0.04, n), np.zeros(n))
         for c in ("a", "b", "c")
     }
-    t = vd.requirements_tree(metrics, ("b", "a", "c"), LIMITS, 0.9, 0.05)
+    t = vd.requirements_tree(metrics, ("b", "a", "c"), LIMITS, confidence=0.9, eps=0.05)
     assert t["attrs"]["baseline"] == "b" and t["attrs"]["requirements"] == [
         "pos_max",
         "pos_ss",
@@ -212,7 +212,7 @@ def test_tree_is_generic_over_controllers_first_is_baseline():
             ref = 1.0 if bb + cc == 0 else stats.binomtest(bb, bb + cc, 0.5).pvalue
             assert p["attrs"]["mcnemar_p"] == pytest.approx(ref)
             assert p["attrs"]["baseline"] == "b"
-    assert "paired" not in vd.requirements_tree(metrics, ("a",), LIMITS, 0.9, 0.05)
+    assert "paired" not in vd.requirements_tree(metrics, ("a",), LIMITS, confidence=0.9, eps=0.05)
     text = vd.format_verdicts(t)
     assert "pos_max <= 0.05" in text and "c against b" in text
 
@@ -230,7 +230,7 @@ def test_exceedance_curve_at_the_limit_is_p_fail():
             assert p == k / n
             assert (lo, hi) == pytest.approx(vd.clopper_pearson(k, n, 0.95))
         # the verdict is the curve at x = limit
-        k = vd.requirement_verdict(vd.margins(m, LIMITS)[name], limit, 0.95, 0.01)["attrs"]
+        k = vd.requirement_verdict(vd.margins(m, LIMITS)[name], limit, 0.95, eps=0.01)["attrs"]
         assert k["n_fail"] == int((vals > limit).sum())
 
 

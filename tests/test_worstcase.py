@@ -50,7 +50,9 @@ def grid_values(config, box: W.Box, xs: np.ndarray) -> np.ndarray:
     for a in range(0, len(xs), s):
         x = xs[a : a + s]
         draws = {n: np.repeat(x[:, j], r) for j, n in enumerate(box.names)}
-        m, _ = mc.evaluate(config, CTRL, draws, jnp.tile(keys, len(x)), pad_to=s * r)
+        m, _ = mc.evaluate(
+            config, CTRL, draws, disturbance_keys=jnp.tile(keys, len(x)), pad_to=s * r
+        )
         out.append(np.asarray(getattr(m, METRIC)).reshape(len(x), r).max(axis=1))
     return np.concatenate(out)
 
@@ -113,7 +115,7 @@ def test_gradients_finite_at_faces_and_corners():
     faces = np.full((4, 4), 0.5)
     faces[np.arange(4), np.arange(4)] = [0.0, 1.0, 0.0, 1.0]
     for u in np.split(np.concatenate([corners, faces]), 5):
-        f, g = W.objective_and_grad(config, CTRL, box, u, METRIC)
+        f, g = W.objective_and_grad(config, CTRL, box, u=u, metric=METRIC)
         assert np.all(np.isfinite(f)) and np.all(np.isfinite(g)), (u, f, g)
         assert np.any(g != 0)
 
@@ -157,7 +159,7 @@ def test_box_scaling_and_mc_starts():
     np.testing.assert_allclose(only.lo, [0.3, 0.001])
     np.testing.assert_allclose(only.hi, [0.7, 0.001])
     samples = {"mu_y": np.array([0.31, 0.69, 0.5]), "arm_phase": np.array([0.0, 0.5, 0.0])}
-    u = W.mc_starts(samples, np.array([1.0, 3.0, np.nan]), box, 2)  # a NaN run is the worst
+    u = W.mc_starts(samples, np.array([1.0, 3.0, np.nan]), box, n=2)  # a NaN run is the worst
     np.testing.assert_allclose(u, [[0.5, (0.0 - box.lo[1]) / 0.012], [0.9750, 1.0]])
 
 

@@ -50,7 +50,7 @@ def test_a_failed_run_is_the_worst_value_and_the_worst_start():
     config = load_study({"uncertainty": {"mu_y": {"uniform": [0.0, 1.0]}}})
     box = W.support_box(config)
     samples = {"mu_y": np.array([0.0, 0.25, 0.5, 0.75, 1.0])}
-    u = W.mc_starts(samples, got, box, 4)
+    u = W.mc_starts(samples, got, box, n=4)
     np.testing.assert_array_equal(u[:, 0], [0.5, 0.75, 1.0, 0.25])
 
 

@@ -38,7 +38,9 @@ def run(spec: dict[str, Any], repeat: int = 1, dtype: str = "float64") -> dict[s
     grid = mc.time_grid(cfg)
 
     def call():
-        return mc.evaluate(cfg, "backstepping", draws, disturbance_keys, observe=e_pos_only)
+        return mc.evaluate(
+            cfg, "backstepping", draws, disturbance_keys=disturbance_keys, observe=e_pos_only
+        )
 
     t0 = time.perf_counter()
     call()

@@ -32,9 +32,9 @@ def main(args: argparse.Namespace) -> int:
             args.batch,
             args.horizon,
             args.substeps,
-            peers,
-            args.repeat,
-            args.scipy_trajectories,
+            peers=peers,
+            repeat=args.repeat,
+            scipy_trajectories=args.scipy_trajectories,
             progress=Progress("bench", quiet=args.quiet),
         )
     except ValueError as exc:

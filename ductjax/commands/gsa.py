@@ -63,7 +63,7 @@ def _compute(run: AnalysisRun) -> tuple[dict, tuple[dict, float]]:
         "chunk_size": config.study.chunk_size,  # the size of a block
     }
     journal = run.journal(key, "Saltelli blocks")
-    results = run_gsa(config, args.n_base, args.metric, run.progress, journal=journal)
+    results = run_gsa(config, args.n_base, args.metric, progress=run.progress, journal=journal)
     return {c: dict(r) for c, r in results.items()}, (results, t0)
 
 

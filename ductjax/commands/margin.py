@@ -93,10 +93,18 @@ def _compute(run: Any) -> tuple[dict, tuple]:
             "metrics": metrics,
             "seeds": {g: extra.get(g, {}) for g in ("worst_case", "gsa")},
         },
-        "bisection steps",
+        what="bisection steps",
     )
     rows, per, ranking, trees = run_margins(
-        run.config, ctrls, reqs, samples, metrics, extra, n_params, run.progress, journal=journal
+        run.config,
+        ctrls,
+        reqs,
+        samples=samples,
+        metrics=metrics,
+        extra=extra,
+        n_parameters=n_params,
+        progress=run.progress,
+        journal=journal,
     )
     return trees, (rows, per, ranking)
 

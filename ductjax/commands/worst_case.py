@@ -124,7 +124,7 @@ def _digest(tree: Any) -> str:
     return h.hexdigest()
 
 
-def search_journal(run: Any, settings: dict[str, Any], inputs: Any, what: str) -> Any:
+def search_journal(run: Any, settings: dict[str, Any], inputs: Any, *, what: str) -> Any:
     """The opened journal (:func:`ductjax.commands._shared.open_journal`) of a worst-case or
     margin ``run``, keyed by the study's fingerprint, the ``[worst_case]`` settings, the
     command's ``settings`` (flags, controllers) and a digest of the results-file ``inputs``
@@ -175,7 +175,7 @@ def _cross_with_held(
     box, kept = support_box(config), _held_plants(config, metric, held, tuple(results))
 
     def f(c: str, x: np.ndarray) -> float:
-        return float(forward_values(config, c, box, x[None], metric)[0])
+        return float(forward_values(config, c, box, x=x[None], metric=metric)[0])
 
     for c in results:
         cross[c] |= {w: f(c, x) for w, x in kept.items()}
@@ -204,15 +204,21 @@ def _compute(run: Any) -> tuple[dict, tuple]:
         run,
         {"controllers": ctrls, "metric": metric},
         {"samples": samples, "metrics": metrics},
-        "searches",
+        what="searches",
     )
     results, cross = run_worst_case(
-        config, ctrls, metric, samples, metrics, run.progress, journal=journal
+        config,
+        ctrls,
+        metric,
+        samples=samples,
+        metrics=metrics,
+        progress=run.progress,
+        journal=journal,
     )
     mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
     kept = _cross_with_held(config, metric, results, cross, extra.get("worst_case"))
     signals = worst_case_signals(config, results)
-    trees = {c: worst_case_tree(results[c], mc_max[c], cross[c], signals[c]) for c in ctrls}
+    trees = {c: worst_case_tree(results[c], mc_max[c], cross[c], signals=signals[c]) for c in ctrls}
     return trees | kept, (results, cross, mc_max)
 
 

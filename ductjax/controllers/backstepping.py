@@ -54,7 +54,7 @@ def backstepping_input(
 def computed_torque(model: PlantParams, obs: PlantState, u: Any) -> Any:
     """(tau_R, tau_L) [N m] from the input u [2] by the nominal model (eq. 9)."""
     half_W = 0.5 * model.track
-    res = resistance(model, obs.v, obs.omega, half_W, half_W)
+    res = resistance(model, obs.v, obs.omega, W_R=half_W, W_L=half_W)
     a = 0.5 * model.wheel_radius * (model.mass * u[0] + res.R_x)
     b = (model.wheel_radius / model.track) * (model.inertia * u[1] + res.M_r)
     return jnp.stack([a + b, a - b])

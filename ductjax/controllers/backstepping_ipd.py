@@ -40,7 +40,7 @@ def ipd_init(params: ControllerParams) -> IPDState:
     return IPDState(e_prev=zero, d_prev=zero, u_prev=zero, started=jnp.bool_(False))
 
 
-def ipd_update(state: IPDState, e: Any, g: GainSet, dt: Any) -> tuple[Any, IPDState]:
+def ipd_update(state: IPDState, e: Any, g: GainSet, *, dt: Any) -> tuple[Any, IPDState]:
     """One sample of eq. 15. ``e`` has shape [2]; returns (u_PID,k, new state)."""
     e_prev = jnp.where(state.started, state.e_prev, e)
     de = e - e_prev
@@ -53,7 +53,7 @@ def ipd_update(state: IPDState, e: Any, g: GainSet, dt: Any) -> tuple[Any, IPDSt
 
 def _step(cstate: IPDState, obs: PlantState, ref: RefSample, params: ControllerParams):
     u, info, e = backstepping_input(obs, ref, params.gains)
-    u_pid, cstate = ipd_update(cstate, jnp.stack([e.ex, e.ey]), params.gains, params.dt)
+    u_pid, cstate = ipd_update(cstate, jnp.stack([e.ex, e.ey]), params.gains, dt=params.dt)
     return computed_torque(params.model, obs, u + u_pid), cstate, info
 
 

@@ -168,13 +168,14 @@ def write_study_core(
     path: str | os.PathLike,
     config: StudyConfig,
     prov: Provenance,
+    *,
     samples: Mapping[str, np.ndarray],
 ) -> Path:
     """A new file with the root attributes and ``/samples`` only, for a group computed without
     a finished study (``sensitivity --out`` before ``run``)."""
     path = Path(path)
     with _atomic_h5(path) as f:
-        write_results(f, config, prov, config.study.n_samples, samples=samples)
+        write_results(f, config, prov, n_samples=config.study.n_samples, samples=samples)
     return path
 
 
@@ -260,7 +261,7 @@ def ensure_study_file(
     elif draws is None:
         raise TypeError(f"{path}: a new results file needs the study's draws (none given)")
     else:
-        write_study_core(path, config, provenance(0.0), draws(config))
+        write_study_core(path, config, provenance(0.0), samples=draws(config))
     return path
 
 
@@ -389,6 +390,7 @@ def inputs_unchanged(
     path: str | os.PathLike,
     config: StudyConfig,
     samples: Mapping[str, np.ndarray],
+    *,
     metrics: Mapping[str, Mapping[str, np.ndarray]],
 ) -> bool:
     """Whether the finished file ``path`` is of ``config``'s study (the same fingerprint) and

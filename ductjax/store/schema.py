@@ -76,7 +76,7 @@ def writer_lock(out: str | os.PathLike) -> Iterator[Path]:
         yield path
 
 
-def write_root(f: h5py.File, config: StudyConfig, prov: Provenance, n_samples: int) -> None:
+def write_root(f: h5py.File, config: StudyConfig, prov: Provenance, *, n_samples: int) -> None:
     """The root attributes of docs/results-format.md."""
     a = f.attrs
     a["schema"] = SCHEMA
@@ -118,8 +118,8 @@ def write_results(
     f: h5py.File,
     config: StudyConfig,
     prov: Provenance,
-    n_samples: int,
     *,
+    n_samples: int,
     nominal: Mapping[str, tuple[dict, dict]] | None = None,
     samples: Mapping[str, np.ndarray] | None = None,
     metrics: Mapping[str, Mapping[str, np.ndarray]] | None = None,
@@ -134,7 +134,7 @@ def write_results(
     (every declared metric, :func:`ductjax.metrics.names`); ``summary`` and ``paired``: the
     attributes of ``/summary/<controller>/<metric>`` and ``/summary/paired/<controller>/<metric>``;
     ``groups``: further top-level groups as :func:`write_group` takes them."""
-    write_root(f, config, prov, n_samples)
+    write_root(f, config, prov, n_samples=n_samples)
     if nominal is not None:
         write_nominal(f, nominal)
     if samples is not None:
@@ -164,13 +164,14 @@ def write_file(
     path: str | os.PathLike,
     config: StudyConfig,
     prov: Provenance,
+    *,
     nominal: Mapping[str, tuple[dict, dict]],
     n_samples: int = 0,
 ) -> Path:
     """Write a results file with the root attributes and ``/nominal`` only (``simulate``)."""
     path = Path(path)
     with _atomic_h5(path) as f:
-        write_results(f, config, prov, n_samples, nominal=nominal)
+        write_results(f, config, prov, n_samples=n_samples, nominal=nominal)
     return path
 
 

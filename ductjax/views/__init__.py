@@ -181,8 +181,8 @@ def group_figures(
     name: str,
     tree: Mapping[str, Any],
     out_dir: Any,
-    fmt: str = "png",
     *,
+    fmt: str = "png",
     config: Any = None,
     results: Any = None,
 ) -> list[Path]:

@@ -233,7 +233,7 @@ def _sensitivity_figures(tree, results) -> list[FigureSpec]:
                     f"Gain elasticities g·∂J/∂g / J of {plots.label_of(c)} (J = mean {metric} over "
                     "the samples): a bar of 0.1 means a 1% larger gain changes J by 0.1%.",
                     lambda names=names, e=e, c=c, metric=metric: plots.plot_elasticity_tornado(
-                        names, e, c, metric
+                        names, e, c, metric=metric
                     ),
                 )
             )

@@ -100,7 +100,7 @@ def _rare_figures(tree, results) -> list[FigureSpec]:
             "samples; marker: p_fail at the study's limit with its lognormal "
             f"{100 * conf:g}% interval) and plain Monte Carlo where the file has it (dashed, "
             "shaded: its exact Clopper–Pearson band).",
-            lambda: plots.plot_rare_p_fail_curve(curves, xlabel, scale, conf),
+            lambda: plots.plot_rare_p_fail_curve(curves, xlabel, scale, confidence=conf),
             wide=True,
         )
     ]

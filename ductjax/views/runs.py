@@ -137,7 +137,7 @@ def _requirements_figures(req, results) -> list[FigureSpec]:
             f"metric exceeds x, with its exact {100 * conf:g}% Clopper–Pearson band; the dashed "
             "line is the study's limit (the verdict table reads the curves there), the dotted one "
             "the target p_fail.",
-            lambda: plots.plot_p_fail_vs_limit(curves, METRIC_UNITS, conf, eps),
+            lambda: plots.plot_p_fail_vs_limit(curves, METRIC_UNITS, conf, target_p_fail=eps),
             wide=True,
         )
     ]
@@ -356,7 +356,9 @@ def _summary_figures(summary, results) -> list[FigureSpec]:
                 "mc_pos_rms_vs_parameters",
                 "pos_rms of every sample against each uncertain plant parameter, every controller "
                 "on the same draws: a trend shows which uncertainty drives the tracking error.",
-                lambda: plots.plot_metric_vs_parameters(samples, pos, "pos_rms", u, units()),
+                lambda: plots.plot_metric_vs_parameters(
+                    samples, pos, "pos_rms", metric_unit=u, param_units=units()
+                ),
                 wide=True,
             )
         )
@@ -437,7 +439,7 @@ def _pair_stats(results, a: str, b: str, m: str) -> dict[str, float] | None:
 
         ok = _ok(results, a) & _ok(results, b)
         return paired_difference(
-            results.metrics[a][m], results.metrics[b][m], ok, np.random.default_rng(0)
+            results.metrics[a][m], results.metrics[b][m], ok, rng=np.random.default_rng(0)
         )
     return None
 
@@ -527,6 +529,7 @@ def headline(
     summary: Mapping,
     paired: Mapping,
     metric: str = "pos_rms",
+    *,
     unit: str = "m",
     baseline: str | None = None,
 ) -> str:
@@ -615,7 +618,7 @@ def _paired_figures(paired, results) -> list[FigureSpec]:
                     f"same plant and disturbance (common random numbers): positive means "
                     f"{plots.label_of(c)} is better; the band is the 95% bootstrap CI of the mean.",
                     lambda diffs=diffs, s=scaled, c=c, u=shown: plots.plot_paired_differences(
-                        diffs, s, {m: x for m, (x, _) in u.items()}, (base, c)
+                        diffs, s, {m: x for m, (x, _) in u.items()}, names=(base, c)
                     ),
                     wide=True,
                 )
