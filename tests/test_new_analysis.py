@@ -112,6 +112,9 @@ def test_an_analysis_in_two_files_runs_writes_its_group_and_shows_in_the_report(
     with pytest.raises(SystemExit):
         commands.main(["quantile", "--help"])
     assert "90% quantile" in capsys.readouterr().out
+    # the report finds the command's view itself, as a fresh process does
+    views.unregister("quantile")
+    sys.modules.pop("ductjax.commands.quantile")
     report_dir = two_files / "report"
     assert commands.main(["report", str(out), "--report-dir", str(report_dir), "-q"]) == 0
     page = (report_dir / "report.html").read_text()
