@@ -15,8 +15,9 @@ import pytest
 
 from ductjax import commands, views
 
-STUDY = "studies/paper_mc.toml"
-FILE = "results/paper_mc/paper_mc.h5"
+# the smallest committed study of two controllers: its report draws a handful of figures
+STUDY = "studies/paper_nominal_mc.toml"
+FILE = "results/paper_nominal_mc/paper_nominal_mc.h5"
 
 #: the analysis: the q-quantile of a metric over the Monte Carlo samples of each controller
 ANALYSIS = '''
