@@ -84,8 +84,16 @@ def _study(tmp_path: Path, controllers: list[str], extra: str = "", n: int = 8) 
 
 
 def test_a_clone_loaded_as_module_attribute_gives_the_builtin_metrics_bitwise(tmp_path):
+    """A controller is one file (docs/architecture.md, "Where a new piece goes"): the module
+    below, outside the package, named "module:attribute" by the study file; the built-in
+    registry is not edited."""
+    from ductjax.controllers import CONTROLLERS
+
+    registry = dict(CONTROLLERS)
     mod = _module(tmp_path)
     study = _study(tmp_path, ["backstepping", f"{mod}:CLONE", f"{mod}:SCALED"])
+    assert not tmp_path.is_relative_to(Path(ductjax.__file__).parent)
+    assert {p.name for p in tmp_path.iterdir()} == {f"{mod}.py", "study.toml"}
     cfg = load_study(study)
     assert cfg.controller_names == ("backstepping", "my_bs", "scaled_bs")
     assert cfg.gains_of("my_bs").k1 == 7.0  # a shared gain comes from [gains]
@@ -102,6 +110,7 @@ def test_a_clone_loaded_as_module_attribute_gives_the_builtin_metrics_bitwise(tm
     assert r.paired["my_bs"]["pos_rms"]["mean"] == 0.0
     assert r.paired["my_bs"]["pos_rms"]["win_rate"] == 0.0
     assert set(r.paired) == {"my_bs", "scaled_bs"}  # the baseline is compared with no one
+    assert CONTROLLERS == registry  # the user's controllers were never registered
 
 
 # slow: the default run must stay under 10 min with a cold compilation cache (README); the
