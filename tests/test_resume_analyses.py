@@ -49,12 +49,9 @@ KILLER = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
-    """A 1-second study with two uncertain parameters, the tiny search settings (margin_starts
+    """A 2-second study with two uncertain parameters, the tiny search settings (margin_starts
     = n_starts: the margin's searches run the worst-case search's programs), and the
-    compilation cache its processes share. Each of the 14 runs (a reference, three killed
-    children and three reruns per command) repeats the searches' gradient evaluations, so
-    the horizon is as short as keeps the margin's premise (a bisection in the box and per
-    parameter, asserted below)."""
+    compilation cache its processes share."""
     root = tmp_path_factory.mktemp("resume")
     p = root / "wc.toml"
     p.write_text(
@@ -65,12 +62,12 @@ def study(tmp_path_factory):
             n_samples = 8
             controllers = ["{CTRL}"]
             [time]
-            horizon = 1.0
+            horizon = 2.0
             [uncertainty]
             mu_y = {{ uniform = [0.3, 0.7] }}
             mu_x = {{ uniform = [0.05, 0.15] }}
             [requirements]
-            pos_max = 0.015
+            pos_max = 0.05
             [worst_case]
             n_starts = 2
             steps = 2
@@ -180,7 +177,7 @@ def test_a_journal_changes_no_bit_and_its_units_name_their_controller(study, tmp
     config = load_study(study)
     journal = J.Journal(tmp_path / "r.h5", "margin", {"k": 1})
     journal.open()
-    args = (config, (CTRL,), {"pos_max": 0.015})
+    args = (config, (CTRL,), {"pos_max": 0.05})
     opts = dict(samples={}, metrics={}, extra={}, n_parameters=0)
     plain = run_margins(*args, **opts)[0][CTRL]["pos_max"]
     kept = run_margins(*args, **opts, journal=journal)[0][CTRL]["pos_max"]
