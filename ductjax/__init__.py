@@ -19,42 +19,40 @@ and the command line's ``--help``, ``info`` and ``verify``, start without import
 from __future__ import annotations
 
 import importlib
-import sys
-import types
 from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
 #: public name -> the module that defines it
 _LAZY: dict[str, str] = {
-    "StudyConfig": "ductjax.config",
-    "StudyError": "ductjax.config",
-    "load_study": "ductjax.config",
-    "CONTROLLERS": "ductjax.controllers",
-    "ControlInfo": "ductjax.controllers",
-    "Controller": "ductjax.controllers",
-    "PrecisionError": "ductjax.jaxsetup",
-    "configure": "ductjax.jaxsetup",
-    "require_x64": "ductjax.jaxsetup",
-    "METRIC_NAMES": "ductjax.metrics",
-    "Metrics": "ductjax.metrics",
-    "ControllerParams": "ductjax.params",
-    "Gains": "ductjax.params",
-    "GainSet": "ductjax.params",
-    "PlantParams": "ductjax.params",
-    "SensorParams": "ductjax.params",
-    "TimeGrid": "ductjax.params",
-    "PlantState": "ductjax.plant",
-    "PATHS": "ductjax.reference",
-    "RefSample": "ductjax.reference",
-    "SIGNAL_NAMES": "ductjax.rollout",
-    "Signals": "ductjax.rollout",
-    "rollout": "ductjax.rollout",
+    "StudyConfig": "ductjax.model.config",
+    "StudyError": "ductjax.model.config",
+    "load_study": "ductjax.model.config",
+    "CONTROLLERS": "ductjax.model.controllers",
+    "ControlInfo": "ductjax.model.controllers",
+    "Controller": "ductjax.model.controllers",
+    "PrecisionError": "ductjax.base.jaxsetup",
+    "configure": "ductjax.base.jaxsetup",
+    "require_x64": "ductjax.base.jaxsetup",
+    "METRIC_NAMES": "ductjax.model.metrics",
+    "Metrics": "ductjax.model.metrics",
+    "ControllerParams": "ductjax.model.params",
+    "Gains": "ductjax.model.params",
+    "GainSet": "ductjax.model.params",
+    "PlantParams": "ductjax.model.params",
+    "SensorParams": "ductjax.model.params",
+    "TimeGrid": "ductjax.model.params",
+    "PlantState": "ductjax.model.plant",
+    "PATHS": "ductjax.model.reference",
+    "RefSample": "ductjax.model.reference",
+    "SIGNAL_NAMES": "ductjax.model.rollout",
+    "Signals": "ductjax.model.rollout",
+    "rollout": "ductjax.model.rollout",
     "Results": "ductjax.store",
     "ResultsError": "ductjax.store",
     "open_results": "ductjax.store",
-    "run_study": "ductjax.study",
-    "simulate": "ductjax.study",
+    "run_study": "ductjax.analysis.study",
+    "simulate": "ductjax.analysis.study",
 }
 
 __all__ = sorted(_LAZY)
@@ -72,29 +70,13 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_LAZY))
 
 
-class _Package(types.ModuleType):
-    """``ductjax.rollout`` is the function, as the eager import made it, although importing
-    the submodule ``ductjax.rollout`` sets the package's attribute to the module: a data
-    descriptor of the module's class wins over its ``__dict__``."""
-
-    @property
-    def rollout(self) -> Any:
-        return importlib.import_module("ductjax.rollout").rollout
-
-    @rollout.setter
-    def rollout(self, value: Any) -> None:  # the import system binding the submodule
-        pass
-
-
-sys.modules[__name__].__class__ = _Package
-
-
 if TYPE_CHECKING:  # for type checkers and editors: the same names, eagerly
-    from ductjax.config import StudyConfig, StudyError, load_study  # noqa: F401
-    from ductjax.controllers import CONTROLLERS, ControlInfo, Controller  # noqa: F401
-    from ductjax.jaxsetup import PrecisionError, configure, require_x64  # noqa: F401
-    from ductjax.metrics import METRIC_NAMES, Metrics  # noqa: F401
-    from ductjax.params import (  # noqa: F401
+    from ductjax.analysis.study import run_study, simulate  # noqa: F401
+    from ductjax.base.jaxsetup import PrecisionError, configure, require_x64  # noqa: F401
+    from ductjax.model.config import StudyConfig, StudyError, load_study  # noqa: F401
+    from ductjax.model.controllers import CONTROLLERS, ControlInfo, Controller  # noqa: F401
+    from ductjax.model.metrics import METRIC_NAMES, Metrics  # noqa: F401
+    from ductjax.model.params import (  # noqa: F401
         ControllerParams,
         Gains,
         GainSet,
@@ -102,8 +84,7 @@ if TYPE_CHECKING:  # for type checkers and editors: the same names, eagerly
         SensorParams,
         TimeGrid,
     )
-    from ductjax.plant import PlantState  # noqa: F401
-    from ductjax.reference import PATHS, RefSample  # noqa: F401
-    from ductjax.rollout import SIGNAL_NAMES, Signals, rollout  # noqa: F401
+    from ductjax.model.plant import PlantState  # noqa: F401
+    from ductjax.model.reference import PATHS, RefSample  # noqa: F401
+    from ductjax.model.rollout import SIGNAL_NAMES, Signals, rollout  # noqa: F401
     from ductjax.store import Results, ResultsError, open_results  # noqa: F401
-    from ductjax.study import run_study, simulate  # noqa: F401

@@ -100,7 +100,7 @@ def main() -> None:
     import tomllib
 
     import ductjax
-    from ductjax.config import to_toml
+    from ductjax.model.config import to_toml
 
     raw = tomllib.loads(Path(args.study).read_text())
     if args.n_samples:

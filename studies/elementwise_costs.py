@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import ductjax
-from ductjax import trig
+from ductjax.model import trig
 
 OPS = {
     "divide": lambda x: 1.0 / (x + 7.0),

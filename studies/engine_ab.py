@@ -7,7 +7,7 @@ interleaved, the best of ``--repeat`` kept (docs/performance.md, "The engine its
 
 A variant is ``base`` (the engine as committed) or ``+``-joined parts:
 
-    libm            XLA's sin and cos in place of ductjax.trig (the engine before it)
+    libm            XLA's sin and cos in place of ductjax.model.trig (the engine before it)
     unroll=N        N RK4 substeps per iteration of the substep loop (committed: 2)
     opt:FLAG=VALUE  an XLA compiler option for this program only
     threefry        the brush force's fold_in and uniform draw as unrolled threefry2x32
@@ -45,13 +45,13 @@ import jax.numpy as jnp
 import numpy as np
 
 import ductjax
-from ductjax import montecarlo as mc
-from ductjax import trig
-from ductjax.config import load_study
-from ductjax.plant import SUBSTEP_UNROLL, PlantState, cm_shift, rk4_step
-from ductjax.rollout import e_pos_only
+from ductjax.engine import montecarlo as mc
+from ductjax.model import trig
+from ductjax.model.config import load_study
+from ductjax.model.plant import SUBSTEP_UNROLL, PlantState, cm_shift, rk4_step
+from ductjax.model.rollout import e_pos_only
 
-_rollout = importlib.import_module("ductjax.rollout")  # the module, not the function
+_rollout = importlib.import_module("ductjax.model.rollout")  # the module, not the function
 _ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
 
 

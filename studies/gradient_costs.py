@@ -38,7 +38,7 @@ def main() -> None:
     ap.add_argument("--batches", default="16,32,64,128,256")
     args = ap.parse_args()
     ductjax.configure(cpu_devices=1)
-    from ductjax import autodiff as ad
+    from ductjax.engine import autodiff as ad
 
     cfg = ductjax.load_study(args.study)
     c = args.controller
@@ -50,8 +50,8 @@ def main() -> None:
 
 
 def _row(cfg, c, cp, names, size) -> str:
-    from ductjax import autodiff as ad
-    from ductjax.sensitivity import _ok_weighted_sum
+    from ductjax.analysis.sensitivity import _ok_weighted_sum
+    from ductjax.engine import autodiff as ad
 
     b = ad.Batch.of(cfg, c, np.arange(size), size=size)
     rev = _best(lambda: ad.batch_metrics(cp, b, names, reduce=_ok_weighted_sum))

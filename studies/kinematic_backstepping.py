@@ -29,8 +29,8 @@ from typing import Any
 import jax.numpy as jnp
 
 from ductjax import ControlInfo, Controller
-from ductjax.controllers.backstepping import velocity_command
-from ductjax.tracking import tracking_error
+from ductjax.model.controllers.backstepping import velocity_command
+from ductjax.model.tracking import tracking_error
 
 
 def init(params: Any) -> Any:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ductjax.qmc import replicate_interval
+from ductjax.engine.qmc import replicate_interval
 from ductjax.store import open_results
 
 _10K = Path("results/paper_mc_10k/paper_mc_10k.h5")

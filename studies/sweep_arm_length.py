@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 import ductjax
-from ductjax.config import DEFAULT_UNCERTAINTY
-from ductjax.plots import plot_sweep, save_figure
+from ductjax.figures.plots import plot_sweep, save_figure
+from ductjax.model.config import DEFAULT_UNCERTAINTY
 
 OUT = Path("results/sweep_arm_length")
 

@@ -5,9 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from ductjax import bench, commands
-from ductjax._peers import PEERS, _model, engine, numpy_port
-from ductjax.metrics import names as metric_names
+from ductjax import commands
+from ductjax.analysis import bench
+from ductjax.engine._peers import PEERS, _model, engine, numpy_port
+from ductjax.model.metrics import names as metric_names
 
 HEADLINE = ("pos_rms", "pos_max", "effort", "tau_peak")
 
@@ -33,12 +34,12 @@ def test_peer_model_reports_the_engine_metrics():
 def _peer_run(peer, spec):
     if peer == "numba":
         pytest.importorskip("numba")
-        from ductjax._peers import numba_port
+        from ductjax.engine._peers import numba_port
 
         return numba_port.run(spec)
     if peer == "scipy":
         pytest.importorskip("scipy")
-        from ductjax._peers import scipy_port
+        from ductjax.engine._peers import scipy_port
 
         return scipy_port.run(spec, trajectories=2)
     if peer == "numpy":

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ductjax import cache
+from ductjax.base import cache
 
 
 def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):

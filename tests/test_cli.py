@@ -18,7 +18,7 @@ import pytest
 
 from ductjax import commands
 from ductjax.commands import _flags
-from ductjax.config import DEFAULT_UNCERTAINTY, StudyError, load_study
+from ductjax.model.config import DEFAULT_UNCERTAINTY, StudyError, load_study
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_MC = "results/paper_mc/paper_mc.h5"
@@ -45,7 +45,9 @@ def _argv(command: str, *rest: str) -> list[str]:
 
 def test_the_tables_agree():
     assert list(_flags.HELP) == list(commands.COMMANDS) == list(_flags.ADD_ARGUMENTS)
-    from ductjax import margin, reference, report
+    from ductjax.analysis import margin
+    from ductjax.figures import report
+    from ductjax.model import reference
 
     assert _flags.REPORT_FORMATS == report.FORMATS
     assert _flags.MARGIN_PARAMETERS == margin.N_PER_PARAMETER

@@ -11,12 +11,12 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from ductjax import controllers as C
-from ductjax import montecarlo as mc
 from ductjax.commands import main as cli_main
-from ductjax.config import StudyError, load_study
-from ductjax.params import cast
-from ductjax.rollout import rollout
+from ductjax.engine import montecarlo as mc
+from ductjax.model import controllers as C
+from ductjax.model.config import StudyError, load_study
+from ductjax.model.params import cast
+from ductjax.model.rollout import rollout
 
 _ids = itertools.count()
 
@@ -25,7 +25,7 @@ _ids = itertools.count()
 STEPS = """
 import jax.numpy as jnp
 from ductjax import Controller, ControlInfo
-from ductjax.controllers.backstepping import backstepping_input, computed_torque
+from ductjax.model.controllers.backstepping import backstepping_input, computed_torque
 
 
 def init(params):
@@ -210,7 +210,7 @@ def test_a_module_that_exits_or_raises_on_import_is_one_line(tmp_path, capsys, c
 # A controller module that takes a constant from a helper module beside it.
 USES_HELPER = """
 from ductjax import Controller
-from ductjax.controllers.backstepping import backstepping_input, computed_torque
+from ductjax.model.controllers.backstepping import backstepping_input, computed_torque
 from {helper} import SCALE
 
 OFFSET = 1.0
@@ -246,7 +246,7 @@ def _partial_study(tmp_path: Path) -> tuple[Path, Path, Path]:
     helper.write_text("SCALE = 1.0\n")
     ctrl.write_text(USES_HELPER.replace("{helper}", helper.stem))
     study = _write_study(tmp_path, "helped", f'"{ctrl.stem}:CTRL"', chunk_size=2, trace_samples=0)
-    from ductjax.study import run_study
+    from ductjax.analysis.study import run_study
 
     with pytest.raises(_Stop):
         run_study(load_study(study), progress=False, on_chunk=_stop_after_first)
@@ -256,7 +256,7 @@ def _partial_study(tmp_path: Path) -> tuple[Path, Path, Path]:
 
 def test_a_partial_study_resumes_only_with_the_same_controller_code(tmp_path, capsys):
     from ductjax import store
-    from ductjax.study import run_study
+    from ductjax.analysis.study import run_study
 
     study, ctrl, helper = _partial_study(tmp_path)
     partial = tmp_path / "out" / "helped.h5.partial"
@@ -276,7 +276,7 @@ def test_a_partial_study_resumes_only_with_the_same_controller_code(tmp_path, ca
 
 
 def test_overwrite_discards_a_partial_study_of_other_controller_code(tmp_path):
-    from ductjax.study import run_study
+    from ductjax.analysis.study import run_study
 
     study, ctrl, _ = _partial_study(tmp_path)
     ctrl.write_text(ctrl.read_text() + "\n# edited\n")

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 
 import ductjax
-from ductjax import sensitivity as S
-from ductjax import stats
+from ductjax.analysis import sensitivity as S
+from ductjax.analysis.study import SUMMARY_METRICS, run_study, summarize_metrics
+from ductjax.base import stats
 from ductjax.commands import main as cli_main
 from ductjax.commands.run import format_summary
-from ductjax.config import StudyError, load_study, study_from_toml_text
-from ductjax.report import write_report
-from ductjax.study import SUMMARY_METRICS, run_study, summarize_metrics
+from ductjax.figures.report import write_report
+from ductjax.model.config import StudyError, load_study, study_from_toml_text
 
 ROOT = Path(__file__).resolve().parents[1]
 _ids = itertools.count()
@@ -28,7 +28,7 @@ _ids = itertools.count()
 # with an own gain, ``scale``, on the torque (scale = 1 gives the clone's numbers exactly).
 CLONE = """
 from ductjax import Controller
-from ductjax.controllers.backstepping import backstepping_input, computed_torque
+from ductjax.model.controllers.backstepping import backstepping_input, computed_torque
 
 
 def init(params):
@@ -87,7 +87,7 @@ def test_a_clone_loaded_as_module_attribute_gives_the_builtin_metrics_bitwise(tm
     """A controller is one file (docs/architecture.md, "Where a new piece goes"): the module
     below, outside the package, named "module:attribute" by the study file; the built-in
     registry is not edited."""
-    from ductjax.controllers import CONTROLLERS
+    from ductjax.model.controllers import CONTROLLERS
 
     registry = dict(CONTROLLERS)
     mod = _module(tmp_path)
@@ -233,7 +233,7 @@ def test_one_two_or_three_controllers_run_summarise_and_report(tmp_path, control
     for c in names[1:] if len(names) > 2 else ():
         assert f"mc_paired_difference_{c}" in figures
     assert html.count("<h2>Paired comparison") == len(names) - 1
-    from ductjax.plots import CONTROLLER_COLORS, OKABE_ITO, color_of
+    from ductjax.figures.plots import CONTROLLER_COLORS, OKABE_ITO, color_of
 
     # each controller's colour follows its name (the built-ins' are fixed), none alike
     colors = [color_of(c) for c in names]
@@ -309,7 +309,7 @@ def test_every_summary_cell_is_its_own_stream_whatever_the_threads(monkeypatch):
     """/summary and /summary/paired are computed side by side in threads: each cell must
     still be the statistic of its own metric on its own stream, [seed, controller index,
     metric index] (paired: [seed, 99, metric index]), in one thread or two."""
-    from ductjax import study
+    from ductjax.analysis import study
 
     names = ["backstepping", "backstepping_ipd"]
     cfg = load_study({"study": {"controllers": names, "seed": 7}})

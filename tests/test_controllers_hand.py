@@ -11,10 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ductjax.controllers import CONTROLLERS
-from ductjax.params import ControllerParams, Gains, PlantParams, cast
-from ductjax.plant import PlantState
-from ductjax.reference import RefSample
+from ductjax.model.controllers import CONTROLLERS
+from ductjax.model.params import ControllerParams, Gains, PlantParams, cast
+from ductjax.model.plant import PlantState
+from ductjax.model.reference import RefSample
 
 F64 = jnp.float64
 GAINS = Gains(k1=9.0, k2=40.0, k3=1.7, k4=20.0, kp=12.0, Ti=2.3, Td=3.0, eta=0.1)
@@ -118,7 +118,7 @@ def test_every_controller_step_keeps_its_state_layout(name):
 def test_ipd_state_is_in_the_study_dtype(dtype):
     """The I-PD memory takes the dtype of dt, so a float32 study stays float32 in the scan
     carry (a float64 zero would silently promote every later sample)."""
-    from ductjax.controllers.backstepping_ipd import ipd_init
+    from ductjax.model.controllers.backstepping_ipd import ipd_init
 
     cp = ControllerParams(gains=cast(GAINS, dtype), model=cast(MODEL, dtype), dt=dtype(DT))
     state = ipd_init(cp)
@@ -130,7 +130,7 @@ def test_ipd_state_is_in_the_study_dtype(dtype):
 def test_computed_torque_of_a_numpy_input():
     """Eq. 9 on a plain numpy u [2] (JAX clamps an out-of-range index, numpy does not, so
     this also pins the index of each channel)."""
-    from ductjax.controllers.backstepping import computed_torque
+    from ductjax.model.controllers.backstepping import computed_torque
 
     s = CASES["ahead_left"][0]
     u = np.array([0.7, -1.3])

@@ -168,7 +168,7 @@ def test_a_dead_process_stops_the_study_and_a_rerun_resumes(study, one_device):
     out = study.parent / "dead.h5"
     # Process 1 dies as it hands over its share of the second chunk.
     die = (
-        "import os, ductjax.distributed as d\n"
+        "import os, ductjax.engine.distributed as d\n"
         "_g, _n = d.gather_to_0, [0]\n"
         "def _die(*a):\n"
         "    _n[0] += 1\n"
@@ -191,8 +191,8 @@ def test_a_dead_process_stops_the_study_and_a_rerun_resumes(study, one_device):
 
 
 def test_partial_flags_and_cluster_detection(monkeypatch):
-    from ductjax import distributed
-    from ductjax.config import StudyError
+    from ductjax.engine import distributed
+    from ductjax.model.config import StudyError
 
     with pytest.raises(StudyError, match="go together"):
         distributed.initialize(None, 2, None)

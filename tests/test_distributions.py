@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from ductjax import montecarlo as mc
-from ductjax.config import StudyError, load_study
+from ductjax.engine import montecarlo as mc
+from ductjax.model.config import StudyError, load_study
 
 #: (parameter, study-file entry, the scipy law it must follow)
 CASES = {
@@ -89,8 +89,8 @@ def test_random_and_sobol_draws_are_bitwise_their_formulas():
     import jax.scipy.special as jsp
     from scipy import special
 
-    from ductjax import qmc
-    from ductjax.params import STREAM_ORDER
+    from ductjax.engine import qmc
+    from ductjax.model.params import STREAM_ORDER
 
     n, seed = 64, 5
     cfg = load_study({"study": {"seed": seed}, "uncertainty": ALL})
@@ -130,7 +130,7 @@ def test_random_and_sobol_draws_are_bitwise_their_formulas():
 
 
 def _objects():
-    from ductjax.distributions import LogNormal, Normal, TruncatedNormal, Uniform
+    from ductjax.model.distributions import LogNormal, Normal, TruncatedNormal, Uniform
 
     return {
         "uniform": (Uniform(0.05, 0.15), stats.uniform(0.05, 0.1)),
@@ -171,7 +171,7 @@ def test_the_maps_are_scipys_and_invert_each_other(case):
 def test_the_study_file_round_trips_through_the_objects():
     import tomllib
 
-    from ductjax.distributions import DISTRIBUTIONS
+    from ductjax.model.distributions import DISTRIBUTIONS
 
     assert list(DISTRIBUTIONS)[:3] == ["uniform", "normal", "truncated_normal"]
     cfg = load_study({"uncertainty": ALL})
@@ -184,7 +184,7 @@ def test_the_study_file_round_trips_through_the_objects():
 
 
 def test_the_box_and_nominal_keep_the_worst_case_rule():
-    from ductjax.worstcase import support_box
+    from ductjax.analysis.worstcase import support_box
 
     cfg = load_study(
         {
@@ -239,9 +239,9 @@ n_disturbances = 1
 def test_a_lognormal_study_runs_through_every_consumer(tmp_path, capsys):
     import h5py
 
+    from ductjax.analysis.gsa import sobol_problem
+    from ductjax.analysis.worstcase import support_box
     from ductjax.commands import main
-    from ductjax.gsa import sobol_problem
-    from ductjax.worstcase import support_box
 
     law = stats.lognorm(0.05, scale=np.exp(2.0))
     for sampling in ("random", "sobol"):
@@ -283,7 +283,7 @@ def test_a_lognormal_study_runs_through_every_consumer(tmp_path, capsys):
     ],
 )
 def test_lognormal_numbers_and_bounds_are_checked(uncertainty, words):
-    from ductjax.config import StudyError
+    from ductjax.model.config import StudyError
 
     with pytest.raises(StudyError) as exc:
         load_study({"uncertainty": uncertainty})
@@ -302,7 +302,7 @@ def triangular():
     import dataclasses
     from typing import ClassVar
 
-    from ductjax import distributions as D
+    from ductjax.model import distributions as D
 
     @dataclasses.dataclass(frozen=True)
     class Triangular(D.Distribution):
@@ -353,9 +353,9 @@ def test_a_new_distribution_is_one_class(triangular):
     """Defined once, the new kind is accepted by the study file, drawn inside its support by
     the random and the Sobol draws with scipy's law, mapped to and from rare's standard
     normal space, boxed for the worst-case search and handed to SALib."""
-    from ductjax import montecarlo as mc
-    from ductjax.gsa import sobol_problem
-    from ductjax.worstcase import support_box
+    from ductjax.analysis.gsa import sobol_problem
+    from ductjax.analysis.worstcase import support_box
+    from ductjax.engine import montecarlo as mc
 
     law = stats.triang(0.25, loc=0.3, scale=0.4)
     for sampling in ("random", "sobol"):

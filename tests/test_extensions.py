@@ -12,17 +12,17 @@ import numpy as np
 import pytest
 
 from ductjax import load_study
-from ductjax import montecarlo as mc
-from ductjax.config import StudyError
-from ductjax.controllers import CONTROLLERS
-from ductjax.controllers.backstepping import computed_torque
-from ductjax.controllers.base import ControlInfo, Controller
-from ductjax.disturbance import brush_force
-from ductjax.metrics import METRIC_NAMES
-from ductjax.params import PlantParams, SensorParams, TimeGrid, cast
-from ductjax.plant import PlantState, dynamics, integrate, normal_loads, resistance
-from ductjax.rollout import rollout
-from ductjax.sensor import noise_sequence
+from ductjax.engine import montecarlo as mc
+from ductjax.model.config import StudyError
+from ductjax.model.controllers import CONTROLLERS
+from ductjax.model.controllers.backstepping import computed_torque
+from ductjax.model.controllers.base import ControlInfo, Controller
+from ductjax.model.disturbance import brush_force
+from ductjax.model.metrics import METRIC_NAMES
+from ductjax.model.params import PlantParams, SensorParams, TimeGrid, cast
+from ductjax.model.plant import PlantState, dynamics, integrate, normal_loads, resistance
+from ductjax.model.rollout import rollout
+from ductjax.model.sensor import noise_sequence
 
 F64 = jnp.float64
 

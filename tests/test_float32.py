@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 import ductjax
-from ductjax import montecarlo as mc
-from ductjax.controllers import CONTROLLERS
-from ductjax.metrics import STATUS_OK
+from ductjax.engine import montecarlo as mc
+from ductjax.model.controllers import CONTROLLERS
+from ductjax.model.metrics import STATUS_OK
 
 # Stated tolerance: over the full 60 s paper study, every sample's float32 pos_rms is within
 # 1% of float64's (measured on 64 samples: median 1e-5, max 6e-4 relative), and the other

@@ -7,9 +7,9 @@ import pytest
 
 pytest.importorskip("SALib")
 
-from ductjax.config import Uncertain  # noqa: E402
-from ductjax.distributions import Normal, Uniform  # noqa: E402
-from ductjax.gsa import sobol_indices, sobol_problem  # noqa: E402
+from ductjax.analysis.gsa import sobol_indices, sobol_problem  # noqa: E402
+from ductjax.model.config import Uncertain  # noqa: E402
+from ductjax.model.distributions import Normal, Uniform  # noqa: E402
 
 
 def ishigami(x, a=7.0, b=0.1):
@@ -158,7 +158,7 @@ def test_gsa_refuses_bad_input_before_running(tmp_path, capsys, monkeypatch):
 
 def test_the_bootstrap_half_widths_repeat_with_the_default_seed_0():
     """SALib reads seed 0 as "no seed"; the half-widths must still be the same every time."""
-    from ductjax.gsa import bootstrap_seed, sobol_indices
+    from ductjax.analysis.gsa import bootstrap_seed, sobol_indices
 
     problem = {"num_vars": 2, "names": ["a", "b"], "bounds": [[0.0, 1.0], [0.0, 1.0]]}
 

@@ -54,7 +54,7 @@ import jax
 before = dict(jax.config.values)
 import ductjax
 for m in pkgutil.walk_packages(ductjax.__path__, "ductjax."):
-    if m.name.startswith(("ductjax._peers", "ductjax.__main__")):
+    if m.name.startswith(("ductjax.engine._peers", "ductjax.__main__")):
         continue
     try:
         importlib.import_module(m.name)
@@ -86,9 +86,9 @@ from pathlib import Path
 import numpy as np
 import jax
 import ductjax
-from ductjax import autodiff, montecarlo as mc
-from ductjax.params import ControllerParams, Gains, PlantParams, TimeGrid
-from ductjax.reference import PaperSine
+from ductjax.engine import autodiff, montecarlo as mc
+from ductjax.model.params import ControllerParams, Gains, PlantParams, TimeGrid
+from ductjax.model.reference import PaperSine
 
 tmp = Path(sys.argv[1])
 cfg = ductjax.load_study(tmp / "s.toml")
@@ -243,50 +243,50 @@ print("again ok")
 
 #: the public API as the package imported it eagerly: name -> the module that defines it
 PUBLIC = {
-    "CONTROLLERS": "ductjax.controllers",
-    "ControlInfo": "ductjax.controllers.base",
-    "Controller": "ductjax.controllers.base",
-    "ControllerParams": "ductjax.params",
-    "Gains": "ductjax.params",
-    "GainSet": "ductjax.params",
-    "METRIC_NAMES": "ductjax.metrics",
-    "Metrics": "ductjax.metrics",
-    "PATHS": "ductjax.reference",
-    "PrecisionError": "ductjax.jaxsetup",
-    "PlantParams": "ductjax.params",
-    "PlantState": "ductjax.plant",
-    "RefSample": "ductjax.reference",
+    "CONTROLLERS": "ductjax.model.controllers",
+    "ControlInfo": "ductjax.model.controllers.base",
+    "Controller": "ductjax.model.controllers.base",
+    "ControllerParams": "ductjax.model.params",
+    "Gains": "ductjax.model.params",
+    "GainSet": "ductjax.model.params",
+    "METRIC_NAMES": "ductjax.model.metrics",
+    "Metrics": "ductjax.model.metrics",
+    "PATHS": "ductjax.model.reference",
+    "PrecisionError": "ductjax.base.jaxsetup",
+    "PlantParams": "ductjax.model.params",
+    "PlantState": "ductjax.model.plant",
+    "RefSample": "ductjax.model.reference",
     "Results": "ductjax.store",
     "ResultsError": "ductjax.store",
-    "SIGNAL_NAMES": "ductjax.rollout",
-    "SensorParams": "ductjax.params",
-    "Signals": "ductjax.rollout",
-    "StudyConfig": "ductjax.config",
-    "StudyError": "ductjax.config",
-    "TimeGrid": "ductjax.params",
-    "configure": "ductjax.jaxsetup",
-    "load_study": "ductjax.config",
+    "SIGNAL_NAMES": "ductjax.model.rollout",
+    "SensorParams": "ductjax.model.params",
+    "Signals": "ductjax.model.rollout",
+    "StudyConfig": "ductjax.model.config",
+    "StudyError": "ductjax.model.config",
+    "TimeGrid": "ductjax.model.params",
+    "configure": "ductjax.base.jaxsetup",
+    "load_study": "ductjax.model.config",
     "open_results": "ductjax.store",
-    "require_x64": "ductjax.jaxsetup",
-    "rollout": "ductjax.rollout",
-    "run_study": "ductjax.study",
-    "simulate": "ductjax.study",
+    "require_x64": "ductjax.base.jaxsetup",
+    "rollout": "ductjax.model.rollout",
+    "run_study": "ductjax.analysis.study",
+    "simulate": "ductjax.analysis.study",
 }
 
 
 def test_import_ductjax_imports_no_jax_and_keeps_its_public_api():
     """``import ductjax`` is cheap (its names are imported on first use), and each public
-    name is the object its module defines; ``ductjax.rollout`` stays the function although
-    importing the submodule ``ductjax.rollout`` binds the package attribute to the module."""
+    name is the object its module defines; ``ductjax.model.rollout`` stays the function although
+    importing the submodule ``ductjax.model.rollout`` binds the package attribute to the module."""
     r = _python(
         """
 import importlib, json, sys
 import ductjax
 print("heavy", sorted(m for m in ("jax", "numpy", "h5py", "matplotlib") if m in sys.modules))
 print("all", json.dumps(sorted(ductjax.__all__)))
-import ductjax.rollout
+import ductjax.model.rollout
 from ductjax import rollout
-import ductjax.rollout as r
+import ductjax.model.rollout as r
 same = {}
 for name, module in json.loads(sys.argv[1]).items():
     obj = getattr(importlib.import_module(module), name)
@@ -294,7 +294,7 @@ for name, module in json.loads(sys.argv[1]).items():
     # METRIC_NAMES is computed from the metric declarations at each access: equal, not same
     same[name] = (value is obj or (name == "METRIC_NAMES" and value == obj)) and name in dir(ductjax)
 print("same", json.dumps(same))
-print("rollout", rollout is r is ductjax.rollout is sys.modules["ductjax.rollout"].rollout)
+print("rollout", rollout is r is ductjax.model.rollout is sys.modules["ductjax.model.rollout"].rollout)
 try:
     ductjax.no_such_name
 except AttributeError as exc:

@@ -1,11 +1,11 @@
-"""The journal of an analysis in progress (ductjax.journal): units committed whole, read back
+"""The journal of an analysis in progress (ductjax.store.journal): units committed whole, read back
 bitwise, and discarded when the key changes."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from ductjax.journal import Journal
+from ductjax.store.journal import Journal
 
 
 def test_units_round_trip_bitwise_and_survive_a_reopen(tmp_path):

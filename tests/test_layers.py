@@ -10,45 +10,24 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "ductjax"
 
-#: bottom to top; a module may import its own layer and the layers listed before it
-LAYERS: dict[str, tuple[str, ...]] = {
-    "model": (
-        "params",
-        "distributions",
-        "trig",
-        "plant",
-        "reference",
-        "tracking",
-        "sensor",
-        "disturbance",
-        "metrics",
-        "rollout",
-        "controllers",
-        "stats",
-        "progress",
-        "atomic",
-        "cache",
-        "programs",
-        "jaxsetup",
-        "stl",
-        "signals",
-    ),
-    "study file": ("config",),
-    "engine": ("montecarlo", "autodiff", "qmc", "distributed", "budget", "verdicts", "_peers"),
-    "results file": ("store", "journal"),
-    "analysis": ("sensitivity", "tuning", "gsa", "worstcase", "margin", "rare", "bench"),
-    "study": ("study",),
-    "figures": ("plots", "views", "report"),
-    "commands": ("commands", "__main__"),
+#: bottom to top: one folder of ductjax/ per layer; a module may import its own layer and the
+#: layers listed before it
+LAYERS: tuple[str, ...] = ("base", "model", "engine", "store", "analysis", "figures", "commands")
+
+#: within a folder, modules that no other module of it imports
+ABOVE_THEIR_FOLDER: dict[str, tuple[str, ...]] = {
+    "model": ("config",),  # the study file, which declares a model; no model part reads it
+    "analysis": ("study",),  # the Monte Carlo study; the analyses call the engine, not it
 }
 
 
 def _layer_of(module: str) -> int:
-    top = module.split(".")[0]
-    for i, names in enumerate(LAYERS.values()):
-        if top in names:
-            return i
-    raise AssertionError(f"ductjax.{module} is in no layer of tests/test_layers.py")
+    top = "commands" if module == "__main__" else module.split(".")[0]
+    if top in LAYERS:
+        return LAYERS.index(top)
+    raise AssertionError(
+        f"ductjax.{module} is in no layer folder of ductjax/ (tests/test_layers.py)"
+    )
 
 
 def _imports(path: Path) -> set[str]:
@@ -62,7 +41,12 @@ def _imports(path: Path) -> set[str]:
             if node.module == "ductjax":
                 out |= {a.name for a in node.names if a.name != "__version__"}
             elif node.module.startswith("ductjax."):
-                out.add(node.module.removeprefix("ductjax."))
+                base = node.module.removeprefix("ductjax.")
+                package = PACKAGE.joinpath(*base.split("."))
+                for a in node.names:  # `from ductjax.model import plant` imports model.plant
+                    sub = package / a.name
+                    is_module = sub.with_suffix(".py").exists() or (sub / "__init__.py").exists()
+                    out.add(f"{base}.{a.name}" if package.is_dir() and is_module else base)
         elif isinstance(node, ast.Import):
             out |= {
                 a.name.removeprefix("ductjax.") for a in node.names if a.name.startswith("ductjax.")
@@ -83,24 +67,48 @@ def _modules() -> list[tuple[str, Path]]:
 @pytest.mark.parametrize("module,path", _modules(), ids=[m for m, _ in _modules()])
 def test_module_imports_only_its_layer_and_below(module, path):
     mine = _layer_of(module)
-    names = list(LAYERS)
     for imported in sorted(_imports(path)):
         theirs = _layer_of(imported)
         assert theirs <= mine, (
-            f"ductjax.{module} ({names[mine]}) imports ductjax.{imported} ({names[theirs]})"
+            f"ductjax.{module} ({LAYERS[mine]}) imports ductjax.{imported} ({LAYERS[theirs]})"
         )
+
+
+def _in_folder(module: str, folder: str, names: tuple[str, ...]) -> bool:
+    return any(module == f"{folder}.{n}" or module.startswith(f"{folder}.{n}.") for n in names)
+
+
+def test_the_order_inside_a_folder():
+    """No part of the model reads the study file; no analysis runs the study."""
+    graph = {m: _imports(p) - {m} for m, p in _modules()}
+    for folder, high in ABOVE_THEIR_FOLDER.items():
+        for m, imported in graph.items():
+            if m.startswith(f"{folder}.") and not _in_folder(m, folder, high):
+                bad = [i for i in imported if _in_folder(i, folder, high)]
+                assert not bad, f"ductjax.{m} imports {bad}"
+
+
+def test_every_module_sits_in_a_layer_folder():
+    """ductjax/ holds the layer folders, its own __init__ (the public API) and __main__."""
+    loose = sorted(
+        p.name for p in PACKAGE.glob("*.py") if p.name not in ("__init__.py", "__main__.py")
+    )
+    assert loose == [], loose
+    assert sorted(
+        p.name for p in PACKAGE.iterdir() if p.is_dir() and p.name != "__pycache__"
+    ) == sorted(LAYERS)
 
 
 def test_the_checker_sees_a_violation(tmp_path):
     bad = tmp_path / "m.py"
-    bad.write_text("def f():\n    from ductjax.report import write_report\n")
-    assert "report" in _imports(bad)
-    assert _layer_of("report") > _layer_of("sensitivity")
+    bad.write_text("def f():\n    from ductjax.figures.report import write_report\n")
+    assert "figures.report" in _imports(bad)
+    assert _layer_of("figures.report") > _layer_of("analysis.sensitivity")
 
 
 def test_the_atomic_replace_and_the_lock_import_no_ductjax_module():
     """The bottom of the stack: cache, journal, store and report all use it."""
-    assert _imports(PACKAGE / "atomic.py") == set()
+    assert _imports(PACKAGE / "base" / "atomic.py") == set()
 
 
 def test_h5py_is_imported_only_by_the_store():
@@ -120,7 +128,7 @@ def test_the_store_runs_no_engine():
     """The results file reads and writes; it is given what the engine computes (the draws of
     ensure_study_file), so it imports no module of the engine's layer: only the results file's
     own and those below the engine."""
-    engine, results = list(LAYERS).index("engine"), list(LAYERS).index("results file")
+    engine, results = LAYERS.index("engine"), LAYERS.index("store")
     for module, path in _modules():
         if _layer_of(module) == results:
             for imported in _imports(path):

@@ -1,4 +1,4 @@
-"""A metric is one declaration in ductjax.metrics (docs/architecture.md, "Where a new piece goes").
+"""A metric is one declaration in ductjax.model.metrics (docs/architecture.md, "Where a new piece goes").
 
 The proof: a metric declared in a fixture, and nowhere else, reaches ``/metrics``, ``/summary``
 (and ``/summary/paired``), ``/nominal``, the report page, ``to_pandas`` and the study file's
@@ -14,11 +14,12 @@ import jax
 import numpy as np
 import pytest
 
-from ductjax import metrics as M
-from ductjax import programs, stats
-from ductjax.config import StudyError, load_study
+from ductjax.analysis.study import run_study
+from ductjax.base import stats
+from ductjax.engine import programs
+from ductjax.model import metrics as M
+from ductjax.model.config import StudyError, load_study
 from ductjax.store import ResultsError, open_results
-from ductjax.study import run_study
 
 #: The extra metric: mean e_pos over the control steps [m].
 POS_MEAN = M.Metric(
@@ -86,7 +87,7 @@ def study():
 
 
 def test_a_metric_declared_once_reaches_every_consumer(study, tmp_path, monkeypatch):
-    from ductjax.report import render_html
+    from ductjax.figures.report import render_html
 
     before = run_study(study, tmp_path / "before.h5", progress=False)
     # inserted first, not appended: its place in the list moves no other metric's bits
@@ -178,7 +179,7 @@ def test_bootstrap_streams_are_pinned_by_name():
 def test_a_file_without_a_declared_metric_reads_and_one_without_status_does_not(
     tmp_path, committed
 ):
-    from ductjax.report import render_html
+    from ductjax.figures.report import render_html
 
     path = tmp_path / "old.h5"
     shutil.copy(committed("results/paper_mc/paper_mc.h5"), path)

@@ -16,11 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ductjax import metrics as M
-from ductjax.controllers import CONTROLLERS, ControlInfo
-from ductjax.params import ControllerParams, Gains, PlantParams, TimeGrid, cast
-from ductjax.reference import PaperSine
-from ductjax.rollout import rollout
+from ductjax.model import metrics as M
+from ductjax.model.controllers import CONTROLLERS, ControlInfo
+from ductjax.model.params import ControllerParams, Gains, PlantParams, TimeGrid, cast
+from ductjax.model.reference import PaperSine
+from ductjax.model.rollout import rollout
 
 F64 = jnp.float64
 DT = 0.01

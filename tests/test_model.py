@@ -7,14 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ductjax.controllers import CONTROLLERS
-from ductjax.controllers.backstepping_ipd import ipd_init, ipd_update
-from ductjax.disturbance import disturbance_sequence
-from ductjax.params import ControllerParams, Gains, PlantParams, TimeGrid, cast
-from ductjax.plant import PlantState, cm_shift, integrate
-from ductjax.reference import PaperSine
-from ductjax.rollout import rollout
-from ductjax.tracking import wrap_angle
+from ductjax.model.controllers import CONTROLLERS
+from ductjax.model.controllers.backstepping_ipd import ipd_init, ipd_update
+from ductjax.model.disturbance import disturbance_sequence
+from ductjax.model.params import ControllerParams, Gains, PlantParams, TimeGrid, cast
+from ductjax.model.plant import PlantState, cm_shift, integrate
+from ductjax.model.reference import PaperSine
+from ductjax.model.rollout import rollout
+from ductjax.model.tracking import wrap_angle
 
 F64 = jnp.float64
 
@@ -102,7 +102,7 @@ def test_ipd_hand_sequence():
 
 
 def _rhs_numpy(t, y, p, tau, d):
-    """docs/model.md §2 written again in plain numpy, independently of ductjax.plant."""
+    """docs/model.md §2 written again in plain numpy, independently of ductjax.model.plant."""
     X, Y, phi, v, w = y
     theta = 0.5 * np.pi * (1 - np.cos(2 * np.pi * p.arm_frequency * t + p.arm_phase))
     dcm = p.cm_offset + p.tool_mass / p.mass * p.arm_length * np.cos(theta)

@@ -10,11 +10,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ductjax import load_study
-from ductjax import montecarlo as mc
-from ductjax.controllers import CONTROLLERS
-from ductjax.metrics import METRIC_NAMES, STATUS_DIVERGED, STATUS_OK
-from ductjax.params import STREAM_ORDER, PlantParams, cast
-from ductjax.rollout import rollout
+from ductjax.engine import montecarlo as mc
+from ductjax.model.controllers import CONTROLLERS
+from ductjax.model.metrics import METRIC_NAMES, STATUS_DIVERGED, STATUS_OK
+from ductjax.model.params import STREAM_ORDER, PlantParams, cast
+from ductjax.model.rollout import rollout
 
 
 def test_chunk_size_does_not_change_any_bit(short_study):
@@ -65,7 +65,7 @@ def test_a_chunk_of_every_controller_fills_the_devices_in_one_call_each():
 
 
 def test_the_budget_pads_as_the_engine_does():
-    from ductjax import budget
+    from ductjax.engine import budget
 
     assert (budget._LANES, budget._DEVICE_BATCH) == (mc._LANES, mc.DEVICE_BATCH)
 
@@ -178,7 +178,7 @@ def test_one_compile_per_controller_and_device_count_free_bits(tmp_path, assert_
 def test_one_study_program_gives_each_single_programs_bits(short_study, dtype):
     """run_samples and run_traces run one program that records every signal and e_pos; its
     e_pos, signals and metrics are bitwise those of the programs recording one of them."""
-    from ductjax.rollout import SIGNAL_NAMES, e_pos_only
+    from ductjax.model.rollout import SIGNAL_NAMES, e_pos_only
 
     cfg = load_study(short_study(dtype=dtype) | {"time": {"horizon": 1.0}})
     idx = np.arange(8)

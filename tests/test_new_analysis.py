@@ -13,7 +13,8 @@ import h5py
 import numpy as np
 import pytest
 
-from ductjax import commands, views
+from ductjax import commands
+from ductjax.figures import views
 
 # the smallest committed study of two controllers: its report draws a handful of figures
 STUDY = "studies/paper_nominal_mc.toml"
@@ -39,9 +40,9 @@ COMMAND = '''
 
 from pathlib import Path
 
-from ductjax import views
+from ductjax.figures import views
 from ductjax.commands._shared import run_analysis
-from ductjax.progress import add_quiet_argument
+from ductjax.base.progress import add_quiet_argument
 
 HELP = "the 90% quantile of pos_max of each controller's Monte Carlo samples"
 

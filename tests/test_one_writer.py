@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from ductjax import store
+from ductjax.analysis.study import study_draws
 from ductjax.commands import main
-from ductjax.study import study_draws
 
 ROOT = Path(__file__).resolve().parents[1]
 # The shapes of tests/test_reliability_store.py's study (one compiled program for both).
@@ -158,13 +158,13 @@ def test_a_rewrite_leaves_the_file_no_larger_than_a_fresh_write(finished, copy, 
 @pytest.mark.parametrize(
     "cmd, module, fn, extra",
     [
-        ("worst-case", "ductjax.worstcase", "run_worst_case", []),
-        ("margin", "ductjax.margin", "run_margins", []),
-        ("rare", "ductjax.rare", "run_rare", []),
-        ("verify", "ductjax.study", "verdict_groups", []),
-        ("sensitivity", "ductjax.sensitivity", "compile_ahead", []),
-        ("tune", "ductjax.tuning", "tune", []),
-        ("gsa", "ductjax.gsa", "run_gsa", ["--n-base", "2"]),
+        ("worst-case", "ductjax.analysis.worstcase", "run_worst_case", []),
+        ("margin", "ductjax.analysis.margin", "run_margins", []),
+        ("rare", "ductjax.analysis.rare", "run_rare", []),
+        ("verify", "ductjax.analysis.study", "verdict_groups", []),
+        ("sensitivity", "ductjax.analysis.sensitivity", "compile_ahead", []),
+        ("tune", "ductjax.analysis.tuning", "tune", []),
+        ("gsa", "ductjax.analysis.gsa", "run_gsa", ["--n-base", "2"]),
     ],
 )
 def test_every_analysis_command_computes_under_the_writer_lock(
@@ -192,7 +192,7 @@ def test_every_analysis_command_computes_under_the_writer_lock(
 # verify, held in its computation until a line comes on stdin
 _HELD_VERIFY = """
 import sys
-from ductjax import study
+from ductjax.analysis import study
 from ductjax.commands import main
 real = study.verdict_groups
 def held(*args, **kw):
@@ -268,7 +268,8 @@ def test_the_fingerprint_is_checked_again_at_the_write(copy, tmp_path, monkeypat
     """A file replaced by another study's while the command computes (by hand: every ductjax
     writer waits for the lock) gets no group: one line, exit 2, its bytes as they were."""
     study, out, other = copy
-    from ductjax import gsa, load_study
+    from ductjax import load_study
+    from ductjax.analysis import gsa
 
     foreign = store.ensure_study_file(load_study(other), tmp_path / "seed7.h5", study_draws)
 
@@ -290,7 +291,8 @@ def test_overwrite_replaces_another_studys_file_and_only_then(copy, tmp_path, mo
     and the file's bytes as they were; with --overwrite, replaced by a file of this study (its
     root attributes and the study's own draws in /samples) before the group is added."""
     study, out, other = copy
-    from ductjax import gsa, load_study
+    from ductjax import load_study
+    from ductjax.analysis import gsa
 
     foreign = tmp_path / "foreign.h5"
     shutil.copyfile(out, foreign)  # the seed-0 study's file, at the seed-7 study's --out
@@ -371,7 +373,7 @@ SMALL = '[study]\nname = "s"\nn_samples = 2\n[time]\nhorizon = 0.2\n[sensitivity
 def _stand_in_sensitivity(config, controller, progress=None):
     """A gain sensitivity of ones (no gradient programs to compile): the merge of its group
     is what the test is about."""
-    from ductjax.sensitivity import GainSensitivity
+    from ductjax.analysis.sensitivity import GainSensitivity
 
     names = config.controller(controller).gain_names
     one, n = np.ones(len(names)), config.study.n_samples
@@ -403,7 +405,7 @@ def test_sensitivity_and_gsa_keep_the_members_they_do_not_compute(
     """The one merge policy for the commands that compute every controller at once: a member
     of the group they do not write (here one written by hand) is kept bit for bit."""
     from ductjax import load_study
-    from ductjax import sensitivity as S
+    from ductjax.analysis import sensitivity as S
 
     monkeypatch.setattr(S, "compile_ahead", lambda *a: None)
     monkeypatch.setattr(S, "gain_sensitivity", _stand_in_sensitivity)
@@ -442,7 +444,7 @@ _WORST_U = {"backstepping": 0.25, "backstepping_ipd": 1.0}
 def _stand_in_search(config, controller, metric, mc_u, box=None, progress=None, *, journal=None):
     """A worst-case search that "finds" the plant at ``_WORST_U`` (no gradient programs to
     compile): the cross table is what this test is about."""
-    from ductjax import worstcase as W
+    from ductjax.analysis import worstcase as W
 
     box = box or W.support_box(config)
     x = box.to_x(np.full(len(box.names), _WORST_U[controller]))
@@ -458,8 +460,8 @@ def test_worst_case_runs_of_one_controller_each_make_the_whole_cross_table(tmp_p
     engine directly."""
 
     from ductjax import load_study
-    from ductjax import montecarlo as mc
-    from ductjax import worstcase as W
+    from ductjax.analysis import worstcase as W
+    from ductjax.engine import montecarlo as mc
 
     monkeypatch.setattr(W, "worst_case", _stand_in_search)
     study = tmp_path / "wc2.toml"

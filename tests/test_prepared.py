@@ -9,11 +9,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ductjax import autodiff as ad
-from ductjax import load_study, programs, run_study
-from ductjax import montecarlo as mc
-from ductjax.metrics import METRIC_NAMES
-from ductjax.params import TimeGrid, cast
+from ductjax import load_study, run_study
+from ductjax.engine import autodiff as ad
+from ductjax.engine import montecarlo as mc
+from ductjax.engine import programs
+from ductjax.model.metrics import METRIC_NAMES
+from ductjax.model.params import TimeGrid, cast
 
 CTRL = "backstepping_ipd"
 
@@ -114,8 +115,8 @@ def test_the_engines_options_are_keyword_only():
     positionally."""
     import inspect
 
-    from ductjax import worstcase as W
-    from ductjax.rollout import rollout
+    from ductjax.analysis import worstcase as W
+    from ductjax.model.rollout import rollout
 
     def positional(f):
         kinds = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ductjax import programs
+from ductjax.engine import programs
 
 
 def _fresh_function():

@@ -5,7 +5,7 @@ import io
 
 import pytest
 
-from ductjax.progress import Progress, add_quiet_argument
+from ductjax.base.progress import Progress, add_quiet_argument
 
 
 class Clock:

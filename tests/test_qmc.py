@@ -6,11 +6,11 @@ import pytest
 from scipy import stats
 from scipy.stats import qmc
 
-from ductjax import montecarlo as mc
-from ductjax.config import StudyError, load_study
-from ductjax.qmc import replicate_interval, sobol_points
+from ductjax.analysis.study import run_study
+from ductjax.engine import montecarlo as mc
+from ductjax.engine.qmc import replicate_interval, sobol_points
+from ductjax.model.config import StudyError, load_study
 from ductjax.store import open_results
-from ductjax.study import run_study
 
 
 def test_sobol_points_are_the_scrambled_sequence_by_index():

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from ductjax import rare
-from ductjax.config import StudyError, load_study
+from ductjax.analysis import rare
+from ductjax.model.config import StudyError, load_study
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -199,7 +199,7 @@ def test_rare_progress_claims_no_total_of_max_levels(monkeypatch):
     the phase's total, and its ETA read 1.2e9 s."""
     import io
 
-    from ductjax.progress import Progress
+    from ductjax.base.progress import Progress
 
     cfg = load_study(
         {"requirements": {"pos_max": 0.05}, "rare": {"max_levels": 10**9, "n_per_level": 100}}
@@ -318,7 +318,7 @@ def test_rare_writes_its_group_into_the_study_file_and_the_report_draws_it(tmp_p
         assert a["n_simulations"] == 20 + 18 * (len(g["thresholds"]))
         assert g["failing_z"].shape == (a["n_failing"], 7)
         assert len(g["curve_g"]) == len(g["curve_p"]) > 0
-    from ductjax.report import report_figures
+    from ductjax.figures.report import report_figures
     from ductjax.store import open_results
 
     assert "rare_p_fail" in [s.name for s in report_figures(open_results(path))]

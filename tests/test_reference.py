@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ductjax.config import StudyError, load_study
-from ductjax.reference import CORNER_CUTBACK, PATHS, DuctRoute, PivotTurn
+from ductjax.model.config import StudyError, load_study
+from ductjax.model.reference import CORNER_CUTBACK, PATHS, DuctRoute, PivotTurn
 
 H = 1e-4  # central-difference step [s]
 
@@ -194,7 +194,7 @@ SLOW_PATHS = {"circle", "figure_eight", "pivot_turn"}
     [pytest.param(k, marks=pytest.mark.slow) if k in SLOW_PATHS else k for k in sorted(PATHS)],
 )
 def test_every_path_runs_closed_loop_with_both_controllers(kind):
-    from ductjax.montecarlo import run_nominal
+    from ductjax.engine.montecarlo import run_nominal
 
     cfg = load_study(
         {

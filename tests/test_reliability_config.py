@@ -15,12 +15,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import ductjax
-from ductjax import budget, commands, load_study, stats, study
-from ductjax import montecarlo as mc
-from ductjax.config import _SECTIONS, MAX_SAMPLES, StudyConfig, StudyError
-from ductjax.metrics import METRIC_NAMES, STATUS_OK
-from ductjax.params import STREAM_ORDER
-from ductjax.rollout import SIGNAL_NAMES
+from ductjax import commands, load_study
+from ductjax.analysis import study
+from ductjax.base import stats
+from ductjax.engine import budget
+from ductjax.engine import montecarlo as mc
+from ductjax.model.config import _SECTIONS, MAX_SAMPLES, StudyConfig, StudyError
+from ductjax.model.metrics import METRIC_NAMES, STATUS_OK
+from ductjax.model.params import STREAM_ORDER
+from ductjax.model.rollout import SIGNAL_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -205,7 +208,7 @@ def test_stage_times_of_many_substeps_are_counted(tmp_path, capsys, monkeypatch)
 
 
 def test_the_budget_knows_the_analysis_sizes():
-    from ductjax import gsa, sensitivity, tuning, worstcase
+    from ductjax.analysis import gsa, sensitivity, tuning, worstcase
 
     assert budget._PIECES == {"sensitivity": sensitivity.PIECE, "tune": tuning.TRAIN_PIECE}
     assert budget._MARGIN_SEARCHES == 1 + math.ceil(math.log2(1 / worstcase.ALPHA_TOL))
@@ -233,7 +236,7 @@ def test_the_budget_knows_the_analysis_sizes():
 def test_analyses_that_cannot_fit_are_refused_before_anything_runs(
     tmp_path, capsys, monkeypatch, command, section, key, value, flags, words
 ):
-    from ductjax import autodiff, programs
+    from ductjax.engine import autodiff, programs
 
     for mod, fn in [
         (mc, "evaluate"),
@@ -425,7 +428,7 @@ def test_distributions_within_their_bounds_are_accepted():
         "arm_phase": (-math.inf, math.inf),
         "cm_offset": (-0.1, 0.1),
     }
-    assert load_study(ductjax.config.tomllib.loads(cfg.to_toml())) == cfg
+    assert load_study(ductjax.model.config.tomllib.loads(cfg.to_toml())) == cfg
 
 
 @pytest.mark.parametrize(
@@ -548,7 +551,7 @@ def _section(section: str):
         spec = st.one_of(st.dictionaries(dists, numbers, min_size=1, max_size=2), _JUNK)
         keys = st.sampled_from(list(STREAM_ORDER) + ["bogus"])
         return st.dictionaries(keys, spec, max_size=4)
-    table = ductjax.config._as_dict(StudyConfig()).get(section, {})
+    table = ductjax.model.config._as_dict(StudyConfig()).get(section, {})
     if section == "reference":
         table = table | {"kind": "line", "heading": 0.0, "radius": 1.0, "size": 1.0}
     known = st.fixed_dictionaries({}, optional={k: _plausible(v) for k, v in table.items()})
@@ -572,7 +575,7 @@ def test_fuzzed_study_dicts_load_or_raise_study_error(raw):
         return
     assert isinstance(cfg, StudyConfig)
     # a config that loads is one that round-trips and can be estimated
-    assert load_study(ductjax.config.tomllib.loads(cfg.to_toml())) == cfg
+    assert load_study(ductjax.model.config.tomllib.loads(cfg.to_toml())) == cfg
     budget.estimate(cfg)
 
 
@@ -581,7 +584,7 @@ def test_every_parameter_is_declared_once_with_a_unit_and_a_bound():
     its default, a section, a unit and a bound; the study file's sections list its keys."""
     import dataclasses
 
-    from ductjax.params import (
+    from ductjax.model.params import (
         FINITE,
         NONNEG,
         PARAMETERS,
@@ -605,7 +608,7 @@ def test_every_parameter_is_declared_once_with_a_unit_and_a_bound():
                 assert isinstance(f.default, float) and p.unit and p.doc, p
                 assert p.bound in (POSITIVE, NONNEG, FINITE), p
     assert [k for k, p in PARAMETERS.items() if p.inf_ok] == ["tau_max"]
-    table = ductjax.config._as_dict(StudyConfig())
+    table = ductjax.model.config._as_dict(StudyConfig())
     for s in ("platform", "brush", "sensor", "gains"):
         assert tuple(table[s]) == section_keys(s)
     for k in STREAM_ORDER:  # uncertain: a leaf of the plant, drawn as a float
@@ -614,7 +617,7 @@ def test_every_parameter_is_declared_once_with_a_unit_and_a_bound():
 
 
 def test_every_parameter_bound_is_checked_from_its_declaration():
-    from ductjax.params import FINITE, PARAMETERS, POSITIVE
+    from ductjax.model.params import FINITE, PARAMETERS, POSITIVE
 
     for k, p in PARAMETERS.items():
         if p.bound is None:
@@ -637,7 +640,7 @@ def test_every_parameter_bound_is_checked_from_its_declaration():
 def test_a_field_without_a_declaration_or_declared_twice_is_refused():
     import dataclasses
 
-    from ductjax.params import _declared, param
+    from ductjax.model.params import _declared, param
 
     @dataclasses.dataclass(frozen=True)
     class Declared:

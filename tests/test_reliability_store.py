@@ -416,7 +416,7 @@ def _dead_pid() -> int:
 
 
 def test_stale_temporaries_of_dead_processes_are_removed(full, monkeypatch):
-    from ductjax import report
+    from ductjax.figures import report
 
     # the page without its figures: the temporaries are removed before it is written, and
     # drawing the figures (the rest of the report's time) decides nothing here
@@ -438,7 +438,7 @@ def test_stale_temporaries_of_dead_processes_are_removed(full, monkeypatch):
 
 
 def test_an_interrupted_report_is_finished_by_the_rerun(built, tmp_path, capsys, monkeypatch):
-    from ductjax import report
+    from ductjax.figures import report
 
     study, plain, _ = built
     out = tmp_path / "tiny.h5"

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 import ductjax
-from ductjax.plots import label_of
-from ductjax.report import draw_in_processes, headline, write_report
+from ductjax.figures.plots import label_of
+from ductjax.figures.report import draw_in_processes, headline, write_report
 from ductjax.store import write_group
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -118,7 +118,7 @@ def _resolved_config(results) -> str:
     """The text of the page's "Resolved configuration" block (no figures drawn)."""
     import html
 
-    from ductjax.report import render_html
+    from ductjax.figures.report import render_html
 
     page = render_html(results, [], "png")
     body = page.split("<h2>Resolved configuration</h2>\n<pre>", 1)[1].split("</pre>", 1)[0]
@@ -131,7 +131,7 @@ def test_resolved_configuration_shows_the_limits_the_verdicts_were_computed_with
     """After `verify` with other limits, the page's config shows /requirements' limits (what
     its verdicts judged), not the run's, and the rest of the run's config unchanged."""
     from ductjax.commands.verify import verify
-    from ductjax.config import load_study, study_from_toml_text
+    from ductjax.model.config import load_study, study_from_toml_text
 
     run = ductjax.open_results(study_file).config
     a = {"pos_max": 0.0123, "confidence": 0.9}
@@ -260,7 +260,7 @@ def test_a_child_that_dies_holding_the_next_figure_leaves_it_to_this_process(tmp
 _CTRL_C = """
 import os, signal, sys, threading, time
 import jax
-from ductjax.report import draw_in_processes
+from ductjax.figures.report import draw_in_processes
 
 jax.numpy.ones(3).block_until_ready()  # as in ductjax run: JAX's threads are up
 
@@ -386,13 +386,13 @@ def test_a_command_draws_its_group_figures_from_the_tree_alone(extended_report, 
     """What `ductjax sensitivity` draws after writing its group: the view's figures from the
     tree and the study config only (the spread of each parameter from the study's draws),
     the same index as from the results file's /samples."""
-    from ductjax import views
+    from ductjax.figures import views
 
     res = ductjax.open_results(extended_report.parent / "ext.h5")
     tree = res.extra["sensitivity"]
     paths = views.group_figures("sensitivity", tree, tmp_path, config=res.config)
     assert {p.stem for p in paths} == {n for n in OPTIONAL if n.startswith("sensitivity_")}
-    from ductjax.views.gains import spread_scaled_index
+    from ductjax.figures.views.gains import spread_scaled_index
 
     alone = spread_scaled_index(tree["backstepping"], views.study_only(res.config))
     stored = spread_scaled_index(tree["backstepping"], res)
@@ -509,8 +509,8 @@ def paper_report(tmp_path_factory, paper):
     """The committed paper study's page with the figures of its tuning, sensitivity and gsa
     sections, which the tests below read; the grid's figures, most of the drawing time for
     1000 samples, are left out (the tiny studies above draw every one)."""
-    from ductjax import report
-    from ductjax.plots import use_controllers
+    from ductjax.figures import report
+    from ductjax.figures.plots import use_controllers
 
     res = ductjax.open_results(paper)
     use_controllers(res.controllers, res.labels)  # as write_report does
@@ -590,7 +590,7 @@ def test_paper_report_sensitivity_and_gsa_lead_with_the_most_influential(paper_r
         top_param = params[int(np.argmax(q["ST"][...]))]
     sens = text[text.index("<h2>Gain sensitivity</h2>") : text.index("<h2>Global sensitivity</h2>")]
     lead = sens[sens.index('<p class="lead">') : sens.index("</p>")]
-    from ductjax.plots import label_of
+    from ductjax.figures.plots import label_of
 
     assert (
         f"{top_gain} for {label_of('backstepping')} (elasticity {e[np.argmax(np.abs(e))]:+.3g}"
@@ -640,7 +640,7 @@ def _figure_data(k: int = 50):
 def test_legends_sit_outside_the_data():
     """The error band, the motor torques (Fig. 6d), p_fail against the limit and the
     worst-case runs: each legend is beside the axes, on no data."""
-    from ductjax import plots
+    from ductjax.figures import plots
 
     t, runs = _figure_data()
     band = (np.zeros_like(t), 0.5 + 0 * t, 1.0 + 0 * t)
@@ -665,7 +665,7 @@ def test_error_bands_are_told_apart_where_they_overlap():
     hatch of its own, so two overlapping bands do not blend into one colour."""
     from matplotlib.colors import to_hex
 
-    from ductjax import plots
+    from ductjax.figures import plots
 
     t = np.linspace(0.0, 10.0, 50)
     band = (np.zeros_like(t), 0.5 + 0 * t, 1.0 + 0 * t)
@@ -688,7 +688,7 @@ def test_error_bands_are_told_apart_where_they_overlap():
 
 
 def test_colours_follow_the_controller_name_in_every_study():
-    from ductjax import plots
+    from ductjax.figures import plots
 
     try:
         plots.use_controllers(["backstepping_ipd"])
@@ -716,7 +716,7 @@ def test_colours_follow_the_controller_name_in_every_study():
 def test_a_registered_view_reaches_the_page_with_no_other_edit(study_file, tmp_path):
     """A new group, its view registered from outside the report: its section, figure,
     verdict line and words in the first line appear, at the view's place on the page."""
-    from ductjax import plots, views
+    from ductjax.figures import plots, views
 
     path = tmp_path / "fake.h5"
     shutil.copyfile(study_file, path)
@@ -772,7 +772,7 @@ def test_the_report_module_names_no_results_group():
     """report.py loops over the registered views: no group's name is written in it."""
     import re
 
-    from ductjax import views
+    from ductjax.figures import views
 
     src = (ROOT / "ductjax" / "report.py").read_text("utf-8")
     names = {v.name for v in views.registered()} | {

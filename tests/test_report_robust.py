@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 import ductjax
-from ductjax.plots import label_of
-from ductjax.report import write_report
+from ductjax.figures.plots import label_of
+from ductjax.figures.report import write_report
 from ductjax.store import write_group
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -80,7 +80,7 @@ def check_worst_case_table(page: Path, wc: dict) -> None:
     """Every cell of the worst-case and cross tables against the file's attributes ``wc``
     (controller -> {"attrs", "params", "cross"}): one column per controller, lengths in mm,
     angles in degrees, the cost an integer."""
-    from ductjax.params import units
+    from ductjax.model.params import units
 
     t = tables_of(page)
     labels = {c: label_of(c) for c in wc}
@@ -264,8 +264,8 @@ def test_a_file_with_only_a_worst_case_says_it_holds_no_samples(plain, tmp_path,
     """What `worst-case --out new.h5` makes without `run`: the study's root attributes and
     drawn /samples (n_samples of them, none simulated) and /worst_case. The page must not
     count Monte Carlo samples it does not hold."""
+    from ductjax.analysis.study import study_draws
     from ductjax.store import ensure_study_file
-    from ductjax.study import study_draws
 
     _, src = plain
     done = ductjax.open_results(src)

@@ -1,7 +1,7 @@
 """Requirements as formulas wired through the study (docs/model.md, "Requirements as
 formulas"): the signal registry, the ``[requirements.<name>] formula`` tables checked before
 anything runs, rho computed inside the compiled study and stored per sample in
-``/requirements``, equal to :class:`ductjax.stl.Monitor` on the recorded full-rate signals,
+``/requirements``, equal to :class:`ductjax.model.stl.Monitor` on the recorded full-rate signals,
 the scalar limits' sugar bit for bit, and the verdicts read from rho."""
 
 from __future__ import annotations
@@ -16,11 +16,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ductjax import signals, stl, verdicts
-from ductjax.config import StudyError, load_study
-from ductjax.metrics import STATUS_DIVERGED, STATUS_OK, safe_sqrt
-from ductjax.reference import DuctRoute
-from ductjax.signals import RHO_PREFIX
+from ductjax.engine import verdicts
+from ductjax.model import signals, stl
+from ductjax.model.config import StudyError, load_study
+from ductjax.model.metrics import STATUS_DIVERGED, STATUS_OK, safe_sqrt
+from ductjax.model.reference import DuctRoute
+from ductjax.model.signals import RHO_PREFIX
 
 FORMULAS = {
     "track": "always[0, T] (e_pos <= 0.05)",  # the pos_max sugar, as a formula
@@ -234,7 +235,7 @@ def test_verdicts_fail_where_rho_is_negative_or_the_status_is_not_ok():
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
     from ductjax import store
-    from ductjax.study import run_study
+    from ductjax.analysis.study import run_study
 
     tmp = tmp_path_factory.mktemp("req")
     cfg = load_study(_study(tmp))
@@ -298,7 +299,7 @@ def test_stl_monitor_is_the_one_the_config_compiles():
 
 
 def test_budget_counts_the_requirement_signals_linearly_in_the_horizon():
-    from ductjax import budget
+    from ductjax.engine import budget
 
     plain = budget.estimate(load_study({"time": {"horizon": 6.0}})).memory
     assert "requirement signals" not in plain
@@ -316,8 +317,8 @@ def test_budget_counts_the_requirement_signals_linearly_in_the_horizon():
 
 def test_rare_limit_state_of_a_formula_is_minus_rho():
     """g = -rho: for always[0, T] (e_pos <= 0.05), g = pos_max - 0.05 of the same runs."""
-    from ductjax import montecarlo as mc
-    from ductjax import rare
+    from ductjax.analysis import rare
+    from ductjax.engine import montecarlo as mc
 
     d = _study()
     d["time"]["horizon"] = 1.0
@@ -343,7 +344,7 @@ def test_rare_limit_state_of_a_formula_is_minus_rho():
 
 def test_stop_when_reads_the_formulas_rho():
     """stop_when p_fail_upper on a formula counts the samples with rho < 0."""
-    from ductjax.study import stop_check
+    from ductjax.analysis.study import stop_check
 
     d = _study()
     d["study"]["stop_when"] = {"requirement": "settle", "p_fail_upper": 0.5}
@@ -361,7 +362,7 @@ def test_stop_when_reads_the_formulas_rho():
 def test_the_report_sweeps_the_limits_only(finished):
     """The p_fail-against-limit figure sweeps a metric's limit; a formula has none, and the
     report of a study with formulas draws it for its limits without failing."""
-    from ductjax.views import runs
+    from ductjax.figures.views import runs
 
     _, res = finished
     ctrls, limits = runs.stored_limits(res.requirements)
@@ -373,8 +374,8 @@ def test_the_report_sweeps_the_limits_only(finished):
 def test_the_report_gives_the_verdict_of_every_formula(finished):
     """The report's verdict lines and its verdict table name each formula requirement, with
     its p_fail as the file holds it (a study of formulas only used to show no verdict)."""
-    from ductjax.report import render_html
-    from ductjax.views.runs import stored_requirements
+    from ductjax.figures.report import render_html
+    from ductjax.figures.views.runs import stored_requirements
 
     cfg, res = finished
     ctrls, labels = stored_requirements(res.requirements)

@@ -11,9 +11,9 @@ from pathlib import Path
 import h5py
 import pytest
 
-from ductjax.metrics import METRIC_NAMES
-from ductjax.params import PARAMETERS
-from ductjax.rollout import SIGNAL_NAMES
+from ductjax.model.metrics import METRIC_NAMES
+from ductjax.model.params import PARAMETERS
+from ductjax.model.rollout import SIGNAL_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "results-format.md"

@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 
 import ductjax
-from ductjax import journal as J
 from ductjax.commands import main as cli_main
+from ductjax.store import journal as J
 
 pytest.importorskip("optax")
 
@@ -33,7 +33,7 @@ CTRL = "backstepping"
 KILLER = textwrap.dedent(
     """
     import os, signal, sys
-    from ductjax import journal
+    from ductjax.store import journal
     k, n, save = int(sys.argv[1]), [0], journal.Journal.save
     def killing_save(self, unit, tree):
         save(self, unit, tree)
@@ -170,9 +170,9 @@ def test_killed_after_a_unit_resumes_bitwise(
 
 
 def test_a_journal_changes_no_bit_and_its_units_name_their_controller(study, tmp_path):
-    from ductjax import worstcase as W
-    from ductjax.config import load_study
-    from ductjax.margin import run_margins
+    from ductjax.analysis import worstcase as W
+    from ductjax.analysis.margin import run_margins
+    from ductjax.model.config import load_study
 
     config = load_study(study)
     journal = J.Journal(tmp_path / "r.h5", "margin", {"k": 1})

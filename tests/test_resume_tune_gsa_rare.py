@@ -1,5 +1,5 @@
 """``tune``, ``gsa`` and ``rare`` killed with SIGKILL after the first, a middle and the last
-committed unit of their journal (ductjax.journal), then rerun: the group they write is bitwise
+committed unit of their journal (ductjax.store.journal), then rerun: the group they write is bitwise
 that of an uninterrupted run (README, "Kill it and run it again")."""
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ import h5py
 import numpy as np
 import pytest
 
-from ductjax import rare
-from ductjax.journal import Journal
+from ductjax.analysis import rare
+from ductjax.store.journal import Journal
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,7 +52,7 @@ seed = 4
 #: programs the killed one then reuses).
 KILLED_AFTER = """
 import os, signal, sys
-from ductjax import journal
+from ductjax.store import journal
 from ductjax.commands import main
 k, n, save, argv = int(sys.argv[1]), [0], journal.Journal.save, sys.argv[2:]
 if "--then" in argv:
@@ -72,7 +72,7 @@ WALL_CLOCK = {"seconds", "wall_time_s"}
 
 
 def _run(cwd: Path, *argv: str, kill_after: int = 0) -> subprocess.CompletedProcess:
-    # the children share the machine's compilation cache (ductjax.cache), as a command does
+    # the children share the machine's compilation cache (ductjax.base.cache), as a command does
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     head = ["-c", KILLED_AFTER, str(kill_after)] if kill_after else ["-m", "ductjax"]
     return subprocess.run(

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ductjax import config as C
-from ductjax import montecarlo as mc
+from ductjax.engine import montecarlo as mc
+from ductjax.model import config as C
 
 N = 65536
 

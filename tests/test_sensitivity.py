@@ -9,12 +9,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ductjax import autodiff as AD
 from ductjax import load_study
-from ductjax import montecarlo as mc
-from ductjax import sensitivity as S
+from ductjax.analysis import sensitivity as S
 from ductjax.commands import main as cli_main
-from ductjax.metrics import STATUS_OK
+from ductjax.engine import autodiff as AD
+from ductjax.engine import montecarlo as mc
+from ductjax.model.metrics import STATUS_OK
 from ductjax.store import open_results
 
 ROOT = Path(__file__).resolve().parents[1]

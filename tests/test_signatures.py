@@ -30,7 +30,7 @@ EXCEPTIONS: dict[tuple[str, str], int] = {
 
 def _public_modules() -> list[tuple[str, Path]]:
     """(dotted name below ductjax, path) of every module that is not private: no part of its
-    path starts with ``_`` (``__init__``/``__main__`` aside). ``ductjax._peers`` is private:
+    path starts with ``_`` (``__init__``/``__main__`` aside). ``ductjax.engine._peers`` is private:
     its ports are numba/NumPy/SciPy kernels outside the public API."""
     out = []
     for path in sorted(PACKAGE.rglob("*.py")):

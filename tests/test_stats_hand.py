@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from ductjax import stats
+from ductjax.base import stats
 
 scipy_stats = pytest.importorskip("scipy.stats")
 

@@ -1,4 +1,4 @@
-"""Requirements as STL formulas (ductjax/stl.py, docs/model.md "Requirements as formulas"):
+"""Requirements as STL formulas (ductjax/model/stl.py, docs/model.md "Requirements as formulas"):
 the exact robustness against rtamt's discrete-time offline monitor on fixed and random
 formulas, the pos_max sugar bit for bit, gradients against central differences, and the
 refusal of bad formulas."""
@@ -14,7 +14,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ductjax import stl, verdicts
+from ductjax.engine import verdicts
+from ductjax.model import stl
 
 rtamt = pytest.importorskip("rtamt")
 
@@ -205,7 +206,7 @@ def test_duct_formulas_agree_with_rtamt_under_jit_and_vmap():
 
 def test_pos_max_sugar_bitwise():
     """`always[0, T] (e_pos <= c)` is c - max(e_pos) bit for bit, i.e. minus the margin
-    metric - limit of ``pos_max = c`` (ductjax/verdicts.py), eager and jitted."""
+    metric - limit of ``pos_max = c`` (ductjax/engine/verdicts.py), eager and jitted."""
     rng = np.random.default_rng(3)
     kinds = {"e_pos": "real"}
     for c in (0.05, 0.01, 0.1 / 3):

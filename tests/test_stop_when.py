@@ -5,11 +5,11 @@ import h5py
 import numpy as np
 import pytest
 
-from ductjax import verdicts as vd
-from ductjax.config import StudyError, load_study
-from ductjax.metrics import METRIC_NAMES
+from ductjax.analysis.study import run_study
+from ductjax.engine import verdicts as vd
+from ductjax.model.config import StudyError, load_study
+from ductjax.model.metrics import METRIC_NAMES
 from ductjax.store import open_results
-from ductjax.study import run_study
 
 
 def _study(tmp_path, stop_when=None, limit=None, name="s", n=40):
@@ -94,7 +94,7 @@ def test_uncertifiable_stops_at_once_and_samples_equal_the_full_run(tmp_path):
 def test_ci_halfwidth_stop_and_resume_make_the_same_decision(tmp_path, capsys):
     # find the half-width after each chunk on a full run, then pick a target between the
     # values after chunks 2 and 3: the study must stop at 24, also when killed and resumed
-    from ductjax.study import stop_check
+    from ductjax.analysis.study import stop_check
 
     full = open_results(run_study(_study(tmp_path, name="f"), progress=False))
     cfg = load_study(_study(tmp_path, {"metric": "pos_rms", "ci_halfwidth": 1.0}, name="f"))
@@ -150,7 +150,7 @@ def test_under_sobol_sampling_the_stop_uses_the_summarys_interval():
     """Sobol sampling: /summary's CI of the mean is the Student t over the scrambles, and the
     ci_halfwidth stop must judge that interval, not a bootstrap one (which, on 2 samples of
     8 replicates, is far narrower and stopped a study at once)."""
-    from ductjax.study import stop_check, summarize_metrics
+    from ductjax.analysis.study import stop_check, summarize_metrics
 
     cfg = load_study(
         {
@@ -182,7 +182,7 @@ def test_ci_halfwidth_waits_for_every_controller(sampling, order):
     """With several controllers, ci_halfwidth holds only once the widest interval is within
     the target: two controllers whose half-widths straddle it do not stop the study, in
     either order of the controllers, and the line names the widest."""
-    from ductjax.study import stop_check, summarize_metrics
+    from ductjax.analysis.study import stop_check, summarize_metrics
 
     n = 40
     rng = np.random.default_rng(3)
@@ -224,7 +224,7 @@ def test_p_fail_upper_waits_until_every_controller_is_decided():
     without a failure certify, 58 do not."""
     from scipy import stats
 
-    from ductjax.study import stop_check
+    from ductjax.analysis.study import stop_check
 
     ctrls = ["backstepping", "backstepping_ipd"]
     cfg = load_study(

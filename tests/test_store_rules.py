@@ -11,9 +11,10 @@ import h5py
 import numpy as np
 import pytest
 
-from ductjax import atomic, load_study, run_study, store
+from ductjax import load_study, run_study, store
+from ductjax.analysis.study import study_draws
+from ductjax.base import atomic
 from ductjax.commands import main as cli_main
-from ductjax.study import study_draws
 
 STUDY = """
 [study]
@@ -165,7 +166,7 @@ def test_every_replace_in_the_package_goes_through_replacing():
 def test_the_writer_lock_is_the_bottom_layer_s_and_the_store_refuses_with_a_results_error(
     tmp_path,
 ):
-    """ductjax.atomic holds the lock (importing no ductjax module); the store says its
+    """ductjax.base.atomic holds the lock (importing no ductjax module); the store says its
     refusal as a ResultsError, so that a command exits 2 with one line."""
     blocker = tmp_path / "a_file"
     blocker.write_text("")

@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 
 import ductjax
-from ductjax import stats, store
-from ductjax.config import StudyError
-from ductjax.metrics import METRIC_NAMES
-from ductjax.rollout import SIGNAL_NAMES
+from ductjax import store
+from ductjax.base import stats
+from ductjax.model.config import StudyError
+from ductjax.model.metrics import METRIC_NAMES
+from ductjax.model.rollout import SIGNAL_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -298,7 +299,7 @@ def test_paired_difference_and_summary_exclude_failed_samples():
 
 
 def test_todo_ranges_resume_around_committed_chunks():
-    from ductjax.study import todo_ranges
+    from ductjax.analysis.study import todo_ranges
 
     assert todo_ranges([], 10, 4) == [(0, 4), (4, 8), (8, 10)]
     assert todo_ranges([(0, 4), (8, 10)], 10, 3) == [(4, 7), (7, 8)]
@@ -324,7 +325,7 @@ def test_overwrite_resumes_a_partial_study_of_the_same_configuration(tmp_path):
     partial.save_chunk(
         0,
         8,
-        ductjax.montecarlo.draw_samples(config, np.arange(8)),
+        ductjax.engine.montecarlo.draw_samples(config, np.arange(8)),
         metrics=fake,
         errors={c: np.zeros((8, 10), np.float32) for c in config.study.controllers},
     )
@@ -360,7 +361,7 @@ def test_a_partial_directory_without_its_stamp_is_started_afresh(tmp_path):
 def test_nominal_and_traces_are_the_same_wherever_they_run(
     tmp_path, monkeypatch, n, chunk, stop_when, own_batch
 ):
-    from ductjax import montecarlo as mc
+    from ductjax.engine import montecarlo as mc
 
     study = {
         "study": {"name": "s", "n_samples": n, "chunk_size": chunk, "trace_samples": 3},

@@ -1,6 +1,6 @@
 """docs/study-file.md is what studies/make_study_docs.py writes, and it documents every
 section and key that the study-file parser accepts. The accepted keys are asked of the parser
-itself (ductjax.config.load_study names them in its "unknown key (allowed: ...)" errors), not
+itself (ductjax.model.config.load_study names them in its "unknown key (allowed: ...)" errors), not
 of the generator, so a key added to the parser without documentation fails here."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from ductjax.config import StudyError, load_study
+from ductjax.model.config import StudyError, load_study
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "study-file.md"

@@ -1,4 +1,4 @@
-"""ductjax.trig against NumPy's libm: values within 1-2 ulp, derivatives, non-finite input,
+"""ductjax.model.trig against NumPy's libm: values within 1-2 ulp, derivatives, non-finite input,
 and the float32 path unchanged."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ductjax import trig
+from ductjax.model import trig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,11 +67,11 @@ def test_float32_is_jnp_unchanged() -> None:
 
 
 def test_paper_study_metrics_within_1e_9_of_libm_trig(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The engine with ductjax.trig against the same engine with XLA's (libm's) sin and cos:
+    """The engine with ductjax.model.trig against the same engine with XLA's (libm's) sin and cos:
     every float64 metric within 1e-9 relative and the same statuses (docs/model.md §5)."""
-    from ductjax import montecarlo as mc
-    from ductjax.config import load_study
-    from ductjax.metrics import METRIC_NAMES
+    from ductjax.engine import montecarlo as mc
+    from ductjax.model.config import load_study
+    from ductjax.model.metrics import METRIC_NAMES
 
     raw = tomllib.loads((ROOT / "studies" / "paper_mc.toml").read_text())
     raw["study"] |= {"n_samples": 16, "chunk_size": 16}

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from ductjax import load_study
-from ductjax import tuning as T
+from ductjax.analysis import tuning as T
 from ductjax.commands import main as cli_main
-from ductjax.montecarlo import run_samples
-from ductjax.params import Gains
+from ductjax.engine.montecarlo import run_samples
+from ductjax.model.params import Gains
 from ductjax.store import open_results
 
 pytest.importorskip("optax")
@@ -77,7 +77,7 @@ def test_piecewise_gradient_is_one_reverse_pass_and_device_count_free(monkeypatc
     import jax
     import jax.numpy as jnp
 
-    from ductjax import autodiff as AD
+    from ductjax.engine import autodiff as AD
 
     cfg = _tiny(n_train=T.TRAIN_PIECE + 8)  # two pieces, the second padded
     c, names = cfg.tuning.controller, (cfg.tuning.metric, "effort")

@@ -15,9 +15,9 @@ import pytest
 from scipy import stats
 
 import ductjax
-from ductjax import verdicts as vd
-from ductjax.config import StudyError, load_study, study_from_toml_text
-from ductjax.metrics import METRIC_NAMES, STATUS_DIVERGED, STATUS_NONFINITE
+from ductjax.engine import verdicts as vd
+from ductjax.model.config import StudyError, load_study, study_from_toml_text
+from ductjax.model.metrics import METRIC_NAMES, STATUS_DIVERGED, STATUS_NONFINITE
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -253,7 +253,7 @@ def test_requirements_table_round_trips_and_leaves_other_studies_alone():
     # the limits do not change what the samples are: a study resumes across an edit of them
     assert cfg.fingerprint() == base.fingerprint()
     # and a study without them writes no /requirements group
-    from ductjax.study import verdict_groups
+    from ductjax.analysis.study import verdict_groups
 
     m = {c: _metrics([0.1], [0.1], [0]) for c in base.study.controllers}
     assert verdict_groups(base, m) == {}
@@ -390,7 +390,7 @@ def test_run_writes_requirements_and_verify_writes_the_same(ran):
 
 def test_summary_and_report_open_with_the_verdicts(ran, tmp_path):
     from ductjax.commands.run import format_summary
-    from ductjax.report import write_report
+    from ductjax.figures.report import write_report
 
     _, out = ran
     r = ductjax.open_results(out)

@@ -14,10 +14,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ductjax import montecarlo as mc
-from ductjax import worstcase as W
+from ductjax.analysis import worstcase as W
 from ductjax.commands import main as cli_main
-from ductjax.config import StudyError, load_study
+from ductjax.engine import montecarlo as mc
+from ductjax.model.config import StudyError, load_study
 
 pytest.importorskip("optax")
 

@@ -10,9 +10,9 @@ import h5py
 import numpy as np
 import pytest
 
-from ductjax import worstcase as W
+from ductjax.analysis import worstcase as W
 from ductjax.commands import main as cli_main
-from ductjax.config import StudyError, load_study
+from ductjax.model.config import StudyError, load_study
 
 pytest.importorskip("optax")
 
@@ -21,7 +21,7 @@ pytest.importorskip("optax")
 NAN_TORQUE = """
 import jax.numpy as jnp
 from ductjax import Controller
-from ductjax.controllers.backstepping import backstepping_input, computed_torque
+from ductjax.model.controllers.backstepping import backstepping_input, computed_torque
 
 
 def init(params):

@@ -70,8 +70,8 @@ def _commands() -> dict[str, str]:
 
 def load_views() -> None:
     """Import the commands that are not built-ins, so that a view one registers
-    (:func:`ductjax.views.register`) is on every report; the built-in views are
-    :mod:`ductjax.views`' own."""
+    (:func:`ductjax.figures.views.register`) is on every report; the built-in views are
+    :mod:`ductjax.figures.views`' own."""
     for module in set(_commands().values()) - set(COMMANDS.values()):
         importlib.import_module(f"ductjax.commands.{module}")
 
@@ -158,8 +158,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         _interrupt.guard(_interrupted_message(args.command))
     if args.command not in LIGHT:
         _set_up_jax()
-    if getattr(args, "set", None):  # the study file with its --set changes (ductjax.config)
-        from ductjax.config import StudyPath
+    if getattr(args, "set", None):  # the study file with its --set changes (ductjax.model.config)
+        from ductjax.model.config import StudyPath
 
         args.study = StudyPath(args.study, overrides=args.set)
     try:
@@ -194,7 +194,7 @@ def _set_up_jax() -> None:
     JAX computation; then the persistent compilation cache."""
     import warnings
 
-    from ductjax import cache, jaxsetup
+    from ductjax.base import cache, jaxsetup
 
     jaxsetup.configure()
     with warnings.catch_warnings(record=True) as said:
@@ -206,7 +206,7 @@ def _set_up_jax() -> None:
 
 def _one_line(args: argparse.Namespace, exc: Exception) -> str | None:
     """The one line a failed command says (exit status 2), or None for a bug (raised)."""
-    config = sys.modules.get("ductjax.config")  # not imported: the error is no StudyError
+    config = sys.modules.get("ductjax.model.config")  # not imported: the error is no StudyError
     if config is not None and isinstance(exc, config.StudyError):
         return str(exc)
     if isinstance(exc, OSError):
@@ -219,7 +219,7 @@ def _one_line(args: argparse.Namespace, exc: Exception) -> str | None:
         # MemoryError: a study larger than its estimate said, not a bug (docs/model.md §9)
         if not isinstance(exc, MemoryError) and "RESOURCE_EXHAUSTED" not in str(exc):
             return None
-        from ductjax import budget
+        from ductjax.engine import budget
 
         return budget.out_of_memory_message(args, exc)
     if isinstance(exc, ModuleNotFoundError):

@@ -6,7 +6,7 @@ The same flag means the same on every command that takes it:
 
 - ``STUDY.toml`` (positional) and ``--set SECTION.KEY=VALUE`` (repeatable): the study file,
   and one-off changes to it, applied to the parsed TOML before it is validated
-  (:func:`ductjax.config.load_study`); the resolved study, changes included, is what the
+  (:func:`ductjax.model.config.load_study`); the resolved study, changes included, is what the
   results file's ``config`` attribute stores (``run``, ``simulate``).
 - ``--out FILE.h5``: the results file written to (default ``results/<name>/<name>.h5``).
 - ``--overwrite``: replace an output file that exists (what is replaced is said per command).
@@ -21,8 +21,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from ductjax.base.progress import add_quiet_argument
 from ductjax.commands._shared import add_force_argument
-from ductjax.progress import add_quiet_argument
 
 __all__ = ["ADD_ARGUMENTS", "HELP", "MARGIN_PARAMETERS", "REPORT_FORMATS", "STUDY_TEMPLATES"]
 
@@ -47,9 +47,9 @@ HELP: dict[str, str] = {
     "bench": "benchmark the engine against NumPy, scipy and numba ports of the same closed loop",
 }
 
-#: ``report --format``'s choices (ductjax.report.FORMATS; a test checks they agree)
+#: ``report --format``'s choices (ductjax.figures.report.FORMATS; a test checks they agree)
 REPORT_FORMATS = ("png", "pdf", "svg")
-#: ``margin --parameters``' default (ductjax.margin.N_PER_PARAMETER; a test checks they agree)
+#: ``margin --parameters``' default (ductjax.analysis.margin.N_PER_PARAMETER; a test checks they agree)
 MARGIN_PARAMETERS = 3
 #: ``init --path``'s choices: the reference paths that need no further key (docs/model.md)
 STUDY_TEMPLATES = ("paper_sine", "duct_route")
@@ -289,7 +289,7 @@ def _rare(p: argparse.ArgumentParser) -> None:
 
 
 def _bench(p: argparse.ArgumentParser) -> None:
-    from ductjax._peers import PEERS  # names only: the ports import their packages when run
+    from ductjax.engine._peers import PEERS  # names only: the ports import their packages when run
 
     p.add_argument(
         "--batch", type=int, default=1024, metavar="N", help="trajectories per peer (default 1024)"

@@ -8,7 +8,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from ductjax.progress import add_quiet_argument
+from ductjax.base.progress import add_quiet_argument
 
 __all__ = [
     "add_analysis_arguments",
@@ -21,14 +21,14 @@ __all__ = [
     "write_group_figures",
 ]
 
-#: ``--force`` of every command whose size is judged before it runs (ductjax.budget)
+#: ``--force`` of every command whose size is judged before it runs (ductjax.engine.budget)
 FORCE_HELP = (
     "run a study whose estimated memory, disk or run time is over the limits (docs/model.md §9)"
 )
 
 
 def add_force_argument(p: argparse.ArgumentParser) -> None:
-    """``--force``: skip the size check of :mod:`ductjax.budget`."""
+    """``--force``: skip the size check of :mod:`ductjax.engine.budget`."""
     p.add_argument("--force", action="store_true", help=FORCE_HELP)
 
 
@@ -58,8 +58,8 @@ def add_analysis_arguments(p: argparse.ArgumentParser) -> None:
 def write_group_figures(config: Any, group: str, tree: dict[str, Any], out_dir: Path) -> None:
     """Draw the figures of ``/<group>`` (drawn by the report module, so that they look the
     same in the report), in the study's controller colours, and print their paths."""
-    from ductjax.plots import use_study
-    from ductjax.views import group_figures
+    from ductjax.figures.plots import use_study
+    from ductjax.figures.views import group_figures
 
     use_study(config)
     for f in group_figures(group, tree, out_dir, config=config):
@@ -102,7 +102,7 @@ def run_analysis(
 ) -> int:
     """The one writer of every analysis command (docs/results-format.md, "How an analysis
     command writes its group"): load the study, ``check(args, config)`` its flags (a
-    StudyError before anything runs), judge its size (:func:`ductjax.budget.check_command`),
+    StudyError before anything runs), judge its size (:func:`ductjax.engine.budget.check_command`),
     then under the study's writer lock (:func:`ductjax.store.analysis`: the target's
     fingerprint checked there, and again at the write) ``compute(run)`` -> (trees, result),
     merge ``trees`` into ``/<group>`` of the file as it is at the write (made if absent; the
@@ -110,10 +110,11 @@ def run_analysis(
     ``format(result, run)``, the "wrote" lines and, with ``figures``, draw the group's
     figures. Returns the exit status 0.
     """
-    from ductjax import budget, store
-    from ductjax.config import load_study
-    from ductjax.progress import Progress
-    from ductjax.study import study_draws
+    from ductjax import store
+    from ductjax.analysis.study import study_draws
+    from ductjax.base.progress import Progress
+    from ductjax.engine import budget
+    from ductjax.model.config import load_study
 
     config = load_study(args.study)
     checked = None if check is None else check(args, config)
@@ -142,7 +143,7 @@ def run_analysis(
 
 
 def open_journal(job: Any, settings: dict[str, Any], *, command: str, what: str) -> Any:
-    """The opened :class:`ductjax.journal.Journal` of an analysis ``job``
+    """The opened :class:`ductjax.store.journal.Journal` of an analysis ``job``
     (:func:`ductjax.store.analysis`) keyed by ``settings`` (and the study's fingerprint): the
     units a killed run of the same command with the same key committed are kept, and one
     stderr line says so ("resuming tune: 12 finished descent steps"; a search's ascent in

@@ -1,5 +1,5 @@
 """``ductjax bench``: the engine against NumPy, scipy and numba ports of the same closed loop
-(:mod:`ductjax.bench`), with the machine it ran on."""
+(:mod:`ductjax.analysis.bench`), with the machine it ran on."""
 
 from __future__ import annotations
 
@@ -24,8 +24,8 @@ def main(args: argparse.Namespace) -> int:
     if not args.horizon > 0:
         print(f"ductjax bench: error: --horizon must be > 0, got {args.horizon}", file=sys.stderr)
         return 2
-    from ductjax.bench import format_report, run_bench
-    from ductjax.progress import Progress
+    from ductjax.analysis.bench import format_report, run_bench
+    from ductjax.base.progress import Progress
 
     try:
         report = run_bench(

@@ -1,5 +1,5 @@
 """``ductjax gsa STUDY.toml``: Sobol indices of a metric w.r.t. the uncertain parameters for
-each controller (:mod:`ductjax.gsa`), written to ``/gsa/<controller>/``."""
+each controller (:mod:`ductjax.analysis.gsa`), written to ``/gsa/<controller>/``."""
 
 from __future__ import annotations
 
@@ -36,8 +36,8 @@ def format_gsa(results: Mapping[str, Mapping[str, Any]]) -> str:
 
 
 def _check_flags(args: argparse.Namespace, config: Any = None) -> None:
-    from ductjax.config import StudyError
-    from ductjax.metrics import VALUE, names
+    from ductjax.model.config import StudyError
+    from ductjax.model.metrics import VALUE, names
 
     n = args.n_base
     if n < 2 or n & (n - 1):
@@ -52,10 +52,10 @@ def _compute(run: AnalysisRun) -> tuple[dict, tuple[dict, float]]:
     start time."""
     import time
 
-    from ductjax.gsa import run_gsa
+    from ductjax.analysis.gsa import run_gsa
 
     args, config, t0 = run.args, run.config, time.perf_counter()
-    # The finished Saltelli blocks of a killed run with the same settings (ductjax.journal)
+    # The finished Saltelli blocks of a killed run with the same settings (ductjax.store.journal)
     key = {
         "n_base": args.n_base,
         "metric": args.metric,

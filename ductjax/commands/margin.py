@@ -1,5 +1,5 @@
 """``ductjax margin STUDY.toml``: the largest scaling of the uncertainty box at which each
-controller's worst case still meets each requirement (:mod:`ductjax.margin`), written to
+controller's worst case still meets each requirement (:mod:`ductjax.analysis.margin`), written to
 ``/margin/<controller>/<metric>/``."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import argparse
 from typing import Any
 
 from ductjax.commands._shared import run_analysis
-from ductjax.config import StudyError
+from ductjax.model.config import StudyError
 
 __all__ = ["requirements_of", "format_margins", "main"]
 
@@ -20,7 +20,7 @@ def requirements_of(args: Any, config: Any) -> dict[str, float]:
     Raises:
         StudyError: no limit to use.
     """
-    from ductjax.worstcase import requirement_limits
+    from ductjax.analysis.worstcase import requirement_limits
 
     limits = requirement_limits(config)
     if args.limit is not None:
@@ -80,8 +80,8 @@ def _checked(args: Any, config: Any) -> tuple[tuple[str, ...], dict[str, float]]
 def _compute(run: Any) -> tuple[dict, tuple]:
     """The margins of each controller of ``run.checked``: the ``/margin`` trees and what the
     table prints."""
+    from ductjax.analysis.margin import run_margins
     from ductjax.commands.worst_case import command_inputs, search_journal
-    from ductjax.margin import run_margins
 
     (ctrls, reqs), n_params = run.checked, run.args.parameters
     samples, metrics, extra = command_inputs(run.job)

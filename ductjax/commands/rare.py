@@ -1,5 +1,5 @@
 """``ductjax rare STUDY.toml``: the probability of failing the study's requirements by subset
-simulation, for failures too rare for plain Monte Carlo (:mod:`ductjax.rare`); written to
+simulation, for failures too rare for plain Monte Carlo (:mod:`ductjax.analysis.rare`); written to
 ``/rare``."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from ductjax.commands._shared import (
     AnalysisRun,
     run_analysis,
 )
-from ductjax.config import StudyError
+from ductjax.model.config import StudyError
 
 __all__ = ["main"]
 
@@ -40,10 +40,10 @@ def _controllers(args: argparse.Namespace, config: Any) -> list[str]:
 
 def _compute(run: AnalysisRun) -> tuple[dict, None]:
     """Subset simulation of each controller of ``run.checked``: the ``/rare`` tree."""
-    from ductjax.rare import rare_tree, run_rare
+    from ductjax.analysis.rare import rare_tree, run_rare
 
     config, ctrls = run.config, run.checked
-    # The finished subset levels of a killed run with the same settings (ductjax.journal);
+    # The finished subset levels of a killed run with the same settings (ductjax.store.journal);
     # the limits count, though the fingerprint leaves them out: they make the limit state
     key = {
         "rare": dataclasses.asdict(config.rare),
@@ -60,7 +60,7 @@ def _compute(run: AnalysisRun) -> tuple[dict, None]:
 
 
 def _format(_: None, run: AnalysisRun) -> str:
-    from ductjax.rare import format_rare
+    from ductjax.analysis.rare import format_rare
 
     return format_rare(run.tree)  # the group as written: every controller it holds
 

@@ -1,5 +1,5 @@
 """``ductjax report FILE.h5``: the figures and the self-contained ``report.html`` of a results
-file (:mod:`ductjax.report`); nothing is re-simulated."""
+file (:mod:`ductjax.figures.report`); nothing is re-simulated."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ __all__ = ["main"]
 
 def main(args: argparse.Namespace) -> int:
     from ductjax.commands import load_views
-    from ductjax.report import write_figures_and_page
+    from ductjax.figures.report import write_figures_and_page
     from ductjax.store import open_results
 
     load_views()  # a command of one's own may register its group's view

@@ -13,9 +13,9 @@ __all__ = ["main", "format_summary"]
 def format_summary(results) -> str:
     """The study summary: per controller mean [95% CI], p50, p95; then each controller's
     paired comparison with the baseline (the first of the study's controllers)."""
-    from ductjax.metrics import STATUS_OK
-    from ductjax.study import SUMMARY_METRICS
-    from ductjax.verdicts import format_verdicts
+    from ductjax.analysis.study import SUMMARY_METRICS
+    from ductjax.engine.verdicts import format_verdicts
+    from ductjax.model.metrics import STATUS_OK
 
     # The verdicts open the summary: "does it meet the requirements" comes first.
     out = [format_verdicts(results.requirements)] if results.requirements else []
@@ -51,9 +51,9 @@ def format_summary(results) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    from ductjax import budget, distributed
-    from ductjax.config import load_study
-    from ductjax.study import run_study
+    from ductjax.analysis.study import run_study
+    from ductjax.engine import budget, distributed
+    from ductjax.model.config import load_study
 
     config = load_study(args.study)  # a bad study exits 2 before any process connects
     budget.check(config, force=args.force, out=args.out or config.default_out())
@@ -69,7 +69,7 @@ def main(args: argparse.Namespace) -> int:
     report = not args.no_report
     if report and not args.overwrite and jax.process_count() == 1:
         # A finished study whose report was interrupted (Ctrl-C, a kill): finish the report.
-        from ductjax.report import report_is_current
+        from ductjax.figures.report import report_is_current
         from ductjax.store import existing_config, has_metrics
 
         out = args.out if args.out is not None else config.default_out()
@@ -113,7 +113,7 @@ def _summary_and_report(config, out: Path, report: bool) -> int:
     print(f"wrote {out}")
     if report:
         from ductjax.commands import load_views
-        from ductjax.report import write_report
+        from ductjax.figures.report import write_report
 
         load_views()  # a command of one's own may register its group's view
         page = write_report(results, out.parent)

@@ -1,6 +1,6 @@
 """``ductjax sensitivity STUDY.toml``: the gradient of each controller's mean metric w.r.t.
 its gains, the elasticities, the finite-difference check and the per-sample parameter
-gradients (:mod:`ductjax.sensitivity`), written to ``/sensitivity/<controller>/``."""
+gradients (:mod:`ductjax.analysis.sensitivity`), written to ``/sensitivity/<controller>/``."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import argparse
 
 import numpy as np
 
+from ductjax.analysis.sensitivity import GainSensitivity
 from ductjax.commands._shared import AnalysisRun, run_analysis
-from ductjax.config import StudyConfig
-from ductjax.sensitivity import GainSensitivity
+from ductjax.model.config import StudyConfig
 
 __all__ = ["main", "format_table"]
 
@@ -18,7 +18,7 @@ __all__ = ["main", "format_table"]
 def format_table(r: GainSensitivity, config: StudyConfig) -> str:
     """Gains ranked by |elasticity|, then the uncertain parameters ranked by
     mean |dm/dp| x sd(p) / J (the relative change of m per one standard deviation of p)."""
-    from ductjax.metrics import METRIC_UNITS
+    from ductjax.model.metrics import METRIC_UNITS
 
     unit = METRIC_UNITS[r.metric]
     lines = [
@@ -33,7 +33,7 @@ def format_table(r: GainSensitivity, config: StudyConfig) -> str:
             f"  {r.gain_names[j]:5s} {r.gains[j]:9.4g} {r.grad[j]:12.4e} {r.elasticity[j]:11.4f} |"
             f"         {r.fd_grad_ad[j]:12.4e} {r.fd_grad[j]:12.4e} {r.fd_rel_err[j]:9.1e}"
         )
-    from ductjax.montecarlo import draw_samples
+    from ductjax.engine.montecarlo import draw_samples
 
     samples = draw_samples(config, np.arange(r.n_samples))
     rows = []
@@ -48,7 +48,7 @@ def format_table(r: GainSensitivity, config: StudyConfig) -> str:
 
 def _compute(run: AnalysisRun) -> tuple[dict, dict[str, GainSensitivity]]:
     """Every controller's gain sensitivity: the ``/sensitivity`` trees and the results."""
-    from ductjax.sensitivity import compile_ahead, gain_sensitivity
+    from ductjax.analysis.sensitivity import compile_ahead, gain_sensitivity
 
     config = run.config
     compile_ahead(config, config.controller_names)

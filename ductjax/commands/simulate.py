@@ -14,7 +14,7 @@ def _fmt(v: float) -> str:
 
 def format_metrics_table(columns: dict[str, dict[str, float]]) -> str:
     """Metrics side by side: one row per metric, one column per controller."""
-    from ductjax.metrics import METRIC_NAMES, METRIC_UNITS
+    from ductjax.model.metrics import METRIC_NAMES, METRIC_UNITS
 
     names = list(columns)
     w0 = max(len(m) + len(METRIC_UNITS[m]) + 3 for m in METRIC_NAMES)
@@ -36,9 +36,9 @@ def format_metrics_table(columns: dict[str, dict[str, float]]) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    from ductjax.config import load_study
-    from ductjax.plots import nominal_figures, use_study
-    from ductjax.study import simulate
+    from ductjax.analysis.study import simulate
+    from ductjax.figures.plots import nominal_figures, use_study
+    from ductjax.model.config import load_study
 
     config = load_study(args.study)
     out, nominal = simulate(config, args.out, overwrite=args.overwrite, force=args.force)

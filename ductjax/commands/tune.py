@@ -1,5 +1,5 @@
 """``ductjax tune STUDY.toml``: robust gain tuning of ``[tuning] controller`` on training
-samples, checked on held-out ones (:mod:`ductjax.tuning`); writes
+samples, checked on held-out ones (:mod:`ductjax.analysis.tuning`); writes
 ``/tuning/<controller>/``, the tuned gains as a study-file snippet and the figures."""
 
 from __future__ import annotations
@@ -7,8 +7,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
+from ductjax.analysis.tuning import TuningResult
 from ductjax.commands._shared import AnalysisRun, run_analysis
-from ductjax.tuning import TuningResult
 
 __all__ = ["main", "format_result"]
 
@@ -42,10 +42,10 @@ def format_result(r: TuningResult) -> str:
 def _compute(run: AnalysisRun) -> tuple[dict, TuningResult]:
     """The tuning of ``[tuning] controller``: its ``/tuning`` tree and the result; the gains
     snippet is written next to the target."""
-    from ductjax.tuning import gains_toml, tune
+    from ductjax.analysis.tuning import gains_toml, tune
 
     config = run.config
-    # The finished descent steps of a killed run with the same settings (ductjax.journal)
+    # The finished descent steps of a killed run with the same settings (ductjax.store.journal)
     journal = run.journal({"tuning": dataclasses.asdict(config.tuning)}, "descent steps")
     r = tune(config, progress=run.progress, journal=journal)
     target = run.job.target

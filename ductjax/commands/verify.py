@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from ductjax.config import StudyError
+from ductjax.model.config import StudyError
 
 __all__ = ["main", "verify"]
 
@@ -29,7 +29,7 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict, b
             without the metrics.
     """
     from ductjax import store
-    from ductjax.study import verdict_groups
+    from ductjax.analysis.study import verdict_groups
 
     if not config.requirements.names:
         raise StudyError(f"{study_arg}: has no [requirements] table to verify")
@@ -44,7 +44,7 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict, b
         metrics = results.metrics
         formulas = config.requirements.formulas
         if formulas:  # rho is computed in the simulation: the file's own, for this formula
-            from ductjax.verdicts import with_stored_rho
+            from ductjax.engine.verdicts import with_stored_rho
 
             metrics, missing = with_stored_rho(metrics, results.requirements, formulas)
             if missing:
@@ -59,8 +59,8 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict, b
 
 
 def main(args: Any) -> int:
-    from ductjax.config import load_study
-    from ductjax.verdicts import format_verdicts
+    from ductjax.engine.verdicts import format_verdicts
+    from ductjax.model.config import load_study
 
     config = load_study(args.study)
     target, tree, rewritten = verify(config, args.out, args.study)

@@ -1,5 +1,5 @@
 """``ductjax worst-case STUDY.toml``: the gradient search for each controller's worst plant in
-the uncertainty box (:mod:`ductjax.worstcase`), written to ``/worst_case/<controller>/``."""
+the uncertainty box (:mod:`ductjax.analysis.worstcase`), written to ``/worst_case/<controller>/``."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from typing import Any
 
 import numpy as np
 
+from ductjax.analysis.worstcase import WorstCase, requirement_limits
 from ductjax.commands._shared import run_analysis
-from ductjax.config import StudyConfig, StudyError
-from ductjax.worstcase import WorstCase, requirement_limits
+from ductjax.model.config import StudyConfig, StudyError
 
 __all__ = [
     "main",
@@ -31,7 +31,7 @@ def _metric_of(args: Any, config: StudyConfig) -> str:
 
 def check_args(args: Any, config: StudyConfig) -> tuple[str, ...]:
     """The controllers to search; bad flags raise StudyError before anything runs."""
-    from ductjax.metrics import VALUE, names
+    from ductjax.model.metrics import VALUE, names
 
     allowed = names(kind=VALUE)
     if args.metric is not None and args.metric not in allowed:
@@ -66,7 +66,7 @@ def _only_controllers(args: Any) -> tuple[str, ...] | None:
 def _mc_max(metrics: dict[str, dict[str, np.ndarray]], controller: str, metric: str) -> float:
     """The Monte Carlo max, a failed sample counting as +inf as in the search; NaN (said
     as such) without samples."""
-    from ductjax.worstcase import sample_values
+    from ductjax.analysis.worstcase import sample_values
 
     v = sample_values(metrics.get(controller), metric)
     return float(np.max(v)) if v is not None and len(v) else float("nan")
@@ -138,11 +138,11 @@ def search_journal(run: Any, settings: dict[str, Any], inputs: Any, *, what: str
 def _held_plants(
     config: StudyConfig, metric: str, held: dict[str, Any] | None, searched: Sequence[str]
 ) -> dict[str, np.ndarray]:
-    """The worst plants x [d] (in :func:`ductjax.worstcase.support_box`'s parameter order)
+    """The worst plants x [d] (in :func:`ductjax.analysis.worstcase.support_box`'s parameter order)
     of the controllers that ``/worst_case`` as the file holds it (``held``) keeps from an
     earlier run: study controllers not ``searched`` now, searched for the same ``metric``
     over the same uncertain parameters."""
-    from ductjax.worstcase import support_box
+    from ductjax.analysis.worstcase import support_box
 
     names = support_box(config).names
     out = {}
@@ -170,7 +170,7 @@ def _cross_with_held(
     gains c's value at every kept worst plant, and each kept controller's subgroup (returned,
     to be written again as it is but for its ``cross``) gains its value at every new worst
     plant, so that a ``--controller`` run loses no entry of the table."""
-    from ductjax.worstcase import forward_values, support_box
+    from ductjax.analysis.worstcase import forward_values, support_box
 
     box, kept = support_box(config), _held_plants(config, metric, held, tuple(results))
 
@@ -196,7 +196,7 @@ def _compute(run: Any) -> tuple[dict, tuple]:
     """The search of each controller of ``run.checked``, the cross table and the signals at
     the worst plants: the ``/worst_case`` trees (a kept controller's with its cross row
     completed) and what the table prints."""
-    from ductjax.worstcase import run_worst_case, worst_case_signals, worst_case_tree
+    from ductjax.analysis.worstcase import run_worst_case, worst_case_signals, worst_case_tree
 
     config, (ctrls, metric) = run.config, run.checked
     samples, metrics, extra = command_inputs(run.job)

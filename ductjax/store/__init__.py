@@ -29,10 +29,10 @@ way to call it):
   (:func:`target_file`, :func:`ensure_study_file`), :func:`analysis`;
 - :mod:`ductjax.store.partial`: :class:`PartialStore`, a study in progress;
 - :mod:`ductjax.store.info`: what ``ductjax info`` prints, read with h5py alone;
-- :mod:`ductjax.store.journal`: the :class:`~ductjax.journal.Journal` of an analysis in
-  progress (imported as ``ductjax.journal``).
+- :mod:`ductjax.store.journal`: the :class:`~ductjax.store.journal.Journal` of an analysis in
+  progress (imported as ``ductjax.store.journal``).
 
-The atomic replace itself is :mod:`ductjax.atomic`'s, shared with the cache and the report.
+The atomic replace itself is :mod:`ductjax.base.atomic`'s, shared with the cache and the report.
 """
 
 from __future__ import annotations
@@ -44,8 +44,8 @@ from typing import Any
 #: a reader that needs h5py alone (``ductjax info``: :mod:`ductjax.store.info`) imports
 #: neither the study code nor JAX.
 _HOME: dict[str, str] = {
-    "remove_stale_temporaries": "ductjax.atomic",
-    "replacing": "ductjax.atomic",
+    "remove_stale_temporaries": "ductjax.base.atomic",
+    "replacing": "ductjax.base.atomic",
     "AnalysisJob": "ductjax.store.groups",
     "analysis": "ductjax.store.groups",
     "analysis_groups": "ductjax.store.groups",

@@ -16,8 +16,8 @@ from typing import Any
 import h5py
 import numpy as np
 
-from ductjax.atomic import replacing
-from ductjax.config import StudyConfig
+from ductjax.base.atomic import replacing
+from ductjax.model.config import StudyConfig
 from ductjax.store.info import RUN_GROUPS
 from ductjax.store.journal import Journal
 from ductjax.store.partial import controller_code
@@ -191,7 +191,7 @@ def target_file(
 
     Without ``out`` it is the study's own results file, which must exist. With ``out`` it is
     that file: an existing results file must come from the same study (the same
-    :meth:`~ductjax.config.StudyConfig.fingerprint`: samples, model and engine; the
+    :meth:`~ductjax.model.config.StudyConfig.fingerprint`: samples, model and engine; the
     sections that only steer one command do not count), and a missing one is made by
     :func:`ensure_study_file`.
 
@@ -244,7 +244,7 @@ def ensure_study_file(
     ``replace``, if it is a results file of another study (replaced atomically): the root attributes
     and ``/samples``, copied from the study's own results file when that is of this study,
     else ``draws(config)``, the study's samples (parameter -> [n_samples], as
-    :func:`ductjax.study.study_draws` gives them), so that a group written to it reads alone.
+    :func:`ductjax.analysis.study.study_draws` gives them), so that a group written to it reads alone.
     ``draws`` is called only then: the store runs no engine of its own.
 
     Raises:
@@ -299,7 +299,7 @@ class AnalysisJob:
         return open_results(self.target) if self.target.exists() else None
 
     def journal(self, settings: Mapping[str, Any]) -> Journal:
-        """The opened :class:`~ductjax.journal.Journal` of this analysis (``<target>.<group>
+        """The opened :class:`~ductjax.store.journal.Journal` of this analysis (``<target>.<group>
         .partial/``), keyed by the study's fingerprint and ``settings`` (everything else the
         units depend on: the command's flags, its study section); removed by :meth:`write`
         once the group is written."""
@@ -363,7 +363,7 @@ def analysis(
 
     ``need_file``: the target must exist (``verify`` reads its metrics). ``draws``: the
     study's samples, for a target made from nothing (:func:`ensure_study_file`;
-    :func:`ductjax.study.study_draws`). ``overwrite``: a results file of another study at
+    :func:`ductjax.analysis.study.study_draws`). ``overwrite``: a results file of another study at
     ``out`` is replaced, before anything is computed, by a file of this study (its root
     attributes and ``/samples``), which the group is then written into.
 

@@ -29,7 +29,7 @@ def _names(v: Any) -> list[str]:
 
 
 def _verdict(a: Any) -> str:
-    """One requirement's verdict in words (as ductjax.verdicts.certification says it)."""
+    """One requirement's verdict in words (as ductjax.engine.verdicts.certification says it)."""
     if bool(a["certified"]):
         return "certified"
     more = int(a["n_more"])

@@ -4,7 +4,7 @@ loses at most the unit being computed (docs/results-format.md, "Analyses in prog
 An analysis command (``margin``, ``worst-case``, ``tune``, ``gsa``, ``rare``) cuts its work
 into units: a bisection step, a search, a descent step, a Saltelli block, a subset level. Each
 finished unit is one small HDF5 file in ``<out>.<name>.partial/``, written at a temporary name
-and renamed into place (:func:`ductjax.atomic.replacing`), so the folder holds only whole units.
+and renamed into place (:func:`ductjax.base.atomic.replacing`), so the folder holds only whole units.
 The same command, rerun, reads the units back and computes only what is missing; a unit holds
 every value (and random-generator state) the rest of the computation reads, so the result is
 bitwise that of an uninterrupted run.
@@ -27,7 +27,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from ductjax.atomic import replacing
+from ductjax.base.atomic import replacing
 from ductjax.store.reader import read_tree_file
 from ductjax.store.schema import write_tree_file
 

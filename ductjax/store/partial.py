@@ -14,8 +14,8 @@ from typing import Any
 import h5py
 import numpy as np
 
-from ductjax.atomic import replacing
-from ductjax.config import StudyConfig, StudyError
+from ductjax.base.atomic import replacing
+from ductjax.model.config import StudyConfig, StudyError
 from ductjax.store.schema import (
     _COMPRESSION,
     Provenance,
@@ -38,7 +38,7 @@ def controller_code(config: StudyConfig) -> dict[str, str]:
     modules they import from ``[study] controller_path`` (empty for built-ins: their code is
     the package's, and the fingerprint leaves it out). What a resumable piece of work must
     match besides the fingerprint: the partial study's stamp holds it."""
-    from ductjax.controllers import is_external, source_digests
+    from ductjax.model.controllers import is_external, source_digests
 
     modules = [e.partition(":")[0] for e in config.study.controllers if is_external(e)]
     if not modules:

@@ -15,12 +15,12 @@ from typing import TYPE_CHECKING, Any
 import h5py
 import numpy as np
 
-from ductjax.config import StudyConfig, StudyError, study_from_toml_text
-from ductjax.metrics import VALUE
-from ductjax.metrics import names as metric_names
-from ductjax.metrics import units as metric_units
-from ductjax.params import PARAMETERS
-from ductjax.rollout import SIGNAL_NAMES
+from ductjax.model.config import StudyConfig, StudyError, study_from_toml_text
+from ductjax.model.metrics import VALUE
+from ductjax.model.metrics import names as metric_names
+from ductjax.model.metrics import units as metric_units
+from ductjax.model.params import PARAMETERS
+from ductjax.model.rollout import SIGNAL_NAMES
 from ductjax.store.schema import READABLE_SCHEMAS, ResultsError
 
 if TYPE_CHECKING:  # the "analysis" extra, imported only by the methods that need it
@@ -82,7 +82,7 @@ class Results:
     @property
     def labels(self) -> dict[str, str]:
         """controller -> its label in figures and the report."""
-        from ductjax.controllers import CONTROLLERS
+        from ductjax.model.controllers import CONTROLLERS
 
         out = {c: CONTROLLERS[c].label if c in CONTROLLERS else c for c in self.controllers}
         stored = self.attrs.get("controller_labels")

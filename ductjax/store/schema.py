@@ -15,13 +15,13 @@ from typing import Any
 import h5py
 import numpy as np
 
-from ductjax import atomic
-from ductjax.atomic import replacing
-from ductjax.config import StudyConfig, StudyError
-from ductjax.metrics import names as metric_names
-from ductjax.metrics import units as metric_units
-from ductjax.params import PARAMETERS
-from ductjax.rollout import SIGNAL_NAMES, SIGNAL_UNITS
+from ductjax.base import atomic
+from ductjax.base.atomic import replacing
+from ductjax.model.config import StudyConfig, StudyError
+from ductjax.model.metrics import names as metric_names
+from ductjax.model.metrics import units as metric_units
+from ductjax.model.params import PARAMETERS
+from ductjax.model.rollout import SIGNAL_NAMES, SIGNAL_UNITS
 
 SCHEMA = "ductjax-study/2"
 #: Older schemas that :func:`open_results` still reads. In "ductjax-study/1" the study had
@@ -61,7 +61,7 @@ def _atomic_h5(path: Path) -> Iterator[h5py.File]:
 @contextlib.contextmanager
 def writer_lock(out: str | os.PathLike) -> Iterator[Path]:
     """Hold the exclusive writer's lock of the study whose results file is ``out``
-    (:func:`ductjax.atomic.writer_lock`: one lock for ``out`` and ``<out>.partial/``,
+    (:func:`ductjax.base.atomic.writer_lock`: one lock for ``out`` and ``<out>.partial/``,
     re-entrant within a process, dropped by the kernel when its process dies).
 
     Raises:
@@ -131,7 +131,7 @@ def write_results(
     group that is given, with its units, into the new file ``f``.
 
     ``nominal``: ``/nominal``; ``samples``: ``/samples``; ``metrics``: ``/metrics/<controller>``
-    (every declared metric, :func:`ductjax.metrics.names`); ``summary`` and ``paired``: the
+    (every declared metric, :func:`ductjax.model.metrics.names`); ``summary`` and ``paired``: the
     attributes of ``/summary/<controller>/<metric>`` and ``/summary/paired/<controller>/<metric>``;
     ``groups``: further top-level groups as :func:`write_group` takes them."""
     write_root(f, config, prov, n_samples=n_samples)
@@ -180,7 +180,7 @@ def provenance(wall_time_s: float) -> Provenance:
     import jax
 
     from ductjax import __version__
-    from ductjax.jaxsetup import device_count
+    from ductjax.base.jaxsetup import device_count
 
     return Provenance(
         ductjax_version=__version__,
@@ -209,7 +209,7 @@ def _write_tree(g: h5py.Group, tree: Mapping[str, Any]) -> None:
 def write_tree_file(path: str | os.PathLike, tree: Mapping[str, Any]) -> None:
     """A new HDF5 file at ``path`` holding ``tree`` (as :func:`write_group` takes it) at its
     root, put in place atomically: the unit files of an analysis journal
-    (:mod:`ductjax.journal`)."""
+    (:mod:`ductjax.store.journal`)."""
     with _atomic_h5(Path(path)) as f:
         _write_tree(f, tree)
 

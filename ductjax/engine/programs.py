@@ -1,0 +1,225 @@
+"""Compiled programs kept for the process, each compiled once and run on every device.
+
+A ``jax.jit`` function called under ``jax.default_device(d)`` compiles its own copy for each
+CPU device d. The engines here instead compile a program once (on the first device that asks
+for it) and load its serialised machine code onto every other device, with only the device
+assignment replaced: the same code, so the same bits, without compiling again
+(docs/performance.md, "One executable per program"). The serialised code is also kept in
+the executable store of :mod:`ductjax.base.cache`, keyed by the program's lowered text, so a warm
+process compiles nothing.
+
+:func:`executable` is the one entry point (:func:`run` calls it); :func:`compile_ahead`
+compiles several distinct programs at once, one thread per device, before a command needs
+them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import jax
+import numpy as np
+
+__all__ = ["executable", "executables", "run", "compile_ahead", "PROGRAMS_MAX"]
+
+#: Programs kept in this process (least recently used dropped first). The gradient commands
+#: cycle through a few per controller (forward, reverse, pieces), so well over 16; a dropped
+#: one costs a trace and a load from the executable store, or a compile without it.
+PROGRAMS_MAX = 64
+
+
+def _load_for(data: bytes, in_tree: Any, out_tree: Any, device: Any) -> Any:
+    """A serialised single-device executable (``jax.experimental.serialize_executable``)
+    loaded for ``device``, with its device assignment replaced."""
+    from jax._src import compiler
+    from jax.experimental import serialize_executable as se
+
+    class _Unpickler(se._JaxPjrtUnpickler):
+        def persistent_load(self, pid: Any) -> Any:
+            if pid[0] == "device":
+                return device
+            if pid[0] == "exec":
+                opts = compiler.get_compile_options(
+                    num_replicas=1, num_partitions=1, device_assignment=[device]
+                )
+                return self.backend.deserialize_executable(
+                    pid[1], executable_devices=self.execution_devices, compile_options=opts
+                )
+            return super().persistent_load(pid)
+
+    unloaded, args_info, no_kwargs = _Unpickler(io.BytesIO(data), device.client, [device]).load()
+    return jax.stages.Compiled(
+        unloaded.load(), [], in_tree.unflatten(args_info), out_tree, no_kwargs=no_kwargs
+    )
+
+
+class _CacheHits:
+    """Counts JAX persistent-cache hits (``jax.monitoring`` events), from the first compile
+    on (registered then, not on import)."""
+
+    count = 0
+    listening = False
+
+    @classmethod
+    def listen(cls, event: str, **_: Any) -> None:
+        if event == "/jax/compilation_cache/cache_hits":
+            cls.count += 1
+
+    @classmethod
+    def start(cls) -> None:
+        if not cls.listening:
+            jax.monitoring.register_event_listener(cls.listen)
+            cls.listening = True
+
+
+@dataclasses.dataclass
+class _Program:
+    """One program (a jitted function at one signature): its serialised code, once known,
+    and its executable per device id."""
+
+    lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)
+    data: bytes | None = None
+    trees: tuple[Any, Any] | None = None  # (in_tree, out_tree)
+    loadable: bool = True
+    per_device: dict[int, Any] = dataclasses.field(default_factory=dict)
+
+
+_PROGRAMS: dict[Any, _Program] = {}
+_PROGRAMS_LOCK = threading.Lock()
+
+
+def _signature(jitted: Callable, args: tuple, static: dict) -> tuple:
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    return (
+        jitted,
+        tuple(sorted(static.items(), key=lambda kv: kv[0])),
+        treedef,
+        tuple(
+            (np.shape(x), str(getattr(x, "dtype", type(x))), getattr(x, "weak_type", False))
+            for x in leaves
+        ),
+    )
+
+
+def _program(sig: tuple) -> _Program:
+    with _PROGRAMS_LOCK:
+        prog = _PROGRAMS.pop(sig, None) or _Program()
+        _PROGRAMS[sig] = prog  # most recently used last
+        while len(_PROGRAMS) > PROGRAMS_MAX:
+            _PROGRAMS.pop(next(iter(_PROGRAMS)))
+        return prog
+
+
+def _placed(args: tuple, device: Any) -> tuple:
+    """``args`` on ``device``: arrays put there, abstract values (``jax.ShapeDtypeStruct``,
+    e.g. from ``eval_shape``) given that device's sharding, so that a program can be
+    compiled before its inputs exist; either way the same lowering."""
+    sharding = jax.sharding.SingleDeviceSharding(device)
+
+    def place(x: Any) -> Any:
+        if isinstance(x, jax.ShapeDtypeStruct):
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding, weak_type=x.weak_type)
+        return jax.device_put(x, device)
+
+    return jax.tree_util.tree_map(place, args)
+
+
+def _compile_first(prog: _Program, jitted: Any, tag: str, args: tuple, static: dict, device):
+    """Compile the program for ``device`` (or find its code in the executable store) and keep
+    its serialised code for the other devices. XLA's CPU client cannot serialise again an
+    executable that JAX's own persistent cache loaded; then, or when the serialisation fails
+    in any way (a private JAX API moved), each device compiles its own copy."""
+    from jax.experimental import serialize_executable as se
+
+    from ductjax.base import cache
+
+    _CacheHits.start()
+    lowered = jitted.lower(*_placed(args, device), **static)
+    prog.trees = (jax.tree_util.tree_flatten(lowered.args_info)[1], lowered.out_tree)
+    name = f"ductjax-{tag}-{cache.key_of(lowered.as_text())}.bin"
+    data = cache.load_bytes(name)
+    if data is None:
+        hits = _CacheHits.count
+        first = lowered.compile()
+        if _CacheHits.count != hits:  # JAX's cache loaded it: not serialisable here
+            prog.loadable = False
+            return first
+        try:
+            data = se.serialize(first)[0]
+            cache.save_bytes(name, data)
+        except Exception:  # noqa: BLE001 - not serialisable here: compile per device
+            prog.loadable = False
+            return first
+        prog.data = data
+        return first
+    prog.data = data
+    return None
+
+
+def executable(jitted: Any, tag: str, args: tuple, *, static: dict, device: Any) -> Any:
+    """The compiled ``jitted(*args, **static)`` for ``device`` (a ``jax.stages.Compiled``;
+    call it with ``args`` placed on that device). ``args`` may hold abstract values
+    (``jax.ShapeDtypeStruct``) in place of arrays, to compile ahead.
+
+    The program is compiled once per process, whichever device asks first, and its machine
+    code is loaded onto each other device. ``tag`` names it in the executable store
+    (``ductjax-<tag>-<key>.bin``)."""
+    prog = _program(_signature(jitted, args, static))
+    with prog.lock:
+        exe = prog.per_device.get(device.id)
+        if exe is not None:
+            return exe
+        if prog.trees is None:
+            exe = _compile_first(prog, jitted, tag, args, static, device)
+        if exe is None and prog.loadable and prog.data is not None:
+            try:
+                exe = _load_for(prog.data, *prog.trees, device)
+            except Exception:  # noqa: BLE001 - a private JAX API moved: compile here
+                prog.loadable = False
+        if exe is None:
+            exe = jitted.lower(*_placed(args, device), **static).compile()
+        prog.per_device[device.id] = exe
+        return exe
+
+
+def executables(jitted: Any, tag: str, args: tuple, *, static: dict, devices: Sequence) -> list:
+    """:func:`executable` for each of ``devices``, in order."""
+    return [executable(jitted, tag, args, static=static, device=d) for d in devices]
+
+
+def run(jitted: Any, tag: str, args: tuple, *, static: dict, device: Any) -> Any:
+    """``jitted(*args, **static)`` computed on ``device`` by its :func:`executable`."""
+    return executable(jitted, tag, args, static=static, device=device)(
+        *jax.device_put(args, device)
+    )
+
+
+def compile_ahead(requests: Sequence[tuple[Any, str, tuple, dict]]) -> None:
+    """Compile the distinct programs of ``requests`` [(jitted, tag, args, static)] that this
+    process has not compiled yet, at once, one thread per local device (XLA compiles a
+    program on one core), so that the calls that follow find them compiled."""
+    todo: dict[tuple, tuple] = {}
+    for r in requests:
+        sig = _signature(r[0], r[2], r[3])
+        with _PROGRAMS_LOCK:
+            done = sig in _PROGRAMS and _PROGRAMS[sig].trees is not None
+        if not done:
+            todo.setdefault(sig, r)
+    pending = list(todo.values())
+    devices = jax.local_devices()
+    if len(pending) <= 1 or len(devices) == 1:
+        for f, tag, args, static in pending:
+            executable(f, tag, args, static=static, device=devices[0])
+        return
+
+    def work(i: int) -> None:
+        for f, tag, args, static in pending[i :: len(devices)]:
+            executable(f, tag, args, static=static, device=devices[i])
+
+    with ThreadPoolExecutor(max_workers=len(devices)) as pool:
+        list(pool.map(work, range(min(len(devices), len(pending)))))
