@@ -16,8 +16,9 @@ import pytest
 from ductjax import commands
 from ductjax.figures import views
 
-STUDY = "studies/paper_mc.toml"
-FILE = "results/paper_mc/paper_mc.h5"
+# the smallest committed study of two controllers: its report draws a handful of figures
+STUDY = "studies/paper_nominal_mc.toml"
+FILE = "results/paper_nominal_mc/paper_nominal_mc.h5"
 
 #: the analysis: the q-quantile of a metric over the Monte Carlo samples of each controller
 ANALYSIS = '''
@@ -113,6 +114,9 @@ def test_an_analysis_in_two_files_runs_writes_its_group_and_shows_in_the_report(
     with pytest.raises(SystemExit):
         commands.main(["quantile", "--help"])
     assert "90% quantile" in capsys.readouterr().out
+    # the report finds the command's view itself, as a fresh process does
+    views.unregister("quantile")
+    sys.modules.pop("ductjax.commands.quantile")
     report_dir = two_files / "report"
     assert commands.main(["report", str(out), "--report-dir", str(report_dir), "-q"]) == 0
     page = (report_dir / "report.html").read_text()

@@ -27,7 +27,7 @@ def _mask(n: int, *runs: tuple[int, int]) -> np.ndarray:
 
 
 def _violated(formula: str, signals) -> tuple[np.ndarray, float]:
-    m = stl.compile(formula, DT, N, KINDS)
+    m = stl.compile(formula, DT, N, signals_known=KINDS)
     return violated(m, signals), float(m.rho(signals))
 
 

@@ -151,7 +151,7 @@ def _exact_rho_at(config, x: dict[str, float]) -> float:
     (monitor,) = engine.monitors
     keys = W.disturbance_keys(config)
     draws = {k: np.full(len(keys), v) for k, v in x.items()}
-    _, sig = mc.evaluate(engine, CTRL, draws, keys, observe=mc._signals)
+    _, sig = mc.evaluate(engine, CTRL, draws, disturbance_keys=keys, observe=mc._signals)
     return min(float(monitor.rho({"ephi": e})) for e in np.asarray(sig.ephi))
 
 

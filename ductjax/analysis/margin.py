@@ -30,12 +30,12 @@ def run_margins(
     config: StudyConfig,
     ctrls: tuple[str, ...],
     reqs: dict[str, float],
+    *,
     samples: dict[str, np.ndarray],
     metrics: dict[str, dict[str, np.ndarray]],
     extra: dict[str, Any],
     n_parameters: int = N_PER_PARAMETER,
     progress: Progress | None = None,
-    *,
     journal: Journal | None = None,
 ) -> tuple[dict, dict, dict, dict]:
     """The margin of each controller of ``ctrls`` for each requirement ``reqs`` (metric ->
@@ -70,7 +70,7 @@ def run_margins(
         for metric, limit in reqs.items():
             sign = W.sign_of(config, metric)
             values = W.sample_objective(metrics.get(c), metric, sign)
-            mc_u = W.mc_starts(samples, values, box, n)
+            mc_u = W.mc_starts(samples, values, box, n=n)
             seeds = []
             held = old if sign > 0 else (old or {}).get("requirements", {}).get(metric)
             key = "metric" if sign > 0 else "requirement"

@@ -147,6 +147,7 @@ def format_formula_worst_case(
     name: str,
     results: dict[str, WorstCase],
     cross: dict[str, dict[str, float]],
+    *,
     mc_min: dict[str, float],
 ) -> str:
     """The block of one formula requirement: each controller's worst rho (forward, exact)
@@ -206,7 +207,7 @@ def _digest(tree: Any) -> str:
     return h.hexdigest()
 
 
-def search_journal(run: Any, settings: dict[str, Any], inputs: Any, what: str) -> Any:
+def search_journal(run: Any, settings: dict[str, Any], inputs: Any, *, what: str) -> Any:
     """The opened journal (:func:`ductjax.commands._shared.open_journal`) of a worst-case or
     margin ``run``, keyed by the study's fingerprint, the ``[worst_case]`` settings, the
     command's ``settings`` (flags, controllers) and a digest of the results-file ``inputs``
@@ -257,7 +258,7 @@ def _cross_with_held(
     box, kept = support_box(config), _held_plants(config, metric, held, tuple(results))
 
     def f(c: str, x: np.ndarray) -> float:
-        return float(forward_values(config, c, box, x[None], metric)[0])
+        return float(forward_values(config, c, box, x=x[None], metric=metric)[0])
 
     for c in results:
         cross[c] |= {w: f(c, x) for w, x in kept.items()}
@@ -308,29 +309,47 @@ def _compute(run: Any) -> tuple[dict, tuple]:
     settings: dict[str, Any] = {"controllers": ctrls, "metric": metric}
     if formulas:  # (a run of a metric alone keeps the journal key it always had)
         settings["requirements"] = formulas
-    journal = search_journal(run, settings, {"samples": samples, "metrics": metrics}, "searches")
+    journal = search_journal(
+        run, settings, {"samples": samples, "metrics": metrics}, what="searches"
+    )
     held = extra.get("worst_case") or {}
     trees: dict[str, Any] = {}
     kept: dict[str, Any] = {}
     shown: list[Any] = [None, []]
     if metric is not None:
         results, cross = run_worst_case(
-            config, ctrls, metric, samples, metrics, run.progress, journal=journal
+            config,
+            ctrls,
+            metric,
+            samples=samples,
+            metrics=metrics,
+            progress=run.progress,
+            journal=journal,
         )
         mc_max = {c: _mc_max(metrics, c, metric) for c in ctrls}
         kept = _cross_with_held(config, metric, results, cross, held)
         signals = worst_case_signals(config, results)
-        trees = {c: worst_case_tree(results[c], mc_max[c], cross[c], signals[c]) for c in ctrls}
+        trees = {
+            c: worst_case_tree(results[c], mc_max[c], cross[c], signals=signals[c]) for c in ctrls
+        }
         shown[0] = (results, cross, mc_max)
     text = dict(config.requirements.formulas)
     for name in formulas:
         results, cross = run_worst_case(
-            config, ctrls, name, samples, metrics, run.progress, journal=journal
+            config,
+            ctrls,
+            name,
+            samples=samples,
+            metrics=metrics,
+            progress=run.progress,
+            journal=journal,
         )
         mc_min = {c: _mc_max(metrics, c, name, sign_of(config, name)) for c in ctrls}
         signals = worst_case_signals(config, results)
         for c in ctrls:
-            tree = worst_case_tree(results[c], mc_min[c], cross[c], signals[c], formula=text[name])
+            tree = worst_case_tree(
+                results[c], mc_min[c], cross[c], signals=signals[c], formula=text[name]
+            )
             trees.setdefault(c, {}).setdefault("requirements", {})[name] = tree
         shown[1].append((name, results, cross, mc_min))
     trees = {c: _with_held(config, trees[c], held.get(c), metric is not None) for c in ctrls}
@@ -340,7 +359,9 @@ def _compute(run: Any) -> tuple[dict, tuple]:
 def _format(shown: tuple) -> str:
     metric, formulas = shown
     blocks = [] if metric is None else [format_worst_case(*metric)]
-    return "\n".join(blocks + [format_formula_worst_case(*f) for f in formulas])
+    return "\n".join(
+        blocks + [format_formula_worst_case(n, r, c, mc_min=m) for n, r, c, m in formulas]
+    )
 
 
 def main(args: argparse.Namespace) -> int:

@@ -533,8 +533,8 @@ def evaluate(
     config: StudyConfig | Prepared,
     controller: str | Controller,
     draws: dict[str, Any],
-    disturbance_keys: Any,
     *,
+    disturbance_keys: Any,
     pad_to: int = 0,
     batch_like: int = 0,
     observe: Callable = e_pos_only,
@@ -648,7 +648,10 @@ def _evaluate_many(
         c: (jitted, tag, call_args(c, 0, used[0]), static | {"controller": c}) for c in controllers
     }
     programs.compile_ahead(list(requests.values()))  # the controllers' programs at once
-    exes = {c: programs.executables(*requests[c], used) for c in controllers}
+    exes = {
+        c: programs.executables(f, tag, args, static=static, devices=used)
+        for c, (f, tag, args, static) in requests.items()
+    }
 
     def run_piece(c: Controller, j: int, d: int) -> Any:
         exe, args = exes[c][d], call_args(c, j, used[d])
@@ -686,7 +689,7 @@ def _blank_carry(engine: Prepared, controller: Controller, piece: int) -> Any:
     one = jax.tree_util.tree_map(lambda _: jax.ShapeDtypeStruct((1,), engine.dtype), engine.plant)
 
     def carry(p: PlantParams) -> Any:
-        return initial_carry(p, controller, cparams, engine.path)
+        return initial_carry(p, controller, cparams, path=engine.path)
 
     shapes = jax.eval_shape(jax.vmap(carry), one)
     return jax.tree_util.tree_map(lambda s: np.zeros((piece, *s.shape[1:]), s.dtype), shapes)
@@ -704,7 +707,7 @@ def _run(
         engine,
         controller,
         draws,
-        disturbance_keys,
+        disturbance_keys=disturbance_keys,
         pad_to=pad_to,
         batch_like=batch_like,
         observe=_signals_and_e_pos,

@@ -234,7 +234,7 @@ def _rollout_request(engine: Any, controller: Any, indices: Sequence[int]) -> tu
 
 
 def resimulate(
-    engine: Any, controller: Any, indices: Sequence[int], names: Sequence[str]
+    engine: Any, controller: Any, indices: Sequence[int], *, names: Sequence[str]
 ) -> list[dict[str, np.ndarray]]:
     """The signals ``names`` of the registry (:mod:`ductjax.model.signals`) and ``t`` at every
     control step ([N] each) of Monte Carlo samples ``indices`` under ``controller``, one dict
@@ -299,7 +299,7 @@ def add_worst(engine: Any, tree: dict[str, Any]) -> dict[str, Any]:
         if not worst:
             continue
         names = sorted({s for name in worst for s in monitors[name].signals})
-        runs = dict(zip(samples[c], resimulate(engine, c, samples[c], names)))
+        runs = dict(zip(samples[c], resimulate(engine, c, samples[c], names=names)))
         for name, k in worst.items():
             mon, sig = monitors[name], runs[k]
             tree[c][name][WORST] = {

@@ -395,6 +395,7 @@ def accumulate(
     acc: Accumulator,
     k: Any,
     e_pos: Any,
+    *,
     ephi: Any,
     ev: Any,
     ew: Any,
@@ -408,7 +409,7 @@ def accumulate(
     return Accumulator({n: metric(n).update(s, step) for n, s in zip(acc._fields, acc)})
 
 
-def finalize(acc: Accumulator, n_steps: Any, dt: Any, inverse: tuple | None = None) -> Metrics:
+def finalize(acc: Accumulator, n_steps: Any, dt: Any, *, inverse: tuple | None = None) -> Metrics:
     """Metrics from the running states over N = ``n_steps`` samples of period ``dt`` [s].
 
     N is a Python int, or a run-time int32 with ``inverse``, its :func:`reciprocals` made on

@@ -117,7 +117,9 @@ class _Carry(NamedTuple):
     acc: M.Accumulator
 
 
-def initial_carry(plant: PlantParams, controller: Controller, cparams: ControllerParams, path: Any):
+def initial_carry(
+    plant: PlantParams, controller: Controller, cparams: ControllerParams, *, path: Any
+):
     """The loop's carry before step 0: on the reference, the controller's initial state and
     every metric's initial running state (a ``_Carry``)."""
     dtype = jnp.result_type(plant.mass)
@@ -252,13 +254,23 @@ def _loop(
         t = k.astype(dtype) * dt
         ref = path.sample(t)
         state = carry.state
-        obs = measure(sensor, state, nkey, k)
+        obs = measure(sensor, state, nkey, k=k)
         e = tracking_error(state, ref)
         tau_cmd, cstate, info = controller.step(carry.cstate, obs, ref, cparams)
         tau = saturate(plant, tau_cmd)
         e_pos = M.safe_sqrt(e.ex * e.ex + e.ey * e.ey)
         ev, ew = info.vc1 - state.v, info.vc2 - state.omega
-        acc = M.accumulate(carry.acc, k, e_pos, e.ephi, ev, ew, tau, n, at_limit(plant, tau_cmd))
+        acc = M.accumulate(
+            carry.acc,
+            k,
+            e_pos,
+            ephi=e.ephi,
+            ev=ev,
+            ew=ew,
+            tau=tau,
+            n_steps=n,
+            saturated=at_limit(plant, tau_cmd),
+        )
 
         status = jnp.where(
             (acc.status == M.STATUS_OK) & (e_pos > M.DIVERGENCE_LIMIT),
@@ -266,7 +278,7 @@ def _loop(
             acc.status,
         )
         d = brush_force(plant, key, k)
-        new = integrate(plant, state, tau, d, t, dt, grid.substeps, unroll)
+        new = integrate(plant, state, tau, d=d, t0=t, dt=dt, substeps=grid.substeps, unroll=unroll)
         finite = jnp.all(jnp.stack([jnp.isfinite(x) for x in new]))
         status = jnp.where((status == M.STATUS_OK) & ~finite, jnp.int8(M.STATUS_NONFINITE), status)
         keep = status == M.STATUS_OK
@@ -303,7 +315,7 @@ def _loop(
         first = jax.tree_util.tree_map(lambda x: x[0], sigs)
         return carry, (observe(first), req)
 
-    carry0 = initial_carry(plant, controller, cparams, path)
+    carry0 = initial_carry(plant, controller, cparams, path=path)
     # Under vmap a scan finds which carry leaves vary over the batch by batching its body
     # until that set stops growing: twice when the carry starts as constants, and so on
     # down the nested scans. The state, the metrics and the controller's floats vary in any
@@ -422,4 +434,4 @@ def rollout_segment(
 
     stop = jnp.minimum(start + size, (n + trace_every - 1) // trace_every)
     carry, out = jax.lax.fori_loop(start, stop, body, (carry, out))
-    return carry, M.finalize(carry.acc, n, loop.dt, (steps.inv_n, steps.inv_ss)), out
+    return carry, M.finalize(carry.acc, n, loop.dt, inverse=(steps.inv_n, steps.inv_ss)), out
