@@ -157,20 +157,68 @@ register(
 # /worst_case
 
 
-def _wc_groups(tree) -> dict[str, dict]:
-    return {c: g for c, g in groups(tree).items() if "attrs" in g}
+def _metric_groups(tree) -> dict[str, dict]:
+    """The controllers' metric searches (``/worst_case/<c>`` with its ``metric`` attribute);
+    a study of formula requirements alone has none (docs/results-format.md)."""
+    return {c: g for c, g in groups(tree).items() if "metric" in g.get("attrs", {})}
+
+
+def _formula_searches(tree) -> dict[str, dict[str, dict]]:
+    """requirement name -> controller -> its formula search's group
+    (``/worst_case/<c>/requirements/<name>``, docs/results-format.md), in stored order."""
+    out: dict[str, dict[str, dict]] = {}
+    for c, g in groups(tree).items():
+        for r, q in groups(g.get("requirements")).items():
+            if "attrs" in q:
+                out.setdefault(r, {})[c] = q
+    return out
+
+
+def _rho_unit(results, r: str) -> str:
+    """The unit of requirement r's ρ where the study's formula gives one, else ""."""
+    from ductjax.figures.views.runs import _formula_unit, _monitors
+
+    m = _monitors(results).get(r)
+    return _formula_unit(m) if m is not None else ""
+
+
+def _boolean_only(results, r: str) -> bool:
+    """Whether requirement r's formula reads boolean signals alone (its ρ is then ±∞)."""
+    from ductjax.figures.views.runs import _monitors
+
+    m = _monitors(results).get(r)
+    return m is not None and all(m.kinds[s] != "real" for s in m.signals)
 
 
 def _worst_case_figures(tree, results) -> list[FigureSpec]:
-    """The worst-case trajectories (``/worst_case/<c>/signals``, docs/model.md §13) against
-    the nominal run; none when no controller's group stores its signals."""
+    """The worst-case trajectories (``/worst_case/<c>/signals`` and, for each formula
+    requirement, ``/worst_case/<c>/requirements/<name>/signals``, docs/model.md §13)
+    against the nominal run; none for a search whose groups store no signals."""
     from ductjax.figures import plots
 
+    out = []
+    for r, by_c in _formula_searches(tree).items():
+        runs = {c: q["signals"] for c, q in by_c.items() if isinstance(q.get("signals"), Mapping)}
+        if not runs:
+            continue
+        formula = str(next(iter(by_c.values()))["attrs"].get("formula", ""))
+        nom = {c: results.nominal[c]["signals"] for c in runs if c in results.nominal}
+        out.append(
+            FigureSpec(
+                f"worst_case_trajectories_{r}",
+                f"Each controller at the worst plant of its search on {r} (ρ ≥ 0 of "
+                f"{formula}; dashed) against its nominal run (solid): position error "
+                "e_pos(t) and the path in the plane. The worst plant's run uses the first of "
+                "the search's shared disturbance draws.",
+                lambda nom=nom, runs=runs: plots.plot_worst_case_runs(nom, runs),
+                wide=True,
+            )
+        )
     worst = {
         c: g["signals"] for c, g in groups(tree).items() if isinstance(g.get("signals"), Mapping)
     }
     if not worst:
-        return []
+        return out
     nominal = {c: results.nominal[c]["signals"] for c in worst if c in results.nominal}
     metric = next(str(g["attrs"].get("metric", "")) for c, g in groups(tree).items() if c in worst)
     return [
@@ -181,7 +229,8 @@ def _worst_case_figures(tree, results) -> list[FigureSpec]:
             "plant's run uses the first of the search's shared disturbance draws.",
             lambda: plots.plot_worst_case_runs(nominal, worst),
             wide=True,
-        )
+        ),
+        *out,
     ]
 
 
@@ -189,9 +238,10 @@ def _worst_case_section(tree, results, figs) -> str:
     """One column per controller (the table stays narrow however many parameters are
     uncertain): the metric at the worst plant, the largest Monte Carlo sample, the cost,
     the faces of the box and the worst plant, then the cross-evaluation."""
-    wc = _wc_groups(tree)
+    formulas = _formula_html(tree, results)
+    wc = _metric_groups(tree)
     if not wc:
-        return ""
+        return section("Worst case", *formulas, figs=figs) if formulas else ""
     ctrls = list(wc)
     params = list(
         dict.fromkeys(p for g in wc.values() for p in g.get("params", {}).get("attrs", {}))
@@ -248,16 +298,82 @@ def _worst_case_section(tree, results, figs) -> str:
             cross,
             id="worst_case_cross",
         ),
+        *formulas,
         figs=figs,
     )
+
+
+def _formula_html(tree, results) -> list[str]:
+    """The note and one table per formula requirement's worst-case search: one column per
+    controller, the formula, the worst ρ, the lowest Monte Carlo ρ, the cost, the faces, the
+    worst plant and every controller's ρ at that plant ([] when there is no such search)."""
+    from ductjax.figures.plots import label_of
+
+    searches = _formula_searches(tree)
+    if not searches:
+        return []
+    out = [
+        '<p class="note">The worst plant of each controller for each formula requirement (ρ ≥ 0 '
+        "meets it): the lowest robustness ρ found by the search (the minimum over the shared "
+        "disturbance draws; −∞ is a run that diverged or broke the formula with no finite "
+        "margin), the lowest among the Monte Carlo samples, the cost in forward-run "
+        "equivalents, the box faces, the worst plant's parameters, and each controller's ρ "
+        "there.</p>"
+    ]
+    for r, by_c in searches.items():
+        ctrls = list(by_c)
+        unit = _rho_unit(results, r)
+
+        def attr(c: str, k: str, by_c=by_c) -> Any:
+            return by_c[c]["attrs"].get(k, "")
+
+        def sub(c: str, g: str, k: str, by_c=by_c) -> Any:
+            return by_c[c].get(g, {}).get("attrs", {}).get(k, "")
+
+        params = list(
+            dict.fromkeys(p for q in by_c.values() for p in q.get("params", {}).get("attrs", {}))
+        )
+        rows = [
+            ["formula", *(esc(attr(c, "formula")) for c in ctrls)],
+            [headed("worst ρ", unit), *(shown(attr(c, "value"), unit) for c in ctrls)],
+            [
+                headed("lowest Monte Carlo ρ", unit),
+                *(shown(attr(c, "mc_min"), unit) for c in ctrls),
+            ],
+            ["cost [forward runs]", *(count(attr(c, "n_simulations")) for c in ctrls)],
+            ["on the box faces", *(esc(attr(c, "faces")) for c in ctrls)],
+            *(
+                [_param_head(p), *(_param_value(p, sub(c, "params", p)) for c in ctrls)]
+                for p in params
+            ),
+            *(
+                [
+                    headed(f"ρ of {label_of(w)} at this plant", unit),
+                    *(shown(sub(c, "cross", w), unit) for c in ctrls),
+                ]
+                for w in ctrls
+            ),
+        ]
+        out.append(f"<h3>{esc(r)} (ρ ≥ 0)</h3>")
+        out.append(table(["", *(swatch(c) for c in ctrls)], rows, id=f"worst_case_{r}", keys=(1,)))
+    return out
 
 
 def _worst_case_findings(tree, results) -> list[Finding]:
     from ductjax.figures.plots import label_of
 
-    wc = _wc_groups(tree)
+    wc = _metric_groups(tree)
+    formulas = [_formula_finding(r, by_c, results) for r, by_c in _formula_searches(tree).items()]
+    # one line for the topic (the verdict keeps a topic's first line only)
+    out = (
+        "Worst case in the uncertainty box of each formula requirement (ρ ≥ 0 meets it): "
+        + "; ".join(formulas)
+        + "."
+        if formulas
+        else ""
+    )
     if not wc:
-        return []
+        return [Finding("worst", out)] if out else []
     parts = []
     for c, g in wc.items():
         a = g["attrs"]
@@ -267,7 +383,37 @@ def _worst_case_findings(tree, results) -> list[Finding]:
             f"{esc(label_of(c))} {esc(m)} {qty(a.get('value'), _unit(m))} "
             f"(at {esc(a.get('faces', 'interior'))}{mc})"
         )
-    return [Finding("worst", "Worst case in the uncertainty box: " + "; ".join(parts) + ".")]
+    said = "Worst case in the uncertainty box: " + "; ".join(parts) + "."
+    return [Finding("worst", f"{said} {out}" if out else said)]
+
+
+def _rho_words(v: Any, unit: str, boolean: bool) -> str:
+    """ "rho = −0.72 m", or "rho = −∞ (a diverged run)" for −∞."""
+    try:
+        diverged = float(v) == -np.inf
+    except (TypeError, ValueError):
+        diverged = False
+    if not diverged:
+        return f"ρ = {qty(v, unit)}"
+    # A formula on boolean signals alone has ρ = ±∞ whatever the run; one on real signals
+    # reaches −∞ only where the run failed (docs/model.md §13).
+    return "ρ = −∞ (" + ("a broken boolean condition" if boolean else "a diverged run") + ")"
+
+
+def _formula_finding(r: str, by_c: Mapping[str, dict], results) -> str:
+    """One formula requirement's worst case in words: "stay_in_duct ρ = −∞ (a diverged
+    run) for both controllers"."""
+    from ductjax.figures.plots import label_of
+
+    unit, boolean = _rho_unit(results, r), _boolean_only(results, r)
+    words = {c: _rho_words(q["attrs"].get("value"), unit, boolean) for c, q in by_c.items()}
+    if len(set(words.values())) == 1 and len(words) > 1:
+        said = (
+            f"{next(iter(words.values()))} for {'both' if len(words) == 2 else 'all'} controllers"
+        )
+    else:
+        said = ", ".join(f"{esc(label_of(c))} {w}" for c, w in words.items())
+    return f"{esc(r)} {said}"
 
 
 register(
@@ -292,39 +438,47 @@ def _margin_groups(tree) -> dict[str, dict[str, dict]]:
     return {c: g for c, g in out.items() if g}
 
 
-def _alpha_cells(a: Mapping[str, Any], metric: str, shared: str | None) -> list[str]:
-    """[meets at α, breaks at α, the metric there] of one margin's attributes; the metric
-    with its unit unless the table's header has it (``shared``)."""
+def _alpha_cells(a: Mapping[str, Any], unit: str, shared: str | None) -> list[str]:
+    """[meets at α, breaks at α, the value there] of one margin's attributes, the value
+    stored in ``unit``; with its unit unless the table's header has it (``shared``)."""
     if bool(a.get("meets_at_study_box")) or "alpha_hi" not in a:
         return ["≥ 1 (meets at the study box)", "–", "–"]
-    there = _metric_value(metric, a.get("value_hi"))
+    there = shown(a.get("value_hi"), unit)
     if shared is None:
-        there = qty(a.get("value_hi"), _unit(metric))
+        there = qty(a.get("value_hi"), unit)
     return [num(a.get("alpha_lo")), num(a["alpha_hi"]), there]
+
+
+def _margin_label(k: str, a: Mapping[str, Any]) -> str:
+    """A margin's requirement: "pos_rms ≤ 50 mm" for a metric limit, the name, formula and
+    "ρ ≥ 0" for a formula (its margin is against ρ ≥ 0, docs/results-format.md)."""
+    if "formula" in a:
+        return f"{esc(k)}: {esc(a['formula'])}, ρ ≥ 0"
+    return f"{esc(k)} ≤ {qty(a.get('limit'), _unit(str(a.get('metric', k))))}"
 
 
 def _margin_section(tree, results, figs) -> str:
     mg = _margin_groups(tree)
     if not mg:
         return ""
-    units = {
-        display_unit(_unit(str(m["attrs"].get("metric", k))))[0]
-        for g in mg.values()
-        for k, m in g.items()
-    }
+
+    def unit_of(k: str, a: Mapping[str, Any]) -> str:
+        return _rho_unit(results, k) if "formula" in a else _unit(str(a.get("metric", k)))
+
+    units = {display_unit(unit_of(k, m["attrs"]))[0] for g in mg.values() for k, m in g.items()}
     shared = units.pop() if len(units) == 1 else None  # else each cell carries its unit
     rows, per = [], []
     for c, g in mg.items():
         for k, m in g.items():
             a = m["attrs"]
-            metric = str(a.get("metric", k))
-            limit = qty(a.get("limit"), _unit(metric))
-            rows.append([swatch(c), f"{esc(k)} ≤ {limit}", *_alpha_cells(a, metric, shared)])
+            metric = unit_of(k, a)
+            limit = _margin_label(k, a)
+            rows.append([swatch(c), limit, *_alpha_cells(a, metric, shared)])
             for p, q in groups(m.get("per_parameter")).items():
                 per.append(
                     [
                         swatch(c),
-                        f"{esc(k)} ≤ {limit}",
+                        limit,
                         esc(p),
                         *_alpha_cells(q.get("attrs", {}), metric, shared),
                     ]
@@ -367,8 +521,7 @@ def _margin_findings(tree, results) -> list[Finding]:
         k = min((k for k in g if not meets[k]), key=lambda k: float(g[k]["attrs"]["alpha_lo"]))
         a = g[k]["attrs"]
         parts.append(
-            f"{esc(label_of(c))} α = {num(a['alpha_lo'], 2)} (binding: {esc(k)} ≤ "
-            f"{qty(a.get('limit'), _unit(str(a.get('metric', k))))})"
+            f"{esc(label_of(c))} α = {num(a['alpha_lo'], 2)} (binding: {_margin_label(k, a)})"
         )
     return [
         Finding(
