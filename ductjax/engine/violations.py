@@ -252,7 +252,8 @@ def resimulate(
     engine = mc.prepare(engine)
     device = jax.local_devices()[0]
     request = _rollout_request(engine, controller, indices)
-    _, rec = programs.run(*request, device)
+    f, tag, args, static = request
+    _, rec = programs.run(f, tag, args, static=static, device=device)
     names = tuple(s for s in names if s != "t")
     dt = jnp.asarray(engine.grid.dt, engine.dtype)
     plants = request[2][0]
@@ -260,8 +261,8 @@ def resimulate(
         _jitted()["values"],
         "worst-signals",
         (plants, rec, engine.path, dt),
-        {"names": names},
-        device,
+        static={"names": names},
+        device=device,
     )
     t = np.asarray(rec.t)
     return [
