@@ -276,8 +276,8 @@ PUBLIC = {
 
 def test_import_ductjax_imports_no_jax_and_keeps_its_public_api():
     """``import ductjax`` is cheap (its names are imported on first use), and each public
-    name is the object its module defines; ``ductjax.model.rollout`` stays the function although
-    importing the submodule ``ductjax.model.rollout`` binds the package attribute to the module."""
+    name is the object its module defines; ``ductjax.rollout`` is the function, also once the
+    module that defines it (``ductjax.model.rollout``) is imported."""
     r = _python(
         """
 import importlib, json, sys
@@ -286,7 +286,6 @@ print("heavy", sorted(m for m in ("jax", "numpy", "h5py", "matplotlib") if m in 
 print("all", json.dumps(sorted(ductjax.__all__)))
 import ductjax.model.rollout
 from ductjax import rollout
-import ductjax.model.rollout as r
 same = {}
 for name, module in json.loads(sys.argv[1]).items():
     obj = getattr(importlib.import_module(module), name)
@@ -294,7 +293,7 @@ for name, module in json.loads(sys.argv[1]).items():
     # METRIC_NAMES is computed from the metric declarations at each access: equal, not same
     same[name] = (value is obj or (name == "METRIC_NAMES" and value == obj)) and name in dir(ductjax)
 print("same", json.dumps(same))
-print("rollout", rollout is r is ductjax.model.rollout is sys.modules["ductjax.model.rollout"].rollout)
+print("rollout", rollout is ductjax.rollout is sys.modules["ductjax.model.rollout"].rollout)
 try:
     ductjax.no_such_name
 except AttributeError as exc:

@@ -114,8 +114,8 @@ sys.exit(main(sys.argv[1:]))
 
 
 def _run_child(peer: str, spec_path: Path, out_path: Path) -> dict[str, Any]:
-    peers_dir = Path(__file__).resolve().parent / "_peers"
-    root = str(peers_dir.parent.parent)  # where ``import ductjax`` finds this checkout
+    peers_dir = Path(__file__).resolve().parents[1] / "engine" / "_peers"
+    root = str(peers_dir.parents[2])  # where ``import ductjax`` finds this checkout
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
     boot = _BOOT.format(init=str(peers_dir / "__init__.py"), pkg=str(peers_dir))

@@ -127,7 +127,9 @@ def render_html(results, figures: list[tuple[FigureSpec, Path]], fmt: str) -> st
     rest = [f for figs in drawn.values() for f in figs]
     if rest:
         sections.append("<h2>Figures</h2>\n" + views.figures_html(rest))
-    template = Template(files("ductjax").joinpath("templates/report.html").read_text("utf-8"))
+    template = Template(
+        files("ductjax.figures").joinpath("templates/report.html").read_text("utf-8")
+    )
     return template.substitute(
         name=html.escape(results.config.name),
         compared=_compared(results, present),

@@ -836,7 +836,8 @@ def _monitors(config: StudyConfig) -> tuple[Monitor, ...]:
     known = available_signals(config.reference, config.plant.tau_max)
     dt, n = config.time.control_dt, config.time.n_steps
     return tuple(
-        stl_compile(text, dt, n, known, name=name) for name, text in config.requirements.formulas
+        stl_compile(text, dt, n, signals_known=known, name=name)
+        for name, text in config.requirements.formulas
     )
 
 
