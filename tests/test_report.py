@@ -800,7 +800,7 @@ def test_the_report_module_names_no_results_group():
 
     from ductjax.figures import views
 
-    src = (ROOT / "ductjax" / "report.py").read_text("utf-8")
+    src = (ROOT / "ductjax" / "figures" / "report.py").read_text("utf-8")
     names = {v.name for v in views.registered()} | {
         "metrics",
         "samples",

@@ -160,7 +160,7 @@ def test_every_replace_in_the_package_goes_through_replacing():
         for n, line in enumerate(p.read_text().splitlines(), 1)
         if "os.replace(" in line or "os.rename(" in line
     ]
-    assert [h[0] for h in hits] == ["atomic.py"], hits
+    assert [h[0] for h in hits] == ["base/atomic.py"], hits
 
 
 def test_the_writer_lock_is_the_bottom_layer_s_and_the_store_refuses_with_a_results_error(

@@ -99,7 +99,7 @@ def test_the_bounds_and_mcnemar_are_scipy_stats_bit_for_bit():
 
 def test_verdicts_do_not_import_scipy_stats():
     code = (
-        "import sys; import numpy as np; from ductjax import verdicts as vd; "
+        "import sys; import numpy as np; from ductjax.engine import verdicts as vd; "
         "vd.clopper_pearson(np.arange(5), 10, 0.95); vd.upper_bound(0, 10, 0.95); "
         "vd.mcnemar_exact(3, 4); print('scipy.stats' in sys.modules)"
     )
