@@ -275,6 +275,19 @@ def test_info_says_what_the_file_holds(committed, capsys):
         assert f"jax_version {f.attrs['jax_version']}" in out
 
 
+def test_info_names_a_formula_requirement_by_its_formula(committed, capsys):
+    """A formula requirement has no limit (NaN in the file): info shows its formula."""
+    path = committed("results/duct_requirements/duct_requirements.h5")
+    assert commands.main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    with h5py.File(path) as f:
+        for r in f["requirements/backstepping"]:
+            formula = f[f"requirements/backstepping/{r}"].attrs.get("formula")
+            if formula:
+                assert f"{r}: {formula}" in out, r
+    assert "<= nan" not in out
+
+
 def test_info_of_a_bad_file_is_one_line(tmp_path, capsys):
     (tmp_path / "x.h5").write_text("not hdf5")
     with h5py.File(tmp_path / "plain.h5", "w") as f:

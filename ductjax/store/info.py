@@ -46,7 +46,13 @@ def _verdict_lines(req: Any) -> list[str]:
     rows = [("requirement", *ctrls)]
     for r in names:
         a0 = req[ctrls[0]][r].attrs
-        label = r if r == "all" else f"{r} <= {float(a0['limit']):g}"
+        formula = a0.get("formula")
+        if r == "all":
+            label = r
+        elif formula:  # a formula requirement has no limit: its formula is its definition
+            label = f"{r}: {formula}"
+        else:
+            label = f"{r} <= {float(a0['limit']):g}"
         cells = []
         for c in ctrls:
             a = req[c][r].attrs
