@@ -264,6 +264,14 @@ from ductjax.figures.report import draw_in_processes
 
 jax.numpy.ones(3).block_until_ready()  # as in ductjax run: JAX's threads are up
 
+# For the message if no KeyboardInterrupt comes: a byte per SIGINT that reached this process
+# at the C level (the Python handler is left as it is), and who sent the first.
+seen, wake = os.pipe()
+os.set_blocking(seen, False)
+os.set_blocking(wake, False)
+signal.set_wakeup_fd(wake)
+parent = os.getpid()
+
 def resend(unraisable, hook=sys.unraisablehook):
     # A SIGINT handled while Python code runs in a garbage-collector callback (JAX has one)
     # raises KeyboardInterrupt there, and the collector swallows it: Ctrl-C again, until one
@@ -278,6 +286,8 @@ sys.unraisablehook = resend
 
 def draw(i):
     if i == 2:
+        who = "this process" if os.getpid() == parent else "a child"
+        os.write(2, f"figure 2, and the SIGINT, from {who} at {time.monotonic():.2f}\\n".encode())
         os.killpg(os.getpgrp(), signal.SIGINT)  # a Ctrl-C: the whole process group
     time.sleep(0.2)
 
@@ -289,7 +299,11 @@ except KeyboardInterrupt:
     except ChildProcessError:
         sys.exit(0)  # interrupted, and every child was waited for
     sys.exit("a child was left behind")
-sys.exit("no KeyboardInterrupt")
+try:
+    n = len(os.read(seen, 1024))
+except BlockingIOError:
+    n = 0
+sys.exit(f"no KeyboardInterrupt at {time.monotonic():.2f}; SIGINT reached this process {n} times")
 """
 
 
