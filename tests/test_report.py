@@ -264,6 +264,10 @@ from ductjax.figures.report import draw_in_processes
 
 jax.numpy.ones(3).block_until_ready()  # as in ductjax run: JAX's threads are up
 
+# Ctrl-C handled as in a terminal: a process started in the background by a shell without job
+# control (`cmd &`, nohup, a CI runner) inherits SIGINT ignored, and Python then leaves it so.
+signal.signal(signal.SIGINT, signal.default_int_handler)
+
 # For the message if no KeyboardInterrupt comes: a byte per SIGINT that reached this process
 # at the C level (the Python handler is left as it is), and who sent the first.
 seen, wake = os.pipe()
@@ -311,6 +315,8 @@ def test_an_interrupt_reaches_this_process_and_ends_the_children():
     # SIGINT to the whole process group (in a session of its own, so that the signal stays
     # there): the children ignore it, the parent raises KeyboardInterrupt and waits for
     # every child first. An interrupt that the garbage collector swallowed is sent again.
+    # The script installs Python's own SIGINT handler, so the test also runs where pytest
+    # itself was started in the background (with SIGINT ignored, which a child inherits).
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     r = subprocess.run(
         [sys.executable, "-c", _CTRL_C],
