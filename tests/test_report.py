@@ -264,8 +264,8 @@ from ductjax.figures.report import draw_in_processes
 
 jax.numpy.ones(3).block_until_ready()  # as in ductjax run: JAX's threads are up
 
-# Ctrl-C handled as in a terminal: a process started in the background by a shell without job
-# control (`cmd &`, nohup, a CI runner) inherits SIGINT ignored, and Python then leaves it so.
+# Ctrl-C handled as in a terminal: a command a shell without job control starts in the
+# background (`cmd &` in a script) inherits SIGINT ignored, and Python then leaves it so.
 signal.signal(signal.SIGINT, signal.default_int_handler)
 
 # For the message if no KeyboardInterrupt comes: a byte per SIGINT that reached this process
