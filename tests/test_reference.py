@@ -185,15 +185,27 @@ SMOKE = {
 
 
 # slow: the default run must stay under 10 min with a cold compilation cache (README): three of
-# the single shapes run with -m slow, the other paths in the default run
+# the single shapes run with -m slow, the other paths in the default run; each path and
+# controller is a program of its own, so the default run drives the paper's path with both
+# controllers and the others with the I-PD one (both with -m slow)
 SLOW_PATHS = {"circle", "figure_eight", "pivot_turn"}
+BOTH_CONTROLLERS = {"paper_sine"}
 
 
-@pytest.mark.parametrize(
-    "kind",
-    [pytest.param(k, marks=pytest.mark.slow) if k in SLOW_PATHS else k for k in sorted(PATHS)],
-)
-def test_every_path_runs_closed_loop_with_both_controllers(kind):
+def _path_params():
+    for k in sorted(PATHS):
+        if k in SLOW_PATHS:
+            yield pytest.param(k, None, marks=pytest.mark.slow, id=k)
+        elif k in BOTH_CONTROLLERS:
+            yield pytest.param(k, None, id=k)
+        else:
+            for c in ("backstepping_ipd", "backstepping"):
+                marks = pytest.mark.slow if c == "backstepping" else ()
+                yield pytest.param(k, (c,), marks=marks, id=f"{k}-{c}")
+
+
+@pytest.mark.parametrize(("kind", "controllers"), _path_params())
+def test_every_path_runs_closed_loop_with_both_controllers(kind, controllers):
     from ductjax.engine.montecarlo import run_nominal
 
     cfg = load_study(
@@ -203,7 +215,7 @@ def test_every_path_runs_closed_loop_with_both_controllers(kind):
             "study": {"trace_every": 100},
         }
     )
-    for controller in cfg.study.controllers:
+    for controller in controllers or cfg.study.controllers:
         metrics, _ = run_nominal(cfg, controller)
         assert int(metrics["status"]) == 0, (kind, controller, metrics)
         assert float(metrics["pos_max"]) < 0.05, (kind, controller, metrics)

@@ -19,20 +19,26 @@ from ductjax.store import open_results
 
 ROOT = Path(__file__).resolve().parents[1]
 
+#: One horizon [s] and one batch of 8 for every test here, command-line runs included: the
+#: gradient programs are static in both (docs/performance.md), so the tests share them and
+#: each compiles once per session.
+HORIZON = 1.0
+SIZE = 8
+
 
 def _short(**study):
     return load_study(
         {
             "study": {"name": "sens", "n_samples": 3, "chunk_size": 2} | study,
-            "time": {"horizon": 1.0},
+            "time": {"horizon": HORIZON},
         }
     )
 
 
-def _paper_short(horizon=0.5, n=4):
+def _paper_short(n=4):
     raw = tomllib.loads((ROOT / "studies" / "paper_mc.toml").read_text())
     raw["study"] |= {"n_samples": n, "chunk_size": n}
-    raw["time"] = raw.get("time", {}) | {"horizon": horizon}
+    raw["time"] = raw.get("time", {}) | {"horizon": HORIZON}
     return load_study(raw)
 
 
@@ -68,15 +74,16 @@ def test_parameter_gradient_is_per_sample_and_matches_central_differences():
     cfg = _short()
     c = "backstepping_ipd"
     cp = AD.controller_params(cfg, c)
-    b = AD.Batch.of(cfg, c, np.arange(3))
-    p_bar = AD.batch_metrics(cp, b, ("pos_rms",), reduce=_sum_all).grad_params
+    b = AD.Batch.of(cfg, c, np.arange(3), size=SIZE)
+    # the sum of all five metrics: the program of the paper-study test below
+    p_bar = AD.batch_metrics(cp, b, METRICS, reduce=_sum_all).grad_params
     h = 1e-5
     out = []
     for sign in (1.0, -1.0):
         mu_y = np.asarray(b.plants.mu_y).copy()
         mu_y[1] += sign * h
         bb = dataclasses.replace(b, plants=dataclasses.replace(b.plants, mu_y=jnp.asarray(mu_y)))
-        out.append(AD.batch_metrics(cp, bb, ("pos_rms",)).values[0])
+        out.append(AD.batch_metrics(cp, bb, METRICS).values.sum(axis=0))
     fd = (out[0] - out[1]) / (2 * h)
     np.testing.assert_allclose(fd[[0, 2]], 0.0, atol=1e-14)  # other samples do not move
     np.testing.assert_allclose(p_bar["mu_y"][1], fd[1], rtol=1e-5)
@@ -94,7 +101,7 @@ def test_gradients_are_finite_on_the_paper_study(controller):
     """Reverse and forward mode, through e_pos = 0 at t = 0 (sqrt), the e_phi wrap and the
     I-PD ``where``; forward mode was NaN there before e_pos used safe_sqrt."""
     cfg = _paper_short()
-    b = AD.Batch.of(cfg, controller, np.arange(4))
+    b = AD.Batch.of(cfg, controller, np.arange(4), size=SIZE)
     cp = AD.controller_params(cfg, controller)
     # A non-finite entry cannot cancel in a sum, so one pass checks all five metrics.
     r = AD.batch_metrics(cp, b, METRICS, reduce=_sum_all)
@@ -122,7 +129,9 @@ def test_gradients_are_finite_on_the_paper_study(controller):
 
 
 def test_diverged_samples_keep_the_gradient_finite():
-    cfg = load_study({"study": {"n_samples": 2}, "time": {"horizon": 2.0}, "gains": {"k4": -30.0}})
+    cfg = load_study(
+        {"study": {"n_samples": 2}, "time": {"horizon": HORIZON}, "gains": {"k4": -30.0}}
+    )
     J, grad, n_ok, params = S.mean_and_grad(
         cfg, "backstepping", cfg.gains_of("backstepping"), n=2, metric="pos_rms"
     )
@@ -135,7 +144,8 @@ def test_cli_needs_a_results_file_or_out(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     study = tmp_path / "s.toml"
     study.write_text(
-        '[study]\nname = "s"\nn_samples = 2\n[time]\nhorizon = 0.2\n[sensitivity]\nfd_samples = 1\n'
+        f'[study]\nname = "s"\nn_samples = 2\n[time]\nhorizon = {HORIZON}\n'
+        "[sensitivity]\nfd_samples = 1\n"
     )
     assert cli_main(["sensitivity", str(study)]) == 2
     assert "ductjax run" in capsys.readouterr().err
@@ -184,7 +194,7 @@ def test_cli_adds_the_group_to_the_study_results_file(tmp_path, monkeypatch):
     study = tmp_path / "s.toml"
     study.write_text(
         '[study]\nname = "s"\nn_samples = 2\ntrace_samples = 1\n'
-        "[time]\nhorizon = 0.2\n[sensitivity]\nfd_samples = 1\n"
+        f"[time]\nhorizon = {HORIZON}\n[sensitivity]\nfd_samples = 1\n"
     )
     out = run_study(load_study(study), progress=False)
     assert cli_main(["sensitivity", str(study)]) == 0

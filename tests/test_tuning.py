@@ -24,11 +24,16 @@ def test_cvar_is_the_mean_of_the_worst_tail():
     assert float(T.cvar(np.full(7, 3.0))) == pytest.approx(3.0)
 
 
+#: One horizon [s] for every test here, the command-line run's included: the tuner's
+#: gradient programs are static in it, so the tests share them (each compiles once).
+HORIZON = 1.0
+
+
 def _tiny(**tuning):
     return load_study(
         {
             "study": {"name": "tiny", "n_samples": 4, "chunk_size": 4},
-            "time": {"horizon": 1.0},
+            "time": {"horizon": HORIZON},
             "tuning": {"n_train": 3, "n_heldout": 4, "steps": 4, "learning_rate": 0.05} | tuning,
         }
     )
@@ -141,7 +146,7 @@ def test_backstepping_tunes_only_its_own_gains():
 def test_cli_writes_the_group_and_a_loadable_gains_snippet(tmp_path, capsys):
     study = tmp_path / "s.toml"
     study.write_text(
-        '[study]\nname = "s"\nn_samples = 2\n[time]\nhorizon = 0.3\n'
+        f'[study]\nname = "s"\nn_samples = 2\n[time]\nhorizon = {HORIZON}\n'
         "[tuning]\nn_train = 2\nn_heldout = 3\nsteps = 1\n"
     )
     out = tmp_path / "x.h5"
