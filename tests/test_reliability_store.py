@@ -521,8 +521,15 @@ def _mutate(base: Path, data: bytes, objects, kind: str, draw, dst: Path) -> Non
                 f[name] = v
 
 
+# derandomize: the same 60 examples in every run. A random byte flip can land where libhdf5
+# itself crashes (a segmentation fault inside h5py's attribute read, seen once in a full run on
+# 2026-12-17): no Python-level reader can catch that, so random examples would make the test
+# run fail now and then for a reason outside this package.
 @settings(
-    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+    max_examples=60,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
 )
 @given(
     kind=st.sampled_from(["flip", "truncate", "remove_object", "remove_attribute", "wrong_shape"]),
