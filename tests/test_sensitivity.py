@@ -19,11 +19,11 @@ from ductjax.store import open_results
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: One horizon [s] and one batch of 8 for every test here, command-line runs included: the
-#: gradient programs are static in both (docs/performance.md), so the tests share them and
-#: each compiles once per session.
+#: One horizon [s] for every test here, command-line runs included, and batches of the
+#: study's gradient piece (:func:`S.piece_size`, 8 for these small studies): the gradient
+#: programs are static in both (docs/performance.md), so the tests share them and each
+#: compiles once per session.
 HORIZON = 1.0
-SIZE = 8
 
 
 def _short(**study):
@@ -74,7 +74,7 @@ def test_parameter_gradient_is_per_sample_and_matches_central_differences():
     cfg = _short()
     c = "backstepping_ipd"
     cp = AD.controller_params(cfg, c)
-    b = AD.Batch.of(cfg, c, np.arange(3), size=SIZE)
+    b = AD.Batch.of(cfg, c, np.arange(3), size=S.piece_size(cfg))
     # the sum of all five metrics: the program of the paper-study test below
     p_bar = AD.batch_metrics(cp, b, METRICS, reduce=_sum_all).grad_params
     h = 1e-5
@@ -101,7 +101,7 @@ def test_gradients_are_finite_on_the_paper_study(controller):
     """Reverse and forward mode, through e_pos = 0 at t = 0 (sqrt), the e_phi wrap and the
     I-PD ``where``; forward mode was NaN there before e_pos used safe_sqrt."""
     cfg = _paper_short()
-    b = AD.Batch.of(cfg, controller, np.arange(4), size=SIZE)
+    b = AD.Batch.of(cfg, controller, np.arange(4), size=S.piece_size(cfg))
     cp = AD.controller_params(cfg, controller)
     # A non-finite entry cannot cancel in a sum, so one pass checks all five metrics.
     r = AD.batch_metrics(cp, b, METRICS, reduce=_sum_all)
