@@ -290,24 +290,31 @@ def test_rare_on_a_study_agrees_with_10000_monte_carlo_samples(tmp_path):
     _check_agreement(a, mc, fail, thr, fz)
 
 
-def test_rare_writes_its_group_into_the_study_file_and_the_report_draws_it(tmp_path):
+def test_rare_writes_its_group_into_the_study_file_and_the_report_draws_it(
+    tmp_path, capsys, monkeypatch
+):
     """Layout end to end on a tiny study (0.5 s horizon): /rare next to the study's groups,
-    and the report's P(fail) curve."""
+    and the report's P(fail) curve. ``rare`` runs once as a process of its own, the other
+    commands through ``main`` here (the same code and exit status, without a process's
+    import and tracing)."""
+    from ductjax.commands import main
+
     (tmp_path / "small.toml").write_text(
         SMALL.format(n=40, limit=0.02, level=20).replace("horizon = 2.0", "horizon = 0.5")
     )
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    out = _cli("rare", "small.toml", cwd=tmp_path)
-    assert out.returncode == 2 and "run `ductjax run small.toml` first" in out.stderr
-    assert _cli("run", "small.toml", "--no-report", cwd=tmp_path).returncode == 0
+    monkeypatch.chdir(tmp_path)
+    assert main(["rare", "small.toml"]) == 2
+    assert "run `ductjax run small.toml` first" in capsys.readouterr().err
+    assert main(["run", "small.toml", "--no-report"]) == 0
+    capsys.readouterr()
     out = _cli("rare", "small.toml", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert "p_fail =" in out.stdout
     # progress in plain lines (stderr is no terminal): the phase, levels so far, threshold
     assert "[rare] backstepping_ipd: levels (at most 10) 1 level," in out.stderr
     assert "threshold_g" in out.stderr and "ETA" not in out.stderr
-    quiet = _cli("rare", "small.toml", "-q", cwd=tmp_path)
-    assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr
+    assert main(["rare", "small.toml", "-q"]) == 0
+    assert capsys.readouterr().err == ""
     path = tmp_path / "results/small/small.h5"
     with h5py.File(path) as f:
         assert {"metrics", "requirements", "rare"} <= set(f)
@@ -322,7 +329,6 @@ def test_rare_writes_its_group_into_the_study_file_and_the_report_draws_it(tmp_p
     from ductjax.store import open_results
 
     assert "rare_p_fail" in [s.name for s in report_figures(open_results(path))]
-    del env
 
 
 def _check_agreement(a, mc, fail, thr, fz):

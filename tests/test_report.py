@@ -354,7 +354,11 @@ def test_images_are_readable_and_not_blank(report_dir, extended_report):
             assert img.ndim == 3 and img.shape[0] > 200 and img.shape[1] > 200, f
             assert float(img[..., :3].var()) > 1e-4, f"{f.name} is blank"
             # more than axes and text: at least a few distinct colours (the controllers')
-            assert len(np.unique(img[..., :3].reshape(-1, 3), axis=0)) > 20, f.name
+            # (each pixel's 8-bit RGB packed into one integer: np.unique over rows of a
+            # megapixel image takes seconds per figure, over integers milliseconds)
+            rgb = np.rint(img[..., :3] * 255).astype(np.uint32)
+            colours = np.unique((rgb[..., 0] << 16) | (rgb[..., 1] << 8) | rgb[..., 2])
+            assert len(colours) > 20, f.name
 
 
 def test_html_parses_and_embeds_every_figure(report_dir, study_file):

@@ -1,5 +1,5 @@
-"""``tune``, ``gsa`` and ``rare`` killed with SIGKILL after the first, a middle and the last
-committed unit of their journal (ductjax.store.journal), then rerun: the group they write is bitwise
+"""``tune``, ``gsa`` and ``rare`` killed with SIGKILL after a middle committed unit of their
+journal (and, with ``-m slow``, after the first and the last) (ductjax.store.journal), then rerun: the group they write is bitwise
 that of an uninterrupted run (README, "Kill it and run it again")."""
 
 from __future__ import annotations
@@ -103,15 +103,17 @@ def _group(path: Path, name: str) -> dict[str, object]:
     return out
 
 
-def _check_resumes(tmp_path, command, group, what, n_units, *flags):
-    """SIGKILL ``command`` after its first, a middle and its last unit (each run resuming
-    the one before), then run it to the end: ``/group`` is bitwise that of one run."""
+def _check_resumes(tmp_path, points, command, group, what, n_units, *flags):
+    """SIGKILL ``command`` after a middle unit (``points == "middle"``) or after its first, a
+    middle and its last unit (each run resuming the one before), then run it to the end:
+    ``/group`` is bitwise that of one run."""
     (tmp_path / "tiny.toml").write_text(STUDY)
     one = [command, "tiny.toml", "--out", "one.h5", *flags, "--then"]  # the first process only
     out = tmp_path / "out.h5"
     partial = tmp_path / f"out.h5.{group}.partial"
     committed = 0
-    for k in (1, (n_units + 1) // 2, n_units):
+    middle = (n_units + 1) // 2
+    for k in (1, middle, n_units) if points != "middle" else (middle,):
         r = _run(
             tmp_path, *one, command, "tiny.toml", "--out", "out.h5", *flags,
             kill_after=k - committed,
@@ -129,7 +131,7 @@ def _check_resumes(tmp_path, command, group, what, n_units, *flags):
     assert not out.exists()  # the group is written only at the end
     last = _run(tmp_path, command, "tiny.toml", "--out", "out.h5", *flags)
     assert last.returncode == 0, last.stderr
-    assert f"resuming {command}: {n_units} finished {what}\n" in last.stderr
+    assert f"resuming {command}: {committed} finished {what}\n" in last.stderr
     assert not partial.exists()
     a, b = _group(tmp_path / "one.h5", group), _group(out, group)
     assert sorted(a) == sorted(b)
@@ -137,19 +139,30 @@ def _check_resumes(tmp_path, command, group, what, n_units, *flags):
         assert a[k] == b[k], k
 
 
-def test_tune_resumes_bitwise_after_a_kill(tmp_path):
+#: A middle kill in the default run; the first and the last unit too with ``-m slow`` (the
+#: edges: one unit kept; every unit kept and the group not yet written), two more child
+#: processes per command.
+POINTS = pytest.mark.parametrize(
+    "points", ["middle", pytest.param("first, middle, last", marks=pytest.mark.slow)]
+)
+
+
+@POINTS
+def test_tune_resumes_bitwise_after_a_kill(tmp_path, points):
     # steps 0..3 of the descent, one unit each
-    _check_resumes(tmp_path, "tune", "tuning", "descent steps", 4)
+    _check_resumes(tmp_path, points, "tune", "tuning", "descent steps", 4)
 
 
-def test_gsa_resumes_bitwise_after_a_kill(tmp_path):
+@POINTS
+def test_gsa_resumes_bitwise_after_a_kill(tmp_path, points):
     # N (D + 2) = 2 (7 + 2) = 18 rows in blocks of chunk_size 8: 3 blocks
-    _check_resumes(tmp_path, "gsa", "gsa", "Saltelli blocks", 3, "--n-base", "2")
+    _check_resumes(tmp_path, points, "gsa", "gsa", "Saltelli blocks", 3, "--n-base", "2")
 
 
-def test_rare_resumes_bitwise_after_a_kill(tmp_path):
+@POINTS
+def test_rare_resumes_bitwise_after_a_kill(tmp_path, points):
     # levels 0, 1 and 2 run their samples; level 3 is max_levels, where it stops
-    _check_resumes(tmp_path, "rare", "rare", "subset levels", 3)
+    _check_resumes(tmp_path, points, "rare", "rare", "subset levels", 3)
 
 
 def test_subset_simulation_resumed_at_any_level_is_bitwise_one_without_a_journal(tmp_path):

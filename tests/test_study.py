@@ -239,24 +239,36 @@ def test_killed_overwrite_leaves_the_old_file_intact(finished, tmp_path):
     assert ductjax.open_results(out).attrs["n_samples"] == 10  # still the old, whole file
 
 
-def test_bad_study_exits_2_and_writes_nothing(tmp_path):
-    for body, key in [
-        ("[platform]\nmass = -1\n", "mass"),
-        ("[study]\nn_sample = 3\n", "n_sample"),
-        ('[gains]\nk1 = "nine"\n', "k1"),
-        ("[uncertainty]\nmu_y = { uniform = [0.7, 0.3] }\n", "mu_y"),
-        ("[time]\ncontrol_dt = 0\n", "control_dt"),
-        ('[study]\ncontrollers = ["pid"]\n', "controllers"),
-        ('[reference]\nkind = "spiral"\n', "kind"),
-        ("not toml ===\n", "TOML"),
-    ]:
+def test_bad_study_exits_2_and_writes_nothing(tmp_path, capsys):
+    """Each bad file through ``main`` here (what ``python -m ductjax`` returns as its exit
+    status), and the first one through a real process of each command too."""
+    from ductjax.commands import main
+
+    for i, (body, key) in enumerate(
+        [
+            ("[platform]\nmass = -1\n", "mass"),
+            ("[study]\nn_sample = 3\n", "n_sample"),
+            ('[gains]\nk1 = "nine"\n', "k1"),
+            ("[uncertainty]\nmu_y = { uniform = [0.7, 0.3] }\n", "mu_y"),
+            ("[time]\ncontrol_dt = 0\n", "control_dt"),
+            ('[study]\ncontrollers = ["pid"]\n', "controllers"),
+            ('[reference]\nkind = "spiral"\n', "kind"),
+            ("not toml ===\n", "TOML"),
+        ]
+    ):
         study = tmp_path / "bad.toml"
         study.write_text(body)
         for cmd in ("simulate", "run"):
             out = tmp_path / cmd / "bad.h5"
-            r = _cli(cmd, str(study), "--out", str(out))
-            assert r.returncode == 2, (body, r.stderr)
-            assert key in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+            if i == 0:
+                r = _cli(cmd, str(study), "--out", str(out))
+                code, err = r.returncode, r.stderr
+            else:
+                capsys.readouterr()
+                code = main([cmd, str(study), "--out", str(out)])
+                err = capsys.readouterr().err
+            assert code == 2, (body, err)
+            assert key in err and len(err.strip().splitlines()) == 1, err
             assert not out.parent.exists()
 
 

@@ -444,7 +444,11 @@ def test_summary_and_report_open_with_the_verdicts(ran, tmp_path):
     assert not (tmp_path / "b" / "requirements_p_fail.png").exists()
 
 
-def test_verify_refuses_bad_input_with_one_line(ran):
+def test_verify_refuses_bad_input_with_one_line(ran, capsys, monkeypatch):
+    """The bad key through a process of each command (the exit status a shell sees), the
+    other refusals through ``main`` here (what that process would return)."""
+    from ductjax.commands import main
+
     d, out = ran
     stamp = out.read_bytes()
     (d / "bad.toml").write_text(STUDY.replace("pos_ss = 0.006", "pos_sss = 0.006"))
@@ -455,14 +459,16 @@ def test_verify_refuses_bad_input_with_one_line(ran):
         assert res.stderr.strip().splitlines() == [res.stderr.strip()]
         assert res.stderr.startswith("ductjax: error: [requirements] pos_sss")
     assert not (d / "new.h5").exists() and not (d / "new.h5.partial").exists()
+    monkeypatch.chdir(d)
+    capsys.readouterr()
     (d / "none.toml").write_text(STUDY.split("[requirements]")[0])
-    res = _cli("verify", "none.toml", "v.h5", cwd=d)
-    assert res.returncode == 2 and "no [requirements]" in res.stderr
+    assert main(["verify", "none.toml", "v.h5"]) == 2
+    assert "no [requirements]" in capsys.readouterr().err
     (d / "other.toml").write_text(STUDY.replace("n_samples = 16", "n_samples = 17"))
-    res = _cli("verify", "other.toml", "v.h5", cwd=d)
-    assert res.returncode == 2 and "different study" in res.stderr
-    res = _cli("verify", "v.toml", "missing.h5", cwd=d)
-    assert res.returncode == 2 and "missing.h5" in res.stderr
+    assert main(["verify", "other.toml", "v.h5"]) == 2
+    assert "different study" in capsys.readouterr().err
+    assert main(["verify", "v.toml", "missing.h5"]) == 2
+    assert "missing.h5" in capsys.readouterr().err
     assert out.read_bytes() == stamp
     assert not (d / "missing.h5").exists()
 

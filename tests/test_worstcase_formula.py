@@ -181,13 +181,7 @@ def test_worst_case_and_margin_on_a_formula(tmp_path, capsys):
     s, r = SETTINGS["n_starts"], SETTINGS["n_disturbances"]
     assert a["n_simulations"] == pytest.approx(SETTINGS["steps"] * s * r * W.GRADIENT_COST + s * r)
 
-    # no flag: every requirement, the scalar limit as before (top level) and the formula
-    assert cli_main(["worst-case", toml, "--out", str(out), "--quiet"]) == 0
-    with h5py.File(out, "r") as f:
-        top = f["worst_case"][CTRL]
-        assert top.attrs["metric"] == "pos_max"
-        assert top.attrs["n_simulations"] == a["n_simulations"]
-        assert top["requirements"]["heading"].attrs["value"] == a["value"]  # same search
+    # (without --requirement, every requirement: -m slow, test_worst_case_without_a_flag_...)
 
     # the margin of the formula: rho >= 0 bracketed by bisection
     argv = ["margin", toml, "--out", str(out), "--requirement", "heading", "--parameters", "0"]
@@ -202,6 +196,27 @@ def test_worst_case_and_margin_on_a_formula(tmp_path, capsys):
         assert "alpha_hi" not in m
     else:
         assert m["value_hi"] < 0 and m["alpha_hi"] - m["alpha_lo"] <= W.ALPHA_TOL + 1e-12
+
+
+@pytest.mark.slow
+def test_worst_case_without_a_flag_searches_every_requirement(tmp_path, capsys):
+    """No ``--requirement``: the scalar limit as before (top level) and the formula, whose
+    search is the one ``--requirement heading`` runs (the scalar limit's search is a gradient
+    program of its own, which the default run's formula test does not compile)."""
+    toml = _write_toml(tmp_path, study())
+    out = tmp_path / "r.h5"
+    assert cli_main(["run", toml, "--out", str(out), "--quiet"]) == 0
+    argv = ["worst-case", toml, "--out", str(out), "--quiet", "--requirement", "heading"]
+    assert cli_main(argv) == 0
+    with h5py.File(out, "r") as f:
+        a = dict(f["worst_case"][CTRL]["requirements"]["heading"].attrs)
+    assert cli_main(["worst-case", toml, "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    with h5py.File(out, "r") as f:
+        top = f["worst_case"][CTRL]
+        assert top.attrs["metric"] == "pos_max"
+        assert top.attrs["n_simulations"] == a["n_simulations"]
+        assert top["requirements"]["heading"].attrs["value"] == a["value"]  # same search
 
 
 @pytest.mark.parametrize(
