@@ -40,6 +40,32 @@ def test_importing_the_library_leaves_the_cache_setting_alone(tmp_path):
     assert not (tmp_path / "c").exists()
 
 
+#: Two programs compiled after enable() with DUCTJAX_CACHE_DIR=argv[1], then argv[2]: the
+#: second folder must get the second program (JAX opens its cache folder once per process).
+_TWO_FOLDERS = """
+import os, sys
+import jax, jax.numpy as jnp
+from ductjax.base import cache
+jax.config.update("jax_enable_x64", True)
+for folder, f in zip(sys.argv[1:], (lambda x: x * 2.0 + 1.0, lambda x: x * 3.0 - 1.0)):
+    os.environ["DUCTJAX_CACHE_DIR"] = folder
+    cache.enable()
+    jax.jit(f)(jnp.ones(3)).block_until_ready()
+"""
+
+
+def test_a_second_folder_in_one_process_gets_the_programs_compiled_after_it(tmp_path):
+    """A command run twice in one process (ductjax.commands.main, as the tests do) with
+    another DUCTJAX_CACHE_DIR keeps its programs in the folder it names."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    subprocess.run([sys.executable, "-c", _TWO_FOLDERS, str(a), str(b)], check=True)
+    lambdas = {
+        p: sorted(x.name for x in p.iterdir() if x.name.startswith("jit__lambda")) for p in (a, b)
+    }
+    assert len(lambdas[a]) == 1 and len(lambdas[b]) == 1, lambdas
+    assert lambdas[a] != lambdas[b]
+
+
 def _run(study: Path, out: Path, cache_dir: Path) -> subprocess.CompletedProcess:
     env = os.environ | {"DUCTJAX_CACHE_DIR": str(cache_dir)}
     return subprocess.run(

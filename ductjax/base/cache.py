@@ -69,6 +69,13 @@ def enable() -> Path | None:
             stacklevel=2,
         )
         return None
+    previous = jax.config.jax_compilation_cache_dir
+    if previous and previous != str(path):
+        # JAX opens its cache folder once per process and keeps it: a new folder alone would
+        # go unheeded (the programs kept in the old one, the executable store in the new).
+        from jax.experimental.compilation_cache import compilation_cache
+
+        compilation_cache.reset_cache()
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
