@@ -40,14 +40,15 @@ def test_importing_the_library_leaves_the_cache_setting_alone(tmp_path):
     assert not (tmp_path / "c").exists()
 
 
-#: Two programs compiled after enable() with DUCTJAX_CACHE_DIR=argv[1], then argv[2]: the
-#: second folder must get the second program (JAX opens its cache folder once per process).
-_TWO_FOLDERS = """
+#: Three programs, each compiled after enable() with DUCTJAX_CACHE_DIR = argv[1], argv[2],
+#: argv[3] in turn (JAX opens its cache folder once per process).
+_THREE_FOLDERS = """
 import os, sys
 import jax, jax.numpy as jnp
 from ductjax.base import cache
 jax.config.update("jax_enable_x64", True)
-for folder, f in zip(sys.argv[1:], (lambda x: x * 2.0 + 1.0, lambda x: x * 3.0 - 1.0)):
+programs = (lambda x: x * 2.0 + 1.0, lambda x: x * 3.0 - 1.0, lambda x: x * 5.0 + 2.0)
+for folder, f in zip(sys.argv[1:], programs):
     os.environ["DUCTJAX_CACHE_DIR"] = folder
     cache.enable()
     jax.jit(f)(jnp.ones(3)).block_until_ready()
@@ -55,10 +56,11 @@ for folder, f in zip(sys.argv[1:], (lambda x: x * 2.0 + 1.0, lambda x: x * 3.0 -
 
 
 def test_a_second_folder_in_one_process_gets_the_programs_compiled_after_it(tmp_path):
-    """A command run twice in one process (ductjax.commands.main, as the tests do) with
-    another DUCTJAX_CACHE_DIR keeps its programs in the folder it names."""
+    """A command run again in one process (ductjax.commands.main, as the tests do) with
+    another DUCTJAX_CACHE_DIR keeps its programs in the folder it names, and with ``none``
+    in no folder."""
     a, b = tmp_path / "a", tmp_path / "b"
-    subprocess.run([sys.executable, "-c", _TWO_FOLDERS, str(a), str(b)], check=True)
+    subprocess.run([sys.executable, "-c", _THREE_FOLDERS, str(a), str(b), "none"], check=True)
     lambdas = {
         p: sorted(x.name for x in p.iterdir() if x.name.startswith("jit__lambda")) for p in (a, b)
     }

@@ -54,6 +54,7 @@ def enable() -> Path | None:
 
     path = cache_dir()
     if path is None:
+        _off(jax)
         return None
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -68,18 +69,29 @@ def enable() -> Path | None:
             RuntimeWarning,
             stacklevel=2,
         )
+        _off(jax)
         return None
-    previous = jax.config.jax_compilation_cache_dir
-    if previous and previous != str(path):
-        # JAX opens its cache folder once per process and keeps it: a new folder alone would
-        # go unheeded (the programs kept in the old one, the executable store in the new).
-        from jax.experimental.compilation_cache import compilation_cache
-
-        compilation_cache.reset_cache()
+    if jax.config.jax_compilation_cache_dir not in (None, str(path)):
+        _reset()
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     return path
+
+
+def _reset() -> None:
+    # JAX opens its cache folder once per process and keeps it: a new folder (or none) alone
+    # would go unheeded, the programs kept in the old one and the executable store moved.
+    from jax.experimental.compilation_cache import compilation_cache
+
+    compilation_cache.reset_cache()
+
+
+def _off(jax) -> None:
+    """Turn off a cache an earlier :func:`enable` of this process turned on."""
+    if jax.config.jax_compilation_cache_dir is not None:
+        _reset()
+        jax.config.update("jax_compilation_cache_dir", None)
 
 
 def _folder() -> Path | None:
