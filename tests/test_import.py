@@ -156,7 +156,9 @@ except ductjax.PrecisionError:
 
 def test_configure_gives_float64_and_the_command_lines_bits(tmp_path, assert_bitwise_equal):
     """After ductjax.configure() a study in Python is float64 on one device per core and
-    bitwise the command line's, which configures itself the same way."""
+    bitwise the command line's, which configures itself the same way. The Python process
+    turns on the command line's compilation cache, in the folder both processes are given,
+    so that the command compiles only where its programs differ from the library's."""
     study = tmp_path / "s.toml"
     study.write_text(STUDY)
     env = {"DUCTJAX_CACHE_DIR": str(tmp_path / "cache")}
@@ -165,7 +167,9 @@ def test_configure_gives_float64_and_the_command_lines_bits(tmp_path, assert_bit
 import sys
 import jax
 import ductjax
+from ductjax.base import cache
 ductjax.configure()
+cache.enable()
 ductjax.run_study(sys.argv[1], out=sys.argv[2], progress=False)
 print("devices", len(jax.local_devices()))
 res = ductjax.open_results(sys.argv[2])
