@@ -52,6 +52,22 @@ def committed(tmp_path_factory):
     return get
 
 
+@pytest.fixture(
+    params=["middle", pytest.param("first-middle-last", marks=pytest.mark.slow)],
+    ids=["middle", "first-middle-last"],
+)
+def kill_points(request):
+    """Where a kill-and-resume test kills its command: ``kill_points(n, middle)`` is the
+    journal commits to die after, of n. The default run kills once, after the middle one;
+    ``-m slow`` adds the edges, the first (one unit kept) and the last (every unit kept, the
+    group not yet written), two more child processes per command."""
+
+    def points(n: int, middle: int) -> tuple[int, ...]:
+        return (middle,) if request.param == "middle" else (1, middle, n)
+
+    return points
+
+
 @pytest.fixture
 def short_study():
     """A 5-second study dict: small enough to compile and run in seconds."""

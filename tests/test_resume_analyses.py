@@ -1,6 +1,7 @@
-"""``worst-case`` and ``margin`` killed (SIGKILL) after a middle journal unit (and, with
-``-m slow``, after their first and their last), then run again: the rerun computes only the missing units and writes the group
-bitwise as an uninterrupted run (docs/results-format.md, "Analyses in progress").
+"""``worst-case`` and ``margin`` killed (SIGKILL) after a journal unit (the ``kill_points``
+fixture: a middle one, and with ``-m slow`` the first and the last), then run again: the
+rerun computes only the missing units and writes the group bitwise as an uninterrupted run
+(docs/results-format.md, "Analyses in progress").
 
 The kill is deterministic: a child process runs the command with ``Journal.save`` wrapped so
 that the k-th commit is followed by SIGKILL. The reference run and the reruns are in this
@@ -131,15 +132,6 @@ def assert_same_group(a, b, name: str) -> None:
 
 
 @pytest.mark.parametrize(
-    "points",
-    [
-        "middle",
-        # the first and the last unit too: the edges (one unit kept; every unit kept and the
-        # group not yet written) cost two more child processes each
-        pytest.param("first, middle, last", marks=pytest.mark.slow),
-    ],
-)
-@pytest.mark.parametrize(
     ("command", "name", "flags", "what"),
     [
         ("worst-case", "worst_case", [], "searches"),
@@ -147,7 +139,7 @@ def assert_same_group(a, b, name: str) -> None:
     ],
 )
 def test_killed_after_a_unit_resumes_bitwise(
-    study, tmp_path, monkeypatch, capsys, command, name, flags, what, points
+    study, tmp_path, monkeypatch, capsys, command, name, flags, what, kill_points
 ):
     ref = tmp_path / "ref.h5"
     n = counted_run(monkeypatch, [command, str(study), "--out", str(ref), *flags, "--quiet"])
@@ -158,7 +150,7 @@ def test_killed_after_a_unit_resumes_bitwise(
             assert "alpha_hi" in g.attrs and "alpha_hi" in g["per_parameter"]["mu_y"].attrs
     assert not J.Journal(ref, name, {}).dir.exists()  # removed with the group written
     capsys.readouterr()
-    for k in (1, n // 2, n) if points != "middle" else (n // 2,):
+    for k in kill_points(n, n // 2):
         out = tmp_path / f"k{k}.h5"
         argv = [command, str(study), "--out", str(out), *flags, "--quiet"]
         child = subprocess.run(

@@ -1,6 +1,7 @@
-"""``tune``, ``gsa`` and ``rare`` killed with SIGKILL after a middle committed unit of their
-journal (and, with ``-m slow``, after the first and the last) (ductjax.store.journal), then rerun: the group they write is bitwise
-that of an uninterrupted run (README, "Kill it and run it again")."""
+"""``tune``, ``gsa`` and ``rare`` killed with SIGKILL after a committed unit of their journal
+(ductjax.store.journal; the ``kill_points`` fixture: a middle unit, and with ``-m slow`` the
+first and the last), then rerun: the group they write is bitwise that of an uninterrupted
+run (README, "Kill it and run it again")."""
 
 from __future__ import annotations
 
@@ -103,17 +104,15 @@ def _group(path: Path, name: str) -> dict[str, object]:
     return out
 
 
-def _check_resumes(tmp_path, points, command, group, what, n_units, *flags):
-    """SIGKILL ``command`` after a middle unit (``points == "middle"``) or after its first, a
-    middle and its last unit (each run resuming the one before), then run it to the end:
-    ``/group`` is bitwise that of one run."""
+def _check_resumes(tmp_path, kill_points, command, group, what, n_units, *flags):
+    """SIGKILL ``command`` after each of ``kill_points`` (each run resuming the one before),
+    then run it to the end: ``/group`` is bitwise that of one run."""
     (tmp_path / "tiny.toml").write_text(STUDY)
     one = [command, "tiny.toml", "--out", "one.h5", *flags, "--then"]  # the first process only
     out = tmp_path / "out.h5"
     partial = tmp_path / f"out.h5.{group}.partial"
     committed = 0
-    middle = (n_units + 1) // 2
-    for k in (1, middle, n_units) if points != "middle" else (middle,):
+    for k in kill_points(n_units, (n_units + 1) // 2):
         r = _run(
             tmp_path, *one, command, "tiny.toml", "--out", "out.h5", *flags,
             kill_after=k - committed,
@@ -139,30 +138,19 @@ def _check_resumes(tmp_path, points, command, group, what, n_units, *flags):
         assert a[k] == b[k], k
 
 
-#: A middle kill in the default run; the first and the last unit too with ``-m slow`` (the
-#: edges: one unit kept; every unit kept and the group not yet written), two more child
-#: processes per command.
-POINTS = pytest.mark.parametrize(
-    "points", ["middle", pytest.param("first, middle, last", marks=pytest.mark.slow)]
-)
-
-
-@POINTS
-def test_tune_resumes_bitwise_after_a_kill(tmp_path, points):
+def test_tune_resumes_bitwise_after_a_kill(tmp_path, kill_points):
     # steps 0..3 of the descent, one unit each
-    _check_resumes(tmp_path, points, "tune", "tuning", "descent steps", 4)
+    _check_resumes(tmp_path, kill_points, "tune", "tuning", "descent steps", 4)
 
 
-@POINTS
-def test_gsa_resumes_bitwise_after_a_kill(tmp_path, points):
+def test_gsa_resumes_bitwise_after_a_kill(tmp_path, kill_points):
     # N (D + 2) = 2 (7 + 2) = 18 rows in blocks of chunk_size 8: 3 blocks
-    _check_resumes(tmp_path, points, "gsa", "gsa", "Saltelli blocks", 3, "--n-base", "2")
+    _check_resumes(tmp_path, kill_points, "gsa", "gsa", "Saltelli blocks", 3, "--n-base", "2")
 
 
-@POINTS
-def test_rare_resumes_bitwise_after_a_kill(tmp_path, points):
+def test_rare_resumes_bitwise_after_a_kill(tmp_path, kill_points):
     # levels 0, 1 and 2 run their samples; level 3 is max_levels, where it stops
-    _check_resumes(tmp_path, points, "rare", "rare", "subset levels", 3)
+    _check_resumes(tmp_path, kill_points, "rare", "rare", "subset levels", 3)
 
 
 def test_subset_simulation_resumed_at_any_level_is_bitwise_one_without_a_journal(tmp_path):

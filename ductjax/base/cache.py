@@ -49,7 +49,8 @@ def enable() -> Path | None:
     however small or quick to compile (the default thresholds would skip the small ones,
     which together cost about a second per study). Returns the folder, or None when off or
     when the folder cannot be made (then a warning says so, and every program is compiled,
-    as without a cache)."""
+    as without a cache); either turns off a cache an earlier call in this process turned
+    on."""
     import jax
 
     path = cache_dir()
