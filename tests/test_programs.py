@@ -94,3 +94,39 @@ def test_compile_ahead_compiles_each_distinct_program_once(compiles):
         programs.executable(f, "test", _args(), static={}, device=dev)
         programs.executable(g, "test", (x, x), static={}, device=dev)
     assert compiles[0] == 2
+
+
+def test_compile_ahead_traces_here_and_loads_only_where_asked(compiles, monkeypatch):
+    """Tracing runs in the calling thread (threads would only wait for the GIL), and with
+    ``on`` each program is loaded onto its own devices and no other: a study's controllers
+    whose pieces run on different devices load one program each."""
+    import threading
+
+    devices = jax.local_devices()[:2]
+    assert len(devices) == 2, "needs several CPU devices"
+    lowered_in, loaded_on = [], []
+    lower, load = programs._lower_first, programs._load_for
+
+    def lowering(*a):
+        lowered_in.append(threading.current_thread())
+        return lower(*a)
+
+    def loading(data, in_tree, out_tree, device):
+        loaded_on.append(device)
+        return load(data, in_tree, out_tree, device)
+
+    monkeypatch.setattr(programs, "_lower_first", lowering)
+    monkeypatch.setattr(programs, "_load_for", loading)
+    f, g = _fresh_function(), _fresh_function()
+    x = np.arange(6.0)
+    programs.compile_ahead(
+        [(f, "test", _args(), {}), (g, "test", (x, x), {})], [[devices[0]], devices]
+    )
+    assert lowered_in == [threading.current_thread()] * 2
+    assert compiles[0] == 2
+    # f compiled on device 0 only; g compiled on device 0 and loaded onto device 1
+    assert loaded_on == [devices[1]]
+    assert set(programs._program(programs._signature(f, _args(), {})).per_device) == {devices[0].id}
+    for d in devices:
+        exe = programs.executable(g, "test", (x, x), static={}, device=d)
+        assert np.array_equal(np.asarray(exe(*jax.device_put((x, x), d))[1]), np.sum(x * x))

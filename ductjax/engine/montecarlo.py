@@ -647,14 +647,17 @@ def _evaluate_many(
     requests = {
         c: (jitted, tag, call_args(c, 0, used[0]), static | {"controller": c}) for c in controllers
     }
-    programs.compile_ahead(list(requests.values()))  # the controllers' programs at once
-    exes = {
-        c: programs.executables(f, tag, args, static=static, devices=used)
-        for c, (f, tag, args, static) in requests.items()
+    # job i runs on device i mod len(used): each program is loaded where its pieces run
+    on = {
+        c: list(dict.fromkeys(used[i % len(used)] for i, (ci, _) in enumerate(jobs) if ci is c))
+        for c in controllers
     }
+    programs.compile_ahead(list(requests.values()), [on[c] for c in controllers])
 
     def run_piece(c: Controller, j: int, d: int) -> Any:
-        exe, args = exes[c][d], call_args(c, j, used[d])
+        f, tag, args0, static_c = requests[c]
+        exe = programs.executable(f, tag, args0, static=static_c, device=used[d])
+        args = call_args(c, j, used[d])
         if not blocks:
             return jax.tree_util.tree_map(np.asarray, exe(*args))
         *inputs, carry, _, steps_d = args

@@ -131,13 +131,12 @@ def _placed(args: tuple, device: Any) -> tuple:
     return jax.tree_util.tree_map(place, args)
 
 
-def _compile_first(prog: _Program, jitted: Any, tag: str, args: tuple, static: dict, device):
-    """Compile the program for ``device`` (or find its code in the executable store) and keep
-    its serialised code for the other devices. XLA's CPU client cannot serialise again an
-    executable that JAX's own persistent cache loaded; then, or when the serialisation fails
-    in any way (a private JAX API moved), each device compiles its own copy."""
-    from jax.experimental import serialize_executable as se
-
+def _lower_first(
+    prog: _Program, jitted: Any, tag: str, args: tuple, static: dict, device: Any
+) -> tuple[Any, str] | None:
+    """Trace and lower the program for ``device`` and look for its code in the executable
+    store: sets ``prog.trees``, and ``prog.data`` when the store holds the code. Returns
+    (the lowered program, its store name) when it must still be compiled, else None."""
     from ductjax.base import cache
 
     _CacheHits.start()
@@ -146,21 +145,40 @@ def _compile_first(prog: _Program, jitted: Any, tag: str, args: tuple, static: d
     name = f"ductjax-{tag}-{cache.key_of(lowered.as_text())}.bin"
     data = cache.load_bytes(name)
     if data is None:
-        hits = _CacheHits.count
-        first = lowered.compile()
-        if _CacheHits.count != hits:  # JAX's cache loaded it: not serialisable here
-            prog.loadable = False
-            return first
-        try:
-            data = se.serialize(first)[0]
-            cache.save_bytes(name, data)
-        except Exception:  # noqa: BLE001 - not serialisable here: compile per device
-            prog.loadable = False
-            return first
-        prog.data = data
-        return first
+        return lowered, name
     prog.data = data
     return None
+
+
+def _compile_lowered(prog: _Program, lowered: Any, name: str) -> Any:
+    """Compile ``lowered`` and keep its serialised code for the other devices (and in the
+    executable store as ``name``). XLA's CPU client cannot serialise again an executable
+    that JAX's own persistent cache loaded; then, or when the serialisation fails in any way
+    (a private JAX API moved), each device compiles its own copy."""
+    from jax.experimental import serialize_executable as se
+
+    from ductjax.base import cache
+
+    hits = _CacheHits.count
+    first = lowered.compile()
+    if _CacheHits.count != hits:  # JAX's cache loaded it: not serialisable here
+        prog.loadable = False
+        return first
+    try:
+        data = se.serialize(first)[0]
+        cache.save_bytes(name, data)
+    except Exception:  # noqa: BLE001 - not serialisable here: compile per device
+        prog.loadable = False
+        return first
+    prog.data = data
+    return first
+
+
+def _compile_first(prog: _Program, jitted: Any, tag: str, args: tuple, static: dict, device):
+    """Compile the program for ``device``, or find its code in the executable store (then
+    None: it is loaded like any other device's)."""
+    todo = _lower_first(prog, jitted, tag, args, static, device)
+    return None if todo is None else _compile_lowered(prog, *todo)
 
 
 def executable(jitted: Any, tag: str, args: tuple, *, static: dict, device: Any) -> Any:
@@ -201,32 +219,66 @@ def run(jitted: Any, tag: str, args: tuple, *, static: dict, device: Any) -> Any
     )
 
 
-def compile_ahead(requests: Sequence[tuple[Any, str, tuple, dict]]) -> None:
+def compile_ahead(
+    requests: Sequence[tuple[Any, str, tuple, dict]], on: Sequence[Sequence] | None = None
+) -> None:
     """Compile the distinct programs of ``requests`` [(jitted, tag, args, static)] that this
-    process has not compiled yet, at once, one thread per local device (XLA compiles a
-    program on one core), so that the calls that follow find them compiled."""
+    process has not compiled yet, at once, so that the calls that follow find them compiled;
+    with ``on`` (one list of devices per request), also load request i onto each device of
+    ``on[i]``, compiling it on the first.
+
+    The programs are traced and lowered one after the other in this thread (Python, under
+    the GIL: threads would only wait for each other), then compiled and loaded with one
+    thread per device (XLA compiles a program on one core, and loads it without the GIL)."""
+    local = jax.local_devices()
+    on = [list(ds) for ds in on] if on is not None else [[]] * len(requests)
     todo: dict[tuple, tuple] = {}
-    for r in requests:
+    for i, r in enumerate(requests):
         sig = _signature(r[0], r[2], r[3])
         with _PROGRAMS_LOCK:
             done = sig in _PROGRAMS and _PROGRAMS[sig].trees is not None
-        if not done:
-            todo.setdefault(sig, r)
+        if not done:  # program i on its first device, else on the local devices in turn
+            todo.setdefault(sig, (*r, on[i][0] if on[i] else local[len(todo) % len(local)]))
     pending = list(todo.values())
+    # device by device, so that the threads load different programs at a time (a program
+    # loads under its lock)
+    loads = [
+        (*r, ds[k])
+        for k in range(max(map(len, on), default=0))
+        for r, ds in zip(requests, on)
+        if k < len(ds)
+    ]
     with compiling(len(pending)):  # a phase of the command's progress display, if it has one
         _compile_all(pending)
+        _in_threads(lambda job: executable(*job[:3], static=job[3], device=job[4]), loads)
 
 
-def _compile_all(pending: list[tuple[Any, str, tuple, dict]]) -> None:
-    devices = jax.local_devices()
-    if len(pending) <= 1 or len(devices) == 1:
-        for f, tag, args, static in pending:
-            executable(f, tag, args, static=static, device=devices[0])
+def _compile_all(pending: list[tuple[Any, str, tuple, dict, Any]]) -> None:
+    """Compile each of ``pending`` [(jitted, tag, args, static, device)] for its device."""
+    lowered = []
+    for f, tag, args, static, device in pending:
+        prog = _program(_signature(f, args, static))
+        with prog.lock:
+            if prog.trees is None:
+                todo = _lower_first(prog, f, tag, args, static, device)
+                if todo is not None:
+                    lowered.append((prog, device, *todo))
+
+    def compile_one(job: tuple) -> None:
+        prog, device, lo, name = job
+        with prog.lock:
+            prog.per_device.setdefault(device.id, _compile_lowered(prog, lo, name))
+
+    _in_threads(compile_one, lowered)
+
+
+def _in_threads(work: Callable[[Any], None], jobs: list, n_threads: int = 0) -> None:
+    """``work(job)`` for each of ``jobs``, in up to ``n_threads`` threads (default: one per
+    local device)."""
+    n = min(len(jobs), n_threads or len(jax.local_devices()))
+    if n <= 1:
+        for job in jobs:
+            work(job)
         return
-
-    def work(i: int) -> None:
-        for f, tag, args, static in pending[i :: len(devices)]:
-            executable(f, tag, args, static=static, device=devices[i])
-
-    with ThreadPoolExecutor(max_workers=len(devices)) as pool:
-        list(pool.map(work, range(min(len(devices), len(pending)))))
+    with ThreadPoolExecutor(max_workers=n) as pool:
+        list(pool.map(work, jobs))
