@@ -379,3 +379,39 @@ def test_a_new_distribution_is_one_class(triangular):
     assert problem["dists"] == ["triang"] and problem["bounds"] == [[0.3, 0.7, 0.25]]
     with pytest.raises(StudyError, match=r"mu_y: .*triangular needs lo < hi"):
         load_study({"uncertainty": {"mu_y": {"triangular": [0.7, 0.3, 0.5]}}})
+
+
+def test_a_new_range_of_a_run_time_kind_compiles_no_draws_program():
+    """Uniform, normal and lognormal numbers are run-time values of the random-draws program:
+    another range of the same kinds runs the program compiled for the first, with the new
+    numbers (the same unit draws mapped to the new range), while another truncated normal
+    range compiles it again (its numbers are constants of the program)."""
+    from ductjax.model import distributions as D
+    from ductjax.model.config import Uncertain
+
+    def study(lo, hi, mean, std, mu, sigma, tn):
+        return (
+            Uncertain("mu_y", D.Uniform(lo, hi)),
+            Uncertain("mass", D.Normal(mean, std)),
+            Uncertain("mu_x", D.LogNormal(mu, sigma)),
+            Uncertain("arm_length", D.TruncatedNormal(*tn)),
+        )
+
+    tn = (0.2, 0.03, 0.15, 0.25)
+    first = study(0.3, 0.7, 1.0, 0.05, -2.3, 0.3, tn)
+    second = study(0.1, 0.2, 2.0, 0.5, -1.0, 0.1, tn)
+    idx = np.arange(40)
+    a = mc._keys_and_draws(5, idx, first)[2]
+    size = mc._keys_and_draws_jit._cache_size()
+    b = mc._keys_and_draws(5, idx, second)[2]
+    assert mc._keys_and_draws_jit._cache_size() == size  # nothing compiled
+    # the same unit / standard draws, mapped to the second study's numbers
+    u = (a["mu_y"] - 0.3) / 0.4
+    np.testing.assert_allclose(b["mu_y"], 0.1 + 0.1 * u, rtol=1e-13)
+    z = (a["mass"] - 1.0) / 0.05
+    np.testing.assert_allclose(b["mass"], 2.0 + 0.5 * z, rtol=1e-12)
+    z = (np.log(a["mu_x"]) + 2.3) / 0.3
+    np.testing.assert_allclose(b["mu_x"], np.exp(-1.0 + 0.1 * z), rtol=1e-12)
+    assert np.array_equal(a["arm_length"], b["arm_length"])  # the same truncated normal
+    mc._keys_and_draws(5, idx, study(0.3, 0.7, 1.0, 0.05, -2.3, 0.3, (0.2, 0.03, 0.1, 0.3)))
+    assert mc._keys_and_draws_jit._cache_size() == size + 1

@@ -179,19 +179,37 @@ def _split_keys(seed: Any, indices: Any) -> tuple[Any, Any]:
     return keys[:, 0], keys[:, 1]
 
 
-def _draw(plant_keys: Any, uncertainty: tuple) -> dict[str, Any]:
+def _draw(plant_keys: Any, uncertainty: tuple, numbers: tuple) -> dict[str, Any]:
     out = {}
-    for u in uncertainty:
+    for u, nums in zip(uncertainty, numbers, strict=True):
         j = STREAM_ORDER.index(u.name)  # its random stream (docs/model.md §8)
         ks = jax.vmap(lambda k, j=j: jax.random.fold_in(k, j))(plant_keys)
-        out[u.name] = u.dist.draw(ks)  # ductjax.model.distributions
+        dist = u.dist if nums is None else u.dist.with_numbers(tuple(nums))
+        out[u.name] = dist.draw(ks)  # ductjax.model.distributions
     return out
 
 
 @functools.partial(jax.jit, static_argnames=("uncertainty",))
-def _keys_and_draws_jit(seed: Any, indices: Any, uncertainty: tuple) -> tuple[Any, Any, dict]:
+def _keys_and_draws_jit(
+    seed: Any, indices: Any, numbers: tuple, uncertainty: tuple
+) -> tuple[Any, Any, dict]:
     plant_keys, disturbance_keys = _split_keys(seed, indices)
-    return plant_keys, disturbance_keys, _draw(plant_keys, uncertainty)
+    return plant_keys, disturbance_keys, _draw(plant_keys, uncertainty, numbers)
+
+
+def _draw_program_args(uncertainty: tuple) -> tuple[tuple, tuple]:
+    """(the static ``uncertainty`` of the draws program, its run-time numbers): a
+    distribution whose numbers are run-time values (``numbers_at_run_time``) enters the
+    static part with its numbers zeroed, so that one compiled program serves every range."""
+    static, numbers = [], []
+    for u in uncertainty:
+        if type(u.dist).numbers_at_run_time:
+            numbers.append(np.asarray(u.dist.numbers, np.float64))
+            u = dataclasses.replace(u, dist=u.dist.with_numbers((0.0,) * len(u.dist.numbers)))
+        else:
+            numbers.append(None)
+        static.append(u)
+    return tuple(static), tuple(numbers)
 
 
 #: Key and draw batches are padded to a power of two of at least this many samples, so that a
@@ -207,8 +225,9 @@ def _keys_and_draws(seed: int, indices: Any, uncertainty: tuple) -> tuple[Any, A
     n = len(idx)
     size = max(_DRAW_BUCKET, 1 << max(n - 1, 0).bit_length())
     padded = np.concatenate([idx, np.zeros(size - n, np.uint32)])
+    static, numbers = _draw_program_args(uncertainty)
     plant_keys, disturbance_keys, draws = _keys_and_draws_jit(
-        np.int64(seed), padded, uncertainty=uncertainty
+        np.int64(seed), padded, numbers, uncertainty=static
     )
     return (
         _take_keys(plant_keys, n),

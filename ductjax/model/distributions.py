@@ -67,6 +67,11 @@ class Distribution:
     #: the draw from a key: jax.random.uniform then :meth:`from_unit`, or, where True,
     #: jax.random.normal then :meth:`from_standard`
     draws_standard: ClassVar[bool] = False
+    #: whether the random-draws program takes the numbers as run-time values, so that one
+    #: compiled program serves every range; where False they are constants of the program,
+    #: and a new range compiles it again (the truncated normal: its frame is chosen in
+    #: Python from the numbers, and XLA folds Φ(α), Φ(β) at compile time)
+    numbers_at_run_time: ClassVar[bool] = False
     #: said after a refused bound: the kinds that can keep it
     bounded_instead: ClassVar[str] = ""
 
@@ -82,6 +87,14 @@ class Distribution:
     @property
     def numbers(self) -> tuple[float, ...]:
         return dataclasses.astuple(self)
+
+    def with_numbers(self, numbers: Any) -> Distribution:
+        """The same kind with ``numbers`` (run-time values inside a traced program) in place
+        of its own, unchecked: the numbers were checked when the study file was read."""
+        new = object.__new__(type(self))
+        for f, v in zip(dataclasses.fields(self), numbers, strict=True):
+            object.__setattr__(new, f.name, v)
+        return new
 
     def toml(self) -> dict[str, list[float]]:
         """The study file's entry, ``{ kind = [numbers] }``."""
@@ -150,6 +163,7 @@ class Uniform(Distribution):
 
     kind: ClassVar[str] = "uniform"
     form: ClassVar[str] = "[lo, hi]"
+    numbers_at_run_time: ClassVar[bool] = True
     lo: float
     hi: float
 
@@ -183,6 +197,7 @@ class Normal(Distribution):
 
     kind: ClassVar[str] = "normal"
     form: ClassVar[str] = "[mean, std]"
+    numbers_at_run_time: ClassVar[bool] = True
     draws_standard: ClassVar[bool] = True
     bounded_instead: ClassVar[str] = " (use uniform or truncated_normal)"
     mean: float
@@ -295,6 +310,7 @@ class LogNormal(Distribution):
 
     kind: ClassVar[str] = "lognormal"
     form: ClassVar[str] = "[mu, sigma]"
+    numbers_at_run_time: ClassVar[bool] = True
     draws_standard: ClassVar[bool] = True
     mu: float
     sigma: float
