@@ -107,6 +107,7 @@ def test_its_results_have_the_bits_of_the_program_compiled_for_its_horizon(secon
 
 
 _COMPILED = re.compile(r"Finished XLA compilation of jit\((\w+)\)")
+_TRACED = re.compile(r"Finished tracing(?: \+ transforming)? (\w+) for")
 
 
 def _forward_entries(cache) -> set[str]:
@@ -122,7 +123,8 @@ def test_the_executable_store_serves_another_horizon_and_sample_count(
 ):
     """``ductjax run`` of the first study, then of the second in a new process on the same
     cache folder: the second compiles no forward program (JAX's compile log) and adds none to
-    the store, and its file has the bits of the one run after the first in one process."""
+    the store, nor traces one (found by the key computed without tracing), and its file has
+    the bits of the one run after the first in one process."""
     cache = tmp_path / "cache"
     env = os.environ | {"DUCTJAX_CACHE_DIR": str(cache), "JAX_LOG_COMPILES": "1"}
     logs, entries = {}, {}
@@ -138,5 +140,7 @@ def test_the_executable_store_serves_another_horizon_and_sample_count(
     assert {"batch_segment"} <= set(_COMPILED.findall(logs["first"]))  # not vacuous
     assert entries["first"]
     assert not set(_COMPILED.findall(logs["second"])) & set(_FORWARD)
+    assert "batch_segment" in _TRACED.findall(logs["first"])  # not vacuous
+    assert not set(_TRACED.findall(logs["second"])) & set(_FORWARD)
     assert entries["second"] == entries["first"]
     assert_bitwise_equal(tmp_path / "second.h5", second_file[0])

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from ductjax.base.atomic import replacing
 
-__all__ = ["ENV", "cache_dir", "enable", "load_bytes", "save_bytes", "key_of"]
+__all__ = ["ENV", "active", "cache_dir", "enable", "load_bytes", "save_bytes", "key_of"]
 
 ENV = "DUCTJAX_CACHE_DIR"
 
@@ -93,6 +93,12 @@ def _off(jax) -> None:
     if jax.config.jax_compilation_cache_dir is not None:
         _reset()
         jax.config.update("jax_compilation_cache_dir", None)
+
+
+def active() -> bool:
+    """Whether the cache is on in this process (:func:`enable`, or the caller's own JAX
+    configuration)."""
+    return _folder() is not None
 
 
 def _folder() -> Path | None:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import pickle
 import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -133,28 +134,73 @@ def _placed(args: tuple, device: Any) -> tuple:
 
 def _lower_first(
     prog: _Program, jitted: Any, tag: str, args: tuple, static: dict, device: Any
-) -> tuple[Any, str] | None:
-    """Trace and lower the program for ``device`` and look for its code in the executable
-    store: sets ``prog.trees``, and ``prog.data`` when the store holds the code. Returns
-    (the lowered program, its store name) when it must still be compiled, else None."""
+) -> tuple[Any, str, str | None] | None:
+    """Find the program's code in the executable store, or trace and lower it for
+    ``device``: sets ``prog.trees``, and ``prog.data`` when the store holds the code.
+    Returns (the lowered program, its store name, its pointer's name) when it must still be
+    compiled, else None.
+
+    The store is looked up first under the key computed without tracing
+    (:mod:`ductjax.engine.program_keys`), whose entry points to the text-keyed one and holds
+    the program's argument and result trees; without it, the program is traced."""
     from ductjax.base import cache
 
+    pointer = None
+    if cache.active():
+        from ductjax.engine.program_keys import key_without_tracing
+
+        key = key_without_tracing(jitted, tag, args, static=static)
+        pointer = None if key is None else f"ductjax-{tag}-untraced-{key}.bin"
+    if pointer is not None and _from_pointer(prog, pointer):
+        return None
     _CacheHits.start()
     lowered = jitted.lower(*_placed(args, device), **static)
     prog.trees = (jax.tree_util.tree_flatten(lowered.args_info)[1], lowered.out_tree)
     name = f"ductjax-{tag}-{cache.key_of(lowered.as_text())}.bin"
     data = cache.load_bytes(name)
     if data is None:
-        return lowered, name
+        return lowered, name, pointer
     prog.data = data
+    _save_pointer(prog, pointer, name)
     return None
 
 
-def _compile_lowered(prog: _Program, lowered: Any, name: str) -> Any:
+def _from_pointer(prog: _Program, pointer: str) -> bool:
+    """Whether the store's entry ``pointer`` and the code it points to were found (then
+    ``prog.trees`` and ``prog.data`` are set)."""
+    from ductjax.base import cache
+
+    payload = cache.load_bytes(pointer)
+    if payload is None:
+        return False
+    try:
+        name, in_tree, out_tree = pickle.loads(payload)
+    except Exception:  # noqa: BLE001 - unreadable here (a class moved): trace instead
+        return False
+    data = cache.load_bytes(name)
+    if data is None:
+        return False
+    prog.trees, prog.data = (in_tree, out_tree), data
+    return True
+
+
+def _save_pointer(prog: _Program, pointer: str | None, name: str) -> None:
+    from ductjax.base import cache
+
+    if pointer is None or prog.trees is None:
+        return
+    try:
+        cache.save_bytes(pointer, pickle.dumps((name, *prog.trees)))
+    except Exception:  # noqa: BLE001 - a tree that does not pickle: no pointer, traced next time
+        pass
+
+
+def _compile_lowered(prog: _Program, lowered: Any, name: str, pointer: str | None = None) -> Any:
     """Compile ``lowered`` and keep its serialised code for the other devices (and in the
-    executable store as ``name``). XLA's CPU client cannot serialise again an executable
-    that JAX's own persistent cache loaded; then, or when the serialisation fails in any way
-    (a private JAX API moved), each device compiles its own copy."""
+    executable store as ``name``, with ``pointer`` to it). XLA's CPU client cannot serialise
+    again an executable that JAX's own persistent cache loaded; then, or when the
+    serialisation fails in any way (a private JAX API moved), each device compiles its own
+    copy."""
     from jax.experimental import serialize_executable as se
 
     from ductjax.base import cache
@@ -171,6 +217,7 @@ def _compile_lowered(prog: _Program, lowered: Any, name: str) -> Any:
         prog.loadable = False
         return first
     prog.data = data
+    _save_pointer(prog, pointer, name)
     return first
 
 
@@ -265,9 +312,9 @@ def _compile_all(pending: list[tuple[Any, str, tuple, dict, Any]]) -> None:
                     lowered.append((prog, device, *todo))
 
     def compile_one(job: tuple) -> None:
-        prog, device, lo, name = job
+        prog, device, *todo = job
         with prog.lock:
-            prog.per_device.setdefault(device.id, _compile_lowered(prog, lo, name))
+            prog.per_device.setdefault(device.id, _compile_lowered(prog, *todo))
 
     _in_threads(compile_one, lowered)
 

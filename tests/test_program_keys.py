@@ -1,0 +1,136 @@
+"""The executable store's key computed without tracing (ductjax.engine.program_keys): the same
+in every process for the same program, and another key, or none, for anything that could
+make the program another one."""
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from ductjax.engine import montecarlo as mc
+from ductjax.engine import programs
+from ductjax.engine.program_keys import key_without_tracing
+from ductjax.model import metrics as M
+from ductjax.model import rollout
+from ductjax.model.config import load_study
+from ductjax.model.controllers.base import Controller
+
+STUDY = {"study": {"n_samples": 8}, "time": {"horizon": 0.5, "control_dt": 0.02, "substeps": 2}}
+
+
+class _Caught(Exception):
+    pass
+
+
+def _requests(study: dict = STUDY) -> list[tuple]:
+    """The forward programs of a study's first engine call, one per controller (jitted, tag,
+    args, static), caught before anything is traced."""
+    caught = []
+
+    def catch(requests, *_):
+        caught.extend(requests)
+        raise _Caught  # out of the engine call, before it runs anything
+
+    engine = mc.prepare(load_study(study))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(programs, "compile_ahead", catch)
+        with pytest.raises(_Caught):
+            mc.run_chunk(engine, engine.controllers, np.arange(8))
+    return caught
+
+
+def _key(request: tuple) -> str | None:
+    f, tag, args, static = request
+    return key_without_tracing(f, tag, args, static=static)
+
+
+_IN_A_CHILD = """
+import sys, jax
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, sys.argv[1])
+import test_program_keys as t
+print(t._key(t._requests()[0]))
+"""
+
+
+def test_every_process_gives_the_same_key():
+    """Not vacuous: the key exists, and two processes with other hash seeds (which reorder
+    sets and dicts of strings) compute it alike."""
+    here = os.path.dirname(__file__)
+    keys = []
+    for seed in ("1", "2"):
+        r = subprocess.run(
+            [sys.executable, "-c", _IN_A_CHILD, here],
+            env=os.environ | {"PYTHONHASHSEED": seed, "JAX_PLATFORMS": "cpu"},
+            capture_output=True,
+            text=True,
+        )
+        assert r.returncode == 0, r.stderr[-2000:]
+        keys.append(r.stdout.split()[-1])
+    assert keys[0] == keys[1] != "None"
+
+
+def test_another_static_argument_or_shape_is_another_key():
+    (f, tag, args, static), *_ = _requests()
+    base = key_without_tracing(f, tag, args, static=static)
+    assert base is not None
+    assert key_without_tracing(f, tag, args, static=static | {"dt": static["dt"] * 2}) != base
+    assert key_without_tracing(f, "other", args, static=static) != base
+    longer = jax.tree_util.tree_map(
+        lambda x: jax.ShapeDtypeStruct((2 * x.shape[0], *x.shape[1:]), x.dtype) if x.ndim else x,
+        args,
+    )
+    assert key_without_tracing(f, tag, longer, static=static) != base
+    # the other controller: another program
+    assert len({_key(r) for r in _requests()}) == 2
+
+
+def test_a_users_function_in_the_program_gives_no_key():
+    """A controller whose functions are a user's (here, this test module's): its code is not
+    in the key, so the program is traced, never taken from the store by this key."""
+    f, tag, args, static = _requests()[0]
+    c = static["controller"]
+    mine = Controller(name="mine", label="mine", init=c.init, step=lambda *a: c.step(*a), gains={})
+    assert key_without_tracing(f, tag, args, static=static | {"controller": mine}) is None
+    clone = dataclasses.replace(c)  # ductjax's own functions: keyed
+    assert key_without_tracing(f, tag, args, static=static | {"controller": clone}) is not None
+
+
+def test_a_patched_or_rebound_module_global_is_seen(monkeypatch):
+    request = _requests()[0]
+    base = _key(request)
+    with monkeypatch.context() as mp:  # a function patched in from outside ductjax
+        mp.setattr(rollout, "segment_blocks", lambda trace_every: 1)
+        assert _key(request) is None
+    with monkeypatch.context() as mp:  # a constant rebound
+        mp.setattr(rollout, "SEGMENT_STEPS", rollout.SEGMENT_STEPS // 2)
+        assert _key(request) not in (None, base)
+    with monkeypatch.context() as mp:  # the metrics in another order: ductjax's own objects
+        mp.setattr(M, "METRICS", M.METRICS[::-1])
+        assert _key(request) not in (None, base)
+    extra = M.Metric("x", "m", "a test's", update=lambda s, x: s, finish=lambda s, w: s)
+    with monkeypatch.context() as mp:  # a metric declared by a user's code
+        mp.setattr(M, "METRICS", (*M.METRICS, extra))
+        assert _key(request) is None
+    assert _key(request) == base  # all undone
+
+
+def test_jax_options_that_change_programs_change_the_key():
+    request = _requests()[0]
+    base = _key(request)
+    old = jax.config.jax_numpy_rank_promotion
+    try:
+        jax.config.update("jax_numpy_rank_promotion", "warn" if old != "warn" else "allow")
+        assert _key(request) != base
+    finally:
+        jax.config.update("jax_numpy_rank_promotion", old)
+    logging = jax.config.jax_log_compiles
+    try:
+        jax.config.update("jax_log_compiles", not logging)  # what is logged: the same program
+        assert _key(request) == base
+    finally:
+        jax.config.update("jax_log_compiles", logging)
