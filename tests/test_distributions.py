@@ -381,11 +381,12 @@ def test_a_new_distribution_is_one_class(triangular):
         load_study({"uncertainty": {"mu_y": {"triangular": [0.7, 0.3, 0.5]}}})
 
 
-def test_a_new_range_of_a_run_time_kind_compiles_no_draws_program():
+def test_a_new_range_of_a_run_time_kind_compiles_no_draws_program(monkeypatch):
     """Uniform, normal and lognormal numbers are run-time values of the random-draws program:
-    another range of the same kinds runs the program compiled for the first, with the new
+    another range of the same kinds runs the program made for the first, with the new
     numbers (the same unit draws mapped to the new range), while another truncated normal
-    range compiles it again (its numbers are constants of the program)."""
+    range is another program (its numbers are constants of it)."""
+    from ductjax.engine import programs
     from ductjax.model import distributions as D
     from ductjax.model.config import Uncertain
 
@@ -397,14 +398,20 @@ def test_a_new_range_of_a_run_time_kind_compiles_no_draws_program():
             Uncertain("arm_length", D.TruncatedNormal(*tn)),
         )
 
+    made = []  # programs new to this process: traced, or found in the executable store
+    first_seen = programs._compile_first
+
+    def seeing(prog, jitted, tag, *args):
+        made.append(tag)
+        return first_seen(prog, jitted, tag, *args)
+
+    monkeypatch.setattr(programs, "_compile_first", seeing)
     tn = (0.2, 0.03, 0.15, 0.25)
-    first = study(0.3, 0.7, 1.0, 0.05, -2.3, 0.3, tn)
-    second = study(0.1, 0.2, 2.0, 0.5, -1.0, 0.1, tn)
     idx = np.arange(40)
-    a = mc._keys_and_draws(5, idx, first)[2]
-    size = mc._keys_and_draws_jit._cache_size()
-    b = mc._keys_and_draws(5, idx, second)[2]
-    assert mc._keys_and_draws_jit._cache_size() == size  # nothing compiled
+    a = mc._keys_and_draws(5, idx, study(0.3, 0.7, 1.0, 0.05, -2.3, 0.3, tn))[2]
+    made.clear()  # the first study's program may be this process's already
+    b = mc._keys_and_draws(5, idx, study(0.1, 0.2, 2.0, 0.5, -1.0, 0.1, tn))[2]
+    assert made == []
     # the same unit / standard draws, mapped to the second study's numbers
     u = (a["mu_y"] - 0.3) / 0.4
     np.testing.assert_allclose(b["mu_y"], 0.1 + 0.1 * u, rtol=1e-13)
@@ -414,4 +421,4 @@ def test_a_new_range_of_a_run_time_kind_compiles_no_draws_program():
     np.testing.assert_allclose(b["mu_x"], np.exp(-1.0 + 0.1 * z), rtol=1e-12)
     assert np.array_equal(a["arm_length"], b["arm_length"])  # the same truncated normal
     mc._keys_and_draws(5, idx, study(0.3, 0.7, 1.0, 0.05, -2.3, 0.3, (0.2, 0.03, 0.1, 0.3)))
-    assert mc._keys_and_draws_jit._cache_size() == size + 1
+    assert made == ["draws"]

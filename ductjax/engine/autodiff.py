@@ -270,7 +270,7 @@ def batch_metrics(
     """
     require_x64()
     f, tag, args, static = _call(cparams, batch, names, reduce, weights, tuple(monitors))
-    out = programs.run(f, tag, args, static=static, device=_current_device())
+    out = programs.run(f, tag, args, static=static, device=programs.current_device())
     n = batch.n
     if reduce is None:
         values, status = out
@@ -336,7 +336,7 @@ def batch_pullback(cparams: ControllerParams, batch: Batch, names: tuple[str, ..
     tuner's CVaR), with the samples split over the devices."""
     require_x64()
     args, statics = _rollout_args(cparams, batch, names)
-    device = _current_device()
+    device = programs.current_device()
     values, status, vjp = programs.run(
         _values_and_pullback, "values-pullback", args, static=statics, device=device
     )
@@ -387,14 +387,6 @@ def on_every_device(
     with ThreadPoolExecutor(max_workers=len(devices)) as pool:
         done = dict(r for rs in pool.map(worker, range(min(len(devices), len(items)))) for r in rs)
     return [done[j] for j in range(len(items))]
-
-
-def _current_device() -> Any:
-    """The device ``jax.default_device`` names in this thread, else the first local one."""
-    device = jax.config.jax_default_device or jax.local_devices()[0]
-    if isinstance(device, str):  # a platform name: its first device
-        device = jax.local_devices(backend=device)[0]
-    return device
 
 
 def _devices() -> list:

@@ -226,8 +226,12 @@ def _keys_and_draws(seed: int, indices: Any, uncertainty: tuple) -> tuple[Any, A
     size = max(_DRAW_BUCKET, 1 << max(n - 1, 0).bit_length())
     padded = np.concatenate([idx, np.zeros(size - n, np.uint32)])
     static, numbers = _draw_program_args(uncertainty)
-    plant_keys, disturbance_keys, draws = _keys_and_draws_jit(
-        np.int64(seed), padded, numbers, uncertainty=static
+    plant_keys, disturbance_keys, draws = programs.run(
+        _keys_and_draws_jit,
+        "draws",
+        (np.int64(seed), padded, numbers),
+        static={"uncertainty": static},
+        device=programs.current_device(),
     )
     return (
         _take_keys(plant_keys, n),

@@ -28,7 +28,7 @@ import numpy as np
 
 from ductjax.base.progress import compiling
 
-__all__ = ["executable", "executables", "run", "compile_ahead", "PROGRAMS_MAX"]
+__all__ = ["executable", "executables", "run", "compile_ahead", "current_device", "PROGRAMS_MAX"]
 
 #: Programs kept in this process (least recently used dropped first). The gradient commands
 #: cycle through a few per controller (forward, reverse, pieces), so well over 16; a dropped
@@ -257,6 +257,14 @@ def executable(jitted: Any, tag: str, args: tuple, *, static: dict, device: Any)
 def executables(jitted: Any, tag: str, args: tuple, *, static: dict, devices: Sequence) -> list:
     """:func:`executable` for each of ``devices``, in order."""
     return [executable(jitted, tag, args, static=static, device=d) for d in devices]
+
+
+def current_device() -> Any:
+    """The device ``jax.default_device`` names in this thread, else the first local one."""
+    device = jax.config.jax_default_device or jax.local_devices()[0]
+    if isinstance(device, str):  # a platform name: its first device
+        device = jax.local_devices(backend=device)[0]
+    return device
 
 
 def run(jitted: Any, tag: str, args: tuple, *, static: dict, device: Any) -> Any:
