@@ -134,3 +134,37 @@ def test_jax_options_that_change_programs_change_the_key():
         assert _key(request) == base
     finally:
         jax.config.update("jax_log_compiles", logging)
+
+
+def _scaled(x):
+    return x * 1.001
+
+
+def test_patches_that_reach_the_trace_another_way_give_no_key(monkeypatch):
+    """Code of a user's that a trace would run, put where ductjax's code finds it: a method
+    on a ductjax class, a JAX function, a partial or a namespace holding a user's function
+    (each made a stale warm run before the key saw it)."""
+    import functools
+    import types
+
+    import jax.numpy as jnp
+
+    from ductjax.model import distributions as D
+    from ductjax.model import plant
+
+    request = _requests()[0]
+    base = _key(request)
+    patches = [
+        (D.Uniform, "from_unit", lambda self, u: u),
+        (jnp, "tanh", lambda x: x),
+        (plant, "smooth_sign", functools.partial(_scaled)),
+        (plant, "helpers", types.SimpleNamespace(f=_scaled)),
+    ]
+    for owner, name, value in patches:
+        with monkeypatch.context() as mp:
+            mp.setattr(owner, name, value, raising=False)
+            assert _key(request) is None, name
+    with monkeypatch.context() as mp:  # a ductjax function's defaults changed in place
+        mp.setattr(rollout.segment_blocks, "__defaults__", (3,))
+        assert _key(request) not in (None, base)
+    assert _key(request) == base

@@ -1,5 +1,5 @@
 """A program's key in the executable store, computed without tracing it (docs/performance.md,
-"The executable store keyed without tracing").
+"Kept: the executable store keyed without tracing").
 
 The store's own key is the program's lowered text, which a warm process must trace and lower
 to compute (about 1.4 s per forward program on this project's machine). This key describes
@@ -25,6 +25,7 @@ import dataclasses
 import enum
 import functools
 import hashlib
+import re
 import sys
 import sysconfig
 import types
@@ -52,22 +53,35 @@ class _Opaque(Exception):
     """A value that cannot be described by its content."""
 
 
-def _library_dirs() -> tuple[str, ...]:
-    paths = sysconfig.get_paths()
-    return tuple({str(Path(paths[k]).resolve()) for k in ("stdlib", "platstdlib", "purelib")})
+#: The installed packages a traced program may call into, whose versions are in the key; any
+#: other package's code is a user's here (its edits are in no version the key holds).
+LIBRARIES = ("jax", "jaxlib", "numpy", "ml_dtypes", "scipy", "opt_einsum")
+
+#: Library modules whose functions ductjax's traces call by attribute (``jnp.tanh``): a user's
+#: function put in their place is looked for, as in a ductjax module.
+_CALLED = (
+    "jax", "jax.numpy", "jax.lax", "jax.random", "jax.nn", "jax.scipy.special", "jax.tree_util",
+    "jax.scipy", "numpy", "math", "functools", "operator",
+)  # fmt: skip
 
 
 @functools.cache
 def _is_library(module: str) -> bool:
-    """Whether ``module`` is Python's or an installed package's (not ductjax's, not a user's)."""
+    """Whether ``module`` is Python's own or one of :data:`LIBRARIES` (not ductjax's, not a
+    user's, not another installed package's)."""
     top = module.split(".")[0]
-    if top in sys.builtin_module_names or top in ("builtins", "jaxlib", "jax"):
+    if top in LIBRARIES or top.startswith("namedtuple_"):  # a NamedTuple's generated __new__
         return True
-    mod = sys.modules.get(top)
-    file = getattr(mod, "__file__", None)
-    if not file:
+    if top not in sys.stdlib_module_names:
         return False
-    return top != "ductjax" and str(Path(file).resolve()).startswith(_library_dirs())
+    file = getattr(sys.modules.get(top), "__file__", None)
+    if not file:  # built in, or frozen
+        return True
+    paths = sysconfig.get_paths()
+    where = str(Path(file).resolve())
+    stdlib = tuple(str(Path(paths[k]).resolve()) for k in ("stdlib", "platstdlib"))
+    installed = tuple(str(Path(paths[k]).resolve()) for k in ("purelib", "platlib"))
+    return where.startswith(stdlib) and not where.startswith(installed)
 
 
 def _ours(module: str | None) -> bool:
@@ -97,11 +111,26 @@ def _describe(v: Any, *, static: bool, depth: int = 0) -> str:
         return _name(v, static=static, kind="type")
     if isinstance(v, enum.Enum):
         return f"enum:{_name(type(v), static=static, kind='type')}.{v.name}"
+    if isinstance(v, functools.partial):
+        return f"partial:{d(v.func)}({','.join(map(d, v.args))};{d(v.keywords)})"
+    if isinstance(v, types.MethodType):
+        return f"method:{d(v.__func__)}@{d(v.__self__)}"
+    if isinstance(v, (staticmethod, classmethod)):
+        return f"{type(v).__name__}:{d(v.__func__)}"
+    if isinstance(v, property):
+        return f"property:{d(v.fget)},{d(v.fset)},{d(v.fdel)}"
     if hasattr(v, "__wrapped__") and callable(v) and not isinstance(v, types.FunctionType):
-        return f"wrapped:{d(v.__wrapped__)}"  # jax.jit, functools.wraps
-    if isinstance(v, (types.FunctionType, types.BuiltinFunctionType, types.MethodType)):
-        if static and getattr(v, "__closure__", None):
+        return f"wrapped:{d(v.__wrapped__)}"  # jax.jit, functools.cache
+    if isinstance(v, types.FunctionType):
+        if static and v.__closure__:
             raise _Opaque(f"{v!r} closes over values")
+        name = _name(v, static=static, kind="fn")
+        if not _ours(v.__module__):
+            return name
+        # the code and defaults it has now, which a patch of the function's internals changes
+        code = hashlib.sha256(_code(v.__code__).encode()).hexdigest()[:16]
+        return f"{name}:{code}:{d(v.__defaults__)}:{d(v.__kwdefaults__)}"
+    if isinstance(v, types.BuiltinFunctionType):
         return _name(v, static=static, kind="fn")
     if dataclasses.is_dataclass(v):
         kind = _name(type(v), static=static, kind="dataclass")
@@ -120,7 +149,28 @@ def _describe(v: Any, *, static: bool, depth: int = 0) -> str:
         return d(np.asarray(v))
     if static:
         raise _Opaque(f"{type(v)!r}")
-    return f"object:{_name(type(v), static=False, kind='type')}"
+    kind = _name(type(v), static=False, kind="object")  # a user's class: opaque
+    if isinstance(v, re.Pattern):
+        return f"{kind}:{v.pattern!r}"
+    if _ours(type(v).__module__) or isinstance(v, types.SimpleNamespace):
+        return f"{kind}{d(vars(v)) if hasattr(v, '__dict__') else ''}"
+    return kind  # a library's object: a lock, a typing form, a __future__ feature
+
+
+def _code(code: types.CodeType) -> str:
+    """A code object's bytecode, names and constants, nested code included, in an order that
+    does not depend on the hash seed (a frozenset constant's repr does)."""
+
+    def const(c: Any) -> str:
+        if isinstance(c, types.CodeType):
+            return _code(c)
+        if isinstance(c, (frozenset, set)):
+            return "{" + ",".join(sorted(map(const, c))) + "}"
+        if isinstance(c, tuple):
+            return "(" + ",".join(map(const, c)) + ")"
+        return repr(c)
+
+    return f"{code.co_code.hex()}|{code.co_names}|{','.join(map(const, code.co_consts))}"
 
 
 def _name(obj: Any, *, static: bool, kind: str) -> str:
@@ -136,9 +186,39 @@ def _name(obj: Any, *, static: bool, kind: str) -> str:
     return f"{kind}:{module}.{qualname}"
 
 
-@functools.cache
+def _class_body(cls: type) -> str:
+    """A ductjax class's own attributes and methods, as they are now (a method patched in
+    from a user's code makes the key opaque). A private class's data is its run-time state
+    (``programs._CacheHits.count``): described by its type only."""
+    skip = ("__dict__", "__weakref__", "__doc__", "__module__", "__annotations__")
+    items = sorted((k, v) for k, v in vars(cls).items() if k not in skip)
+    private = cls.__name__.startswith("_")
+
+    def describe(v: Any) -> str:
+        if private and isinstance(v, (bool, int, float, str, dict, list, set)):
+            return type(v).__name__
+        return _describe(v, static=False, depth=1)
+
+    return ",".join(f"{k}={describe(v)}" for k, v in items)
+
+
+def _library_patches() -> None:
+    """Raise :class:`_Opaque` if a function of a user's (or another package's) code sits in
+    one of the library modules that ductjax's traces call into (:data:`_CALLED`)."""
+    for name in _CALLED:
+        module = sys.modules.get(name)
+        for k, v in vars(module).items() if module is not None else ():
+            if isinstance(v, functools.partial):
+                v = v.func
+            if isinstance(v, (types.FunctionType, types.MethodType)):
+                owner = getattr(v, "__module__", None) or ""
+                if not (_ours(owner) or _is_library(owner)):
+                    raise _Opaque(f"{name}.{k} is {owner}'s")
+
+
 def _source_digest() -> str:
-    """The sha256 of every ``.py`` file of the ductjax package, by relative path."""
+    """The sha256 of every ``.py`` file of the ductjax package, by relative path: read each
+    time (about 10 ms), so that a module reloaded after an edit is another key."""
     root = Path(__file__).resolve().parents[1]
     h = hashlib.sha256()
     for p in sorted(root.rglob("*.py")):
@@ -147,12 +227,9 @@ def _source_digest() -> str:
 
 
 def _versions() -> str:
-    import jaxlib
-    import ml_dtypes
-
-    return f"{sys.version}|{jax.__version__}|{jaxlib.__version__}|{np.__version__}|" + str(
-        ml_dtypes.__version__
-    )
+    """Python's version and those of the :data:`LIBRARIES` this process has imported."""
+    loaded = (sys.modules.get(name) for name in LIBRARIES)
+    return sys.version + "|" + "|".join(str(getattr(m, "__version__", "")) for m in loaded if m)
 
 
 def _jax_config() -> str:
@@ -173,8 +250,11 @@ def _module_state() -> str:
                 continue
             if k.startswith("_") and isinstance(v, (dict, list, set)):
                 parts.append(f"{name}.{k}={type(v).__name__}")
+            elif isinstance(v, type) and v.__module__ == name:  # defined here
+                parts.append(f"{name}.{k}=class{{{_class_body(v)}}}")
             else:
                 parts.append(f"{name}.{k}={_describe(v, static=False)}")
+    _library_patches()
     return "\n".join(parts)
 
 
@@ -208,5 +288,7 @@ def key_without_tracing(jitted: Any, tag: str, args: tuple, *, static: dict) -> 
             _module_state(),
         )
     except _Opaque:
+        return None
+    except Exception:  # noqa: BLE001 - an object that fails to describe itself: no key
         return None
     return cache.key_of(*parts)
