@@ -168,3 +168,24 @@ def test_patches_that_reach_the_trace_another_way_give_no_key(monkeypatch):
         mp.setattr(rollout.segment_blocks, "__defaults__", (3,))
         assert _key(request) not in (None, base)
     assert _key(request) == base
+
+
+def test_a_derivative_rule_set_by_a_users_code_gives_no_key(monkeypatch):
+    """``trig.sincos`` is a ``jax.custom_jvp``: its rule is part of every gradient program,
+    so a rule of a user's (``defjvp``) leaves the program without a key (it made a stale
+    ``sensitivity`` before the key read it)."""
+    from ductjax.model import trig
+
+    request = _requests()[0]
+    assert _key(request) is not None
+    monkeypatch.setattr(trig.sincos, "jvp", lambda primals, tangents: (primals, tangents))
+    assert _key(request) is None
+
+
+def test_a_parsed_formula_keeps_the_keys():
+    """A process that has parsed an STL formula (the parser object a library's) still has
+    keys for its programs."""
+    from ductjax.model import stl
+
+    stl._parser()  # the lark parser, kept by the module once built
+    assert _key(_requests()[0]) is not None

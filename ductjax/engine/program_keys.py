@@ -13,8 +13,10 @@ a pointer to the text-keyed entry. It covers:
 - the state of every loaded ``ductjax`` module: each module-level name and what it is bound
   to, so that a value rebound at run time (a registry extended, a function patched) is seen.
 
-Where any of these cannot be described by content, from ductjax's own code and well-known
-libraries alone (a function of a user's module among the static arguments, such as a
+It assumes that the installed libraries (:data:`LIBRARIES`) are not modified in the process:
+their versions stand for their code (a process that patches JAX should turn the cache off,
+``DUCTJAX_CACHE_DIR=none``). Where any of the above cannot be described by content, from
+ductjax's own code and those libraries alone (a function of a user's module among the static arguments, such as a
 controller loaded from ``controller_path``, or patched into a ductjax module), there is no
 key: the program is traced, and keyed by its text, as before.
 """
@@ -55,7 +57,7 @@ class _Opaque(Exception):
 
 #: The installed packages a traced program may call into, whose versions are in the key; any
 #: other package's code is a user's here (its edits are in no version the key holds).
-LIBRARIES = ("jax", "jaxlib", "numpy", "ml_dtypes", "scipy", "opt_einsum")
+LIBRARIES = ("jax", "jaxlib", "numpy", "ml_dtypes", "scipy", "opt_einsum", "lark")
 
 #: Library modules whose functions ductjax's traces call by attribute (``jnp.tanh``): a user's
 #: function put in their place is looked for, as in a ductjax module.
@@ -120,7 +122,10 @@ def _describe(v: Any, *, static: bool, depth: int = 0) -> str:
     if isinstance(v, property):
         return f"property:{d(v.fget)},{d(v.fset)},{d(v.fdel)}"
     if hasattr(v, "__wrapped__") and callable(v) and not isinstance(v, types.FunctionType):
-        return f"wrapped:{d(v.__wrapped__)}"  # jax.jit, functools.cache
+        # jax.jit, functools.cache, jax.custom_jvp: the function, and what the wrapper holds
+        # besides it (a custom_jvp's rule, set by defjvp)
+        held = {k: x for k, x in getattr(v, "__dict__", {}).items() if not k.startswith("_")}
+        return f"wrapped:{d(v.__wrapped__)}:{d(held)}"
     if isinstance(v, types.FunctionType):
         if static and v.__closure__:
             raise _Opaque(f"{v!r} closes over values")
@@ -129,7 +134,8 @@ def _describe(v: Any, *, static: bool, depth: int = 0) -> str:
             return name
         # the code and defaults it has now, which a patch of the function's internals changes
         code = hashlib.sha256(_code(v.__code__).encode()).hexdigest()[:16]
-        return f"{name}:{code}:{d(v.__defaults__)}:{d(v.__kwdefaults__)}"
+        cells = tuple(c.cell_contents for c in v.__closure__ or ())
+        return f"{name}:{code}:{d(v.__defaults__)}:{d(v.__kwdefaults__)}:{d(cells)}"
     if isinstance(v, types.BuiltinFunctionType):
         return _name(v, static=static, kind="fn")
     if dataclasses.is_dataclass(v):
@@ -261,7 +267,7 @@ def _module_state() -> str:
 def _arguments(args: tuple) -> str:
     leaves, treedef = jax.tree_util.tree_flatten(args)
     text = str(treedef)
-    if "0x" in text:  # an object's default repr in the tree's static data: no content
+    if "0x" in text or "..." in text:  # an object's address, or an array's repr cut short
         raise _Opaque(text)
     shapes = [
         (np.shape(x), str(getattr(x, "dtype", type(x))), bool(getattr(x, "weak_type", False)))
