@@ -9,6 +9,11 @@ import ductjax
 # Importing ductjax configures nothing; the tests run as the command line does: float64 and
 # one CPU device per core (several tests need 2 devices), set before any JAX operation.
 ductjax.configure()
+# ...and keep their compiled programs where the command line does, so that a warm machine loads
+# them (tests that need another folder, or none, set DUCTJAX_CACHE_DIR themselves).
+from ductjax.base import cache  # noqa: E402
+
+cache.enable()
 
 
 ROOT = Path(__file__).resolve().parents[1]
