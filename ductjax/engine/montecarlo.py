@@ -676,11 +676,14 @@ def _evaluate_many(
         for c in controllers
     }
     programs.compile_ahead(list(requests.values()), [on[c] for c in controllers])
+    exes = {
+        (c, d.id): programs.executable(f, tag, args, static=static, device=d)
+        for c, (f, tag, args, static) in requests.items()
+        for d in on[c]
+    }
 
     def run_piece(c: Controller, j: int, d: int) -> Any:
-        f, tag, args0, static_c = requests[c]
-        exe = programs.executable(f, tag, args0, static=static_c, device=used[d])
-        args = call_args(c, j, used[d])
+        exe, args = exes[c, used[d].id], call_args(c, j, used[d])
         if not blocks:
             return jax.tree_util.tree_map(np.asarray, exe(*args))
         *inputs, carry, _, steps_d = args

@@ -327,10 +327,9 @@ def _compile_all(pending: list[tuple[Any, str, tuple, dict, Any]]) -> None:
     _in_threads(compile_one, lowered)
 
 
-def _in_threads(work: Callable[[Any], None], jobs: list, n_threads: int = 0) -> None:
-    """``work(job)`` for each of ``jobs``, in up to ``n_threads`` threads (default: one per
-    local device)."""
-    n = min(len(jobs), n_threads or len(jax.local_devices()))
+def _in_threads(work: Callable[[Any], None], jobs: list) -> None:
+    """``work(job)`` for each of ``jobs``, in up to one thread per local device."""
+    n = min(len(jobs), len(jax.local_devices()))
     if n <= 1:
         for job in jobs:
             work(job)
