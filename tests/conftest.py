@@ -13,7 +13,23 @@ ductjax.configure()
 # them (tests that need another folder, or none, set DUCTJAX_CACHE_DIR themselves).
 from ductjax.base import cache  # noqa: E402
 
-cache.enable()
+_SESSION_CACHE = cache.enable()
+
+
+@pytest.fixture(autouse=True)
+def _the_sessions_cache():
+    """After each test, the session's cache folder again. A test of the cache itself, or a
+    command run here with another DUCTJAX_CACHE_DIR, repoints (or turns off) JAX's cache for
+    the whole process, and monkeypatch restores only the variable: without this, every later
+    test of that worker compiled its programs afresh."""
+    yield
+    if cache._folder() != _SESSION_CACHE:
+        import jax
+
+        cache._reset()
+        jax.config.update(
+            "jax_compilation_cache_dir", None if _SESSION_CACHE is None else str(_SESSION_CACHE)
+        )
 
 
 ROOT = Path(__file__).resolve().parents[1]

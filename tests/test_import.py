@@ -11,6 +11,8 @@ from pathlib import Path
 
 import h5py
 
+from ductjax.base import cache
+
 ROOT = Path(__file__).resolve().parents[1]
 CORES = len(os.sched_getaffinity(0))
 
@@ -157,11 +159,12 @@ except ductjax.PrecisionError:
 def test_configure_gives_float64_and_the_command_lines_bits(tmp_path, assert_bitwise_equal):
     """After ductjax.configure() a study in Python is float64 on one device per core and
     bitwise the command line's, which configures itself the same way. The Python process
-    turns on the command line's compilation cache, in the folder both processes are given,
-    so that the command compiles only where its programs differ from the library's."""
+    turns on the command line's compilation cache, the test session's folder, so that the
+    command compiles only where its programs differ from the library's."""
     study = tmp_path / "s.toml"
     study.write_text(STUDY)
-    env = {"DUCTJAX_CACHE_DIR": str(tmp_path / "cache")}
+    session = cache._folder()
+    env = {"DUCTJAX_CACHE_DIR": "none" if session is None else str(session)}
     r = _python(
         """
 import sys

@@ -211,7 +211,11 @@ def test_run_shows_compiling_as_a_phase_from_an_empty_cache_and_quiet_shows_none
     import sys
 
     study = tmp_path / "c.toml"
-    study.write_text('[study]\nname = "c"\nn_samples = 4\nchunk_size = 2\n[time]\nhorizon = 0.2\n')
+    # one controller: one cold compile shows the phase as well as two
+    study.write_text(
+        '[study]\nname = "c"\nn_samples = 4\nchunk_size = 2\ncontrollers = ["backstepping"]\n'
+        "[time]\nhorizon = 0.2\n"
+    )
     env = os.environ | {"DUCTJAX_CACHE_DIR": str(tmp_path / "cache")}
     cmd = [sys.executable, "-m", "ductjax", "run", str(study), "--no-report"]
     first = subprocess.run(
@@ -219,11 +223,11 @@ def test_run_shows_compiling_as_a_phase_from_an_empty_cache_and_quiet_shows_none
     )
     assert first.returncode == 0, first.stderr
     err = first.stderr.splitlines()
-    start = err.index("[c] compiling 2 programs, 0 s")  # both controllers' rollouts
+    start = err.index("[c] compiling 1 program, 0 s")  # the controller's rollout
     done = [
         i
         for i, ln in enumerate(err)
-        if re.fullmatch(r"\[c\] compiling done: 2 programs in \d+\.\d s", ln)
+        if re.fullmatch(r"\[c\] compiling done: 1 program in \d+\.\d s", ln)
     ]
     samples = [i for i, ln in enumerate(err) if ln.startswith("[c] samples ")]
     assert done and start < done[0] < samples[0]

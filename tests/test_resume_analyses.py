@@ -51,8 +51,8 @@ KILLER = textwrap.dedent(
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     """A 2-second study with two uncertain parameters, the tiny search settings (margin_starts
-    = n_starts: the margin's searches run the worst-case search's programs), and the
-    compilation cache its processes share."""
+    = n_starts: the margin's searches run the worst-case search's programs). Its processes
+    share the session's compilation cache."""
     root = tmp_path_factory.mktemp("resume")
     p = root / "wc.toml"
     p.write_text(
@@ -79,14 +79,7 @@ def study(tmp_path_factory):
             """
         )
     )
-    cache = root / "cache"
-    old = os.environ.get("DUCTJAX_CACHE_DIR")
-    os.environ["DUCTJAX_CACHE_DIR"] = str(cache)
-    yield p
-    if old is None:
-        os.environ.pop("DUCTJAX_CACHE_DIR")
-    else:
-        os.environ["DUCTJAX_CACHE_DIR"] = old
+    return p
 
 
 def counted_run(monkeypatch, argv: list[str]) -> int:

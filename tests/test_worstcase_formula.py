@@ -159,7 +159,7 @@ def test_worst_case_and_margin_on_a_formula(tmp_path, capsys):
     data = study()
     toml = _write_toml(tmp_path, data)
     out = tmp_path / "r.h5"
-    assert cli_main(["run", toml, "--out", str(out), "--quiet"]) == 0
+    assert cli_main(["run", toml, "--out", str(out), "--quiet", "--no-report"]) == 0
     # one requirement, picked by name: the formula alone, by rho
     argv = ["worst-case", toml, "--out", str(out), "--quiet", "--requirement", "heading"]
     assert cli_main(argv) == 0
@@ -205,7 +205,7 @@ def test_worst_case_without_a_flag_searches_every_requirement(tmp_path, capsys):
     program of its own, which the default run's formula test does not compile)."""
     toml = _write_toml(tmp_path, study())
     out = tmp_path / "r.h5"
-    assert cli_main(["run", toml, "--out", str(out), "--quiet"]) == 0
+    assert cli_main(["run", toml, "--out", str(out), "--quiet", "--no-report"]) == 0
     argv = ["worst-case", toml, "--out", str(out), "--quiet", "--requirement", "heading"]
     assert cli_main(argv) == 0
     with h5py.File(out, "r") as f:

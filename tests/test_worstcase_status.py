@@ -78,7 +78,7 @@ def test_worst_case_and_margin_of_a_controller_that_never_finishes(tmp_path, cap
     out = tmp_path / "out" / "nan.h5"
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # none may reach the user
-        assert cli_main(["run", str(study), "--quiet"]) == 0
+        assert cli_main(["run", str(study), "--quiet", "--no-report"]) == 0
         with h5py.File(out) as f:
             assert np.all(f["metrics/nan_torque/status"][()] == 1)  # the premise
         capsys.readouterr()
