@@ -1,5 +1,6 @@
-"""``worst-case`` and ``margin`` killed (SIGKILL) after a journal unit (the ``kill_points``
-fixture: a middle one, and with ``-m slow`` the first and the last), then run again: the
+"""``margin`` (and with ``-m slow`` ``worst-case``, whose searches margin runs) killed (SIGKILL)
+after a journal unit (the ``kill_points`` fixture: a middle one, and with ``-m slow`` the first
+and the last), then run again: the
 rerun computes only the missing units and writes the group bitwise as an uninterrupted run
 (docs/results-format.md, "Analyses in progress").
 
@@ -127,7 +128,8 @@ def assert_same_group(a, b, name: str) -> None:
 @pytest.mark.parametrize(
     ("command", "name", "flags", "what"),
     [
-        ("worst-case", "worst_case", [], "searches"),
+        # -m slow: margin's searches are the worst-case search's units, journal and programs
+        pytest.param("worst-case", "worst_case", [], "searches", marks=pytest.mark.slow),
         ("margin", "margin", ["--parameters", "1"], "bisection steps"),
     ],
 )
