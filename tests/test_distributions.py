@@ -422,3 +422,29 @@ def test_a_new_range_of_a_run_time_kind_compiles_no_draws_program(monkeypatch):
     assert np.array_equal(a["arm_length"], b["arm_length"])  # the same truncated normal
     mc._keys_and_draws(5, idx, study(0.3, 0.7, 1.0, 0.05, -2.3, 0.3, (0.2, 0.03, 0.1, 0.3)))
     assert made == ["draws"]
+
+
+def test_no_module_but_distributions_compares_a_distribution_kind():
+    """A distribution's kind is its class's fact: outside model/distributions.py no module
+    compares a value with a kind's name (``u.dist == "uniform"``, ``kind in ("normal", …)``),
+    the copy that drifts when a kind is added or a distribution becomes an object."""
+    import ast
+    from pathlib import Path
+
+    import ductjax
+    from ductjax.model.distributions import DISTRIBUTIONS
+
+    kinds = set(DISTRIBUTIONS)
+    root = Path(ductjax.__file__).parent
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        if path == root / "model" / "distributions.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if not isinstance(node, ast.Compare):
+                continue
+            for side in (node.left, *node.comparators):
+                names = side.elts if isinstance(side, ast.Tuple | ast.List | ast.Set) else [side]
+                if any(isinstance(n, ast.Constant) and n.value in kinds for n in names):
+                    found.append(f"{path.relative_to(root)}:{node.lineno}")
+    assert not found, found

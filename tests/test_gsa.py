@@ -169,3 +169,29 @@ def test_the_bootstrap_half_widths_repeat_with_the_default_seed_0():
     for k in ("S1_conf", "ST_conf"):
         assert np.array_equal(runs[0][k], runs[1][k]), k
     assert bootstrap_seed(0) != 0 and bootstrap_seed(0) != bootstrap_seed(1)
+
+
+def test_the_gsa_budget_counts_the_parameters_the_design_varies():
+    """The budget's Saltelli rows are n_base x (varied parameters + 2): a parameter with no
+    spread (a point uniform, a normal or lognormal of zero width) is one the design holds
+    fixed, as sobol_problem does, not one more column."""
+    from ductjax.engine import budget
+    from ductjax.model.config import load_study
+
+    cfg = load_study(
+        {
+            "study": {"name": "g", "n_samples": 4, "controllers": ["backstepping"]},
+            "time": {"horizon": 1.0},
+            "uncertainty": {
+                "mu_y": {"uniform": [0.3, 0.7]},
+                "mu_x": {"uniform": [0.1, 0.1]},
+                "mass": {"normal": [1.0, 0.0]},
+                "inertia": {"lognormal": [-3.0, 0.0]},
+            },
+        }
+    )
+    problem, fixed = sobol_problem(cfg.uncertainty)
+    assert problem["names"] == ["mu_y"] and set(fixed) == {"mu_x", "mass", "inertia"}
+    est = budget.analysis_estimate(cfg, "gsa")
+    rows = 64 * (problem["num_vars"] + 2)  # --n-base 64, the default
+    assert est.steps == rows * cfg.time.n_steps * cfg.time.substeps

@@ -65,9 +65,8 @@ def sobol_problem(uncertainty: Sequence[Any]) -> tuple[dict[str, Any], dict[str,
     """
     names, bounds, dists, fixed = [], [], [], {}
     for u in uncertainty:
-        lo, hi = u.dist.support
-        if lo == hi:
-            fixed[u.name] = lo
+        if u.dist.fixed:
+            fixed[u.name] = u.dist.support[0]
             continue
         names.append(u.name)
         dist, numbers = u.dist.salib()

@@ -427,10 +427,7 @@ def _tune(config: StudyConfig, args: Any) -> Plan:
 
 def _gsa(config: StudyConfig, args: Any) -> Plan:
     n_base = int(getattr(args, "n_base", 64))
-    d = sum(
-        not ((u.dist == "uniform" and u.b == u.a) or (u.dist == "normal" and u.b == 0))
-        for u in config.uncertainty
-    )
+    d = sum(not u.dist.fixed for u in config.uncertainty)  # the parameters the design varies
     rows = n_base * (d + 2)
     return (
         _controllers(config, args) * rows,

@@ -122,6 +122,13 @@ class Distribution:
         """The closed range [lo, hi] of the values a draw can take."""
         raise NotImplementedError
 
+    @property
+    def fixed(self) -> bool:
+        """Whether every draw is the same value (a zero spread: ``support`` is one point);
+        gsa's design and its budget leave such a parameter out of the varied ones."""
+        lo, hi = self.support
+        return lo == hi
+
     def nominal(self, default: float) -> float:
         """The distribution's central value, where the worst-case search starts and its box
         scales about; ``default`` (the plant's value) where it has none of its own."""
