@@ -24,12 +24,7 @@ def _the_sessions_cache():
     test of that worker compiled its programs afresh."""
     yield
     if cache._folder() != _SESSION_CACHE:
-        import jax
-
-        cache._reset()
-        jax.config.update(
-            "jax_compilation_cache_dir", None if _SESSION_CACHE is None else str(_SESSION_CACHE)
-        )
+        cache.enable()  # monkeypatch has put the variable back by now: the session's folder
 
 
 ROOT = Path(__file__).resolve().parents[1]

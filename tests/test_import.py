@@ -163,7 +163,7 @@ def test_configure_gives_float64_and_the_command_lines_bits(tmp_path, assert_bit
     command compiles only where its programs differ from the library's."""
     study = tmp_path / "s.toml"
     study.write_text(STUDY)
-    session = cache._folder()
+    session = cache.cache_dir()
     env = {"DUCTJAX_CACHE_DIR": "none" if session is None else str(session)}
     r = _python(
         """

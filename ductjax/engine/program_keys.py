@@ -6,9 +6,9 @@ to compute (about 1.4 s per forward program on this project's machine). This key
 instead what the trace is a function of, and :mod:`ductjax.engine.programs` keeps, under it,
 a pointer to the text-keyed entry. It covers:
 
-- the source of every module of the ``ductjax`` package, the versions of Python, JAX,
-  jaxlib, NumPy and ml_dtypes, JAX's configuration, the XLA flags, the platform and the CPU
-  (:func:`ductjax.base.cache.key_of`);
+- the source of every module of the ``ductjax`` package, the versions of Python and of the
+  :data:`LIBRARIES` loaded, JAX's configuration (less its cache and log options), the XLA
+  flags, the platform and the CPU (:func:`ductjax.base.cache.key_of`);
 - the function, its static arguments and its arguments' tree and shapes;
 - the state of every loaded ``ductjax`` module: each module-level name and what it is bound
   to, so that a value rebound at run time (a registry extended, a function patched) is seen.
@@ -16,9 +16,9 @@ a pointer to the text-keyed entry. It covers:
 It assumes that the installed libraries (:data:`LIBRARIES`) are not modified in the process:
 their versions stand for their code (a process that patches JAX should turn the cache off,
 ``DUCTJAX_CACHE_DIR=none``). Where any of the above cannot be described by content, from
-ductjax's own code and those libraries alone (a function of a user's module among the static arguments, such as a
-controller loaded from ``controller_path``, or patched into a ductjax module), there is no
-key: the program is traced, and keyed by its text, as before.
+ductjax's own code and those libraries alone (a function of a user's module among the static
+arguments, such as a controller loaded from ``controller_path``, or patched into a ductjax
+module), there is no key: the program is traced, and keyed by its text, as before.
 """
 
 from __future__ import annotations
