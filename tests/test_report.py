@@ -18,7 +18,13 @@ import pytest
 
 import ductjax
 from ductjax.figures.plots import label_of
-from ductjax.figures.report import draw_in_processes, headline, write_report
+from ductjax.figures.report import (
+    draw_in_processes,
+    headline,
+    render_html,
+    report_figures,
+    write_report,
+)
 from ductjax.store import write_group
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -812,9 +818,13 @@ def test_a_registered_view_reaches_the_page_with_no_other_edit(study_file, tmp_p
     head = text[text.index('<div class="headline">') : text.index("<h2>")]
     assert "The fake line." in head
     assert "the fake analysis (/fake_analysis)" in text
-    # unregistered, the group is in the file but not on the page
-    again = write_report(path, tmp_path / "out2").read_text("utf-8")
-    assert "Fake analysis" not in again and not (tmp_path / "out2" / "fake_curve.png").exists()
+    # unregistered, the group is in the file but not on the page (its page and figure
+    # list, without drawing the figures again)
+    res = ductjax.open_results(path)
+    again = render_html(res, [], "png")
+    assert "Fake analysis" not in again and "fake_curve" not in {
+        s.name for s in report_figures(res)
+    }
     assert "<code>/fake_analysis</code>, which no registered view shows." in again
 
 

@@ -31,18 +31,22 @@ pytest.importorskip("optax")
 
 CTRL = "backstepping"
 
-#: The child: the command, killed right after the k-th journal commit.
+#: The child: the command, killed right after the k-th journal commit. A commit is the
+#: ``os.replace`` that puts a unit file in the journal's folder; that call is wrapped, not
+#: ``Journal.save``, because a ductjax function patched by a test's code leaves the programs
+#: without their key in the executable store (ductjax.engine.program_keys), and every one of
+#: them would be traced again.
 KILLER = textwrap.dedent(
     """
     import os, signal, sys
-    from ductjax.store import journal
-    k, n, save = int(sys.argv[1]), [0], journal.Journal.save
-    def killing_save(self, unit, tree):
-        save(self, unit, tree)
-        n[0] += 1
-        if n[0] == k:
-            os.kill(os.getpid(), signal.SIGKILL)
-    journal.Journal.save = killing_save
+    k, n, replace = int(sys.argv[1]), [0], os.replace
+    def killing_replace(src, dst, *a, **kw):
+        replace(src, dst, *a, **kw)
+        if str(dst).endswith(".h5") and os.path.dirname(str(dst)).endswith(".partial"):
+            n[0] += 1
+            if n[0] == k:
+                os.kill(os.getpid(), signal.SIGKILL)
+    os.replace = killing_replace
     from ductjax.commands import main
     sys.exit(main(sys.argv[2:]))
     """
@@ -84,17 +88,19 @@ def study(tmp_path_factory):
 
 
 def counted_run(monkeypatch, argv: list[str]) -> int:
-    """Run ``argv`` here; the number of journal commits it made."""
+    """Run ``argv`` here; the number of journal commits it made (unit files put in place in
+    a journal's folder: see KILLER)."""
     n = [0]
-    save = J.Journal.save
+    replace = os.replace
 
-    def counting(self, unit, tree):
-        save(self, unit, tree)
-        n[0] += 1
+    def counting(src, dst, *a, **kw):
+        replace(src, dst, *a, **kw)
+        if str(dst).endswith(".h5") and Path(dst).parent.name.endswith(".partial"):
+            n[0] += 1
 
-    monkeypatch.setattr(J.Journal, "save", counting)
+    monkeypatch.setattr(os, "replace", counting)
     assert cli_main(argv) == 0
-    monkeypatch.setattr(J.Journal, "save", save)
+    monkeypatch.setattr(os, "replace", replace)
     return n[0]
 
 

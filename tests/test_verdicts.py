@@ -426,7 +426,7 @@ def test_run_writes_requirements_and_verify_writes_the_same(ran):
 
 def test_summary_and_report_open_with_the_verdicts(ran, tmp_path):
     from ductjax.commands.run import format_summary
-    from ductjax.figures.report import write_report
+    from ductjax.figures.report import render_html, report_figures, write_report
 
     _, out = ran
     r = ductjax.open_results(out)
@@ -436,12 +436,14 @@ def test_summary_and_report_open_with_the_verdicts(ran, tmp_path):
     page = write_report(r, tmp_path).read_text()
     assert page.index("Requirement verdicts") < page.index("Monte Carlo summary")
     assert (tmp_path / "requirements_p_fail.png").stat().st_size > 1000
-    # a study without [requirements] keeps its summary and report as they were
+    # a study without [requirements] keeps its summary and report as they were (its page
+    # and figure list, without drawing the figures again)
     bare = ductjax.open_results(out)
     bare.requirements = {}
     assert not format_summary(bare).startswith("requirements")
-    assert "Requirement verdicts" not in write_report(bare, tmp_path / "b").read_text()
-    assert not (tmp_path / "b" / "requirements_p_fail.png").exists()
+    assert "Requirement verdicts" not in render_html(bare, [], "png")
+    names = [s.name for s in report_figures(bare)]
+    assert "requirements_p_fail" not in names and "mc_distributions" in names
 
 
 def test_verify_refuses_bad_input_with_one_line(ran, capsys, monkeypatch):

@@ -177,13 +177,15 @@ def write_study(tmp_path, **extra):
         "mu_x = { uniform = [0.05, 0.15] }",
         "[worst_case]",
     ]
-    lines += [f"{k} = {v}" for k, v in SETTINGS.items()]
+    lines += [f"{k} = {v}" for k, v in (SETTINGS | extra).items()]
     p.write_text("\n".join(lines) + "\n")
     return p
 
 
 def test_cli_writes_worst_case_and_margin(tmp_path, capsys):
-    toml = write_study(tmp_path)
+    # margin's searches short (they are checked in test_margin_bracket_against_forward_and_grid):
+    # here the command's output and layout are
+    toml = write_study(tmp_path, margin_starts=2, margin_steps=3)
     out = tmp_path / "r.h5"
     assert cli_main(["worst-case", str(toml), "--out", str(out)]) == 0
     err = capsys.readouterr().err.splitlines()
