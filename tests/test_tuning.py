@@ -105,6 +105,56 @@ def test_piecewise_gradient_is_one_reverse_pass_and_device_count_free(monkeypatc
     assert value_1 == value and np.array_equal(grad_1, grad)
 
 
+def test_a_process_that_forgot_its_programs_traces_neither_pass(monkeypatch, caplog):
+    """The tuner's two programs (the forward pass that keeps its residuals, the reverse pass)
+    have keys without tracing (ductjax.engine.program_keys): with this process's programs
+    forgotten, as in a new process on a warm store, ``compile_ahead`` and both passes trace
+    neither of them, and give the same bits."""
+    import logging
+
+    import jax
+
+    from ductjax.base import cache
+    from ductjax.engine import autodiff as AD
+    from ductjax.engine import programs
+
+    assert cache.active()
+    cfg = _tiny()
+    c, names = cfg.tuning.controller, (cfg.tuning.metric, "effort")
+    cp = AD.controller_params(cfg, c, cfg.gains_of(c))
+    batch = AD.Batch.of(cfg, c, T.train_indices(cfg), size=T.TRAIN_PIECE)
+    ct = np.linspace(0.5, 1.5, 2 * batch.n).reshape(2, batch.n)
+
+    def passes():
+        AD.compile_ahead([], [(cp, batch, names)])
+        pb = AD.batch_pullback(cp, batch, names)
+        return pb.values, *pb(ct)
+
+    def forget() -> None:  # ductjax's programs, and JAX's traces
+        monkeypatch.setattr(programs, "_PROGRAMS", {})
+        jax.clear_caches()
+
+    # Which ductjax modules are loaded is part of a key, and an earlier test here may have
+    # compiled these programs with fewer loaded: the passes run once to load what they
+    # import, then once forgotten, to find or put their keys in the store in this state.
+    passes()
+    forget()
+    values, g, p = passes()
+    forget()
+    jax.config.update("jax_log_compiles", True)
+    try:
+        with caplog.at_level(logging.WARNING, logger="jax"):
+            values_2, g_2, p_2 = passes()
+            jax.jit(lambda x: x + 1)(1.0)  # the log is read: a trace shows in it
+    finally:
+        jax.config.update("jax_log_compiles", False)
+    traced = [r.getMessage() for r in caplog.records if "Finished tracing" in r.getMessage()]
+    assert any("<lambda>" in t for t in traced), traced
+    assert not [t for t in traced if "_pull" in t or "_values_and_pullback" in t], traced
+    assert values.tobytes() == values_2.tobytes() and g.tobytes() == g_2.tobytes()
+    assert sorted(p) == sorted(p_2) and all(p[k].tobytes() == p_2[k].tobytes() for k in p)
+
+
 def _exact_bootstrap_quantiles(x, qs):
     """Quantiles of the exact bootstrap distribution of the mean of a small sample: all n^n
     equally likely resamples, enumerated."""

@@ -202,19 +202,41 @@ def _value_and_grads(
     return value, values, status, g_bar, p_bar
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "grid", "names"))
-def _values_and_pullback(cparams, plants, keys, route, sensor, *, controller, grid, names):
+def _pulled(cparams, plants, keys, route, sensor, controller, grid, names):
+    """``jax.vjp`` of the metrics w.r.t. (gains, plants): (values, pullback, status)."""
+
     def f(g, p):
         cp = dataclasses.replace(cparams, gains=g)
         return _metrics(cp, p, keys, route, sensor, controller, grid, names, True, ())
 
-    values, pullback, status = jax.vjp(f, cparams.gains, plants, has_aux=True)
-    return values, status, pullback
+    return jax.vjp(f, cparams.gains, plants, has_aux=True)
 
 
-@jax.jit
-def _pull(pullback, cotangent):
-    return pullback(cotangent)
+@functools.partial(jax.jit, static_argnames=("controller", "grid", "names"))
+def _values_and_pullback(cparams, plants, keys, route, sensor, *, controller, grid, names):
+    # The pullback leaves the program as its residual arrays, not as the vjp function: a
+    # function's tree holds its jaxpr, which neither pickles nor prints without an address,
+    # so neither this program nor _pull would have a key without tracing
+    # (ductjax.engine.program_keys) and a warm process would trace both.
+    values, pullback, status = _pulled(
+        cparams, plants, keys, route, sensor, controller, grid, names
+    )
+    return values, status, jax.tree_util.tree_leaves(pullback)
+
+
+@functools.partial(jax.jit, static_argnames=("controller", "grid", "names"), keep_unused=True)
+def _pull(cparams, plants, keys, route, sensor, residuals, cotangent, *, controller, grid, names):
+    # The vjp's tree, from an abstract trace of the same function (nothing of it is staged
+    # into this program), filled with the residuals _values_and_pullback computed. The
+    # rollout's inputs are only read for their shapes; they are kept as unused parameters
+    # (keep_unused), because an executable loaded from the store is called with the
+    # arguments it was compiled for, and the one jit compiles without them does not load.
+    tree = jax.tree_util.tree_structure(
+        jax.eval_shape(
+            lambda *a: _pulled(*a, controller, grid, names)[1], cparams, plants, keys, route, sensor
+        )
+    )
+    return jax.tree_util.tree_unflatten(tree, residuals)(cotangent)
 
 
 def _rollout_args(
@@ -296,13 +318,25 @@ def compile_ahead(
     requests = [_call(*c) for c in calls]
     for cparams, batch, names in pullbacks:
         args, statics = _rollout_args(cparams, batch, names)
-        values, _, vjp = _values_and_pullback.eval_shape(*args, **statics)
+        # the residuals' shapes: from the forward program where this process or the store
+        # has it, without tracing; else from an abstract trace
+        out = programs.output_shapes(_values_and_pullback, "values-pullback", args, static=statics)
+        values, _, residuals = out or _values_and_pullback.eval_shape(*args, **statics)
         cotangent = jax.ShapeDtypeStruct((values.shape[0], len(batch.keys)), values.dtype)
         requests += [
             (_values_and_pullback, "values-pullback", args, statics),
-            (_pull, "pullback", (vjp, cotangent), {}),
+            (_pull, "pullback", (*args, _abstract(residuals), cotangent), statics),
         ]
     programs.compile_ahead(requests)
+
+
+def _abstract(tree: Any) -> Any:
+    """``tree`` with each leaf as a ``jax.ShapeDtypeStruct`` of its shape, dtype and weak type
+    only (no device: the program is placed where it is compiled), the signature the real
+    arrays will have."""
+    return jax.tree_util.tree_map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=bool(x.weak_type)), tree
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -314,7 +348,9 @@ class Pullback:
     values: np.ndarray  # [len(names), n]
     status: np.ndarray  # [n]
     batch: Batch
-    vjp: Any
+    cparams: ControllerParams
+    names: tuple[str, ...]
+    residuals: list  # the reverse pass's residual arrays, on ``device``
     device: Any
 
     def __call__(self, cotangent: Any) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -323,8 +359,9 @@ class Pullback:
         size, n = len(self.batch.keys), self.batch.n
         ct = np.zeros((self.values.shape[0], size))
         ct[:, :n] = cotangent  # the padding's metrics count for nothing
-        args = (self.vjp, jnp.asarray(ct, self.values.dtype))
-        g_bar, p_bar = programs.run(_pull, "pullback", args, static={}, device=self.device)
+        args, statics = _rollout_args(self.cparams, self.batch, self.names)
+        args = (*args, self.residuals, jnp.asarray(ct, self.values.dtype))
+        g_bar, p_bar = programs.run(_pull, "pullback", args, static=statics, device=self.device)
         grads = {k: np.asarray(getattr(p_bar, k))[:n] for k in self.batch.draws}
         return gains_array(g_bar), grads
 
@@ -337,11 +374,13 @@ def batch_pullback(cparams: ControllerParams, batch: Batch, names: tuple[str, ..
     require_x64()
     args, statics = _rollout_args(cparams, batch, names)
     device = programs.current_device()
-    values, status, vjp = programs.run(
+    values, status, residuals = programs.run(
         _values_and_pullback, "values-pullback", args, static=statics, device=device
     )
     n = batch.n
-    return Pullback(np.asarray(values)[:, :n], np.asarray(status)[:n], batch, vjp, device)
+    return Pullback(
+        np.asarray(values)[:, :n], np.asarray(status)[:n], batch, cparams, names, residuals, device
+    )
 
 
 def chunk_ranges(n: int, size: int) -> list[tuple[int, int]]:

@@ -195,7 +195,7 @@ def _name(obj: Any, *, static: bool, kind: str) -> str:
 def _class_body(cls: type) -> str:
     """A ductjax class's own attributes and methods, as they are now (a method patched in
     from a user's code makes the key opaque). A private class's data is its run-time state
-    (``programs._CacheHits.count``): described by its type only."""
+    (``programs._CacheHits``' counts): described by its type only."""
     skip = ("__dict__", "__weakref__", "__doc__", "__module__", "__annotations__")
     items = sorted((k, v) for k, v in vars(cls).items() if k not in skip)
     private = cls.__name__.startswith("_")

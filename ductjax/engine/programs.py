@@ -28,7 +28,15 @@ import numpy as np
 
 from ductjax.base.progress import compiling
 
-__all__ = ["executable", "executables", "run", "compile_ahead", "current_device", "PROGRAMS_MAX"]
+__all__ = [
+    "executable",
+    "executables",
+    "run",
+    "compile_ahead",
+    "current_device",
+    "output_shapes",
+    "PROGRAMS_MAX",
+]
 
 #: Programs kept in this process (least recently used dropped first). The gradient commands
 #: cycle through a few per controller (forward, reverse, pieces), so well over 16; a dropped
@@ -63,15 +71,22 @@ def _load_for(data: bytes, in_tree: Any, out_tree: Any, device: Any) -> Any:
 
 class _CacheHits:
     """Counts JAX persistent-cache hits (``jax.monitoring`` events), from the first compile
-    on (registered then, not on import)."""
+    on (registered then, not on import), per thread: JAX reports a hit in the thread that
+    compiles, and :func:`compile_ahead` compiles in several at once, so a process-wide count
+    would take another thread's hit for this one's (and its program, compiled here, would
+    not be kept in the executable store)."""
 
-    count = 0
     listening = False
+    _here = threading.local()
 
     @classmethod
     def listen(cls, event: str, **_: Any) -> None:
         if event == "/jax/compilation_cache/cache_hits":
-            cls.count += 1
+            cls._here.count = cls.in_this_thread() + 1
+
+    @classmethod
+    def in_this_thread(cls) -> int:
+        return getattr(cls._here, "count", 0)
 
     @classmethod
     def start(cls) -> None:
@@ -150,7 +165,7 @@ def _lower_first(
         from ductjax.engine.program_keys import key_without_tracing
 
         key = key_without_tracing(jitted, tag, args, static=static)
-        pointer = None if key is None else f"ductjax-{tag}-untraced-{key}.bin"
+        pointer = None if key is None else _pointer_name(tag, key)
     if pointer is not None and _from_pointer(prog, pointer):
         return None
     _CacheHits.start()
@@ -163,6 +178,11 @@ def _lower_first(
     prog.data = data
     _save_pointer(prog, pointer, name)
     return None
+
+
+def _pointer_name(tag: str, key: str) -> str:
+    """The store's name for the pointer of a program's key without tracing."""
+    return f"ductjax-{tag}-untraced-{key}.bin"
 
 
 def _from_pointer(prog: _Program, pointer: str) -> bool:
@@ -205,9 +225,9 @@ def _compile_lowered(prog: _Program, lowered: Any, name: str, pointer: str | Non
 
     from ductjax.base import cache
 
-    hits = _CacheHits.count
+    hits = _CacheHits.in_this_thread()
     first = lowered.compile()
-    if _CacheHits.count != hits:  # JAX's cache loaded it: not serialisable here
+    if _CacheHits.in_this_thread() != hits:  # JAX's cache loaded it: not serialisable here
         prog.loadable = False
         return first
     try:
@@ -252,6 +272,29 @@ def executable(jitted: Any, tag: str, args: tuple, *, static: dict, device: Any)
             exe = jitted.lower(*_placed(args, device), **static).compile()
         prog.per_device[device.id] = exe
         return exe
+
+
+def output_shapes(jitted: Any, tag: str, args: tuple, *, static: dict) -> Any | None:
+    """The outputs of ``jitted(*args, **static)`` as ``jax.ShapeDtypeStruct`` values, where the
+    program is compiled in this process or found in the executable store without tracing
+    (then it is loaded onto the current device, as its first call would); else None, and
+    nothing is traced or compiled."""
+    prog = _program(_signature(jitted, args, static))
+    if prog.trees is None:
+        from ductjax.base import cache
+
+        if not cache.active():
+            return None
+        from ductjax.engine.program_keys import key_without_tracing
+
+        key = key_without_tracing(jitted, tag, args, static=static)
+        with prog.lock:
+            found = prog.trees is not None or (
+                key is not None and _from_pointer(prog, _pointer_name(tag, key))
+            )
+        if not found:
+            return None
+    return executable(jitted, tag, args, static=static, device=current_device()).out_info
 
 
 def executables(jitted: Any, tag: str, args: tuple, *, static: dict, devices: Sequence) -> list:
