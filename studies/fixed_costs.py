@@ -35,7 +35,7 @@ PIECES = [
     ("HDF5: chunks, nominal, traces", "ductjax.store.partial", "PartialStore.save_traces"),
     ("HDF5: load the chunks", "ductjax.store.partial", "PartialStore.load_metrics"),
     ("summary (bootstrap)", "ductjax.analysis.study", "summarize_metrics"),
-    ("verdicts", "ductjax.analysis.study", "verdict_groups"),
+    ("verdicts", "ductjax.engine.verdicts", "verdict_groups"),
     ("HDF5: the results file", "ductjax.store.partial", "PartialStore.assemble"),
     ("summary text (open, format)", "ductjax.commands.run", "format_summary"),
     ("summary text (open, format)", "ductjax.store", "open_results"),

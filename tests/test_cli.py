@@ -363,6 +363,49 @@ def test_info_and_init_import_no_jax_nor_matplotlib(committed, tmp_path):
     assert _probe("init", str(tmp_path / "s.toml")) == "HEAVY  CODE 0"
 
 
+def test_verify_imports_no_jax_nor_matplotlib(committed, tmp_path):
+    """verify reads the metrics (and, for formulas, the stored robustness) and computes the
+    verdicts with NumPy and scipy alone; the file is left as it was (its verdicts are current)."""
+    for study, rel in (
+        ("studies/paper_mc.toml", PAPER_MC),
+        ("studies/duct_requirements.toml", "results/duct_requirements/duct_requirements.h5"),
+    ):
+        copy = tmp_path / Path(rel).name
+        copy.write_bytes(committed(rel).read_bytes())
+        assert _probe("verify", str(ROOT / study), str(copy), "-q") == "HEAVY scipy CODE 0"
+        assert copy.read_bytes() == committed(rel).read_bytes()
+
+
+_EXTERNAL_VERIFY = """
+import sys
+from ductjax.commands import main
+code = main(["verify", sys.argv[1], sys.argv[2], "-q", "--set", "requirements.pos_max=0.05"])
+import jax
+print("CODE", code, "X64", jax.config.jax_enable_x64, "CACHE", jax.config.jax_compilation_cache_dir)
+"""
+
+
+def test_verify_sets_up_jax_when_a_users_controller_imports_it(tmp_path):
+    """A "module:attribute" controller is checked by tracing it, which imports JAX: the
+    command's JAX setup (float64, the compilation cache) runs right after that import."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_"))}
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            _EXTERNAL_VERIFY,
+            str(ROOT / "studies/three_controllers.toml"),
+            str(tmp_path / "absent.h5"),
+        ],
+        env=env | {"PYTHONPATH": str(ROOT), "DUCTJAX_CACHE_DIR": str(tmp_path / "cache")},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert "absent.h5" in r.stderr  # the one-line error of a missing file: exit status 2
+    assert r.stdout.split()[-6:] == ["CODE", "2", "X64", "True", "CACHE", str(tmp_path / "cache")]
+
+
 def test_tab_completion_with_argcomplete(tmp_path):
     """With the completion extra, the shell's tab completes commands and a command's flags
     (argcomplete's protocol: the line in COMP_LINE, the words written to a file)."""

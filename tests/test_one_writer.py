@@ -161,7 +161,7 @@ def test_a_rewrite_leaves_the_file_no_larger_than_a_fresh_write(finished, copy, 
         ("worst-case", "ductjax.analysis.worstcase", "run_worst_case", []),
         ("margin", "ductjax.analysis.margin", "run_margins", []),
         ("rare", "ductjax.analysis.rare", "run_rare", []),
-        ("verify", "ductjax.analysis.study", "verdict_groups", []),
+        ("verify", "ductjax.engine.verdicts", "verdict_groups", []),
         ("sensitivity", "ductjax.analysis.sensitivity", "compile_ahead", []),
         ("tune", "ductjax.analysis.tuning", "tune", []),
         ("gsa", "ductjax.analysis.gsa", "run_gsa", ["--n-base", "2"]),
@@ -192,14 +192,14 @@ def test_every_analysis_command_computes_under_the_writer_lock(
 # verify, held in its computation until a line comes on stdin
 _HELD_VERIFY = """
 import sys
-from ductjax.analysis import study
+from ductjax.engine import verdicts
 from ductjax.commands import main
-real = study.verdict_groups
+real = verdicts.verdict_groups
 def held(*args, **kw):
     print("computing", flush=True)
     sys.stdin.readline()
     return real(*args, **kw)
-study.verdict_groups = held
+verdicts.verdict_groups = held
 sys.exit(main(["verify", sys.argv[1], sys.argv[2], "-q"]))
 """
 

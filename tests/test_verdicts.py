@@ -289,7 +289,7 @@ def test_requirements_table_round_trips_and_leaves_other_studies_alone():
     # the limits do not change what the samples are: a study resumes across an edit of them
     assert cfg.fingerprint() == base.fingerprint()
     # and a study without them writes no /requirements group
-    from ductjax.analysis.study import verdict_groups
+    from ductjax.engine.verdicts import verdict_groups
 
     m = {c: _metrics([0.1], [0.1], [0]) for c in base.study.controllers}
     assert verdict_groups(base, m) == {}

@@ -22,7 +22,7 @@ import numpy as np
 from ductjax import store
 from ductjax.base.jaxsetup import require_x64, usable_cores
 from ductjax.base.progress import Progress
-from ductjax.engine import budget, distributed
+from ductjax.engine import budget, distributed, verdicts
 from ductjax.engine import montecarlo as mc
 from ductjax.model import metrics as M
 from ductjax.model.config import StudyConfig, StudyError, load_study
@@ -33,7 +33,6 @@ __all__ = [
     "run_study",
     "summarize_metrics",
     "todo_ranges",
-    "verdict_groups",
     "stop_check",
     "study_draws",
 ]
@@ -446,7 +445,7 @@ def _run_study(
         plain = {c: {k: ms[k] for k in M.names() if k in ms} for c, ms in metrics.items()}
         keep, dropped = _carried(config, out, samples, plain)
     summary, paired = summarize_metrics(config, metrics)
-    groups = verdict_groups(config, metrics)
+    groups = verdicts.verdict_groups(config, metrics)
     if "requirements" in groups:  # each formula's worst sample, for the report to draw
         from ductjax.engine.violations import add_worst
 
@@ -563,27 +562,6 @@ def stop_check(
         decided &= state != "undecided"
         parts.append(f"{c} p_fail {k}/{n}, upper bound {ub:.4g}, lower {lo:.4g}: {state}")
     return decided, (f"{crit.name} p_fail against {crit.target:g}: " + "; ".join(parts))
-
-
-def verdict_groups(
-    config: StudyConfig, metrics: Mapping[str, Mapping[str, np.ndarray]]
-) -> dict[str, dict]:
-    """{"requirements": tree} of the study's [requirements] (docs/results-format.md), or {}
-    for a study without them; ``run`` and ``verify`` both write exactly this."""
-    req = config.requirements
-    if not req.names:
-        return {}
-    from ductjax.engine.verdicts import requirements_tree
-
-    tree = requirements_tree(
-        metrics,
-        config.controller_names,
-        req.limits,
-        confidence=req.confidence,
-        eps=req.target_p_fail,
-        formulas=req.formulas,
-    )
-    return {"requirements": tree}
 
 
 def _last_chunk(gaps: list[tuple[int, int]], chunk: int) -> tuple[int, int] | None:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 import warnings
 
-import jax
+from ductjax.base.lazyjax import jax
 
 __all__ = ["PrecisionError", "configure", "device_count", "require_x64"]
 

@@ -46,6 +46,11 @@ COMMANDS: dict[str, str] = {
 #: cache, and their modules import neither JAX nor matplotlib.
 LIGHT = frozenset({"init", "info"})
 
+#: The commands that read a results file and compute with NumPy and scipy alone: JAX is set up
+#: only if something imports it (a study's "module:attribute" controller is checked by tracing
+#: it), right after its import (ductjax.base.lazyjax)
+READERS = frozenset({"verify"})
+
 
 def _module(name: str):
     return importlib.import_module(f"ductjax.commands.{_commands()[name]}")
@@ -156,7 +161,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if argv is None:  # this process runs the command: Ctrl-C always ends it with 130
         _interrupt.guard(_interrupted_message(args.command))
-    if args.command not in LIGHT:
+    if args.command in READERS:
+        from ductjax.base import lazyjax
+
+        lazyjax.when_imported(_set_up_jax)
+    elif args.command not in LIGHT:
         _set_up_jax()
     if getattr(args, "set", None):  # the study file with its --set changes (ductjax.model.config)
         from ductjax.model.config import StudyPath

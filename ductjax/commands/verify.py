@@ -29,7 +29,7 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict, b
             without the metrics.
     """
     from ductjax import store
-    from ductjax.analysis.study import verdict_groups
+    from ductjax.engine import verdicts
 
     if not config.requirements.names:
         raise StudyError(f"{study_arg}: has no [requirements] table to verify")
@@ -53,7 +53,7 @@ def verify(config: Any, out: Path | None, study_arg: str) -> tuple[Path, dict, b
                     f"formula the study file gives (it is computed while simulating); run "
                     f"`ductjax run {study_arg} --overwrite`"
                 )
-        tree = verdict_groups(config, metrics)["requirements"]
+        tree = verdicts.verdict_groups(config, metrics)["requirements"]
         if formulas:  # the worst samples' trajectories, simulated by run: kept as they are
             from ductjax.engine.violations import carry_worst
 

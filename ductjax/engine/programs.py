@@ -160,12 +160,7 @@ def _lower_first(
     the program's argument and result trees; without it, the program is traced."""
     from ductjax.base import cache
 
-    pointer = None
-    if cache.active():
-        from ductjax.engine.program_keys import key_without_tracing
-
-        key = key_without_tracing(jitted, tag, args, static=static)
-        pointer = None if key is None else _pointer_name(tag, key)
+    pointer = _pointer(jitted, tag, args, static)
     if pointer is not None and _from_pointer(prog, pointer):
         return None
     _CacheHits.start()
@@ -180,9 +175,18 @@ def _lower_first(
     return None
 
 
-def _pointer_name(tag: str, key: str) -> str:
-    """The store's name for the pointer of a program's key without tracing."""
-    return f"ductjax-{tag}-untraced-{key}.bin"
+def _pointer(jitted: Any, tag: str, args: tuple, static: dict) -> str | None:
+    """The store's name for the pointer of the program's key without tracing; None when the
+    store is off or the program has no such key (a user's code among what it is a function
+    of)."""
+    from ductjax.base import cache
+
+    if not cache.active():
+        return None
+    from ductjax.engine.program_keys import key_without_tracing
+
+    key = key_without_tracing(jitted, tag, args, static=static)
+    return None if key is None else f"ductjax-{tag}-untraced-{key}.bin"
 
 
 def _from_pointer(prog: _Program, pointer: str) -> bool:
@@ -281,17 +285,9 @@ def output_shapes(jitted: Any, tag: str, args: tuple, *, static: dict) -> Any | 
     nothing is traced or compiled."""
     prog = _program(_signature(jitted, args, static))
     if prog.trees is None:
-        from ductjax.base import cache
-
-        if not cache.active():
-            return None
-        from ductjax.engine.program_keys import key_without_tracing
-
-        key = key_without_tracing(jitted, tag, args, static=static)
+        pointer = _pointer(jitted, tag, args, static)
         with prog.lock:
-            found = prog.trees is not None or (
-                key is not None and _from_pointer(prog, _pointer_name(tag, key))
-            )
+            found = prog.trees is not None or (pointer is not None and _from_pointer(prog, pointer))
         if not found:
             return None
     return executable(jitted, tag, args, static=static, device=current_device()).out_info

@@ -13,12 +13,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ductjax.model.metrics import STATUS_OK
 from ductjax.model.signals import RHO_PREFIX
+
+if TYPE_CHECKING:
+    from ductjax.model.config import StudyConfig
 
 try:  # the Boost ufuncs scipy.stats's beta.ppf and binom.cdf call (see _beta_ppf)
     from scipy.special._ufuncs import _beta_ppf as _boost_beta_ppf
@@ -39,6 +42,7 @@ __all__ = [
     "n_more",
     "mcnemar_exact",
     "requirement_verdict",
+    "verdict_groups",
     "requirements_tree",
     "exceedance_curves",
     "format_verdicts",
@@ -437,3 +441,22 @@ def format_verdicts(requirements: Mapping[str, Any]) -> str:
                 f"{int(a['n_only_controller_fails'])}, p = {a['mcnemar_p']:.3g}"
             )
     return "\n".join(lines)
+
+
+def verdict_groups(
+    config: StudyConfig, metrics: Mapping[str, Mapping[str, np.ndarray]]
+) -> dict[str, dict]:
+    """{"requirements": tree} of the study's [requirements] (docs/results-format.md), or {}
+    for a study without them; ``run`` and ``verify`` both write exactly this."""
+    req = config.requirements
+    if not req.names:
+        return {}
+    tree = requirements_tree(
+        metrics,
+        config.controller_names,
+        req.limits,
+        confidence=req.confidence,
+        eps=req.target_p_fail,
+        formulas=req.formulas,
+    )
+    return {"requirements": tree}

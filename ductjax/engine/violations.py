@@ -36,10 +36,9 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from ductjax.base.lazyjax import jax, jnp
 from ductjax.model import stl
 
 __all__ = [

@@ -893,6 +893,8 @@ def _check_signatures(config: StudyConfig, ctrls: tuple[Controller, ...]) -> Non
     is one line before anything runs or is written. The built-ins are checked by the tests.
     The parameters are abstract (the shapes and the study dtype of ``controller_params``'s):
     the trace sees tracers either way, and no array is made."""
+    if not any(map(is_external, config.study.controllers)):
+        return  # JAX is not imported for the built-ins (ductjax.base.lazyjax)
     import jax
     import numpy as np
 

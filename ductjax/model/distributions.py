@@ -15,11 +15,10 @@ import dataclasses
 import math
 from typing import Any, ClassVar
 
-import jax
-import jax.numpy as jnp
-import jax.scipy.special
 import numpy as np
 
+from ductjax.base import lazyjax
+from ductjax.base.lazyjax import jax, jnp, jsp_special
 from ductjax.model.params import satisfies
 
 __all__ = [
@@ -38,8 +37,8 @@ DISTRIBUTIONS: dict[str, type[Distribution]] = {}
 def _ops(x: Any) -> tuple[Any, Any]:
     """(array module, special functions) for ``x``: jax's for a JAX array or tracer, NumPy's
     and scipy's otherwise, so that the Sobol draws stay NumPy computations."""
-    if isinstance(x, jax.Array):
-        return jnp, jax.scipy.special
+    if lazyjax.imported() and isinstance(x, jax.Array):  # no JAX array before JAX
+        return jnp, jsp_special
     from scipy import special
 
     return np, special

@@ -9,8 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-import jax
-
+from ductjax.base.lazyjax import jax
 from ductjax.model.params import PlantParams
 
 __all__ = ["brush_force", "disturbance_sequence"]

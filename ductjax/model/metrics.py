@@ -31,9 +31,10 @@ import zlib
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any, NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
+
+from ductjax.base import lazyjax
+from ductjax.base.lazyjax import jax, jnp
 
 __all__ = [
     "METRICS",
@@ -352,13 +353,17 @@ class Accumulator(_Record):
     """The running state of each metric over the control steps, name -> its state."""
 
 
-for _cls in (Metrics, Accumulator):
-    jax.tree_util.register_pytree_with_keys(
-        _cls,
-        lambda r: (tuple(zip(map(jax.tree_util.GetAttrKey, r._fields), r._values)), r._fields),
-        lambda fields, values, _cls=_cls: _cls(dict(zip(fields, values))),
-        flatten_func=lambda r: (r._values, r._fields),
-    )
+def _register_records() -> None:
+    for cls in (Metrics, Accumulator):
+        jax.tree_util.register_pytree_with_keys(
+            cls,
+            lambda r: (tuple(zip(map(jax.tree_util.GetAttrKey, r._fields), r._values)), r._fields),
+            lambda fields, values, cls=cls: cls(dict(zip(fields, values))),
+            flatten_func=lambda r: (r._values, r._fields),
+        )
+
+
+lazyjax.when_imported(_register_records)
 
 
 def safe_sqrt(x: Any) -> Any:

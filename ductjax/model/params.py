@@ -22,8 +22,8 @@ from collections.abc import Mapping
 from types import MappingProxyType
 from typing import Any, Literal
 
-import jax
-import jax.numpy as jnp
+from ductjax.base import lazyjax
+from ductjax.base.lazyjax import jax, jnp
 
 __all__ = [
     "PlantParams",
@@ -102,7 +102,7 @@ def _pytree(cls: type) -> type:
     (``param(..., static=True)``), which go to the tree structure."""
     cls = dataclasses.dataclass(frozen=True)(cls)
     fields = dataclasses.fields(cls)
-    return jax.tree_util.register_dataclass(
+    return lazyjax.register_dataclass(
         cls,
         data_fields=[f.name for f in fields if not is_static(f)],
         meta_fields=[f.name for f in fields if is_static(f)],
@@ -264,7 +264,7 @@ def units() -> dict[str, str]:
     return {p.name: p.unit for p in PARAMETERS.values()}
 
 
-@jax.tree_util.register_pytree_node_class
+@lazyjax.register_pytree_node_class
 class GainSet:
     """One controller's gains: an ordered name -> value table that is a pytree.
 

@@ -36,9 +36,7 @@ from __future__ import annotations
 import math
 from typing import Any, NamedTuple
 
-import jax
-import jax.numpy as jnp
-
+from ductjax.base.lazyjax import jax, jnp
 from ductjax.model import trig
 from ductjax.model.params import PlantParams
 

@@ -23,9 +23,10 @@ import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
+
+from ductjax.base import lazyjax
+from ductjax.base.lazyjax import jax, jnp
 
 __all__ = [
     "RefSample",
@@ -98,7 +99,7 @@ def _pytree(cls: type | None = None, *, meta: tuple[str, ...] = ()) -> Any:
     def wrap(cls: type) -> type:
         cls = dataclasses.dataclass(frozen=True)(cls)
         names = [f.name for f in dataclasses.fields(cls)]
-        return jax.tree_util.register_dataclass(
+        return lazyjax.register_dataclass(
             cls, data_fields=[n for n in names if n not in meta], meta_fields=list(meta)
         )
 

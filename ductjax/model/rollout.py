@@ -27,10 +27,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-import jax
-import jax.numpy as jnp
-
 from ductjax.base.jaxsetup import require_x64
+from ductjax.base.lazyjax import jax, jnp
 from ductjax.model import metrics as M
 from ductjax.model.controllers.base import Controller
 from ductjax.model.disturbance import brush_force

@@ -16,9 +16,7 @@ from __future__ import annotations
 
 from typing import Any
 
-import jax
-import jax.numpy as jnp
-
+from ductjax.base.lazyjax import jax, jnp
 from ductjax.model.params import SensorParams
 from ductjax.model.plant import PlantState
 

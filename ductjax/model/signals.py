@@ -17,8 +17,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
-import jax.numpy as jnp
-
+from ductjax.base.lazyjax import jnp
 from ductjax.model.metrics import safe_sqrt
 from ductjax.model.plant import PlantState, at_limit
 from ductjax.model.reference import DuctRoute, RefSample

@@ -26,14 +26,15 @@ O(N log w) array operations with static shifts and no Python loop over samples.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
-import jax
-import jax.numpy as jnp
 import lark
+
+from ductjax.base.lazyjax import jax, jnp
 
 __all__ = [
     "FormulaError",
@@ -394,7 +395,10 @@ class _Lattice(NamedTuple):
     max_all: Callable[[Any], Any]
 
 
-_EXACT = _Lattice(jnp.minimum, jnp.maximum, jnp.min, jnp.max)
+@functools.cache
+def _exact() -> _Lattice:
+    """The exact min and max (a function: JAX is imported at the first evaluation)."""
+    return _Lattice(jnp.minimum, jnp.maximum, jnp.min, jnp.max)
 
 
 def _smooth(temperature: float) -> _Lattice:
@@ -492,7 +496,7 @@ def _eval(node: Node, x: Mapping[str, jax.Array], first: bool, lat: _Lattice) ->
             return (lat.min_all if is_min else lat.max_all)(part)
         combine = lat.min2 if is_min else lat.max2
         width = node.hi - node.lo + 1
-        if lat is _EXACT and node.hi >= v.shape[0] - 1:
+        if lat is _exact() and node.hi >= v.shape[0] - 1:
             # The window reaches the last sample from every k: a suffix min (max) from k + lo,
             # one O(N) scan instead of the O(N log w) doubling; the same values (min and max
             # only select).
@@ -549,11 +553,11 @@ class Monitor:
 
     def rho(self, signals: Mapping[str, Any]) -> jax.Array:
         """The exact robustness at t = 0: [] (>= 0 where the formula holds)."""
-        return _eval(self.tree, self._inputs(signals), True, _EXACT)
+        return _eval(self.tree, self._inputs(signals), True, _exact())
 
     def robustness(self, signals: Mapping[str, Any]) -> jax.Array:
         """The exact robustness at every sample t_k = k dt: [N]."""
-        return _eval(self.tree, self._inputs(signals), False, _EXACT)
+        return _eval(self.tree, self._inputs(signals), False, _exact())
 
     def smooth_rho(self, signals: Mapping[str, Any], *, temperature: float) -> jax.Array:
         """A smooth surrogate of :meth:`rho` for gradient searches: every min and max

@@ -15,8 +15,7 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-import jax.numpy as jnp
-
+from ductjax.base.lazyjax import jnp
 from ductjax.model.plant import PlantState
 from ductjax.model.reference import RefSample
 

@@ -22,8 +22,8 @@ from __future__ import annotations
 
 from typing import Any
 
-import jax
-import jax.numpy as jnp
+from ductjax.base import lazyjax
+from ductjax.base.lazyjax import jax, jnp
 
 __all__ = ["sincos", "sin", "cos"]
 
@@ -62,11 +62,12 @@ def _kernel_cos(z: Any) -> Any:
     return one_minus + (((1.0 - one_minus) - half) + z * p)
 
 
-@jax.custom_jvp
 def sincos(x: Any) -> tuple[Any, Any]:
     """(sin x, cos x), elementwise, same shape and dtype as x [rad].
 
-    A non-finite x gives NaN for both, as ``jnp.sin`` does.
+    A non-finite x gives NaN for both, as ``jnp.sin`` does. Once JAX is imported, the
+    module's ``sincos`` is this function as a ``jax.custom_jvp`` with the derivative
+    (cos x, -sin x) (:func:`_with_derivative`); read it as ``trig.sincos``.
     """
     if jnp.result_type(x) != jnp.float64:
         return jnp.sin(x), jnp.cos(x)
@@ -82,11 +83,22 @@ def sincos(x: Any) -> tuple[Any, Any]:
     return sin_x, cos_x
 
 
-@sincos.defjvp
 def _sincos_jvp(primals: tuple, tangents: tuple) -> tuple:
     (x,), (dx,) = primals, tangents
     s, c = sincos(x)
     return (s, c), (c * dx, -s * dx)
+
+
+def _with_derivative() -> None:
+    # jax.custom_jvp is made when JAX is imported, not at this module's import: the model
+    # imports JAX when it first computes (ductjax.base.lazyjax)
+    global sincos
+    rule = jax.custom_jvp(sincos)
+    rule.defjvp(_sincos_jvp)
+    sincos = rule
+
+
+lazyjax.when_imported(_with_derivative)
 
 
 def sin(x: Any) -> Any:

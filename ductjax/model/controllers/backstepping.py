@@ -16,8 +16,7 @@ from __future__ import annotations
 
 from typing import Any
 
-import jax.numpy as jnp
-
+from ductjax.base.lazyjax import jnp
 from ductjax.model.controllers.base import ControlInfo, Controller
 from ductjax.model.params import ControllerParams, Gains, GainSet, PlantParams
 from ductjax.model.plant import PlantState, resistance

@@ -15,8 +15,7 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-import jax.numpy as jnp
-
+from ductjax.base.lazyjax import jnp
 from ductjax.model.controllers.backstepping import backstepping, backstepping_input, computed_torque
 from ductjax.model.controllers.base import Controller
 from ductjax.model.params import ControllerParams, Gains, GainSet

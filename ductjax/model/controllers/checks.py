@@ -22,9 +22,7 @@ import types
 from pathlib import Path
 from typing import Any
 
-import jax
-import jax.numpy as jnp
-
+from ductjax.base.lazyjax import jax, jnp
 from ductjax.model.controllers.base import Controller
 from ductjax.model.params import ControllerParams
 from ductjax.model.plant import PlantState
