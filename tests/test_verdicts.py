@@ -468,7 +468,8 @@ def test_verify_refuses_bad_input_with_one_line(ran, capsys, monkeypatch):
     assert "no [requirements]" in capsys.readouterr().err
     (d / "other.toml").write_text(STUDY.replace("n_samples = 16", "n_samples = 17"))
     assert main(["verify", "other.toml", "v.h5"]) == 2
-    assert "different study" in capsys.readouterr().err
+    err = capsys.readouterr().err  # verify takes no --out nor --overwrite: none is offered
+    assert "different study" in err and "--o" not in err
     assert main(["verify", "v.toml", "missing.h5"]) == 2
     assert "missing.h5" in capsys.readouterr().err
     assert out.read_bytes() == stamp

@@ -52,8 +52,9 @@ _pending: list[Callable[[], Any]] = []
 
 
 def imported() -> bool:
-    """Whether ``import jax`` has run in this process (or is running)."""
-    return "jax" in sys.modules
+    """Whether ``import jax`` has run in this process (or is running); not where
+    ``sys.modules["jax"]`` is None, which blocks the import."""
+    return sys.modules.get("jax") is not None
 
 
 def when_imported(action: Callable[[], Any]) -> None:
@@ -84,15 +85,17 @@ def register_pytree_node_class(cls: type) -> type:
 
 
 class _AfterJaxImport(importlib.abc.MetaPathFinder):
-    """Finds ``jax`` as the other finders do, and runs the pending actions once its module has
-    been executed (inside its import, so nothing can use JAX before them)."""
+    """Finds ``jax`` as the other finders do, with its loader made to run the pending actions
+    once the module has been executed (inside its import, so nothing can use JAX before them).
+
+    It stays on ``sys.meta_path`` until then: a spec looked up and not used (a library's
+    ``importlib.util.find_spec("jax")``, to see whether JAX is installed) is not the import."""
 
     def find_spec(self, name: str, path: Any = None, target: Any = None) -> Any:
         if name != "jax":
             return None
-        sys.meta_path.remove(self)
         for finder in sys.meta_path:
-            find = getattr(finder, "find_spec", None)
+            find = None if finder is self else getattr(finder, "find_spec", None)
             spec = find(name, path, target) if find is not None else None
             if spec is not None:
                 break
@@ -105,11 +108,24 @@ class _AfterJaxImport(importlib.abc.MetaPathFinder):
 
         def exec_module(module: types.ModuleType) -> None:
             execute(module)
-            while _pending:
-                _pending.pop(0)()
+            if self in sys.meta_path:
+                sys.meta_path.remove(self)
+            _run_pending()
 
         loader.exec_module = exec_module
         return spec
+
+
+def _run_pending() -> None:
+    """Run every pending action, in order; the first error is raised after all have run."""
+    error = None
+    while _pending:
+        try:
+            _pending.pop(0)()
+        except Exception as exc:  # noqa: BLE001 - the others still run; raised below
+            error = error or exc
+    if error is not None:
+        raise error
 
 
 _HOOK = _AfterJaxImport()

@@ -27,6 +27,7 @@ after the motor saturation clip (so tau_peak <= tau_max):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import zlib
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any, NamedTuple
@@ -353,8 +354,8 @@ class Accumulator(_Record):
     """The running state of each metric over the control steps, name -> its state."""
 
 
-def _register_records() -> None:
-    for cls in (Metrics, Accumulator):
+def _register_records(classes: tuple[type, ...]) -> None:
+    for cls in classes:
         jax.tree_util.register_pytree_with_keys(
             cls,
             lambda r: (tuple(zip(map(jax.tree_util.GetAttrKey, r._fields), r._values)), r._fields),
@@ -363,7 +364,7 @@ def _register_records() -> None:
         )
 
 
-lazyjax.when_imported(_register_records)
+lazyjax.when_imported(functools.partial(_register_records, (Metrics, Accumulator)))
 
 
 def safe_sqrt(x: Any) -> Any:

@@ -289,6 +289,8 @@ class GainSet:
         return self._values.items()
 
     def __getattr__(self, name: str) -> Any:
+        if name == "_values" or (name.startswith("__") and name.endswith("__")):
+            raise AttributeError(name)  # before __init__ (copy, pickle): not a gain
         try:
             return self._values[name]
         except KeyError:
@@ -313,6 +315,9 @@ class GainSet:
         return isinstance(other, GainSet) and self._values == other._values
 
     __hash__ = None  # type: ignore[assignment]  # holds arrays
+
+    def __reduce__(self) -> tuple:
+        return (GainSet, (self._values,))
 
     def replace(self, values: Any) -> GainSet:
         """The same names with new ``values`` (a sequence in :attr:`names` order)."""

@@ -93,6 +93,8 @@ def _with_derivative() -> None:
     # jax.custom_jvp is made when JAX is imported, not at this module's import: the model
     # imports JAX when it first computes (ductjax.base.lazyjax)
     global sincos
+    if isinstance(sincos, jax.custom_jvp):  # made already (this module reloaded)
+        return
     rule = jax.custom_jvp(sincos)
     rule.defjvp(_sincos_jvp)
     sincos = rule

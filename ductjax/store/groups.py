@@ -185,6 +185,7 @@ def target_file(
     study_arg: str,
     *,
     overwrite: bool = False,
+    need_file: bool = False,
 ) -> Path:
     """The results file a command that adds its group writes to (sensitivity, tune, gsa,
     verify, worst-case, margin, rare), checked before anything runs: the one rule.
@@ -198,6 +199,8 @@ def target_file(
     ``overwrite``: a results file of another study is accepted, to be replaced by one of
     this study (:func:`analysis` replaces it under the lock); a folder or a file that is not
     a ductjax results file is still refused.
+    ``need_file``: the command reads the file and makes none (``verify``), so a refusal names
+    no ``--out`` nor ``--overwrite``.
 
     Raises:
         ResultsError: no results file without ``out``, a file of another study (without
@@ -208,12 +211,16 @@ def target_file(
     if existing is None and out is None:
         raise ResultsError(
             f"{path}: no results file for study {config.name!r}; run `ductjax run {study_arg}` "
-            f"first, or give --out FILE.h5 for a new file"
+            + ("first" if need_file else "first, or give --out FILE.h5 for a new file")
         )
     if existing is not None and existing.fingerprint() != config.fingerprint() and not overwrite:
         raise ResultsError(
             f"{path}: was computed from a different study (samples or model differ); "
-            f"give another --out, or --overwrite to replace it"
+            + (
+                "give the results file of this study"
+                if need_file
+                else "give another --out, or --overwrite to replace it"
+            )
         )
     return path
 
@@ -225,12 +232,14 @@ def locked_target(
     study_arg: str,
     *,
     overwrite: bool = False,
+    need_file: bool = False,
 ) -> Iterator[Path]:
     """:func:`target_file` under its writer lock, for a command that holds the lock while it
     computes: checked before the lock is taken (taking it makes the folder, which a refused
     target must not get) and again under it (another writer may have changed the file)."""
-    with writer_lock(target_file(config, out, study_arg, overwrite=overwrite)):
-        yield target_file(config, out, study_arg, overwrite=overwrite)
+    kw = {"overwrite": overwrite, "need_file": need_file}
+    with writer_lock(target_file(config, out, study_arg, **kw)):
+        yield target_file(config, out, study_arg, **kw)
 
 
 def ensure_study_file(
@@ -379,8 +388,9 @@ def analysis(
             )
         return target
 
-    check(target_file(config, out, study_arg, overwrite=overwrite))  # before the lock
-    with locked_target(config, out, study_arg, overwrite=overwrite) as target:
+    kw = {"overwrite": overwrite, "need_file": need_file}
+    check(target_file(config, out, study_arg, **kw))  # before the lock
+    with locked_target(config, out, study_arg, **kw) as target:
         if overwrite:  # another study's file: this study's in its place, before computing
             ensure_study_file(config, target, draws, replace=True)
         yield AnalysisJob(config, check(target), group, draws=draws)
