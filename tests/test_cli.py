@@ -16,6 +16,7 @@ import h5py
 import numpy as np
 import pytest
 
+import ductjax
 from ductjax import commands
 from ductjax.commands import _flags
 from ductjax.model.config import DEFAULT_UNCERTAINTY, StudyError, load_study
@@ -270,9 +271,22 @@ def test_info_says_what_the_file_holds(committed, capsys):
             s = f[f"metrics/{c}/status"][()]
             assert f"/metrics/{c}: {n} samples, {int((s == 0).sum())} ok" in out
             a = f[f"requirements/{c}/pos_max"].attrs
-            assert f"p_fail {a['p_fail']:.4f} (upper {a['p_fail_ub']:.4f})" in out
+            assert f"{a['p_fail']:.4f} [{a['p_fail_lo']:.4f}, {a['p_fail_hi']:.4f}]" in out
         assert f"created {f.attrs['created']}" in out
         assert f"jax_version {f.attrs['jax_version']}" in out
+
+
+def test_info_prints_the_verdict_table_that_run_and_verify_print(committed, capsys):
+    """One writer of the verdict table (ductjax.base.verdict_table), read here from the
+    file by h5py alone and there from the store's reader."""
+    from ductjax.engine.verdicts import format_verdicts
+
+    for rel in (PAPER_MC, "results/duct_requirements/duct_requirements.h5"):
+        path = committed(rel)
+        assert commands.main(["info", str(path)]) == 0
+        out = capsys.readouterr().out
+        table = format_verdicts(ductjax.open_results(path).requirements)
+        assert table and "\n".join("  " + x for x in table.splitlines()) in out
 
 
 def test_info_names_a_formula_requirement_by_its_formula(committed, capsys):

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ductjax.base.verdict_table import ALL, NOT_CERTIFIABLE, certification, format_verdicts
 from ductjax.model.metrics import STATUS_OK
 from ductjax.model.signals import RHO_PREFIX
 
@@ -48,9 +49,7 @@ __all__ = [
     "format_verdicts",
 ]
 
-ALL = "all"  # the requirement "fails any one of them"
 N_WORST = 10  # how many of the worst samples each verdict names
-NOT_CERTIFIABLE = -1  # n_more when the observed rate is not below target_p_fail
 
 Limits = Sequence[tuple[str, float]]
 #: ((name, formula), ...) of ``[requirements.<name>] formula``; each one's rho per sample is
@@ -375,72 +374,6 @@ def exceedance_curves(
             curves[c] = {"x": x, "p": k / max(n, 1), "lo": lo, "hi": hi}
         out[name] = curves
     return out
-
-
-def certification(attrs: Any) -> str:
-    """The verdict of one requirement's attributes in words: "certified", "not certifiable"
-    (the observed rate is not below the target) or "needs +N samples"."""
-    more = int(attrs["n_more"])
-    if attrs["certified"]:
-        return "certified"
-    return "not certifiable" if more == NOT_CERTIFIABLE else f"needs +{more} samples"
-
-
-def format_verdicts(requirements: Mapping[str, Any]) -> str:
-    """The verdict table, controller × requirement: p_fail [interval] and whether p_fail <
-    target_p_fail is certified, from the /requirements tree (as :func:`requirements_tree`
-    returns it or the store reads it back)."""
-    attrs = requirements.get("attrs", {})
-    ctrls = [str(c) for c in attrs.get("controllers", [])] or [
-        c for c in requirements if c not in ("attrs", "paired")
-    ]
-    if not ctrls:
-        return ""
-    first = requirements[ctrls[0]]
-    names = [str(r) for r in attrs.get("requirements", [])] or (
-        [r for r in first if r not in ("attrs", ALL)] + [ALL]
-    )
-    a0 = first[names[0]]["attrs"]
-    conf, eps = float(a0["confidence"]), float(a0["target_p_fail"])
-    lines = [
-        f"requirements: p_fail [{100 * conf:g}% Clopper-Pearson interval]; certified: the "
-        f"one-sided {100 * conf:g}% upper bound is below {eps:g} (with no failure that takes "
-        f"{int(a0['n_zero_fail'])} samples)"
-    ]
-
-    def label_of(r: str) -> str:
-        if r == ALL or "formula" in first[r]["attrs"]:  # a formula: its name (rho >= 0)
-            return r
-        return f"{r} <= {first[r]['attrs']['limit']:g}"
-
-    label = {r: label_of(r) for r in names}
-    cells = {}
-    for r in names:
-        for c in ctrls:
-            a = requirements[c][r]["attrs"]
-            tag = certification(a)
-            cells[r, c] = f"{a['p_fail']:.4f} [{a['p_fail_lo']:.4f}, {a['p_fail_hi']:.4f}] {tag}"
-    w0 = max(len("requirement"), *(len(v) for v in label.values())) + 2
-    w = {c: max(len(c), *(len(cells[r, c]) for r in names)) + 3 for c in ctrls}
-    lines.append(("  " + "requirement".ljust(w0) + "".join(c.ljust(w[c]) for c in ctrls)).rstrip())
-    for r in names:
-        lines.append(
-            ("  " + label[r].ljust(w0) + "".join(cells[r, c].ljust(w[c]) for c in ctrls)).rstrip()
-        )
-    paired = requirements.get("paired", {})
-    for c in [c for c in ctrls if c in paired]:
-        base = str(paired[c][names[0]]["attrs"]["baseline"])
-        lines.append(
-            f"  paired, {c} against {base} (exact McNemar on the samples where exactly one fails):"
-        )
-        for r in names:
-            a = paired[c][r]["attrs"]
-            lines.append(
-                f"    {label[r].ljust(w0)}only {base} fails: "
-                f"{int(a['n_only_baseline_fails'])}, only {c} fails: "
-                f"{int(a['n_only_controller_fails'])}, p = {a['mcnemar_p']:.3g}"
-            )
-    return "\n".join(lines)
 
 
 def verdict_groups(

@@ -28,46 +28,23 @@ def _names(v: Any) -> list[str]:
     return [_text(x) for x in v] if v is not None else []
 
 
-def _verdict(a: Any) -> str:
-    """One requirement's verdict in words (as ductjax.engine.verdicts.certification says it)."""
-    if bool(a["certified"]):
-        return "certified"
-    more = int(a["n_more"])
-    return "not certifiable" if more < 0 else f"needs +{more} samples"
+def _tree(group: Any) -> dict:
+    """An HDF5 group's attributes and subgroups as the nested dict of
+    :func:`ductjax.base.verdict_table.format_verdicts` (text as ``str``)."""
+    import h5py
 
+    def value(v: Any) -> Any:
+        if isinstance(v, bytes):
+            return v.decode()
+        if getattr(v, "dtype", None) is not None and v.dtype.kind in "OSU" and v.ndim == 1:
+            return [_text(x) for x in v]
+        return v
 
-def _verdict_lines(req: Any) -> list[str]:
-    """The verdict table of ``/requirements``: controller x requirement."""
-    ctrls = _names(req.attrs.get("controllers")) or [k for k in req if k != "paired"]
-    names = _names(req.attrs.get("requirements"))
-    if not ctrls:
-        return []
-    names = names or list(req[ctrls[0]])
-    rows = [("requirement", *ctrls)]
-    for r in names:
-        a0 = req[ctrls[0]][r].attrs
-        formula = a0.get("formula")
-        if r == "all":
-            label = r
-        elif formula:  # a formula requirement has no limit: its formula is its definition
-            label = f"{r}: {formula}"
-        else:
-            label = f"{r} <= {float(a0['limit']):g}"
-        cells = []
-        for c in ctrls:
-            a = req[c][r].attrs
-            cells.append(
-                f"p_fail {float(a['p_fail']):.4f} (upper {float(a['p_fail_ub']):.4f}) {_verdict(a)}"
-            )
-        rows.append((label, *cells))
-    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
-    a = req[ctrls[0]][names[0]].attrs
-    head = (
-        f"verdicts (target p_fail < {float(a['target_p_fail']):g} at "
-        f"{100 * float(a['confidence']):g}% confidence):"
-    )
-    body = ["  " + "  ".join(x.ljust(w) for x, w in zip(row, widths)).rstrip() for row in rows]
-    return [head, *body]
+    out: dict = {"attrs": {k: value(v) for k, v in group.attrs.items()}}
+    for k, v in group.items():
+        if isinstance(v, h5py.Group):
+            out[k] = _tree(v)
+    return out
 
 
 def describe(path: str | Path) -> str:
@@ -114,7 +91,10 @@ def describe(path: str | Path) -> str:
                 f"{int((s == 1).sum())} non-finite, {int((s == 2).sum())} diverged{traced}"
             )
         if "requirements" in f:
-            lines += ["  " + x for x in _verdict_lines(f["requirements"])]
+            from ductjax.base.verdict_table import format_verdicts
+
+            table = format_verdicts(_tree(f["requirements"]))
+            lines += ["  " + x for x in table.splitlines()]
         prov = [f"{k} {_text(attrs[k])}" for k in _PROVENANCE if k in attrs]
         if "wall_time_s" in attrs:
             prov.append(f"wall time {float(attrs['wall_time_s']):.1f} s")
