@@ -17,12 +17,14 @@ docs/performance.md, "Fixed costs of run".
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import subprocess
 import sys
 import tempfile
 import time
+import types
 from pathlib import Path
 
 #: (phase, module, attribute path) of each timed piece, in the order of a run.
@@ -41,6 +43,32 @@ PIECES = [
     ("summary text (open, format)", "ductjax.store", "open_results"),
     ("report", "ductjax.figures.report", "write_report"),
 ]
+
+
+class _Timed:
+    """A ductjax function with its calls timed into ``times[phase]`` ([wall, cpu] s).
+
+    An object with the function as its ``__wrapped__`` and its own state private, not a
+    closure: the executable store's key without tracing describes it by the function it wraps
+    (ductjax.engine.program_keys), so the programs keep a key and a warm run loads them
+    without tracing, as a plain ``ductjax run`` does. (A closure of this script in a ductjax
+    module would leave every program without a key, and each run would trace them all.)"""
+
+    def __init__(self, phase: str, fn, times: dict) -> None:
+        functools.update_wrapper(self, fn)
+        self._phase, self._fn, self._times = phase, fn, times
+
+    def __call__(self, *a, **k):
+        t0, c0 = time.perf_counter(), time.process_time()
+        try:
+            return self._fn(*a, **k)
+        finally:
+            w = self._times.setdefault(self._phase, [0.0, 0.0])
+            w[0] += time.perf_counter() - t0
+            w[1] += time.process_time() - c0
+
+    def __get__(self, obj, objtype=None):  # a method (PartialStore.save_chunk) binds as one
+        return self if obj is None else types.MethodType(self, obj)
 
 
 def _child(argv: list[str]) -> dict:
@@ -64,24 +92,12 @@ def _child(argv: list[str]) -> dict:
 
     times["report imports"] = [time.perf_counter() - t0, time.process_time() - c0]
 
-    def timed(phase: str, fn):
-        def wrapper(*a, **k):
-            t0, c0 = time.perf_counter(), time.process_time()
-            try:
-                return fn(*a, **k)
-            finally:
-                w = times.setdefault(phase, [0.0, 0.0])
-                w[0] += time.perf_counter() - t0
-                w[1] += time.process_time() - c0
-
-        return wrapper
-
     for phase, module, attr in PIECES:
         owner = importlib.import_module(module)
         *path, name = attr.split(".")
         for p in path:
             owner = getattr(owner, p)
-        setattr(owner, name, timed(phase, getattr(owner, name)))
+        setattr(owner, name, _Timed(phase, getattr(owner, name), times))
     from ductjax.commands import main
 
     t0, c0 = time.perf_counter(), time.process_time()

@@ -189,3 +189,22 @@ def test_a_parsed_formula_keeps_the_keys():
 
     stl._parser()  # the lark parser, kept by the module once built
     assert _key(_requests()[0]) is not None
+
+
+def test_the_timers_of_studies_fixed_costs_keep_the_keys(monkeypatch):
+    """``studies/fixed_costs.py`` times the pieces of a run by putting its timers in place of
+    ductjax functions; its timer is described as the function it wraps, so the programs keep
+    their key (a warm run traces nothing, as a plain one), and a closure would leave none."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "studies" / "fixed_costs.py"
+    spec = importlib.util.spec_from_file_location("fixed_costs", path)
+    fixed_costs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fixed_costs)
+    request = _requests()[0]
+    real = programs.compile_ahead
+    monkeypatch.setattr(programs, "compile_ahead", fixed_costs._Timed("c", real, {}))
+    assert _key(request) is not None
+    monkeypatch.setattr(programs, "compile_ahead", lambda *a, **k: real(*a, **k))
+    assert _key(request) is None
