@@ -46,7 +46,7 @@ def test_one_compile_serves_every_device_with_the_same_bits(compiles):
     devices = jax.local_devices()
     assert len(devices) > 1, "needs several CPU devices"
     f = _fresh_function()
-    exes = programs.executables(f, "test", _args(), static={}, devices=devices)
+    exes = [programs.executable(f, "test", _args(), static={}, device=d) for d in devices]
     assert compiles[0] == 1
     expected = jax.tree_util.tree_map(np.asarray, f(*_args()))  # jit's own compile, not counted
     for d, exe in zip(devices, exes):
@@ -68,7 +68,7 @@ def test_a_program_that_cannot_be_loaded_is_compiled_per_device(compiles, monkey
 
     monkeypatch.setattr(programs, "_load_for", broken)
     f = _fresh_function()
-    exes = programs.executables(f, "test", _args(), static={}, devices=devices)
+    exes = [programs.executable(f, "test", _args(), static={}, device=d) for d in devices]
     assert compiles[0] == 2
     expected = np.asarray(f(*_args())[0])
     for d, exe in zip(devices, exes):

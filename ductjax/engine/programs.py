@@ -30,7 +30,6 @@ from ductjax.base.progress import compiling
 
 __all__ = [
     "executable",
-    "executables",
     "run",
     "compile_ahead",
     "current_device",
@@ -291,11 +290,6 @@ def output_shapes(jitted: Any, tag: str, args: tuple, *, static: dict) -> Any | 
         if not found:
             return None
     return executable(jitted, tag, args, static=static, device=current_device()).out_info
-
-
-def executables(jitted: Any, tag: str, args: tuple, *, static: dict, devices: Sequence) -> list:
-    """:func:`executable` for each of ``devices``, in order."""
-    return [executable(jitted, tag, args, static=static, device=d) for d in devices]
 
 
 def current_device() -> Any:
