@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "limit_text",
     "display_unit",
     "metric_unit",
     "param_unit",
@@ -113,6 +114,12 @@ def qty(v: Any, unit: str, sig: int = 3) -> str:
     except (TypeError, ValueError):
         return esc(v)
     return f"{num(v, sig)} {shown}".rstrip()
+
+
+def limit_text(name: str, limit: Any, metric: str | None = None) -> str:
+    """A requirement on a metric, as the page writes it: "pos_max ≤ 50 mm" (the limit in the
+    unit of ``metric``, the requirement's own name by default)."""
+    return f"{esc(name)} ≤ {qty(limit, metric_unit(metric or name))}"
 
 
 def pct(p: Any, sig: int = 2) -> str:

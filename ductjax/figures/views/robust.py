@@ -15,6 +15,7 @@ from ductjax.figures.views._format import (
     esc,
     groups,
     headed,
+    limit_text,
     num,
     param_unit,
     qty,
@@ -126,7 +127,7 @@ def _rare_section(tree, results, figs) -> str:
         )
     if not rows:
         return ""
-    reqs = ", ".join(f"{esc(r)} ≤ {qty(x, _unit(r))}" for r, x in zip(names, lims))
+    reqs = ", ".join(limit_text(r, x) for r, x in zip(names, lims))
     conf = float(a.get("confidence", 0.95))
     return section(
         "Rare failures (subset simulation)",
@@ -454,7 +455,7 @@ def _margin_label(k: str, a: Mapping[str, Any]) -> str:
     "ρ ≥ 0" for a formula (its margin is against ρ ≥ 0, docs/results-format.md)."""
     if "formula" in a:
         return f"{esc(k)}: {esc(a['formula'])}, ρ ≥ 0"
-    return f"{esc(k)} ≤ {qty(a.get('limit'), _unit(str(a.get('metric', k))))}"
+    return limit_text(k, a.get("limit"), str(a.get("metric", k)))
 
 
 def _margin_section(tree, results, figs) -> str:

@@ -17,6 +17,7 @@ from ductjax.figures.views._format import (
     display_unit,
     esc,
     headed,
+    limit_text,
     meaningful,
     num,
     pct,
@@ -101,7 +102,7 @@ def stored_requirements(req: Mapping[str, Any]) -> tuple[list[str], list[tuple[s
         if "formula" in a:
             out.append((r, f"{esc(r)}: <code>{esc(str(a['formula']))}</code>"))
         else:
-            out.append((r, _limit_text(r, float(a["limit"]))))
+            out.append((r, limit_text(r, float(a["limit"]))))
     return ctrls, out
 
 
@@ -111,10 +112,6 @@ def requirement_state(a: Mapping[str, Any], target: float) -> str:
     if bool(a["certified"]):
         return "certified"
     return "failed" if float(a["p_fail_lo"]) > target else "undecided"
-
-
-def _limit_text(r: str, limit: float) -> str:
-    return f"{esc(r)} ≤ {qty(limit, _unit(r))}"
 
 
 def _requirements_figures(req, results) -> list[FigureSpec]:
