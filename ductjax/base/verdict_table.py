@@ -71,11 +71,10 @@ def format_verdicts(requirements: Mapping[str, Any]) -> str:
         lines.append(
             ("  " + label[r].ljust(w0) + "".join(cells[r, c].ljust(w[c]) for c in ctrls)).rstrip()
         )
-    formulas = [(r, first[r]["attrs"].get("formula")) for r in names if r != ALL]
-    formulas = [(r, str(text)) for r, text in formulas if text]
+    formulas = [r for r in names if r != ALL and first[r]["attrs"].get("formula")]
     if formulas:
         lines.append("  formulas (each holds where its robustness rho >= 0):")
-        lines += [f"    {r}: {text}" for r, text in formulas]
+        lines += [f"    {r}: {first[r]['attrs']['formula']}" for r in formulas]
     paired = requirements.get("paired", {})
     for c in [c for c in ctrls if c in paired]:
         base = str(paired[c][names[0]]["attrs"]["baseline"])

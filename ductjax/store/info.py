@@ -28,25 +28,6 @@ def _names(v: Any) -> list[str]:
     return [_text(x) for x in v] if v is not None else []
 
 
-def _tree(group: Any) -> dict:
-    """An HDF5 group's attributes and subgroups as the nested dict of
-    :func:`ductjax.base.verdict_table.format_verdicts` (text as ``str``)."""
-    import h5py
-
-    def value(v: Any) -> Any:
-        if isinstance(v, bytes):
-            return v.decode()
-        if getattr(v, "dtype", None) is not None and v.dtype.kind in "OSU" and v.ndim == 1:
-            return [_text(x) for x in v]
-        return v
-
-    out: dict = {"attrs": {k: value(v) for k, v in group.attrs.items()}}
-    for k, v in group.items():
-        if isinstance(v, h5py.Group):
-            out[k] = _tree(v)
-    return out
-
-
 def describe(path: str | Path) -> str:
     """The text ``ductjax info`` prints for the results file ``path``.
 
@@ -92,8 +73,9 @@ def describe(path: str | Path) -> str:
             )
         if "requirements" in f:
             from ductjax.base.verdict_table import format_verdicts
+            from ductjax.store.tree import read_tree
 
-            table = format_verdicts(_tree(f["requirements"]))
+            table = format_verdicts(read_tree(f["requirements"], datasets=False))
             lines += ["  " + x for x in table.splitlines()]
         prov = [f"{k} {_text(attrs[k])}" for k in _PROVENANCE if k in attrs]
         if "wall_time_s" in attrs:

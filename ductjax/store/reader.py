@@ -22,6 +22,8 @@ from ductjax.model.metrics import units as metric_units
 from ductjax.model.params import PARAMETERS
 from ductjax.model.rollout import SIGNAL_NAMES
 from ductjax.store.schema import READABLE_SCHEMAS, ResultsError
+from ductjax.store.tree import plain_attrs as _attrs
+from ductjax.store.tree import read_tree as _tree
 
 if TYPE_CHECKING:  # the "analysis" extra, imported only by the methods that need it
     import pandas
@@ -236,31 +238,6 @@ def _optional(module: str, what: str) -> Any:
             f"{what} needs the optional package {exc.name}: pip install 'ductjax[analysis]'",
             name=exc.name,
         ) from exc
-
-
-def _attrs(obj: Any) -> dict[str, Any]:
-    return {k: _plain_attr(v) for k, v in obj.attrs.items()}
-
-
-def _plain_attr(v: Any) -> Any:
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, np.ndarray) and v.dtype.kind in "SO":
-        return np.array([x.decode() if isinstance(x, bytes) else x for x in v])
-    return v
-
-
-def _tree(g: h5py.Group) -> dict[str, Any]:
-    out: dict[str, Any] = {"attrs": _attrs(g)}
-    for k, v in g.items():
-        if isinstance(v, h5py.Group):
-            out[k] = _tree(v)
-        else:
-            data = v[()]
-            if v.dtype.kind in "SO":
-                data = np.array([x.decode() if isinstance(x, bytes) else x for x in data])
-            out[k] = data
-    return out
 
 
 def read_tree_file(path: str | os.PathLike) -> dict[str, Any]:
